@@ -49,4 +49,8 @@ class Planner(Protocol):
 
     name: str
 
+    def reset(self, scene: Scene) -> None:
+        """Forget any state from a previous run; called once before a rollout of `scene`."""
+        ...
+
     def plan(self, obs: Observation) -> PlanOutput: ...
