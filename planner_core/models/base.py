@@ -28,9 +28,10 @@ class Observation:
 class PlanOutput:
     """A plan. waypoints (20, 3) float64: (x, y, yaw) in the ego frame at t + 0.1 s ... t + 2 s.
     heatmap (H, W) float32 in [0, 1] or None; goals in pixels are (row, col), in metres the ego
-    frame; top-k goals (K, 2) with scores (K,)."""
+    frame; top-k goals (K, 2) with scores (K,). The simulator moves the ego to waypoints[0]."""
 
     waypoints: np.ndarray
+    speeds: np.ndarray | None = None  # (20,) m/s where the planner knows them
     heatmap: np.ndarray | None = None
     goal_px: np.ndarray | None = None
     goal_m: np.ndarray | None = None
