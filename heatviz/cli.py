@@ -1,0 +1,219 @@
+"""`heatviz list | replay ...`: the command line."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+EXIT_DATA = 1
+EXIT_USAGE = 2
+
+
+class CliError(Exception):
+    """An error the user can fix: printed as one line, exits with `code`."""
+
+    def __init__(self, message: str, code: int = EXIT_USAGE) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {value}")
+    return value
+
+
+def port_number(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number 1-65535, got {text!r}") from None
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port number 1-65535, got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from heatviz.rerun_sink import ChannelMode
+
+    parser = argparse.ArgumentParser(
+        prog="heatviz", description="Visual debugger for target-conditioned neural planners.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p_list = sub.add_parser("list", help="list built-in scene families, suites and example ids")
+    p_list.add_argument("--suite", help="print every scene id of this suite")
+
+    p_replay = sub.add_parser("replay", help="replay a scene in closed loop into a Rerun recording")
+    p_replay.add_argument("scene_id", help="e.g. follow-0003, nudge-0007 (see `heatviz list`)")
+    p_replay.add_argument("--planner", default="log", help="planner id: log or expert (default: log)")
+    p_replay.add_argument("--steps", type=positive_int, default=None,
+                          help="closed-loop steps of 0.1 s (default: as many as the log allows, 150 for built-in scenes)")
+    p_replay.add_argument("--channels", choices=[m.value for m in ChannelMode], default=ChannelMode.ALL.value,
+                          help="raster images to log each step (default: all)")
+    save = p_replay.add_mutually_exclusive_group()
+    save.add_argument("--save", type=Path, metavar="PATH", help="write the recording here (.rrd)")
+    save.add_argument("--no-save", action="store_true", help="write no recording file")
+    p_replay.add_argument("--viewer", choices=["auto", "native", "web", "none"], default="auto",
+                          help="open a viewer when done: auto opens the native viewer when a display exists")
+    p_replay.add_argument("--web-port", type=port_number, default=9090, help="port of the web viewer (--viewer web)")
+    p_replay.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return parser
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    from planner_core.sources.synthetic import suites
+
+    if args.suite:
+        try:
+            ids = suites.suite_ids(args.suite)
+        except KeyError:
+            raise CliError(f"unknown suite {args.suite!r}; valid suites: {', '.join(suites.SUITES)}") from None
+        print("\n".join(ids))
+        return 0
+    print("Built-in scene families (ids <family>-<NNNN>; the number seeds the generator):")
+    for family in suites.Family:
+        examples = ", ".join(suites.example_ids(family))
+        print(f"  {family.value:<13} {suites.family_category(family).value:<15} e.g. {examples}")
+    print("\nSuites (heatviz list --suite NAME prints their ids):")
+    for name in suites.SUITES:
+        ids = suites.suite_ids(name)
+        print(f"  {name:<15} {len(ids)} scenes")
+    print("\nReal logs: lyft:<path to .zarr>#<scene index>, av2:<log or scenario folder> (not yet available)")
+    return 0
+
+
+def _resolve_save_path(args: argparse.Namespace, scene_id: str, planner: str) -> Path | None:
+    from heatviz.replay import default_recording_path
+
+    if args.no_save:
+        return None
+    if args.save is not None:
+        path = args.save.expanduser()
+        if path.suffix != ".rrd":
+            raise CliError(f"--save path must end in .rrd, got {str(path)!r}")
+        if path.is_dir():
+            raise CliError(f"--save path {str(path)!r} is a folder; give a file name ending in .rrd")
+        folder = path.parent
+        if not folder.is_dir():
+            raise CliError(f"cannot save to {str(path)!r}: folder {str(folder)!r} does not exist")
+    else:
+        folder = Path.cwd() / "recordings"
+        try:
+            folder.mkdir(exist_ok=True)
+        except OSError as exc:
+            raise CliError(f"cannot create {str(folder)!r} ({exc.strerror}); pass --save PATH or --no-save") from None
+        path = default_recording_path(folder, scene_id, [planner], time.time())
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise CliError(f"cannot save to {str(path)!r}: folder {str(folder)!r} is not writable; "
+                       "pass --save PATH to a writable place or --no-save")
+    return path
+
+
+def _rerun_executable() -> str:
+    beside = Path(sys.executable).with_name("rerun")
+    found = str(beside) if beside.exists() else shutil.which("rerun")
+    if found is None:
+        raise CliError("the `rerun` viewer executable was not found; reinstall heatviz (it ships with rerun-sdk)",
+                       EXIT_DATA)
+    return found
+
+
+def _has_display() -> bool:
+    return sys.platform in ("darwin", "win32") or bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def _open_viewer(mode: str, path: Path, web_port: int, keep_file: bool) -> None:
+    if mode == "auto":
+        mode = "native" if _has_display() else "none"
+    if mode == "none":
+        print(f"open it with: rerun {path}")
+        return
+    if mode == "native" and keep_file:
+        subprocess.Popen([_rerun_executable(), str(path)], start_new_session=True,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        print("opened the Rerun viewer")
+        return
+    if mode == "native":  # the file is temporary: keep this process alive while the viewer reads it
+        print("opening the Rerun viewer (close it to finish)", flush=True)
+        subprocess.run([_rerun_executable(), str(path)], check=False)
+        return
+    print(f"serving the Rerun web viewer on http://127.0.0.1:{web_port} (Ctrl-C to stop)", flush=True)
+    try:
+        subprocess.run([_rerun_executable(), "--serve-web", "--bind", "127.0.0.1",
+                        "--web-viewer-port", str(web_port), str(path)], check=False)
+    except KeyboardInterrupt:
+        pass
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from heatviz.replay import record_to_file
+    from heatviz.rerun_sink import ChannelMode, SinkConfig
+    from planner_core.models.registry import UnknownPlannerError, build_planner
+    from planner_core.sim import SimConfig, SimConfigError, resolve_num_steps
+    from planner_core.sources import SceneIdError, load_scene
+
+    try:
+        planner = build_planner(args.planner)
+    except UnknownPlannerError as exc:
+        raise CliError(str(exc)) from None
+    try:
+        scene = load_scene(args.scene_id)
+    except SceneIdError as exc:
+        raise CliError(str(exc)) from None
+    try:
+        sim_config = SimConfig(num_steps=args.steps)
+        resolve_num_steps(scene, sim_config)
+    except SimConfigError as exc:
+        raise CliError(str(exc)) from None
+    for note in scene.notes:
+        print(f"note: {note}", file=sys.stderr)
+
+    sink_config = SinkConfig(channels=ChannelMode(args.channels))
+    path = _resolve_save_path(args, scene.id, planner.name)
+    if path is None and args.viewer not in ("native", "web"):
+        from heatviz.replay import new_recording, run_replay
+
+        rec = new_recording(scene, [planner.name], enabled=False)
+        started = time.perf_counter()
+        steps = run_replay(scene, [planner], rec, sim_config, sink_config, progress=not args.no_progress)
+        print(f"replayed {scene.id} with {planner.name}: {steps} steps in "
+              f"{time.perf_counter() - started:.1f} s (nothing saved)")
+        return 0
+    with tempfile.TemporaryDirectory(prefix="heatviz-") as temp_dir:
+        target = path or Path(temp_dir) / "replay.rrd"  # a viewer needs a file even with --no-save
+        stats = record_to_file(scene, [planner], target, sim_config, sink_config, progress=not args.no_progress)
+        where = str(path) if path else "a temporary file"
+        print(f"replayed {scene.id} with {planner.name}: {stats.steps} steps in {stats.wall_s:.1f} s, "
+              f"saved {stats.size_bytes / 1e6:.2f} MB to {where}")
+        _open_viewer(args.viewer, target, args.web_port, keep_file=path is not None)
+    return 0
+
+
+COMMANDS = {"list": cmd_list, "replay": cmd_replay}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return COMMANDS[args.command](args)
+    except CliError as exc:
+        print(f"heatviz: error: {exc}", file=sys.stderr)
+        return exc.code
+    except KeyboardInterrupt:
+        print("heatviz: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,106 @@
+"""Drive closed-loop runs of one or more planners on a scene and feed them to a Rerun recording."""
+
+from __future__ import annotations
+
+import os
+import re
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import rerun as rr
+from tqdm import tqdm
+
+from heatviz.rerun_sink import RerunSink, SinkConfig
+from planner_core.models.base import Planner
+from planner_core.raster import RasterConfig, Rasterizer
+from planner_core.scene import Scene
+from planner_core import sim
+
+
+@dataclass(frozen=True)
+class ReplayStats:
+    steps: int
+    wall_s: float
+    path: Path | None
+    size_bytes: int
+
+
+def recording_id(scene: Scene, planner_names: Sequence[str]) -> str:
+    """Deterministic: the same scene and planners give the same recording id."""
+    return f"{scene.id}|{'+'.join(planner_names)}"
+
+
+def default_recording_path(folder: Path, scene_id: str, planner_names: Sequence[str], now: float) -> Path:
+    slug = re.sub(r"[^A-Za-z0-9_.-]+", "_", scene_id).strip("_")
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(now))
+    return folder / f"{slug}-{'+'.join(planner_names)}-{stamp}.rrd"
+
+
+def new_recording(scene: Scene, planner_names: Sequence[str], enabled: bool = True) -> rr.RecordingStream:
+    """A recording stream for one replay; `enabled=False` turns every log call into a no-op."""
+    rec = rr.RecordingStream("heatviz", recording_id=recording_id(scene, planner_names),
+                             send_properties=False, default_enabled=enabled)
+    # Wall-clock timelines would make two replays of the same inputs differ.
+    rec.set_log_time_enabled(False)
+    rec.set_log_tick_enabled(False)
+    rec.send_recording_name(f"{scene.id} · {', '.join(planner_names)}")
+    return rec
+
+
+def run_replay(
+    scene: Scene,
+    planners: Sequence[Planner],
+    rec: rr.RecordingStream,
+    sim_config: sim.SimConfig = sim.SimConfig(),
+    sink_config: SinkConfig = SinkConfig(),
+    raster_config: RasterConfig = RasterConfig(),
+    progress: bool = True,
+) -> int:
+    """Roll every planner out on `scene`, logging each step to `rec`. Returns steps per planner."""
+    names = [p.name for p in planners]
+    num_steps = sim.resolve_num_steps(scene, sim_config)
+    sink = RerunSink(rec, scene, names, sink_config)
+    rasterizer = Rasterizer(scene, raster_config)
+    for planner in planners:
+        sink.log_text(planner.name, sim_config.start_step, 0.0,
+                      f"replay of {scene.id} with planner {planner.name}: {num_steps} steps")
+        records = sim.run(scene, planner, rasterizer, sim_config)
+        bar = tqdm(records, total=num_steps, desc=f"{scene.id} · {planner.name}", unit="step",
+                   disable=not progress, leave=False)
+        last = None
+        for record in bar:
+            sink.log_step(planner.name, record)
+            last = record
+        if last is not None:
+            sink.log_text(planner.name, last.t, last.sim_time_s, f"replay finished after {num_steps} steps")
+    return num_steps
+
+
+def record_to_file(
+    scene: Scene,
+    planners: Sequence[Planner],
+    path: Path,
+    sim_config: sim.SimConfig = sim.SimConfig(),
+    sink_config: SinkConfig = SinkConfig(),
+    raster_config: RasterConfig = RasterConfig(),
+    progress: bool = True,
+) -> ReplayStats:
+    """Replay into an .rrd at `path`, written to a temporary file beside it and moved into place
+    only when complete, so a failed run leaves no partial file under `path`."""
+    partial = path.with_name(path.name + ".partial")
+    started = time.perf_counter()
+    rec = new_recording(scene, [p.name for p in planners])
+    try:
+        rec.set_sinks(rr.FileSink(str(partial)))
+        steps = run_replay(scene, planners, rec, sim_config, sink_config, raster_config, progress)
+        rec.flush()
+        rec.disconnect()
+        os.replace(partial, path)
+    except BaseException:
+        rec.disconnect()
+        partial.unlink(missing_ok=True)
+        raise
+    return ReplayStats(steps=steps, wall_s=time.perf_counter() - started, path=path,
+                       size_bytes=path.stat().st_size)

@@ -1,0 +1,249 @@
+"""Rerun entities, timelines and blueprint for closed-loop replays.
+
+Entity layout (one subtree per planner, so planners compare side by side in one recording):
+  world/map/...                 static vector map, logged once
+  world/agents                  the other agents as 3D boxes, per frame
+  world/lights                  stop lines coloured by their light's state, per frame
+  world/<planner>/ego           that planner's ego box; /plan and /log_future as 3D lines
+  <planner>/bev/raster          composite colour image of what the planner saw
+  <planner>/bev/channels/<name> every raster channel (with --channels all)
+  <planner>/bev/plan, /log_future  2D lines in raster pixels
+  <planner>/metrics/<name>      scalars
+  <planner>/events              text log
+Timelines: `frame` (log step index) and `sim_time` (seconds since the closed loop started).
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from planner_core.geometry import local_to_world
+from planner_core.models.log import log_future_world
+from planner_core.scene import AgentKind, LightState, MapData, Scene
+from planner_core.sim import StepRecord
+
+GROUND_Z = 0.0
+MAP_Z = 0.02
+
+AGENT_COLOURS = {
+    AgentKind.VEHICLE: (70, 140, 230),
+    AgentKind.PEDESTRIAN: (240, 170, 40),
+    AgentKind.CYCLIST: (60, 200, 160),
+    AgentKind.STATIC: (150, 150, 150),
+    AgentKind.UNKNOWN: (200, 80, 200),
+}
+AGENT_HEIGHTS_M = {AgentKind.VEHICLE: 1.6, AgentKind.PEDESTRIAN: 1.8, AgentKind.CYCLIST: 1.7,
+                   AgentKind.STATIC: 1.0, AgentKind.UNKNOWN: 1.5}
+LIGHT_COLOURS = {LightState.UNKNOWN: (120, 120, 120), LightState.RED: (230, 40, 40),
+                 LightState.YELLOW: (240, 200, 30), LightState.GREEN: (40, 200, 70)}
+PLAN_COLOUR = (255, 80, 200)
+LOG_FUTURE_COLOUR = (255, 255, 255)
+EGO_COLOURS = [(255, 80, 200), (255, 140, 0), (0, 220, 255), (170, 255, 60)]
+
+
+class ChannelMode(enum.Enum):
+    """Which raster images each step logs: the composite only, every channel too, or none."""
+
+    COMPOSITE = "composite"
+    ALL = "all"
+    NONE = "none"
+
+
+@dataclass(frozen=True)
+class SinkConfig:
+    channels: ChannelMode = ChannelMode.ALL
+
+
+def _png(image: np.ndarray) -> rr.EncodedImage:
+    """Lossless PNG: raster channels are mostly flat, so this is 10-50x smaller than raw."""
+    if image.ndim == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+    ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise RuntimeError("PNG encoding of a raster image failed")
+    return rr.EncodedImage(contents=buf.tobytes(), media_type="image/png")
+
+
+def _yaw_quaternions(yaw: np.ndarray) -> np.ndarray:
+    """(N, 4) xyzw quaternions of rotations about +z."""
+    half = np.asarray(yaw, dtype=np.float64) / 2.0
+    zeros = np.zeros_like(half)
+    return np.stack([zeros, zeros, np.sin(half), np.cos(half)], -1)
+
+
+def _with_z(points: np.ndarray, z: float) -> np.ndarray:
+    return np.concatenate([points, np.full(points.shape[:-1] + (1,), z)], -1)
+
+
+def _closed(polygon: np.ndarray) -> np.ndarray:
+    return np.concatenate([polygon, polygon[:1]])
+
+
+def time_at(rec: rr.RecordingStream, frame: int, sim_time_s: float) -> None:
+    rec.set_time("frame", sequence=frame)
+    rec.set_time("sim_time", duration=sim_time_s)
+
+
+def log_map(rec: rr.RecordingStream, map_data: MapData) -> None:
+    """The vector map, static, under world/map."""
+    if map_data.is_empty:
+        return
+    if map_data.drivable_areas:
+        rec.log("world/map/drivable_area", rr.LineStrips3D(
+            [_with_z(_closed(p), MAP_Z) for p in map_data.drivable_areas], colors=(90, 90, 90), radii=0.08),
+            static=True)
+    if map_data.lanes:
+        rec.log("world/map/lane_boundaries", rr.LineStrips3D(
+            [_with_z(b, MAP_Z) for lane in map_data.lanes for b in (lane.left_boundary, lane.right_boundary)],
+            colors=(200, 200, 200), radii=0.05), static=True)
+        rec.log("world/map/lane_centrelines", rr.LineStrips3D(
+            [_with_z(lane.centreline, MAP_Z) for lane in map_data.lanes],
+            colors=(110, 110, 160), radii=0.03, labels=[str(lane.id) for lane in map_data.lanes],
+            show_labels=False), static=True)
+    if map_data.crosswalks:
+        rec.log("world/map/crosswalks", rr.LineStrips3D(
+            [_with_z(_closed(p), MAP_Z) for p in map_data.crosswalks], colors=(230, 230, 230), radii=0.1),
+            static=True)
+
+
+def log_route(rec: rr.RecordingStream, scene: Scene) -> None:
+    if scene.route is not None:
+        rec.log("world/map/route", rr.LineStrips3D([_with_z(scene.route.polyline, MAP_Z + 0.01)],
+                                                   colors=(60, 200, 255), radii=0.15), static=True)
+
+
+def log_lights(rec: rr.RecordingStream, scene: Scene, t: int) -> None:
+    """Stop lines coloured by the state of their light at step t."""
+    stops = [s for s in scene.map.stop_lines if s.light_id is not None]
+    if not stops:
+        return
+    states = scene.light_states[t]
+    rec.log("world/lights", rr.LineStrips3D(
+        [_with_z(s.points, MAP_Z + 0.02) for s in stops],
+        colors=[LIGHT_COLOURS[LightState(int(states[s.light_id]))] for s in stops], radii=0.25))
+
+
+def log_agents(rec: rr.RecordingStream, scene: Scene, t: int) -> None:
+    """The logged agents valid at step t as 3D boxes, labelled by track id."""
+    a = scene.agents
+    idx = np.flatnonzero(a.valid[t])
+    kinds = [AgentKind(int(k)) for k in a.kind[idx]]
+    heights = np.array([AGENT_HEIGHTS_M[k] for k in kinds])
+    rec.log("world/agents", rr.Boxes3D(
+        centers=np.stack([a.x[t, idx], a.y[t, idx], heights / 2], -1) if len(idx) else np.zeros((0, 3)),
+        half_sizes=np.stack([a.length[t, idx] / 2, a.width[t, idx] / 2, heights / 2], -1) if len(idx) else np.zeros((0, 3)),
+        quaternions=_yaw_quaternions(a.yaw[t, idx]),
+        colors=[AGENT_COLOURS[k] for k in kinds],
+        labels=[str(i) for i in a.track_ids[idx]],
+        show_labels=False,
+        fill_mode=rr.components.FillMode.Solid,
+    ))
+
+
+def log_ego(rec: rr.RecordingStream, planner: str, scene: Scene, record: StepRecord, colour) -> None:
+    e = record.ego
+    height = 1.6
+    rec.log(f"world/{planner}/ego", rr.Boxes3D(
+        centers=[[e.x, e.y, height / 2]], half_sizes=[[scene.ego.length / 2, scene.ego.width / 2, height / 2]],
+        quaternions=_yaw_quaternions(np.array([e.yaw])), colors=[colour], labels=[planner],
+        fill_mode=rr.components.FillMode.Solid))
+
+
+def log_trajectories(rec: rr.RecordingStream, planner: str, scene: Scene, record: StepRecord) -> None:
+    """The plan and the log's 2 s future, in the world (3D) and in raster pixels (2D)."""
+    plan_world = local_to_world(record.ego.pose, record.plan.waypoints[:, :2])
+    plan_world = np.concatenate([[[record.ego.x, record.ego.y]], plan_world])
+    future_world, _ = log_future_world(scene, record.t)
+    future_world = np.concatenate([[[scene.ego.x[record.t], scene.ego.y[record.t]]], future_world[:, :2]])
+    rec.log(f"world/{planner}/plan", rr.LineStrips3D([_with_z(plan_world, 0.1)], colors=PLAN_COLOUR, radii=0.12))
+    rec.log(f"world/{planner}/log_future", rr.LineStrips3D([_with_z(future_world, 0.08)],
+                                                           colors=LOG_FUTURE_COLOUR, radii=0.08))
+    if record.raster is not None:
+        frame = record.raster.frame
+        rec.log(f"{planner}/bev/plan", rr.LineStrips2D([frame.world_to_uv(plan_world)], colors=PLAN_COLOUR,
+                                                       radii=0.6, draw_order=20.0))
+        rec.log(f"{planner}/bev/log_future", rr.LineStrips2D([frame.world_to_uv(future_world)],
+                                                             colors=LOG_FUTURE_COLOUR, radii=0.4, draw_order=19.0))
+
+
+def log_bev(rec: rr.RecordingStream, planner: str, record: StepRecord, mode: ChannelMode) -> None:
+    raster = record.raster
+    if raster is None or mode is ChannelMode.NONE:
+        return
+    rec.log(f"{planner}/bev/raster", _png(raster.composite()))
+    if mode is ChannelMode.ALL:
+        for name, channel in zip(raster.channel_names, raster.data):
+            rec.log(f"{planner}/bev/channels/{name}", _png(channel))
+
+
+def log_step_scalars(rec: rr.RecordingStream, planner: str, record: StepRecord) -> None:
+    rec.log(f"{planner}/metrics/speed", rr.Scalars(record.ego.speed))
+
+
+def log_event(rec: rr.RecordingStream, planner: str, text: str, level: str = rr.TextLogLevel.INFO) -> None:
+    rec.log(f"{planner}/events", rr.TextLog(text, level=level))
+
+
+def blueprint(planners: Sequence[str]) -> rrb.Blueprint:
+    """One column per planner (its BEV over its events), the shared 3D world and time series."""
+    columns = [
+        rrb.Vertical(
+            rrb.Spatial2DView(origin=f"{p}/bev", name=f"{p} BEV",
+                              contents=["+ $origin/**", "- $origin/channels/**"]),
+            rrb.TextLogView(origin=f"{p}/events", name=f"{p} events"),
+            row_shares=[4, 1],
+        )
+        for p in planners
+    ]
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            *columns,
+            rrb.Vertical(
+                rrb.Spatial3DView(origin="world", name="world"),
+                rrb.TimeSeriesView(origin="/", name="metrics", contents=[f"{p}/metrics/**" for p in planners]),
+                row_shares=[3, 2],
+            ),
+        ),
+        collapse_panels=False,
+    )
+
+
+class RerunSink:
+    """Feeds StepRecords of one or more planners on one scene into a Rerun recording stream."""
+
+    def __init__(self, rec: rr.RecordingStream, scene: Scene, planners: Sequence[str],
+                 config: SinkConfig = SinkConfig()) -> None:
+        self.rec, self.scene, self.planners, self.config = rec, scene, tuple(planners), config
+        self._logged_frames: set[int] = set()
+        rec.send_blueprint(blueprint(self.planners))
+        log_map(rec, scene.map)
+        log_route(rec, scene)
+        for note in scene.notes:
+            rec.log("scene/notes", rr.TextLog(note, level=rr.TextLogLevel.WARN), static=True)
+
+    def log_step(self, planner: str, record: StepRecord) -> None:
+        rec = self.rec
+        time_at(rec, record.t, record.sim_time_s)
+        if record.t not in self._logged_frames:  # the log-replayed world is shared by all planners
+            log_agents(rec, self.scene, record.t)
+            log_lights(rec, self.scene, record.t)
+            self._logged_frames.add(record.t)
+        colour = EGO_COLOURS[self.planners.index(planner) % len(EGO_COLOURS)]
+        log_ego(rec, planner, self.scene, record, colour)
+        log_trajectories(rec, planner, self.scene, record)
+        log_bev(rec, planner, record, self.config.channels)
+        log_step_scalars(rec, planner, record)
+        for event in record.events:
+            log_event(rec, planner, event, rr.TextLogLevel.WARN)
+
+    def log_text(self, planner: str, frame: int, sim_time_s: float, text: str,
+                 level: str = rr.TextLogLevel.INFO) -> None:
+        time_at(self.rec, frame, sim_time_s)
+        log_event(self.rec, planner, text, level)
