@@ -57,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     p_replay.add_argument("scene_id", help="e.g. follow-0003, nudge-0007 (see `heatviz list`)")
     p_replay.add_argument("--planner", default="log", help="planner id: log or expert (default: log)")
     p_replay.add_argument("--steps", type=positive_int, default=None,
-                          help="closed-loop steps of 0.1 s (default: as many as the log allows, 150 for built-in scenes)")
+                          help="closed-loop steps of 0.1 s (default: as many as the log allows, 151 steps = 15 s for built-in scenes)")
     p_replay.add_argument("--channels", choices=[m.value for m in ChannelMode], default=ChannelMode.ALL.value,
                           help="raster images to log each step (default: all)")
     save = p_replay.add_mutually_exclusive_group()
@@ -113,9 +113,12 @@ def _resolve_save_path(args: argparse.Namespace, scene_id: str, planner: str) ->
         except OSError as exc:
             raise CliError(f"cannot create {str(folder)!r} ({exc.strerror}); pass --save PATH or --no-save") from None
         path = default_recording_path(folder, scene_id, [planner], time.time())
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise CliError(f"cannot save to {str(path)!r}: folder {str(folder)!r} is not writable; "
-                       "pass --save PATH to a writable place or --no-save")
+    try:  # a real write, since permission bits say little to root or on read-only mounts
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".heatviz-probe-"):
+            pass
+    except OSError as exc:
+        raise CliError(f"cannot save to {str(path)!r}: folder {str(folder)!r} is not writable "
+                       f"({exc.strerror}); pass --save PATH to a writable place or --no-save") from None
     return path
 
 

@@ -1,0 +1,121 @@
+"""End-to-end runs of the `heatviz` console script, as a user runs it."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.rrd_query import read_contents
+
+BIN = Path(sys.executable).parent
+HEATVIZ = BIN / "heatviz"
+RERUN = BIN / "rerun"
+
+
+def heatviz(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    assert HEATVIZ.exists(), f"console script not installed at {HEATVIZ}: pip install -e '.[dev]'"
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    return subprocess.run([str(HEATVIZ), *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def replay_dir(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("replay")
+
+
+@pytest.fixture(scope="module")
+def log_recording(replay_dir) -> Path:
+    out = replay_dir / "follow.rrd"
+    proc = heatviz("replay", "follow-0001", "--planner", "log", "--steps", "30", "--save", str(out),
+                   "--no-progress", cwd=replay_dir)
+    assert proc.returncode == 0, proc.stderr
+    assert "open it with: rerun" in proc.stdout  # headless: says how to open the file
+    return out
+
+
+def test_replay_recording_verifies(log_recording):
+    proc = subprocess.run([str(RERUN), "rrd", "verify", str(log_recording)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert not Path(str(log_recording) + ".partial").exists()
+
+
+def test_replay_recording_entities_and_timelines(log_recording):
+    from planner_core.raster import RasterConfig, channel_names
+
+    contents = read_contents(log_recording)
+    assert {"frame", "sim_time"} <= contents.timelines
+    for name in channel_names(RasterConfig()):
+        assert f"/log/bev/channels/{name}" in contents.entities
+    for entity in ("/log/bev/raster", "/log/bev/log_future", "/world/agents", "/world/log/ego",
+                   "/world/map/lane_centrelines", "/world/map/drivable_area", "/log/events"):
+        assert entity in contents.entities
+    assert "/world/map/lane_centrelines" in contents.static_entities
+    assert "/world/agents" not in contents.static_entities
+    assert contents.rows_per_entity["/log/bev/raster"] == 30
+    assert contents.rows_per_entity["/world/agents"] == 30
+
+
+def test_default_save_goes_to_recordings_folder(tmp_path):
+    proc = heatviz("replay", "slowlead-0002", "--steps", "5", "--channels", "composite", "--no-progress",
+                   cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    saved = list((tmp_path / "recordings").glob("slowlead-0002-log-*.rrd"))
+    assert len(saved) == 1
+    contents = read_contents(saved[0])
+    assert "/log/bev/raster" in contents.entities
+    assert not any(e.startswith("/log/bev/channels/") for e in contents.entities)
+
+
+def test_expert_replay_runs(tmp_path):
+    out = tmp_path / "expert.rrd"
+    proc = heatviz("replay", "nudge-0003", "--planner", "expert", "--steps", "20", "--save", str(out),
+                   "--channels", "none", "--no-progress", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    contents = read_contents(out)
+    assert "/world/expert/ego" in contents.entities and "/world/expert/plan" in contents.entities
+
+
+def test_list_names_families_and_suites(tmp_path):
+    proc = heatviz("list", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    for word in ("follow", "lanechange", "intersection", "nudge", "slowlead", "paper-50", "collision-1000",
+                 "lane_following", "flexibility"):
+        assert word in proc.stdout
+    suite = heatviz("list", "--suite", "paper-50", cwd=tmp_path)
+    assert suite.returncode == 0 and len(suite.stdout.split()) == 50
+
+
+@pytest.mark.parametrize("scene_id, expected", [
+    ("bogus-0001", "'bogus-0001'"),
+    ("follow-12", "'follow-12'"),
+    ("follow", "'follow'"),
+    ("nope:thing", "unknown source prefix 'nope'"),
+])
+def test_bad_scene_ids_exit_2_with_one_line(tmp_path, scene_id, expected):
+    proc = heatviz("replay", scene_id, "--no-save", cwd=tmp_path)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and expected in lines[0]
+    if ":" not in scene_id:
+        assert "heatviz list" in lines[0] and "follow" in lines[0] and "paper-50" in lines[0]
+    assert not (tmp_path / "recordings").exists() or not any((tmp_path / "recordings").iterdir())
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["--steps", "0"], "expected a positive whole number"),
+    (["--steps", "-3"], "expected a positive whole number"),
+    (["--steps", "100000"], "steps must be in 1..151"),
+    (["--planner", "M9"], "unknown planner 'M9'"),
+    (["--save", "/proc/heatviz-test.rrd"], "not writable"),
+    (["--save", "/nonexistent-dir/x.rrd"], "does not exist"),
+    (["--save", "out.txt"], "must end in .rrd"),
+])
+def test_bad_flags_exit_2_and_leave_nothing(tmp_path, args, expected):
+    proc = heatviz("replay", "follow-0001", *args, cwd=tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    assert expected in proc.stderr
+    assert list(tmp_path.iterdir()) == [] or list(tmp_path.rglob("*.rrd*")) == []
