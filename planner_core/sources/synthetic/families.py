@@ -1,0 +1,313 @@
+"""One layout builder per scene family: the map, the signal plan and where everyone starts.
+
+`build_layout(family, seed)` is a pure function of its arguments: the same (family, seed) gives
+an identical Layout. Families set up a situation (a lane to leave, a parked car to nudge around,
+a slow leader, a signalised junction) and leave the driving to the world simulator; they only
+make sure the situation is reachable: routes long enough for the whole scene, gaps in target
+lanes, and no one starting inside or close to a crash.
+"""
+
+from __future__ import annotations
+
+import enum
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from planner_core.geometry import box_corners, boxes_overlap, interpolate_polyline, polyline_arclength
+from planner_core.scene import Category, MapData
+from planner_core.sources.synthetic import roads
+from planner_core.sources.synthetic.layout import EgoSpawn, Layout, ParkedVehicle, PedestrianSpawn, VehicleSpawn
+
+SCENE_DT_S = 0.1
+SCENE_STEPS = 181  # 1 s history + 15 s closed loop + 2 s future
+SCENE_DURATION_S = (SCENE_STEPS - 1) * SCENE_DT_S
+ROUTE_AHEAD_M = 330.0  # route length ahead of the ego's start: more than 18 s at 15 m/s
+PLACEMENT_MARGIN_M = 0.5  # initial boxes keep at least this far apart
+HEADWAY_S = 2.0  # initial gap to a leader in the same lane: HEADWAY_S * speed + STANDSTILL_GAP_M
+STANDSTILL_GAP_M = 6.0
+
+
+class Family(enum.Enum):
+    FOLLOW = "follow"
+    LANECHANGE = "lanechange"
+    INTERSECTION = "intersection"
+    NUDGE = "nudge"
+    SLOWLEAD = "slowlead"
+
+    @property
+    def category(self) -> Category:
+        return _CATEGORY[self]
+
+
+_CATEGORY = {
+    Family.FOLLOW: Category.LANE_FOLLOWING,
+    Family.LANECHANGE: Category.LANE_CHANGING,
+    Family.INTERSECTION: Category.INTERSECTION,
+    Family.NUDGE: Category.FLEXIBILITY,
+    Family.SLOWLEAD: Category.FLEXIBILITY,
+}
+
+
+class LayoutError(ValueError):
+    """A family or seed that no layout can be built for."""
+
+
+def family_rng(family: Family, seed: int) -> np.random.Generator:
+    """The generator behind one (family, seed): independent streams per family."""
+    return np.random.default_rng([zlib.crc32(family.value.encode()), int(seed)])
+
+
+def build_layout(family: Family, seed: int) -> Layout:
+    if not isinstance(family, Family):
+        raise LayoutError(f"unknown family {family!r}; valid: {', '.join(f.value for f in Family)}")
+    if not (isinstance(seed, (int, np.integer)) and seed >= 0):
+        raise LayoutError(f"seed must be a non-negative integer, got {seed!r}")
+    return _BUILDERS[family](family_rng(family, seed))
+
+
+# --------------------------------------------------------------------------------------------
+# Placement: lane paths, poses, and the no-overlap / safe-headway rules
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Body:
+    corners: np.ndarray  # (4, 2)
+    speed: float
+    length: float
+    lane_path: tuple[int, ...] = ()
+    s0: float = 0.0
+    chain: tuple[tuple[int, float], ...] = ()  # (lane id, station of its start relative to this body)
+
+
+class _Placer:
+    """Accepts road users one at a time, refusing any that would start overlapping another
+    (with a margin) or too close behind or ahead of one in the same lane."""
+
+    def __init__(self, map_data: MapData) -> None:
+        self.lanes = map_data.lanes_by_id
+        self._lengths: dict[int, float] = {}
+        self.bodies: list[_Body] = []
+
+    def lane_length(self, lane_id: int) -> float:
+        if lane_id not in self._lengths:
+            self._lengths[lane_id] = float(polyline_arclength(self.lanes[lane_id].centreline)[-1])
+        return self._lengths[lane_id]
+
+    def pose(self, lane_id: int, s: float) -> tuple[float, float, float]:
+        p, yaw = interpolate_polyline(self.lanes[lane_id].centreline, np.array([s]))
+        return float(p[0, 0]), float(p[0, 1]), float(yaw[0])
+
+    def forward_path(self, lane_id: int, s0: float, min_length_m: float, rng: np.random.Generator | None = None,
+                     prefer: tuple[int, ...] = ()) -> tuple[int, ...]:
+        """Lane ids from `lane_id` on, following successors (those in `prefer` first, else a random
+        one) and merging into the left neighbour where a lane ends, until `min_length_m` past s0."""
+        path, ahead = [lane_id], self.lane_length(lane_id) - s0
+        while ahead < min_length_m:
+            lane = self.lanes[path[-1]]
+            if lane.successors:
+                preferred = [i for i in lane.successors if i in prefer]
+                options = preferred or list(lane.successors)
+                nxt = options[0] if rng is None or len(options) == 1 else options[int(rng.integers(len(options)))]
+                path.append(nxt)
+                ahead += self.lane_length(nxt)
+            elif lane.left_neighbour is not None and lane.left_neighbour not in path:
+                path.append(lane.left_neighbour)  # a lane drop: merge; the neighbour runs alongside
+            else:
+                break
+        return tuple(path)
+
+    def _chain(self, lane_path: tuple[int, ...], s0: float) -> tuple[tuple[int, float], ...]:
+        chain, station = [(lane_path[0], -s0)], self.lane_length(lane_path[0]) - s0
+        for prev, nxt in zip(lane_path[:-1], lane_path[1:]):
+            if nxt not in self.lanes[prev].successors:
+                break  # a lane change: what lies beyond is not this lane any more
+            chain.append((nxt, station))
+            station += self.lane_length(nxt)
+        return tuple(chain)
+
+    def fits(self, body: _Body) -> bool:
+        if self.bodies:
+            others = np.stack([b.corners for b in self.bodies])
+            if boxes_overlap(body.corners[None], others, margin=PLACEMENT_MARGIN_M).any():
+                return False
+        for other in self.bodies:
+            if not (_headway_ok(body, other) and _headway_ok(other, body)):
+                return False
+        return True
+
+    def add(self, body: _Body) -> bool:
+        if not self.fits(body):
+            return False
+        self.bodies.append(body)
+        return True
+
+    def moving_body(self, lane_path: tuple[int, ...], s0: float, speed: float, length: float, width: float) -> _Body:
+        x, y, yaw = self.pose(lane_path[0], s0)
+        return _Body(box_corners(x, y, yaw, length, width), speed, length, lane_path, s0, self._chain(lane_path, s0))
+
+    def add_vehicle(self, spawn: VehicleSpawn) -> bool:
+        return self.add(self.moving_body(spawn.lane_path, spawn.s0_m, spawn.speed_mps, spawn.length_m, spawn.width_m))
+
+
+def _headway_ok(follower: _Body, leader: _Body) -> bool:
+    """Whether `leader`, if it starts ahead in the follower's own lane, leaves a safe gap."""
+    if not follower.chain or not leader.lane_path:
+        return True
+    offsets = dict(follower.chain)
+    start = offsets.get(leader.lane_path[0])
+    if start is None:
+        return True
+    ahead = start + leader.s0
+    if ahead < 0:
+        return True
+    gap = ahead - (follower.length + leader.length) / 2.0
+    return gap >= HEADWAY_S * follower.speed + STANDSTILL_GAP_M
+
+
+def _vehicle_size(rng: np.random.Generator) -> tuple[float, float]:
+    if rng.random() < 0.15:  # vans
+        return float(rng.uniform(5.2, 6.0)), float(rng.uniform(1.95, 2.1))
+    return float(rng.uniform(4.2, 5.0)), float(rng.uniform(1.75, 1.95))
+
+
+# --------------------------------------------------------------------------------------------
+# Multi-lane roads shared by the road families
+# --------------------------------------------------------------------------------------------
+
+
+def _random_path(rng: np.random.Generator, length_m: float, max_curvature: float = 1.0 / 120.0) -> roads.ReferencePath:
+    """Straight, a constant arc, or straight + arc + straight, starting at the origin, any heading."""
+    yaw0 = float(rng.uniform(-np.pi, np.pi))
+    shape = rng.choice(["straight", "arc", "bend"], p=[0.4, 0.25, 0.35])
+    if shape == "straight":
+        return roads.straight_path(0.0, 0.0, yaw0, length_m)
+    sign = float(rng.choice([-1.0, 1.0]))
+    if shape == "arc":
+        radius = float(rng.uniform(max(250.0, 1.0 / max_curvature), 600.0))
+        return roads.arc_path(0.0, 0.0, yaw0, length_m, sign * radius)
+    radius = float(rng.uniform(max(80.0, 1.0 / max_curvature), 250.0))
+    angle = float(rng.uniform(0.3, 1.1))
+    lead = float(rng.uniform(40.0, 120.0))
+    tail = length_m - lead - angle * radius
+    if tail < 20.0:
+        angle = (length_m - lead - 20.0) / radius
+        tail = 20.0
+    return roads.bend_path(0.0, 0.0, yaw0, lead, radius, sign * angle, tail)
+
+
+def _lane_widths(rng: np.random.Generator, n: int, low: float = 3.1, high: float = 3.7) -> tuple[float, ...]:
+    base = rng.uniform(low, high)
+    return tuple(float(np.clip(base + rng.uniform(-0.1, 0.1), 3.0, 3.8)) for _ in range(n))
+
+
+@dataclass(frozen=True)
+class _RoadScene:
+    """A built road with the ego's place on it."""
+
+    road: roads.Road
+    map: MapData
+    placer: _Placer
+    ego_station_m: float
+
+
+def _road_scene(spec: roads.RoadSpec, ego_station_m: float) -> _RoadScene:
+    builder = roads.MapBuilder()
+    road = roads.build_road(builder, spec)
+    map_data = builder.build()
+    return _RoadScene(road, map_data, _Placer(map_data), ego_station_m)
+
+
+def _ego_on_road(scene: _RoadScene, route: tuple[int, ...], speed: float, desired: float) -> EgoSpawn:
+    lane_id, s0 = scene.road.forward_position(_lane_index_of(scene.road, route[0]), scene.ego_station_m)
+    assert lane_id == route[0]
+    ego = EgoSpawn(route, s0, speed, desired)
+    scene.placer.add(scene.placer.moving_body(route, s0, speed, ego.length_m, ego.width_m))
+    return ego
+
+
+def _lane_index_of(road: roads.Road, lane_id: int) -> int:
+    return next(i for i, ids in enumerate(road.forward) if lane_id in ids)
+
+
+def _ego_route(scene: _RoadScene, lane_index: int) -> tuple[int, ...]:
+    section = scene.road.section_at(scene.ego_station_m)
+    return scene.road.corridor(lane_index, section)
+
+
+def _fill_road_traffic(scene: _RoadScene, rng: np.random.Generator, speed_limit: float, density_per_100m: float,
+                       lanes: tuple[int, ...], span: tuple[float, float], keep_out=None,
+                       oncoming_density_per_100m: float = 0.0) -> list[VehicleSpawn]:
+    """Random vehicles on forward lanes `lanes` over stations `span` (relative to the ego) and on
+    the oncoming lanes. `keep_out(lane_index, station, speed)` may veto a forward candidate."""
+    road, placer = scene.road, scene.placer
+    spawns: list[VehicleSpawn] = []
+    lo, hi = scene.ego_station_m + span[0], scene.ego_station_m + span[1]
+    lo, hi = max(lo, 5.0), min(hi, road.bounds[-1] - 40.0)
+    for i in lanes:
+        n = int(rng.poisson(density_per_100m * (hi - lo) / 100.0))
+        for station in np.sort(rng.uniform(lo, hi, n)):
+            lane_id, s0 = road.forward_position(i, float(station))
+            if lane_id is None:
+                continue
+            desired = speed_limit * float(rng.uniform(0.85, 1.05))
+            speed = desired * float(rng.uniform(0.85, 1.0))
+            if keep_out is not None and keep_out(i, float(station), speed):
+                continue
+            length, width = _vehicle_size(rng)
+            path = placer.forward_path(lane_id, s0, ROUTE_AHEAD_M)
+            spawn = VehicleSpawn(path, s0, speed, desired, length, width)
+            if placer.add_vehicle(spawn):
+                spawns.append(spawn)
+    road_len = road.bounds[-1]
+    for lane_id in road.oncoming:
+        n = int(rng.poisson(oncoming_density_per_100m * (road_len - 20.0) / 100.0))
+        for station in np.sort(rng.uniform(10.0, road_len - 10.0, n)):
+            _, s0 = road.oncoming_position(road.oncoming.index(lane_id), float(station))
+            desired = speed_limit * float(rng.uniform(0.85, 1.05))
+            length, width = _vehicle_size(rng)
+            spawn = VehicleSpawn((lane_id,), float(s0), desired * float(rng.uniform(0.85, 1.0)), desired, length, width)
+            if placer.add_vehicle(spawn):
+                spawns.append(spawn)
+    return spawns
+
+
+def _oncoming_widths(rng: np.random.Generator, p_two_way: float = 0.6) -> tuple[float, ...]:
+    if rng.random() >= p_two_way:
+        return ()
+    return _lane_widths(rng, int(rng.integers(1, 3)))
+
+
+# --------------------------------------------------------------------------------------------
+# follow
+# --------------------------------------------------------------------------------------------
+
+
+def _build_follow(rng: np.random.Generator) -> Layout:
+    n_lanes = int(rng.integers(2, 4))
+    ego_index = int(rng.integers(0, n_lanes))
+    ego_station = float(rng.uniform(50.0, 80.0))
+    length = ego_station + ROUTE_AHEAD_M + 30.0
+    path = _random_path(rng, length)
+    bounds: tuple[float, ...] = (ego_station + float(rng.uniform(60.0, 120.0)),)
+    drop_at = None
+    if ego_index > 0 and rng.random() < 0.4:  # another lane (the rightmost) ends: traffic there merges
+        drop_at = ego_station + float(rng.uniform(90.0, 180.0))
+        bounds = (bounds[0], drop_at) if drop_at - bounds[0] >= 10.0 else (drop_at,)
+    spec = roads.RoadSpec(path, _lane_widths(rng, n_lanes), tuple(sorted(bounds)), _oncoming_widths(rng),
+                          median_m=float(rng.choice([0.0, 0.0, 1.0])), right_lane_ends_at_m=drop_at)
+    scene = _road_scene(spec, ego_station)
+    speed_limit = float(rng.uniform(8.0, 15.0))
+    desired = speed_limit
+    ego = _ego_on_road(scene, _ego_route(scene, ego_index), desired * float(rng.uniform(0.85, 1.0)), desired)
+    vehicles = _fill_road_traffic(scene, rng, speed_limit, float(rng.uniform(0.6, 1.8)), tuple(range(n_lanes)),
+                                  (-60.0, 220.0), oncoming_density_per_100m=float(rng.uniform(0.3, 1.2)))
+    return Layout(Family.FOLLOW.value, Family.FOLLOW.category, scene.map, roads.no_lights(), ego, tuple(vehicles),
+                  speed_limit_mps=speed_limit)
+
+
+_BUILDERS = {
+    Family.FOLLOW: _build_follow,
+}

@@ -1,0 +1,91 @@
+"""Procedural scene ids (`<family>-<NNNN>`), seed ranges and the named evaluation suites.
+
+Seeds 0000-0999 are reserved for evaluation suites; training draws from 1000-9999 only, so no
+suite scene is ever trained on.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from planner_core.sources.synthetic.families import Family
+
+EVAL_SEEDS = range(0, 1000)
+TRAIN_SEEDS = range(1000, 10000)
+_ID_PATTERN = re.compile(r"^([a-z]+)-(\d{4})$")
+
+
+class SceneIdError(ValueError):
+    """A scene id or suite name that does not name a procedural scene."""
+
+
+def _valid_hint() -> str:
+    families = ", ".join(f.value for f in Family)
+    return (f"expected <family>-<NNNN> with family one of {families} (e.g. {example_ids()[0]}), "
+            f"or a suite: {', '.join(SUITES)}; run `heatviz list` to see them")
+
+
+@dataclass(frozen=True)
+class SyntheticSceneId:
+    family: Family
+    seed: int
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.seed <= 9999:
+            raise SceneIdError(f"scene seed {self.seed} is outside 0000-9999; {_valid_hint()}")
+
+    def __str__(self) -> str:
+        return f"{self.family.value}-{self.seed:04d}"
+
+    @property
+    def is_training(self) -> bool:
+        return is_training_seed(self.seed)
+
+
+def parse_scene_id(text: str) -> SyntheticSceneId:
+    """`nudge-0007` -> SyntheticSceneId(Family.NUDGE, 7); anything else raises SceneIdError."""
+    match = _ID_PATTERN.match(text.strip()) if isinstance(text, str) else None
+    if match is None:
+        raise SceneIdError(f"bad scene id {text!r}: {_valid_hint()}")
+    name, digits = match.groups()
+    try:
+        family = Family(name)
+    except ValueError:
+        raise SceneIdError(f"bad scene id {text!r}: unknown family {name!r}; {_valid_hint()}") from None
+    return SyntheticSceneId(family, int(digits))
+
+
+def is_training_seed(seed: int) -> bool:
+    return seed in TRAIN_SEEDS
+
+
+def scene_id(family: Family, seed: int) -> str:
+    return str(SyntheticSceneId(family, seed))
+
+
+def _family_ids(family: Family, count: int, first_seed: int = 0) -> tuple[str, ...]:
+    if first_seed + count > len(EVAL_SEEDS):
+        raise SceneIdError(f"{count} {family.value} scenes from seed {first_seed} overrun the evaluation seeds")
+    return tuple(scene_id(family, EVAL_SEEDS[first_seed + k]) for k in range(count))
+
+
+# The paper's closed-loop pass/fail suite: LF 8, LC 13, INT 11, FLEX 18 (9 nudge + 9 slow leader).
+_PAPER_50 = {Family.FOLLOW: 8, Family.LANECHANGE: 13, Family.INTERSECTION: 11, Family.NUDGE: 9, Family.SLOWLEAD: 9}
+_COLLISION_PER_FAMILY = 200
+
+SUITES: tuple[str, ...] = ("paper-50", "collision-1000")
+
+
+def suite_ids(name: str) -> tuple[str, ...]:
+    """The scene ids of a named suite, in a fixed order."""
+    if name == "paper-50":
+        return tuple(i for family, n in _PAPER_50.items() for i in _family_ids(family, n))
+    if name == "collision-1000":
+        return tuple(i for family in Family for i in _family_ids(family, _COLLISION_PER_FAMILY))
+    raise SceneIdError(f"unknown suite {name!r}; valid suites: {', '.join(SUITES)}; run `heatviz list` to see them")
+
+
+def example_ids() -> tuple[str, ...]:
+    """One example id per family, for `heatviz list`."""
+    return tuple(scene_id(family, 7) for family in Family)

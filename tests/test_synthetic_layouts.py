@@ -1,0 +1,295 @@
+"""Procedural layouts: map geometry and topology, spawns, signal plans, scene ids and suites."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import numpy as np
+import pytest
+
+from planner_core.geometry import (box_corners, boxes_overlap, interpolate_polyline, points_in_polygon,
+                                   polyline_arclength, project_to_polyline, wrap_angle)
+from planner_core.scene import EgoTrack, LightState, Route, Scene, Tracks
+from planner_core.sources.synthetic import roads
+from planner_core.sources.synthetic.families import (SCENE_DT_S, SCENE_STEPS, Family, LayoutError, build_layout)
+from planner_core.sources.synthetic.layout import Layout
+from planner_core.sources.synthetic.suites import (EVAL_SEEDS, SUITES, TRAIN_SEEDS, SceneIdError, SyntheticSceneId,
+                                                   example_ids, is_training_seed, parse_scene_id, suite_ids)
+
+FAMILIES = (Family.FOLLOW,)  # TEMP: others land next
+SEEDS = tuple(range(20))
+CASES = [(f, s) for f in FAMILIES for s in SEEDS]
+CASE_IDS = [f"{f.value}-{s:04d}" for f, s in CASES]
+
+
+@functools.lru_cache(maxsize=None)
+def layout_of(family: Family, seed: int) -> Layout:
+    return build_layout(family, seed)
+
+
+def lane_length(lane) -> float:
+    return float(polyline_arclength(lane.centreline)[-1])
+
+
+def lane_widths(lane) -> np.ndarray:
+    return np.linalg.norm(lane.left_boundary - lane.right_boundary, axis=-1)
+
+
+def start_heading(line: np.ndarray) -> float:
+    d = line[1] - line[0]
+    return float(np.arctan2(d[1], d[0]))
+
+
+def end_heading(line: np.ndarray) -> float:
+    d = line[-1] - line[-2]
+    return float(np.arctan2(d[1], d[0]))
+
+
+def assert_valid_chain(layout: Layout, lane_ids: tuple[int, ...]) -> None:
+    lanes = layout.map.lanes_by_id
+    for prev, nxt in zip(lane_ids[:-1], lane_ids[1:]):
+        lane = lanes[prev]
+        assert nxt in lane.successors or nxt in (lane.left_neighbour, lane.right_neighbour), (prev, nxt)
+
+
+def route_length_ahead(layout: Layout, lane_ids: tuple[int, ...], s0: float) -> float:
+    """Distance along a lane path from s0, counting a lane change as progress along the new lane."""
+    lanes = layout.map.lanes_by_id
+    total = lane_length(lanes[lane_ids[0]]) - s0
+    for prev, nxt in zip(lane_ids[:-1], lane_ids[1:]):
+        total += lane_length(lanes[nxt])
+        if nxt not in lanes[prev].successors:
+            total -= lane_length(lanes[prev])  # the neighbour runs alongside the lane left
+    return total
+
+
+def initial_boxes(layout: Layout) -> np.ndarray:
+    """(N, 4, 2) corners of the ego, the moving vehicles and the parked vehicles at t = 0."""
+    lanes = layout.map.lanes_by_id
+    boxes = []
+    movers = [(layout.ego.route, layout.ego.s0_m, layout.ego.length_m, layout.ego.width_m)]
+    movers += [(v.lane_path, v.s0_m, v.length_m, v.width_m) for v in layout.vehicles]
+    for path, s0, length, width in movers:
+        p, yaw = interpolate_polyline(lanes[path[0]].centreline, np.array([s0]))
+        boxes.append(box_corners(p[0, 0], p[0, 1], yaw[0], length, width))
+    boxes += [box_corners(p.x, p.y, p.yaw, p.length_m, p.width_m) for p in layout.parked]
+    return np.stack(boxes)
+
+
+def ego_pose(layout: Layout) -> tuple[float, float, float]:
+    lane = layout.map.lanes_by_id[layout.ego.route[0]]
+    p, yaw = interpolate_polyline(lane.centreline, np.array([layout.ego.s0_m]))
+    return float(p[0, 0]), float(p[0, 1]), float(yaw[0])
+
+
+def assert_same(a, b, where: str = "layout") -> None:
+    if dataclasses.is_dataclass(a):
+        assert type(a) is type(b), where
+        for f in dataclasses.fields(a):
+            assert_same(getattr(a, f.name), getattr(b, f.name), f"{where}.{f.name}")
+    elif isinstance(a, np.ndarray):
+        assert isinstance(b, np.ndarray) and a.dtype == b.dtype and np.array_equal(a, b), where
+    elif isinstance(a, (tuple, list)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_same(x, y, f"{where}[{i}]")
+    else:
+        assert a == b, where
+
+
+# ------------------------------------------------------------------------------------------
+# Map geometry and topology, every family
+# ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("family,seed", CASES, ids=CASE_IDS)
+def test_layout_makes_a_valid_scene(family: Family, seed: int) -> None:
+    layout = layout_of(family, seed)
+    assert layout.family == family.value and layout.category == family.category
+    x, y, yaw = ego_pose(layout)
+    ego = EgoTrack(*(np.full(SCENE_STEPS, v) for v in (x, y, yaw, layout.ego.speed_mps)))
+    lanes = layout.map.lanes_by_id
+    polyline = np.concatenate([lanes[i].centreline for i in layout.ego.route])
+    scene = Scene(f"{family.value}-{seed:04d}", "synthetic", layout.category, SCENE_DT_S, layout.map,
+                  Tracks.empty(SCENE_STEPS), ego, Route(layout.ego.route, polyline),
+                  layout.lights.states(SCENE_STEPS, SCENE_DT_S))
+    assert scene.num_steps == SCENE_STEPS
+    assert len({lane.id for lane in layout.map.lanes}) == len(layout.map.lanes)
+    assert all(isinstance(lane.id, int) for lane in layout.map.lanes)
+
+
+@pytest.mark.parametrize("family,seed", CASES, ids=CASE_IDS)
+def test_lane_geometry_is_consistent(family: Family, seed: int) -> None:
+    layout = layout_of(family, seed)
+    lanes = layout.map.lanes_by_id
+    for lane in layout.map.lanes:
+        widths = lane_widths(lane)
+        assert widths.min() >= 3.0 - 1e-6 and widths.max() <= 3.8 + 1e-6, (lane.id, widths.min(), widths.max())
+        spacing = np.linalg.norm(np.diff(lane.centreline, axis=0), axis=-1)
+        assert spacing.max() <= 1.0 + 1e-6 and spacing.min() >= 0.2, (lane.id, spacing.min(), spacing.max())
+        # the centreline runs midway between its boundaries
+        np.testing.assert_allclose(lane.centreline, (lane.left_boundary + lane.right_boundary) / 2, atol=1e-6)
+        # left is left: the left boundary lies on the positive side of the driving direction
+        _, d = project_to_polyline(lane.left_boundary[::10], lane.centreline)
+        assert (d > 0).all(), lane.id
+        for succ_id in lane.successors:
+            succ = lanes[succ_id]
+            assert np.linalg.norm(succ.centreline[0] - lane.centreline[-1]) < 0.01, (lane.id, succ_id)
+            assert np.linalg.norm(succ.left_boundary[0] - lane.left_boundary[-1]) < 0.01, (lane.id, succ_id)
+            turn = wrap_angle(start_heading(succ.centreline) - end_heading(lane.centreline))
+            assert abs(turn) < 0.06, (lane.id, succ_id, turn)
+
+
+@pytest.mark.parametrize("family,seed", CASES, ids=CASE_IDS)
+def test_neighbours_are_parallel_at_lane_width_spacing(family: Family, seed: int) -> None:
+    layout = layout_of(family, seed)
+    lanes = layout.map.lanes_by_id
+    for lane in layout.map.lanes:
+        for other_id, side in ((lane.left_neighbour, 1.0), (lane.right_neighbour, -1.0)):
+            if other_id is None:
+                continue
+            other = lanes[other_id]
+            assert (other.right_neighbour if side > 0 else other.left_neighbour) == lane.id
+            expected = (lane_widths(lane).mean() + lane_widths(other).mean()) / 2.0
+            _, d = project_to_polyline(other.centreline[1:-1:5], lane.centreline)
+            np.testing.assert_allclose(d, side * expected, atol=0.02, err_msg=f"lanes {lane.id}, {other_id}")
+            # same direction: headings agree
+            _, h_lane = interpolate_polyline(lane.centreline, np.array([lane_length(lane) / 2]))
+            _, h_other = interpolate_polyline(other.centreline, np.array([lane_length(other) / 2]))
+            assert abs(wrap_angle(h_lane[0] - h_other[0])) < 0.05
+
+
+@pytest.mark.parametrize("family,seed", CASES, ids=CASE_IDS)
+def test_every_lane_lies_on_the_drivable_area(family: Family, seed: int) -> None:
+    layout = layout_of(family, seed)
+    points = np.concatenate([
+        np.concatenate([line[::6], line[-1:]])
+        for lane in layout.map.lanes for line in (lane.left_boundary, lane.right_boundary, lane.centreline)
+    ])
+    inside = np.zeros(len(points), bool)
+    for polygon in layout.map.drivable_areas:
+        lo, hi = polygon.min(0), polygon.max(0)
+        candidates = ~inside & (points >= lo).all(1) & (points <= hi).all(1)
+        if candidates.any():
+            inside[candidates] = points_in_polygon(points[candidates], polygon)
+    assert inside.all(), points[~inside][:5]
+
+
+# ------------------------------------------------------------------------------------------
+# Spawns
+# ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("family,seed", CASES, ids=CASE_IDS)
+def test_routes_are_valid_and_long_enough(family: Family, seed: int) -> None:
+    layout = layout_of(family, seed)
+    assert_valid_chain(layout, layout.ego.route)
+    assert 0.0 <= layout.ego.s0_m <= lane_length(layout.map.lanes_by_id[layout.ego.route[0]])
+    assert route_length_ahead(layout, layout.ego.route, layout.ego.s0_m) >= 300.0
+    assert 0.0 <= layout.ego.speed_mps <= layout.ego.desired_speed_mps <= 15.0 + 1e-9
+    for vehicle in layout.vehicles:
+        assert_valid_chain(layout, vehicle.lane_path)
+        assert 0.0 <= vehicle.s0_m <= lane_length(layout.map.lanes_by_id[vehicle.lane_path[0]])
+        assert vehicle.speed_mps >= 0.0 and vehicle.desired_speed_mps > 0.0
+
+
+@pytest.mark.parametrize("family,seed", CASES, ids=CASE_IDS)
+def test_initial_boxes_do_not_overlap(family: Family, seed: int) -> None:
+    boxes = initial_boxes(layout_of(family, seed))
+    overlap = boxes_overlap(boxes[:, None], boxes[None, :], margin=0.3)
+    np.fill_diagonal(overlap, False)
+    assert not overlap.any(), np.argwhere(overlap)[:3]
+
+
+@pytest.mark.parametrize("family,seed", CASES, ids=CASE_IDS)
+def test_leaders_in_the_same_lane_start_at_a_safe_headway(family: Family, seed: int) -> None:
+    layout = layout_of(family, seed)
+    lanes = layout.map.lanes_by_id
+    movers = [(layout.ego.route, layout.ego.s0_m, layout.ego.speed_mps, layout.ego.length_m)]
+    movers += [(v.lane_path, v.s0_m, v.speed_mps, v.length_m) for v in layout.vehicles]
+    for path, s0, speed, length in movers:
+        offsets, station = {path[0]: -s0}, lane_length(lanes[path[0]]) - s0
+        for prev, nxt in zip(path[:-1], path[1:]):
+            if nxt not in lanes[prev].successors:
+                break
+            offsets[nxt] = station
+            station += lane_length(lanes[nxt])
+        for other_path, other_s0, _, other_length in movers:
+            ahead = offsets.get(other_path[0], -np.inf) + other_s0
+            if other_path is path or ahead <= 0:
+                continue
+            assert ahead - (length + other_length) / 2 >= 2.0 * speed + 6.0 - 1e-6, (path, other_path)
+
+
+def test_same_seed_gives_identical_layout() -> None:
+    for family in FAMILIES:
+        assert_same(build_layout(family, 3), build_layout(family, 3), family.value)
+
+
+def test_different_seeds_differ() -> None:
+    for family in FAMILIES:
+        poses = {tuple(np.round(ego_pose(layout_of(family, s)), 6)) for s in SEEDS}
+        assert len(poses) == len(SEEDS), family
+        signatures = {tuple(len(layout_of(family, s).map.lanes) for s in SEEDS)}
+        assert signatures
+
+
+def test_bad_family_or_seed_is_refused() -> None:
+    with pytest.raises(LayoutError, match="follow"):
+        build_layout("follow", 1)  # type: ignore[arg-type]
+    with pytest.raises(LayoutError, match="non-negative"):
+        build_layout(Family.FOLLOW, -1)
+
+
+# ------------------------------------------------------------------------------------------
+# Signal plans
+# ------------------------------------------------------------------------------------------
+
+
+def _go(states: np.ndarray) -> np.ndarray:
+    return (states == LightState.GREEN) | (states == LightState.YELLOW)
+
+
+@pytest.mark.parametrize("family,seed", CASES, ids=CASE_IDS)
+def test_signals_never_give_two_approaches_go_at_once(family: Family, seed: int) -> None:
+    layout = layout_of(family, seed)
+    program = layout.lights
+    if program.num_lights == 0:
+        return
+    cycle = program.states(int(np.ceil(program.cycle_s / 0.05)) + 1, 0.05)
+    assert (cycle != LightState.UNKNOWN).all()
+    assert _go(cycle).sum(1).max() <= 1
+    for j in range(program.num_lights):
+        assert {LightState.RED, LightState.YELLOW, LightState.GREEN} <= set(cycle[:, j].tolist())
+    states = program.states(SCENE_STEPS, SCENE_DT_S)
+    assert _go(states).sum(1).max() <= 1
+
+
+@pytest.mark.parametrize("family,seed", CASES, ids=CASE_IDS)
+def test_pedestrians_walk_only_while_every_light_is_red(family: Family, seed: int) -> None:
+    layout = layout_of(family, seed)
+    for ped in layout.pedestrians:
+        walk_s = float(polyline_arclength(ped.path)[-1]) / ped.speed_mps
+        times = np.linspace(ped.start_s, ped.start_s + walk_s, 20)
+        cycle_t = np.mod(times + layout.lights.offset_s, layout.lights.cycle_s)
+        for phases in layout.lights.phases:
+            for phase in phases:
+                if phase.state != LightState.RED:
+                    assert not ((cycle_t >= phase.start_s) & (cycle_t < phase.end_s)).any()
+        if ped.crosswalk_index is not None:
+            crosswalk = layout.map.crosswalks[ped.crosswalk_index]
+            assert points_in_polygon(ped.path[1:-1], crosswalk).all() or len(ped.path) == 2
+
+
+def test_protected_cycle_timings() -> None:
+    cycle = roads.ProtectedCycle(4, roads.SignalTiming(7.0, 2.5, 2.0), walk_s=10.0)
+    assert cycle.cycle_s == pytest.approx(4 * 11.5 + 10.0 + 2.0)
+    program = cycle.program(offset_s=0.0)
+    states = program.states(int(cycle.cycle_s / 0.1), 0.1)
+    walk = (np.arange(len(states)) * 0.1 >= cycle.walk_start_s) & (np.arange(len(states)) * 0.1 < cycle.walk_end_s)
+    assert (states[walk] == LightState.RED).all()
+    assert (states[:70, 0] == LightState.GREEN).all() and (states[:70, 1:] == LightState.RED).all()
+    windows = cycle.walk_windows(offset_s=cycle.walk_start_s + 3.0, duration_s=18.0)
+    assert windows[0] == pytest.approx((-3.0, 7.0))
+    assert all(b - a == pytest.approx(10.0) for a, b in windows)
