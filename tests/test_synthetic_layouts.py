@@ -17,7 +17,7 @@ from planner_core.sources.synthetic.layout import Layout
 from planner_core.sources.synthetic.suites import (EVAL_SEEDS, SUITES, TRAIN_SEEDS, SceneIdError, SyntheticSceneId,
                                                    example_ids, is_training_seed, parse_scene_id, suite_ids)
 
-FAMILIES = (Family.FOLLOW,)  # TEMP: others land next
+FAMILIES = (Family.FOLLOW, Family.LANECHANGE, Family.NUDGE, Family.SLOWLEAD)  # TEMP
 SEEDS = tuple(range(20))
 CASES = [(f, s) for f in FAMILIES for s in SEEDS]
 CASE_IDS = [f"{f.value}-{s:04d}" for f, s in CASES]
@@ -293,3 +293,157 @@ def test_protected_cycle_timings() -> None:
     windows = cycle.walk_windows(offset_s=cycle.walk_start_s + 3.0, duration_s=18.0)
     assert windows[0] == pytest.approx((-3.0, 7.0))
     assert all(b - a == pytest.approx(10.0) for a, b in windows)
+
+
+# ------------------------------------------------------------------------------------------
+# Family-specific situations
+# ------------------------------------------------------------------------------------------
+
+
+def _ego_lane_near(layout: Layout, point: np.ndarray):
+    """The ego route lane whose centreline passes closest to `point`, and the lateral offset."""
+    lanes = layout.map.lanes_by_id
+    best = None
+    for lane_id in layout.ego.route:
+        s, d = project_to_polyline(point[None], lanes[lane_id].centreline)
+        if 0.0 <= s[0] <= lane_length(lanes[lane_id]) and (best is None or abs(d[0]) < abs(best[1])):
+            best = (lanes[lane_id], float(d[0]))
+    return best
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_nudge_parked_car_intrudes_into_the_ego_lane(seed: int) -> None:
+    layout = layout_of(Family.NUDGE, seed)
+    car = layout.parked[0]
+    lane, _ = _ego_lane_near(layout, np.array([car.x, car.y]))
+    corners = box_corners(car.x, car.y, car.yaw, car.length_m, car.width_m)
+    _, d = project_to_polyline(corners, lane.centreline)
+    half_width = lane_widths(lane).mean() / 2.0
+    intrusion = d.max() + half_width
+    assert 0.5 <= intrusion <= 0.9, intrusion
+    assert d.max() < 0  # on the right of the lane centre
+    assert 3.5 - 1e-9 <= 2 * half_width <= 3.8 + 1e-9
+    assert lane.left_neighbour is not None
+    ego = np.array(ego_pose(layout)[:2])
+    assert 40.0 <= np.linalg.norm(np.array([car.x, car.y]) - ego) <= 80.0 + 1.0
+    # no moving vehicle starts in the left lane next to the parked car
+    lanes = layout.map.lanes_by_id
+    for v in layout.vehicles:
+        p, _ = interpolate_polyline(lanes[v.lane_path[0]].centreline, np.array([v.s0_m]))
+        if v.lane_path[0] == lane.left_neighbour:
+            assert np.linalg.norm(p[0] - [car.x, car.y]) > 30.0
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_lanechange_ego_lane_ends_or_route_switches_lane(seed: int) -> None:
+    layout = layout_of(Family.LANECHANGE, seed)
+    lanes = layout.map.lanes_by_id
+    route = layout.ego.route
+    switches = [i for i, (a, b) in enumerate(zip(route[:-1], route[1:])) if b not in lanes[a].successors]
+    assert len(switches) == 1
+    start = lanes[route[0]]
+    assert route[1] in (start.left_neighbour, start.right_neighbour)
+    ends_at = lane_length(start) - layout.ego.s0_m
+    assert not start.successors or switches  # if the lane goes on, the route still leaves it
+    if not start.successors:
+        assert 80.0 - 1.0 <= ends_at <= 150.0 + 1.0
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_slowlead_has_a_slow_leader_ahead_in_the_ego_lane(seed: int) -> None:
+    layout = layout_of(Family.SLOWLEAD, seed)
+    ego_lane = layout.map.lanes_by_id[layout.ego.route[0]]
+    leaders = [v for v in layout.vehicles if v.lane_path[0] == layout.ego.route[0] and v.s0_m > layout.ego.s0_m]
+    nearest = min(leaders, key=lambda v: v.s0_m)
+    assert 2.0 <= nearest.speed_mps <= 4.0 and not nearest.may_change_lanes
+    assert 30.0 - 1.0 <= nearest.s0_m - layout.ego.s0_m <= 60.0 + 1.0
+    assert 10.0 <= layout.ego.desired_speed_mps <= 14.0
+    assert ego_lane.left_neighbour is not None
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_intersection_route_crosses_a_signalised_junction(seed: int) -> None:
+    layout = layout_of(Family.INTERSECTION, seed)
+    lanes = layout.map.lanes_by_id
+    crossing = [lanes[i] for i in layout.ego.route if lanes[i].is_intersection]
+    assert len(crossing) == 1 and crossing[0].light_id is not None
+    approach = lanes[layout.ego.route[layout.ego.route.index(crossing[0].id) - 1]]
+    assert approach.light_id == crossing[0].light_id
+    stops = [s for s in layout.map.stop_lines if s.lane_id == approach.id]
+    assert len(stops) == 1 and stops[0].light_id == approach.light_id
+    # the stop line sits across the end of the approach lane, clear of every crosswalk
+    np.testing.assert_allclose(stops[0].points.mean(0), approach.centreline[-1], atol=1e-6)
+    for crosswalk in layout.map.crosswalks:
+        assert not points_in_polygon(approach.centreline[-12:], crosswalk).any()
+
+
+def test_intersection_lights_reach_every_state_across_seeds() -> None:
+    seen = set()
+    for seed in SEEDS:
+        layout = layout_of(Family.INTERSECTION, seed)
+        light = layout.map.lanes_by_id[next(i for i in layout.ego.route if layout.map.lanes_by_id[i].is_intersection)].light_id
+        seen |= set(layout.lights.states(SCENE_STEPS, SCENE_DT_S)[:60, light].tolist())
+    assert {LightState.RED, LightState.YELLOW, LightState.GREEN} <= seen
+    assert any(layout_of(Family.INTERSECTION, s).pedestrians for s in SEEDS)
+
+
+# ------------------------------------------------------------------------------------------
+# Scene ids and suites
+# ------------------------------------------------------------------------------------------
+
+
+def test_scene_ids_round_trip() -> None:
+    for family in Family:
+        for seed in (0, 7, 999, 1000, 9999):
+            text = f"{family.value}-{seed:04d}"
+            parsed = parse_scene_id(text)
+            assert parsed == SyntheticSceneId(family, seed) and str(parsed) == text
+            assert parsed.is_training == (seed >= 1000)
+    for text in example_ids():
+        parse_scene_id(text)
+    assert len(example_ids()) == len(Family)
+
+
+@pytest.mark.parametrize("bad", ["nudge-7", "nudges-0007", "Nudge-0007", "nudge_0007", "", "paper-50x", "nudge-00070"])
+def test_bad_scene_ids_say_what_is_valid(bad: str) -> None:
+    with pytest.raises(SceneIdError) as info:
+        parse_scene_id(bad)
+    message = str(info.value)
+    assert "\n" not in message and repr(bad) in message
+    assert all(f.value in message for f in Family)
+    assert all(name in message for name in SUITES)
+    assert "heatviz list" in message
+
+
+def test_unknown_suite_is_refused() -> None:
+    with pytest.raises(SceneIdError, match="paper-50.*heatviz list"):
+        suite_ids("paper-5")
+
+
+def test_paper_suite_has_the_paper_category_counts() -> None:
+    ids = suite_ids("paper-50")
+    assert len(ids) == len(set(ids)) == 50
+    families = [parse_scene_id(i).family for i in ids]
+    counts = {f: families.count(f) for f in Family}
+    assert counts == {Family.FOLLOW: 8, Family.LANECHANGE: 13, Family.INTERSECTION: 11, Family.NUDGE: 9,
+                      Family.SLOWLEAD: 9}
+    categories = [f.category.value for f in families]
+    assert categories.count("flexibility") == 18
+    assert suite_ids("paper-50") == ids  # fixed order
+
+
+def test_collision_suite_is_balanced() -> None:
+    ids = suite_ids("collision-1000")
+    assert len(ids) == len(set(ids)) == 1000
+    families = [parse_scene_id(i).family for i in ids]
+    assert all(families.count(f) == 200 for f in Family)
+
+
+def test_suites_never_use_training_seeds() -> None:
+    assert set(EVAL_SEEDS).isdisjoint(TRAIN_SEEDS)
+    assert min(TRAIN_SEEDS) == 1000 and max(TRAIN_SEEDS) == 9999 and max(EVAL_SEEDS) == 999
+    for name in SUITES:
+        for text in suite_ids(name):
+            seed = parse_scene_id(text).seed
+            assert seed in EVAL_SEEDS and not is_training_seed(seed)
+    assert is_training_seed(1000) and not is_training_seed(999) and not is_training_seed(10000)

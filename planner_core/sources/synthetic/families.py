@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner_core.geometry import box_corners, boxes_overlap, interpolate_polyline, polyline_arclength
+from planner_core.geometry import box_corners, boxes_overlap, interpolate_polyline, polyline_arclength, wrap_angle
 from planner_core.scene import Category, MapData
 from planner_core.sources.synthetic import roads
 from planner_core.sources.synthetic.layout import EgoSpawn, Layout, ParkedVehicle, PedestrianSpawn, VehicleSpawn
@@ -186,9 +186,11 @@ def _random_path(rng: np.random.Generator, length_m: float, max_curvature: float
         return roads.straight_path(0.0, 0.0, yaw0, length_m)
     sign = float(rng.choice([-1.0, 1.0]))
     if shape == "arc":
-        radius = float(rng.uniform(max(250.0, 1.0 / max_curvature), 600.0))
+        low = max(250.0, 1.0 / max_curvature)
+        radius = float(rng.uniform(low, max(600.0, low + 200.0)))
         return roads.arc_path(0.0, 0.0, yaw0, length_m, sign * radius)
-    radius = float(rng.uniform(max(80.0, 1.0 / max_curvature), 250.0))
+    low = max(80.0, 1.0 / max_curvature)
+    radius = float(rng.uniform(low, max(250.0, low + 150.0)))
     angle = float(rng.uniform(0.3, 1.1))
     lead = float(rng.uniform(40.0, 120.0))
     tail = length_m - lead - angle * radius
@@ -308,6 +310,183 @@ def _build_follow(rng: np.random.Generator) -> Layout:
                   speed_limit_mps=speed_limit)
 
 
+# --------------------------------------------------------------------------------------------
+# lanechange
+# --------------------------------------------------------------------------------------------
+
+
+def _relative_track_clear(station: float, speed: float, ego_station: float, ego_speed: float,
+                          window: tuple[float, float], times: np.ndarray) -> bool:
+    """Whether a vehicle at constant speed stays out of [ego + window] over `times` (s)."""
+    rel = (station - ego_station) + (speed - ego_speed) * times
+    return not ((rel > window[0]) & (rel < window[1])).any()
+
+
+def _build_lanechange(rng: np.random.Generator) -> Layout:
+    n_lanes = int(rng.integers(2, 4))
+    ego_station = float(rng.uniform(50.0, 80.0))
+    length = ego_station + ROUTE_AHEAD_M + 30.0
+    path = _random_path(rng, length)
+    change_start = ego_station - float(rng.uniform(10.0, 40.0))
+    change_end = ego_station + float(rng.uniform(80.0, 150.0))
+    lane_drop = rng.random() < 0.6
+    if lane_drop:  # the ego's (rightmost) lane ends; its route merges left
+        ego_index, target = 0, 1
+    else:  # the lane goes on, but the route continues in a neighbour (an exit or turn beyond the map)
+        ego_index = int(rng.integers(0, n_lanes))
+        target = ego_index + int(rng.choice([-1, 1]))
+        if not 0 <= target < n_lanes:
+            target = ego_index - (target - ego_index)
+    spec = roads.RoadSpec(path, _lane_widths(rng, n_lanes), (change_start, change_end), _oncoming_widths(rng),
+                          median_m=float(rng.choice([0.0, 0.0, 1.0])),
+                          right_lane_ends_at_m=change_end if lane_drop else None)
+    scene = _road_scene(spec, ego_station)
+    road = scene.road
+    route = (road.forward[ego_index][1], road.forward[target][1]) + road.corridor(target, 2)
+    speed_limit = float(rng.uniform(9.0, 15.0))
+    ego_speed = speed_limit * float(rng.uniform(0.8, 0.95))
+    ego = _ego_on_road(scene, route, ego_speed, speed_limit)
+
+    # Target-lane traffic at the edges of a gap beside the ego, more beyond it.
+    vehicles = []
+    gap_ahead, gap_behind = float(rng.uniform(35.0, 55.0)), float(rng.uniform(30.0, 45.0))
+    for offset, p in ((gap_ahead, 0.75), (-gap_behind, 0.6)):
+        if rng.random() < p:
+            lane_id, s0 = road.forward_position(target, ego_station + offset)
+            speed = ego_speed * float(rng.uniform(0.9, 1.0)) if offset < 0 else ego_speed * float(rng.uniform(0.95, 1.05))
+            length_m, width_m = _vehicle_size(rng)
+            spawn = VehicleSpawn(scene.placer.forward_path(lane_id, s0, ROUTE_AHEAD_M), s0, speed,
+                                 min(speed * 1.05, speed_limit * 1.05), length_m, width_m)
+            if scene.placer.add_vehicle(spawn):
+                vehicles.append(spawn)
+    times = np.linspace(0.0, 6.0, 7)
+
+    def keep_out(lane_index: int, station: float, speed: float) -> bool:
+        if lane_index == target:
+            return not _relative_track_clear(station, speed, ego_station, ego_speed, (-gap_behind, gap_ahead), times)
+        return False
+
+    vehicles += _fill_road_traffic(scene, rng, speed_limit, float(rng.uniform(0.5, 1.3)), tuple(range(n_lanes)),
+                                   (-60.0, 220.0), keep_out, oncoming_density_per_100m=float(rng.uniform(0.3, 1.0)))
+    return Layout(Family.LANECHANGE.value, Family.LANECHANGE.category, scene.map, roads.no_lights(), ego,
+                  tuple(vehicles), speed_limit_mps=speed_limit)
+
+
+# --------------------------------------------------------------------------------------------
+# nudge
+# --------------------------------------------------------------------------------------------
+
+
+def _parked_beside_lane(road: roads.Road, station: float, intrusion_m: float, skew_rad: float, length_m: float,
+                        width_m: float) -> ParkedVehicle:
+    """A parked car at `station` whose innermost corner reaches `intrusion_m` into the rightmost
+    forward lane (negative: that far clear of it), its nose turned `skew_rad` off the road."""
+    spec = road.spec
+    lane_right_edge = spec.forward_offsets_m()[0] - spec.forward_widths_m[0] / 2.0
+    reach = length_m / 2.0 * abs(np.sin(skew_rad)) + width_m / 2.0 * np.cos(skew_rad)
+    lateral = lane_right_edge + intrusion_m - reach
+    p, yaw = spec.path.sample(np.array([station]))
+    centre = roads._offset_points(p, yaw, lateral)[0]
+    return ParkedVehicle(float(centre[0]), float(centre[1]), float(wrap_angle(yaw[0] + skew_rad)), length_m, width_m)
+
+
+def _build_nudge(rng: np.random.Generator) -> Layout:
+    n_lanes = int(rng.integers(2, 4))
+    ego_station = float(rng.uniform(50.0, 80.0))
+    length = ego_station + ROUTE_AHEAD_M + 30.0
+    path = _random_path(rng, length, max_curvature=1.0 / 300.0)
+    widths = (float(rng.uniform(3.5, 3.8)),) + _lane_widths(rng, n_lanes - 1)
+    park_length, park_width = float(rng.uniform(4.3, 5.0)), float(rng.uniform(1.8, 1.95))
+    intrusion = float(rng.uniform(0.55, 0.85))
+    skew = float(rng.uniform(-0.12, 0.12))
+    outside = park_length * abs(np.sin(skew)) + park_width * np.cos(skew) - intrusion
+    shoulder = max(float(rng.uniform(2.2, 2.8)), outside + 0.2)
+    spec = roads.RoadSpec(path, widths, (), _oncoming_widths(rng), median_m=float(rng.choice([0.0, 1.0])),
+                          right_shoulder_m=shoulder)
+    scene = _road_scene(spec, ego_station)
+    road = scene.road
+    speed_limit = float(rng.uniform(9.0, 14.0))
+    ego_speed = speed_limit * float(rng.uniform(0.8, 0.95))
+    ego = _ego_on_road(scene, road.corridor(0), ego_speed, speed_limit)
+    park_station = ego_station + float(rng.uniform(40.0, 80.0))
+    parked = [_parked_beside_lane(road, park_station, intrusion, skew, park_length, park_width)]
+    scene.placer.add(_Body(box_corners(parked[0].x, parked[0].y, parked[0].yaw, park_length, park_width), 0.0, park_length))
+    for _ in range(int(rng.integers(0, 3))):  # cars parked properly further along the strip
+        station = park_station + float(rng.choice([-1.0, 1.0])) * float(rng.uniform(25.0, 70.0))
+        length_m, width_m = float(rng.uniform(4.2, 4.9)), float(rng.uniform(1.75, 1.9))
+        car = _parked_beside_lane(road, station, -0.25, 0.0, length_m, width_m)
+        if scene.placer.add(_Body(box_corners(car.x, car.y, car.yaw, length_m, width_m), 0.0, length_m)):
+            parked.append(car)
+
+    pass_time = (park_station - ego_station) / ego_speed
+    times = np.linspace(0.0, pass_time + 4.0, 12)
+
+    def keep_out(lane_index: int, station: float, speed: float) -> bool:
+        if lane_index == 0:  # nothing between the ego and the parked car
+            return ego_station - 10.0 < station < park_station + 15.0
+        if lane_index == 1:  # the lane beside the parked car is free while the ego passes it
+            rel_park = station - park_station + speed * times
+            near_park = bool(((rel_park > -45.0) & (rel_park < 30.0)).any())
+            return near_park or not _relative_track_clear(station, speed, ego_station, ego_speed, (-20.0, 20.0), times)
+        return False
+
+    vehicles = _fill_road_traffic(scene, rng, speed_limit, float(rng.uniform(0.4, 1.2)), tuple(range(n_lanes)),
+                                  (-60.0, 220.0), keep_out, oncoming_density_per_100m=float(rng.uniform(0.3, 1.0)))
+    return Layout(Family.NUDGE.value, Family.NUDGE.category, scene.map, roads.no_lights(), ego, tuple(vehicles),
+                  tuple(parked), speed_limit_mps=speed_limit)
+
+
+# --------------------------------------------------------------------------------------------
+# slowlead
+# --------------------------------------------------------------------------------------------
+
+
+def _build_slowlead(rng: np.random.Generator) -> Layout:
+    n_lanes = int(rng.integers(2, 4))
+    ego_index = int(rng.integers(0, n_lanes - 1))  # a left neighbour to overtake in
+    ego_station = float(rng.uniform(50.0, 80.0))
+    length = ego_station + ROUTE_AHEAD_M + 30.0
+    path = _random_path(rng, length)
+    spec = roads.RoadSpec(path, _lane_widths(rng, n_lanes), (), _oncoming_widths(rng),
+                          median_m=float(rng.choice([0.0, 1.0])))
+    scene = _road_scene(spec, ego_station)
+    road = scene.road
+    desired = float(rng.uniform(10.0, 14.0))
+    speed_limit = min(desired + float(rng.uniform(0.0, 1.0)), 15.0)
+    lead_distance = float(rng.uniform(30.0, 60.0))
+    lead_speed = float(rng.uniform(2.0, 4.0))
+    if rng.random() < 0.3:  # a slow truck
+        lead_length, lead_width = float(rng.uniform(7.0, 10.0)), float(rng.uniform(2.2, 2.35))
+    else:
+        lead_length, lead_width = _vehicle_size(rng)
+    ego_length = EgoSpawn((), 0.0, 0.0, 1.0).length_m
+    gap = lead_distance - (ego_length + lead_length) / 2.0
+    ego_speed = min(float(rng.uniform(6.0, 9.0)), (gap - STANDSTILL_GAP_M) / HEADWAY_S - 0.1)
+    ego = _ego_on_road(scene, road.corridor(ego_index), ego_speed, desired)
+    lane_id, s0 = road.forward_position(ego_index, ego_station + lead_distance)
+    leader = VehicleSpawn(scene.placer.forward_path(lane_id, s0, 120.0), s0, lead_speed, lead_speed, lead_length,
+                          lead_width, may_change_lanes=False)
+    if not scene.placer.add_vehicle(leader):
+        raise LayoutError("the slow leader does not fit ahead of the ego")  # unreachable by construction
+    times = np.linspace(0.0, 10.0, 11)
+
+    def keep_out(lane_index: int, station: float, speed: float) -> bool:
+        if lane_index == ego_index:  # nothing between the ego and the leader
+            return ego_station - 10.0 < station < ego_station + lead_distance + 10.0
+        if lane_index == ego_index + 1:  # the overtaking lane is free around the ego for a while
+            return not _relative_track_clear(station, speed, ego_station, desired, (-30.0, 40.0), times)
+        return False
+
+    vehicles = [leader] + _fill_road_traffic(scene, rng, speed_limit, float(rng.uniform(0.3, 1.0)),
+                                             tuple(range(n_lanes)), (-60.0, 220.0), keep_out,
+                                             oncoming_density_per_100m=float(rng.uniform(0.3, 1.0)))
+    return Layout(Family.SLOWLEAD.value, Family.SLOWLEAD.category, scene.map, roads.no_lights(), ego, tuple(vehicles),
+                  speed_limit_mps=speed_limit)
+
+
 _BUILDERS = {
     Family.FOLLOW: _build_follow,
+    Family.LANECHANGE: _build_lanechange,
+    Family.NUDGE: _build_nudge,
+    Family.SLOWLEAD: _build_slowlead,
 }

@@ -14,6 +14,7 @@ curve's direction; forward lanes are indexed rightmost first.
 from __future__ import annotations
 
 import dataclasses
+import enum
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -460,3 +461,250 @@ class ProtectedCycle:
 def no_lights() -> LightProgram:
     """A program with no lights (roads without signals)."""
     return LightProgram(cycle_s=1.0, phases=())
+
+
+# --------------------------------------------------------------------------------------------
+# Intersections
+# --------------------------------------------------------------------------------------------
+
+CONNECTOR_SPACING_M = 0.4  # finer than roads: connectors turn tightly
+_QUARTER_ARC_BEZIER = 0.5523  # control distance / radius of a cubic Bezier quarter circle
+
+
+class Turn(enum.Enum):
+    STRAIGHT = "straight"
+    LEFT = "left"
+    RIGHT = "right"
+
+
+def turn_between(from_heading_rad: float, to_heading_rad: float) -> Turn | None:
+    """The movement from the arm pointing `from_heading_rad` (away from the centre) to the arm
+    pointing `to_heading_rad`; None unless the arms are about a right angle or straight apart."""
+    rel = float(wrap_angle(to_heading_rad - from_heading_rad))
+    if abs(abs(rel) - np.pi) < 0.3:
+        return Turn.STRAIGHT
+    if abs(rel - np.pi / 2) < 0.3:
+        return Turn.RIGHT  # arriving drivers head opposite the arm; a quarter turn clockwise
+    if abs(rel + np.pi / 2) < 0.3:
+        return Turn.LEFT
+    return None
+
+
+@dataclass(frozen=True)
+class ArmSpec:
+    """One road meeting the junction. `heading_rad` points away from the centre. Incoming
+    through lanes and outgoing lanes are given by width, rightmost first (as their drivers see
+    it), either side of a painted median; `left_turn_bay_m`, if set, turns the last stretch of
+    the median into a dedicated left-turn lane of the median's width."""
+
+    heading_rad: float
+    incoming_widths_m: tuple[float, ...]
+    outgoing_widths_m: tuple[float, ...]
+    median_m: float
+    left_turn_bay_m: float | None = None
+    length_m: float = 280.0
+
+    def __post_init__(self) -> None:
+        _check(len(self.incoming_widths_m) >= 1 and len(self.outgoing_widths_m) >= 1,
+               "an arm needs at least one incoming and one outgoing lane")
+        for w in self.incoming_widths_m + self.outgoing_widths_m:
+            _check_width(w, "lane")
+        if self.left_turn_bay_m is not None:
+            _check_width(self.median_m, "left-turn bay (the median)")
+            _check(10.0 <= self.left_turn_bay_m <= self.length_m - 10.0,
+                   f"left-turn bay length {self.left_turn_bay_m} must lie in [10, {self.length_m - 10}] m")
+
+    def half_widths_m(self) -> tuple[float, float]:
+        """Extent (incoming side, outgoing side) of the carriageway from the median's centre."""
+        return (self.median_m / 2 + sum(self.incoming_widths_m) + EDGE_MARGIN_M,
+                self.median_m / 2 + sum(self.outgoing_widths_m) + EDGE_MARGIN_M)
+
+
+@dataclass(frozen=True)
+class IntersectionSpec:
+    """Three or four arms about right angles apart around `centre`; crosswalks lie across every
+    arm `crosswalk_gap_m` outside the junction box, stop lines `stop_gap_m` beyond them."""
+
+    arms: tuple[ArmSpec, ...]
+    centre_x: float = 0.0
+    centre_y: float = 0.0
+    crosswalk_width_m: float = 3.0
+    crosswalk_gap_m: float = 0.5
+    stop_gap_m: float = 1.5
+
+    def __post_init__(self) -> None:
+        _check(len(self.arms) in (3, 4), f"an intersection needs 3 or 4 arms, got {len(self.arms)}")
+        for i, a in enumerate(self.arms):
+            for b in self.arms[i + 1:]:
+                _check(turn_between(a.heading_rad, b.heading_rad) is not None,
+                       f"arm headings {a.heading_rad:.2f} and {b.heading_rad:.2f} rad are not a right angle or straight apart")
+
+    @property
+    def box_half_m(self) -> float:
+        """Half-size of the junction box: every arm's carriageway fits across it."""
+        return max(max(a.half_widths_m()) for a in self.arms) + 1.0
+
+    @property
+    def crosswalk_near_m(self) -> float:
+        return self.box_half_m + self.crosswalk_gap_m
+
+    @property
+    def arm_start_m(self) -> float:
+        """Distance from the centre to the stop lines, where arm lanes begin and end."""
+        return self.crosswalk_near_m + self.crosswalk_width_m + self.stop_gap_m
+
+
+@dataclass(frozen=True)
+class Movement:
+    from_arm: int
+    to_arm: int
+    turn: Turn
+    from_lane: int  # the incoming lane ending at the stop line
+    connector: int  # the lane inside the junction
+    to_lane: int  # the outgoing lane it joins
+
+
+@dataclass(frozen=True)
+class Intersection:
+    """Lane ids of a built intersection. Per arm: `approaches[a]` is a Road driving towards the
+    centre (its forward lanes are the incoming through lanes, its oncoming lanes the outgoing
+    ones); `bays[a]` the left-turn lane or None; `crosswalks[a]` the crosswalk index and
+    `crossings[a]` a pedestrian line (2, 2) along it from kerb to kerb. Light a is arm a's."""
+
+    spec: IntersectionSpec
+    approaches: tuple[Road, ...]
+    bays: tuple[int | None, ...]
+    movements: tuple[Movement, ...]
+    crosswalks: tuple[int, ...]
+    crossings: tuple[np.ndarray, ...]
+
+    def incoming_end_lanes(self, arm: int) -> tuple[int, ...]:
+        """The lanes of arm `arm` that end at its stop line (through lanes, then the bay)."""
+        ids = tuple(lanes[-1] for lanes in self.approaches[arm].forward)
+        bay = self.bays[arm]
+        return ids + ((bay,) if bay is not None else ())
+
+    def movement(self, from_lane: int, turn: Turn | None = None) -> tuple[Movement, ...]:
+        return tuple(m for m in self.movements if m.from_lane == from_lane and (turn is None or m.turn == turn))
+
+
+def _bezier_connector(builder: MapBuilder, p0: np.ndarray, yaw0: float, w0: float, p1: np.ndarray, yaw1: float,
+                      w1: float) -> int:
+    """A junction lane from pose (p0, yaw0) to (p1, yaw1): a cubic Bezier whose control points sit
+    on the end tangents (a near-circular arc for turns), width blending from w0 to w1."""
+    t0, t1 = np.array([np.cos(yaw0), np.sin(yaw0)]), np.array([np.cos(yaw1), np.sin(yaw1)])
+    chord = float(np.linalg.norm(p1 - p0))
+    cross = t0[0] * t1[1] - t0[1] * t1[0]
+    if abs(cross) < 1e-6:
+        a = b = chord / 3.0
+    else:  # distances from each end to where the two tangent lines meet
+        d = p1 - p0
+        a = (d[0] * t1[1] - d[1] * t1[0]) / cross
+        b = (d[0] * t0[1] - d[1] * t0[0]) / cross
+        a, b = _QUARTER_ARC_BEZIER * a, _QUARTER_ARC_BEZIER * b
+        _check(a > 0 and b > 0, "a turning connector's tangents must meet ahead of both ends")
+    ctrl = np.stack([p0, p0 + a * t0, p1 - b * t1, p1])  # (4, 2)
+
+    def evaluate(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        u = u[:, None]
+        pts = ((1 - u) ** 3 * ctrl[0] + 3 * (1 - u) ** 2 * u * ctrl[1] + 3 * (1 - u) * u ** 2 * ctrl[2]
+               + u ** 3 * ctrl[3])
+        vel = 3 * (1 - u) ** 2 * (ctrl[1] - ctrl[0]) + 6 * (1 - u) * u * (ctrl[2] - ctrl[1]) + 3 * u ** 2 * (ctrl[3] - ctrl[2])
+        return pts, np.arctan2(vel[:, 1], vel[:, 0])
+
+    dense_u = np.linspace(0.0, 1.0, 400)
+    dense_s = polyline_arclength(evaluate(dense_u)[0])
+    s = station_grid(0.0, dense_s[-1], CONNECTOR_SPACING_M)
+    u = np.interp(s, dense_s, dense_u)
+    u[0], u[-1] = 0.0, 1.0
+    pts, yaw = evaluate(u)
+    pts[0], pts[-1] = p0, p1  # exact joins with the lanes either side
+    half = (w0 + (w1 - w0) * s / s[-1]) / 2.0
+    return builder.add_lane(pts, _offset_points(pts, yaw, half), _offset_points(pts, yaw, -half), is_intersection=True)
+
+
+def _lane_end_pose(builder: MapBuilder, lane_id: int, at_end: bool) -> tuple[np.ndarray, float, float]:
+    draft = builder._lanes[lane_id]
+    line = draft.centreline
+    i, j = (-2, -1) if at_end else (0, 1)
+    d = line[j] - line[i]
+    k = -1 if at_end else 0
+    width = float(np.linalg.norm(draft.left_boundary[k] - draft.right_boundary[k]))
+    return line[k].copy(), float(np.arctan2(d[1], d[0])), width
+
+
+def build_intersection(builder: MapBuilder, spec: IntersectionSpec) -> Intersection:
+    """Add an intersection's arms, junction lanes, crosswalks, stop lines and drivable areas.
+
+    Lights: arm a's incoming lanes at the stop line, and their junction lanes, get light a.
+    """
+    centre = np.array([spec.centre_x, spec.centre_y])
+    d0 = spec.arm_start_m
+    approaches, bays = [], []
+    for a, arm in enumerate(spec.arms):
+        out_dir = np.array([np.cos(arm.heading_rad), np.sin(arm.heading_rad)])
+        far = centre + (d0 + arm.length_m) * out_dir
+        path = straight_path(float(far[0]), float(far[1]), float(wrap_angle(arm.heading_rad + np.pi)), arm.length_m)
+        bay_start = None if arm.left_turn_bay_m is None else arm.length_m - arm.left_turn_bay_m
+        road = build_road(builder, RoadSpec(path, arm.incoming_widths_m, () if bay_start is None else (bay_start,),
+                                            arm.outgoing_widths_m, median_m=arm.median_m))
+        bay = None
+        if bay_start is not None:
+            bay = _path_lane(builder, path, bay_start, arm.length_m, 0.0, arm.median_m)
+            builder.set_neighbours(road.forward[-1][-1], bay)
+        approaches.append(road)
+        bays.append(bay)
+
+    movements = []
+    for a, arm in enumerate(spec.arms):
+        exits = {turn_between(arm.heading_rad, other.heading_rad): b for b, other in enumerate(spec.arms) if b != a}
+        through = [lanes[-1] for lanes in approaches[a].forward]
+        plan: list[tuple[int, Turn, int]] = []  # (incoming lane, turn, index of outgoing lane)
+        if Turn.STRAIGHT in exits:
+            n_out = len(spec.arms[exits[Turn.STRAIGHT]].outgoing_widths_m)
+            plan += [(lane, Turn.STRAIGHT, min(i, n_out - 1)) for i, lane in enumerate(through)]
+        if Turn.RIGHT in exits:
+            n_out = len(spec.arms[exits[Turn.RIGHT]].outgoing_widths_m)
+            turning = through[:1] if Turn.STRAIGHT in exits else through
+            plan += [(lane, Turn.RIGHT, min(i, n_out - 1)) for i, lane in enumerate(turning)]
+        if Turn.LEFT in exits:
+            n_out = len(spec.arms[exits[Turn.LEFT]].outgoing_widths_m)
+            source = bays[a] if bays[a] is not None else through[-1]
+            plan.append((source, Turn.LEFT, n_out - 1))
+        for lane, turn, out_index in plan:
+            b = exits[turn]
+            out_lane = approaches[b].oncoming[out_index]
+            p0, yaw0, w0 = _lane_end_pose(builder, lane, at_end=True)
+            p1, yaw1, w1 = _lane_end_pose(builder, out_lane, at_end=False)
+            connector = _bezier_connector(builder, p0, yaw0, w0, p1, yaw1, w1)
+            builder.connect(lane, connector)
+            builder.connect(connector, out_lane)
+            builder.set_light(connector, a)
+            movements.append(Movement(a, b, turn, lane, connector, out_lane))
+
+    crosswalks, crossings = [], []
+    for a, arm in enumerate(spec.arms):
+        for lane in approaches[a].forward:
+            builder.set_light(lane[-1], a)
+        if bays[a] is not None:
+            builder.set_light(bays[a], a)
+        ends = [lanes[-1] for lanes in approaches[a].forward] + ([bays[a]] if bays[a] is not None else [])
+        for lane in ends:
+            builder.add_stop_line(lane, a)
+        out_dir = np.array([np.cos(arm.heading_rad), np.sin(arm.heading_rad)])
+        left = np.array([-out_dir[1], out_dir[0]])  # incoming lanes lie on this side
+        half_in, half_out = arm.half_widths_m()
+        near, far = spec.crosswalk_near_m, spec.crosswalk_near_m + spec.crosswalk_width_m
+        lat_in, lat_out = half_in + 1.5, -(half_out + 1.5)
+        corners = [centre + r * out_dir + q * left for r, q in ((near, lat_out), (far, lat_out), (far, lat_in), (near, lat_in))]
+        crosswalks.append(builder.add_crosswalk(np.stack(corners)))
+        mid = (near + far) / 2.0
+        crossings.append(np.stack([centre + mid * out_dir + (half_in + 1.0) * left,
+                                   centre + mid * out_dir - (half_out + 1.0) * left]))
+
+    half_box = d0 + 0.5
+    box_dir = np.array([np.cos(spec.arms[0].heading_rad), np.sin(spec.arms[0].heading_rad)])
+    box_left = np.array([-box_dir[1], box_dir[0]])
+    builder.add_drivable_area(np.stack([centre + half_box * (sx * box_dir + sy * box_left)
+                                        for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1))]))
+    return Intersection(spec, tuple(approaches), tuple(bays), tuple(movements), tuple(crosswalks), tuple(crossings))
