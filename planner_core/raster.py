@@ -1,0 +1,622 @@
+"""Scene + ego state -> the planner's BEV raster: agent and ego boxes over history, map layers,
+traffic-light states and the route, as uint8 channels (C, H, W) in one `BevFrame`.
+
+The map is static, so a `Rasterizer` draws it once per scene into a world-aligned image at
+`map_pixel_size_m` (the "map window", itself a `BevFrame` with yaw 0) and each frame warps that
+image into the BEV with one `cv2.warpAffine` per 4-layer stack. Boxes move every frame and are
+drawn directly, all boxes of a channel in one `cv2.fillPoly` call with sub-pixel coordinates.
+
+Pixel values are coverage in 0..255 (anti-aliased edges). Two choices, measured in
+tests/test_raster.py and benchmarks/raster_bench.py:
+- Map warping uses bilinear interpolation: the cached image is finer than the BEV, so bilinear
+  keeps the anti-aliased edges and moves the map smoothly with sub-pixel ego motion, where
+  nearest would snap it to the cache grid. On 4-channel uint8 stacks it costs ~0.1 ms a stack.
+- OpenCV's polygon fill marks every pixel its outline reaches (anti-aliased or not), which grows
+  a box by about half a pixel on each side: +65% area for a car at 0.5 m/px. Boxes are therefore
+  shrunk by half a pixel's support along their normals before filling with LINE_AA, which brings
+  the drawn mass within a few percent of the true area (see `Boxes.polygons_uv`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from planner_core.bev import BevConfig, BevFrame
+from planner_core.geometry import box_corners, boxes_overlap
+from planner_core.scene import EgoState, LightState, MapData, Scene, Tracks
+
+MAP_CHANNELS = (
+    "drivable_area",
+    "lane_boundaries",
+    "lane_centrelines",
+    "crosswalks",
+    "light_red",
+    "light_yellow",
+    "light_green",
+    "route",
+)
+LIGHT_CHANNELS = {LightState.RED: "light_red", LightState.YELLOW: "light_yellow", LightState.GREEN: "light_green"}
+
+_SHIFT = 8  # fractional bits of the fixed-point coordinates given to OpenCV's drawing functions
+_ONE = float(1 << _SHIFT)
+_MIN_HALF_SIZE_PX = 0.1  # shrunk boxes keep this half size, so that tiny objects stay visible
+
+
+class RasterError(ValueError):
+    """A raster configuration, request or array that breaks the raster's invariants."""
+
+
+@dataclass(frozen=True)
+class RasterConfig:
+    """What the raster holds and how it is drawn.
+
+    history_steps: past frames (0.1 s apart) drawn for agents and ego besides the current one.
+    map_pixel_size_m: resolution of the cached world-aligned map image (at most the BEV's).
+    map_margin_m: extra map drawn around what the ego's logged track can see, so a closed-loop
+        ego that leaves its log rarely forces the cache to be redrawn.
+    max_map_window_px: largest side of the cached map image; larger scenes cache a window
+        around the current view and move it when the view leaves it.
+    """
+
+    bev: BevConfig = field(default_factory=BevConfig)
+    history_steps: int = 10
+    map_pixel_size_m: float = 0.25
+    map_margin_m: float = 30.0
+    max_map_window_px: int = 4096
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.bev, BevConfig):
+            raise RasterError(f"bev must be a BevConfig, got {type(self.bev).__name__}")
+        if isinstance(self.history_steps, bool) or not isinstance(self.history_steps, (int, np.integer)) \
+                or not 0 <= self.history_steps <= 100:
+            raise RasterError(f"history_steps must be an integer in [0, 100], got {self.history_steps!r}")
+        if not 0 < self.map_pixel_size_m <= self.bev.pixel_size_m:
+            raise RasterError(
+                f"map_pixel_size_m must lie in (0, bev.pixel_size_m = {self.bev.pixel_size_m}], "
+                f"got {self.map_pixel_size_m}"
+            )
+        if not self.map_margin_m >= 0:
+            raise RasterError(f"map_margin_m must be >= 0, got {self.map_margin_m}")
+        if not self.max_map_window_px >= 2 * max(self.bev.shape):
+            raise RasterError(
+                f"max_map_window_px must be at least twice the BEV side ({2 * max(self.bev.shape)}), "
+                f"got {self.max_map_window_px}"
+            )
+
+    @property
+    def view_reach_m(self) -> float:
+        """Farthest distance from the ego to any point of the BEV, whatever the rotation."""
+        b = self.bev
+        cols = (-0.5 - b.ego_col, b.width_px - 0.5 - b.ego_col)
+        rows = (-0.5 - b.ego_row, b.height_px - 0.5 - b.ego_row)
+        return b.pixel_size_m * max(float(np.hypot(c, r)) for c in cols for r in rows)
+
+
+def channel_names(config: RasterConfig) -> tuple[str, ...]:
+    """The raster's channels in order: agents_t0, agents_t-1, ..., ego_t0, ..., then MAP_CHANNELS."""
+    steps = range(config.history_steps + 1)
+    return (
+        tuple("agents_t0" if k == 0 else f"agents_t-{k}" for k in steps)
+        + tuple("ego_t0" if k == 0 else f"ego_t-{k}" for k in steps)
+        + MAP_CHANNELS
+    )
+
+
+@dataclass(frozen=True)
+class Raster:
+    """One BEV raster: data (C, H, W) uint8 coverage 0..255, one name per channel, and the frame
+    that owns the world<->pixel transform."""
+
+    data: np.ndarray
+    channel_names: tuple[str, ...]
+    frame: BevFrame
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        if not isinstance(self.data, np.ndarray) or self.data.dtype != np.uint8 or self.data.ndim != 3:
+            got = f"{self.data.dtype} {self.data.shape}" if isinstance(self.data, np.ndarray) else type(self.data).__name__
+            raise RasterError(f"raster data must be a (C, H, W) uint8 array, got {got}")
+        if self.data.shape[0] != len(self.channel_names):
+            raise RasterError(f"raster has {self.data.shape[0]} channels but {len(self.channel_names)} names")
+        if len(set(self.channel_names)) != len(self.channel_names):
+            raise RasterError(f"raster channel names must be unique, got {self.channel_names}")
+        if self.data.shape[1:] != self.frame.config.shape:
+            raise RasterError(f"raster is {self.data.shape[1:]} px but its frame is {self.frame.config.shape}")
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.data.shape[1], self.data.shape[2]
+
+    def channel(self, name: str) -> np.ndarray:
+        """The (H, W) uint8 channel called `name`."""
+        try:
+            return self.data[self.channel_names.index(name)]
+        except ValueError:
+            raise KeyError(f"no raster channel {name!r}; valid channels: {', '.join(self.channel_names)}") from None
+
+    def composite(self) -> np.ndarray:
+        """(H, W, 3) uint8 RGB picture for display: grey road, lanes, crosswalks, the route
+        tinted blue, lanes in their light's colour, agents in blue and the ego in orange, each
+        with its history fading behind it."""
+        h, w = self.shape
+        rgb = np.empty((h, w, 3), np.float32)
+        rgb[:] = _BACKGROUND
+        names = set(self.channel_names)
+        for name, colour, alpha in _MAP_STYLE:
+            if name in names:
+                _blend(rgb, self.channel(name), colour, alpha)
+        for prefix, colour in (("agents", _AGENT_COLOUR), ("ego", _EGO_COLOUR)):
+            history = [n for n in self.channel_names if n.startswith(prefix + "_t")]
+            for age, name in reversed(list(enumerate(history))):  # oldest first, the present on top
+                fade = 1.0 - 0.75 * age / max(len(history) - 1, 1)
+                _blend(rgb, self.channel(name), colour * (0.55 + 0.45 * fade), 0.35 + 0.65 * fade)
+        return np.clip(rgb + 0.5, 0, 255).astype(np.uint8)
+
+
+_BACKGROUND = np.array([18, 19, 24], np.float32)
+_AGENT_COLOUR = np.array([70, 150, 255], np.float32)
+_EGO_COLOUR = np.array([255, 128, 32], np.float32)
+_MAP_STYLE = (  # drawn in this order: (channel, RGB, opacity)
+    ("drivable_area", np.array([72, 74, 82], np.float32), 1.0),
+    ("crosswalks", np.array([150, 150, 158], np.float32), 0.6),
+    ("route", np.array([40, 110, 200], np.float32), 0.35),
+    ("light_red", np.array([230, 45, 45], np.float32), 0.55),
+    ("light_yellow", np.array([240, 200, 30], np.float32), 0.55),
+    ("light_green", np.array([40, 200, 80], np.float32), 0.55),
+    ("lane_centrelines", np.array([135, 135, 150], np.float32), 0.6),
+    ("lane_boundaries", np.array([225, 225, 225], np.float32), 0.9),
+)
+
+
+def _blend(rgb: np.ndarray, coverage: np.ndarray, colour: np.ndarray, alpha: float) -> None:
+    """rgb (H, W, 3) float32 <- over-composite `colour` with per-pixel opacity alpha * coverage."""
+    a = coverage.astype(np.float32)[..., None] * np.float32(alpha / 255.0)
+    rgb += a * (colour - rgb)
+
+
+# --- map geometry and drawing (shared by the cache and by any per-frame renderer) -------------
+
+
+@dataclass(frozen=True)
+class MapGeometry:
+    """A map's drawable shapes in world metres with their world bounding boxes
+    (K, 4) = (xmin, ymin, xmax, ymax), prepared once so frames can cull cheaply.
+
+    lane_areas[i] is the polygon between lane i's boundaries (left forward, right backward);
+    lane_light_ids[i] is the light controlling it or -1; lane_ids[i] its id.
+    """
+
+    lane_ids: np.ndarray
+    lane_light_ids: np.ndarray
+    lane_areas: tuple[np.ndarray, ...]
+    lane_area_boxes: np.ndarray
+    boundaries: tuple[np.ndarray, ...]
+    boundary_boxes: np.ndarray
+    centrelines: tuple[np.ndarray, ...]
+    centreline_boxes: np.ndarray
+    crosswalks: tuple[np.ndarray, ...]
+    crosswalk_boxes: np.ndarray
+    drivable_areas: tuple[np.ndarray, ...]
+    drivable_boxes: np.ndarray
+
+    @classmethod
+    def from_map(cls, map_data: MapData) -> "MapGeometry":
+        lanes = map_data.lanes
+        areas = tuple(np.concatenate([ln.left_boundary, ln.right_boundary[::-1]]) for ln in lanes)
+        boundaries = tuple(b for ln in lanes for b in (ln.left_boundary, ln.right_boundary))
+        centrelines = tuple(ln.centreline for ln in lanes)
+        return cls(
+            lane_ids=np.array([ln.id for ln in lanes], np.int64),
+            lane_light_ids=np.array([-1 if ln.light_id is None else ln.light_id for ln in lanes], np.int64),
+            lane_areas=areas,
+            lane_area_boxes=_bounding_boxes(areas),
+            boundaries=boundaries,
+            boundary_boxes=_bounding_boxes(boundaries),
+            centrelines=centrelines,
+            centreline_boxes=_bounding_boxes(centrelines),
+            crosswalks=tuple(map_data.crosswalks),
+            crosswalk_boxes=_bounding_boxes(map_data.crosswalks),
+            drivable_areas=tuple(map_data.drivable_areas),
+            drivable_boxes=_bounding_boxes(map_data.drivable_areas),
+        )
+
+    @property
+    def is_empty(self) -> bool:
+        return not (self.lane_areas or self.crosswalks or self.drivable_areas)
+
+    @property
+    def bounds(self) -> np.ndarray:
+        """(4,) world box of everything drawn: (xmin, ymin, xmax, ymax)."""
+        boxes = np.concatenate([self.lane_area_boxes, self.boundary_boxes, self.crosswalk_boxes, self.drivable_boxes])
+        return np.concatenate([boxes[:, :2].min(0), boxes[:, 2:].max(0)])
+
+    def lane_indices(self, lane_ids: tuple[int, ...] | np.ndarray) -> np.ndarray:
+        """Positions in `lane_areas` of the given lane ids."""
+        return np.flatnonzero(np.isin(self.lane_ids, np.asarray(lane_ids, np.int64)))
+
+
+def _bounding_boxes(shapes: tuple[np.ndarray, ...]) -> np.ndarray:
+    if not shapes:
+        return np.zeros((0, 4))
+    return np.array([np.concatenate([s.min(0), s.max(0)]) for s in shapes])
+
+
+def frame_world_bounds(frame: BevFrame) -> np.ndarray:
+    """(4,) world box (xmin, ymin, xmax, ymax) covered by a frame's pixels."""
+    h, w = frame.config.shape
+    corners = frame.pixel_to_world(np.array([[-0.5, -0.5], [-0.5, w - 0.5], [h - 0.5, -0.5], [h - 0.5, w - 0.5]]))
+    return np.concatenate([corners.min(0), corners.max(0)])
+
+
+def _visible(boxes: np.ndarray, bounds: np.ndarray, pad_m: float) -> np.ndarray:
+    """Indices of world boxes (K, 4) that reach into bounds (4,) grown by pad_m."""
+    return np.flatnonzero(
+        (boxes[:, 0] <= bounds[2] + pad_m) & (boxes[:, 2] >= bounds[0] - pad_m)
+        & (boxes[:, 1] <= bounds[3] + pad_m) & (boxes[:, 3] >= bounds[1] - pad_m)
+    )
+
+
+def _fixed_point_uv(frame: BevFrame, points: np.ndarray) -> np.ndarray:
+    """World points (..., 2) -> OpenCV fixed-point pixel coordinates (..., 2) int32."""
+    return np.rint(frame.world_to_uv(points) * _ONE).astype(np.int32)
+
+
+def fill_polygons(image: np.ndarray, frame: BevFrame, polygons, indices: np.ndarray) -> None:
+    """Fill the world polygons `polygons[i]` for i in `indices` into `image` (H, W) uint8 with
+    anti-aliased edges. One call per polygon: a joint call would hollow out overlaps (even-odd)."""
+    for i in indices:
+        cv2.fillPoly(image, [_fixed_point_uv(frame, polygons[i])], 255, cv2.LINE_AA, _SHIFT)
+
+
+def draw_polylines(image: np.ndarray, frame: BevFrame, polylines, indices: np.ndarray, width_m: float) -> None:
+    """Draw the world polylines `polylines[i]` for i in `indices`, `width_m` wide, anti-aliased."""
+    if len(indices) == 0:
+        return
+    thickness = max(1, int(round(width_m / frame.config.pixel_size_m)))
+    lines = [_fixed_point_uv(frame, polylines[i]) for i in indices]
+    cv2.polylines(image, lines, False, 255, thickness, cv2.LINE_AA, _SHIFT)
+
+
+def render_static_layers(geometry: MapGeometry, frame: BevFrame, line_width_m: float) -> np.ndarray:
+    """(4, H, W) uint8: drivable_area (drivable polygons and every lane's area), lane_boundaries,
+    lane_centrelines, crosswalks, drawn directly in `frame`."""
+    layers = np.zeros((4,) + frame.config.shape, np.uint8)
+    bounds, pad = frame_world_bounds(frame), line_width_m
+    fill_polygons(layers[0], frame, geometry.drivable_areas, _visible(geometry.drivable_boxes, bounds, pad))
+    fill_polygons(layers[0], frame, geometry.lane_areas, _visible(geometry.lane_area_boxes, bounds, pad))
+    draw_polylines(layers[1], frame, geometry.boundaries, _visible(geometry.boundary_boxes, bounds, pad), line_width_m)
+    draw_polylines(layers[2], frame, geometry.centrelines, _visible(geometry.centreline_boxes, bounds, pad), line_width_m)
+    fill_polygons(layers[3], frame, geometry.crosswalks, _visible(geometry.crosswalk_boxes, bounds, pad))
+    return layers
+
+
+def render_lane_areas(geometry: MapGeometry, frame: BevFrame, lane_indices: np.ndarray) -> np.ndarray:
+    """(H, W) uint8: the areas of the lanes at `lane_indices`, drawn directly in `frame`."""
+    image = np.zeros(frame.config.shape, np.uint8)
+    keep = np.intersect1d(lane_indices, _visible(geometry.lane_area_boxes, frame_world_bounds(frame), 0.0))
+    fill_polygons(image, frame, geometry.lane_areas, keep)
+    return image
+
+
+def route_lane_ids(scene: Scene) -> tuple[int, ...]:
+    return () if scene.route is None else tuple(scene.route.lane_ids)
+
+
+def light_lane_indices(geometry: MapGeometry, light_states_t: np.ndarray) -> dict[LightState, np.ndarray]:
+    """For each drawn light state, the lanes (indices into geometry) whose light is in it;
+    light_states_t (n_lights,) int8 of LightState."""
+    controlled = geometry.lane_light_ids >= 0
+    lane_state = np.zeros(len(geometry.lane_ids), np.int64)
+    lane_state[controlled] = light_states_t[geometry.lane_light_ids[controlled]]
+    return {state: np.flatnonzero(controlled & (lane_state == state)) for state in LIGHT_CHANNELS}
+
+
+def render_map_channels(
+    geometry: MapGeometry, frame: BevFrame, light_states_t: np.ndarray, route_lanes: np.ndarray, line_width_m: float
+) -> np.ndarray:
+    """(8, H, W) uint8: the MAP_CHANNELS drawn directly in `frame`, no cache. `route_lanes`
+    are lane indices into geometry. The reference the cached `Rasterizer` is tested against."""
+    static = render_static_layers(geometry, frame, line_width_m)
+    lights = light_lane_indices(geometry, light_states_t)
+    dynamic = [render_lane_areas(geometry, frame, lights[state]) for state in LIGHT_CHANNELS]
+    return np.concatenate([static, np.stack(dynamic + [render_lane_areas(geometry, frame, route_lanes)])])
+
+
+# --- boxes ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Boxes:
+    """Oriented boxes prepared for drawing in any frame; leading shape S, e.g. (T, N) or (K,).
+
+    corners (*S, 4, 2): world corners (geometry.box_corners order); along_length, along_width
+    (*S, 4, 2): each corner's unit step away from the centre along the box's length and width
+    axes (the corners of a 2 x 0 and a 0 x 2 box), so corners can be pulled in per frame;
+    half_length, half_width, cos_yaw, sin_yaw (*S,).
+    """
+
+    corners: np.ndarray
+    along_length: np.ndarray
+    along_width: np.ndarray
+    half_length: np.ndarray
+    half_width: np.ndarray
+    cos_yaw: np.ndarray
+    sin_yaw: np.ndarray
+
+    @classmethod
+    def of(cls, x, y, yaw, length, width) -> "Boxes":
+        """Boxes centred at (x, y) with heading yaw, all arrays of one shape S (metres, radians)."""
+        x, y, yaw, length, width = np.broadcast_arrays(*(np.asarray(v, np.float64) for v in (x, y, yaw, length, width)))
+        zero, two = np.zeros_like(x), np.full_like(x, 2.0)
+        # one call for the three sets: the boxes themselves and the unit 2 x 0 and 0 x 2 boxes
+        corners, along_length, along_width = box_corners(
+            np.stack([x, zero, zero]), np.stack([y, zero, zero]), np.stack([yaw] * 3),
+            np.stack([length, two, zero]), np.stack([width, zero, two]),
+        )
+        return cls(corners, along_length, along_width, length / 2, width / 2, np.cos(yaw), np.sin(yaw))
+
+    def take(self, *index) -> "Boxes":
+        """The boxes at a numpy index into S, e.g. take(rows, cols) for S = (T, N)."""
+        return Boxes(*(getattr(self, f.name)[index] for f in dataclasses.fields(self)))
+
+    def polygons_uv(self, frame: BevFrame) -> tuple[np.ndarray, np.ndarray]:
+        """Fixed-point pixel polygons (K, 4, 2) int32 of the boxes (S = (K,)) that reach into
+        `frame`, and their indices (K,) among these boxes.
+
+        OpenCV's fill reaches half a pixel beyond the outline in u and in v (it dilates by the
+        pixel square), so each edge, with unit normal n, is first pulled in by its support
+        0.5 (|n_u| + |n_v|) px, the same for both axes of a box; half sizes stop at
+        _MIN_HALF_SIZE_PX so tiny objects stay visible. Against 16x supersampled coverage of
+        random car-sized boxes, the drawn mass is then within 1% of the true area (65% over
+        without the pull-in)."""
+        fc, fs = np.cos(frame.frame_yaw), np.sin(frame.frame_yaw)
+        rel_cos = self.cos_yaw * fc + self.sin_yaw * fs  # cos and sin of yaw relative to the frame
+        rel_sin = self.sin_yaw * fc - self.cos_yaw * fs
+        px = frame.config.pixel_size_m
+        pull_m = 0.5 * px * (np.abs(rel_cos) + np.abs(rel_sin))
+        floor_m = _MIN_HALF_SIZE_PX * px
+        pull_l = np.clip(np.minimum(pull_m, self.half_length - floor_m), 0.0, None)
+        pull_w = np.clip(np.minimum(pull_m, self.half_width - floor_m), 0.0, None)
+        world = self.corners - pull_l[:, None, None] * self.along_length - pull_w[:, None, None] * self.along_width
+        m = frame.uv_from_world
+        u = m[0, 0] * world[..., 0] + m[0, 1] * world[..., 1] + m[0, 2]  # (K, 4)
+        v = m[1, 0] * world[..., 0] + m[1, 1] * world[..., 1] + m[1, 2]
+        h, w = frame.config.shape
+        keep = np.flatnonzero((u.max(1) > -1) & (u.min(1) < w) & (v.max(1) > -1) & (v.min(1) < h))
+        uv = np.stack([u[keep], v[keep]], -1)
+        return np.rint(uv * _ONE).astype(np.int32), keep
+
+
+def overlapping_boxes(boxes: Boxes, valid: np.ndarray) -> np.ndarray:
+    """(T, N) bool: which valid boxes of boxes (S = (T, N)) overlap another valid box of the same
+    step (separating-axis test on the pairs whose circumscribed circles meet)."""
+    centre = boxes.corners.mean(-2)  # (T, N, 2)
+    radius = np.hypot(boxes.half_length, boxes.half_width)
+    flags = np.zeros(valid.shape, bool)
+    for t in range(valid.shape[0]):
+        idx = np.flatnonzero(valid[t])
+        if len(idx) < 2:
+            continue
+        c, r = centre[t, idx], radius[t, idx]
+        near = ((c[:, None] - c[None]) ** 2).sum(-1) < (r[:, None] + r[None]) ** 2
+        i, j = np.nonzero(np.triu(near, 1))
+        hit = boxes_overlap(boxes.corners[t, idx[i]], boxes.corners[t, idx[j]])
+        flags[t, idx[i[hit]]] = True
+        flags[t, idx[j[hit]]] = True
+    return flags
+
+
+def fill_boxes(image: np.ndarray, polygons: np.ndarray, refill: np.ndarray) -> None:
+    """Fill fixed-point box polygons (K, 4, 2) into `image` (H, W) uint8: their union.
+
+    One fillPoly call draws them all, but OpenCV fills several contours even-odd, leaving a hole
+    where two boxes overlap; the boxes flagged in `refill` (K,) bool (those that may overlap)
+    are filled again one by one. Where only the anti-aliased rims of disjoint boxes meet, the
+    joint call adds their coverage, as coverage of disjoint shapes should."""
+    if len(polygons) == 0:
+        return
+    cv2.fillPoly(image, polygons, 255, cv2.LINE_AA, _SHIFT)
+    if len(polygons) > 1:
+        for i in np.flatnonzero(refill):
+            cv2.fillPoly(image, polygons[i:i + 1], 255, cv2.LINE_AA, _SHIFT)
+
+
+@dataclass(frozen=True)
+class AgentBoxes:
+    """A scene's agent tracks prepared once for drawing: boxes (T, N), valid (T, N) and the
+    boxes that may overlap another at their step (T, N)."""
+
+    boxes: Boxes
+    valid: np.ndarray
+    may_overlap: np.ndarray
+
+    @classmethod
+    def of(cls, tracks: Tracks) -> "AgentBoxes":
+        boxes = Boxes.of(tracks.x, tracks.y, tracks.yaw, tracks.length, tracks.width)
+        return cls(boxes, tracks.valid, overlapping_boxes(boxes, tracks.valid))
+
+    def draw(self, data: np.ndarray, t: int, frame: BevFrame, history_steps: int) -> None:
+        """Draw the valid agents at steps t, t-1, ..., t-history_steps into data
+        (history_steps + 1, H, W); steps before 0 stay empty."""
+        steps = t - np.arange(history_steps + 1)
+        steps = steps[steps >= 0]
+        if self.valid.shape[1] == 0 or len(steps) == 0:
+            return
+        slot, agent = np.nonzero(self.valid[steps])  # slot ascending
+        rows = steps[slot]
+        polygons, keep = self.boxes.take(rows, agent).polygons_uv(frame)
+        refill = self.may_overlap[rows[keep], agent[keep]]
+        bounds = np.searchsorted(slot[keep], np.arange(len(steps) + 1))
+        for k in range(len(steps)):
+            fill_boxes(data[k], polygons[bounds[k]:bounds[k + 1]], refill[bounds[k]:bounds[k + 1]])
+
+
+def draw_ego_history(
+    data: np.ndarray, ego: EgoState, length: float, width: float, frame: BevFrame, history_steps: int
+) -> None:
+    """Draw the ego now and at its valid history rows into data (history_steps + 1, H, W)."""
+    n = min(history_steps, len(ego.history))
+    valid = np.concatenate([[True], ego.history_valid[:n]])
+    poses = np.concatenate([[ego.pose], ego.history[:n]])[valid]
+    slots = np.flatnonzero(valid)
+    polygons, keep = Boxes.of(poses[:, 0], poses[:, 1], poses[:, 2], length, width).polygons_uv(frame)
+    for i, slot in enumerate(slots[keep]):
+        cv2.fillPoly(data[slot], polygons[i:i + 1], 255, cv2.LINE_AA, _SHIFT)
+
+
+# --- the per-scene rasterizer -------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _MapWindow:
+    """The cached map: a world-aligned frame (yaw 0, pixel (0, 0) at the top-left corner) and its
+    layers, `static` (Hm, Wm, 4) = drivable, boundaries, centrelines, crosswalks, and `light_masks`
+    per light id: (row0, col0, crop) with crop the light's lane areas inside the window."""
+
+    frame: BevFrame
+    bounds: np.ndarray  # (4,) world box the window's pixels cover
+    static: np.ndarray
+    route: np.ndarray
+    light_masks: tuple[tuple[int, int, np.ndarray] | None, ...]
+
+
+class Rasterizer:
+    """Draws rasters of one scene. Built once per scene: prepares the map geometry and caches the
+    map in a world-aligned window around where the ego's log can see; `rasterize` warps it."""
+
+    def __init__(self, scene: Scene, config: RasterConfig = RasterConfig()) -> None:
+        if not isinstance(config, RasterConfig):
+            raise RasterError(f"config must be a RasterConfig, got {type(config).__name__}")
+        self.scene = scene
+        self.config = config
+        self.channel_names = channel_names(config)
+        self.geometry = MapGeometry.from_map(scene.map)
+        self.agent_boxes = AgentBoxes.of(scene.agents)
+        self._route_lanes = self.geometry.lane_indices(route_lane_ids(scene))
+        self._n_lights = scene.light_states.shape[1]
+        self._line_width_m = config.bev.pixel_size_m
+        pad = self._line_width_m + 2 * config.map_pixel_size_m  # line width, interpolation support
+        self._map_bounds = None if self.geometry.is_empty else self.geometry.bounds + np.array([-pad, -pad, pad, pad])
+        self._window: _MapWindow | None = None
+        self._light_stacks: OrderedDict[bytes, np.ndarray] = OrderedDict()  # light states -> (Hm, Wm, 4)
+        if self._map_bounds is not None:
+            ego = scene.ego
+            track = np.array([ego.x.min(), ego.y.min(), ego.x.max(), ego.y.max()])
+            grow = config.view_reach_m + config.map_margin_m
+            if not self._build_window(track, grow):
+                self._build_window(np.array([ego.x[0], ego.y[0], ego.x[0], ego.y[0]]), grow)
+
+    # The map window -----------------------------------------------------------------------
+
+    def _needed(self, around: np.ndarray, grow_m: float) -> np.ndarray | None:
+        """World box (4,) of the map within grow_m of box `around` (4,), or None if no map there."""
+        mb = self._map_bounds
+        lo = np.maximum(around[:2] - grow_m, mb[:2])
+        hi = np.minimum(around[2:] + grow_m, mb[2:])
+        return None if (lo >= hi).any() else np.concatenate([lo, hi])
+
+    def _build_window(self, around: np.ndarray, grow_m: float) -> bool:
+        """Cache the map within grow_m of box `around` (4,). False (nothing built) when that holds
+        no map or would exceed max_map_window_px."""
+        cfg = self.config
+        box = self._needed(around, grow_m)
+        if box is None:
+            return False
+        size_px = np.ceil((box[2:] - box[:2]) / cfg.map_pixel_size_m).astype(int) + 1  # (width, height)
+        if size_px.max() > cfg.max_map_window_px:
+            return False
+        window_config = BevConfig(
+            height_px=max(int(size_px[1]), 8), width_px=max(int(size_px[0]), 8),
+            pixel_size_m=cfg.map_pixel_size_m, ego_fraction_col=0.0, ego_fraction_row=0.0,
+        )
+        frame = window_config.frame((float(box[0]), float(box[3]), 0.0))  # pixel (0, 0) at (xmin, ymax)
+        static = np.ascontiguousarray(render_static_layers(self.geometry, frame, self._line_width_m).transpose(1, 2, 0))
+        route = render_lane_areas(self.geometry, frame, self._route_lanes)
+        light_masks = []
+        for light in range(self._n_lights):
+            mask = render_lane_areas(self.geometry, frame, np.flatnonzero(self.geometry.lane_light_ids == light))
+            rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+            light_masks.append(
+                None if len(rows) == 0
+                else (int(rows[0]), int(cols[0]), mask[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1].copy())
+            )
+        self._window = _MapWindow(frame, frame_world_bounds(frame), static, route, tuple(light_masks))
+        self._light_stacks.clear()
+        return True
+
+    def _window_for(self, frame: BevFrame) -> _MapWindow | None:
+        """The map window covering `frame` (moved there first if the frame leaves it), or None
+        when the frame sees no map."""
+        if self._map_bounds is None:
+            return None
+        x, y = frame.ego_pose[:2]
+        here = np.array([x, y, x, y])
+        need = self._needed(here, self.config.view_reach_m)
+        if need is None:
+            return None
+        if self._window is not None:
+            wb = self._window.bounds
+            if (need[:2] >= wb[:2]).all() and (need[2:] <= wb[2:]).all():
+                return self._window
+        self._build_window(here, self.config.view_reach_m + self.config.map_margin_m)
+        return self._window
+
+    def _lights_and_route(self, window: _MapWindow, states: np.ndarray) -> np.ndarray:
+        """(Hm, Wm, 4) uint8 = light_red, light_yellow, light_green, route for one vector of
+        light states, built on first use and kept for the few distinct vectors a scene has."""
+        key = states.tobytes()
+        stack = self._light_stacks.get(key)
+        if stack is not None:
+            self._light_stacks.move_to_end(key)
+            return stack
+        stack = np.zeros(window.static.shape, np.uint8)
+        stack[..., 3] = window.route
+        for channel, state in enumerate(LIGHT_CHANNELS):
+            for light in np.flatnonzero(states == state):
+                if window.light_masks[light] is None:
+                    continue
+                r0, c0, crop = window.light_masks[light]
+                region = stack[r0:r0 + crop.shape[0], c0:c0 + crop.shape[1], channel]
+                np.maximum(region, crop, out=region)
+        self._light_stacks[key] = stack
+        if len(self._light_stacks) > 8:
+            self._light_stacks.popitem(last=False)
+        return stack
+
+    # Frames -------------------------------------------------------------------------------
+
+    def rasterize(self, t: int, ego: EgoState, rotation_offset_rad: float = 0.0) -> Raster:
+        """The raster at step t seen from `ego` (its pose and history), the rendering frame turned
+        by `rotation_offset_rad` about the ego. Agents and lights come from the scene's log."""
+        if not 0 <= t < self.scene.num_steps:
+            raise RasterError(f"step t must lie in [0, {self.scene.num_steps}), got {t}")
+        if not np.isfinite(rotation_offset_rad):
+            raise RasterError(f"rotation_offset_rad must be finite, got {rotation_offset_rad}")
+        cfg = self.config
+        frame = cfg.bev.frame(ego.pose, rotation_offset_rad)
+        k = cfg.history_steps + 1
+        data = np.zeros((len(self.channel_names),) + cfg.bev.shape, np.uint8)
+        self.agent_boxes.draw(data[:k], t, frame, cfg.history_steps)
+        draw_ego_history(data[k:2 * k], ego, self.scene.ego.length, self.scene.ego.width, frame, cfg.history_steps)
+        window = self._window_for(frame)
+        if window is not None:
+            # pixel in the window <- pixel in the BEV: both transforms are BevFrame's
+            bev_to_window = (window.frame.uv_from_world @ frame.world_from_uv)[:2]
+            size = (cfg.bev.width_px, cfg.bev.height_px)
+            flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+            static = cv2.warpAffine(window.static, bev_to_window, size, flags=flags, borderValue=0)
+            dynamic = cv2.warpAffine(
+                self._lights_and_route(window, self.scene.light_states[t]), bev_to_window, size, flags=flags,
+                borderValue=0,
+            )
+            m = 2 * k
+            data[m:m + 4] = static.transpose(2, 0, 1)
+            data[m + 4:m + 8] = dynamic.transpose(2, 0, 1)
+        return Raster(data, self.channel_names, frame)
