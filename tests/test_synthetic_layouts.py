@@ -17,7 +17,7 @@ from planner_core.sources.synthetic.layout import Layout
 from planner_core.sources.synthetic.suites import (EVAL_SEEDS, SUITES, TRAIN_SEEDS, SceneIdError, SyntheticSceneId,
                                                    example_ids, is_training_seed, parse_scene_id, suite_ids)
 
-FAMILIES = (Family.FOLLOW, Family.LANECHANGE, Family.NUDGE, Family.SLOWLEAD)  # TEMP
+FAMILIES = tuple(Family)
 SEEDS = tuple(range(20))
 CASES = [(f, s) for f in FAMILIES for s in SEEDS]
 CASE_IDS = [f"{f.value}-{s:04d}" for f, s in CASES]
@@ -283,7 +283,7 @@ def test_pedestrians_walk_only_while_every_light_is_red(family: Family, seed: in
 
 
 def test_protected_cycle_timings() -> None:
-    cycle = roads.ProtectedCycle(4, roads.SignalTiming(7.0, 2.5, 2.0), walk_s=10.0)
+    cycle = roads.ProtectedCycle((0, 1, 2, 3), roads.SignalTiming(7.0, 2.5, 2.0), walk_s=10.0)
     assert cycle.cycle_s == pytest.approx(4 * 11.5 + 10.0 + 2.0)
     program = cycle.program(offset_s=0.0)
     states = program.states(int(cycle.cycle_s / 0.1), 0.1)

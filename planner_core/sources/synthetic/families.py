@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner_core.geometry import box_corners, boxes_overlap, interpolate_polyline, polyline_arclength, wrap_angle
-from planner_core.scene import Category, MapData
+from planner_core.scene import Category, LightState, MapData
 from planner_core.sources.synthetic import roads
 from planner_core.sources.synthetic.layout import EgoSpawn, Layout, ParkedVehicle, PedestrianSpawn, VehicleSpawn
 
@@ -484,9 +484,178 @@ def _build_slowlead(rng: np.random.Generator) -> Layout:
                   speed_limit_mps=speed_limit)
 
 
+# --------------------------------------------------------------------------------------------
+# intersection
+# --------------------------------------------------------------------------------------------
+
+EGO_ARM = 2  # the ego arrives from the arm pointing backwards (it drives along the junction's +x)
+PEDESTRIAN_SPEEDS_MPS = (1.2, 1.6)
+COMFORT_DECEL_MPS2 = 2.0  # approaching vehicles start slow enough to stop at a red light this gently
+
+
+def _signal_offset(rng: np.random.Generator, cycle: roads.ProtectedCycle, light: int, arrival_s: float) -> float:
+    """A cycle offset at which the ego, arriving at its stop line after `arrival_s`, meets green,
+    yellow, or a red that turns green within a few seconds (so the scene shows it going)."""
+    t = cycle.timing
+    state = rng.choice(["green", "yellow", "red"], p=[0.45, 0.2, 0.35])
+    if state == "green":
+        at = float(rng.uniform(0.5, t.green_s - 1.0))
+    elif state == "yellow":
+        at = t.green_s + float(rng.uniform(0.2, t.yellow_s - 0.2))
+    else:
+        at = -float(rng.uniform(1.0, 6.0))
+    return float(np.mod(cycle.green_start_s(light) + at - arrival_s, cycle.cycle_s))
+
+
+def _approach_speed(distance_to_stop_m: float, speed: float, light_state_now: int) -> float:
+    """Slow a vehicle down if it could not otherwise stop comfortably at a light that is not green."""
+    if light_state_now == int(LightState.GREEN):
+        return speed
+    return float(min(speed, np.sqrt(2.0 * COMFORT_DECEL_MPS2 * max(distance_to_stop_m - 3.0, 0.0))))
+
+
+def _pedestrians(rng: np.random.Generator, junction: roads.Intersection, cycle: roads.ProtectedCycle, offset_s: float,
+                 favoured_arms: tuple[int, ...]) -> list[PedestrianSpawn]:
+    """Pedestrians on crosswalks during the walks that overlap the scene, finishing before each
+    walk ends; a walk under way at the start has its pedestrians part-way across."""
+    peds = []
+    for start, end in cycle.walk_windows(offset_s, SCENE_DURATION_S):
+        for _ in range(int(rng.integers(1, 5))):
+            arms = favoured_arms if rng.random() < 0.7 else tuple(range(len(junction.crossings)))
+            arm = int(arms[int(rng.integers(len(arms)))])
+            line = junction.crossings[arm]
+            if rng.random() < 0.5:
+                line = line[::-1]
+            speed = float(rng.uniform(*PEDESTRIAN_SPEEDS_MPS))
+            full = float(np.linalg.norm(line[1] - line[0]))
+            t0 = max(start, 0.0) + float(rng.uniform(0.0, 1.5))
+            remaining = speed * (end - 0.3 - t0)
+            if remaining < 3.0:
+                continue
+            done = max(0.0, full - remaining) if start < 0 else 0.0
+            if start < 0:
+                done = float(rng.uniform(done, max(done, min(full - 3.0, done + full / 2))))
+            frac = np.linspace(done / full, 1.0, max(int(np.ceil((full - done) / 1.0)), 1) + 1)
+            path = line[0] + frac[:, None] * (line[1] - line[0])
+            peds.append(PedestrianSpawn(path, speed, t0, junction.crosswalks[arm]))
+    return peds
+
+
+def _build_intersection(rng: np.random.Generator) -> Layout:
+    four_way = rng.random() < 0.65
+    missing = None if four_way else int(rng.choice([0, 1, 3]))  # never the ego's arm
+    present = [a for a in (0, 1, 2, 3) if a != missing]
+    rotation = float(rng.uniform(-np.pi, np.pi))
+    main_widths = _lane_widths(rng, int(rng.integers(1, 3)))
+    cross_widths = _lane_widths(rng, int(rng.integers(1, 3)))
+    medians = {0: float(rng.uniform(3.0, 3.5)), 1: float(rng.uniform(3.0, 3.5))}  # per axis: bay width
+    headings = {a: float(wrap_angle(rotation + a * np.pi / 2)) for a in present}
+    turn_of = {a: {roads.turn_between(headings[a], headings[b]): b for b in present if b != a} for a in present}
+
+    options = [t for t in (roads.Turn.STRAIGHT, roads.Turn.LEFT, roads.Turn.RIGHT) if t in turn_of[EGO_ARM]]
+    weights = np.array([{roads.Turn.STRAIGHT: 0.5, roads.Turn.LEFT: 0.25, roads.Turn.RIGHT: 0.25}[t] for t in options])
+    ego_turn = options[int(rng.choice(len(options), p=weights / weights.sum()))]
+    ego_distance = float(rng.uniform(35.0, 80.0))  # from the ego's centre to its stop line
+
+    arms = []
+    for a in present:
+        widths = main_widths if a % 2 == 0 else cross_widths
+        bay = None
+        if roads.Turn.LEFT in turn_of[a]:
+            bay = float(rng.uniform(50.0, 80.0))
+            if a == EGO_ARM and ego_turn == roads.Turn.LEFT:
+                bay = max(bay, ego_distance + 15.0)
+        arms.append(roads.ArmSpec(headings[a], widths, widths, medians[a % 2], bay))
+    spec = roads.IntersectionSpec(tuple(arms), crosswalk_width_m=float(rng.uniform(2.5, 4.0)))
+    builder = roads.MapBuilder()
+    junction = roads.build_intersection(builder, spec)
+    map_data = builder.build()
+    placer = _Placer(map_data)
+    arm_of = {a: i for i, a in enumerate(present)}  # junction arm index (= light id) of each compass arm
+    ego_arm = arm_of[EGO_ARM]
+
+    # Signals: the ego's approach goes first in the cycle, right after the pedestrians' walk.
+    order = (ego_arm,) + tuple(i for i in range(len(present)) if i != ego_arm)
+    widest = max(float(np.linalg.norm(c[1] - c[0])) for c in junction.crossings)
+    walk_s = float(np.ceil(widest / PEDESTRIAN_SPEEDS_MPS[0])) + 1.0
+    cycle = roads.ProtectedCycle(order, roads.SignalTiming(), walk_s)
+    speed_limit = float(rng.uniform(9.0, 14.0))
+    ego_speed = speed_limit * float(rng.uniform(0.8, 1.0))
+    offset = _signal_offset(rng, cycle, ego_arm, ego_distance / ego_speed)
+    program = cycle.program(offset)
+    states_now = program.states(1, SCENE_DT_S)[0]
+
+    # The ego's route: its approach lane(s), the junction lane, the exit arm.
+    approach = junction.approaches[ego_arm]
+    if ego_turn == roads.Turn.LEFT:
+        start_lane = junction.bays[ego_arm]
+    elif ego_turn == roads.Turn.RIGHT:
+        start_lane = approach.forward[0][-1]
+    else:
+        start_lane = approach.forward[int(rng.integers(len(approach.forward)))][-1]
+    movement = junction.movement(start_lane, ego_turn)[0]
+    end_len = placer.lane_length(start_lane)
+    route_tail = (movement.connector, movement.to_lane)
+    if ego_distance <= end_len:
+        route, ego_s0 = (start_lane,) + route_tail, end_len - ego_distance
+    else:  # start on the same through lane before the bay opens
+        index = next(i for i, lanes in enumerate(approach.forward) if lanes[-1] == start_lane)
+        first = approach.forward[index][0]
+        route, ego_s0 = (first, start_lane) + route_tail, placer.lane_length(first) - (ego_distance - end_len)
+    ego = EgoSpawn(route, ego_s0, ego_speed, speed_limit)
+    placer.add(placer.moving_body(route, ego_s0, ego_speed, ego.length_m, ego.width_m))
+
+    vehicles = []
+    density = float(rng.uniform(0.8, 2.0))
+    for i in range(len(present)):
+        road = junction.approaches[i]
+        lanes = [road.forward[k] for k in range(len(road.forward))]
+        bay = junction.bays[i]
+        light_now = int(states_now[i])
+        candidates = []  # (lane id, s0 along it, distance to stop line)
+        for sections in lanes:
+            total = sum(placer.lane_length(l) for l in sections)
+            for distance in rng.uniform(8.0, 150.0, int(rng.poisson(density * 1.42))):
+                if distance > total - 5.0:
+                    continue
+                back = distance
+                for lane_id in reversed(sections):
+                    if back <= placer.lane_length(lane_id):
+                        candidates.append((lane_id, placer.lane_length(lane_id) - back, float(distance)))
+                        break
+                    back -= placer.lane_length(lane_id)
+        if bay is not None:
+            for distance in rng.uniform(8.0, placer.lane_length(bay) - 5.0, int(rng.poisson(0.8))):
+                candidates.append((bay, placer.lane_length(bay) - distance, float(distance)))
+        for lane_id, s0, distance in candidates:
+            end_lane = lane_id if lane_id in junction.incoming_end_lanes(i) else placer.lanes[lane_id].successors[0]
+            moves = junction.movement(end_lane)
+            straight = [m for m in moves if m.turn == roads.Turn.STRAIGHT]
+            move = straight[0] if straight and rng.random() < 0.7 else moves[int(rng.integers(len(moves)))]
+            desired = speed_limit * float(rng.uniform(0.85, 1.05))
+            speed = _approach_speed(distance, desired * float(rng.uniform(0.8, 1.0)), light_now)
+            length_m, width_m = _vehicle_size(rng)
+            path = placer.forward_path(lane_id, s0, ROUTE_AHEAD_M, prefer=(move.connector,))
+            spawn = VehicleSpawn(path, s0, speed, desired, length_m, width_m)
+            if placer.add_vehicle(spawn):
+                vehicles.append(spawn)
+        for lane_id in road.oncoming:  # traffic leaving the junction
+            for s0 in rng.uniform(15.0, 200.0, int(rng.poisson(density * 1.0))):
+                desired = speed_limit * float(rng.uniform(0.85, 1.05))
+                length_m, width_m = _vehicle_size(rng)
+                spawn = VehicleSpawn((lane_id,), float(s0), desired * float(rng.uniform(0.85, 1.0)), desired, length_m, width_m)
+                if placer.add_vehicle(spawn):
+                    vehicles.append(spawn)
+
+    peds = _pedestrians(rng, junction, cycle, offset, (ego_arm, movement.to_arm))
+    return Layout(Family.INTERSECTION.value, Family.INTERSECTION.category, map_data, program, ego, tuple(vehicles),
+                  pedestrians=tuple(peds), speed_limit_mps=speed_limit)
+
+
 _BUILDERS = {
     Family.FOLLOW: _build_follow,
     Family.LANECHANGE: _build_lanechange,
     Family.NUDGE: _build_nudge,
     Family.SLOWLEAD: _build_slowlead,
+    Family.INTERSECTION: _build_intersection,
 }

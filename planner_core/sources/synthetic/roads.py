@@ -406,20 +406,27 @@ class ProtectedCycle:
     """A fixed-time cycle in which approaches get green one after another (all their movements at
     once, nothing conflicting), followed by an exclusive pedestrian walk with every light red.
 
-    Cycle time of approach j's green start: j * timing.approach_s; the walk runs over
-    [walk_start_s, walk_end_s), then an all-red clearance closes the cycle.
+    `order` lists the light ids (one per approach) in the order they go green; the k-th starts
+    green at cycle time k * timing.approach_s. The walk runs over [walk_start_s, walk_end_s),
+    then an all-red clearance closes the cycle.
     """
 
-    num_approaches: int
+    order: tuple[int, ...]
     timing: SignalTiming
     walk_s: float
 
     def __post_init__(self) -> None:
-        _check(self.num_approaches >= 1, f"a signal needs at least one approach, got {self.num_approaches}")
+        _check(len(self.order) >= 1, "a signal needs at least one approach")
+        _check(sorted(self.order) == list(range(len(self.order))),
+               f"signal order must be a permutation of the light ids 0..{len(self.order) - 1}, got {self.order}")
         _check(self.walk_s > 0, f"pedestrian walk must be positive, got {self.walk_s}")
 
-    def green_start_s(self, approach: int) -> float:
-        return approach * self.timing.approach_s
+    @property
+    def num_approaches(self) -> int:
+        return len(self.order)
+
+    def green_start_s(self, light: int) -> float:
+        return self.order.index(light) * self.timing.approach_s
 
     @property
     def walk_start_s(self) -> float:
@@ -600,7 +607,7 @@ def _bezier_connector(builder: MapBuilder, p0: np.ndarray, yaw0: float, w0: floa
     else:  # distances from each end to where the two tangent lines meet
         d = p1 - p0
         a = (d[0] * t1[1] - d[1] * t1[0]) / cross
-        b = (d[0] * t0[1] - d[1] * t0[0]) / cross
+        b = (t0[0] * d[1] - t0[1] * d[0]) / cross
         a, b = _QUARTER_ARC_BEZIER * a, _QUARTER_ARC_BEZIER * b
         _check(a > 0 and b > 0, "a turning connector's tangents must meet ahead of both ends")
     ctrl = np.stack([p0, p0 + a * t0, p1 - b * t1, p1])  # (4, 2)
