@@ -15,7 +15,7 @@ from planner_core.sources.synthetic import roads
 from planner_core.sources.synthetic.families import (SCENE_DT_S, SCENE_STEPS, Family, LayoutError, build_layout)
 from planner_core.sources.synthetic.layout import Layout
 from planner_core.sources.synthetic.suites import (EVAL_SEEDS, SUITES, TRAIN_SEEDS, SceneIdError, SyntheticSceneId,
-                                                   example_ids, is_training_seed, parse_scene_id, suite_ids)
+                                                   example_ids, family_category, is_training_seed, parse_scene_id, suite_ids)
 
 FAMILIES = tuple(Family)
 SEEDS = tuple(range(20))
@@ -231,8 +231,8 @@ def test_different_seeds_differ() -> None:
     for family in FAMILIES:
         poses = {tuple(np.round(ego_pose(layout_of(family, s)), 6)) for s in SEEDS}
         assert len(poses) == len(SEEDS), family
-        signatures = {tuple(len(layout_of(family, s).map.lanes) for s in SEEDS)}
-        assert signatures
+        first_lanes = {layout_of(family, s).map.lanes[0].centreline.tobytes() for s in SEEDS}
+        assert len(first_lanes) == len(SEEDS), family
 
 
 def test_bad_family_or_seed_is_refused() -> None:
@@ -401,7 +401,10 @@ def test_scene_ids_round_trip() -> None:
             assert parsed.is_training == (seed >= 1000)
     for text in example_ids():
         parse_scene_id(text)
-    assert len(example_ids()) == len(Family)
+    assert [parse_scene_id(i).family for i in example_ids()] == list(Family)
+    for family in Family:
+        assert {parse_scene_id(i).family for i in example_ids(family)} == {family}
+        assert family_category(family) == family.category
 
 
 @pytest.mark.parametrize("bad", ["nudge-7", "nudges-0007", "Nudge-0007", "nudge_0007", "", "paper-50x", "nudge-00070"])
@@ -418,6 +421,9 @@ def test_bad_scene_ids_say_what_is_valid(bad: str) -> None:
 def test_unknown_suite_is_refused() -> None:
     with pytest.raises(SceneIdError, match="paper-50.*heatviz list"):
         suite_ids("paper-5")
+    with pytest.raises(KeyError) as info:
+        suite_ids("paper-5")
+    assert str(info.value).startswith("unknown suite 'paper-5'")
 
 
 def test_paper_suite_has_the_paper_category_counts() -> None:

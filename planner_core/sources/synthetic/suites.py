@@ -9,6 +9,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from planner_core.scene import Category
 from planner_core.sources.synthetic.families import Family
 
 EVAL_SEEDS = range(0, 1000)
@@ -18,6 +19,13 @@ _ID_PATTERN = re.compile(r"^([a-z]+)-(\d{4})$")
 
 class SceneIdError(ValueError):
     """A scene id or suite name that does not name a procedural scene."""
+
+
+class UnknownSuiteError(SceneIdError, KeyError):
+    """A suite name that is not one of SUITES (also a KeyError: suites are looked up by name)."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0]) if self.args else ""
 
 
 def _valid_hint() -> str:
@@ -83,9 +91,18 @@ def suite_ids(name: str) -> tuple[str, ...]:
         return tuple(i for family, n in _PAPER_50.items() for i in _family_ids(family, n))
     if name == "collision-1000":
         return tuple(i for family in Family for i in _family_ids(family, _COLLISION_PER_FAMILY))
-    raise SceneIdError(f"unknown suite {name!r}; valid suites: {', '.join(SUITES)}; run `heatviz list` to see them")
+    raise UnknownSuiteError(f"unknown suite {name!r}; valid suites: {', '.join(SUITES)}; run `heatviz list` to see them")
 
 
-def example_ids() -> tuple[str, ...]:
-    """One example id per family, for `heatviz list`."""
-    return tuple(scene_id(family, 7) for family in Family)
+_EXAMPLE_SEEDS = (7, 12, 1234)
+
+
+def example_ids(family: Family | None = None) -> tuple[str, ...]:
+    """Example ids for `heatviz list`: a few of one family, or one per family."""
+    if family is None:
+        return tuple(scene_id(f, _EXAMPLE_SEEDS[0]) for f in Family)
+    return tuple(scene_id(family, seed) for seed in _EXAMPLE_SEEDS)
+
+
+def family_category(family: Family) -> Category:
+    return family.category
