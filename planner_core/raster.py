@@ -12,9 +12,9 @@ tests/test_raster.py and benchmarks/raster_bench.py:
   keeps the anti-aliased edges and moves the map smoothly with sub-pixel ego motion, where
   nearest would snap it to the cache grid. On 4-channel uint8 stacks it costs ~0.1 ms a stack.
 - OpenCV's polygon fill marks every pixel its outline reaches (anti-aliased or not), which grows
-  a box by about half a pixel on each side: +65% area for a car at 0.5 m/px. Boxes are therefore
-  shrunk by half a pixel's support along their normals before filling with LINE_AA, which brings
-  the drawn mass within a few percent of the true area (see `Boxes.polygons_uv`).
+  a box by about half a pixel on each side: +88% area for a car at 0.5 m/px. Polygons are
+  therefore pulled in by that overreach along their normals before filling with LINE_AA, which
+  brings the drawn mass within a few percent of the true area (see _PULL_PX).
 """
 
 from __future__ import annotations
@@ -45,6 +45,15 @@ LIGHT_CHANNELS = {LightState.RED: "light_red", LightState.YELLOW: "light_yellow"
 _SHIFT = 8  # fractional bits of the fixed-point coordinates given to OpenCV's drawing functions
 _ONE = float(1 << _SHIFT)
 _MIN_HALF_SIZE_PX = 0.1  # shrunk boxes keep this half size, so that tiny objects stay visible
+# OpenCV's anti-aliased fill reaches beyond a polygon's outline by about this much (px) along u
+# and along v, so polygons are pulled in by it first (an edge of unit normal n by
+# _PULL_PX (|n_u| + |n_v|)). Fitted against 16x supersampled coverage of random boxes 2-12 px
+# long: drawn mass within 1% of the true area on average, mean |error| 0.19 of the area,
+# centroid error 0.07 px RMS along u. Along v OpenCV snaps the filled span to whole rows, which
+# leaves 0.18 px RMS (0.5 px at worst) whatever the pull-in; 0.55 rather than 0.5 keeps boxes
+# whose edges sit on pixel centres symmetric. Without the pull-in the mass is 88% too large;
+# the non-anti-aliased fill does worse (mean |error| 0.30, centroid 0.2 px RMS both ways).
+_PULL_PX = 0.55
 
 
 class RasterError(ValueError):
@@ -82,10 +91,11 @@ class RasterConfig:
             )
         if not self.map_margin_m >= 0:
             raise RasterError(f"map_margin_m must be >= 0, got {self.map_margin_m}")
-        if not self.max_map_window_px >= 2 * max(self.bev.shape):
+        need_px = int(np.ceil(2 * self.view_reach_m / self.map_pixel_size_m)) + 4
+        if not self.max_map_window_px >= need_px:
             raise RasterError(
-                f"max_map_window_px must be at least twice the BEV side ({2 * max(self.bev.shape)}), "
-                f"got {self.max_map_window_px}"
+                f"max_map_window_px must hold the whole view ({need_px} px at map_pixel_size_m = "
+                f"{self.map_pixel_size_m}), got {self.max_map_window_px}"
             )
 
     @property
@@ -268,11 +278,39 @@ def _fixed_point_uv(frame: BevFrame, points: np.ndarray) -> np.ndarray:
     return np.rint(frame.world_to_uv(points) * _ONE).astype(np.int32)
 
 
+def inset_for_fill(uv: np.ndarray) -> np.ndarray:
+    """Pixel polygon (V, 2) (u, v) with every edge, of inward unit normal n, pulled in by
+    _PULL_PX (|n_u| + |n_v|), which OpenCV's fill adds back; vertices move to where
+    the two moved edges meet, at most a pixel."""
+    edge = np.roll(uv, -1, 0) - uv  # edge i runs from vertex i to vertex i + 1
+    length = np.hypot(edge[:, 0], edge[:, 1])
+    if (length < 1e-9).any():  # repeated points would give no normal
+        uv = uv[length >= 1e-9]
+        if len(uv) < 3:
+            return uv
+        edge = np.roll(uv, -1, 0) - uv
+        length = np.hypot(edge[:, 0], edge[:, 1])
+    twice_area = float((uv[:, 0] * np.roll(uv[:, 1], -1) - np.roll(uv[:, 0], -1) * uv[:, 1]).sum())
+    inward = np.sign(twice_area) * np.stack([-edge[:, 1], edge[:, 0]], -1) / length[:, None]
+    pull = _PULL_PX * np.abs(inward).sum(-1)
+    na, nb, da, db = np.roll(inward, 1, 0), inward, np.roll(pull, 1), pull  # edges before, after vertex
+    det = na[:, 0] * nb[:, 1] - na[:, 1] * nb[:, 0]
+    parallel = np.abs(det) < 1e-6
+    safe = np.where(parallel, 1.0, det)
+    shift = np.stack([(da * nb[:, 1] - db * na[:, 1]) / safe, (na[:, 0] * db - nb[:, 0] * da) / safe], -1)
+    shift[parallel] = (0.5 * (da + db))[parallel, None] * nb[parallel]
+    norm = np.hypot(shift[:, 0], shift[:, 1])
+    shift *= np.minimum(1.0, 1.0 / np.maximum(norm, 1e-12))[:, None]
+    return uv + shift
+
+
 def fill_polygons(image: np.ndarray, frame: BevFrame, polygons, indices: np.ndarray) -> None:
     """Fill the world polygons `polygons[i]` for i in `indices` into `image` (H, W) uint8 with
-    anti-aliased edges. One call per polygon: a joint call would hollow out overlaps (even-odd)."""
+    anti-aliased edges, inset by half a pixel so the fill covers the true area. One call per
+    polygon: a joint call would hollow out overlaps (even-odd)."""
     for i in indices:
-        cv2.fillPoly(image, [_fixed_point_uv(frame, polygons[i])], 255, cv2.LINE_AA, _SHIFT)
+        uv = inset_for_fill(frame.world_to_uv(polygons[i]))
+        cv2.fillPoly(image, [np.rint(uv * _ONE).astype(np.int32)], 255, cv2.LINE_AA, _SHIFT)
 
 
 def draw_polylines(image: np.ndarray, frame: BevFrame, polylines, indices: np.ndarray, width_m: float) -> None:
@@ -368,20 +406,15 @@ class Boxes:
 
     def polygons_uv(self, frame: BevFrame) -> tuple[np.ndarray, np.ndarray]:
         """Fixed-point pixel polygons (K, 4, 2) int32 of the boxes (S = (K,)) that reach into
-        `frame`, and their indices (K,) among these boxes.
-
-        OpenCV's fill reaches half a pixel beyond the outline in u and in v (it dilates by the
-        pixel square), so each edge, with unit normal n, is first pulled in by its support
-        0.5 (|n_u| + |n_v|) px, the same for both axes of a box; half sizes stop at
-        _MIN_HALF_SIZE_PX so tiny objects stay visible. Against 16x supersampled coverage of
-        random car-sized boxes, the drawn mass is then within 1% of the true area (65% over
-        without the pull-in)."""
+        `frame`, and their indices (K,) among these boxes. Each box is pulled in by OpenCV's fill
+        overreach _PULL_PX projected on its edge normals, keeping half sizes of
+        at least _MIN_HALF_SIZE_PX."""
         fc, fs = np.cos(frame.frame_yaw), np.sin(frame.frame_yaw)
-        rel_cos = self.cos_yaw * fc + self.sin_yaw * fs  # cos and sin of yaw relative to the frame
-        rel_sin = self.sin_yaw * fc - self.cos_yaw * fs
+        rel_cos = np.abs(self.cos_yaw * fc + self.sin_yaw * fs)  # |cos|, |sin| of yaw relative to the frame
+        rel_sin = np.abs(self.sin_yaw * fc - self.cos_yaw * fs)
         px = frame.config.pixel_size_m
-        pull_m = 0.5 * px * (np.abs(rel_cos) + np.abs(rel_sin))
         floor_m = _MIN_HALF_SIZE_PX * px
+        pull_m = _PULL_PX * px * (rel_cos + rel_sin)  # the same for both axes of a box
         pull_l = np.clip(np.minimum(pull_m, self.half_length - floor_m), 0.0, None)
         pull_w = np.clip(np.minimum(pull_m, self.half_width - floor_m), 0.0, None)
         world = self.corners - pull_l[:, None, None] * self.along_length - pull_w[:, None, None] * self.along_width
@@ -509,11 +542,17 @@ class Rasterizer:
         if self._map_bounds is not None:
             ego = scene.ego
             track = np.array([ego.x.min(), ego.y.min(), ego.x.max(), ego.y.max()])
-            grow = config.view_reach_m + config.map_margin_m
-            if not self._build_window(track, grow):
-                self._build_window(np.array([ego.x[0], ego.y[0], ego.x[0], ego.y[0]]), grow)
+            if not self._build_window(track, config.view_reach_m + config.map_margin_m):
+                self._build_window(np.array([ego.x[0], ego.y[0], ego.x[0], ego.y[0]]), self._point_window_grow_m)
 
     # The map window -----------------------------------------------------------------------
+
+    @property
+    def _point_window_grow_m(self) -> float:
+        """How far a window around one point reaches: the view and margin, or what fits."""
+        cfg = self.config
+        fits = 0.5 * (cfg.max_map_window_px - 2) * cfg.map_pixel_size_m
+        return min(cfg.view_reach_m + cfg.map_margin_m, fits)
 
     def _needed(self, around: np.ndarray, grow_m: float) -> np.ndarray | None:
         """World box (4,) of the map within grow_m of box `around` (4,), or None if no map there."""
@@ -565,7 +604,7 @@ class Rasterizer:
             wb = self._window.bounds
             if (need[:2] >= wb[:2]).all() and (need[2:] <= wb[2:]).all():
                 return self._window
-        self._build_window(here, self.config.view_reach_m + self.config.map_margin_m)
+        self._build_window(here, self._point_window_grow_m)
         return self._window
 
     def _lights_and_route(self, window: _MapWindow, states: np.ndarray) -> np.ndarray:
