@@ -1,0 +1,54 @@
+"""Closed-loop replay: wall time and recording size, against the same loop with no sink."""
+
+from __future__ import annotations
+
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from heatviz.replay import record_to_file
+from heatviz.rerun_sink import SinkConfig
+from planner_core import sim
+from planner_core.models.registry import build_planner
+from planner_core.raster import RasterConfig, Rasterizer
+from planner_core.scene import Scene
+
+
+def _no_sink_loop(scene: Scene, planner_id: str, config: sim.SimConfig) -> float:
+    started = time.perf_counter()
+    rasterizer = Rasterizer(scene, RasterConfig())
+    for _ in sim.run(scene, build_planner(planner_id), rasterizer, config):
+        pass
+    return time.perf_counter() - started
+
+
+def measure_replay(scene: Scene, planner_id: str, repeats: int, num_steps: int | None = None) -> dict:
+    """Median wall time of a replay to .rrd (default sink settings) and of the bare loop."""
+    config = sim.SimConfig(num_steps=num_steps)
+    steps = sim.resolve_num_steps(scene, config)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "bench.rrd"
+        record_to_file(scene, [build_planner(planner_id)], path, config, SinkConfig(), progress=False)  # warm-up
+        logged, sizes = [], []
+        for _ in range(repeats):
+            stats = record_to_file(scene, [build_planner(planner_id)], path, config, SinkConfig(), progress=False)
+            logged.append(stats.wall_s)
+            sizes.append(stats.size_bytes)
+    bare = [_no_sink_loop(scene, planner_id, config) for _ in range(repeats)]
+    median_logged, median_bare = statistics.median(logged), statistics.median(bare)
+    return {
+        "scene": scene.id,
+        "planner": planner_id,
+        "steps": steps,
+        "repeats": repeats,
+        "sink": f"rrd file, channels={SinkConfig().channels.value}",
+        "replay_wall_s_median": median_logged,
+        "replay_wall_s_min": min(logged),
+        "replay_wall_s_max": max(logged),
+        "replay_steps_per_s": steps / median_logged,
+        "no_sink_wall_s_median": median_bare,
+        "logging_overhead_ratio": median_logged / median_bare,
+        "rrd_bytes": statistics.median(sizes),
+        "rrd_bytes_per_step": statistics.median(sizes) / steps,
+    }
