@@ -126,7 +126,7 @@ def smoothstep(x):
 @dataclass(frozen=True)
 class Chain:
     """Consecutive lanes as one polyline: points (P, 2) about CHAIN_SPACING_M apart, arc
-    length s (P,), heading (P,), |curvature| (P,); lane `lane_ids[i]` spans
+    length s (P,), heading (P,), |curvature| (P,), heading unwrapped (P,); lane `lane_ids[i]` spans
     [lane_start_s[i], lane_start_s[i + 1])."""
 
     lane_ids: tuple[int, ...]
@@ -135,6 +135,7 @@ class Chain:
     s: np.ndarray
     heading: np.ndarray
     curvature: np.ndarray
+    heading_unwrapped: np.ndarray
 
     @property
     def length(self) -> float:
@@ -150,6 +151,10 @@ class Chain:
     def index(self, s) -> np.ndarray:
         return np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.s) - 2)
 
+    def heading_at(self, s):
+        """The chain's heading at arc lengths s, interpolated between points (wrapped)."""
+        return wrap_angle(np.interp(s, self.s, self.heading_unwrapped))
+
     def pose(self, s, d) -> tuple[np.ndarray, np.ndarray]:
         """Points (N, 2) at arc lengths s (N,) and lateral offsets d (N,), and the chain's
         heading there (N,). Beyond the ends the end segments are extended."""
@@ -158,7 +163,7 @@ class Chain:
         seg = self.points[k + 1] - self.points[k]
         seg_len = np.maximum(self.s[k + 1] - self.s[k], 1e-9)
         t = (s - self.s[k]) / seg_len
-        heading = np.arctan2(seg[..., 1], seg[..., 0])
+        heading = self.heading_at(s)
         normal = np.stack([-np.sin(heading), np.cos(heading)], -1)
         base = self.points[k] + t[..., None] * seg
         return base + np.asarray(d, dtype=np.float64)[..., None] * normal, heading
@@ -170,7 +175,8 @@ class Chain:
         dx, dy = float(self.points[k + 1, 0]) - x0, float(self.points[k + 1, 1]) - y0
         seg = max(float(self.s[k + 1] - self.s[k]), 1e-9)
         t = (s - float(self.s[k])) / seg
-        heading = math.atan2(dy, dx)
+        h0 = float(self.heading[k])
+        heading = h0 + min(max(t, 0.0), 1.0) * math.remainder(float(self.heading[k + 1]) - h0, 2.0 * math.pi)
         return x0 + t * dx - d * math.sin(heading), y0 + t * dy + d * math.cos(heading), heading
 
     def project(self, points: np.ndarray, s_lo: float = -np.inf, s_hi: float = np.inf):
@@ -377,7 +383,7 @@ class LaneNetwork:
         ds = np.maximum(np.gradient(s), 1e-6)
         curvature = np.abs(np.gradient(np.unwrap(heading)) / ds)
         curvature = np.convolve(curvature, np.ones(5) / 5, mode="same")  # sample noise of the polyline
-        chain = Chain(tuple(lane_ids), np.array(starts), points, s, heading, curvature)
+        chain = Chain(tuple(lane_ids), np.array(starts), points, s, heading, curvature, np.unwrap(heading))
         self._chains[lane_ids] = chain
         return chain
 
@@ -611,7 +617,7 @@ class Expert:
         x, y, yaw = view.ego_pose
         s, d, _ = chain.project(np.array([[x, y]]))
         s0 = float(s[0])
-        slope = math.tan(float(np.clip(wrap_angle(yaw - chain.heading[chain.index(s0)]), -1.2, 1.2)))
+        slope = math.tan(float(np.clip(wrap_angle(yaw - chain.heading_at(s0)), -1.2, 1.2)))
         fp = footprints_on_chain(chain, corners, velocity, s0 - 60.0, s0 + cfg.lookahead_m)
         return _Frame(chain, s0, float(d[0]), slope, fp)
 

@@ -281,7 +281,7 @@ def _switch_run(network: LaneNetwork, v: VehicleState, path: tuple[int, ...], st
     end = _run_end(network, path, start)
     chain = network.chain(path[start:end])
     s, d, _ = chain.project(np.array([pose[:2]]))
-    heading = chain.heading[chain.index(s[0])]
+    heading = chain.heading_at(s[0])
     slope = math.tan(float(np.clip(wrap_angle(pose[2] - heading), -1.0, 1.0)))
     return dataclasses.replace(v, path=path, run_start=start, run_end=end, s=float(s[0]), d=float(d[0]),
                                slope=slope, since_change_s=0.0)

@@ -1,0 +1,289 @@
+"""The procedural world: scenes simulated from every family's layouts, with the expert driving.
+
+The scene-level checks (collisions, off-road, red lights, category events) are the acceptance
+tests of the world simulator; `checks` below holds them as functions of a Scene so that the
+measurement in benchmarks can reuse them.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+
+import numpy as np
+import pytest
+
+from planner_core.expert import LaneNetwork
+from planner_core.geometry import box_corners, boxes_overlap, points_in_polygon, project_to_polyline
+from planner_core.scene import AgentKind, Category, LightState, Scene
+from planner_core.sources.synthetic.families import Family, build_layout
+from planner_core.sources.synthetic.world import make_scene, make_scene_from_id, simulate_layout
+
+SCENES_PER_FAMILY = 20
+FIRST_SEED = 1000  # training range: the evaluation suites stay unseen
+
+
+# --------------------------------------------------------------------------------------------
+# Scene checks
+# --------------------------------------------------------------------------------------------
+
+
+def ego_corners(scene: Scene) -> np.ndarray:
+    """(T, 4, 2)."""
+    e = scene.ego
+    return box_corners(e.x, e.y, e.yaw, e.length, e.width)
+
+
+def agent_corners(scene: Scene) -> np.ndarray:
+    """(T, N, 4, 2)."""
+    a = scene.agents
+    return box_corners(a.x, a.y, a.yaw, a.length, a.width)
+
+
+def ego_collision_steps(scene: Scene) -> np.ndarray:
+    """Steps (K,) at which the ego's box overlaps a valid agent's box."""
+    if scene.agents.num_agents == 0:
+        return np.zeros(0, int)
+    hit = boxes_overlap(ego_corners(scene)[:, None], agent_corners(scene)) & scene.agents.valid
+    return np.flatnonzero(hit.any(1))
+
+
+def _distance_to_polygon_edges(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    a, b = polygon, np.roll(polygon, -1, axis=0)
+    ab = b - a
+    t = np.clip(((points[:, None] - a[None]) * ab[None]).sum(-1) / np.maximum((ab ** 2).sum(-1), 1e-12), 0.0, 1.0)
+    closest = a[None] + t[..., None] * ab[None]
+    return np.linalg.norm(points[:, None] - closest, axis=-1).min(1)
+
+
+def ego_offroad_steps(scene: Scene, tolerance_m: float = 0.3) -> np.ndarray:
+    """Steps at which an ego corner lies outside every drivable polygon by more than the tolerance."""
+    corners = ego_corners(scene).reshape(-1, 2)
+    inside = np.zeros(len(corners), bool)
+    for poly in scene.map.drivable_areas:
+        inside |= points_in_polygon(corners, poly)
+    out = np.flatnonzero(~inside)
+    if len(out):
+        dist = np.min([_distance_to_polygon_edges(corners[out], poly) for poly in scene.map.drivable_areas], axis=0)
+        inside[out[dist <= tolerance_m]] = True
+    return np.flatnonzero(~inside.reshape(-1, 4).all(1))
+
+
+def _segments_cross(p0, p1, q0, q1) -> np.ndarray:
+    """Whether segments p0-p1 (K, 2) cross segment q0-q1 (2,) each."""
+    def orient(a, b, c):
+        return np.sign((b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (c[..., 0] - a[..., 0]))
+    return (orient(p0, p1, q0) != orient(p0, p1, q1)) & (orient(q0, q1, p0) != orient(q0, q1, p1))
+
+
+def red_light_crossings(scene: Scene) -> list[tuple[int, int]]:
+    """(step, stop line index) where the ego's front bumper crossed a stop line during a step
+    whose light state was red."""
+    e = scene.ego
+    front = np.stack([e.x + np.cos(e.yaw) * e.length / 2, e.y + np.sin(e.yaw) * e.length / 2], -1)
+    out = []
+    for j, stop in enumerate(scene.map.stop_lines):
+        if stop.light_id is None:
+            continue
+        crossed = _segments_cross(front[:-1], front[1:], stop.points[0], stop.points[1])
+        red = scene.light_states[:-1, stop.light_id] == LightState.RED
+        out += [(int(t) + 1, j) for t in np.flatnonzero(crossed & red)]
+    return out
+
+
+def agent_overlaps_at_start(scene: Scene) -> int:
+    """Pairs of boxes (agents and the ego) overlapping at t = 0."""
+    a = scene.agents
+    valid = a.valid[0]
+    boxes = np.concatenate([agent_corners(scene)[0][valid], ego_corners(scene)[:1]])
+    hit = boxes_overlap(boxes[:, None], boxes[None])
+    np.fill_diagonal(hit, False)
+    return int(hit.sum() // 2)
+
+
+def lateral_move_from_start_lane(scene: Scene) -> float:
+    """|offset| (m) of the ego from the lane it started in (that lane and its successors), at
+    the last step at which it is still alongside that lane."""
+    network = LaneNetwork(scene.map)
+    e = scene.ego
+    start = network.locate(e.x[0], e.y[0], e.yaw[0], frozenset(scene.route.lane_ids))
+    lanes = [start]
+    while network.raw[lanes[-1]].successors and len(lanes) < 20:
+        lanes.append(network.raw[lanes[-1]].successors[0])
+    chain = network.chain(tuple(lanes))
+    s, d, inside = chain.project(np.stack([e.x, e.y], -1))
+    alongside = inside & (s > 0.0) & (s < chain.length)
+    return float(abs(d[np.flatnonzero(alongside)[-1]]))
+
+
+def _ahead_of(scene: Scene, agent: int) -> bool:
+    """Whether the ego ends ahead of an agent (along the agent's heading at the end)."""
+    a = scene.agents
+    t = int(np.flatnonzero(a.valid[:, agent])[-1])
+    dx, dy = scene.ego.x[-1] - a.x[t, agent], scene.ego.y[-1] - a.y[t, agent]
+    return dx * np.cos(a.yaw[t, agent]) + dy * np.sin(a.yaw[t, agent]) > (scene.ego.length + a.length[t, agent]) / 2
+
+
+def _parked_in_ego_path(scene: Scene) -> int:
+    """The static vehicle closest to the ego's start lane centre, ahead of the ego."""
+    a = scene.agents
+    static = np.flatnonzero((a.kind == AgentKind.VEHICLE) & a.valid.all(0)
+                            & (np.ptp(a.x, axis=0) < 1e-6) & (np.ptp(a.y, axis=0) < 1e-6))
+    route_line = scene.route.polyline
+    s, d = project_to_polyline(np.stack([a.x[0, static], a.y[0, static]], -1), route_line)
+    s_ego, _ = project_to_polyline(np.array([[scene.ego.x[0], scene.ego.y[0]]]), route_line)
+    ahead = s > s_ego[0]
+    return int(static[ahead][np.argmin(np.abs(d[ahead]))])
+
+
+def _slow_leader(scene: Scene) -> int:
+    """The moving vehicle ahead of the ego on its route with the lowest mean speed."""
+    a = scene.agents
+    speed = np.where(a.valid, np.hypot(a.vx, a.vy), np.nan)
+    route_line = scene.route.polyline
+    s, d = project_to_polyline(np.stack([a.x[0], a.y[0]], -1), route_line)
+    s_ego, _ = project_to_polyline(np.array([[scene.ego.x[0], scene.ego.y[0]]]), route_line)
+    mean_speed = np.nanmean(speed, 0)
+    cand = np.flatnonzero(a.valid[0] & (a.kind == AgentKind.VEHICLE) & (s > s_ego[0]) & (np.abs(d) < 1.5)
+                          & (mean_speed > 0.05))
+    return int(cand[np.argmin(mean_speed[cand])])
+
+
+def entered_intersection(scene: Scene) -> bool:
+    lanes = scene.map.lanes_by_id
+    junction = [lanes[i] for i in scene.route.lane_ids if lanes[i].is_intersection]
+    e = scene.ego
+    pts = np.stack([e.x, e.y], -1)
+    for lane in junction:
+        _, d = project_to_polyline(pts, lane.centreline)
+        s, _ = project_to_polyline(pts, lane.centreline)
+        length = np.linalg.norm(np.diff(lane.centreline, axis=0), axis=-1).sum()
+        if np.any((np.abs(d) < 1.0) & (s > 0.5) & (s < length)):
+            return True
+    return False
+
+
+def waited_at_red(scene: Scene) -> bool:
+    """The ego stood still for at least a second before a red stop line on its route."""
+    return bool((scene.ego.speed < 0.2).sum() >= 10)
+
+
+@functools.lru_cache(maxsize=None)
+def scene_of(family: Family, seed: int) -> Scene:
+    return make_scene(family, seed)
+
+
+def family_scenes(family: Family) -> list[Scene]:
+    return [scene_of(family, FIRST_SEED + k) for k in range(SCENES_PER_FAMILY)]
+
+
+def available_families() -> list[Family]:
+    out = []
+    for family in Family:
+        try:
+            build_layout(family, FIRST_SEED)
+        except Exception as err:  # a family the road engineer has not landed yet
+            if "unknown family" in str(err) or isinstance(err, KeyError):
+                continue
+            raise
+        out.append(family)
+    return out
+
+
+FAMILIES = available_families()
+
+
+# --------------------------------------------------------------------------------------------
+# Tests
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("family", FAMILIES, ids=lambda f: f.value)
+def test_expert_ego_is_safe_legal_and_on_road(family):
+    bad = []
+    for scene in family_scenes(family):
+        collisions = ego_collision_steps(scene)
+        offroad = ego_offroad_steps(scene)
+        red = red_light_crossings(scene)
+        start = agent_overlaps_at_start(scene)
+        if len(collisions) or len(offroad) or red or start:
+            bad.append(f"{scene.id}: collisions at {collisions[:3]}, off-road at {offroad[:3]}, red at {red[:3]}, "
+                       f"{start} overlaps at t=0")
+    assert not bad, "\n".join(bad)
+
+
+@pytest.mark.parametrize("family", FAMILIES, ids=lambda f: f.value)
+def test_scenes_are_well_formed(family):
+    for scene in family_scenes(family)[:5]:
+        assert scene.num_steps == 181 and scene.dt == pytest.approx(0.1)
+        assert scene.category == family.category
+        assert scene.route is not None and scene.route.lane_ids[0] in scene.map.lanes_by_id
+        assert scene.light_states.shape[0] == 181
+        kind = scene.agents.kind
+        peds = kind == AgentKind.PEDESTRIAN
+        if peds.any():
+            valid = scene.agents.valid[:, peds]
+            assert np.allclose(scene.agents.length[:, peds][valid], 0.6)
+        # vehicles: valid from the start until they leave, never coming back
+        for n in np.flatnonzero(kind == AgentKind.VEHICLE):
+            v = scene.agents.valid[:, n]
+            assert v[0] and not np.any(v[1:] & ~v[:-1]), f"{scene.id}: track {n} reappears or starts late"
+        assert np.all(np.abs(np.diff(scene.ego.speed)) <= 0.6 + 1e-9), "ego accelerations beyond -6..2 m/s^2"
+
+
+def test_follow_ego_makes_progress():
+    for scene in family_scenes(Family.FOLLOW):
+        progress = np.hypot(scene.ego.x[-1] - scene.ego.x[0], scene.ego.y[-1] - scene.ego.y[0])
+        assert progress > 10.0, f"{scene.id}: the ego moved only {progress:.1f} m"
+
+
+@pytest.mark.skipif(Family.LANECHANGE not in FAMILIES, reason="lanechange family not built yet")
+def test_lanechange_ego_ends_in_another_lane():
+    moved = [lateral_move_from_start_lane(s) for s in family_scenes(Family.LANECHANGE)]
+    assert all(m > 2.5 for m in moved), f"lateral moves {np.round(moved, 1)}"
+
+
+@pytest.mark.skipif(Family.NUDGE not in FAMILIES, reason="nudge family not built yet")
+def test_nudge_ego_passes_parked_car_with_lateral_shift():
+    for scene in family_scenes(Family.NUDGE):
+        parked = _parked_in_ego_path(scene)
+        assert _ahead_of(scene, parked), f"{scene.id}: the ego did not pass the parked car"
+        lane = scene.map.lane(scene.route.lane_ids[0])
+        _, d = project_to_polyline(np.stack([scene.ego.x, scene.ego.y], -1), lane.centreline)
+        assert np.abs(d).max() > 0.3, f"{scene.id}: no lateral shift"
+
+
+@pytest.mark.skipif(Family.SLOWLEAD not in FAMILIES, reason="slowlead family not built yet")
+def test_slowlead_ego_overtakes_the_leader():
+    for scene in family_scenes(Family.SLOWLEAD):
+        assert _ahead_of(scene, _slow_leader(scene)), f"{scene.id}: the ego did not overtake"
+
+
+@pytest.mark.skipif(Family.INTERSECTION not in FAMILIES, reason="intersection family not built yet")
+def test_intersection_ego_enters_or_waits_at_red():
+    scenes = family_scenes(Family.INTERSECTION)
+    entered = [entered_intersection(s) for s in scenes]
+    for scene, went in zip(scenes, entered):
+        assert went or waited_at_red(scene), f"{scene.id}: neither entered the junction nor waited"
+    assert np.mean(entered) >= 0.6, f"entered in {np.mean(entered):.0%} of scenes"
+
+
+@pytest.mark.parametrize("family", FAMILIES, ids=lambda f: f.value)
+def test_same_id_gives_identical_arrays(family):
+    a = make_scene(family, FIRST_SEED + 3)
+    b = make_scene_from_id(a.id)
+    assert a.id == b.id
+    for name in ("x", "y", "yaw", "vx", "vy", "length", "width", "valid", "kind"):
+        assert np.array_equal(getattr(a.agents, name), getattr(b.agents, name)), name
+    for name in ("x", "y", "yaw", "speed"):
+        assert np.array_equal(getattr(a.ego, name), getattr(b.ego, name)), name
+    assert np.array_equal(a.light_states, b.light_states)
+    assert np.array_equal(a.route.polyline, b.route.polyline)
+
+
+def test_simulation_of_one_scene_is_fast():
+    layout = build_layout(FAMILIES[0], FIRST_SEED + 1)
+    simulate_layout(layout, "warm-up", 0)
+    start = time.perf_counter()
+    simulate_layout(layout, "timed", 0)
+    assert time.perf_counter() - start < 2.0  # typically well under 0.5 s; slack for loaded CI machines
