@@ -279,7 +279,7 @@ def test_pedestrians_walk_only_while_every_light_is_red(family: Family, seed: in
                     assert not ((cycle_t >= phase.start_s) & (cycle_t < phase.end_s)).any()
         if ped.crosswalk_index is not None:
             crosswalk = layout.map.crosswalks[ped.crosswalk_index]
-            assert points_in_polygon(ped.path[1:-1], crosswalk).all() or len(ped.path) == 2
+            assert points_in_polygon(ped.path, crosswalk).all()
 
 
 def test_protected_cycle_timings() -> None:
@@ -453,3 +453,49 @@ def test_suites_never_use_training_seeds() -> None:
             seed = parse_scene_id(text).seed
             assert seed in EVAL_SEEDS and not is_training_seed(seed)
     assert is_training_seed(1000) and not is_training_seed(999) and not is_training_seed(10000)
+
+
+# ------------------------------------------------------------------------------------------
+# Road builders
+# ------------------------------------------------------------------------------------------
+
+
+def test_arc_path_matches_the_circle() -> None:
+    radius, length = 50.0, 0.5 * np.pi * 50.0  # a quarter circle to the left
+    path = roads.arc_path(1.0, 2.0, 0.0, length, radius)
+    x, y, yaw = path.end_pose()
+    assert (x, y, yaw) == pytest.approx((1.0 + radius, 2.0 + radius, np.pi / 2))
+    points, _ = path.sample(np.linspace(0.0, length, 50))
+    np.testing.assert_allclose(np.linalg.norm(points - [1.0, 2.0 + radius], axis=1), radius, atol=1e-9)
+    # the lane 3 m to the left runs on the inner circle: shorter by 3 m per radian
+    assert path.offset_length(0.0, length, 3.0) == pytest.approx(0.5 * np.pi * (radius - 3.0))
+
+
+def test_bend_path_is_straight_arc_straight() -> None:
+    path = roads.bend_path(0.0, 0.0, 0.0, 20.0, 40.0, -np.pi / 2, 30.0)
+    x, y, yaw = path.end_pose()
+    assert (x, y, yaw) == pytest.approx((20.0 + 40.0, -40.0 - 30.0, -np.pi / 2))
+
+
+def test_lane_drop_ends_the_rightmost_lane_and_narrows_the_road() -> None:
+    builder = roads.MapBuilder()
+    spec = roads.RoadSpec(roads.straight_path(0.0, 0.0, 0.0, 200.0), (3.5, 3.4), (80.0, 120.0),
+                          right_lane_ends_at_m=120.0)
+    road = roads.build_road(builder, spec)
+    lanes = builder.build().lanes_by_id
+    assert road.forward[0][2] is None and not lanes[road.forward[0][1]].successors
+    assert lanes[road.forward[0][1]].left_neighbour == road.forward[1][1]
+    assert lanes[road.forward[0][1]].centreline[-1] == pytest.approx([120.0, -(3.4 + 1.75)])
+    areas = builder.build().drivable_areas
+    on_road = lambda x, y: any(points_in_polygon(np.array([[x, y]]), a)[0] for a in areas)  # noqa: E731
+    assert on_road(100.0, -5.15) and on_road(170.0, -1.7) and not on_road(170.0, -5.15)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(forward_widths_m=(2.8,)), r"width 2.80 m is outside \[3.0, 3.8\]"),
+    (dict(forward_widths_m=(3.5,), right_lane_ends_at_m=50.0), "needs a second forward lane"),
+    (dict(forward_widths_m=(3.5, 3.5), right_lane_ends_at_m=50.0), "must be an inner section bound"),
+])
+def test_bad_road_specs_are_refused(kwargs, message) -> None:
+    with pytest.raises(roads.RoadError, match=message):
+        roads.RoadSpec(roads.straight_path(0.0, 0.0, 0.0, 100.0), **kwargs)

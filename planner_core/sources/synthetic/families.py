@@ -113,8 +113,8 @@ class _Placer:
                 nxt = options[0] if rng is None or len(options) == 1 else options[int(rng.integers(len(options)))]
                 path.append(nxt)
                 ahead += self.lane_length(nxt)
-            elif lane.left_neighbour is not None and lane.left_neighbour not in path:
-                path.append(lane.left_neighbour)  # a lane drop: merge; the neighbour runs alongside
+            elif lane.left_neighbour is not None and self.lanes[lane.left_neighbour].successors:
+                path.append(lane.left_neighbour)  # a lane drop: merge into the neighbour, which goes on
             else:
                 break
         return tuple(path)
@@ -224,7 +224,8 @@ def _road_scene(spec: roads.RoadSpec, ego_station_m: float) -> _RoadScene:
 
 def _ego_on_road(scene: _RoadScene, route: tuple[int, ...], speed: float, desired: float) -> EgoSpawn:
     lane_id, s0 = scene.road.forward_position(_lane_index_of(scene.road, route[0]), scene.ego_station_m)
-    assert lane_id == route[0]
+    if lane_id != route[0]:
+        raise LayoutError(f"the ego's route starts on lane {route[0]}, but its start lies on lane {lane_id}")
     ego = EgoSpawn(route, s0, speed, desired)
     scene.placer.add(scene.placer.moving_body(route, s0, speed, ego.length_m, ego.width_m))
     return ego
@@ -473,8 +474,9 @@ def _build_slowlead(rng: np.random.Generator) -> Layout:
     def keep_out(lane_index: int, station: float, speed: float) -> bool:
         if lane_index == ego_index:  # nothing between the ego and the leader
             return ego_station - 10.0 < station < ego_station + lead_distance + 10.0
-        if lane_index == ego_index + 1:  # the overtaking lane is free around the ego for a while
-            return not _relative_track_clear(station, speed, ego_station, desired, (-30.0, 40.0), times)
+        if lane_index == ego_index + 1:  # the overtaking lane stays free around the ego for a while
+            return not all(_relative_track_clear(station, speed, ego_station, v, (-60.0, 40.0), times)
+                           for v in (ego_speed, desired))
         return False
 
     vehicles = [leader] + _fill_road_traffic(scene, rng, speed_limit, float(rng.uniform(0.3, 1.0)),
@@ -490,6 +492,8 @@ def _build_slowlead(rng: np.random.Generator) -> Layout:
 
 EGO_ARM = 2  # the ego arrives from the arm pointing backwards (it drives along the junction's +x)
 PEDESTRIAN_SPEEDS_MPS = (1.2, 1.6)
+WALK_CLEARANCE_S = 0.3  # pedestrians are off the crosswalk this long before the walk ends
+PEDESTRIAN_SLOT_M = 0.9  # pedestrians on one crosswalk walk in parallel files this far apart
 COMFORT_DECEL_MPS2 = 2.0  # approaching vehicles start slow enough to stop at a red light this gently
 
 
@@ -519,22 +523,36 @@ def _pedestrians(rng: np.random.Generator, junction: roads.Intersection, cycle: 
     """Pedestrians on crosswalks during the walks that overlap the scene, finishing before each
     walk ends; a walk under way at the start has its pedestrians part-way across."""
     peds = []
+    half_width = junction.spec.crosswalk_width_m / 2.0 - 0.5
+    n_slots = max(int(np.floor(2.0 * half_width / PEDESTRIAN_SLOT_M)) + 1, 1)
+    slots = np.linspace(-half_width, half_width, n_slots) if n_slots > 1 else np.zeros(1)
     for start, end in cycle.walk_windows(offset_s, SCENE_DURATION_S):
+        free = {arm: list(range(n_slots)) for arm in range(len(junction.crossings))}  # side by side, never in line
         for _ in range(int(rng.integers(1, 5))):
             arms = favoured_arms if rng.random() < 0.7 else tuple(range(len(junction.crossings)))
             arm = int(arms[int(rng.integers(len(arms)))])
+            if not free[arm]:
+                continue
+            slot = free[arm].pop(int(rng.integers(len(free[arm]))))
             line = junction.crossings[arm]
+            across = line[1] - line[0]
+            along = np.array([across[1], -across[0]]) / np.linalg.norm(across)  # along the arm
+            line = line + slots[slot] * along
             if rng.random() < 0.5:
                 line = line[::-1]
             speed = float(rng.uniform(*PEDESTRIAN_SPEEDS_MPS))
             full = float(np.linalg.norm(line[1] - line[0]))
-            t0 = max(start, 0.0) + float(rng.uniform(0.0, 1.5))
-            remaining = speed * (end - 0.3 - t0)
-            if remaining < 3.0:
-                continue
-            done = max(0.0, full - remaining) if start < 0 else 0.0
-            if start < 0:
-                done = float(rng.uniform(done, max(done, min(full - 3.0, done + full / 2))))
+            if start >= 0.0:  # steps off the kerb as the walk begins, fast enough to be across in time
+                t0 = start + float(rng.uniform(0.0, 1.5))
+                speed = max(speed, full / (end - WALK_CLEARANCE_S - t0))
+                done = 0.0
+            else:  # already part-way across when the scene starts
+                t0 = 0.0
+                remaining = speed * (end - WALK_CLEARANCE_S)
+                if remaining < 3.0:
+                    continue
+                least = max(0.0, full - remaining)
+                done = float(rng.uniform(least, max(least, (least + full - 3.0) / 2.0)))
             frac = np.linspace(done / full, 1.0, max(int(np.ceil((full - done) / 1.0)), 1) + 1)
             path = line[0] + frac[:, None] * (line[1] - line[0])
             peds.append(PedestrianSpawn(path, speed, t0, junction.crosswalks[arm]))

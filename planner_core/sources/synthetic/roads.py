@@ -198,6 +198,14 @@ class MapBuilder:
     def centreline(self, lane_id: int) -> np.ndarray:
         return self._lanes[lane_id].centreline
 
+    def lane_end(self, lane_id: int, at_end: bool = True) -> tuple[np.ndarray, float, float]:
+        """Point (2,), heading and width at the end (or start) of a lane."""
+        lane = self._lanes[lane_id]
+        k, (i, j) = (-1, (-2, -1)) if at_end else (0, (0, 1))
+        d = lane.centreline[j] - lane.centreline[i]
+        width = float(np.linalg.norm(lane.left_boundary[k] - lane.right_boundary[k]))
+        return lane.centreline[k].copy(), float(np.arctan2(d[1], d[0])), width
+
     def build(self) -> MapData:
         lanes = tuple(
             Lane(i, d.centreline, d.left_boundary, d.right_boundary, tuple(d.successors), d.left_neighbour,
@@ -630,16 +638,6 @@ def _bezier_connector(builder: MapBuilder, p0: np.ndarray, yaw0: float, w0: floa
     return builder.add_lane(pts, _offset_points(pts, yaw, half), _offset_points(pts, yaw, -half), is_intersection=True)
 
 
-def _lane_end_pose(builder: MapBuilder, lane_id: int, at_end: bool) -> tuple[np.ndarray, float, float]:
-    draft = builder._lanes[lane_id]
-    line = draft.centreline
-    i, j = (-2, -1) if at_end else (0, 1)
-    d = line[j] - line[i]
-    k = -1 if at_end else 0
-    width = float(np.linalg.norm(draft.left_boundary[k] - draft.right_boundary[k]))
-    return line[k].copy(), float(np.arctan2(d[1], d[0])), width
-
-
 def build_intersection(builder: MapBuilder, spec: IntersectionSpec) -> Intersection:
     """Add an intersection's arms, junction lanes, crosswalks, stop lines and drivable areas.
 
@@ -681,8 +679,8 @@ def build_intersection(builder: MapBuilder, spec: IntersectionSpec) -> Intersect
         for lane, turn, out_index in plan:
             b = exits[turn]
             out_lane = approaches[b].oncoming[out_index]
-            p0, yaw0, w0 = _lane_end_pose(builder, lane, at_end=True)
-            p1, yaw1, w1 = _lane_end_pose(builder, out_lane, at_end=False)
+            p0, yaw0, w0 = builder.lane_end(lane, at_end=True)
+            p1, yaw1, w1 = builder.lane_end(out_lane, at_end=False)
             connector = _bezier_connector(builder, p0, yaw0, w0, p1, yaw1, w1)
             builder.connect(lane, connector)
             builder.connect(connector, out_lane)
