@@ -643,6 +643,11 @@ class Expert:
                 if n is not None and net.raw[n].successors:
                     mandatory = n
                     break
+        if mandatory is not None and lane not in route_set and lane_end - here.s > 60.0:
+            # back to the route after overtaking, unless that puts us behind the slow leader again
+            back = self._frame(view, mandatory, route, corners, velocity)
+            if self._wants_overtake(view, mandatory, back):
+                return lane, "overtake"
         if mandatory is not None:
             if self._gap_acceptable(view, mandatory, route, corners, velocity):
                 return mandatory, "lane_change"
@@ -784,13 +789,14 @@ class Expert:
         front = s0 + view.ego_length / 2.0
         half = view.ego_width / 2.0
         obstacles: list[_Obstacle] = []
-        d_at = np.interp(fp.s_min - s0, grid, d_plan) if agents.count else np.zeros(0)
-        d_here = d_plan[0]
+        # where the ego will be laterally when its front reaches the box, and when it passes it
+        d_in = np.interp(np.clip(fp.s_min - front, 0.0, None), grid, d_plan) if agents.count else np.zeros(0)
+        d_out = np.interp(np.clip(fp.s_max - s0 + view.ego_length / 2.0, 0.0, None), grid, d_plan) \
+            if agents.count else np.zeros(0)
         is_ped = agents.kind == AgentKind.PEDESTRIAN
         margin = np.where(is_ped, cfg.pedestrian_margin_m, cfg.corridor_margin_m)
-        # the corridor at the obstacle, widened to cover where the ego is now (mid manoeuvre)
-        lo = np.minimum(d_at, d_here) - half - margin
-        hi = np.maximum(d_at, d_here) + half + margin
+        lo = np.minimum(d_in, d_out) - half - margin
+        hi = np.maximum(d_in, d_out) + half + margin
         hit = fp.near & (fp.d_max > lo) & (fp.d_min < hi) & (fp.s_max > front - 0.5)
         hit |= blocked & fp.near
         for i in np.flatnonzero(hit):

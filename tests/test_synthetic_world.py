@@ -136,6 +136,22 @@ def _parked_in_ego_path(scene: Scene) -> int:
     return int(static[ahead][np.argmin(np.abs(d[ahead]))])
 
 
+def _edge_points(corners: np.ndarray, per_edge: int = 12) -> np.ndarray:
+    """Points (..., 4 * per_edge, 2) along the edges of boxes (..., 4, 2)."""
+    t = np.linspace(0.0, 1.0, per_edge, endpoint=False)[:, None]
+    nxt = np.roll(corners, -1, axis=-2)
+    pts = corners[..., :, None, :] + t * (nxt - corners)[..., :, None, :]
+    return pts.reshape(*corners.shape[:-2], 4 * per_edge, 2)
+
+
+def min_clearance_to(scene: Scene, agent: int) -> float:
+    """Smallest distance (m) between the ego's box and an agent's box over the scene."""
+    valid = scene.agents.valid[:, agent]
+    ego = _edge_points(ego_corners(scene)[valid])
+    other = _edge_points(agent_corners(scene)[valid, agent])
+    return float(np.linalg.norm(ego[:, :, None] - other[:, None], axis=-1).min())
+
+
 def _slow_leader(scene: Scene) -> int:
     """The moving vehicle ahead of the ego on its route with the lowest mean speed."""
     a = scene.agents
@@ -250,7 +266,9 @@ def test_nudge_ego_passes_parked_car_with_lateral_shift():
         assert _ahead_of(scene, parked), f"{scene.id}: the ego did not pass the parked car"
         lane = scene.map.lane(scene.route.lane_ids[0])
         _, d = project_to_polyline(np.stack([scene.ego.x, scene.ego.y], -1), lane.centreline)
-        assert np.abs(d).max() > 0.3, f"{scene.id}: no lateral shift"
+        assert np.abs(d).max() > 0.15, f"{scene.id}: no lateral shift"
+        clearance = min_clearance_to(scene, parked)
+        assert clearance >= 0.4, f"{scene.id}: passed the parked car {clearance:.2f} m away"
 
 
 @pytest.mark.skipif(Family.SLOWLEAD not in FAMILIES, reason="slowlead family not built yet")
