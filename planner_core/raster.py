@@ -54,6 +54,7 @@ _MIN_HALF_SIZE_PX = 0.1  # shrunk boxes keep this half size, so that tiny object
 # whose edges sit on pixel centres symmetric. Without the pull-in the mass is 88% too large;
 # the non-anti-aliased fill does worse (mean |error| 0.30, centroid 0.2 px RMS both ways).
 _PULL_PX = 0.55
+_LIGHT_STACK_BUDGET_BYTES = 128 << 20  # memory for the light-state stacks a Rasterizer keeps
 
 
 class RasterError(ValueError):
@@ -609,7 +610,8 @@ class Rasterizer:
 
     def _lights_and_route(self, window: _MapWindow, states: np.ndarray) -> np.ndarray:
         """(Hm, Wm, 4) uint8 = light_red, light_yellow, light_green, route for one vector of
-        light states, built on first use and kept for the few distinct vectors a scene has."""
+        light states, built on first use and kept (within _LIGHT_STACK_BUDGET_BYTES, least
+        recently used out first) for the few distinct vectors a signal cycle has."""
         key = states.tobytes()
         stack = self._light_stacks.get(key)
         if stack is not None:
@@ -625,7 +627,7 @@ class Rasterizer:
                 region = stack[r0:r0 + crop.shape[0], c0:c0 + crop.shape[1], channel]
                 np.maximum(region, crop, out=region)
         self._light_stacks[key] = stack
-        if len(self._light_stacks) > 8:
+        if len(self._light_stacks) > max(1, _LIGHT_STACK_BUDGET_BYTES // stack.nbytes):
             self._light_stacks.popitem(last=False)
         return stack
 

@@ -6,8 +6,6 @@ Default grid: 128 x 128 px at 0.5 m/px, ego at column 32, row 64, heading along 
 
 from __future__ import annotations
 
-import dataclasses
-
 import cv2
 import numpy as np
 import pytest
