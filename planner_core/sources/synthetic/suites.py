@@ -10,15 +10,12 @@ import re
 from dataclasses import dataclass
 
 from planner_core.scene import Category
+from planner_core.sources import SceneIdError  # one error type for every kind of scene id
 from planner_core.sources.synthetic.families import Family
 
 EVAL_SEEDS = range(0, 1000)
 TRAIN_SEEDS = range(1000, 10000)
 _ID_PATTERN = re.compile(r"^([a-z]+)-(\d{4})$")
-
-
-class SceneIdError(ValueError):
-    """A scene id or suite name that does not name a procedural scene."""
 
 
 class UnknownSuiteError(SceneIdError, KeyError):
