@@ -81,6 +81,22 @@ def idm_accel(speed, desired_speed, gap_m, lead_speed, p: IdmParams, min_gap_m: 
     return idm_free_accel(speed, desired_speed, p) - inter
 
 
+STOP_SHORT_M = 0.5  # drivers aim to stop this far before a stop line, then keep IDM's 0.5 m
+
+
+def must_stop(light_state: int, speed: float, gap_m: float, comfort_decel_mps2: float) -> bool:
+    """Whether a driver whose front bumper is `gap_m` before a stop line stops for it: always
+    at red, at yellow only if braking at `comfort_decel_mps2` or less suffices; never once
+    past the line (gap below -0.2 m)."""
+    if gap_m < -0.2:
+        return False
+    if light_state == LightState.RED:
+        return True
+    if light_state == LightState.YELLOW:
+        return speed * speed / (2.0 * max(gap_m - STOP_SHORT_M, 0.05)) <= comfort_decel_mps2
+    return False
+
+
 @dataclass(frozen=True)
 class LateralParams:
     """Tracking of a lateral offset target in arc length: a critically damped second-order
@@ -343,11 +359,15 @@ class LaneNetwork:
             for succ in lane.successors:
                 self.predecessors[succ].append(lane.id)
         self.stop_lines: dict[int, StopLine] = {sl.lane_id: sl for sl in map_data.stop_lines}
+        self._chains: dict[tuple[int, ...], Chain] = {}
+        self._stop_s: dict[int, float] = {}  # where along its lane each stop line is
+        for sl in map_data.stop_lines:
+            s_stop, _, _ = self.chain((sl.lane_id,)).project(sl.points.mean(0)[None])
+            self._stop_s[sl.lane_id] = float(np.clip(s_stop[0], 0.0, self.lanes[sl.lane_id].length))
         ids = list(self.lanes)
         self._all_points = np.concatenate([self.lanes[i].points for i in ids])
         self._all_heading = np.concatenate([self.lanes[i].heading for i in ids])
         self._all_lane = np.concatenate([np.full(len(self.lanes[i].points), i) for i in ids])
-        self._chains: dict[tuple[int, ...], Chain] = {}
 
     def locate(self, x: float, y: float, yaw: float, prefer: frozenset[int] = frozenset(),
                max_distance_m: float = 6.0) -> int | None:
@@ -417,7 +437,8 @@ class LaneNetwork:
 
     def stops_on(self, chain: Chain) -> tuple[tuple[float, int], ...]:
         """(arc length, light id) of the signalised stop lines at the ends of a chain's lanes."""
-        return tuple((chain.lane_end_s(lane_id), self.stop_lines[lane_id].light_id) for lane_id in chain.lane_ids
+        return tuple((chain.offset_of(lane_id) + self._stop_s[lane_id], self.stop_lines[lane_id].light_id)
+                     for lane_id in chain.lane_ids
                      if lane_id in self.stop_lines and self.stop_lines[lane_id].light_id is not None)
 
     def neighbours(self, lane_id: int) -> tuple[int | None, int | None]:
@@ -812,23 +833,13 @@ class Expert:
         return obstacles
 
     def _stop_lines(self, view: WorldView, chain: Chain, front: float) -> list[_Obstacle]:
-        cfg = self.config
         out = []
-        v = view.ego_speed
-        for lane_id in chain.lane_ids:
-            stop = view.network.stop_lines.get(lane_id)
-            if stop is None or stop.light_id is None or stop.light_id >= len(view.light_states):
+        for stop_s, light_id in view.network.stops_on(chain):
+            gap = stop_s - front
+            if gap > self.config.lookahead_m or light_id >= len(view.light_states):
                 continue
-            gap = chain.lane_end_s(lane_id) - front
-            if gap < -0.2 or gap > cfg.lookahead_m:
-                continue
-            state = LightState(int(view.light_states[stop.light_id]))
-            if state == LightState.RED:
-                out.append(_Obstacle(gap - 0.5, 0.0, 0.5, brake_to_stop=True))
-            elif state == LightState.YELLOW:
-                needed = v * v / (2.0 * max(gap - 0.5, 0.05))
-                if needed <= cfg.comfort_stop_decel_mps2:
-                    out.append(_Obstacle(gap - 0.5, 0.0, 0.5, brake_to_stop=True))
+            if must_stop(int(view.light_states[light_id]), view.ego_speed, gap, self.config.comfort_stop_decel_mps2):
+                out.append(_Obstacle(gap - STOP_SHORT_M, 0.0, 0.5, brake_to_stop=True))
         return out
 
     def _speed_plan(self, view: WorldView, chain: Chain, s0: float, obstacles: list[_Obstacle],

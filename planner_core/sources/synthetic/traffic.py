@@ -26,6 +26,7 @@ import numpy as np
 
 from planner_core.expert import (
     CHAIN_SPACING_M,
+    STOP_SHORT_M,
     WINDOW_STRIDE,
     IdmParams,
     LaneNetwork,
@@ -36,6 +37,7 @@ from planner_core.expert import (
     idm_free_accel,
     idm_interaction,
     lateral_step,
+    must_stop,
     obstacle_corners,
 )
 from planner_core.geometry import box_corners, boxes_overlap, polyline_arclength, wrap_angle
@@ -260,12 +262,10 @@ def _accelerations(network: LaneNetwork, vehicles: list[VehicleState], which: li
         stop_gaps = []
         for end_s, light_id in network.stops_on(chain):
             gap = end_s - front[j]
-            if gap < -0.2 or gap > params.lookahead_m or light_id >= len(lights):
+            if gap > params.lookahead_m or light_id >= len(lights):
                 continue
-            needed = v.speed ** 2 / (2.0 * max(gap - 0.5, 0.05))
-            state = int(lights[light_id])
-            if state == LightState.RED or (state == LightState.YELLOW and needed <= params.comfort_stop_decel_mps2):
-                stop_gaps.append(gap - 0.5)
+            if must_stop(int(lights[light_id]), v.speed, gap, params.comfort_stop_decel_mps2):
+                stop_gaps.append(gap - STOP_SHORT_M)
         if v.next_change is not None:  # a lane change it has not managed yet: do not run off the lane
             stop_gaps.append(chain.length - front[j] - 2.0)
         if stop_gaps:
