@@ -391,14 +391,13 @@ class Boxes:
 
     @classmethod
     def of(cls, x, y, yaw, length, width) -> "Boxes":
-        """Boxes centred at (x, y) with heading yaw, all arrays of one shape S (metres, radians)."""
-        x, y, yaw, length, width = np.broadcast_arrays(*(np.asarray(v, np.float64) for v in (x, y, yaw, length, width)))
-        zero, two = np.zeros_like(x), np.full_like(x, 2.0)
-        # one call for the three sets: the boxes themselves and the unit 2 x 0 and 0 x 2 boxes
-        corners, along_length, along_width = box_corners(
-            np.stack([x, zero, zero]), np.stack([y, zero, zero]), np.stack([yaw] * 3),
-            np.stack([length, two, zero]), np.stack([width, zero, two]),
-        )
+        """Boxes centred at (x, y) with heading yaw, arrays of one shape S (metres, radians)."""
+        yaw, length, width = (np.asarray(v, np.float64) for v in (yaw, length, width))
+        corners = box_corners(x, y, yaw, length, width)  # FL, RL, RR, FR
+        length, width = np.broadcast_to(length, corners.shape[:-2]), np.broadcast_to(width, corners.shape[:-2])
+        along_length = (corners - corners[..., [1, 0, 3, 2], :]) / length[..., None, None]  # FL - RL = length * f
+        along_width = (corners - corners[..., [3, 2, 1, 0], :]) / width[..., None, None]  # FL - FR = width * n
+        yaw = np.broadcast_to(yaw, corners.shape[:-2])
         return cls(corners, along_length, along_width, length / 2, width / 2, np.cos(yaw), np.sin(yaw))
 
     def take(self, *index) -> "Boxes":
