@@ -395,8 +395,9 @@ class Boxes:
         yaw, length, width = (np.asarray(v, np.float64) for v in (yaw, length, width))
         corners = box_corners(x, y, yaw, length, width)  # FL, RL, RR, FR
         length, width = np.broadcast_to(length, corners.shape[:-2]), np.broadcast_to(width, corners.shape[:-2])
-        along_length = (corners - corners[..., [1, 0, 3, 2], :]) / length[..., None, None]  # FL - RL = length * f
-        along_width = (corners - corners[..., [3, 2, 1, 0], :]) / width[..., None, None]  # FL - FR = width * n
+        # FL - RL = length * f and FL - FR = width * n; sizes of invalid track entries may be 0
+        along_length = (corners - corners[..., [1, 0, 3, 2], :]) / np.maximum(length, 1e-9)[..., None, None]
+        along_width = (corners - corners[..., [3, 2, 1, 0], :]) / np.maximum(width, 1e-9)[..., None, None]
         yaw = np.broadcast_to(yaw, corners.shape[:-2])
         return cls(corners, along_length, along_width, length / 2, width / 2, np.cos(yaw), np.sin(yaw))
 

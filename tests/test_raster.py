@@ -6,6 +6,9 @@ Default grid: 128 x 128 px at 0.5 m/px, ego at column 32, row 64, heading along 
 
 from __future__ import annotations
 
+import dataclasses
+import warnings
+
 import cv2
 import numpy as np
 import pytest
@@ -230,6 +233,17 @@ def test_history_before_the_scene_start_is_empty():
         suffix = "t0" if k == 0 else f"t-{k}"
         drawn = raster.channel(f"agents_{suffix}").max() > 0, raster.channel(f"ego_{suffix}").max() > 0
         assert drawn == (k <= 4, k <= 4)
+
+
+def test_invalid_track_entries_may_hold_zero_sizes():
+    poses = np.array([[[110.0, 54.0, 0.0]]]).repeat(3, 0)
+    tracks = _tracks(poses, valid=np.array([[True], [False], [True]]))
+    tracks = dataclasses.replace(tracks, length=np.where(tracks.valid, 4.0, 0.0), width=np.where(tracks.valid, 2.0, 0.0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        raster = Rasterizer(_scene(num_steps=3, tracks=tracks)).rasterize(2, _still_ego())
+    assert raster.channel("agents_t0").max() == 255
+    assert raster.channel("agents_t-1").max() == 0 and raster.channel("agents_t-2").max() == 255
 
 
 def test_overlapping_boxes_draw_their_union():
