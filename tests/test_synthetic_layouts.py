@@ -65,7 +65,8 @@ def route_length_ahead(layout: Layout, lane_ids: tuple[int, ...], s0: float) -> 
 
 
 def initial_boxes(layout: Layout) -> np.ndarray:
-    """(N, 4, 2) corners of the ego, the moving vehicles and the parked vehicles at t = 0."""
+    """(N, 4, 2) corners of the ego, the moving and parked vehicles and the pedestrians already
+    walking at t = 0."""
     lanes = layout.map.lanes_by_id
     boxes = []
     movers = [(layout.ego.route, layout.ego.s0_m, layout.ego.length_m, layout.ego.width_m)]
@@ -74,6 +75,8 @@ def initial_boxes(layout: Layout) -> np.ndarray:
         p, yaw = interpolate_polyline(lanes[path[0]].centreline, np.array([s0]))
         boxes.append(box_corners(p[0, 0], p[0, 1], yaw[0], length, width))
     boxes += [box_corners(p.x, p.y, p.yaw, p.length_m, p.width_m) for p in layout.parked]
+    boxes += [box_corners(p.path[0, 0], p.path[0, 1], start_heading(p.path), 0.6, 0.6)
+              for p in layout.pedestrians if p.start_s == 0.0]
     return np.stack(boxes)
 
 

@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import enum
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from planner_core.geometry import box_corners, boxes_overlap, interpolate_polyline, polyline_arclength, wrap_angle
+from planner_core.geometry import boxes_overlap, polyline_arclength, wrap_angle
 from planner_core.scene import Category, LightState, MapData
 from planner_core.sources.synthetic import roads
 from planner_core.sources.synthetic.layout import EgoSpawn, Layout, ParkedVehicle, PedestrianSpawn, VehicleSpawn
@@ -81,6 +82,21 @@ class _Body:
     s0: float = 0.0
     chain: tuple[tuple[int, float], ...] = ()  # (lane id, station of its start relative to this body)
 
+    @property
+    def centre(self) -> np.ndarray:
+        return self.corners.mean(0)
+
+    @property
+    def radius(self) -> float:
+        return float(np.linalg.norm(self.corners[0] - self.corners[2])) / 2.0
+
+
+def _box(x: float, y: float, yaw: float, length: float, width: float) -> np.ndarray:
+    """Corners (4, 2) of one box, as geometry.box_corners, without its broadcasting overhead."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    local = np.array([[length, width], [-length, width], [-length, -width], [length, -width]]) / 2.0
+    return local @ np.array([[c, s], [-s, c]]) + np.array([x, y])
+
 
 class _Placer:
     """Accepts road users one at a time, refusing any that would start overlapping another
@@ -88,17 +104,26 @@ class _Placer:
 
     def __init__(self, map_data: MapData) -> None:
         self.lanes = map_data.lanes_by_id
-        self._lengths: dict[int, float] = {}
+        self._stations: dict[int, np.ndarray] = {}
         self.bodies: list[_Body] = []
+        self._centres = np.zeros((0, 2))
+        self._radii = np.zeros(0)
+
+    def _lane_stations(self, lane_id: int) -> np.ndarray:
+        if lane_id not in self._stations:
+            self._stations[lane_id] = polyline_arclength(self.lanes[lane_id].centreline)
+        return self._stations[lane_id]
 
     def lane_length(self, lane_id: int) -> float:
-        if lane_id not in self._lengths:
-            self._lengths[lane_id] = float(polyline_arclength(self.lanes[lane_id].centreline)[-1])
-        return self._lengths[lane_id]
+        return float(self._lane_stations(lane_id)[-1])
 
     def pose(self, lane_id: int, s: float) -> tuple[float, float, float]:
-        p, yaw = interpolate_polyline(self.lanes[lane_id].centreline, np.array([s]))
-        return float(p[0, 0]), float(p[0, 1]), float(yaw[0])
+        line, stations = self.lanes[lane_id].centreline, self._lane_stations(lane_id)
+        k = int(np.clip(np.searchsorted(stations, s, side="right") - 1, 0, len(line) - 2))
+        seg = line[k + 1] - line[k]
+        t = (s - stations[k]) / max(stations[k + 1] - stations[k], 1e-12)
+        p = line[k] + min(max(t, 0.0), 1.0) * seg
+        return float(p[0]), float(p[1]), float(np.arctan2(seg[1], seg[0]))
 
     def forward_path(self, lane_id: int, s0: float, min_length_m: float, rng: np.random.Generator | None = None,
                      prefer: tuple[int, ...] = ()) -> tuple[int, ...]:
@@ -129,24 +154,26 @@ class _Placer:
         return tuple(chain)
 
     def fits(self, body: _Body) -> bool:
-        if self.bodies:
-            others = np.stack([b.corners for b in self.bodies])
-            if boxes_overlap(body.corners[None], others, margin=PLACEMENT_MARGIN_M).any():
-                return False
         for other in self.bodies:
             if not (_headway_ok(body, other) and _headway_ok(other, body)):
                 return False
+        near = np.linalg.norm(self._centres - body.centre, axis=1) < self._radii + body.radius + PLACEMENT_MARGIN_M
+        if near.any():  # the exact test only for boxes whose bounding circles come close
+            others = np.stack([b.corners for b, n in zip(self.bodies, near) if n])
+            return not boxes_overlap(body.corners[None], others, margin=PLACEMENT_MARGIN_M).any()
         return True
 
     def add(self, body: _Body) -> bool:
         if not self.fits(body):
             return False
         self.bodies.append(body)
+        self._centres = np.concatenate([self._centres, body.centre[None]])
+        self._radii = np.append(self._radii, body.radius)
         return True
 
     def moving_body(self, lane_path: tuple[int, ...], s0: float, speed: float, length: float, width: float) -> _Body:
         x, y, yaw = self.pose(lane_path[0], s0)
-        return _Body(box_corners(x, y, yaw, length, width), speed, length, lane_path, s0, self._chain(lane_path, s0))
+        return _Body(_box(x, y, yaw, length, width), speed, length, lane_path, s0, self._chain(lane_path, s0))
 
     def add_vehicle(self, spawn: VehicleSpawn) -> bool:
         return self.add(self.moving_body(spawn.lane_path, spawn.s0_m, spawn.speed_mps, spawn.length_m, spawn.width_m))
@@ -241,7 +268,8 @@ def _ego_route(scene: _RoadScene, lane_index: int) -> tuple[int, ...]:
 
 
 def _fill_road_traffic(scene: _RoadScene, rng: np.random.Generator, speed_limit: float, density_per_100m: float,
-                       lanes: tuple[int, ...], span: tuple[float, float], keep_out=None,
+                       lanes: tuple[int, ...], span: tuple[float, float],
+                       keep_out: Callable[[int, float, float], bool] | None = None,
                        oncoming_density_per_100m: float = 0.0) -> list[VehicleSpawn]:
     """Random vehicles on forward lanes `lanes` over stations `span` (relative to the ego) and on
     the oncoming lanes. `keep_out(lane_index, station, speed)` may veto a forward candidate."""
@@ -387,7 +415,7 @@ def _parked_beside_lane(road: roads.Road, station: float, intrusion_m: float, sk
     reach = length_m / 2.0 * abs(np.sin(skew_rad)) + width_m / 2.0 * np.cos(skew_rad)
     lateral = lane_right_edge + intrusion_m - reach
     p, yaw = spec.path.sample(np.array([station]))
-    centre = roads._offset_points(p, yaw, lateral)[0]
+    centre = roads.offset_points(p, yaw, lateral)[0]
     return ParkedVehicle(float(centre[0]), float(centre[1]), float(wrap_angle(yaw[0] + skew_rad)), length_m, width_m)
 
 
@@ -411,12 +439,12 @@ def _build_nudge(rng: np.random.Generator) -> Layout:
     ego = _ego_on_road(scene, road.corridor(0), ego_speed, speed_limit)
     park_station = ego_station + float(rng.uniform(40.0, 80.0))
     parked = [_parked_beside_lane(road, park_station, intrusion, skew, park_length, park_width)]
-    scene.placer.add(_Body(box_corners(parked[0].x, parked[0].y, parked[0].yaw, park_length, park_width), 0.0, park_length))
+    scene.placer.add(_Body(_box(parked[0].x, parked[0].y, parked[0].yaw, park_length, park_width), 0.0, park_length))
     for _ in range(int(rng.integers(0, 3))):  # cars parked properly further along the strip
         station = park_station + float(rng.choice([-1.0, 1.0])) * float(rng.uniform(25.0, 70.0))
         length_m, width_m = float(rng.uniform(4.2, 4.9)), float(rng.uniform(1.75, 1.9))
         car = _parked_beside_lane(road, station, -0.25, 0.0, length_m, width_m)
-        if scene.placer.add(_Body(box_corners(car.x, car.y, car.yaw, length_m, width_m), 0.0, length_m)):
+        if scene.placer.add(_Body(_box(car.x, car.y, car.yaw, length_m, width_m), 0.0, length_m)):
             parked.append(car)
 
     pass_time = (park_station - ego_station) / ego_speed
@@ -493,7 +521,7 @@ def _build_slowlead(rng: np.random.Generator) -> Layout:
 EGO_ARM = 2  # the ego arrives from the arm pointing backwards (it drives along the junction's +x)
 PEDESTRIAN_SPEEDS_MPS = (1.2, 1.6)
 WALK_CLEARANCE_S = 0.3  # pedestrians are off the crosswalk this long before the walk ends
-PEDESTRIAN_SLOT_M = 0.9  # pedestrians on one crosswalk walk in parallel files this far apart
+PEDESTRIAN_SLOT_M = 1.0  # pedestrians on one crosswalk walk in parallel files this far apart
 COMFORT_DECEL_MPS2 = 2.0  # approaching vehicles start slow enough to stop at a red light this gently
 
 

@@ -215,7 +215,7 @@ class MapBuilder:
         return MapData(lanes, tuple(self._crosswalks), tuple(self._drivable), tuple(self._stop_lines))
 
 
-def _offset_points(points: np.ndarray, yaw: np.ndarray, offset_m) -> np.ndarray:
+def offset_points(points: np.ndarray, yaw: np.ndarray, offset_m: float | np.ndarray) -> np.ndarray:
     """Points (N, 2) moved `offset_m` (scalar or (N,)) to the left of headings yaw (N,)."""
     normal = np.stack([-np.sin(yaw), np.cos(yaw)], -1)
     return points + np.asarray(offset_m, dtype=np.float64)[..., None] * normal
@@ -225,7 +225,7 @@ def _strip_polygon(path: ReferencePath, s_start: float, s_end: float, right_m: f
     """Polygon (V, 2) of the band between lateral offsets right_m < left_m over [s_start, s_end]."""
     stations = station_grid(s_start, s_end, 2.0)
     pts, yaw = path.sample(stations)
-    return np.concatenate([_offset_points(pts, yaw, right_m), _offset_points(pts, yaw, left_m)[::-1]])
+    return np.concatenate([offset_points(pts, yaw, right_m), offset_points(pts, yaw, left_m)[::-1]])
 
 
 # --------------------------------------------------------------------------------------------
@@ -328,9 +328,9 @@ def _path_lane(builder: MapBuilder, path: ReferencePath, s0: float, s1: float, o
                reverse: bool = False) -> int:
     stations = station_grid(s0, s1)
     pts, yaw = path.sample(stations)
-    centre = _offset_points(pts, yaw, offset_m)
-    left = _offset_points(pts, yaw, offset_m + width_m / 2.0)
-    right = _offset_points(pts, yaw, offset_m - width_m / 2.0)
+    centre = offset_points(pts, yaw, offset_m)
+    left = offset_points(pts, yaw, offset_m + width_m / 2.0)
+    right = offset_points(pts, yaw, offset_m - width_m / 2.0)
     if reverse:
         centre, left, right = centre[::-1], right[::-1], left[::-1]
     return builder.add_lane(np.ascontiguousarray(centre), np.ascontiguousarray(left), np.ascontiguousarray(right))
@@ -380,9 +380,9 @@ def build_road(builder: MapBuilder, spec: RoadSpec) -> Road:
         new_edge = offsets[1] - spec.forward_widths_m[1] / 2.0 - spec.right_shoulder_m - EDGE_MARGIN_M
         (p0, p1), yaw = spec.path.sample(np.array([s_drop, min(s_drop + spec.drop_taper_m, spec.path.length)]))
         builder.add_drivable_area(np.stack([
-            _offset_points(p0[None], yaw[:1], old_edge)[0],
-            _offset_points(p1[None], yaw[1:], new_edge)[0],
-            _offset_points(p0[None], yaw[:1], new_edge + 0.5)[0],
+            offset_points(p0[None], yaw[:1], old_edge)[0],
+            offset_points(p1[None], yaw[1:], new_edge)[0],
+            offset_points(p0[None], yaw[:1], new_edge + 0.5)[0],
         ]))
     return Road(spec, tuple(tuple(ids) for ids in forward), tuple(oncoming))
 
@@ -627,7 +627,7 @@ def _bezier_connector(builder: MapBuilder, p0: np.ndarray, yaw0: float, w0: floa
         vel = 3 * (1 - u) ** 2 * (ctrl[1] - ctrl[0]) + 6 * (1 - u) * u * (ctrl[2] - ctrl[1]) + 3 * u ** 2 * (ctrl[3] - ctrl[2])
         return pts, np.arctan2(vel[:, 1], vel[:, 0])
 
-    dense_u = np.linspace(0.0, 1.0, 400)
+    dense_u = np.linspace(0.0, 1.0, 120)
     dense_s = polyline_arclength(evaluate(dense_u)[0])
     s = station_grid(0.0, dense_s[-1], CONNECTOR_SPACING_M)
     u = np.interp(s, dense_s, dense_u)
@@ -635,7 +635,7 @@ def _bezier_connector(builder: MapBuilder, p0: np.ndarray, yaw0: float, w0: floa
     pts, yaw = evaluate(u)
     pts[0], pts[-1] = p0, p1  # exact joins with the lanes either side
     half = (w0 + (w1 - w0) * s / s[-1]) / 2.0
-    return builder.add_lane(pts, _offset_points(pts, yaw, half), _offset_points(pts, yaw, -half), is_intersection=True)
+    return builder.add_lane(pts, offset_points(pts, yaw, half), offset_points(pts, yaw, -half), is_intersection=True)
 
 
 def build_intersection(builder: MapBuilder, spec: IntersectionSpec) -> Intersection:
