@@ -148,12 +148,14 @@ def log_agents(rec: rr.RecordingStream, scene: Scene, t: int) -> None:
 
 
 def log_ego(rec: rr.RecordingStream, planner: str, scene: Scene, record: StepRecord, colour) -> None:
+    """The ego as a transform (so a 3D camera can track it) carrying its box."""
     e = record.ego
     height = 1.6
+    rec.log(f"world/{planner}/ego", rr.Transform3D(
+        translation=[e.x, e.y, 0.0], rotation_axis_angle=rr.RotationAxisAngle(axis=[0, 0, 1], radians=e.yaw)))
     rec.log(f"world/{planner}/ego", rr.Boxes3D(
-        centers=[[e.x, e.y, height / 2]], half_sizes=[[scene.ego.length / 2, scene.ego.width / 2, height / 2]],
-        quaternions=_yaw_quaternions(np.array([e.yaw])), colors=[colour], labels=[planner],
-        fill_mode=rr.components.FillMode.Solid))
+        centers=[[0.0, 0.0, height / 2]], half_sizes=[[scene.ego.length / 2, scene.ego.width / 2, height / 2]],
+        colors=[colour], labels=[planner], fill_mode=rr.components.FillMode.Solid))
 
 
 def log_trajectories(rec: rr.RecordingStream, planner: str, scene: Scene, record: StepRecord) -> None:
@@ -191,27 +193,36 @@ def log_event(rec: rr.RecordingStream, planner: str, text: str, level: str = rr.
     rec.log(f"{planner}/events", rr.TextLog(text, level=level))
 
 
-def blueprint(planners: Sequence[str]) -> rrb.Blueprint:
-    """One column per planner (its BEV over its events), the shared 3D world and time series."""
+def blueprint(planners: Sequence[str], bev_shape: tuple[int, int], start_pose: tuple[float, float, float]) -> rrb.Blueprint:
+    """One column per planner (its BEV over its events); the 3D world, whose camera rides behind
+    the first planner's ego, over the shared time series."""
+    height, width = bev_shape
     columns = [
         rrb.Vertical(
             rrb.Spatial2DView(origin=f"{p}/bev", name=f"{p} BEV",
-                              contents=["+ $origin/**", "- $origin/channels/**"]),
+                              contents=["+ $origin/**", "- $origin/channels/**"],
+                              visual_bounds=rrb.VisualBounds2D(x_range=[-0.5, width - 0.5],
+                                                               y_range=[-0.5, height - 0.5])),
             rrb.TextLogView(origin=f"{p}/events", name=f"{p} events"),
             row_shares=[4, 1],
         )
         for p in planners
     ]
+    x, y, yaw = start_pose
+    behind = np.array([x - 25.0 * np.cos(yaw), y - 25.0 * np.sin(yaw), 18.0])
+    ahead = np.array([x + 15.0 * np.cos(yaw), y + 15.0 * np.sin(yaw), 0.0])
+    eye = rrb.EyeControls3D(position=behind, look_target=ahead, eye_up=[0, 0, 1],
+                            tracking_entity=f"world/{planners[0]}/ego")
     return rrb.Blueprint(
         rrb.Horizontal(
             *columns,
             rrb.Vertical(
-                rrb.Spatial3DView(origin="world", name="world"),
+                rrb.Spatial3DView(origin="world", name="world", eye_controls=eye),
                 rrb.TimeSeriesView(origin="/", name="metrics", contents=[f"{p}/metrics/**" for p in planners]),
                 row_shares=[3, 2],
             ),
         ),
-        collapse_panels=False,
+        collapse_panels=True,
     )
 
 
@@ -222,7 +233,7 @@ class RerunSink:
                  config: SinkConfig = SinkConfig()) -> None:
         self.rec, self.scene, self.planners, self.config = rec, scene, tuple(planners), config
         self._logged_frames: set[int] = set()
-        rec.send_blueprint(blueprint(self.planners))
+        self._blueprint_sent = False  # sent with the first step, which fixes the BEV size and start pose
         log_map(rec, scene.map)
         log_route(rec, scene)
         for note in scene.notes:
@@ -230,6 +241,10 @@ class RerunSink:
 
     def log_step(self, planner: str, record: StepRecord) -> None:
         rec = self.rec
+        if not self._blueprint_sent:
+            shape = record.raster.data.shape[1:] if record.raster is not None else (128, 128)
+            rec.send_blueprint(blueprint(self.planners, shape, record.ego.pose))
+            self._blueprint_sent = True
         time_at(rec, record.t, record.sim_time_s)
         if record.t not in self._logged_frames:  # the log-replayed world is shared by all planners
             log_agents(rec, self.scene, record.t)
