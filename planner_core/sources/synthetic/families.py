@@ -587,112 +587,126 @@ def _pedestrians(rng: np.random.Generator, junction: roads.Intersection, cycle: 
     return peds
 
 
-def _build_intersection(rng: np.random.Generator) -> Layout:
-    four_way = rng.random() < 0.65
-    missing = None if four_way else int(rng.choice([0, 1, 3]))  # never the ego's arm
-    present = [a for a in (0, 1, 2, 3) if a != missing]
+def _junction_spec(rng: np.random.Generator, present: list[int], ego_turn: roads.Turn | None,
+                   ego_distance: float) -> roads.IntersectionSpec:
+    """Arms at compass positions `present` (0 ahead of the ego, 1 left, 2 the ego's, 3 right); the
+    main road (arms 0 and 2) and the cross road each have 1-2 lanes per direction and a median
+    that becomes a left-turn bay on every approach with a left exit."""
     rotation = float(rng.uniform(-np.pi, np.pi))
-    main_widths = _lane_widths(rng, int(rng.integers(1, 3)))
-    cross_widths = _lane_widths(rng, int(rng.integers(1, 3)))
-    medians = {0: float(rng.uniform(3.0, 3.5)), 1: float(rng.uniform(3.0, 3.5))}  # per axis: bay width
+    widths = {0: _lane_widths(rng, int(rng.integers(1, 3))), 1: _lane_widths(rng, int(rng.integers(1, 3)))}
+    medians = {0: float(rng.uniform(3.0, 3.5)), 1: float(rng.uniform(3.0, 3.5))}
     headings = {a: float(wrap_angle(rotation + a * np.pi / 2)) for a in present}
-    turn_of = {a: {roads.turn_between(headings[a], headings[b]): b for b in present if b != a} for a in present}
-
-    options = [t for t in (roads.Turn.STRAIGHT, roads.Turn.LEFT, roads.Turn.RIGHT) if t in turn_of[EGO_ARM]]
-    weights = np.array([{roads.Turn.STRAIGHT: 0.5, roads.Turn.LEFT: 0.25, roads.Turn.RIGHT: 0.25}[t] for t in options])
-    ego_turn = options[int(rng.choice(len(options), p=weights / weights.sum()))]
-    ego_distance = float(rng.uniform(35.0, 80.0))  # from the ego's centre to its stop line
-
     arms = []
     for a in present:
-        widths = main_widths if a % 2 == 0 else cross_widths
+        has_left = any(roads.turn_between(headings[a], headings[b]) == roads.Turn.LEFT for b in present if b != a)
         bay = None
-        if roads.Turn.LEFT in turn_of[a]:
+        if has_left:
             bay = float(rng.uniform(50.0, 80.0))
             if a == EGO_ARM and ego_turn == roads.Turn.LEFT:
-                bay = max(bay, ego_distance + 15.0)
-        arms.append(roads.ArmSpec(headings[a], widths, widths, medians[a % 2], bay))
-    spec = roads.IntersectionSpec(tuple(arms), crosswalk_width_m=float(rng.uniform(2.5, 4.0)))
+                bay = max(bay, ego_distance + 15.0)  # the ego starts in its bay
+        arms.append(roads.ArmSpec(headings[a], widths[a % 2], widths[a % 2], medians[a % 2], bay))
+    return roads.IntersectionSpec(tuple(arms), crosswalk_width_m=float(rng.uniform(2.5, 4.0)))
+
+
+def _ego_turn(rng: np.random.Generator, present: list[int]) -> roads.Turn:
+    exits = {1: roads.Turn.LEFT, 0: roads.Turn.STRAIGHT, 3: roads.Turn.RIGHT}
+    options = [exits[a] for a in (0, 1, 3) if a in present]
+    weights = np.array([0.5 if t == roads.Turn.STRAIGHT else 0.25 for t in options])
+    return options[int(rng.choice(len(options), p=weights / weights.sum()))]
+
+
+def _ego_route_through(rng: np.random.Generator, placer: _Placer, junction: roads.Intersection, arm: int,
+                       turn: roads.Turn, distance: float) -> tuple[tuple[int, ...], float, roads.Movement]:
+    """The ego's route `distance` before its stop line on `arm` making `turn`: (lane ids, s0, movement)."""
+    approach = junction.approaches[arm]
+    if turn == roads.Turn.LEFT:
+        start_lane = junction.bays[arm]
+    elif turn == roads.Turn.RIGHT:
+        start_lane = approach.forward[0][-1]
+    else:
+        start_lane = approach.forward[int(rng.integers(len(approach.forward)))][-1]
+    movement = junction.movement(start_lane, turn)[0]
+    tail = (movement.connector, movement.to_lane)
+    end_len = placer.lane_length(start_lane)
+    if distance <= end_len:
+        return (start_lane,) + tail, end_len - distance, movement
+    index = next(i for i, lanes in enumerate(approach.forward) if lanes[-1] == start_lane)
+    first = approach.forward[index][0]  # the same through lane before the bay opens
+    return (first, start_lane) + tail, placer.lane_length(first) - (distance - end_len), movement
+
+
+def _junction_traffic(rng: np.random.Generator, placer: _Placer, junction: roads.Intersection, arm: int,
+                      light_now: int, speed_limit: float, density_per_100m: float) -> list[VehicleSpawn]:
+    """Vehicles approaching the junction on `arm` (mostly straight on, bays turning left) and
+    vehicles leaving it along that arm."""
+    road, bay = junction.approaches[arm], junction.bays[arm]
+    candidates = []  # (lane id, s0 along it, distance to the stop line)
+    for sections in road.forward:
+        lengths = [placer.lane_length(lane_id) for lane_id in sections]
+        for distance in rng.uniform(8.0, 150.0, int(rng.poisson(density_per_100m * 1.42))):
+            back = float(distance)
+            for lane_id, length in zip(reversed(sections), reversed(lengths)):
+                if back <= length - 1.0:
+                    candidates.append((lane_id, length - back, float(distance)))
+                    break
+                back -= length
+    if bay is not None:
+        bay_len = placer.lane_length(bay)
+        for distance in rng.uniform(8.0, bay_len - 5.0, int(rng.poisson(0.8))):
+            candidates.append((bay, bay_len - float(distance), float(distance)))
+
+    spawns = []
+    stop_lanes = junction.incoming_end_lanes(arm)
+    for lane_id, s0, distance in candidates:
+        end_lane = lane_id if lane_id in stop_lanes else placer.lanes[lane_id].successors[0]
+        moves = junction.movement(end_lane)
+        straight = [m for m in moves if m.turn == roads.Turn.STRAIGHT]
+        move = straight[0] if straight and rng.random() < 0.7 else moves[int(rng.integers(len(moves)))]
+        desired = speed_limit * float(rng.uniform(0.85, 1.05))
+        speed = _approach_speed(distance, desired * float(rng.uniform(0.8, 1.0)), light_now)
+        length_m, width_m = _vehicle_size(rng)
+        path = placer.forward_path(lane_id, s0, ROUTE_AHEAD_M, prefer=(move.connector,))
+        spawn = VehicleSpawn(path, s0, speed, desired, length_m, width_m)
+        if placer.add_vehicle(spawn):
+            spawns.append(spawn)
+    for lane_id in road.oncoming:  # leaving the junction
+        for s0 in rng.uniform(15.0, 200.0, int(rng.poisson(density_per_100m))):
+            desired = speed_limit * float(rng.uniform(0.85, 1.05))
+            length_m, width_m = _vehicle_size(rng)
+            spawn = VehicleSpawn((lane_id,), float(s0), desired * float(rng.uniform(0.85, 1.0)), desired, length_m,
+                                 width_m)
+            if placer.add_vehicle(spawn):
+                spawns.append(spawn)
+    return spawns
+
+
+def _build_intersection(rng: np.random.Generator) -> Layout:
+    missing = None if rng.random() < 0.65 else int(rng.choice([0, 1, 3]))  # a T never lacks the ego's arm
+    present = [a for a in (0, 1, 2, 3) if a != missing]
+    ego_turn = _ego_turn(rng, present)
+    ego_distance = float(rng.uniform(35.0, 80.0))  # from the ego's centre to its stop line
     builder = roads.MapBuilder()
-    junction = roads.build_intersection(builder, spec)
+    junction = roads.build_intersection(builder, _junction_spec(rng, present, ego_turn, ego_distance))
     map_data = builder.build()
     placer = _Placer(map_data)
-    arm_of = {a: i for i, a in enumerate(present)}  # junction arm index (= light id) of each compass arm
-    ego_arm = arm_of[EGO_ARM]
+    ego_arm = present.index(EGO_ARM)  # junction arm index = light id
 
     # Signals: the ego's approach goes first in the cycle, right after the pedestrians' walk.
     order = (ego_arm,) + tuple(i for i in range(len(present)) if i != ego_arm)
     widest = max(float(np.linalg.norm(c[1] - c[0])) for c in junction.crossings)
-    walk_s = float(np.ceil(widest / PEDESTRIAN_SPEEDS_MPS[0])) + 1.0
-    cycle = roads.ProtectedCycle(order, roads.SignalTiming(), walk_s)
+    cycle = roads.ProtectedCycle(order, roads.SignalTiming(), float(np.ceil(widest / PEDESTRIAN_SPEEDS_MPS[0])) + 1.0)
     speed_limit = float(rng.uniform(9.0, 14.0))
     ego_speed = speed_limit * float(rng.uniform(0.8, 1.0))
     offset = _signal_offset(rng, cycle, ego_arm, ego_distance / ego_speed)
     program = cycle.program(offset)
     states_now = program.states(1, SCENE_DT_S)[0]
 
-    # The ego's route: its approach lane(s), the junction lane, the exit arm.
-    approach = junction.approaches[ego_arm]
-    if ego_turn == roads.Turn.LEFT:
-        start_lane = junction.bays[ego_arm]
-    elif ego_turn == roads.Turn.RIGHT:
-        start_lane = approach.forward[0][-1]
-    else:
-        start_lane = approach.forward[int(rng.integers(len(approach.forward)))][-1]
-    movement = junction.movement(start_lane, ego_turn)[0]
-    end_len = placer.lane_length(start_lane)
-    route_tail = (movement.connector, movement.to_lane)
-    if ego_distance <= end_len:
-        route, ego_s0 = (start_lane,) + route_tail, end_len - ego_distance
-    else:  # start on the same through lane before the bay opens
-        index = next(i for i, lanes in enumerate(approach.forward) if lanes[-1] == start_lane)
-        first = approach.forward[index][0]
-        route, ego_s0 = (first, start_lane) + route_tail, placer.lane_length(first) - (ego_distance - end_len)
+    route, ego_s0, movement = _ego_route_through(rng, placer, junction, ego_arm, ego_turn, ego_distance)
     ego = EgoSpawn(route, ego_s0, ego_speed, speed_limit)
     placer.add(placer.moving_body(route, ego_s0, ego_speed, ego.length_m, ego.width_m))
-
-    vehicles = []
     density = float(rng.uniform(0.8, 2.0))
-    for i in range(len(present)):
-        road = junction.approaches[i]
-        lanes = [road.forward[k] for k in range(len(road.forward))]
-        bay = junction.bays[i]
-        light_now = int(states_now[i])
-        candidates = []  # (lane id, s0 along it, distance to stop line)
-        for sections in lanes:
-            total = sum(placer.lane_length(l) for l in sections)
-            for distance in rng.uniform(8.0, 150.0, int(rng.poisson(density * 1.42))):
-                if distance > total - 5.0:
-                    continue
-                back = distance
-                for lane_id in reversed(sections):
-                    if back <= placer.lane_length(lane_id):
-                        candidates.append((lane_id, placer.lane_length(lane_id) - back, float(distance)))
-                        break
-                    back -= placer.lane_length(lane_id)
-        if bay is not None:
-            for distance in rng.uniform(8.0, placer.lane_length(bay) - 5.0, int(rng.poisson(0.8))):
-                candidates.append((bay, placer.lane_length(bay) - distance, float(distance)))
-        for lane_id, s0, distance in candidates:
-            end_lane = lane_id if lane_id in junction.incoming_end_lanes(i) else placer.lanes[lane_id].successors[0]
-            moves = junction.movement(end_lane)
-            straight = [m for m in moves if m.turn == roads.Turn.STRAIGHT]
-            move = straight[0] if straight and rng.random() < 0.7 else moves[int(rng.integers(len(moves)))]
-            desired = speed_limit * float(rng.uniform(0.85, 1.05))
-            speed = _approach_speed(distance, desired * float(rng.uniform(0.8, 1.0)), light_now)
-            length_m, width_m = _vehicle_size(rng)
-            path = placer.forward_path(lane_id, s0, ROUTE_AHEAD_M, prefer=(move.connector,))
-            spawn = VehicleSpawn(path, s0, speed, desired, length_m, width_m)
-            if placer.add_vehicle(spawn):
-                vehicles.append(spawn)
-        for lane_id in road.oncoming:  # traffic leaving the junction
-            for s0 in rng.uniform(15.0, 200.0, int(rng.poisson(density * 1.0))):
-                desired = speed_limit * float(rng.uniform(0.85, 1.05))
-                length_m, width_m = _vehicle_size(rng)
-                spawn = VehicleSpawn((lane_id,), float(s0), desired * float(rng.uniform(0.85, 1.0)), desired, length_m, width_m)
-                if placer.add_vehicle(spawn):
-                    vehicles.append(spawn)
-
+    vehicles = [v for arm in range(len(present))
+                for v in _junction_traffic(rng, placer, junction, arm, int(states_now[arm]), speed_limit, density)]
     peds = _pedestrians(rng, junction, cycle, offset, (ego_arm, movement.to_arm))
     return Layout(Family.INTERSECTION.value, Family.INTERSECTION.category, map_data, program, ego, tuple(vehicles),
                   pedestrians=tuple(peds), speed_limit_mps=speed_limit)

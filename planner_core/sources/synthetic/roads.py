@@ -13,7 +13,6 @@ curve's direction; forward lanes are indexed rightmost first.
 
 from __future__ import annotations
 
-import dataclasses
 import enum
 from dataclasses import dataclass, field
 
