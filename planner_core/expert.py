@@ -164,7 +164,10 @@ class Chain:
     def offset_of(self, lane_id: int) -> float:
         return float(self.lane_start_s[self.lane_ids.index(lane_id)])
 
-    def index(self, s) -> np.ndarray:
+    def index(self, s) -> np.ndarray | int:
+        """Index of the segment holding arc length s (scalar or array), clamped to the chain."""
+        if np.ndim(s) == 0:
+            return min(max(int(self.s.searchsorted(s, side="right")) - 1, 0), len(self.s) - 2)
         return np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.s) - 2)
 
     def heading_at(self, s):
@@ -281,28 +284,37 @@ def footprints(window: Window, corners: np.ndarray, velocity: np.ndarray, max_la
     if m == 0 or v == 0:
         return Footprints(s_min, s_max, d_min, d_max, speed_along, near)
     mid = window.points[:, k_num // 2]  # (V, 2)
-    radius = np.where(window.valid, np.linalg.norm(window.points - mid[:, None], axis=-1), 0.0).max(1)
+    off = window.points - mid[:, None]
+    radius2 = np.where(window.valid, off[..., 0] ** 2 + off[..., 1] ** 2, 0.0).max(1)
     centres = corners.mean(1)
-    dist = np.linalg.norm(centres[None] - mid[:, None], axis=-1)  # (V, M)
-    pv, pm = np.nonzero(dist < (radius + max_lateral_m + 6.0)[:, None])
+    off = centres[None] - mid[:, None]  # (V, M, 2)
+    reach = np.sqrt(radius2) + max_lateral_m + 6.0
+    pv, pm = np.nonzero(off[..., 0] ** 2 + off[..., 1] ** 2 < (reach ** 2)[:, None])
     if len(pv) == 0:
         return Footprints(s_min, s_max, d_min, d_max, speed_along, near)
-    diff = corners[pm][:, :, None, :] - window.points[pv][:, None, :, :]  # (P, 4, K, 2)
-    d2 = np.einsum("pckx,pckx->pck", diff, diff)
-    d2 = np.where(window.valid[pv][:, None, :], d2, np.inf)
-    k = d2.argmin(-1)  # (P, 4)
-    rel = np.take_along_axis(diff, k[:, :, None, None], 2)[:, :, 0, :]  # (P, 4, 2)
+    # the sample nearest each box centre, then for each corner the sample its offset along the
+    # centre's tangent points to
+    diff = centres[pm][:, None, :] - window.points[pv]  # (P, K, 2)
+    d2 = np.where(window.valid[pv], diff[..., 0] ** 2 + diff[..., 1] ** 2, np.inf)
+    k_centre = d2.argmin(-1)  # (P,)
+    last = window.valid[pv].sum(1) - 1  # (P,)
+    spacing = WINDOW_STRIDE * CHAIN_SPACING_M
+    rel = corners[pm] - window.points[pv, k_centre][:, None, :]  # (P, 4, 2)
+    h = window.heading[pv, k_centre][:, None]
+    along = rel[..., 0] * np.cos(h) + rel[..., 1] * np.sin(h)
+    k = np.clip(k_centre[:, None] + np.rint(along / spacing).astype(np.int64), 0, last[:, None])  # (P, 4)
+    rel = corners[pm] - window.points[pv[:, None], k]
     h = window.heading[pv[:, None], k]
     c, sn = np.cos(h), np.sin(h)
     along = rel[..., 0] * c + rel[..., 1] * sn
     lat = -rel[..., 0] * sn + rel[..., 1] * c
     s = window.s[pv[:, None], k] + along
-    last = (window.valid.sum(1) - 1)[pv][:, None]
-    inside = ~(((k == 0) & (along < -1.5)) | ((k == last) & (along > 1.5)))
+    inside = ~(((k == 0) & (along < -1.5)) | ((k == last[:, None]) & (along > 1.5)))
     absd = np.abs(lat)
     s_min[pv, pm], s_max[pv, pm] = s.min(-1), s.max(-1)
     d_min[pv, pm], d_max[pv, pm] = lat.min(-1), lat.max(-1)
-    speed_along[pv, pm] = velocity[pm, 0] * c[:, 0] + velocity[pm, 1] * sn[:, 0]
+    hc = window.heading[pv, k_centre]
+    speed_along[pv, pm] = velocity[pm, 0] * np.cos(hc) + velocity[pm, 1] * np.sin(hc)
     near[pv, pm] = inside.all(-1) & (absd.min(-1) < max_lateral_m) & (absd.max(-1) < 2.0 * max_lateral_m)
     return Footprints(s_min, s_max, d_min, d_max, speed_along, near)
 
@@ -324,6 +336,8 @@ def obstacle_corners(x, y, yaw, vx, vy, length, width, kind) -> np.ndarray:
     pedestrian about to step into a lane already blocks it."""
     x, y, yaw, vx, vy, length, width = (np.asarray(a, dtype=np.float64) for a in (x, y, yaw, vx, vy, length, width))
     walk = (np.asarray(kind) == AgentKind.PEDESTRIAN) & (np.hypot(vx, vy) > 0.05)
+    if not walk.any():
+        return box_corners(x, y, yaw, length, width).reshape(-1, 4, 2)
     reach = np.where(walk, np.hypot(vx, vy) * PEDESTRIAN_LOOKAHEAD_S, 0.0)
     heading = np.where(walk, np.arctan2(vy, vx), yaw)
     # a walking pedestrian: a box along its velocity from where it is to where it will be
@@ -779,8 +793,9 @@ class Expert:
 
     def _grid(self, view: WorldView) -> np.ndarray:
         """Distances ahead (G,) at which the lateral plan is sampled."""
-        reach = max(view.ego_speed * self.config.horizon_steps * self.config.dt * 1.6 + 10.0, self.config.lookahead_m)
-        return np.arange(0.0, reach + 0.5, 0.5)
+        near = view.ego_speed * self.config.horizon_steps * self.config.dt * 1.2 + 5.0  # where the plan's poses lie
+        reach = max(near + 3.0, self.config.lookahead_m)
+        return np.concatenate([np.arange(0.0, near, 2.0), np.arange(near, reach + 4.0, 4.0)])
 
     def _lateral_plan(self, view: WorldView, s0: float, d0: float, slope0: float, d_target: np.ndarray):
         """Lateral offset (G,) and its slope (G,) over the grid: the target plus a tracking
@@ -788,18 +803,20 @@ class Expert:
         grid = self._grid(view)
         target_slope = np.gradient(d_target, grid)
         error, slope = d0 - d_target[0], slope0 - target_slope[0]
-        errors = np.empty_like(grid)
-        slopes = np.empty_like(grid)
+        errors = np.zeros_like(grid)
+        slopes = np.zeros_like(grid)
         errors[0], slopes[0] = error, slope
         v = view.ego_speed
-        settled = False
+        lat = self.config.lateral
+        max_step = max(0.1 * max(max(v, 2.0) * lat.settle_time_s, lat.min_settle_m), 0.5)  # accurate integration
         for g in range(1, len(grid)):
-            if settled:
-                errors[g], slopes[g] = 0.0, 0.0
-                continue
-            error, slope = lateral_step(error, slope, v, grid[g] - grid[g - 1], self.config.lateral)
+            if abs(error) < 1e-3 and abs(slope) < 1e-4:
+                break  # settled: the rest stays zero
+            ds = float(grid[g] - grid[g - 1])
+            n = max(1, math.ceil(ds / max_step))
+            for _ in range(n):
+                error, slope = lateral_step(error, slope, v, ds / n, self.config.lateral)
             errors[g], slopes[g] = error, slope
-            settled = abs(error) < 1e-3 and abs(slope) < 1e-4
         return grid, d_target + errors, target_slope + slopes
 
     # ---------------------------------------------------------------- longitudinal
@@ -862,8 +879,8 @@ class Expert:
         travelled = np.empty(cfg.horizon_steps)
         dist = 0.0
         for k in range(cfg.horizon_steps):
-            v0 = float(np.interp(dist, s_ahead, v0_at))
-            accel = float(idm_free_accel(v, v0, p))
+            v0 = max(float(np.interp(dist, s_ahead, v0_at)), 0.1)
+            accel = p.max_accel_mps2 * (1.0 - (v / v0) ** p.exponent) if v <= v0 else max(v0 - v, -3.0)
             brake = 0.0
             for o in obstacles:
                 gap = max(o.gap_m + o.speed_mps * k * cfg.dt - dist, 0.1)

@@ -364,7 +364,9 @@ def step_vehicles(network: LaneNetwork, vehicles: tuple[VehicleState, ...], occ:
     for i in active:
         v = vehicles[i]
         if v.next_change is not None:
-            candidates.append((i, v.path[v.next_change:_run_end(network, v.path, v.next_change)]))
+            # the change happens in the run's last lane, alongside the lane it changes into
+            if v.s >= network.chain(v.run).offset_of(v.run[-1]):
+                candidates.append((i, v.path[v.next_change:_run_end(network, v.path, v.next_change)]))
         elif (v.may_change_lanes and (step_index + i) % 10 == 0 and v.since_change_s > params.lane_change_cooldown_s
               and v.speed >= 3.0 and abs(v.d) < 0.3 and accel[i] < float(idm_free_accel(v.speed, v.desired_speed, params.idm)) - 0.3):
             for side in ("left", "right"):
