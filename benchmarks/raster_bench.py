@@ -91,7 +91,10 @@ def _time_frames(rasterizer, states: list[tuple[int, EgoState]], repeats: int) -
 def measure_raster(scene: Scene, start: int = 0, steps: int = 100, repeats: int = 3,
                    config: RasterConfig = RasterConfig()) -> dict:
     """Per-frame times (ms) of the cached rasterizer and of the naive baseline on the logged ego
-    states of steps [start, start + steps), and how many agent boxes each frame drew."""
+    states of steps [start, start + steps), and how many agent boxes each frame drew.
+
+    median/p90 are over all timed frames; `*_best_median_ms` first takes each frame's fastest of
+    the repeats, which filters out time slices lost to other processes on a shared machine."""
     stop = min(start + steps, scene.num_steps)
     if not 0 <= start < stop:
         raise ValueError(f"start must lie in [0, {scene.num_steps}) with steps >= 1, got start={start}, steps={steps}")
@@ -123,6 +126,8 @@ def measure_raster(scene: Scene, start: int = 0, steps: int = 100, repeats: int 
         "naive_median_ms": float(np.median(base)),
         "naive_p90_ms": float(np.percentile(base, 90)),
         "ratio_to_naive": float(np.median(ours) / np.median(base)),
+        "best_median_ms": float(np.median(ours.reshape(repeats, -1).min(0))),
+        "naive_best_median_ms": float(np.median(base.reshape(repeats, -1).min(0))),
     }
 
 
