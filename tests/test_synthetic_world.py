@@ -17,7 +17,10 @@ from planner_core.expert import LaneNetwork
 from planner_core.geometry import box_corners, boxes_overlap, points_in_polygon, project_to_polyline
 from planner_core.scene import AgentKind, Category, LightState, Scene
 from planner_core.sources.synthetic.families import Family, build_layout
+from planner_core.sources.synthetic.layout import (EgoSpawn, Layout, LightPhase, LightProgram, PedestrianSpawn,
+                                                   VehicleSpawn)
 from planner_core.sources.synthetic.world import make_scene, make_scene_from_id, simulate_layout
+from tests.handmade import two_lane_map
 
 SCENES_PER_FAMILY = 20
 FIRST_SEED = 1000  # training range: the evaluation suites stay unseen
@@ -193,20 +196,7 @@ def family_scenes(family: Family) -> list[Scene]:
     return [scene_of(family, FIRST_SEED + k) for k in range(SCENES_PER_FAMILY)]
 
 
-def available_families() -> list[Family]:
-    out = []
-    for family in Family:
-        try:
-            build_layout(family, FIRST_SEED)
-        except Exception as err:  # a family the road engineer has not landed yet
-            if "unknown family" in str(err) or isinstance(err, KeyError):
-                continue
-            raise
-        out.append(family)
-    return out
-
-
-FAMILIES = available_families()
+FAMILIES = list(Family)
 
 
 # --------------------------------------------------------------------------------------------
@@ -253,13 +243,11 @@ def test_follow_ego_makes_progress():
         assert progress > 10.0, f"{scene.id}: the ego moved only {progress:.1f} m"
 
 
-@pytest.mark.skipif(Family.LANECHANGE not in FAMILIES, reason="lanechange family not built yet")
 def test_lanechange_ego_ends_in_another_lane():
     moved = [lateral_move_from_start_lane(s) for s in family_scenes(Family.LANECHANGE)]
     assert all(m > 2.5 for m in moved), f"lateral moves {np.round(moved, 1)}"
 
 
-@pytest.mark.skipif(Family.NUDGE not in FAMILIES, reason="nudge family not built yet")
 def test_nudge_ego_passes_parked_car_with_lateral_shift():
     for scene in family_scenes(Family.NUDGE):
         parked = _parked_in_ego_path(scene)
@@ -271,13 +259,11 @@ def test_nudge_ego_passes_parked_car_with_lateral_shift():
         assert clearance >= 0.4, f"{scene.id}: passed the parked car {clearance:.2f} m away"
 
 
-@pytest.mark.skipif(Family.SLOWLEAD not in FAMILIES, reason="slowlead family not built yet")
 def test_slowlead_ego_overtakes_the_leader():
     for scene in family_scenes(Family.SLOWLEAD):
         assert _ahead_of(scene, _slow_leader(scene)), f"{scene.id}: the ego did not overtake"
 
 
-@pytest.mark.skipif(Family.INTERSECTION not in FAMILIES, reason="intersection family not built yet")
 def test_intersection_ego_enters_or_waits_at_red():
     scenes = family_scenes(Family.INTERSECTION)
     entered = [entered_intersection(s) for s in scenes]
@@ -305,3 +291,63 @@ def test_simulation_of_one_scene_is_fast():
     start = time.perf_counter()
     simulate_layout(layout, "timed", 0)
     assert time.perf_counter() - start < 2.0  # typically well under 0.5 s; slack for loaded CI machines
+
+
+# --------------------------------------------------------------------------------------------
+# Traffic on a hand-made layout: tests.handmade.two_lane_map, lanes 1 (y = 0) and 2 (y = 3.5)
+# eastbound from x = -50 to 250 m, a light on lane 1 with its stop line at x = 200 m
+# --------------------------------------------------------------------------------------------
+
+
+def handmade_layout(vehicles=(), pedestrians=(), light: LightState = LightState.GREEN, ego_lane: int = 2,
+                    ego_s0: float = 10.0, ego_speed: float = 8.0) -> Layout:
+    program = LightProgram(cycle_s=100.0, phases=((LightPhase(0.0, 100.0, light),),))
+    return Layout("handmade", Category.LANE_FOLLOWING, two_lane_map(light_on_lane_1=True), program,
+                  EgoSpawn((ego_lane,), ego_s0, ego_speed, ego_speed), tuple(vehicles), (), tuple(pedestrians))
+
+
+def test_traffic_changes_lanes_where_its_path_demands_smoothly():
+    car = VehicleSpawn((2, 1), s0_m=60.0, speed_mps=10.0, desired_speed_mps=10.0)
+    scene = simulate_layout(handmade_layout([car], ego_lane=1, ego_s0=0.0, ego_speed=6.0), "handmade-0", 0)
+    a = scene.agents
+    y, yaw = a.y[a.valid[:, 0], 0], a.yaw[a.valid[:, 0], 0]
+    assert y[0] == pytest.approx(3.5) and abs(y[-1]) < 0.05
+    moving = np.flatnonzero((y < 3.45) & (y > 0.05))
+    assert 2.5 <= (moving[-1] - moving[0]) * 0.1 <= 5.0
+    # yaw = lane heading + the lateral rate: it matches the direction the car moves in
+    dx, dy = np.diff(a.x[a.valid[:, 0], 0]), np.diff(y)
+    assert np.allclose(np.arctan2(dy, dx), yaw[:-1], atol=0.02)
+    assert np.abs(yaw).max() < 0.2
+
+
+def test_traffic_stops_at_a_red_light_and_goes_at_green():
+    car = VehicleSpawn((1,), s0_m=150.0, speed_mps=10.0, desired_speed_mps=10.0)
+    red = simulate_layout(handmade_layout([car], light=LightState.RED), "handmade-1", 0)
+    green = simulate_layout(handmade_layout([car], light=LightState.GREEN), "handmade-2", 0)
+    front = red.agents.x[:, 0] + red.agents.length[:, 0] / 2
+    assert front.max() < 200.0 and np.hypot(red.agents.vx[-1, 0], red.agents.vy[-1, 0]) < 0.05
+    assert 200.0 - front[-1] < 3.0
+    assert not green.agents.valid[-1, 0], "at green it drives on and leaves the map"
+
+
+def test_traffic_follows_the_ego_without_rear_ending_it():
+    # the ego stops at the red light; a faster car behind it in the same lane must stop behind
+    car = VehicleSpawn((1,), s0_m=60.0, speed_mps=12.0, desired_speed_mps=14.0, may_change_lanes=False)
+    scene = simulate_layout(handmade_layout([car], light=LightState.RED, ego_lane=1, ego_s0=170.0), "handmade-3", 0)
+    assert len(ego_collision_steps(scene)) == 0
+    gap = (scene.ego.x - scene.ego.length / 2) - (scene.agents.x[:, 0] + scene.agents.length[:, 0] / 2)
+    assert gap.min() > 1.0
+    assert scene.ego.speed[-1] < 0.05
+
+
+def test_pedestrians_exist_only_while_they_walk():
+    path = np.array([[150.0, -4.0], [150.0, 8.0]])
+    ped = PedestrianSpawn(path, speed_mps=1.5, start_s=2.0)
+    scene = simulate_layout(handmade_layout(pedestrians=[ped], ego_s0=0.0), "handmade-4", 0)
+    valid = scene.agents.valid[:, 0]
+    assert scene.agents.kind[0] == AgentKind.PEDESTRIAN
+    assert not valid[:20].any() and valid[20]
+    walked = np.flatnonzero(valid)
+    assert (walked[-1] - walked[0]) * 0.1 == pytest.approx(12.0 / 1.5, abs=0.2)
+    assert not valid[-1]
+    assert np.allclose(scene.agents.length[valid, 0], 0.6) and np.allclose(scene.agents.width[valid, 0], 0.6)

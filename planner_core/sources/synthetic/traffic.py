@@ -41,7 +41,7 @@ from planner_core.expert import (
     obstacle_corners,
 )
 from planner_core.geometry import box_corners, boxes_overlap, polyline_arclength, wrap_angle
-from planner_core.scene import AgentKind, LightState
+from planner_core.scene import AgentKind
 from planner_core.sources.synthetic.layout import PedestrianSpawn, VehicleSpawn
 
 PEDESTRIAN_SIZE_M = 0.6
@@ -224,10 +224,10 @@ def occupancy(network: LaneNetwork, vehicles: tuple[VehicleState, ...], others: 
 
 
 def _accelerations(network: LaneNetwork, vehicles: list[VehicleState], which: list[int], occ: Occupancy,
-                   lights: np.ndarray, params: TrafficParams) -> np.ndarray:
+                   lights: np.ndarray, params: TrafficParams, obey_stops: bool = True) -> np.ndarray:
     """IDM accelerations (len(which),) of vehicles on their current chains against everything
-    ahead in their corridors, red or stoppable-yellow stop lines, and the end of a lane they
-    have to leave. Batched over vehicles."""
+    ahead in their corridors and (obey_stops) red or stoppable-yellow stop lines and the end of
+    a lane they have to leave. Batched over vehicles."""
     if not which:
         return np.zeros(0)
     p = params.idm
@@ -259,6 +259,8 @@ def _accelerations(network: LaneNetwork, vehicles: list[VehicleState], which: li
         inter = idm_interaction(speed[:, None], np.where(hit, gaps, 1.0), lead_v, s0, p)
         accel = accel - np.where(hit, inter, 0.0).max(1)
     for j, (v, chain) in enumerate(zip(vs, chains)):
+        if not obey_stops:
+            break
         stop_gaps = []
         for end_s, light_id in network.stops_on(chain):
             gap = end_s - front[j]
@@ -301,7 +303,8 @@ def _gap_checks(network: LaneNetwork, vehicles: list[VehicleState], candidates: 
     if not candidates:
         return []
     p = params.idm
-    chains = [network.chain(run) for _, run in candidates]
+    # the target lanes with the lane before them, so that followers still behind it count
+    chains = [network.chain(tuple(network.predecessors[run[0]][:1]) + run) for _, run in candidates]
     s = np.array([float(chain.project(occ.vehicle_poses[i, None, :2])[0][0]) for (i, _), chain in zip(candidates, chains)])
     num = int(np.ceil((50.0 + params.lookahead_m) / (WINDOW_STRIDE * CHAIN_SPACING_M))) + 1
     fp = footprints(chain_windows(chains, s - 50.0, num), occ.corners, occ.velocity)
@@ -359,7 +362,12 @@ def step_vehicles(network: LaneNetwork, vehicles: tuple[VehicleState, ...], occ:
     vehicles = list(vehicles)
     active = [i for i, v in enumerate(vehicles) if v.active]
     accel = dict(zip(active, _accelerations(network, vehicles, active, occ, lights, params)))
-    # lane changes: demanded by the path, or (MOBIL, each vehicle once a second) worth it
+    # lane changes: demanded by the path, or (MOBIL, each vehicle once a second) worth it; MOBIL
+    # weighs car following only: a red light is no reason to change lanes
+    mobil = [i for i in active if vehicles[i].next_change is None and vehicles[i].may_change_lanes
+             and (step_index + i) % 10 == 0 and vehicles[i].since_change_s > params.lane_change_cooldown_s
+             and vehicles[i].speed >= 3.0 and abs(vehicles[i].d) < 0.3]
+    following = dict(zip(mobil, _accelerations(network, vehicles, mobil, occ, lights, params, obey_stops=False)))
     candidates: list[tuple[int, tuple[int, ...]]] = []
     for i in active:
         v = vehicles[i]
@@ -367,8 +375,7 @@ def step_vehicles(network: LaneNetwork, vehicles: tuple[VehicleState, ...], occ:
             # the change happens in the run's last lane, alongside the lane it changes into
             if v.s >= network.chain(v.run).offset_of(v.run[-1]):
                 candidates.append((i, v.path[v.next_change:_run_end(network, v.path, v.next_change)]))
-        elif (v.may_change_lanes and (step_index + i) % 10 == 0 and v.since_change_s > params.lane_change_cooldown_s
-              and v.speed >= 3.0 and abs(v.d) < 0.3 and accel[i] < float(idm_free_accel(v.speed, v.desired_speed, params.idm)) - 0.3):
+        elif i in following and following[i] < float(idm_free_accel(v.speed, v.desired_speed, params.idm)) - 0.3:
             for side in ("left", "right"):
                 alt = _parallel_path(network, v, side)
                 if alt is not None:
@@ -379,7 +386,7 @@ def step_vehicles(network: LaneNetwork, vehicles: tuple[VehicleState, ...], occ:
         if not res.safe:
             continue
         mandatory = v.next_change is not None
-        gain = np.inf if mandatory else res.accel_there - accel[i] + params.mobil_politeness * res.follower_accel_change
+        gain = np.inf if mandatory else res.accel_there - following[i] + params.mobil_politeness * res.follower_accel_change
         if (mandatory or gain > params.mobil_threshold_mps2) and (i not in best or gain > best[i][0]):
             best[i] = (gain, run, mandatory)
     changed = []
