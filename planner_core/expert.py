@@ -694,9 +694,12 @@ class Expert:
         return lane, "keep"
 
     def _wants_overtake(self, view: WorldView, lane: int, here: "_Frame") -> bool:
-        """A very slow leader close ahead in the ego's lane that cannot be nudged around."""
+        """A very slow leader close ahead in the ego's lane that cannot be nudged around, away
+        from junctions (a car queued at a light is no slow leader)."""
         cfg = self.config
         fp = here.fp
+        if self._junction_ahead(view, here.chain, here.s, cfg.overtake_lookahead_m + 60.0):
+            return False
         half = view.ego_width / 2.0 + cfg.corridor_margin_m
         front = here.s + view.ego_length / 2.0
         ahead = fp.near & (fp.d_min < half) & (fp.d_max > -half) & (fp.s_min > front) \
@@ -710,6 +713,18 @@ class Expert:
             return True
         # a parked car we can nudge past needs no lane change
         return self._nudge_offset(view, view.network.lanes[lane].width, fp.d_min[i], fp.d_max[i], lane) is None
+
+    def _junction_ahead(self, view: WorldView, chain: Chain, s0: float, within_m: float) -> bool:
+        """Whether a junction lane or a stop line lies on the chain within `within_m` ahead."""
+        net = view.network
+        for lane_id, start in zip(chain.lane_ids, chain.lane_start_s):
+            if start > s0 + within_m:
+                break
+            if chain.lane_end_s(lane_id) < s0:
+                continue
+            if net.raw[lane_id].is_intersection or lane_id in net.stop_lines:
+                return True
+        return False
 
     def _gap_acceptable(self, view: WorldView, target: int, route: tuple[int, ...], corners, velocity) -> bool:
         """Whether the ego may move into `target`: nothing alongside, a safe gap to the vehicle
