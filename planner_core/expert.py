@@ -375,6 +375,7 @@ class LaneNetwork:
         self.stop_lines: dict[int, StopLine] = {sl.lane_id: sl for sl in map_data.stop_lines}
         self._chains: dict[tuple[int, ...], Chain] = {}
         self._stop_s: dict[int, float] = {}  # where along its lane each stop line is
+        self._stops: dict[tuple[int, ...], tuple[tuple[float, int], ...]] = {}
         for sl in map_data.stop_lines:
             s_stop, _, _ = self.chain((sl.lane_id,)).project(sl.points.mean(0)[None])
             self._stop_s[sl.lane_id] = float(np.clip(s_stop[0], 0.0, self.lanes[sl.lane_id].length))
@@ -451,9 +452,13 @@ class LaneNetwork:
 
     def stops_on(self, chain: Chain) -> tuple[tuple[float, int], ...]:
         """(arc length, light id) of the signalised stop lines at the ends of a chain's lanes."""
-        return tuple((chain.offset_of(lane_id) + self._stop_s[lane_id], self.stop_lines[lane_id].light_id)
-                     for lane_id in chain.lane_ids
-                     if lane_id in self.stop_lines and self.stop_lines[lane_id].light_id is not None)
+        cached = self._stops.get(chain.lane_ids)
+        if cached is None:
+            cached = tuple((chain.offset_of(lane_id) + self._stop_s[lane_id], self.stop_lines[lane_id].light_id)
+                           for lane_id in chain.lane_ids
+                           if lane_id in self.stop_lines and self.stop_lines[lane_id].light_id is not None)
+            self._stops[chain.lane_ids] = cached
+        return cached
 
     def neighbours(self, lane_id: int) -> tuple[int | None, int | None]:
         lane = self.raw[lane_id]

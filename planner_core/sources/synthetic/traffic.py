@@ -47,8 +47,13 @@ from planner_core.sources.synthetic.layout import PedestrianSpawn, VehicleSpawn
 PEDESTRIAN_SIZE_M = 0.6
 
 
+class TrafficError(ValueError):
+    """A road user the traffic model cannot drive (e.g. a lane path that is not connected)."""
+
+
 @dataclass(frozen=True)
 class TrafficParams:
+    """How traffic drives: IDM and lateral control as the expert's, MOBIL lane-change rules."""
     idm: IdmParams = field(default_factory=IdmParams)
     lateral: LateralParams = field(default_factory=LateralParams)
     max_accel_mps2: float = 2.0
@@ -104,6 +109,9 @@ class VehicleState:
 
 @dataclass(frozen=True)
 class PedestrianState:
+    """A pedestrian `progress_m` along its path (P, 2) with cumulative arc length path_s (P,);
+    present from start_s (scene seconds) until it reaches the path's end."""
+
     path: np.ndarray  # (P, 2)
     path_s: np.ndarray  # (P,)
     speed: float
@@ -139,7 +147,7 @@ def init_vehicle(network: LaneNetwork, spawn: VehicleSpawn) -> VehicleState:
     for a, b in zip(spawn.lane_path[:-1], spawn.lane_path[1:]):
         lane = network.raw[a]
         if b not in lane.successors and b not in (lane.left_neighbour, lane.right_neighbour):
-            raise ValueError(f"vehicle lane path {spawn.lane_path}: lane {b} neither follows nor neighbours lane {a}")
+            raise TrafficError(f"vehicle lane path {spawn.lane_path}: lane {b} neither follows nor neighbours lane {a}")
     path = tuple(spawn.lane_path)
     return VehicleState(path, 0, _run_end(network, path, 0), float(spawn.s0_m), 0.0, 0.0, float(spawn.speed_mps),
                         float(spawn.desired_speed_mps), float(spawn.length_m), float(spawn.width_m),
