@@ -1,0 +1,423 @@
+"""Ground-truth heatmaps against hand-computed pixels, and their invariants over random scenes.
+
+Default grid: 128 x 128 px at 0.5 m/px, ego at column 32, row 64 heading along +col, its left
+(+y) up (-row): the ego-frame point (x, y) is pixel (64 - 2 y, 32 + 2 x). The hand-made road
+(tests/handmade.py) runs east along y in [-1.75, 5.25] m: lane 1 at y = 0, lane 2 at y = 3.5.
+The ego drives lane 1 at `ego_speed` from x = 0, so at step t its goal (t + 20) lies 2 s *
+ego_speed metres ahead on row 64.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from handmade import straight_lane, straight_scene
+from planner_core.bev import BevConfig
+from planner_core.geometry import box_corners, points_in_polygon
+from planner_core.raster import Rasterizer
+from planner_core.scene import EgoState, MapData, Route
+from planner_core.targets import (
+    TARGET_CONFIGS,
+    Composition,
+    LossRegion,
+    PatchConfig,
+    SigmaRule,
+    TargetBuilder,
+    TargetConfig,
+    TargetError,
+    TargetLoss,
+    build_target,
+    build_target_from_raster,
+    kernel_radius_px,
+    splat_kernels,
+    target_config,
+)
+
+BEV = BevConfig()
+ROAD_ROWS = (54, 68)  # rows whose pixels lie wholly on the hand-made road: y from 5.0 down to -1.5 m
+ALL = tuple(TARGET_CONFIGS.values())
+ROAD_CONFIGS = (TARGET_CONFIGS["M2c"], TARGET_CONFIGS["M2d"])
+GOAL_CONFIGS = (TARGET_CONFIGS["M2a"], TARGET_CONFIGS["M2b"])
+
+
+def road_mask() -> np.ndarray:
+    mask = np.zeros(BEV.shape, bool)
+    mask[ROAD_ROWS[0]:ROAD_ROWS[1]] = True
+    return mask
+
+
+def px(x: float, y: float) -> tuple[int, int]:
+    """The pixel of an ego-frame point on the default grid (exact for multiples of 0.5 m)."""
+    return int(round(64 - 2 * y)), int(round(32 + 2 * x))
+
+
+def target(scene, t: int, config: TargetConfig, road: np.ndarray | None = None, rotation: float = 0.0):
+    frame = BEV.frame(scene.ego.pose(t), rotation)
+    return build_target(scene, t, frame, road_mask() if road is None else road, config)
+
+
+# --- hand-computed pixels -----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("config", ALL, ids=lambda c: c.name)
+def test_goal_pixel_is_one(config):
+    scene = straight_scene(ego_speed=10.0)  # goal 20 m ahead at t + 20
+    tg = target(scene, 10, config)
+    assert tg.goal_pixel == px(20.0, 0.0) == (64, 72)
+    np.testing.assert_allclose(tg.goal_px, [64.0, 72.0], atol=1e-9)
+    np.testing.assert_allclose(tg.goal_ego_m, [20.0, 0.0], atol=1e-9)
+    assert tg.heatmap[64, 72] == 1.0 and tg.positive[64, 72] == 1.0
+    assert tg.heatmap.max() == 1.0 and tg.heatmap.dtype == np.float32
+
+
+def test_kernel_values_follow_the_gaussian_with_a_square_3_sigma_cut():
+    k = splat_kernels(np.array([[20, 30]]), 2.0, (64, 64))
+    assert kernel_radius_px(2.0) == 6
+    assert k[20, 30] == 1.0
+    assert k[20, 33] == pytest.approx(np.exp(-9 / 8))
+    assert k[23, 34] == pytest.approx(np.exp(-25 / 8))
+    assert k[26, 36] == pytest.approx(np.exp(-72 / 8))  # the square's corner is kept
+    assert k[27, 30] == 0.0 and k[20, 37] == 0.0 and k[13, 30] == 0.0  # 7 px away: cut
+    assert np.count_nonzero(k) == 13 * 13
+
+
+def test_goal_pixel_rounds_the_sub_pixel_goal_half_up():
+    scene = straight_scene(ego_speed=10.1)  # goal 20.2 m ahead: col 72.4
+    tg = target(scene, 10, TARGET_CONFIGS["M2d"])
+    assert tg.goal_px[1] == pytest.approx(72.4) and tg.goal_pixel == (64, 72)
+    scene = straight_scene(ego_speed=10.125)  # 20.25 m: col 72.5 rounds up
+    assert target(scene, 10, TARGET_CONFIGS["M2d"]).goal_pixel == (64, 73)
+
+
+@pytest.mark.parametrize("config", ALL, ids=lambda c: c.name)
+def test_road_pixel_beyond_3_sigma_of_every_kernel_is_base_or_zero(config):
+    agent = (40.0, 3.5, 0.0, 5.0)  # lane 2, ahead: its kernel is 40 m ahead of the goal at t + 20
+    scene = straight_scene(ego_speed=10.0, agents=[agent])
+    tg = target(scene, 0, config)
+    row, col = px(-10.0, 3.5)  # lane 2, behind the ego
+    assert tg.road_mask[row, col] or config.composition is Composition.GOAL_ONLY
+    expected = 0.5 if config.composition is Composition.ROAD_AND_AGENTS else 0.0
+    assert tg.heatmap[row, col] == expected
+    assert tg.positive[row, col] == 0.0 and tg.negative[row, col] == 0.0
+
+
+@pytest.mark.parametrize("config", ROAD_CONFIGS, ids=lambda c: c.name)
+def test_off_road_pixel_is_zero_even_under_the_goal_kernel(config):
+    tg = target(straight_scene(ego_speed=10.0), 10, config)
+    row, col = px(20.0, -2.5)  # the road ends at y = -1.75; 1.5 px of kernel is 5 px below the goal
+    assert not tg.road_mask[row, col] and tg.positive[row, col] > 0.5 * np.exp(-25 / (2 * tg.sigma_px**2))
+    assert tg.heatmap[row, col] == 0.0
+    assert (tg.heatmap[~tg.road_mask] == 0).all()
+
+
+@pytest.mark.parametrize("config", ROAD_CONFIGS, ids=lambda c: c.name)
+def test_negative_kernel_centre_is_zero_when_alone_on_the_road(config):
+    scene = straight_scene(ego_speed=10.0, agents=[(30.0, 3.5, 0.0, 5.0)])  # at t + 20: x = 40 m, lane 2
+    tg = target(scene, 0, config)
+    row, col = px(40.0, 3.5)  # seen from the ego at t = 0
+    assert list(tg.negative_agents) == [0] and tuple(tg.negative_px[0]) == (row, col)
+    assert tg.negative[row, col] == 1.0 and tg.positive[row, col] == 0.0
+    assert tg.heatmap[row, col] == 0.0
+    r = kernel_radius_px(config.negative_sigma_px)
+    assert tg.heatmap[row, col + r + 1] == 0.5 and 0.0 < tg.heatmap[row, col + r] < 0.5
+
+
+def test_overlapping_kernels_stay_in_0_1():
+    agents = [(20.0, 0.5, 0.0, 10.0), (20.5, -0.5, 0.0, 10.0), (19.0, 0.0, 0.0, 10.0), (21.0, 1.0, 0.0, 10.0)]
+    scene = straight_scene(ego_speed=10.0, agents=agents)
+    for config in ALL:
+        tg = target(scene, 0, config)
+        assert tg.negative.max() > 1.0 or config.composition is Composition.GOAL_ONLY  # the sum overlaps
+        assert tg.heatmap.min() >= 0.0 and tg.heatmap.max() <= 1.0
+        assert tg.positive.min() >= 0.0 and tg.positive.max() <= 1.0
+
+
+def test_heatmap_is_the_documented_composition():
+    scene = straight_scene(ego_speed=10.0, agents=[(12.0, 3.5, 0.0, 10.0), (25.0, 0.0, 0.0, 4.0)])
+    road = road_mask()
+    for config in ALL:
+        tg = target(scene, 0, config, road)
+        if config.composition is Composition.ROAD_AND_AGENTS:
+            expected = np.clip(0.5 + 0.5 * tg.positive - 0.5 * tg.negative, 0, 1) * road
+        else:
+            expected = tg.positive
+            assert (tg.negative == 0).all() and tg.road_mask.all() and len(tg.negative_agents) == 0
+        np.testing.assert_allclose(tg.heatmap, expected, atol=1e-6)
+
+
+# --- adaptive sigma -----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("config", [TARGET_CONFIGS["M2b"], TARGET_CONFIGS["M2d"]], ids=lambda c: c.name)
+def test_adaptive_sigma_is_5_with_nothing_nearby(config):
+    assert target(straight_scene(ego_speed=10.0), 10, config).sigma_px == 5.0
+    far = straight_scene(ego_speed=10.0, agents=[(60.0, 3.5, 0.0, 10.0)])
+    assert target(far, 0, config).sigma_px == 5.0
+
+
+@pytest.mark.parametrize("agent_y, sigma", [(6.2, 3.0), (3.6, 1.0), (11.2, 5.0), (8.4, 4.0)])
+def test_adaptive_sigma_shrinks_when_a_future_footprint_sits_next_to_the_goal(agent_y, sigma):
+    """An agent alongside the goal at t + 20, its 2 m wide box from y - 1 to y + 1: the nearest
+    footprint pixel is the first row whose centre has y >= agent_y - 1, k = ceil(2 (y - 1)) rows
+    above the goal; the largest sigma in 1..5 with floor(3 sigma) < k wins. y = 6.2: k = 11, 3 px
+    (9 < 11, 12 >= 11); y = 3.6: k = 6, only 1 px; y = 11.2: k = 21, 5 px; y = 8.4: k = 15, 4 px."""
+    scene = straight_scene(ego_speed=10.0, agents=[(0.0, agent_y, 0.0, 10.0)])
+    for name in ("M2b", "M2d"):
+        assert target(scene, 0, TARGET_CONFIGS[name]).sigma_px == sigma
+    assert target(scene, 0, TARGET_CONFIGS["M2c"]).sigma_px == TARGET_CONFIGS["M2c"].fixed_sigma_px
+
+
+def test_adaptive_sigma_falls_back_to_the_smallest_when_a_footprint_covers_the_goal():
+    scene = straight_scene(ego_speed=10.0, agents=[(0.0, 0.5, 0.0, 10.0)])  # on the goal at t + 20
+    tg = target(scene, 0, TARGET_CONFIGS["M2d"])
+    assert tg.sigma_px == 1.0 and tg.heatmap[tg.goal_pixel] < 1.0  # the agent's negative kernel sits there
+
+
+def test_adaptive_sigma_sees_boxes_smaller_than_a_pixel():
+    scene = straight_scene(ego_speed=10.0, agents=[(20.25, 4.25, np.pi / 4, 0.0)])
+    scene = scene.replace(agents=dataclasses.replace(scene.agents, length=np.full_like(scene.agents.length, 0.3),
+                                                     width=np.full_like(scene.agents.width, 0.3)))
+    # a 0.3 m square turned 45 degrees between four pixel centres, 8 rows above the goal: the pixel
+    # its centre falls in blocks sigma 3 (radius 9), though no pixel centre lies in the box
+    assert target(scene, 0, TARGET_CONFIGS["M2d"]).sigma_px == 2.0
+
+
+# --- followers ----------------------------------------------------------------------------------
+
+
+def test_follower_behind_in_the_same_lane_gets_no_negative_kernel_but_the_next_lane_does():
+    follower, beside = (-10.0, 0.0, 0.0, 10.0), (-5.0, 3.5, 0.0, 10.0)  # at t = 10: 10 and 5 m behind
+    scene = straight_scene(ego_speed=10.0, agents=[follower, beside])
+    for config in ROAD_CONFIGS:
+        tg = target(scene, 10, config)
+        assert list(tg.followers) == [0] and list(tg.negative_agents) == [1]
+        assert tg.negative[px(10.0, 0.0)] == 0.0  # where the follower will be at t + 20
+        assert tg.negative[px(15.0, 3.5)] == 1.0
+        assert list(tg.footprint_agents) == [0, 1]  # both still count for the adaptive sigma
+
+
+def test_agents_ahead_or_oncoming_are_not_followers():
+    agents = [(15.0, 0.0, 0.0, 5.0), (-10.0, 0.0, np.pi, 1.0)]  # leader; wrong-way agent behind in lane 1
+    scene = straight_scene(ego_speed=10.0, agents=agents)
+    tg = target(scene, 0, TARGET_CONFIGS["M2d"])
+    assert len(tg.followers) == 0 and list(tg.negative_agents) == [0, 1]
+
+
+def test_follower_on_the_lane_before_the_ego_lane_counts_as_own_lane():
+    """Lane 1 split at x = 15 m into lanes 10 (before) and 11 (after); the ego at x = 20 m on
+    lane 11, a follower at x = 8 m on lane 10, another at x = 8 m beside it on lane 2."""
+    base = straight_scene(ego_speed=10.0, agents=[(-12.0, 0.0, 0.0, 10.0), (-12.0, 3.5, 0.0, 10.0)])
+    lane10 = straight_lane(10, 0.0, x0=-50.0, x1=15.0, successors=(11,), left_neighbour=2)
+    lane11 = straight_lane(11, 0.0, x0=15.0, x1=250.0, left_neighbour=2)
+    lane2 = dataclasses.replace(base.map.lanes[1], right_neighbour=None)
+    split = MapData(lanes=(lane10, lane11, lane2), drivable_areas=base.map.drivable_areas)
+    scene = base.replace(map=split, route=Route(lane_ids=(10, 11), polyline=lane11.centreline))
+    tg = target(scene, 20, TARGET_CONFIGS["M2d"])
+    assert list(tg.followers) == [0] and list(tg.negative_agents) == [1]
+
+
+def test_followers_without_a_lane_map_use_the_lateral_rule():
+    agents = [(-10.0, 1.0, 0.0, 10.0), (-10.0, 2.0, 0.0, 10.0), (-10.0, 0.0, 0.6, 0.0)]
+    scene = straight_scene(ego_speed=10.0, agents=agents)
+    scene = scene.replace(map=MapData(drivable_areas=scene.map.drivable_areas), route=None)
+    tg = target(scene, 10, TARGET_CONFIGS["M2d"])
+    # 1.0 m to the side: own lane; 2.0 m: beyond 1.75; heading 0.6 rad: beyond 30 degrees
+    assert list(tg.followers) == [0] and list(tg.negative_agents) == [1, 2]
+
+
+# --- borders, patch, weights --------------------------------------------------------------------
+
+
+def test_kernels_at_the_raster_border_are_clipped_never_wrapped():
+    scene = straight_scene(ego_speed=23.75)  # goal 47.5 m ahead: col 127, the last column
+    tg = target(scene, 10, TARGET_CONFIGS["M2a"])
+    assert tg.goal_pixel == (64, 127) and tg.positive[64, 127] == 1.0
+    r = kernel_radius_px(tg.sigma_px)
+    assert tg.positive[64 + r, 127 - r] > 0.0
+    assert (tg.positive[:, :127 - r] == 0).all()  # a wrapped tail would land in the first columns
+    assert np.count_nonzero(tg.positive) == (2 * r + 1) * (r + 1)
+
+    beyond = target(straight_scene(ego_speed=30.0), 10, TARGET_CONFIGS["M2d"])  # goal 60 m ahead: col 152
+    assert beyond.goal_pixel == (64, 152) and (beyond.positive == 0).all()
+    assert set(np.unique(beyond.heatmap)) <= {0.0, 0.5}
+
+    corner = splat_kernels(np.array([[0, 0], [127, 127], [-3, 130]]), 2.0, (128, 128))
+    assert corner[0, 0] == 1.0 and corner[127, 127] == 1.0
+    assert np.count_nonzero(corner) == 2 * 7 * 7 + 4 * 4  # (-3, 130) reaches rows 0..3, cols 124..127
+    assert corner[0, 124] == pytest.approx(np.exp(-(9 + 36) / 8))
+
+
+def test_default_patch_is_the_reachable_region_ahead():
+    cfg = PatchConfig()
+    assert cfg.pixel_box(BEV) == (32, 24, 97, 113)  # rows 64 -+ 32, cols 32 - 8 .. 32 + 80
+    tg = target(straight_scene(), 10, TARGET_CONFIGS["M2d"])
+    assert tg.patch == (32, 24, 97, 113)
+    assert tg.patch_mask.sum() == 65 * 89 and tg.patch_mask[32:97, 24:113].all()
+    for name in ("M2a", "M2b", "M2c"):
+        other = target(straight_scene(), 10, TARGET_CONFIGS[name])
+        assert other.patch == (0, 0, 128, 128) and other.patch_mask.all()
+    assert PatchConfig(behind_m=100.0, ahead_m=100.0, half_width_m=100.0).pixel_box(BEV) == (0, 0, 128, 128)
+
+
+def test_hourglass_weight_is_0_6_exactly_where_the_target_is_0_5():
+    scene = straight_scene(ego_speed=10.0, agents=[(12.0, 3.5, 0.0, 10.0), (25.0, 0.0, 0.0, 4.0)])
+    for config in ROAD_CONFIGS:
+        tg = target(scene, 0, config)
+        relaxed = tg.heatmap == 0.5
+        assert relaxed.sum() > 1000
+        assert (tg.loss_weight[relaxed] == np.float32(0.6)).all() and (tg.loss_weight[~relaxed] == 1.0).all()
+    for config in GOAL_CONFIGS:
+        assert (target(scene, 0, config).loss_weight == 1.0).all()
+
+
+# --- frames, rasters, configs -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("t", [-1, 161, 181, 1000])
+def test_frames_without_a_2_s_future_name_the_valid_frames(t):
+    scene = straight_scene(num_steps=181)
+    with pytest.raises(TargetError, match=r"valid frames are 0\.\.160"):
+        build_target(scene, t, BEV.frame(scene.ego.pose(0)), None, TARGET_CONFIGS["M2d"])
+    assert target(straight_scene(num_steps=181), 160, TARGET_CONFIGS["M2d"]).t == 160
+
+
+def test_a_scene_too_short_for_any_target_says_so():
+    scene = straight_scene(num_steps=15)
+    with pytest.raises(TargetError, match="no frame has one"):
+        build_target(scene, 0, BEV.frame(scene.ego.pose(0)), None, TARGET_CONFIGS["M2a"])
+
+
+def test_road_mask_from_the_raster_matches_the_hand_computed_road():
+    scene = straight_scene(ego_speed=10.0)
+    raster = Rasterizer(scene).rasterize(10, EgoState.from_log(scene.ego, 10, 10))
+    tg = build_target_from_raster(scene, 10, raster, TARGET_CONFIGS["M2d"])
+    np.testing.assert_array_equal(tg.road_mask, road_mask())
+    assert tg.heatmap[64, 72] == 1.0
+
+
+def test_a_scene_without_a_map_counts_every_pixel_as_road():
+    scene = straight_scene(ego_speed=10.0).replace(map=MapData(), route=None)
+    raster = Rasterizer(scene).rasterize(10, EgoState.from_log(scene.ego, 10, 10))
+    tg = build_target_from_raster(scene, 10, raster, TARGET_CONFIGS["M2d"])
+    assert tg.road_mask.all() and tg.heatmap[0, 0] == 0.5
+
+
+def test_rotated_frame_moves_the_goal_with_the_map():
+    scene = straight_scene(ego_speed=10.0)
+    tg = target(scene, 10, TARGET_CONFIGS["M2d"], road=np.ones(BEV.shape, bool), rotation=np.pi / 2)
+    # the frame's +col axis points 90 degrees left of the ego: the goal 20 m ahead is 40 px below
+    assert tg.goal_pixel == (104, 32) and tg.heatmap[104, 32] == 1.0
+    np.testing.assert_allclose(tg.goal_ego_m, [20.0, 0.0], atol=1e-9)
+
+
+def test_bad_inputs_raise_clear_errors():
+    scene = straight_scene()
+    with pytest.raises(TargetError, match="road_mask must be shaped"):
+        target(scene, 10, TARGET_CONFIGS["M2d"], road=np.ones((64, 64), bool))
+    with pytest.raises(TargetError, match="valid: M2a, M2b, M2c, M2d"):
+        target_config("M3")
+    assert target_config("M2c") is TARGET_CONFIGS["M2c"]
+    with pytest.raises(TargetError, match="sigma_rule must be a SigmaRule"):
+        TargetConfig("x", Composition.GOAL_ONLY, "adaptive", TargetLoss.L2, LossRegion.WHOLE_IMAGE)
+    with pytest.raises(TargetError, match="sigma_candidates_px must be increasing"):
+        dataclasses.replace(TARGET_CONFIGS["M2d"], sigma_candidates_px=(3.0, 2.0))
+    with pytest.raises(TargetError, match="fixed_sigma_px"):
+        dataclasses.replace(TARGET_CONFIGS["M2a"], fixed_sigma_px=0.0)
+    with pytest.raises(TargetError, match="whole number of steps"):
+        TargetBuilder(scene).build(10, BEV.frame(scene.ego.pose(10)), None,
+                                   dataclasses.replace(TARGET_CONFIGS["M2a"], horizon_s=2.05))
+    with pytest.raises(TargetError, match="patch ahead_m"):
+        PatchConfig(ahead_m=-1.0)
+
+
+def test_configs_are_the_papers_variants():
+    a, b, c, d = (TARGET_CONFIGS[k] for k in ("M2a", "M2b", "M2c", "M2d"))
+    assert (a.composition, a.sigma_rule, a.loss, a.loss_region) == (
+        Composition.GOAL_ONLY, SigmaRule.FIXED, TargetLoss.L2, LossRegion.WHOLE_IMAGE)
+    assert (b.composition, b.sigma_rule, b.loss, b.loss_region) == (
+        Composition.GOAL_ONLY, SigmaRule.ADAPTIVE, TargetLoss.L2, LossRegion.WHOLE_IMAGE)
+    assert (c.composition, c.sigma_rule, c.loss, c.loss_region) == (
+        Composition.ROAD_AND_AGENTS, SigmaRule.FIXED, TargetLoss.RELAXED_HOURGLASS, LossRegion.WHOLE_IMAGE)
+    assert (d.composition, d.sigma_rule, d.loss, d.loss_region) == (
+        Composition.ROAD_AND_AGENTS, SigmaRule.ADAPTIVE, TargetLoss.RELAXED_HOURGLASS, LossRegion.CENTRE_PATCH)
+    assert d.sigma_candidates_px == (1.0, 2.0, 3.0, 4.0, 5.0) and d.relaxed_weight == 0.6
+
+
+# --- invariants over random scenes --------------------------------------------------------------
+
+agent_strategy = st.tuples(st.floats(-30.0, 50.0), st.floats(-10.0, 10.0), st.floats(-np.pi, np.pi),
+                           st.floats(0.0, 15.0))
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(ego_speed=st.floats(0.0, 25.0), agents=st.lists(agent_strategy, max_size=6), t=st.integers(0, 20),
+       rotation=st.floats(-np.pi / 6, np.pi / 6), name=st.sampled_from(sorted(TARGET_CONFIGS)))
+def test_invariants_over_random_scenes(ego_speed, agents, t, rotation, name):
+    config = TARGET_CONFIGS[name]
+    scene = straight_scene(num_steps=41, ego_speed=ego_speed, agents=agents or None)
+    frame = BEV.frame(scene.ego.pose(t), rotation)
+    tg = build_target(scene, t, frame, road_mask(), config)
+    h, w = BEV.shape
+    for arr in (tg.heatmap, tg.positive, tg.negative, tg.loss_weight):
+        assert arr.shape == (h, w) and arr.dtype == np.float32
+    assert 0.0 <= tg.heatmap.min() and tg.heatmap.max() <= 1.0
+    assert 0.0 <= tg.positive.min() and tg.positive.max() <= 1.0 and tg.negative.min() >= 0.0
+    row, col = tg.goal_pixel
+    if 0 <= row < h and 0 <= col < w:
+        assert tg.positive[row, col] == 1.0
+        if config.composition is Composition.GOAL_ONLY or (tg.road_mask[row, col] and tg.negative[row, col] == 0):
+            assert tg.heatmap[row, col] == 1.0
+    else:
+        assert tg.positive.max() < 1.0
+
+    valid_future = np.flatnonzero(scene.agents.valid[t + 20])
+    np.testing.assert_array_equal(tg.footprint_agents, valid_future)
+    if config.composition is Composition.ROAD_AND_AGENTS:
+        assert (tg.heatmap[~tg.road_mask] == 0).all()
+        support = (tg.positive > 0) | (tg.negative > 0)
+        assert (tg.heatmap[tg.road_mask & ~support] == 0.5).all()
+        np.testing.assert_array_equal(np.union1d(tg.negative_agents, tg.followers), valid_future)
+        assert len(np.intersect1d(tg.negative_agents, tg.followers)) == 0
+        ego_x = scene.ego.x[t]
+        assert (scene.agents.x[t, tg.followers] < ego_x).all()  # followers are behind
+        relaxed = tg.heatmap == 0.5
+        assert (tg.loss_weight[relaxed] == np.float32(0.6)).all() and (tg.loss_weight[~relaxed] == 1).all()
+    else:
+        assert (tg.heatmap == tg.positive).all() and (tg.heatmap[~support_of(tg)] == 0).all()
+
+    if config.sigma_rule is SigmaRule.ADAPTIVE:
+        candidates = config.sigma_candidates_px
+        assert tg.sigma_px in candidates
+        k = candidates.index(tg.sigma_px)
+        # boxes shrunk / grown by 1 um leave out the pixel centres that sit exactly on an edge
+        assert k == 0 or not support_hits_footprint(tg, scene, t, frame, candidates[k], -1e-6)
+        assert all(support_hits_footprint(tg, scene, t, frame, s, 1e-6) for s in candidates[k + 1:])
+
+
+def support_of(tg) -> np.ndarray:
+    return tg.positive > 0
+
+
+def support_hits_footprint(tg, scene, t: int, frame, sigma: float, grow_m: float) -> bool:
+    """Whether a pixel centre of the 3-sigma square around the goal pixel lies in another
+    agent's box at t + 20 grown by `grow_m` on each side, or a box centre lies in one of its
+    pixels: an independent check with geometry.points_in_polygon."""
+    r = kernel_radius_px(sigma)
+    offsets = np.arange(-r, r + 1)
+    rows, cols = np.meshgrid(tg.goal_pixel[0] + offsets, tg.goal_pixel[1] + offsets, indexing="ij")
+    centres = frame.pixel_to_world(np.stack([rows.ravel(), cols.ravel()], -1).astype(float))
+    a, f = scene.agents, t + 20
+    for i in np.flatnonzero(a.valid[f]):
+        box = box_corners(a.x[f, i], a.y[f, i], a.yaw[f, i], a.length[f, i] + 2 * grow_m, a.width[f, i] + 2 * grow_m)
+        if points_in_polygon(centres, box).any():
+            return True
+        centre = box_corners(a.x[f, i], a.y[f, i], a.yaw[f, i], a.length[f, i], a.width[f, i]).mean(0)
+        centre_px = np.floor(frame.world_to_pixel(centre) + 0.5)
+        if (np.abs(centre_px - np.array(tg.goal_pixel)) <= r).all():
+            return True
+    return False
