@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from planner_core.bev import BevConfig
-from planner_core.scene import EgoState, EgoTrack, Lane, MapData, SceneError, Tracks
+from planner_core.scene import EgoState, MapData, SceneError, Tracks
 
 from tests.handmade import straight_lane, straight_scene
 
