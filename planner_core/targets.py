@@ -378,24 +378,21 @@ class LaneIndex:
         passes within the lane's half width of it along a segment heading within
         `max_heading_diff_rad` of the point's, the closest such lane if several; else None."""
         points = np.asarray(points, np.float64).reshape(-1, 2)
-        found: list[int | None] = []
-        for point, yaw in zip(points, np.asarray(yaws, np.float64).reshape(-1)):
-            i, j = (int(v) for v in np.floor(point / self.cell_m))
-            near = [self.cells[c] for c in ((i + di, j + dj) for di in (-1, 0, 1) for dj in (-1, 0, 1))
-                    if c in self.cells]
-            if not near:
-                found.append(None)
-                continue
-            seg = np.concatenate(near)
-            a, ab, lane = self.a[seg], self.ab[seg], self.lane[seg]
-            ap = point - a  # (S, 2)
-            along = np.clip((ap * ab).sum(-1) / np.maximum((ab**2).sum(-1), 1e-12), 0.0, 1.0)
-            dist2 = ((ap - along[:, None] * ab) ** 2).sum(-1)
-            aligned = np.abs(wrap_angle(yaw - self.heading[seg])) <= max_heading_diff_rad
-            dist2 = np.where(aligned & (dist2 <= self.half_widths[lane] ** 2), dist2, np.inf)
-            best = int(dist2.argmin())
-            found.append(self.ids[lane[best]] if np.isfinite(dist2[best]) else None)
-        return found
+        cells = {(i + di, j + dj) for i, j in np.floor(points / self.cell_m).astype(np.int64).tolist()
+                 for di in (-1, 0, 1) for dj in (-1, 0, 1)}
+        near = [self.cells[c] for c in cells if c in self.cells]
+        if not near:
+            return [None] * len(points)
+        seg = np.concatenate(near)  # every segment within reach of some point
+        a, ab, lane = self.a[seg], self.ab[seg], self.lane[seg]
+        ap = points[:, None] - a[None]  # (P, S, 2)
+        along = np.clip((ap * ab).sum(-1) / np.maximum((ab**2).sum(-1), 1e-12), 0.0, 1.0)
+        dist2 = ((ap - along[..., None] * ab) ** 2).sum(-1)  # (P, S)
+        turn = np.abs(wrap_angle(np.asarray(yaws, np.float64).reshape(-1, 1) - self.heading[seg]))
+        dist2 = np.where((turn <= max_heading_diff_rad) & (dist2 <= self.half_widths[lane] ** 2), dist2, np.inf)
+        best = dist2.argmin(1)
+        found = np.isfinite(dist2[np.arange(len(points)), best])
+        return [self.ids[lane[k]] if ok else None for k, ok in zip(best.tolist(), found.tolist())]
 
     def own_lane_ids(self, lane_id: int, depth: int) -> set[int]:
         """`lane_id` and its predecessors up to `depth` lanes back."""

@@ -1,0 +1,59 @@
+"""How long building one ground-truth target takes.
+
+`measure_targets(scene, start, steps, repeats, config)` rasterizes the logged ego states of steps
+[start, start + steps) once (not timed), then times `TargetBuilder.build` on each, with the road
+mask from the raster's drivable_area channel, as the closed loop and training call it. The
+builder is made once per scene like the rasterizer; its first build, which indexes the map's
+lanes, is timed apart. Importing this module runs nothing.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from planner_core.raster import RasterConfig, Rasterizer
+from planner_core.scene import EgoState, Scene
+from planner_core.targets import TARGET_CONFIGS, TargetBuilder, TargetConfig, road_mask_of
+
+
+def measure_targets(scene: Scene, start: int = 10, steps: int = 151, repeats: int = 5,
+                    config: TargetConfig = TARGET_CONFIGS["M2d"],
+                    raster_config: RasterConfig = RasterConfig()) -> dict:
+    """Per-sample target times (ms) over steps [start, start + steps) that have a 2 s future.
+
+    median/p90 are over all timed samples; `best_median_ms` first takes each sample's fastest of
+    the repeats, which filters out time slices lost to other processes on a shared machine."""
+    horizon = config.horizon_steps(scene.dt)
+    stop = min(start + steps, scene.num_steps - horizon)
+    if not 0 <= start < stop:
+        raise ValueError(f"start must lie in [0, {scene.num_steps - horizon}) with steps >= 1, "
+                         f"got start={start}, steps={steps}")
+    rasterizer = Rasterizer(scene, raster_config)
+    samples = []
+    for t in range(start, stop):
+        raster = rasterizer.rasterize(t, EgoState.from_log(scene.ego, t, raster_config.history_steps))
+        samples.append((t, raster.frame, road_mask_of(raster)))
+    builder = TargetBuilder(scene)
+    t0 = time.perf_counter()
+    builder.build(*samples[0], config)
+    first_ms = 1e3 * (time.perf_counter() - t0)
+    times = np.empty((repeats, len(samples)))
+    for r in range(repeats):
+        for i, (t, frame, road) in enumerate(samples):
+            t0 = time.perf_counter()
+            builder.build(t, frame, road, config)
+            times[r, i] = time.perf_counter() - t0
+    ms = 1e3 * times
+    return {
+        "scene": scene.id,
+        "config": config.name,
+        "samples": len(samples),
+        "repeats": repeats,
+        "agents": scene.agents.num_agents,
+        "first_build_ms": first_ms,
+        "median_ms": float(np.median(ms)),
+        "p90_ms": float(np.percentile(ms, 90)),
+        "best_median_ms": float(np.median(ms.min(0))),
+    }
