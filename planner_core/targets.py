@@ -33,6 +33,7 @@ import numpy as np
 
 from planner_core.bev import BevConfig, BevFrame
 from planner_core.geometry import box_corners, local_to_world, world_to_local, wrap_angle
+from planner_core.raster import Raster
 from planner_core.scene import Scene
 
 PixelBox = tuple[int, int, int, int]  # (row0, col0, row1, col1), half-open like a slice
@@ -144,6 +145,8 @@ class TargetConfig:
     followers: FollowerRule = field(default_factory=FollowerRule)
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.name, str) and self.name):
+            raise TargetError(f"target config name must be a non-empty string, got {self.name!r}")
         for name, kind in (("composition", Composition), ("sigma_rule", SigmaRule), ("loss", TargetLoss),
                            ("loss_region", LossRegion), ("patch", PatchConfig), ("followers", FollowerRule)):
             if not isinstance(getattr(self, name), kind):
@@ -313,7 +316,8 @@ def footprint_window(frame: BevFrame, goal_pixel: np.ndarray, radius_px: int, co
     reach = (radius_px + 1.0) * np.sqrt(2.0) * frame.config.pixel_size_m  # the window's half diagonal, and more
     centres = corners.mean(1)
     half_diagonal = np.sqrt(((corners[:, 0] - centres) ** 2).sum(-1))
-    corners = corners[np.sqrt(((centres - goal_world) ** 2).sum(-1)) <= reach + half_diagonal]
+    near = np.sqrt(((centres - goal_world) ** 2).sum(-1)) <= reach + half_diagonal
+    corners, centres = corners[near], centres[near]
     if len(corners) == 0:
         return np.zeros((size, size), bool)
     grid = np.stack(np.meshgrid(goal_pixel[0] + offsets, goal_pixel[1] + offsets, indexing="ij"), -1)
@@ -324,9 +328,9 @@ def footprint_window(frame: BevFrame, goal_pixel: np.ndarray, radius_px: int, co
     a = np.einsum("mpi,mi->mp", rel, along_l) / np.maximum((along_l**2).sum(-1), 1e-12)[:, None]
     b = np.einsum("mpi,mi->mp", rel, along_w) / np.maximum((along_w**2).sum(-1), 1e-12)[:, None]
     hits = ((a >= 0) & (a <= 1) & (b >= 0) & (b <= 1)).any(0).reshape(size, size)
-    box_pixels = goal_pixel_of(frame.world_to_pixel(corners.mean(1))) - goal_pixel + radius_px  # (M, 2)
-    near = (box_pixels >= 0).all(1) & (box_pixels < size).all(1)
-    hits[box_pixels[near, 0], box_pixels[near, 1]] = True
+    box_pixels = goal_pixel_of(frame.world_to_pixel(centres)) - goal_pixel + radius_px  # (M, 2) in the window
+    inside = (box_pixels >= 0).all(1) & (box_pixels < size).all(1)
+    hits[box_pixels[inside, 0], box_pixels[inside, 1]] = True
     return hits
 
 
@@ -515,19 +519,10 @@ class TargetBuilder:
             heatmap = positive
         heatmap = heatmap.astype(np.float32)
 
-        if config.loss is TargetLoss.RELAXED_HOURGLASS:
-            loss_weight = np.where(heatmap == np.float32(BASE_VALUE), np.float32(config.relaxed_weight),
-                                   np.float32(1.0))
-        else:
-            loss_weight = np.ones(shape, np.float32)
-        patch = config.patch.pixel_box(frame.config) if config.loss_region is LossRegion.CENTRE_PATCH \
-            else (0, 0, shape[0], shape[1])
-        patch_mask = np.zeros(shape, bool)
-        patch_mask[patch[0]:patch[2], patch[1]:patch[3]] = True
-
+        patch, patch_mask = loss_region_of(config, frame.config)
         return Target(
             t=int(t), config=config, heatmap=heatmap, positive=positive.astype(np.float32),
-            negative=negative.astype(np.float32), road_mask=road, loss_weight=loss_weight.astype(np.float32),
+            negative=negative.astype(np.float32), road_mask=road, loss_weight=loss_weight_of(heatmap, config),
             patch=patch, patch_mask=patch_mask, sigma_px=sigma, goal_px=goal_px,
             goal_pixel=(int(goal_pixel[0]), int(goal_pixel[1])),
             goal_ego_m=world_to_local(frame.ego_pose, goal_world), negative_agents=negative_agents.astype(np.int64),
@@ -536,7 +531,25 @@ class TargetBuilder:
         )
 
 
-def road_mask_of(raster) -> np.ndarray:
+def loss_weight_of(heatmap: np.ndarray, config: TargetConfig) -> np.ndarray:
+    """(H, W) float32: config.relaxed_weight where the heatmap (H, W) float32 is exactly 0.5 and
+    1 elsewhere for the relaxed hourglass loss; all 1 for L2."""
+    if config.loss is TargetLoss.L2:
+        return np.ones(heatmap.shape, np.float32)
+    return np.where(heatmap == np.float32(BASE_VALUE), np.float32(config.relaxed_weight), np.float32(1.0))
+
+
+def loss_region_of(config: TargetConfig, bev: BevConfig) -> tuple[PixelBox, np.ndarray]:
+    """The loss region's box (row0, col0, row1, col1), half-open, and its (H, W) bool mask: the
+    centre patch, or the whole image."""
+    h, w = bev.shape
+    box = config.patch.pixel_box(bev) if config.loss_region is LossRegion.CENTRE_PATCH else (0, 0, h, w)
+    mask = np.zeros((h, w), bool)
+    mask[box[0]:box[2], box[1]:box[3]] = True
+    return box, mask
+
+
+def road_mask_of(raster: Raster) -> np.ndarray:
     """(H, W) bool: the raster's drivable_area channel at coverage >= ROAD_COVERAGE_THRESHOLD
     (more than half of the pixel is road)."""
     return raster.channel("drivable_area") >= ROAD_COVERAGE_THRESHOLD
@@ -560,7 +573,7 @@ def build_target(scene: Scene, t: int, frame: BevFrame, road_mask: np.ndarray | 
     return builder_for(scene).build(t, frame, road_mask, config)
 
 
-def build_target_from_raster(scene: Scene, t: int, raster, config: TargetConfig) -> Target:
+def build_target_from_raster(scene: Scene, t: int, raster: Raster, config: TargetConfig) -> Target:
     """The target of step t in the frame of `raster` (a planner_core.raster.Raster of this scene
     at step t), with the road mask from its drivable_area channel (every pixel road when the
     scene has no map)."""

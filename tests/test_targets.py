@@ -421,3 +421,13 @@ def support_hits_footprint(tg, scene, t: int, frame, sigma: float, grow_m: float
         if (np.abs(centre_px - np.array(tg.goal_pixel)) <= r).all():
             return True
     return False
+
+
+def test_targets_benchmark_reports_per_sample_times():
+    from benchmarks.targets_bench import measure_targets
+
+    result = measure_targets(straight_scene(num_steps=41), start=5, steps=4, repeats=2)
+    assert result["samples"] == 4 and result["config"] == "M2d"
+    assert 0.0 < result["best_median_ms"] <= result["p90_ms"] and result["median_ms"] <= result["p90_ms"]
+    with pytest.raises(ValueError, match=r"start must lie in \[0, 21\)"):
+        measure_targets(straight_scene(num_steps=41), start=21, steps=4)
