@@ -163,7 +163,8 @@ def init_pedestrian(spawn: PedestrianSpawn) -> PedestrianState:
 
 def vehicle_pose(network: LaneNetwork, v: VehicleState) -> tuple[float, float, float]:
     x, y, heading = network.chain(v.run).pose_at(v.s, v.d)
-    return x, y, float(wrap_angle(heading + math.atan(v.slope)))
+    yaw = math.remainder(heading + math.atan(v.slope), 2.0 * math.pi)
+    return x, y, math.pi if yaw == -math.pi else yaw
 
 
 def pedestrian_pose(p: PedestrianState) -> tuple[float, float, float, float, float]:
