@@ -218,6 +218,39 @@ def test_expert_ego_is_safe_legal_and_on_road(family):
     assert not bad, "\n".join(bad)
 
 
+def agent_overlap_steps(scene: Scene) -> np.ndarray:
+    """Steps at which two valid agents' boxes overlap."""
+    a = scene.agents
+    c = agent_corners(scene)
+    hit = boxes_overlap(c[:, :, None], c[:, None, :]) & a.valid[:, :, None] & a.valid[:, None, :]
+    i = np.arange(a.num_agents)
+    hit[:, i, i] = False
+    return np.flatnonzero(hit.any((1, 2)))
+
+
+def traffic_red_light_crossings(scene: Scene) -> int:
+    """How many times a vehicle's front bumper crossed a stop line during a red step."""
+    a = scene.agents
+    front = np.stack([a.x + np.cos(a.yaw) * a.length / 2, a.y + np.sin(a.yaw) * a.length / 2], -1)
+    moving = a.valid[:-1] & a.valid[1:]
+    count = 0
+    for stop in scene.map.stop_lines:
+        if stop.light_id is None:
+            continue
+        red = scene.light_states[:-1, stop.light_id] == LightState.RED
+        for k in np.flatnonzero(a.kind == AgentKind.VEHICLE):
+            crossed = _segments_cross(front[:-1, k], front[1:, k], stop.points[0], stop.points[1])
+            count += int((crossed & red & moving[:, k]).sum())
+    return count
+
+
+@pytest.mark.parametrize("family", FAMILIES, ids=lambda f: f.value)
+def test_traffic_never_overlaps_and_stops_at_red(family):
+    for scene in family_scenes(family)[:8]:
+        assert len(agent_overlap_steps(scene)) == 0, f"{scene.id}: agents overlap"
+        assert traffic_red_light_crossings(scene) == 0, f"{scene.id}: a vehicle ran a red light"
+
+
 @pytest.mark.parametrize("family", FAMILIES, ids=lambda f: f.value)
 def test_scenes_are_well_formed(family):
     for scene in family_scenes(family)[:5]:
