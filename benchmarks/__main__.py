@@ -15,6 +15,7 @@ from pathlib import Path
 
 from benchmarks.raster_bench import measure_raster
 from benchmarks.replay_bench import measure_replay
+from benchmarks.targets_bench import measure_targets
 from planner_core.sources import load_scene
 from planner_core.sources.synthetic.suites import suite_ids
 
@@ -33,6 +34,8 @@ def run(quick: bool) -> dict:
     for scene_id in raster_scenes:
         scene = load_scene(scene_id)
         raster.append(measure_raster(scene, start=10, steps=frames or 151, repeats=repeats))
+    targets = [measure_targets(load_scene(scene_id), start=10, steps=frames or 151, repeats=repeats)
+               for scene_id in raster_scenes]
     replay_scene = load_scene(suite_ids("paper-50")[0])
     replay = [measure_replay(replay_scene, planner, repeats=max(repeats // 2, 1), num_steps=20 if quick else None)
               for planner in ("log", "expert")]
@@ -42,6 +45,7 @@ def run(quick: bool) -> dict:
         "when": time.strftime("%Y-%m-%d %H:%M:%S"),
         "quick": quick,
         "raster": raster,
+        "targets": targets,
         "replay": replay,
     }
 
@@ -52,6 +56,9 @@ def table(results: dict) -> str:
         rows.append((f"raster ms/frame, {r['scene']} ({r['agents']} agents, {r['frames']} frames)",
                      f"median {r['median_ms']:.2f}, p90 {r['p90_ms']:.2f}", "median <= 2 ms",
                      f"naive {r['naive_median_ms']:.2f} ms, ratio {r['ratio_to_naive']:.2f}"))
+    for r in results["targets"]:
+        rows.append((f"M2d target ms/sample, {r['scene']} ({r['samples']} samples)",
+                     f"median {r['median_ms']:.2f}, p90 {r['p90_ms']:.2f}", "median <= 2 ms", ""))
     for r in results["replay"]:
         rows.append((f"replay {r['scene']} · {r['planner']} ({r['steps']} steps, {r['sink']})",
                      f"{r['replay_wall_s_median']:.2f} s, {r['replay_steps_per_s']:.0f} steps/s",

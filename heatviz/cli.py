@@ -58,6 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
     p_replay.add_argument("--planner", default="log", help="planner id: log or expert (default: log)")
     p_replay.add_argument("--steps", type=positive_int, default=None,
                           help="closed-loop steps of 0.1 s (default: as many as the log allows, 151 steps = 15 s for built-in scenes)")
+    p_replay.add_argument("--targets", choices=["M2a", "M2b", "M2c", "M2d", "none"], default="M2d",
+                          help="ground-truth configuration logged under <planner>/gt each step (default: M2d)")
     p_replay.add_argument("--channels", choices=[m.value for m in ChannelMode], default=ChannelMode.ALL.value,
                           help="raster images to log each step (default: all)")
     save = p_replay.add_mutually_exclusive_group()
@@ -67,7 +69,34 @@ def build_parser() -> argparse.ArgumentParser:
                           help="open a viewer when done: auto opens the native viewer when a display exists")
     p_replay.add_argument("--web-port", type=port_number, default=9090, help="port of the web viewer (--viewer web)")
     p_replay.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+    p_inspect = sub.add_parser("inspect", help="one figure of a frame's raster and ground-truth heatmaps (M2a-M2d)")
+    p_inspect.add_argument("scene_id", help="e.g. intersection-0003 (see `heatviz list`)")
+    p_inspect.add_argument("--frame", type=int, required=True, help="log step index (0.1 s each)")
+    p_inspect.add_argument("--out", type=Path, required=True, metavar="FILE.png", help="where to write the PNG")
     return parser
+
+
+def _load_scene(scene_id: str):
+    from planner_core.sources import SceneIdError, load_scene
+
+    try:
+        return load_scene(scene_id)
+    except SceneIdError as exc:
+        raise CliError(str(exc)) from None
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    from heatviz.inspect import InspectError, inspect_figure
+    from planner_core.targets import TargetError
+
+    scene = _load_scene(args.scene_id)
+    try:
+        out = inspect_figure(scene, args.frame, args.out.expanduser())
+    except (InspectError, TargetError) as exc:
+        raise CliError(str(exc)) from None
+    print(f"wrote {out}")
+    return 0
 
 
 def cmd_list(args: argparse.Namespace) -> int:
@@ -163,16 +192,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from heatviz.rerun_sink import ChannelMode, SinkConfig
     from planner_core.models.registry import UnknownPlannerError, build_planner
     from planner_core.sim import SimConfig, SimConfigError, resolve_num_steps
-    from planner_core.sources import SceneIdError, load_scene
+    from planner_core.targets import target_config
 
     try:
         planner = build_planner(args.planner)
     except UnknownPlannerError as exc:
         raise CliError(str(exc)) from None
-    try:
-        scene = load_scene(args.scene_id)
-    except SceneIdError as exc:
-        raise CliError(str(exc)) from None
+    scene = _load_scene(args.scene_id)
     try:
         sim_config = SimConfig(num_steps=args.steps)
         resolve_num_steps(scene, sim_config)
@@ -182,19 +208,22 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(f"note: {note}", file=sys.stderr)
 
     sink_config = SinkConfig(channels=ChannelMode(args.channels))
+    targets = None if args.targets == "none" else target_config(args.targets)
     path = _resolve_save_path(args, scene.id, planner.name)
     if path is None and args.viewer not in ("native", "web"):
         from heatviz.replay import new_recording, run_replay
 
         rec = new_recording(scene, [planner.name], enabled=False)
         started = time.perf_counter()
-        steps = run_replay(scene, [planner], rec, sim_config, sink_config, progress=not args.no_progress)
+        steps = run_replay(scene, [planner], rec, sim_config, sink_config, progress=not args.no_progress,
+                           target_config=targets)
         print(f"replayed {scene.id} with {planner.name}: {steps} steps in "
               f"{time.perf_counter() - started:.1f} s (nothing saved)")
         return 0
     with tempfile.TemporaryDirectory(prefix="heatviz-") as temp_dir:
         target = path or Path(temp_dir) / "replay.rrd"  # a viewer needs a file even with --no-save
-        stats = record_to_file(scene, [planner], target, sim_config, sink_config, progress=not args.no_progress)
+        stats = record_to_file(scene, [planner], target, sim_config, sink_config, progress=not args.no_progress,
+                               target_config=targets)
         where = str(path) if path else "a temporary file"
         print(f"replayed {scene.id} with {planner.name}: {stats.steps} steps in {stats.wall_s:.1f} s, "
               f"saved {stats.size_bytes / 1e6:.2f} MB to {where}")
@@ -202,7 +231,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"list": cmd_list, "replay": cmd_replay}
+COMMANDS = {"list": cmd_list, "replay": cmd_replay, "inspect": cmd_inspect}
 
 
 def main(argv: list[str] | None = None) -> int:

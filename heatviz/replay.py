@@ -15,8 +15,9 @@ from tqdm import tqdm
 from heatviz.rerun_sink import RerunSink, SinkConfig
 from planner_core.models.base import Planner
 from planner_core.raster import RasterConfig, Rasterizer
-from planner_core.scene import Scene
 from planner_core import sim
+from planner_core.scene import Scene
+from planner_core.targets import TargetConfig
 
 
 @dataclass(frozen=True)
@@ -57,6 +58,7 @@ def run_replay(
     sink_config: SinkConfig = SinkConfig(),
     raster_config: RasterConfig = RasterConfig(),
     progress: bool = True,
+    target_config: TargetConfig | None = None,
 ) -> int:
     """Roll every planner out on `scene`, logging each step to `rec`. Returns steps per planner."""
     names = [p.name for p in planners]
@@ -66,7 +68,7 @@ def run_replay(
     for planner in planners:
         sink.log_text(planner.name, sim_config.start_step, 0.0,
                       f"replay of {scene.id} with planner {planner.name}: {num_steps} steps")
-        records = sim.run(scene, planner, rasterizer, sim_config)
+        records = sim.run(scene, planner, rasterizer, sim_config, target_config)
         bar = tqdm(records, total=num_steps, desc=f"{scene.id} · {planner.name}", unit="step",
                    disable=not progress, leave=False)
         last = None
@@ -86,6 +88,7 @@ def record_to_file(
     sink_config: SinkConfig = SinkConfig(),
     raster_config: RasterConfig = RasterConfig(),
     progress: bool = True,
+    target_config: TargetConfig | None = None,
 ) -> ReplayStats:
     """Replay into an .rrd at `path`, written to a temporary file beside it and moved into place
     only when complete, so a failed run leaves no partial file under `path`."""
@@ -94,7 +97,7 @@ def record_to_file(
     rec = new_recording(scene, [p.name for p in planners])
     try:
         rec.set_sinks(rr.FileSink(str(partial)))
-        steps = run_replay(scene, planners, rec, sim_config, sink_config, raster_config, progress)
+        steps = run_replay(scene, planners, rec, sim_config, sink_config, raster_config, progress, target_config)
         rec.flush()
         rec.disconnect()
         os.replace(partial, path)

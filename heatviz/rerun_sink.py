@@ -8,6 +8,8 @@ Entity layout (one subtree per planner, so planners compare side by side in one 
   <planner>/bev/raster          composite colour image of what the planner saw
   <planner>/bev/channels/<name> every raster channel (with --channels all)
   <planner>/bev/plan, /log_future  2D lines in raster pixels
+  <planner>/gt/heatmap, /positive, /negative, /road_mask, /loss_weight  the ground truth and its
+                                parts (colour-mapped images), /patch (loss region box), /goal, /sigma_px
   <planner>/metrics/<name>      scalars
   <planner>/events              text log
 Timelines: `frame` (log step index) and `sim_time` (seconds since the closed loop started).
@@ -69,6 +71,13 @@ def _png(image: np.ndarray) -> rr.EncodedImage:
     if not ok:
         raise RuntimeError("PNG encoding of a raster image failed")
     return rr.EncodedImage(contents=buf.tobytes(), media_type="image/png")
+
+
+def _colour_mapped(values: np.ndarray, vmax: float = 1.0) -> np.ndarray:
+    """(H, W) values in [0, vmax] -> (H, W, 3) uint8 RGB, perceptual (viridis) colour map."""
+    scaled = np.clip(np.asarray(values, dtype=np.float32) / vmax, 0.0, 1.0)
+    bgr = cv2.applyColorMap(np.round(scaled * 255).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 def _yaw_quaternions(yaw: np.ndarray) -> np.ndarray:
@@ -185,6 +194,23 @@ def log_bev(rec: rr.RecordingStream, planner: str, record: StepRecord, mode: Cha
             rec.log(f"{planner}/bev/channels/{name}", _png(channel))
 
 
+def log_target(rec: rr.RecordingStream, planner: str, target) -> None:
+    """The ground-truth heatmap and its parts (planner_core.targets.Target) in raster pixels."""
+    base = f"{planner}/gt"
+    rec.log(f"{base}/heatmap", _png(_colour_mapped(target.heatmap)))
+    rec.log(f"{base}/positive", _png(_colour_mapped(target.positive)))
+    rec.log(f"{base}/negative", _png(_colour_mapped(target.negative)))
+    rec.log(f"{base}/road_mask", _png(target.road_mask.astype(np.uint8) * 255))
+    rec.log(f"{base}/loss_weight", _png(np.round(target.loss_weight * 255).astype(np.uint8)))
+    row0, col0, row1, col1 = target.patch
+    rec.log(f"{base}/patch", rr.Boxes2D(mins=[[col0 - 0.5, row0 - 0.5]], sizes=[[col1 - col0, row1 - row0]],
+                                        colors=(255, 255, 255), radii=0.3, draw_order=15.0))
+    row, col = target.goal_px
+    rec.log(f"{base}/goal", rr.Points2D([[col, row]], colors=(255, 60, 60), radii=1.2, draw_order=21.0,
+                                        labels=[f"goal, sigma {target.sigma_px:g} px"], show_labels=False))
+    rec.log(f"{base}/sigma_px", rr.Scalars(target.sigma_px))
+
+
 def log_step_scalars(rec: rr.RecordingStream, planner: str, record: StepRecord) -> None:
     rec.log(f"{planner}/metrics/speed", rr.Scalars(record.ego.speed))
 
@@ -203,8 +229,12 @@ def blueprint(planners: Sequence[str], bev_shape: tuple[int, int], start_pose: t
                               contents=["+ $origin/**", "- $origin/channels/**"],
                               visual_bounds=rrb.VisualBounds2D(x_range=[-0.5, width - 0.5],
                                                                y_range=[-0.5, height - 0.5])),
+            rrb.Spatial2DView(origin=f"{p}/gt", name=f"{p} ground truth",
+                              contents=["$origin/heatmap", "$origin/patch", "$origin/goal"],
+                              visual_bounds=rrb.VisualBounds2D(x_range=[-0.5, width - 0.5],
+                                                               y_range=[-0.5, height - 0.5])),
             rrb.TextLogView(origin=f"{p}/events", name=f"{p} events"),
-            row_shares=[4, 1],
+            row_shares=[3, 3, 1],
         )
         for p in planners
     ]
@@ -218,7 +248,7 @@ def blueprint(planners: Sequence[str], bev_shape: tuple[int, int], start_pose: t
             *columns,
             rrb.Vertical(
                 rrb.Spatial3DView(origin="world", name="world", eye_controls=eye),
-                rrb.TimeSeriesView(origin="/", name="metrics", contents=[f"{p}/metrics/**" for p in planners]),
+                rrb.TimeSeriesView(origin="/", name="metrics", contents=[c for p in planners for c in (f"{p}/metrics/**", f"{p}/gt/sigma_px")]),
                 row_shares=[3, 2],
             ),
         ),
@@ -254,6 +284,8 @@ class RerunSink:
         log_ego(rec, planner, self.scene, record, colour)
         log_trajectories(rec, planner, self.scene, record)
         log_bev(rec, planner, record, self.config.channels)
+        if record.target is not None:
+            log_target(rec, planner, record.target)
         log_step_scalars(rec, planner, record)
         for event in record.events:
             log_event(rec, planner, event, rr.TextLogLevel.WARN)

@@ -14,6 +14,7 @@ import numpy as np
 from planner_core.geometry import local_to_world, wrap_angle
 from planner_core.models.base import NUM_WAYPOINTS, Observation, Planner, PlanOutput
 from planner_core.scene import EgoState, Scene
+from planner_core.targets import TargetBuilder, TargetConfig, road_mask_of
 
 
 class SimConfigError(ValueError):
@@ -69,7 +70,7 @@ class StepRecord:
     ego: EgoState
     raster: "object | None"  # planner_core.raster.Raster
     plan: PlanOutput
-    target: "object | None" = None
+    target: "object | None" = None  # planner_core.targets.Target, where the log reaches 2 s ahead
     metrics: "object | None" = None
     events: tuple[str, ...] = ()
 
@@ -90,15 +91,22 @@ def run(
     planner: Planner,
     rasterizer: "object | None" = None,
     config: SimConfig = SimConfig(),
+    target_config: TargetConfig | None = None,
 ) -> Iterator[StepRecord]:
     """Roll `planner` out on `scene`; yields a StepRecord per step. `rasterizer` (a
-    planner_core.raster.Rasterizer for this scene) renders what the planner sees."""
+    planner_core.raster.Rasterizer for this scene) renders what the planner sees; with a
+    `target_config` each step also carries the ground truth in that raster's frame."""
     num_steps = resolve_num_steps(scene, config)
     planner.reset(scene)
+    targets = TargetBuilder(scene) if target_config is not None and rasterizer is not None else None
     ego = EgoState.from_log(scene.ego, config.start_step, config.history_steps)
     for k in range(num_steps):
         t = config.start_step + k
         raster = rasterizer.rasterize(t, ego) if rasterizer is not None else None
+        target = None
+        if targets is not None:
+            road = None if scene.map.is_empty else road_mask_of(raster)
+            target = targets.build(t, raster.frame, road, target_config)
         plan = planner.plan(Observation(scene=scene, t=t, ego=ego, raster=raster))
-        yield StepRecord(t=t, sim_time_s=k * scene.dt, ego=ego, raster=raster, plan=plan)
+        yield StepRecord(t=t, sim_time_s=k * scene.dt, ego=ego, raster=raster, plan=plan, target=target)
         ego = step(ego, plan, scene.dt)

@@ -14,9 +14,11 @@ def test_quick_benchmark_writes_json_and_table(tmp_path, capsys):
     for r in results["raster"]:
         assert r["frames"] == 20 and r["median_ms"] > 0 and r["p90_ms"] >= r["median_ms"]
         assert r["naive_median_ms"] > 0 and r["ratio_to_naive"] > 0
+    assert [r["scene"] for r in results["targets"]] == [r["scene"] for r in results["raster"]]
+    assert all(r["median_ms"] > 0 for r in results["targets"])
     for r in results["replay"]:
         assert r["steps"] == 20 and r["rrd_bytes"] > 0 and r["logging_overhead_ratio"] > 0
         assert r["planner"] in ("log", "expert")
     printed = capsys.readouterr().out
-    assert "raster ms/frame" in printed and "recording size" in printed
+    assert "raster ms/frame" in printed and "recording size" in printed and "target ms/sample" in printed
     assert table(results).count("\n") >= 6

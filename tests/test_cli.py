@@ -53,6 +53,9 @@ def test_replay_recording_entities_and_timelines(log_recording):
     for entity in ("/log/bev/raster", "/log/bev/log_future", "/world/agents", "/world/log/ego",
                    "/world/map/lane_centrelines", "/world/map/drivable_area", "/log/events"):
         assert entity in contents.entities
+    for part in ("heatmap", "positive", "negative", "road_mask", "loss_weight", "patch", "goal", "sigma_px"):
+        assert f"/log/gt/{part}" in contents.entities
+        assert contents.rows_per_entity[f"/log/gt/{part}"] == 30
     assert "/world/map/lane_centrelines" in contents.static_entities
     assert "/world/agents" not in contents.static_entities
     assert contents.rows_per_entity["/log/bev/raster"] == 30
@@ -73,10 +76,24 @@ def test_default_save_goes_to_recordings_folder(tmp_path):
 def test_expert_replay_runs(tmp_path):
     out = tmp_path / "expert.rrd"
     proc = heatviz("replay", "nudge-0003", "--planner", "expert", "--steps", "20", "--save", str(out),
-                   "--channels", "none", "--no-progress", cwd=tmp_path)
+                   "--channels", "none", "--targets", "none", "--no-progress", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     contents = read_contents(out)
     assert "/world/expert/ego" in contents.entities and "/world/expert/plan" in contents.entities
+    assert not any(e.startswith("/expert/gt/") or e.startswith("/expert/bev/channels") for e in contents.entities)
+
+
+def test_inspect_writes_png_and_rejects_frames_without_future(tmp_path):
+    import cv2
+
+    out = tmp_path / "fig.png"
+    proc = heatviz("inspect", "intersection-0003", "--frame", "90", "--out", str(out), cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    image = cv2.imread(str(out))
+    assert image is not None and image.shape[0] > 500 and image.shape[1] > 1500
+    bad = heatviz("inspect", "intersection-0003", "--frame", "175", "--out", str(tmp_path / "bad.png"), cwd=tmp_path)
+    assert bad.returncode == 2 and "valid frames are 0..160" in bad.stderr
+    assert not (tmp_path / "bad.png").exists()
 
 
 def test_list_names_families_and_suites(tmp_path):
