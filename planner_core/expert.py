@@ -892,14 +892,14 @@ class Expert:
             v_cap = np.where((s0 + s_ahead >= a) & (s0 + s_ahead <= b), np.minimum(v_cap, vmax), v_cap)
         rel = s_ahead[None, :] - s_ahead[:, None]  # (from, to)
         reach = np.where(rel >= -1.0, np.sqrt(v_cap[None] ** 2 + 3.0 * np.maximum(rel, 0.0)), np.inf)
-        v0_at = np.minimum(reach.min(1), view.desired_speed_mps)  # desired speed after travelling s_ahead
+        v0_at = np.minimum(reach.min(1), view.desired_speed_mps).tolist()  # desired speed a metre on, at each metre
         sqrt_ab = 2.0 * math.sqrt(p.max_accel_mps2 * p.comfort_decel_mps2)
         v = view.ego_speed
         speeds = np.empty(cfg.horizon_steps)
         travelled = np.empty(cfg.horizon_steps)
         dist = 0.0
         for k in range(cfg.horizon_steps):
-            v0 = max(float(np.interp(dist, s_ahead, v0_at)), 0.1)
+            v0 = max(v0_at[min(int(dist), len(v0_at) - 1)], 0.1)
             accel = p.max_accel_mps2 * (1.0 - (v / v0) ** p.exponent) if v <= v0 else max(v0 - v, -3.0)
             brake = 0.0
             for o in obstacles:

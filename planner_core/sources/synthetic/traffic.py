@@ -233,12 +233,12 @@ def occupancy(network: LaneNetwork, vehicles: tuple[VehicleState, ...], others: 
 
 
 def _accelerations(network: LaneNetwork, vehicles: list[VehicleState], which: list[int], occ: Occupancy,
-                   lights: np.ndarray, params: TrafficParams, obey_stops: bool = True) -> np.ndarray:
-    """IDM accelerations (len(which),) of vehicles on their current chains against everything
-    ahead in their corridors and (obey_stops) red or stoppable-yellow stop lines and the end of
-    a lane they have to leave. Batched over vehicles."""
+                   lights: np.ndarray, params: TrafficParams) -> tuple[np.ndarray, np.ndarray]:
+    """IDM accelerations (len(which),) of vehicles on their current chains: against everything
+    ahead in their corridors and red or stoppable-yellow stop lines and the end of a lane they
+    have to leave (what they do), and car following alone (what MOBIL weighs). Batched."""
     if not which:
-        return np.zeros(0)
+        return np.zeros(0), np.zeros(0)
     p = params.idm
     vs = [vehicles[i] for i in which]
     chains = [network.chain(v.run) for v in vs]
@@ -267,9 +267,8 @@ def _accelerations(network: LaneNetwork, vehicles: list[VehicleState], which: li
         s0 = np.where(is_ped, 2.0, p.min_gap_m)
         inter = idm_interaction(speed[:, None], np.where(hit, gaps, 1.0), lead_v, s0, p)
         accel = accel - np.where(hit, inter, 0.0).max(1)
+    following = np.clip(accel, -params.max_decel_mps2, params.max_accel_mps2)
     for j, (v, chain) in enumerate(zip(vs, chains)):
-        if not obey_stops:
-            break
         stop_gaps = []
         for end_s, light_id in network.stops_on(chain):
             gap = end_s - front[j]
@@ -280,10 +279,12 @@ def _accelerations(network: LaneNetwork, vehicles: list[VehicleState], which: li
         if v.next_change is not None:  # a lane change it has not managed yet: do not run off the lane
             stop_gaps.append(chain.length - front[j] - 2.0)
         if stop_gaps:
-            g = min(stop_gaps)
-            accel[j] = min(accel[j] - float(idm_interaction(v.speed, g, 0.0, 0.5, p)),
-                           accel[j] if v.speed ** 2 / (2.0 * max(g, 0.05)) <= 1.0 else -1.1 * v.speed ** 2 / (2.0 * max(g, 0.05)))
-    return np.clip(accel, -params.max_decel_mps2, params.max_accel_mps2)
+            gap = max(min(stop_gaps), 0.05)
+            accel[j] -= float(idm_interaction(v.speed, gap, 0.0, 0.5, p))
+            needed = v.speed ** 2 / (2.0 * gap)  # the constant deceleration that stops at the line
+            if needed > 1.0:
+                accel[j] = min(accel[j], -1.1 * needed)
+    return np.clip(accel, -params.max_decel_mps2, params.max_accel_mps2), following
 
 
 def _switch_run(network: LaneNetwork, v: VehicleState, path: tuple[int, ...], start: int,
@@ -370,13 +371,10 @@ def step_vehicles(network: LaneNetwork, vehicles: tuple[VehicleState, ...], occ:
     """All vehicles 0.1 s later: a pure function of the step's occupancy and lights."""
     vehicles = list(vehicles)
     active = [i for i, v in enumerate(vehicles) if v.active]
-    accel = dict(zip(active, _accelerations(network, vehicles, active, occ, lights, params)))
+    accel_all, following_all = _accelerations(network, vehicles, active, occ, lights, params)
+    accel, following = dict(zip(active, accel_all)), dict(zip(active, following_all))
     # lane changes: demanded by the path, or (MOBIL, each vehicle once a second) worth it; MOBIL
     # weighs car following only: a red light is no reason to change lanes
-    mobil = [i for i in active if vehicles[i].next_change is None and vehicles[i].may_change_lanes
-             and (step_index + i) % 10 == 0 and vehicles[i].since_change_s > params.lane_change_cooldown_s
-             and vehicles[i].speed >= 3.0 and abs(vehicles[i].d) < 0.3]
-    following = dict(zip(mobil, _accelerations(network, vehicles, mobil, occ, lights, params, obey_stops=False)))
     candidates: list[tuple[int, tuple[int, ...]]] = []
     for i in active:
         v = vehicles[i]
@@ -384,7 +382,9 @@ def step_vehicles(network: LaneNetwork, vehicles: tuple[VehicleState, ...], occ:
             # the change happens in the run's last lane, alongside the lane it changes into
             if v.s >= network.chain(v.run).offset_of(v.run[-1]):
                 candidates.append((i, v.path[v.next_change:_run_end(network, v.path, v.next_change)]))
-        elif i in following and following[i] < float(idm_free_accel(v.speed, v.desired_speed, params.idm)) - 0.3:
+        elif (v.may_change_lanes and (step_index + i) % 10 == 0 and v.since_change_s > params.lane_change_cooldown_s
+              and v.speed >= 3.0 and abs(v.d) < 0.3
+              and following[i] < float(idm_free_accel(v.speed, v.desired_speed, params.idm)) - 0.3):
             for side in ("left", "right"):
                 alt = _parallel_path(network, v, side)
                 if alt is not None:
@@ -407,7 +407,7 @@ def step_vehicles(network: LaneNetwork, vehicles: tuple[VehicleState, ...], occ:
         else:
             vehicles[i] = _switch_run(network, v, v.path[:v.run_start] + run, v.run_start, pose)
         changed.append(i)
-    accel.update(zip(changed, _accelerations(network, vehicles, changed, occ, lights, params)))
+    accel.update(zip(changed, _accelerations(network, vehicles, changed, occ, lights, params)[0]))
     for i in active:
         vehicles[i] = _advance(network, vehicles[i], float(accel[i]), dt, params)
     return tuple(vehicles)
