@@ -18,6 +18,7 @@ controller are shared with the procedural traffic (planner_core/sources/syntheti
 
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass, field
 
@@ -550,6 +551,16 @@ class WorldView:
     desired_speed_mps: float
 
 
+class Manoeuvre(enum.Enum):
+    """What the expert is doing, for logs and tests."""
+
+    KEEP = "keep"  # follow the lane centre
+    NUDGE = "nudge"  # pass a parked car within the lane
+    LANE_CHANGE = "lane_change"  # move into a neighbour lane its route goes on in
+    WAIT_FOR_GAP = "wait_for_gap"  # its route needs a neighbour lane, not safe yet
+    OVERTAKE = "overtake"  # pass a very slow leader in a neighbour lane
+
+
 @dataclass(frozen=True)
 class ExpertPlan:
     """Poses (20, 3) world (x, y, yaw) at t + 0.1 s ... t + 2 s, speeds (20,), and what the
@@ -559,7 +570,7 @@ class ExpertPlan:
     speeds: np.ndarray
     lane_id: int
     target_lane_id: int
-    manoeuvre: str
+    manoeuvre: Manoeuvre
     lateral_target_m: float
 
 
@@ -570,6 +581,8 @@ class ExpertPlan:
 
 @dataclass(frozen=True)
 class ExpertConfig:
+    """How the expert drives: comfort limits, margins, nudge and overtake rules."""
+
     idm: IdmParams = field(default_factory=IdmParams)
     lateral: LateralParams = field(default_factory=LateralParams)
     horizon_steps: int = 20
@@ -638,8 +651,8 @@ class Expert:
         chain, s0 = frame.chain, frame.s
 
         d_target, caps, nudge_blocked = self._lateral_target(view, chain, s0, frame.fp, target)
-        if np.any(d_target != 0.0) and manoeuvre == "keep":
-            manoeuvre = "nudge"
+        if np.any(d_target != 0.0) and manoeuvre == Manoeuvre.KEEP:
+            manoeuvre = Manoeuvre.NUDGE
         grid_ds, d_plan, slope_plan = self._lateral_plan(view, s0, frame.d, frame.slope, d_target)
         obstacles = self._obstacles(view, chain, s0, frame.fp, grid_ds, d_plan, nudge_blocked)
         speeds, travelled = self._speed_plan(view, chain, s0, obstacles, caps)
@@ -663,7 +676,7 @@ class Expert:
 
     # ---------------------------------------------------------------- lane choice
     def _choose_lane(self, view: WorldView, lane: int, route: tuple[int, ...], here: "_Frame", corners,
-                     velocity) -> tuple[int, str]:
+                     velocity) -> tuple[int, Manoeuvre]:
         net = view.network
         left, right = net.neighbours(lane)
         route_set = set(route)
@@ -687,16 +700,16 @@ class Expert:
             # back to the route after overtaking, unless that puts us behind the slow leader again
             back = self._frame(view, mandatory, route, corners, velocity)
             if self._wants_overtake(view, mandatory, back):
-                return lane, "overtake"
+                return lane, Manoeuvre.OVERTAKE
         if mandatory is not None:
             if self._gap_acceptable(view, mandatory, route, corners, velocity):
-                return mandatory, "lane_change"
-            return lane, "wait_for_gap"
+                return mandatory, Manoeuvre.LANE_CHANGE
+            return lane, Manoeuvre.WAIT_FOR_GAP
         if lane in route_set and self._wants_overtake(view, lane, here):
             for n in (left, right):
                 if n is not None and self._gap_acceptable(view, n, route, corners, velocity):
-                    return n, "overtake"
-        return lane, "keep"
+                    return n, Manoeuvre.OVERTAKE
+        return lane, Manoeuvre.KEEP
 
     def _wants_overtake(self, view: WorldView, lane: int, here: "_Frame") -> bool:
         """A very slow leader close ahead in the ego's lane that cannot be nudged around, away

@@ -10,7 +10,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planner_core.expert import AgentsNow, Expert, ExpertError, LaneNetwork, LateralParams, WorldView, lateral_step
+from planner_core.expert import (AgentsNow, Expert, ExpertError, LaneNetwork, LateralParams, Manoeuvre, WorldView,
+                                  lateral_step)
 from planner_core.geometry import box_corners, boxes_overlap, local_to_world, wrap_angle
 from planner_core.models.base import NUM_WAYPOINTS, Observation
 from planner_core.models.expert import ExpertPlanner
@@ -162,12 +163,12 @@ def test_changes_lanes_for_its_route_in_three_to_five_seconds(network):
 def test_waits_for_a_gap_before_changing_lanes(network):
     beside = agents((0.0, 3.5, 0.0, 10.0))  # a car right beside the ego in the target lane
     plan = Expert().plan(view(network, (0.0, 0.0, 0.0), 10.0, beside, route=(1, 2)))
-    assert plan.manoeuvre == "wait_for_gap" and plan.target_lane_id == 1
+    assert plan.manoeuvre == Manoeuvre.WAIT_FOR_GAP and plan.target_lane_id == 1
 
 
 def test_overtakes_a_very_slow_leader_when_the_next_lane_is_free(network):
     plan = Expert().plan(view(network, (0.0, 0.0, 0.0), 10.0, agents((30.0, 0.0, 0.0, 2.0))))
-    assert plan.manoeuvre == "overtake" and plan.target_lane_id == 2
+    assert plan.manoeuvre == Manoeuvre.OVERTAKE and plan.target_lane_id == 2
 
 
 def test_stops_for_a_pedestrian_in_its_path(one_lane):
