@@ -1,0 +1,155 @@
+"""M2, the heatmap planner: a ResNet18 encoder and a UNet decoder regress a goal heatmap over
+the BEV (sigmoid, one value in [0, 1] per pixel); a two-layer MLP takes the pooled encoder
+embedding and a goal and regresses the 20 waypoints that reach it. Trained with the logged goal
+(teacher forcing), run with the heatmap's argmax. M2a-M2d share this network; they differ in
+their targets, loss and augmentation (planner_core.targets, planner_core.train).
+
+Frames: goals and waypoints are in *raster metres*, the frame of the raster's axes with the ego
+at the origin (x along +col, y along -row). It is the ego frame when the rendering frame is not
+rotated (inference); under rotation augmentation it keeps targets consistent with the picture.
+The MLP predicts waypoints as a residual on the straight line to the goal, so waypoint k sits at
+(k + 1) / 20 of the goal plus a learned correction: the goal conditions the plan directly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from planner_core.bev import BevConfig
+from planner_core.models.base import NUM_WAYPOINTS
+from planner_core.models.resnet import EncoderConfig, ModelConfigError, ResNet18Encoder, pooled_embedding
+from planner_core.models.unet import UNetDecoder
+
+GOAL_SCALE_M = 20.0  # goals enter the MLP divided by this
+RESIDUAL_SCALE_M = 5.0  # the MLP's xy residuals are multiplied by this
+
+
+@dataclass(frozen=True)
+class PixelGrid:
+    """Raster pixels (row, col) <-> raster metres (x, y): x = (col - ego_col) * px,
+    y = (ego_row - row) * px (BevFrame's convention with the frame's own axes)."""
+
+    pixel_size_m: float
+    ego_row: float
+    ego_col: float
+
+    @classmethod
+    def of(cls, bev: BevConfig) -> "PixelGrid":
+        return cls(bev.pixel_size_m, bev.ego_row, bev.ego_col)
+
+    def to_metres(self, px: torch.Tensor) -> torch.Tensor:
+        """(..., 2) (row, col) -> (..., 2) (x, y) metres."""
+        return torch.stack([(px[..., 1] - self.ego_col), (self.ego_row - px[..., 0])], -1) * self.pixel_size_m
+
+    def to_pixels(self, xy: torch.Tensor) -> torch.Tensor:
+        """(..., 2) (x, y) metres -> (..., 2) (row, col) float pixels."""
+        return torch.stack([self.ego_row - xy[..., 1] / self.pixel_size_m,
+                            self.ego_col + xy[..., 0] / self.pixel_size_m], -1)
+
+
+@dataclass(frozen=True)
+class HeatmapPlannerConfig:
+    """encoder: the ResNet18's input channels and width; bev: the raster grid; hidden_dim: the
+    waypoint MLP's hidden layer; goal_search_box: (row0, col0, row1, col1), half-open, where the
+    argmax goal and the top-k goals are searched (the loss region the model was trained on; the
+    whole image for models trained on it); top_k and nms_radius_px: alternative goals."""
+
+    encoder: EncoderConfig
+    bev: BevConfig
+    goal_search_box: tuple[int, int, int, int]
+    hidden_dim: int = 256
+    top_k: int = 5
+    nms_radius_px: int = 4
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.encoder, EncoderConfig) or not isinstance(self.bev, BevConfig):
+            raise ModelConfigError("heatmap planner config needs an EncoderConfig and a BevConfig")
+        r0, c0, r1, c1 = self.goal_search_box
+        h, w = self.bev.shape
+        if not (0 <= r0 < r1 <= h and 0 <= c0 < c1 <= w):
+            raise ModelConfigError(f"goal_search_box must lie inside the {h}x{w} raster with positive size, "
+                                   f"got {self.goal_search_box}")
+        for name in ("hidden_dim", "top_k", "nms_radius_px"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ModelConfigError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
+
+
+def nms_topk(heatmap: torch.Tensor, k: int, radius_px: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The k highest local maxima of heatmap (B, H, W), each the largest value within
+    `radius_px` (Chebyshev) of itself: pixels (B, k, 2) int64 (row, col) and scores (B, k).
+    Pixels outside the search region should be set to -inf by the caller."""
+    pooled = F.max_pool2d(heatmap[:, None], 2 * radius_px + 1, 1, radius_px)[:, 0]
+    peaks = torch.where(heatmap >= pooled, heatmap, torch.full_like(heatmap, -torch.inf))
+    scores, flat = peaks.flatten(1).topk(k, dim=1)
+    w = heatmap.shape[-1]
+    return torch.stack([flat // w, flat % w], -1), scores
+
+
+@dataclass(frozen=True)
+class HeatmapInference:
+    """heatmap (B, H, W) in [0, 1]; goal_px (B, 2) (row, col) of the argmax; goal_m (B, 2) in
+    raster metres; waypoints (B, 20, 3) raster metres and radians; topk_px (B, K, 2); topk_scores (B, K)."""
+
+    heatmap: torch.Tensor
+    goal_px: torch.Tensor
+    goal_m: torch.Tensor
+    waypoints: torch.Tensor
+    topk_px: torch.Tensor
+    topk_scores: torch.Tensor
+
+
+class HeatmapPlanner(nn.Module):
+    def __init__(self, config: HeatmapPlannerConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.grid = PixelGrid.of(config.bev)
+        self.encoder = ResNet18Encoder(config.encoder)
+        self.decoder = UNetDecoder(config.encoder, out_channels=1)
+        self.waypoint_mlp = nn.Sequential(
+            nn.Linear(config.encoder.embedding_dim + 2, config.hidden_dim), nn.ReLU(inplace=True),
+            nn.Linear(config.hidden_dim, NUM_WAYPOINTS * 3),
+        )
+        fraction = torch.arange(1, NUM_WAYPOINTS + 1, dtype=torch.float32) / NUM_WAYPOINTS
+        self.register_buffer("fraction", fraction, persistent=False)  # (20,)
+
+    def encode(self, raster: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """raster (B, C, H, W) in [0, 1] -> heatmap (B, H, W) in [0, 1] and embedding (B, 8w)."""
+        features = self.encoder(raster)
+        heatmap = torch.sigmoid(self.decoder(features))[:, 0]  # (B, H, W)
+        return heatmap, pooled_embedding(features)
+
+    def waypoints_for_goal(self, embedding: torch.Tensor, goal_m: torch.Tensor) -> torch.Tensor:
+        """embedding (B, 8w), goal_m (B, 2) raster metres -> waypoints (B, 20, 3)."""
+        out = self.waypoint_mlp(torch.cat([embedding, goal_m / GOAL_SCALE_M], -1)).view(-1, NUM_WAYPOINTS, 3)
+        xy = self.fraction[None, :, None] * goal_m[:, None, :] + RESIDUAL_SCALE_M * out[..., :2]  # (B, 20, 2)
+        return torch.cat([xy, out[..., 2:]], -1)
+
+    def forward(self, raster: torch.Tensor, goal_m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Training forward (teacher forcing): raster (B, C, H, W), the logged goal (B, 2) ->
+        heatmap (B, H, W) and waypoints (B, 20, 3)."""
+        heatmap, embedding = self.encode(raster)
+        return heatmap, self.waypoints_for_goal(embedding, goal_m)
+
+    def search_scores(self, heatmap: torch.Tensor) -> torch.Tensor:
+        """heatmap (B, H, W) with -inf outside goal_search_box."""
+        r0, c0, r1, c1 = self.config.goal_search_box
+        scores = torch.full_like(heatmap, -torch.inf)
+        scores[:, r0:r1, c0:c1] = heatmap[:, r0:r1, c0:c1]
+        return scores
+
+    @torch.no_grad()
+    def infer(self, raster: torch.Tensor, goal_px: torch.Tensor | None = None) -> HeatmapInference:
+        """raster (B, C, H, W) -> the plan of the argmax goal, or of `goal_px` (B, 2) (row, col)
+        when given (the what-if probe: the second stage on a goal the caller chooses)."""
+        heatmap, embedding = self.encode(raster)
+        topk_px, topk_scores = nms_topk(self.search_scores(heatmap), self.config.top_k, self.config.nms_radius_px)
+        if goal_px is None:
+            goal_px = topk_px[:, 0]
+        goal_px = goal_px.to(heatmap.dtype)
+        goal_m = self.grid.to_metres(goal_px)
+        return HeatmapInference(heatmap, goal_px, goal_m, self.waypoints_for_goal(embedding, goal_m),
+                                topk_px, topk_scores)
