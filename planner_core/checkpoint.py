@@ -1,0 +1,334 @@
+"""Checkpoints: weights in safetensors (never pickle) and a JSON sidecar that says what they are.
+
+`<name>.safetensors` holds the tensors; `<name>.json` beside it holds a `CheckpointInfo`: model id,
+architecture configuration, the raster (channel names and configuration) the model was trained
+on, training data (seeds, counts), steps, validation figures, code version, and the weights'
+SHA-256. Loading validates the sidecar against the schema of these dataclasses (no missing or
+unknown keys, every value of its declared type), checks the weights' hash (so a truncated or
+edited weights file is refused before it is parsed), then loads the tensors strictly into a
+freshly built network. Every failure is one line naming the file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import hashlib
+import json
+import os
+import subprocess
+import types
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from planner_core.models.zoo import MODEL_IDS, ModelConfig, ModelKind, Network, build_network, kind_of_config, \
+    model_kind, CONFIG_TYPES
+from planner_core.raster import RasterConfig
+from planner_core.samples import AugmentConfig
+
+FORMAT = "heatviz-checkpoint/1"
+WEIGHTS_SUFFIX = ".safetensors"
+SIDECAR_SUFFIX = ".json"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, truncated, tampered with, or for another model."""
+
+
+class RasterChannelError(ValueError):
+    """A raster whose channels are not the ones the model was trained on."""
+
+
+@dataclass(frozen=True)
+class TrainingRecord:
+    """Where the weights came from. Seeds are the procedural scenes' (all in TRAIN_SEEDS);
+    families cycle through planner_core.sources.synthetic.families.Family in order."""
+
+    train_seeds: tuple[int, ...]
+    val_seeds: tuple[int, ...]
+    num_train_samples: int
+    num_val_samples: int
+    step_stride: int
+    steps: int
+    epochs: int
+    batch_size: int
+    lr: float
+    world_size: int
+    wall_time_s: float
+    samples_per_s: float
+    augmentation: AugmentConfig
+
+
+@dataclass(frozen=True)
+class OpenLoopFigures:
+    """Open-loop figures on held-out samples, metres. goal error: the model's goal (M2: the
+    heatmap argmax; M0, M1: the plan's last waypoint) to the logged goal; ADE/FDE: the waypoints
+    to the log; last_to_goal: M2's last waypoint to the goal it was given (None otherwise)."""
+
+    num_samples: int
+    goal_error_median_m: float
+    goal_error_mean_m: float
+    ade_m: float
+    fde_m: float
+    last_to_goal_median_m: float | None
+
+
+@dataclass(frozen=True)
+class CheckpointInfo:
+    format: str
+    model_id: str
+    model_kind: ModelKind
+    architecture: ModelConfig
+    raster_channels: tuple[str, ...]
+    raster_config: RasterConfig
+    training: TrainingRecord
+    validation: OpenLoopFigures | None
+    code_version: str
+    weights_sha256: str
+    weights_bytes: int
+
+    def __post_init__(self) -> None:
+        if self.format != FORMAT:
+            raise CheckpointError(f"format {self.format!r} is not {FORMAT!r}")
+        if self.model_id not in MODEL_IDS:
+            raise CheckpointError(f"model id {self.model_id!r} is not one of {', '.join(MODEL_IDS)}")
+        if model_kind(self.model_id) is not self.model_kind or kind_of_config(self.architecture) is not self.model_kind:
+            raise CheckpointError(f"model {self.model_id} is a {model_kind(self.model_id).value} model, "
+                                  f"but the sidecar says {self.model_kind.value} / {type(self.architecture).__name__}")
+        if self.architecture.encoder.in_channels != len(self.raster_channels):
+            raise CheckpointError(f"architecture takes {self.architecture.encoder.in_channels} channels but "
+                                  f"{len(self.raster_channels)} raster channels are listed")
+
+
+# --- dataclasses <-> JSON -------------------------------------------------------------------------
+
+
+def to_json_value(value):
+    """Frozen dataclasses, enums, tuples and scalars -> plain JSON values."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: to_json_value(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, enum.Enum):
+        return value.value
+    if isinstance(value, (tuple, list)):
+        return [to_json_value(v) for v in value]
+    if isinstance(value, Path):
+        return str(value)
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    if hasattr(value, "item"):  # numpy scalars
+        return value.item()
+    raise TypeError(f"cannot write {type(value).__name__} to JSON")
+
+
+class _SchemaError(Exception):
+    pass
+
+
+def from_json_value(hint, value, where: str):
+    """A JSON value checked against the type `hint` and converted (dataclasses, enums, tuples,
+    unions); raises _SchemaError naming the place `where` on any mismatch."""
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        errors = []
+        for option in typing.get_args(hint):
+            try:
+                return from_json_value(option, value, where)
+            except _SchemaError as e:
+                errors.append(str(e))
+        raise _SchemaError(errors[-1] if len(errors) == 1 else f"{where}: {value!r} fits none of {hint}")
+    if hint is type(None):
+        if value is not None:
+            raise _SchemaError(f"{where}: expected null")
+        return None
+    if dataclasses.is_dataclass(hint):
+        if not isinstance(value, dict):
+            raise _SchemaError(f"{where}: expected an object for {hint.__name__}")
+        fields = {f.name: f for f in dataclasses.fields(hint)}
+        hints = typing.get_type_hints(hint)
+        unknown = sorted(set(value) - set(fields))
+        missing = sorted(set(fields) - set(value))
+        if unknown:
+            raise _SchemaError(f"{where}: unknown key {unknown[0]!r}")
+        if missing:
+            raise _SchemaError(f"{where}: missing key {missing[0]!r}")
+        kwargs = {name: from_json_value(hints[name], value[name], f"{where}.{name}") for name in fields}
+        try:
+            return hint(**kwargs)
+        except (ValueError, TypeError) as e:
+            raise _SchemaError(f"{where}: {e}") from None
+    if isinstance(hint, type) and issubclass(hint, enum.Enum):
+        try:
+            return hint(value)
+        except ValueError:
+            raise _SchemaError(f"{where}: {value!r} is not one of {[m.value for m in hint]}") from None
+    if origin is tuple:
+        args = typing.get_args(hint)
+        if not isinstance(value, list):
+            raise _SchemaError(f"{where}: expected a list")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(from_json_value(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
+        if len(args) != len(value):
+            raise _SchemaError(f"{where}: expected {len(args)} items, got {len(value)}")
+        return tuple(from_json_value(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise _SchemaError(f"{where}: expected true or false")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _SchemaError(f"{where}: expected an integer")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise _SchemaError(f"{where}: expected a number")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise _SchemaError(f"{where}: expected a string")
+        return value
+    raise _SchemaError(f"{where}: unsupported type {hint}")
+
+
+def info_to_json(info: CheckpointInfo) -> dict:
+    return to_json_value(info)
+
+
+def info_from_json(data) -> CheckpointInfo:
+    """Validate and convert a parsed sidecar. The architecture's type follows model_kind."""
+    if not isinstance(data, dict):
+        raise _SchemaError("sidecar: expected an object")
+    kind = from_json_value(ModelKind, data.get("model_kind"), "sidecar.model_kind")
+    hints = dict(typing.get_type_hints(CheckpointInfo))
+    hints["architecture"] = CONFIG_TYPES[kind]
+    fields = [f.name for f in dataclasses.fields(CheckpointInfo)]
+    unknown = sorted(set(data) - set(fields))
+    missing = sorted(set(fields) - set(data))
+    if unknown:
+        raise _SchemaError(f"sidecar: unknown key {unknown[0]!r}")
+    if missing:
+        raise _SchemaError(f"sidecar: missing key {missing[0]!r}")
+    kwargs = {name: from_json_value(hints[name], data[name], f"sidecar.{name}") for name in fields}
+    return CheckpointInfo(**kwargs)
+
+
+# --- files ----------------------------------------------------------------------------------------
+
+
+def sidecar_path(weights_path: str | os.PathLike) -> Path:
+    return Path(weights_path).with_suffix(SIDECAR_SUFFIX)
+
+
+def sha256_of(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def code_version() -> str:
+    """The package version and, inside a git checkout, the commit (with +dirty for local edits)."""
+    try:
+        from importlib.metadata import version
+
+        text = f"heatviz {version('heatviz')}"
+    except Exception:
+        text = "heatviz (not installed)"
+    root = Path(__file__).resolve().parents[1]
+    try:
+        sha = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, timeout=5).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+        if sha:
+            text += f" git {sha}" + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return text
+
+
+def save_checkpoint(weights_path: str | os.PathLike, network: Network, info: CheckpointInfo) -> Path:
+    """Write the network's tensors to `weights_path` (.safetensors) and the sidecar beside it;
+    the sidecar's weights_sha256 and weights_bytes are filled in here. Both files are written to
+    temporary names first and moved into place, the sidecar last."""
+    from safetensors.torch import save_file
+
+    path = Path(weights_path)
+    if path.suffix != WEIGHTS_SUFFIX:
+        raise CheckpointError(f"checkpoint {path}: the weights file must end in {WEIGHTS_SUFFIX}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    state = {k: v.detach().contiguous().cpu() for k, v in network.state_dict().items()}
+    save_file(state, str(tmp), metadata={"format": FORMAT, "model_id": info.model_id})
+    info = dataclasses.replace(info, weights_sha256=sha256_of(tmp), weights_bytes=tmp.stat().st_size)
+    os.replace(tmp, path)
+    side = sidecar_path(path)
+    side_tmp = side.with_name(side.name + ".tmp")
+    side_tmp.write_text(json.dumps(info_to_json(info), indent=2) + "\n")
+    os.replace(side_tmp, side)
+    return path
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+def read_info(weights_path: str | os.PathLike) -> CheckpointInfo:
+    """The validated sidecar of a checkpoint (the weights file must exist and match its hash)."""
+    path = Path(weights_path)
+    side = sidecar_path(path)
+    for p, what in ((path, "weights file"), (side, "sidecar")):
+        if not p.is_file():
+            raise CheckpointError(f"checkpoint {p}: {what} not found")
+    try:
+        data = json.loads(side.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"checkpoint {side}: sidecar is not valid JSON (truncated or edited?): "
+                              f"{_one_line(e)}") from None
+    try:
+        info = info_from_json(data)
+    except (_SchemaError, CheckpointError, ValueError) as e:
+        raise CheckpointError(f"checkpoint {side}: sidecar does not match the schema: {_one_line(e)}") from None
+    size = path.stat().st_size
+    if size != info.weights_bytes:
+        raise CheckpointError(f"checkpoint {path}: weights file is {size} bytes, the sidecar says "
+                              f"{info.weights_bytes} (truncated or replaced)")
+    if sha256_of(path) != info.weights_sha256:
+        raise CheckpointError(f"checkpoint {path}: weights do not match the sidecar's SHA-256 (tampered or corrupted)")
+    return info
+
+
+def load_checkpoint(weights_path: str | os.PathLike, model_id: str | None = None) -> tuple[Network, CheckpointInfo]:
+    """The network (in eval mode, on the CPU) and sidecar of a checkpoint; with `model_id`, the
+    checkpoint must hold that model."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    path = Path(weights_path)
+    info = read_info(path)
+    if model_id is not None and info.model_id != model_id:
+        raise CheckpointError(f"checkpoint {path}: holds model {info.model_id}, not {model_id}")
+    try:
+        state = load_file(str(path), device="cpu")
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"checkpoint {path}: weights cannot be read: {_one_line(e)}") from None
+    network = build_network(info.architecture)
+    try:
+        network.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        raise CheckpointError(f"checkpoint {path}: weights do not fit the {info.model_id} architecture: "
+                              f"{_one_line(e)[:300]}") from None
+    network.eval()
+    return network, info
+
+
+def check_channels(info: CheckpointInfo, channel_names: tuple[str, ...], source: str = "checkpoint") -> None:
+    """Raise RasterChannelError unless `channel_names` are exactly the channels the model was trained on."""
+    if tuple(channel_names) != info.raster_channels:
+        raise RasterChannelError(
+            f"{info.model_id} ({source}) expects raster channels [{', '.join(info.raster_channels)}], "
+            f"got [{', '.join(channel_names)}]"
+        )

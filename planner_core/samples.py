@@ -1,0 +1,356 @@
+"""Training samples from procedural scenes: augmentation, rendering and the on-disk cache.
+
+A sample is one step t of a scene: the raster seen from the (possibly perturbed) ego, rendered
+in a frame turned by a rotation noise, the logged 2 s future as 20 waypoints in that raster's
+frame ("raster metres", see planner_core.models.heatmap), the logged goal's pixel, the ego's
+speed, its turn class, and for the heatmap models the ground-truth heatmap of their
+TargetConfig. Augmentation follows the method (DESIGN.md): rotation noise uniform in
+(-max, max) via the Rasterizer's rotation_offset_rad; with probability p a ChauffeurNet-style
+pose perturbation (the current pose shifted sideways and turned, the future re-interpolated to
+the fixed logged end point 2 s ahead, the past blended back into the log); and turn classes
+(heading change over 2 s beyond 0.4 rad) that the training sampler balances.
+
+Augmentation is drawn once per sample when the cache is built (seeded, so the same spec gives
+the same cache): epochs after the first read the cache and never re-simulate or re-render.
+
+Cache: one folder per (spec, scenes) hash holding one .npy array per field (memory-mapped when
+read; no pickle) and a manifest.json written last, whose presence marks the cache complete.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from planner_core.geometry import wrap_angle
+from planner_core.models.base import NUM_WAYPOINTS
+from planner_core.models.log import log_future_world, world_poses_to_ego
+from planner_core.raster import Rasterizer, RasterConfig, channel_names
+from planner_core.scene import EgoState, Scene
+from planner_core.sources.synthetic.families import Family
+from planner_core.sources.synthetic.suites import TRAIN_SEEDS, scene_id
+from planner_core.targets import TargetBuilder, TargetConfig, road_mask_of
+
+TURN_THRESHOLD_RAD = 0.4
+FIRST_STEP = 10  # a full second of raster history
+MIN_PERTURB_TRAVEL_M = 3.0  # a nearly standing ego's future cannot be re-interpolated sensibly
+CACHE_VERSION = 1
+
+
+class SampleError(ValueError):
+    """A sample specification or cache that cannot be served."""
+
+
+class TurnClass:
+    STRAIGHT, LEFT, RIGHT = 0, 1, 2
+    NAMES = ("straight", "left", "right")
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    """turn_balance: the sampler draws straight / left / right equally often; rotation_max_rad:
+    rotation noise U(-max, max) of the rendering frame; perturb_prob: chance of a pose
+    perturbation, shifting the ego sideways by U(-perturb_lateral_m, perturb_lateral_m) and
+    turning it by U(-perturb_heading_rad, perturb_heading_rad)."""
+
+    turn_balance: bool = False
+    rotation_max_rad: float = 0.0
+    perturb_prob: float = 0.0
+    perturb_lateral_m: float = 1.0
+    perturb_heading_rad: float = 0.25
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.turn_balance, bool):
+            raise SampleError(f"turn_balance must be true or false, got {self.turn_balance!r}")
+        if not 0.0 <= self.rotation_max_rad <= np.pi:
+            raise SampleError(f"rotation_max_rad must lie in [0, pi], got {self.rotation_max_rad!r}")
+        if not 0.0 <= self.perturb_prob <= 1.0:
+            raise SampleError(f"perturb_prob must lie in [0, 1], got {self.perturb_prob!r}")
+        if not (0.0 <= self.perturb_lateral_m <= 5.0 and 0.0 <= self.perturb_heading_rad <= np.pi / 2):
+            raise SampleError("perturb_lateral_m must lie in [0, 5] m and perturb_heading_rad in [0, pi/2]")
+
+
+NO_AUGMENTATION = AugmentConfig()
+METHOD_AUGMENTATION = AugmentConfig(turn_balance=True, rotation_max_rad=float(np.pi / 6), perturb_prob=0.1)
+
+
+@dataclass(frozen=True)
+class SceneRef:
+    family: Family
+    seed: int
+
+    def __post_init__(self) -> None:
+        if self.seed not in TRAIN_SEEDS:
+            raise SampleError(f"training scenes must use seeds {TRAIN_SEEDS.start}-{TRAIN_SEEDS.stop - 1} "
+                              f"(disjoint from the evaluation suites), got {self.seed}")
+
+    @property
+    def id(self) -> str:
+        return scene_id(self.family, self.seed)
+
+
+def scene_refs(first_seed: int, count: int) -> tuple[SceneRef, ...]:
+    """`count` scenes from `first_seed` on, families cycling in Family order."""
+    families = tuple(Family)
+    return tuple(SceneRef(families[i % len(families)], first_seed + i) for i in range(count))
+
+
+@dataclass(frozen=True)
+class SampleSpec:
+    """What each sample holds: the raster, the heatmap target (None: no heatmap), the steps
+    FIRST_STEP, FIRST_STEP + step_stride, ... that keep a 2 s future, augmentation and its seed."""
+
+    raster: RasterConfig = field(default_factory=RasterConfig)
+    target: TargetConfig | None = None
+    augment: AugmentConfig = NO_AUGMENTATION
+    step_stride: int = 5
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.step_stride, int) or self.step_stride < 1:
+            raise SampleError(f"step_stride must be a positive integer, got {self.step_stride!r}")
+
+    def steps(self, num_steps: int) -> np.ndarray:
+        return np.arange(FIRST_STEP, num_steps - NUM_WAYPOINTS, self.step_stride)
+
+
+# --- augmentation ----------------------------------------------------------------------------------
+
+
+def turn_class(scene: Scene, t: int) -> int:
+    """The logged heading change over the 2 s horizon: LEFT beyond +0.4 rad, RIGHT below -0.4."""
+    change = float(wrap_angle(scene.ego.yaw[t + NUM_WAYPOINTS] - scene.ego.yaw[t]))
+    return TurnClass.LEFT if change > TURN_THRESHOLD_RAD else TurnClass.RIGHT if change < -TURN_THRESHOLD_RAD \
+        else TurnClass.STRAIGHT
+
+
+def perturb_pose(current: np.ndarray, future: np.ndarray, history: np.ndarray, lateral_m: float,
+                 heading_rad: float, blend_steps: int = 10) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """ChauffeurNet-style perturbation. current (3,), future (20, 3) and history (H, 3) world
+    poses (history row k = k + 1 steps ago). The current pose moves `lateral_m` to its left and
+    turns by `heading_rad`; the future becomes a cubic Hermite curve from there to the fixed
+    last logged pose (tangents along both headings, scaled by the chord), sampled at the log's
+    own fractions of travelled distance (so the speed profile is kept), headings along the
+    curve; the past is shifted by the same offset fading linearly to 0 over `blend_steps`.
+    Returns (current, future, history) perturbed, or None when the ego travels less than
+    MIN_PERTURB_TRAVEL_M in the 2 s."""
+    path = np.concatenate([current[None, :2], future[:, :2]])
+    travelled = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+    if travelled[-1] < MIN_PERTURB_TRAVEL_M:
+        return None
+    yaw0 = current[2]
+    start = current[:2] + lateral_m * np.array([-np.sin(yaw0), np.cos(yaw0)])
+    start_yaw = float(wrap_angle(yaw0 + heading_rad))
+    end, end_yaw = future[-1, :2], future[-1, 2]
+    chord = float(np.hypot(*(end - start)))
+    m0 = chord * np.array([np.cos(start_yaw), np.sin(start_yaw)])
+    m1 = chord * np.array([np.cos(end_yaw), np.sin(end_yaw)])
+    u = (travelled[1:] / travelled[-1])[:, None]  # (20, 1)
+    xy = (2 * u**3 - 3 * u**2 + 1) * start + (u**3 - 2 * u**2 + u) * m0 + (-2 * u**3 + 3 * u**2) * end \
+        + (u**3 - u**2) * m1
+    d = (6 * u**2 - 6 * u) * start + (3 * u**2 - 4 * u + 1) * m0 + (-6 * u**2 + 6 * u) * end + (3 * u**2 - 2 * u) * m1
+    new_future = np.concatenate([xy, np.arctan2(d[:, 1], d[:, 0])[:, None]], -1)
+    new_future[-1] = future[-1]
+    offset = np.array([start[0] - current[0], start[1] - current[1], heading_rad])
+    fade = np.clip(1.0 - np.arange(1, len(history) + 1) / blend_steps, 0.0, None)[:, None]
+    new_history = history + fade * offset
+    new_history[:, 2] = wrap_angle(new_history[:, 2])
+    return np.array([start[0], start[1], start_yaw]), new_future, new_history
+
+
+# --- rendering --------------------------------------------------------------------------------------
+
+
+def render_scene(ref: SceneRef, spec: SampleSpec, scene: Scene | None = None) -> dict[str, np.ndarray]:
+    """The samples of one scene: arrays with a leading sample axis (see SampleSet for fields).
+    Deterministic in (ref, spec)."""
+    from planner_core.sources import load_scene
+
+    scene = load_scene(ref.id) if scene is None else scene
+    steps = spec.steps(scene.num_steps)
+    rng = np.random.default_rng([spec.seed, list(Family).index(ref.family), ref.seed])
+    rasterizer = Rasterizer(scene, spec.raster)
+    builder = TargetBuilder(scene) if spec.target is not None else None
+    aug = spec.augment
+    out: dict[str, list] = {k: [] for k in ("raster", "heatmap", "waypoints", "goal_px", "speed", "rotation",
+                                            "turn", "perturbed", "t")}
+    for t in steps:
+        t = int(t)
+        ego = EgoState.from_log(scene.ego, t, spec.raster.history_steps)
+        future, _ = log_future_world(scene, t)
+        rotation = float(rng.uniform(-aug.rotation_max_rad, aug.rotation_max_rad)) if aug.rotation_max_rad else 0.0
+        perturbed = False
+        if aug.perturb_prob and rng.random() < aug.perturb_prob:
+            lateral = rng.uniform(-aug.perturb_lateral_m, aug.perturb_lateral_m)
+            heading = rng.uniform(-aug.perturb_heading_rad, aug.perturb_heading_rad)
+            moved = perturb_pose(np.array(ego.pose), future, ego.history, lateral, heading)
+            if moved is not None:
+                current, future, history = moved
+                ego = EgoState(float(current[0]), float(current[1]), float(current[2]), ego.speed, history,
+                               ego.history_valid)
+                perturbed = True
+        raster = rasterizer.rasterize(t, ego, rotation)
+        frame = raster.frame
+        out["raster"].append(raster.data)
+        out["waypoints"].append(world_poses_to_ego((ego.x, ego.y, frame.frame_yaw), future).astype(np.float32))
+        out["goal_px"].append(frame.world_to_pixel(future[-1, :2]).astype(np.float32))
+        out["speed"].append(np.float32(ego.speed))
+        out["rotation"].append(np.float32(rotation))
+        out["turn"].append(np.int8(turn_class(scene, t)))
+        out["perturbed"].append(perturbed)
+        out["t"].append(np.int16(t))
+        if builder is not None:
+            road = None if scene.map.is_empty else road_mask_of(raster)
+            out["heatmap"].append(builder.build(t, frame, road, spec.target).heatmap)
+    arrays = {k: np.stack(v) for k, v in out.items() if v}
+    arrays["scene"] = np.full(len(steps), ref.seed, np.int32)
+    return arrays
+
+
+# --- the cache and the sample set ------------------------------------------------------------------
+
+
+FIELDS = ("raster", "heatmap", "waypoints", "goal_px", "speed", "rotation", "turn", "perturbed", "t", "scene")
+
+
+def _spec_json(spec: SampleSpec, refs: tuple[SceneRef, ...]) -> str:
+    from planner_core.checkpoint import to_json_value
+
+    return json.dumps({"version": CACHE_VERSION, "spec": to_json_value(spec),
+                       "scenes": [r.id for r in refs]}, sort_keys=True)
+
+
+def cache_key(spec: SampleSpec, refs: tuple[SceneRef, ...]) -> str:
+    return hashlib.sha256(_spec_json(spec, refs).encode()).hexdigest()[:20]
+
+
+@dataclass(frozen=True)
+class SampleSet:
+    """Samples as arrays (memory-mapped when they come from the cache), N along axis 0:
+    raster (N, C, H, W) uint8; heatmap (N, H, W) float32 or None; waypoints (N, 20, 3) float32
+    in raster metres; goal_px (N, 2) float32 (row, col) of the logged goal; speed (N,),
+    rotation (N,) float32; turn (N,) int8 (TurnClass); perturbed (N,) bool; t (N,) int16 the
+    scene step; scene (N,) int32 the scene seed."""
+
+    spec: SampleSpec
+    refs: tuple[SceneRef, ...]
+    raster: np.ndarray
+    heatmap: np.ndarray | None
+    waypoints: np.ndarray
+    goal_px: np.ndarray
+    speed: np.ndarray
+    rotation: np.ndarray
+    turn: np.ndarray
+    perturbed: np.ndarray
+    t: np.ndarray
+    scene: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.raster)
+
+    @property
+    def channel_names(self) -> tuple[str, ...]:
+        return channel_names(self.spec.raster)
+
+    def turn_counts(self) -> np.ndarray:
+        """(3,) samples per TurnClass."""
+        return np.bincount(self.turn.astype(np.int64), minlength=3)
+
+
+def _build_arrays(refs: tuple[SceneRef, ...], spec: SampleSpec, workers: int, progress: bool):
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(refs), desc="rendering samples", unit="scene", disable=not progress)
+    if workers <= 1 or len(refs) <= 1:
+        for ref in refs:
+            yield render_scene(ref, spec)
+            bar.update()
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        # fork: the workers need no torch and the caller's main module is not re-imported
+        method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context(method)) as pool:
+            for arrays in pool.map(render_scene, refs, [spec] * len(refs), chunksize=1):
+                yield arrays
+                bar.update()
+    bar.close()
+
+
+def build_samples(refs: tuple[SceneRef, ...], spec: SampleSpec, cache_dir: str | os.PathLike | None = None,
+                  workers: int = 1, progress: bool = False) -> SampleSet:
+    """The samples of `refs` under `spec`: read from the cache under `cache_dir` when it holds
+    them, else rendered (in `workers` processes) and, with a cache_dir, written there first.
+    Without a cache_dir the samples are rendered into memory."""
+    if not refs:
+        raise SampleError("no scenes to draw samples from")
+    if cache_dir is None:
+        parts = list(_build_arrays(refs, spec, workers, progress))
+        arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        return _sample_set(spec, refs, arrays)
+    folder = Path(cache_dir).expanduser() / cache_key(spec, refs)
+    if not (folder / "manifest.json").is_file():
+        _write_cache(folder, refs, spec, workers, progress)
+    return load_cache(folder, spec, refs)
+
+
+def _sample_set(spec: SampleSpec, refs: tuple[SceneRef, ...], arrays: dict[str, np.ndarray]) -> SampleSet:
+    return SampleSet(spec=spec, refs=refs, **{k: arrays.get(k) for k in FIELDS})
+
+
+def _write_cache(folder: Path, refs: tuple[SceneRef, ...], spec: SampleSpec, workers: int, progress: bool) -> None:
+    tmp = folder.with_name(folder.name + f".tmp{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    chunks: dict[str, list[Path]] = {}
+    for i, arrays in enumerate(_build_arrays(refs, spec, workers, progress)):
+        for k, v in arrays.items():  # one small file per scene and field, joined below
+            p = tmp / f"{k}.{i:05d}.npy"
+            np.save(p, v, allow_pickle=False)
+            chunks.setdefault(k, []).append(p)
+    counts = {}
+    for k, paths in chunks.items():
+        parts = [np.load(p, mmap_mode="r", allow_pickle=False) for p in paths]
+        total = sum(len(a) for a in parts)
+        out = np.lib.format.open_memmap(tmp / f"{k}.npy", mode="w+", dtype=parts[0].dtype,
+                                        shape=(total,) + parts[0].shape[1:])
+        start = 0
+        for a in parts:
+            out[start:start + len(a)] = a
+            start += len(a)
+        out.flush()
+        del out, parts
+        for p in paths:
+            p.unlink()
+        counts[k] = total
+    (tmp / "manifest.json").write_text(json.dumps({"key": _spec_json(spec, refs), "counts": counts}))
+    try:
+        os.replace(tmp, folder)
+    except OSError:  # another process finished the same cache first
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def load_cache(folder: Path, spec: SampleSpec, refs: tuple[SceneRef, ...]) -> SampleSet:
+    try:
+        manifest = json.loads((folder / "manifest.json").read_text())
+        if manifest["key"] != _spec_json(spec, refs):
+            raise SampleError(f"sample cache {folder} was built for another specification; delete it")
+        arrays = {k: np.load(folder / f"{k}.npy", mmap_mode="r", allow_pickle=False) for k in manifest["counts"]}
+    except (OSError, KeyError, ValueError, json.JSONDecodeError) as e:
+        if isinstance(e, SampleError):
+            raise
+        raise SampleError(f"sample cache {folder} is incomplete or damaged ({' '.join(str(e).split())}); "
+                          "delete it to rebuild") from None
+    return _sample_set(spec, refs, arrays)
+
+
+def with_spec(spec: SampleSpec, **changes) -> SampleSpec:
+    return dataclasses.replace(spec, **changes)

@@ -1,0 +1,402 @@
+"""Training the learned planners: `train(model_id, TrainConfig()) -> checkpoint path`, or
+`heatviz train MODEL_ID` / `python -m planner_core.train MODEL_ID` (see `main`).
+
+Samples come from procedural scenes with training seeds only (planner_core.samples, cached on
+disk); a held-out validation split of other training-seed scenes, unaugmented, gives the
+validation loss per epoch and the open-loop figures stored in the checkpoint. Adam, lr 1e-4.
+
+Runs unchanged under `torchrun --nproc_per_node N -m planner_core.train MODEL_ID ...`: each
+process trains a DistributedDataParallel replica (gloo on CPUs, NCCL on GPUs) on its shard of
+each epoch's draw; rank 0 builds the sample cache (the others wait for it), shows the progress
+bar, validates and writes the checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from planner_core.checkpoint import FORMAT, CheckpointInfo, TrainingRecord, code_version, save_checkpoint
+from planner_core.losses import heatmap_l2_loss, max_margin_loss, relaxed_hourglass_loss, waypoint_l2_loss
+from planner_core.models.zoo import DEFAULT_WIDTH, MODEL_IDS, ModelKind, Network, build_network, \
+    default_model_config, model_kind
+from planner_core.raster import RasterConfig, channel_names
+from planner_core.samples import METHOD_AUGMENTATION, NO_AUGMENTATION, AugmentConfig, SampleSet, SampleSpec, \
+    build_samples, scene_refs
+from planner_core.sources.synthetic.suites import TRAIN_SEEDS
+from planner_core.targets import TARGET_CONFIGS, TargetConfig, TargetLoss, loss_region_of
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+DEFAULT_CACHE_DIR = Path("~/.cache/heatviz/samples")
+COST_MAP_REGULARISER = 1e-3  # weight of mean(cost^2): the max-margin loss ignores the cost map's offset
+
+# Augmentation per model (DESIGN.md, Table I): M2d has all of the method's contributions, M2a-M2c
+# none; the baselines M0 (as in ChauffeurNet) and M1 train with the same augmentation as M2d.
+DEFAULT_AUGMENTATION: dict[str, AugmentConfig] = {
+    "M0": METHOD_AUGMENTATION, "M1": METHOD_AUGMENTATION, "M2a": NO_AUGMENTATION, "M2b": NO_AUGMENTATION,
+    "M2c": NO_AUGMENTATION, "M2d": METHOD_AUGMENTATION,
+}
+
+
+class TrainConfigError(ValueError):
+    """Training settings that cannot be run."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """width: the ResNet18 width (64 = the paper's); train_scenes / val_scenes: procedural
+    scenes from first_seed on (families cycling), validation after training; step_stride:
+    one sample every this many steps of a scene; epochs over the training samples (each epoch
+    draws len(train samples) of them, turn-balanced when the augmentation says so);
+    max_steps: stop after this many optimiser steps (None: run every epoch); augment: None for
+    the model's default (DEFAULT_AUGMENTATION); waypoint_loss_weight: the heatmap models'
+    second-stage L2 against their heatmap loss; out: the weights path (default
+    planner_core/weights/<model>.safetensors); cache_dir: None renders samples into memory."""
+
+    width: int = DEFAULT_WIDTH
+    train_scenes: int = 300
+    val_scenes: int = 20
+    first_seed: int = TRAIN_SEEDS.start
+    step_stride: int = 5
+    epochs: int = 4
+    batch_size: int = 32
+    lr: float = 1e-4
+    max_steps: int | None = None
+    seed: int = 0
+    augment: AugmentConfig | None = None
+    waypoint_loss_weight: float = 0.1
+    raster: RasterConfig = field(default_factory=RasterConfig)
+    out: str | None = None
+    cache_dir: str | None = str(DEFAULT_CACHE_DIR)
+    workers: int = 2
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("width", "train_scenes", "val_scenes", "step_stride", "epochs", "batch_size", "workers"):
+            value = getattr(self, name)
+            low = 0 if name in ("val_scenes", "workers") else 1
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise TrainConfigError(f"{name} must be an integer >= {low}, got {value!r}")
+        last = self.first_seed + self.train_scenes + self.val_scenes - 1
+        if self.first_seed not in TRAIN_SEEDS or last not in TRAIN_SEEDS:
+            raise TrainConfigError(f"scene seeds {self.first_seed}-{last} leave the training seeds "
+                                   f"{TRAIN_SEEDS.start}-{TRAIN_SEEDS.stop - 1}")
+        if self.max_steps is not None and (not isinstance(self.max_steps, int) or self.max_steps < 1):
+            raise TrainConfigError(f"max_steps must be a positive integer or None, got {self.max_steps!r}")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise TrainConfigError(f"lr must be a positive number, got {self.lr!r}")
+        if not (math.isfinite(self.waypoint_loss_weight) and self.waypoint_loss_weight >= 0):
+            raise TrainConfigError(f"waypoint_loss_weight must be >= 0, got {self.waypoint_loss_weight!r}")
+        if self.augment is not None and not isinstance(self.augment, AugmentConfig):
+            raise TrainConfigError(f"augment must be an AugmentConfig or None, got {self.augment!r}")
+
+    def augmentation(self, model_id: str) -> AugmentConfig:
+        return DEFAULT_AUGMENTATION[model_id] if self.augment is None else self.augment
+
+    def weights_path(self, model_id: str) -> Path:
+        return Path(self.out) if self.out is not None else WEIGHTS_DIR / f"{model_id}.safetensors"
+
+
+# --- batches and losses ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Batch:
+    """raster (B, C, H, W) float32 in [0, 1] (channels-last memory); heatmap (B, H, W) or None;
+    waypoints (B, 20, 3); goal_m (B, 2) raster metres; speed, rotation (B,)."""
+
+    raster: torch.Tensor
+    heatmap: torch.Tensor | None
+    waypoints: torch.Tensor
+    goal_m: torch.Tensor
+    speed: torch.Tensor
+    rotation: torch.Tensor
+
+
+def make_batch(samples: SampleSet, indices: np.ndarray, device: torch.device) -> Batch:
+    idx = np.sort(indices)  # sorted reads from the memory map
+    raster = torch.from_numpy(np.ascontiguousarray(samples.raster[idx])).to(device).float().div_(255.0)
+    bev = samples.spec.raster.bev
+    goal = samples.goal_px[idx]
+    goal_m = np.stack([(goal[:, 1] - bev.ego_col), (bev.ego_row - goal[:, 0])], -1) * bev.pixel_size_m
+
+    def tensor(a):
+        return torch.from_numpy(np.ascontiguousarray(a)).to(device).float()
+
+    return Batch(
+        raster=raster.contiguous(memory_format=torch.channels_last),
+        heatmap=None if samples.heatmap is None else tensor(samples.heatmap[idx]),
+        waypoints=tensor(samples.waypoints[idx]), goal_m=tensor(goal_m), speed=tensor(samples.speed[idx]),
+        rotation=tensor(samples.rotation[idx]),
+    )
+
+
+@dataclass(frozen=True)
+class Objective:
+    """How one model id is trained: its kind, heatmap target and loss region, and weights."""
+
+    model_id: str
+    kind: ModelKind
+    target: TargetConfig | None
+    region: torch.Tensor | None  # (H, W) bool, the heatmap loss region
+    waypoint_weight: float
+
+    @classmethod
+    def of(cls, model_id: str, raster: RasterConfig, waypoint_weight: float) -> "Objective":
+        kind = model_kind(model_id)
+        target = TARGET_CONFIGS[model_id] if kind is ModelKind.HEATMAP else None
+        region = None if target is None else torch.from_numpy(loss_region_of(target, raster.bev)[1])
+        return cls(model_id, kind, target, region, waypoint_weight)
+
+    def loss(self, network: nn.Module, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+        """The training loss of one batch through `network` (the model or its DDP wrapper) and
+        its parts as floats."""
+        if self.kind is ModelKind.REGRESSION:
+            loss = waypoint_l2_loss(network(batch.raster), batch.waypoints)
+            return loss, {"waypoints": float(loss.detach())}
+        if self.kind is ModelKind.COST_MAP:
+            costs, log_cost, margins, cost_map = network(batch.raster, batch.speed, batch.rotation, batch.waypoints)
+            hinge = max_margin_loss(costs, margins, expert_cost=log_cost)
+            loss = hinge + COST_MAP_REGULARISER * cost_map.pow(2).mean()
+            return loss, {"max_margin": float(hinge.detach())}
+        heatmap, waypoints = network(batch.raster, batch.goal_m)
+        region = self.region.to(heatmap.device).expand_as(heatmap)
+        if self.target.loss is TargetLoss.RELAXED_HOURGLASS:
+            heat = relaxed_hourglass_loss(heatmap, batch.heatmap, region, self.target.relaxed_weight)
+        else:
+            heat = heatmap_l2_loss(heatmap, batch.heatmap, region)
+        wp = waypoint_l2_loss(waypoints, batch.waypoints)
+        return heat + self.waypoint_weight * wp, {"heatmap": float(heat.detach()), "waypoints": float(wp.detach())}
+
+
+def epoch_indices(samples: SampleSet, balance: bool, seed: int, epoch: int, rank: int, world: int) -> np.ndarray:
+    """This rank's sample indices for one epoch: len(samples) draws, turn classes equally likely
+    (with replacement) when `balance`, else a permutation; split evenly over the ranks (every
+    rank gets the same count, so the ranks step together)."""
+    rng = np.random.default_rng([seed, epoch])
+    n = len(samples)
+    if balance:
+        turn = samples.turn.astype(np.int64)
+        counts = np.bincount(turn, minlength=3)
+        weights = 1.0 / counts[turn]
+        order = rng.choice(n, size=n, replace=True, p=weights / weights.sum())
+    else:
+        order = rng.permutation(n)
+    per_rank = n // world
+    return order[rank * per_rank:(rank + 1) * per_rank]
+
+
+# --- the loop ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Dist:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def _init_distributed() -> tuple[_Dist, torch.device]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return _Dist(), torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    local_rank = int(os.environ.get("LOCAL_RANK", os.environ.get("RANK", "0")))
+    if torch.cuda.is_available():
+        device = torch.device("cuda", local_rank)
+        torch.cuda.set_device(device)
+        backend = "nccl"
+    else:
+        device = torch.device("cpu")
+        backend = "gloo"
+        local_world = int(os.environ.get("LOCAL_WORLD_SIZE", world))
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // local_world))
+    if not dist.is_initialized():
+        dist.init_process_group(backend)
+    return _Dist(dist.get_rank(), dist.get_world_size(), local_rank), device
+
+
+def _barrier(d: _Dist) -> None:
+    if d.world > 1:
+        dist.barrier()
+
+
+def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
+    """Train `model_id` (one of MODEL_IDS) and write its checkpoint; returns the weights path."""
+    from tqdm import tqdm
+
+    from planner_core.evaluate_openloop import openloop_figures
+
+    if model_id not in MODEL_IDS:
+        raise TrainConfigError(f"unknown model {model_id!r}; valid models: {', '.join(MODEL_IDS)}")
+    if not isinstance(config, TrainConfig):
+        raise TrainConfigError(f"config must be a TrainConfig, got {type(config).__name__}")
+    d, device = _init_distributed()
+    augment = config.augmentation(model_id)
+    objective = Objective.of(model_id, config.raster, config.waypoint_loss_weight)
+    refs = scene_refs(config.first_seed, config.train_scenes + config.val_scenes)
+    train_refs, val_refs = refs[:config.train_scenes], refs[config.train_scenes:]
+    spec = SampleSpec(raster=config.raster, target=objective.target, augment=augment,
+                      step_stride=config.step_stride, seed=config.seed)
+    val_spec = dataclasses.replace(spec, augment=NO_AUGMENTATION)
+    show = config.progress and d.is_main
+
+    def samples_of(r, s):
+        return build_samples(r, s, config.cache_dir, workers=config.workers, progress=show)
+
+    if config.cache_dir is not None and d.world > 1:  # rank 0 renders the cache, the others then read it
+        if d.is_main:
+            samples_of(train_refs, spec)
+            if val_refs:
+                samples_of(val_refs, val_spec)
+        _barrier(d)
+    train_set = samples_of(train_refs, spec)
+    val_set = samples_of(val_refs, val_spec) if val_refs else None
+
+    torch.manual_seed(config.seed)
+    network = build_network(default_model_config(model_id, len(channel_names(config.raster)), config.raster.bev,
+                                                 config.width))
+    network = network.to(device, memory_format=torch.channels_last)
+    model: nn.Module = network
+    if d.world > 1:
+        model = nn.parallel.DistributedDataParallel(network, device_ids=[device] if device.type == "cuda" else None)
+    optimiser = torch.optim.Adam(model.parameters(), lr=config.lr)
+
+    per_rank = len(train_set) // d.world
+    steps_per_epoch = max(1, per_rank // config.batch_size)
+    total_steps = steps_per_epoch * config.epochs
+    if config.max_steps is not None:
+        total_steps = min(total_steps, config.max_steps)
+    epochs = math.ceil(total_steps / steps_per_epoch)
+    bar = tqdm(total=total_steps, desc=f"training {model_id}", unit="step", disable=not show)
+    step, start = 0, time.perf_counter()
+    for epoch in range(epochs):
+        model.train()
+        order = epoch_indices(train_set, augment.turn_balance, config.seed, epoch, d.rank, d.world)
+        for k in range(steps_per_epoch):
+            if step >= total_steps:
+                break
+            batch = make_batch(train_set, order[k * config.batch_size:(k + 1) * config.batch_size], device)
+            loss, parts = objective.loss(model, batch)
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+            step += 1
+            bar.update()
+            bar.set_postfix(epoch=epoch, loss=f"{float(loss.detach()):.4g}", **{k: f"{v:.3g}" for k, v in parts.items()})
+        if d.is_main and val_set is not None and show:
+            bar.write(f"epoch {epoch}: validation loss {validation_loss(network, objective, val_set, device):.4g}")
+    bar.close()
+    wall = time.perf_counter() - start
+    path = config.weights_path(model_id)
+    if d.is_main:
+        figures = openloop_figures(network, val_set, device=device) if val_set is not None else None
+        info = CheckpointInfo(
+            format=FORMAT, model_id=model_id, model_kind=objective.kind, architecture=network.config,
+            raster_channels=channel_names(config.raster), raster_config=config.raster,
+            training=TrainingRecord(
+                train_seeds=tuple(r.seed for r in train_refs), val_seeds=tuple(r.seed for r in val_refs),
+                num_train_samples=len(train_set), num_val_samples=0 if val_set is None else len(val_set),
+                step_stride=config.step_stride, steps=step, epochs=epochs, batch_size=config.batch_size, lr=config.lr,
+                world_size=d.world, wall_time_s=round(wall, 2),
+                samples_per_s=round(step * config.batch_size * d.world / max(wall, 1e-9), 2), augmentation=augment,
+            ),
+            validation=figures, code_version=code_version(), weights_sha256="", weights_bytes=0,
+        )
+        save_checkpoint(path, network.cpu(), info)
+    _barrier(d)
+    return path
+
+
+@torch.no_grad()
+def validation_loss(network: Network, objective: Objective, samples: SampleSet, device: torch.device,
+                    batch_size: int = 64) -> float:
+    """The training loss over a sample set, in eval mode (the network is put back in train mode)."""
+    network.eval()
+    total, count = 0.0, 0
+    for start in range(0, len(samples), batch_size):
+        idx = np.arange(start, min(start + batch_size, len(samples)))
+        loss, _ = objective.loss(network, make_batch(samples, idx, device))
+        total += float(loss) * len(idx)
+        count += len(idx)
+    network.train()
+    return total / max(count, 1)
+
+
+# --- command line -----------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    defaults = TrainConfig()
+    p = argparse.ArgumentParser(prog="heatviz train", description="Train a learned planner and write its checkpoint.")
+    p.add_argument("model_id", choices=MODEL_IDS, help="the model to train")
+    p.add_argument("--width", type=int, default=defaults.width, help="ResNet18 width (64 = the paper's)")
+    p.add_argument("--train-scenes", type=int, default=defaults.train_scenes, help="procedural training scenes")
+    p.add_argument("--val-scenes", type=int, default=defaults.val_scenes, help="held-out validation scenes")
+    p.add_argument("--first-seed", type=int, default=defaults.first_seed, help="seed of the first scene (>= 1000)")
+    p.add_argument("--step-stride", type=int, default=defaults.step_stride, help="one sample every N scene steps")
+    p.add_argument("--epochs", type=int, default=defaults.epochs)
+    p.add_argument("--batch-size", type=int, default=defaults.batch_size, help="per process")
+    p.add_argument("--lr", type=float, default=defaults.lr)
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps")
+    p.add_argument("--seed", type=int, default=defaults.seed)
+    p.add_argument("--out", default=None, help="weights path (default planner_core/weights/<MODEL_ID>.safetensors)")
+    p.add_argument("--cache-dir", default=defaults.cache_dir, help="sample cache folder")
+    p.add_argument("--no-cache", action="store_true", help="render samples into memory, write no cache")
+    p.add_argument("--workers", type=int, default=defaults.workers, help="processes rendering the samples")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    return TrainConfig(
+        width=args.width, train_scenes=args.train_scenes, val_scenes=args.val_scenes, first_seed=args.first_seed,
+        step_stride=args.step_stride, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+        max_steps=args.max_steps, seed=args.seed, out=args.out,
+        cache_dir=None if args.no_cache else args.cache_dir, workers=args.workers, progress=not args.no_progress,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`heatviz train MODEL_ID [flags]`: trains, prints the checkpoint path and its open-loop
+    figures; returns the exit status (2 with a one-line message on bad settings)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        config = config_from_args(args)
+        path = train(args.model_id, config)
+    except (TrainConfigError, ValueError) as e:
+        print(f"heatviz train: error: {e}", file=sys.stderr)
+        return 2
+    if int(os.environ.get("RANK", "0")) == 0:
+        from planner_core.checkpoint import read_info
+
+        info = read_info(path)
+        print(f"wrote {path} ({info.weights_bytes / 1e6:.2f} MB, {info.training.steps} steps, "
+              f"{info.training.wall_time_s:.0f} s)")
+        if info.validation is not None:
+            v = info.validation
+            print(f"open loop on {v.num_samples} held-out samples: goal error median {v.goal_error_median_m:.2f} m, "
+                  f"ADE {v.ade_m:.2f} m, FDE {v.fde_m:.2f} m"
+                  + ("" if v.last_to_goal_median_m is None else f", last waypoint to goal {v.last_to_goal_median_m:.2f} m"))
+    if dist.is_initialized():
+        dist.destroy_process_group()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
