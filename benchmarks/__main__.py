@@ -15,6 +15,7 @@ from pathlib import Path
 
 from benchmarks.raster_bench import measure_raster
 from benchmarks.replay_bench import measure_replay
+from benchmarks.scenes_bench import measure_scene_generation
 from benchmarks.targets_bench import measure_targets
 from planner_core.sources import load_scene
 from planner_core.sources.synthetic.suites import suite_ids
@@ -39,6 +40,7 @@ def run(quick: bool) -> dict:
     replay_scene = load_scene(suite_ids("paper-50")[0])
     replay = [measure_replay(replay_scene, planner, repeats=max(repeats // 2, 1), num_steps=20 if quick else None)
               for planner in ("log", "expert")]
+    generation = measure_scene_generation(range(1000, 1002 if quick else 1010))
     return {
         "machine": {"python": platform.python_version(), "platform": platform.platform(),
                     "processor": platform.processor()},
@@ -47,6 +49,7 @@ def run(quick: bool) -> dict:
         "raster": raster,
         "targets": targets,
         "replay": replay,
+        "scene_generation": generation,
     }
 
 
@@ -67,6 +70,9 @@ def table(results: dict) -> str:
         rows.append((f"recording size {r['scene']} · {r['planner']}",
                      f"{r['rrd_bytes'] / 1e6:.2f} MB, {r['rrd_bytes_per_step'] / 1e3:.1f} KB/step",
                      "<= 150 KB/step", ""))
+    for r in results["scene_generation"]:
+        rows.append((f"scene generation ms, {r['family']} ({r['scenes']} seeds)",
+                     f"median {r['median_ms']:.0f}, max {r['max_ms']:.0f}", "report", ""))
     widths = [max(len(row[i]) for row in rows) for i in range(4)]
     lines = [" | ".join(cell.ljust(w) for cell, w in zip(row, widths)) for row in rows]
     lines.insert(1, "-+-".join("-" * w for w in widths))

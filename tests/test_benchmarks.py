@@ -19,6 +19,9 @@ def test_quick_benchmark_writes_json_and_table(tmp_path, capsys):
     for r in results["replay"]:
         assert r["steps"] == 20 and r["rrd_bytes"] > 0 and r["logging_overhead_ratio"] > 0
         assert r["planner"] in ("log", "expert")
+    assert [r["family"] for r in results["scene_generation"]] == ["follow", "lanechange", "intersection", "nudge",
+                                                                  "slowlead"]
+    assert all(r["median_ms"] > 0 and r["scenes"] == 2 for r in results["scene_generation"])
     printed = capsys.readouterr().out
     assert "raster ms/frame" in printed and "recording size" in printed and "target ms/sample" in printed
     assert table(results).count("\n") >= 6

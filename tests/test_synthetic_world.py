@@ -8,7 +8,6 @@ measurement in benchmarks can reuse them.
 from __future__ import annotations
 
 import functools
-import time
 
 import numpy as np
 import pytest
@@ -16,7 +15,7 @@ import pytest
 from planner_core.expert import LaneNetwork
 from planner_core.geometry import box_corners, boxes_overlap, points_in_polygon, project_to_polyline
 from planner_core.scene import AgentKind, Category, LightState, Scene
-from planner_core.sources.synthetic.families import Family, build_layout
+from planner_core.sources.synthetic.families import Family
 from planner_core.sources.synthetic.layout import (EgoSpawn, Layout, LightPhase, LightProgram, PedestrianSpawn,
                                                    VehicleSpawn)
 from planner_core.sources.synthetic.world import make_scene, make_scene_from_id, simulate_layout
@@ -318,14 +317,6 @@ def test_same_id_gives_identical_arrays(family):
     assert np.array_equal(a.route.polyline, b.route.polyline)
 
 
-def test_simulation_of_one_scene_is_fast():
-    layout = build_layout(FAMILIES[0], FIRST_SEED + 1)
-    simulate_layout(layout, "warm-up", 0)
-    start = time.perf_counter()
-    simulate_layout(layout, "timed", 0)
-    assert time.perf_counter() - start < 2.0  # typically well under 0.5 s; slack for loaded CI machines
-
-
 # --------------------------------------------------------------------------------------------
 # Traffic on a hand-made layout: tests.handmade.two_lane_map, lanes 1 (y = 0) and 2 (y = 3.5)
 # eastbound from x = -50 to 250 m, a light on lane 1 with its stop line at x = 200 m
@@ -341,7 +332,7 @@ def handmade_layout(vehicles=(), pedestrians=(), light: LightState = LightState.
 
 def test_traffic_changes_lanes_where_its_path_demands_smoothly():
     car = VehicleSpawn((2, 1), s0_m=60.0, speed_mps=10.0, desired_speed_mps=10.0)
-    scene = simulate_layout(handmade_layout([car], ego_lane=1, ego_s0=0.0, ego_speed=6.0), "handmade-0", 0)
+    scene = simulate_layout(handmade_layout([car], ego_lane=1, ego_s0=0.0, ego_speed=6.0), "handmade-0")
     a = scene.agents
     y, yaw = a.y[a.valid[:, 0], 0], a.yaw[a.valid[:, 0], 0]
     assert y[0] == pytest.approx(3.5) and abs(y[-1]) < 0.05
@@ -355,8 +346,8 @@ def test_traffic_changes_lanes_where_its_path_demands_smoothly():
 
 def test_traffic_stops_at_a_red_light_and_goes_at_green():
     car = VehicleSpawn((1,), s0_m=150.0, speed_mps=10.0, desired_speed_mps=10.0)
-    red = simulate_layout(handmade_layout([car], light=LightState.RED), "handmade-1", 0)
-    green = simulate_layout(handmade_layout([car], light=LightState.GREEN), "handmade-2", 0)
+    red = simulate_layout(handmade_layout([car], light=LightState.RED), "handmade-1")
+    green = simulate_layout(handmade_layout([car], light=LightState.GREEN), "handmade-2")
     front = red.agents.x[:, 0] + red.agents.length[:, 0] / 2
     assert front.max() < 200.0 and np.hypot(red.agents.vx[-1, 0], red.agents.vy[-1, 0]) < 0.05
     assert 200.0 - front[-1] < 3.0
@@ -366,7 +357,7 @@ def test_traffic_stops_at_a_red_light_and_goes_at_green():
 def test_traffic_follows_the_ego_without_rear_ending_it():
     # the ego stops at the red light; a faster car behind it in the same lane must stop behind
     car = VehicleSpawn((1,), s0_m=60.0, speed_mps=12.0, desired_speed_mps=14.0, may_change_lanes=False)
-    scene = simulate_layout(handmade_layout([car], light=LightState.RED, ego_lane=1, ego_s0=170.0), "handmade-3", 0)
+    scene = simulate_layout(handmade_layout([car], light=LightState.RED, ego_lane=1, ego_s0=170.0), "handmade-3")
     assert len(ego_collision_steps(scene)) == 0
     gap = (scene.ego.x - scene.ego.length / 2) - (scene.agents.x[:, 0] + scene.agents.length[:, 0] / 2)
     assert gap.min() > 1.0
@@ -376,7 +367,7 @@ def test_traffic_follows_the_ego_without_rear_ending_it():
 def test_pedestrians_exist_only_while_they_walk():
     path = np.array([[150.0, -4.0], [150.0, 8.0]])
     ped = PedestrianSpawn(path, speed_mps=1.5, start_s=2.0)
-    scene = simulate_layout(handmade_layout(pedestrians=[ped], ego_s0=0.0), "handmade-4", 0)
+    scene = simulate_layout(handmade_layout(pedestrians=[ped], ego_s0=0.0), "handmade-4")
     valid = scene.agents.valid[:, 0]
     assert scene.agents.kind[0] == AgentKind.PEDESTRIAN
     assert not valid[:20].any() and valid[20]

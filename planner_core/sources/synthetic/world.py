@@ -53,9 +53,8 @@ def route_polyline(network: LaneNetwork, lane_ids: tuple[int, ...], spacing_m: f
     return resample_polyline(points[keep], spacing_m)
 
 
-def simulate_layout(layout: Layout, scene_id: str, seed: int) -> Scene:
-    """Run the layout for SCENE_STEPS steps of SCENE_DT_S. `seed` is recorded in the scene's
-    notes; the simulation itself is deterministic given the layout."""
+def simulate_layout(layout: Layout, scene_id: str) -> Scene:
+    """Run the layout for SCENE_STEPS steps of SCENE_DT_S; deterministic given the layout."""
     network = LaneNetwork(layout.map)
     num_steps, dt = SCENE_STEPS, SCENE_DT_S
     lights = layout.lights.states(num_steps, dt)
@@ -102,8 +101,7 @@ def simulate_layout(layout: Layout, scene_id: str, seed: int) -> Scene:
     tracks = Tracks(**rows, valid=valid, kind=kind, track_ids=np.arange(n, dtype=np.int64))
     ego_track = EgoTrack(ego_log[:, 0].copy(), ego_log[:, 1].copy(), np.ascontiguousarray(ego_log[:, 2]),
                          ego_log[:, 3].copy(), float(layout.ego.length_m), float(layout.ego.width_m))
-    return Scene(scene_id, SOURCE, layout.category, dt, layout.map, tracks, ego_track, route, lights,
-                 notes=(f"procedural {layout.family} scene, seed {seed}",))
+    return Scene(scene_id, SOURCE, layout.category, dt, layout.map, tracks, ego_track, route, lights)
 
 
 def _record(t: int, time_s: float, vehicles, vehicle_poses: np.ndarray, parked, pedestrians, rows, valid) -> None:
@@ -131,7 +129,7 @@ def _put(rows, valid, t, col, x, y, yaw, vx, vy, length, width) -> None:
 
 def make_scene(family: Family, seed: int) -> Scene:
     """The procedural scene `<family>-<seed>`."""
-    return simulate_layout(build_layout(family, seed), format_scene_id(family, seed), seed)
+    return simulate_layout(build_layout(family, seed), format_scene_id(family, seed))
 
 
 def make_scene_from_id(scene_id: str) -> Scene:
