@@ -5,10 +5,12 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import socket
 import subprocess
 import sys
 import tempfile
 import time
+import urllib.parse
 from pathlib import Path
 
 EXIT_DATA = 1
@@ -152,12 +154,37 @@ def _resolve_save_path(args: argparse.Namespace, scene_id: str, planner: str) ->
 
 
 def _rerun_executable() -> str:
-    beside = Path(sys.executable).with_name("rerun")
-    found = str(beside) if beside.exists() else shutil.which("rerun")
+    """The viewer binary itself: the `rerun` console script is a Python wrapper whose child
+    would outlive it when the wrapper is interrupted."""
+    try:
+        import rerun_cli
+    except ImportError:
+        rerun_cli = None
+    if rerun_cli is not None:
+        folder = Path(rerun_cli.__file__).parent
+        for candidate in (folder / "Rerun.app" / "Contents" / "MacOS" / "Rerun", folder / "rerun",
+                          folder / "rerun.exe"):
+            if candidate.exists():
+                return str(candidate)
+    found = shutil.which("rerun")
     if found is None:
         raise CliError("the `rerun` viewer executable was not found; reinstall heatviz (it ships with rerun-sdk)",
                        EXIT_DATA)
     return found
+
+
+def _run_until_interrupted(command: list[str]) -> None:
+    """Run a viewer in the foreground; Ctrl-C stops it and waits until it has exited."""
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        process.wait()
+    except KeyboardInterrupt:
+        process.terminate()
+        try:
+            process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
 
 
 def _has_display() -> bool:
@@ -177,14 +204,31 @@ def _open_viewer(mode: str, path: Path, web_port: int, keep_file: bool) -> None:
         return
     if mode == "native":  # the file is temporary: keep this process alive while the viewer reads it
         print("opening the Rerun viewer (close it to finish)", flush=True)
-        subprocess.run([_rerun_executable(), str(path)], check=False)
+        _run_until_interrupted([_rerun_executable(), str(path)])
         return
-    print(f"serving the Rerun web viewer on http://127.0.0.1:{web_port} (Ctrl-C to stop)", flush=True)
-    try:
-        subprocess.run([_rerun_executable(), "--serve-web", "--bind", "127.0.0.1",
-                        "--web-viewer-port", str(web_port), str(path)], check=False)
-    except KeyboardInterrupt:
-        pass
+    if not _port_free(web_port):
+        raise CliError(f"port {web_port} on 127.0.0.1 is in use; pass a free one with --web-port (1-65535)")
+    grpc_port = _free_port()
+    url = (f"http://127.0.0.1:{web_port}/?url="
+           f"{urllib.parse.quote(f'rerun+http://127.0.0.1:{grpc_port}/proxy', safe='')}")
+    print(f"serving the Rerun web viewer at {url} (Ctrl-C to stop)", flush=True)
+    _run_until_interrupted([_rerun_executable(), "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
+                            "--web-viewer-port", str(web_port), str(path)])
+
+
+def _port_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        try:
+            sock.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
 
 
 def cmd_replay(args: argparse.Namespace) -> int:

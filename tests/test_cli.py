@@ -13,7 +13,7 @@ from tests.rrd_query import read_contents
 
 BIN = Path(sys.executable).parent
 HEATVIZ = BIN / "heatviz"
-RERUN = BIN / "rerun"
+RERUN = BIN / "rerun"  # the console script; fine for one-shot commands
 
 
 def heatviz(*args: str, cwd: Path) -> subprocess.CompletedProcess:
@@ -136,3 +136,49 @@ def test_bad_flags_exit_2_and_leave_nothing(tmp_path, args, expected):
     assert proc.returncode == 2, proc.stderr
     assert expected in proc.stderr
     assert list(tmp_path.iterdir()) == [] or list(tmp_path.rglob("*.rrd*")) == []
+
+
+def test_web_viewer_serves_on_loopback_and_stops_on_ctrl_c(tmp_path):
+    import signal
+    import socket
+    import time
+    import urllib.request
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    proc = subprocess.Popen([str(HEATVIZ), "replay", "follow-0002", "--steps", "5", "--viewer", "web",
+                             "--web-port", str(port), "--no-progress", "--save", str(tmp_path / "w.rrd")],
+                            cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = ""
+        deadline = time.monotonic() + 120
+        while "serving the Rerun web viewer" not in line and time.monotonic() < deadline:
+            line = proc.stdout.readline()
+        assert f"http://127.0.0.1:{port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A" in line
+        status = None
+        while status is None and time.monotonic() < deadline:
+            try:
+                status = urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=2).status
+            except OSError:
+                time.sleep(0.3)
+        assert status == 200
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=30)
+    assert proc.returncode == 0
+    with socket.socket() as sock:  # nothing listens after the command exits
+        assert sock.connect_ex(("127.0.0.1", port)) != 0
+
+
+def test_web_viewer_port_in_use_is_a_clear_error(tmp_path):
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        proc = heatviz("replay", "follow-0002", "--steps", "3", "--viewer", "web", "--web-port", str(port),
+                       "--no-progress", "--save", str(tmp_path / "w.rrd"), cwd=tmp_path)
+    assert proc.returncode == 2 and f"port {port} on 127.0.0.1 is in use" in proc.stderr
