@@ -1,10 +1,16 @@
-"""Planner ids -> built planners."""
+"""Planner ids -> built planners: the reference planners (log, expert) and the learned models
+M0, M1, M2a-M2d with their shipped weights (planner_core/weights/<id>.safetensors)."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import partial
+from pathlib import Path
 
 from planner_core.models.base import Planner
+
+WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
+LEARNED_IDS = ("M0", "M1", "M2a", "M2b", "M2c", "M2d")
 
 
 class UnknownPlannerError(ValueError):
@@ -23,13 +29,32 @@ def _expert() -> Planner:
     return ExpertPlanner()
 
 
-PLANNERS: dict[str, Callable[[], Planner]] = {"log": _log, "expert": _expert}
+def shipped_weights(model_id: str) -> Path:
+    """Where the shipped checkpoint of a learned model lives."""
+    return WEIGHTS_DIR / f"{model_id}.safetensors"
+
+
+def _learned(model_id: str) -> Planner:
+    """The shipped checkpoint of `model_id`; a missing one is a CheckpointError naming the file
+    and the command that trains it."""
+    from planner_core.checkpoint import CheckpointError
+    from planner_core.models.learned import LearnedPlanner
+
+    path = shipped_weights(model_id)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path}: not found; train it with `heatviz train {model_id}`")
+    return LearnedPlanner.from_checkpoint(path, model_id)
+
+
+PLANNERS: dict[str, Callable[[], Planner]] = {
+    "log": _log, "expert": _expert, **{m: partial(_learned, m) for m in LEARNED_IDS},
+}
 
 
 def build_planner(planner_id: str) -> Planner:
     try:
         factory = PLANNERS[planner_id]
-    except KeyError:
+    except (KeyError, TypeError):
         raise UnknownPlannerError(
             f"unknown planner {planner_id!r}; valid planners: {', '.join(PLANNERS)}"
         ) from None

@@ -1,0 +1,142 @@
+"""The learned models (M0, M1, M2a-M2d) behind the Planner interface.
+
+`LearnedPlanner` turns a Raster into the network's input (channels checked against the ones the
+model was trained on, uint8 coverage scaled to [0, 1]), runs it on the CPU and returns a
+PlanOutput in the ego frame: waypoints, the heatmap and its argmax goal (pixels and metres, via
+the raster's BevFrame) and top-k goals for the heatmap models, the cheapest lattice candidate
+and the cost map (extras["cost_map"]) for M1, the regressed waypoints for M0. The heatmap
+models also answer "waypoints for this goal" (the second stage on a goal the caller picks).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from planner_core.checkpoint import CheckpointInfo, check_channels, load_checkpoint
+from planner_core.models.base import Observation, PlanOutput
+from planner_core.models.costmap import CostMapPlanner
+from planner_core.models.heatmap import HeatmapPlanner
+from planner_core.models.regression import RegressionPlanner
+from planner_core.models.zoo import Network
+from planner_core.raster import Raster
+from planner_core.scene import Scene
+
+
+class PlannerInputError(ValueError):
+    """An observation or request a learned planner cannot serve."""
+
+
+def raster_tensor(raster: Raster) -> torch.Tensor:
+    """(1, C, H, W) float32 in [0, 1], channels-last memory."""
+    x = torch.from_numpy(np.ascontiguousarray(raster.data)).float().div_(255.0)[None]
+    return x.contiguous(memory_format=torch.channels_last)
+
+
+def raster_to_ego(poses: np.ndarray, rotation_rad: float) -> np.ndarray:
+    """Poses (..., 3) in raster metres -> the ego frame: the raster frame is the ego frame
+    turned by rotation_rad, so p_ego = R(rotation) p_raster, yaw_ego = yaw_raster + rotation."""
+    if rotation_rad == 0.0:
+        return poses.astype(np.float64)
+    c, s = np.cos(rotation_rad), np.sin(rotation_rad)
+    x, y = poses[..., 0], poses[..., 1]
+    yaw = np.arctan2(np.sin(poses[..., 2] + rotation_rad), np.cos(poses[..., 2] + rotation_rad))
+    return np.stack([c * x - s * y, s * x + c * y, yaw], -1).astype(np.float64)
+
+
+class LearnedPlanner:
+    """A trained network as a Planner. `channels` are the raster channels it was trained on."""
+
+    def __init__(self, network: Network, model_id: str, channels: tuple[str, ...],
+                 info: CheckpointInfo | None = None) -> None:
+        self.network = network.eval().to(memory_format=torch.channels_last)  # the input's layout
+        self.name = model_id
+        self.channels = tuple(channels)
+        self.info = info
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, model_id: str | None = None) -> "LearnedPlanner":
+        network, info = load_checkpoint(path, model_id)
+        return cls(network, info.model_id, info.raster_channels, info)
+
+    @property
+    def has_heatmap(self) -> bool:
+        return isinstance(self.network, HeatmapPlanner)
+
+    def reset(self, scene: Scene) -> None:
+        pass  # the networks keep no state between steps
+
+    def _input(self, raster) -> torch.Tensor:
+        if not isinstance(raster, Raster):
+            raise PlannerInputError(f"{self.name} plans from a raster; give the simulator a Rasterizer "
+                                    f"(got {type(raster).__name__})")
+        if self.info is not None:
+            check_channels(self.info, raster.channel_names)
+        elif raster.channel_names != self.channels:
+            check_channels_plain(self.name, self.channels, raster.channel_names)
+        return raster_tensor(raster)
+
+    def plan(self, obs: Observation) -> PlanOutput:
+        start = time.perf_counter()
+        raster = obs.raster
+        x = self._input(raster)
+        rotation = float(raster.frame.rotation_offset_rad)
+        net = self.network
+        with torch.no_grad():
+            if isinstance(net, HeatmapPlanner):
+                out = net.infer(x)
+                return self._heatmap_plan(raster, out, start)
+            if isinstance(net, CostMapPlanner):
+                out = net.infer(x, torch.tensor([float(obs.ego.speed)]), torch.tensor([rotation]))
+                waypoints = raster_to_ego(out.waypoints[0].numpy(), rotation)
+                goal_px = out.goal_px[0].numpy().astype(np.float64)
+                return PlanOutput(
+                    waypoints=waypoints, speeds=out.speeds[0].numpy().astype(np.float64),
+                    goal_px=goal_px, goal_m=waypoints[-1, :2].copy(),
+                    topk_goals_px=out.topk_px[0].numpy().astype(np.float64),
+                    topk_scores=out.topk_scores[0].numpy().astype(np.float64),
+                    extras={"cost_map": out.cost_map[0].numpy().astype(np.float32)},
+                    inference_s=time.perf_counter() - start,
+                )
+            assert isinstance(net, RegressionPlanner)
+            waypoints = raster_to_ego(net.infer(x)[0].numpy(), rotation)
+        return PlanOutput(waypoints=waypoints, goal_px=raster.frame.ego_to_pixel(waypoints[-1, :2]),
+                          goal_m=waypoints[-1, :2].copy(), inference_s=time.perf_counter() - start)
+
+    def _heatmap_plan(self, raster: Raster, out, start: float) -> PlanOutput:
+        goal_px = out.goal_px[0].numpy().astype(np.float64)
+        return PlanOutput(
+            waypoints=raster_to_ego(out.waypoints[0].numpy(), float(raster.frame.rotation_offset_rad)),
+            heatmap=out.heatmap[0].numpy().astype(np.float32),
+            goal_px=goal_px, goal_m=raster.frame.pixel_to_ego(goal_px),
+            topk_goals_px=out.topk_px[0].numpy().astype(np.float64),
+            topk_scores=out.topk_scores[0].numpy().astype(np.float64),
+            inference_s=time.perf_counter() - start,
+        )
+
+    def plan_for_goal(self, raster: Raster, goal_px: np.ndarray) -> PlanOutput:
+        """The plan of a heatmap model with its second stage run on `goal_px` (2,) (row, col),
+        a goal the caller picks (the debugger's what-if probe); heatmap and top-k as usual."""
+        if not self.has_heatmap:
+            raise PlannerInputError(f"{self.name} has no goal-conditioned second stage; "
+                                    "only the heatmap models M2a-M2d take a goal")
+        goal = np.array(goal_px, np.float64)  # a copy: callers may pass views (negative strides)
+        if goal.shape != (2,) or not np.isfinite(goal).all():
+            raise PlannerInputError(f"goal_px must be a finite (row, col) pair, got {goal_px!r}")
+        start = time.perf_counter()
+        x = self._input(raster)
+        out = self.network.infer(x, torch.from_numpy(goal[None]).float())
+        return self._heatmap_plan(raster, out, start)
+
+    def waypoints_for_goal(self, raster: Raster, goal_px: np.ndarray) -> np.ndarray:
+        """(20, 3) ego-frame waypoints that reach `goal_px` (row, col) (see plan_for_goal)."""
+        return self.plan_for_goal(raster, goal_px).waypoints
+
+
+def check_channels_plain(model_id: str, expected: tuple[str, ...], got: tuple[str, ...]) -> None:
+    from planner_core.checkpoint import RasterChannelError
+
+    raise RasterChannelError(f"{model_id} expects raster channels [{', '.join(expected)}], got [{', '.join(got)}]")

@@ -1,0 +1,198 @@
+"""The learned planners' networks (M0, M1, M2a-M2d) and their Planner adapter."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from planner_core.bev import BevConfig
+from planner_core.models.base import NUM_WAYPOINTS, PlanOutput
+from planner_core.models.costmap import LatticeConfig, lattice, rotate_poses
+from planner_core.models.heatmap import PixelGrid, nms_topk
+from planner_core.models.learned import LearnedPlanner, PlannerInputError
+from planner_core.models.resnet import ModelConfigError
+from planner_core.models.zoo import MODEL_IDS, UnknownModelError, build_network, default_model_config, model_kind, \
+    ModelKind, parameter_count
+from planner_core.raster import Rasterizer, RasterConfig, channel_names
+from planner_core.samples import SampleSpec, render_scene, scene_refs
+from planner_core.sim import SimConfig, run
+from planner_core.sources import load_scene
+from planner_core.targets import TARGET_CONFIGS
+from planner_core.train import Objective, make_batch
+
+WIDTH = 8
+CHANNELS = len(channel_names(RasterConfig()))
+
+
+def network(model_id: str, seed: int = 0):
+    torch.manual_seed(seed)
+    net = build_network(default_model_config(model_id, CHANNELS, width=WIDTH)).eval()
+    return net.to(memory_format=torch.channels_last)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return load_scene("follow-1003")
+
+
+@pytest.fixture(scope="module")
+def batch8():
+    """8 real samples of one training scene with the M2d target."""
+    ref = scene_refs(1000, 1)[0]
+    samples = render_scene(ref, SampleSpec(target=TARGET_CONFIGS["M2d"], step_stride=19))
+    from planner_core.samples import _sample_set
+
+    s = _sample_set(SampleSpec(target=TARGET_CONFIGS["M2d"], step_stride=19), (ref,), samples)
+    assert len(s) == 8
+    return s
+
+
+@pytest.mark.parametrize("model_id", MODEL_IDS)
+def test_shapes_and_value_ranges(model_id):
+    net = network(model_id)
+    x = torch.rand(2, CHANNELS, 128, 128)
+    kind = model_kind(model_id)
+    if kind is ModelKind.HEATMAP:
+        out = net.infer(x)
+        assert out.heatmap.shape == (2, 128, 128)
+        assert float(out.heatmap.min()) >= 0.0 and float(out.heatmap.max()) <= 1.0
+        assert out.waypoints.shape == (2, NUM_WAYPOINTS, 3)
+        r0, c0, r1, c1 = net.config.goal_search_box
+        assert ((out.goal_px[:, 0] >= r0) & (out.goal_px[:, 0] < r1) & (out.goal_px[:, 1] >= c0)
+                & (out.goal_px[:, 1] < c1)).all()
+        assert torch.allclose(out.goal_m, net.grid.to_metres(out.goal_px))
+        assert out.topk_px.shape == (2, net.config.top_k, 2)
+        assert (out.topk_scores[:, :-1] >= out.topk_scores[:, 1:]).all()
+    elif kind is ModelKind.COST_MAP:
+        out = net.infer(x, torch.tensor([5.0, 0.0]))
+        assert out.cost_map.shape == (2, 128, 128)
+        assert out.costs.shape == (2, net.config.lattice.num_candidates)
+        assert net.config.lattice.num_candidates >= 64
+        assert torch.allclose(out.costs.min(1).values, -out.topk_scores[:, 0])
+        assert out.waypoints.shape == (2, NUM_WAYPOINTS, 3) and (out.speeds >= 0).all()
+    else:
+        out = net.infer(x)
+        assert out.shape == (2, NUM_WAYPOINTS, 3)
+        assert torch.isfinite(out).all()
+
+
+def test_parameter_counts_scale_with_width():
+    small = parameter_count(build_network(default_model_config("M2d", CHANNELS, width=8)))
+    large = parameter_count(build_network(default_model_config("M2d", CHANNELS, width=16)))
+    assert 3.0 < large / small < 4.1  # about (16 / 8)^2, less the width-independent parts
+    with pytest.raises(ModelConfigError, match="width"):
+        default_model_config("M2d", CHANNELS, width=7)
+
+
+def test_unknown_model_lists_valid_ids():
+    with pytest.raises(UnknownModelError, match="valid models: M0, M1, M2a, M2b, M2c, M2d"):
+        default_model_config("M3", CHANNELS)
+
+
+def test_deterministic_for_a_fixed_seed():
+    x = torch.rand(1, CHANNELS, 128, 128)
+    a, b, c = network("M2d", 3), network("M2d", 3), network("M2d", 4)
+    assert torch.equal(a.infer(x).heatmap, b.infer(x).heatmap)
+    assert torch.equal(a.infer(x).waypoints, a.infer(x).waypoints)
+    assert not torch.equal(a.infer(x).heatmap, c.infer(x).heatmap)
+
+
+def test_pixel_grid_matches_bev_frame():
+    bev = BevConfig()
+    frame = bev.frame((3.0, -2.0, 0.7))
+    grid = PixelGrid.of(bev)
+    pixels = np.array([[64.0, 32.0], [10.5, 100.25], [120.0, 3.0]])
+    ego = frame.pixel_to_ego(pixels)
+    np.testing.assert_allclose(grid.to_metres(torch.from_numpy(pixels)).numpy(), ego, atol=1e-9)
+    np.testing.assert_allclose(grid.to_pixels(torch.from_numpy(ego)).numpy(), pixels, atol=1e-9)
+
+
+def test_nms_topk_finds_separate_peaks():
+    heat = torch.zeros(1, 32, 32)
+    heat[0, 5, 5], heat[0, 5, 6], heat[0, 20, 25] = 0.9, 0.8, 0.7  # (5, 6) sits inside (5, 5)'s radius
+    px, scores = nms_topk(heat, 2, radius_px=2)
+    assert px[0].tolist() == [[5, 5], [20, 25]]
+    assert scores[0].tolist() == pytest.approx([0.9, 0.7])
+
+
+def test_lattice_kinematics():
+    config = LatticeConfig()
+    speed = torch.tensor([10.0, 0.0])
+    poses, speeds = lattice(speed, config)
+    assert poses.shape == (2, config.num_candidates, NUM_WAYPOINTS, 3) and config.num_candidates >= 64
+    assert (speeds >= 0).all() and (speeds <= config.max_speed_mps).all()
+    straight = config.accelerations_mps2.index(0.0) * config.num_shapes + config.curvatures_per_m.index(0.0)
+    t = torch.arange(1, 21) * 0.1
+    torch.testing.assert_close(poses[0, straight, :, 0], 10.0 * t)
+    torch.testing.assert_close(poses[0, straight, :, 1:], torch.zeros(20, 2))
+    assert torch.allclose(poses[1, straight], torch.zeros(20, 3))  # standing, no acceleration: stays put
+    # every candidate's heading follows its path's direction
+    step = poses[0, :, 1:, :2] - poses[0, :, :-1, :2]
+    heading = torch.atan2(step[..., 1], step[..., 0])
+    mid = 0.5 * (poses[0, :, 1:, 2] + poses[0, :, :-1, 2])
+    moving = step.norm(dim=-1) > 0.05
+    assert (torch.remainder(heading - mid + np.pi, 2 * np.pi) - np.pi)[moving].abs().max() < 0.05
+    turned = rotate_poses(poses[:1], torch.tensor([0.3]))
+    np.testing.assert_allclose(turned[..., :2].norm(dim=-1), poses[:1, ..., :2].norm(dim=-1), atol=1e-5)
+    with pytest.raises(ModelConfigError, match="at least 64"):
+        LatticeConfig(accelerations_mps2=(0.0,))
+
+
+@pytest.mark.parametrize("model_id", ["M0", "M1", "M2d"])
+def test_overfits_a_batch_of_eight(model_id, batch8):
+    torch.manual_seed(0)
+    net = build_network(default_model_config(model_id, CHANNELS, width=WIDTH)).train()
+    net = net.to(memory_format=torch.channels_last)  # the batch's layout; mixed layouts are slow on CPUs
+    objective = Objective.of(model_id, RasterConfig(), waypoint_weight=0.1)
+    batch = make_batch(batch8, np.arange(8), torch.device("cpu"))
+    optimiser = torch.optim.Adam(net.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(20):
+        loss, _ = objective.loss(net, batch)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        losses.append(float(loss.detach()))
+    assert min(losses[-5:]) < losses[0] / 10, losses
+
+
+@pytest.mark.parametrize("model_id", ["M0", "M1", "M2d"])
+def test_learned_planner_drives_closed_loop(model_id, scene):
+    planner = LearnedPlanner(network(model_id), model_id, channel_names(RasterConfig()))
+    records = list(run(scene, planner, Rasterizer(scene), SimConfig(num_steps=3)))
+    assert len(records) == 3
+    for record in records:
+        plan = record.plan
+        assert isinstance(plan, PlanOutput) and np.isfinite(plan.waypoints).all()
+        np.testing.assert_allclose(plan.goal_m, record.raster.frame.pixel_to_ego(plan.goal_px), atol=1e-6)
+        if model_id == "M2d":
+            assert plan.heatmap.shape == (128, 128) and plan.heatmap.dtype == np.float32
+            assert 0.0 <= plan.heatmap.min() and plan.heatmap.max() <= 1.0
+            assert plan.topk_goals_px.shape == (5, 2)
+        if model_id == "M1":
+            assert plan.extras["cost_map"].shape == (128, 128) and plan.speeds.shape == (20,)
+        assert plan.inference_s > 0
+
+
+def test_waypoints_for_goal_and_rotated_rasters(scene):
+    planner = LearnedPlanner(network("M2d"), "M2d", channel_names(RasterConfig()))
+    rasterizer = Rasterizer(scene)
+    from planner_core.scene import EgoState
+
+    ego = EgoState.from_log(scene.ego, 40, 10)
+    raster = rasterizer.rasterize(40, ego)
+    goal_px = np.array([60.0, 80.0])
+    plan = planner.plan_for_goal(raster, goal_px)
+    np.testing.assert_allclose(plan.goal_px, goal_px)
+    np.testing.assert_allclose(plan.goal_m, raster.frame.pixel_to_ego(goal_px))
+    assert planner.waypoints_for_goal(raster, goal_px).shape == (20, 3)
+    # the same picture turned: the ego-frame plan of the goal's world point turns back with it
+    turned = rasterizer.rasterize(40, ego, rotation_offset_rad=0.4)
+    world = raster.frame.pixel_to_world(goal_px)
+    plan_turned = planner.plan_for_goal(turned, turned.frame.world_to_pixel(world))
+    np.testing.assert_allclose(plan_turned.goal_m, plan.goal_m, atol=1e-6)
+    with pytest.raises(PlannerInputError, match="only the heatmap models"):
+        LearnedPlanner(network("M0"), "M0", channel_names(RasterConfig())).plan_for_goal(raster, goal_px)
+    with pytest.raises(PlannerInputError, match="row, col"):
+        planner.plan_for_goal(raster, np.array([1.0, np.nan]))
