@@ -13,12 +13,15 @@ from planner_core import sim
 from planner_core.models.registry import build_planner
 from planner_core.raster import RasterConfig, Rasterizer
 from planner_core.scene import Scene
+from planner_core.targets import target_config
+
+TARGETS = target_config("M2d")  # what `heatviz replay` logs by default
 
 
 def _no_sink_loop(scene: Scene, planner_id: str, config: sim.SimConfig) -> float:
     started = time.perf_counter()
     rasterizer = Rasterizer(scene, RasterConfig())
-    for _ in sim.run(scene, build_planner(planner_id), rasterizer, config):
+    for _ in sim.run(scene, build_planner(planner_id), rasterizer, config, TARGETS):
         pass
     return time.perf_counter() - started
 
@@ -29,10 +32,12 @@ def measure_replay(scene: Scene, planner_id: str, repeats: int, num_steps: int |
     steps = sim.resolve_num_steps(scene, config)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.rrd"
-        record_to_file(scene, [build_planner(planner_id)], path, config, SinkConfig(), progress=False)  # warm-up
+        record_to_file(scene, [build_planner(planner_id)], path, config, SinkConfig(), progress=False,
+                       target_config=TARGETS)  # warm-up
         logged, sizes = [], []
         for _ in range(repeats):
-            stats = record_to_file(scene, [build_planner(planner_id)], path, config, SinkConfig(), progress=False)
+            stats = record_to_file(scene, [build_planner(planner_id)], path, config, SinkConfig(), progress=False,
+                                   target_config=TARGETS)
             logged.append(stats.wall_s)
             sizes.append(stats.size_bytes)
     bare = [_no_sink_loop(scene, planner_id, config) for _ in range(repeats)]
@@ -42,7 +47,7 @@ def measure_replay(scene: Scene, planner_id: str, repeats: int, num_steps: int |
         "planner": planner_id,
         "steps": steps,
         "repeats": repeats,
-        "sink": f"rrd file, channels={SinkConfig().channels.value}",
+        "sink": f"rrd file, channels={SinkConfig().channels.value}, targets M2d",
         "replay_wall_s_median": median_logged,
         "replay_wall_s_min": min(logged),
         "replay_wall_s_max": max(logged),

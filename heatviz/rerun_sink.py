@@ -63,14 +63,10 @@ class SinkConfig:
     channels: ChannelMode = ChannelMode.ALL
 
 
-def _png(image: np.ndarray) -> rr.EncodedImage:
-    """Lossless PNG: raster channels are mostly flat, so this is 10-50x smaller than raw."""
-    if image.ndim == 3:
-        image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
-    ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-    if not ok:
-        raise RuntimeError("PNG encoding of a raster image failed")
-    return rr.EncodedImage(contents=buf.tobytes(), media_type="image/png")
+def _image(image: np.ndarray) -> rr.Image:
+    """A raw image: the recording's chunk compression packs these mostly flat rasters as small
+    as PNG would, at a fraction of the encoding time."""
+    return rr.Image(image)
 
 
 def _colour_mapped(values: np.ndarray, vmax: float = 1.0) -> np.ndarray:
@@ -188,20 +184,20 @@ def log_bev(rec: rr.RecordingStream, planner: str, record: StepRecord, mode: Cha
     raster = record.raster
     if raster is None or mode is ChannelMode.NONE:
         return
-    rec.log(f"{planner}/bev/raster", _png(raster.composite()))
+    rec.log(f"{planner}/bev/raster", _image(raster.composite()))
     if mode is ChannelMode.ALL:
         for name, channel in zip(raster.channel_names, raster.data):
-            rec.log(f"{planner}/bev/channels/{name}", _png(channel))
+            rec.log(f"{planner}/bev/channels/{name}", _image(channel))
 
 
 def log_target(rec: rr.RecordingStream, planner: str, target) -> None:
     """The ground-truth heatmap and its parts (planner_core.targets.Target) in raster pixels."""
     base = f"{planner}/gt"
-    rec.log(f"{base}/heatmap", _png(_colour_mapped(target.heatmap)))
-    rec.log(f"{base}/positive", _png(_colour_mapped(target.positive)))
-    rec.log(f"{base}/negative", _png(_colour_mapped(target.negative)))
-    rec.log(f"{base}/road_mask", _png(target.road_mask.astype(np.uint8) * 255))
-    rec.log(f"{base}/loss_weight", _png(np.round(target.loss_weight * 255).astype(np.uint8)))
+    rec.log(f"{base}/heatmap", _image(_colour_mapped(target.heatmap)))
+    rec.log(f"{base}/positive", _image(_colour_mapped(target.positive)))
+    rec.log(f"{base}/negative", _image(_colour_mapped(target.negative)))
+    rec.log(f"{base}/road_mask", _image(target.road_mask.astype(np.uint8) * 255))
+    rec.log(f"{base}/loss_weight", _image(np.round(target.loss_weight * 255).astype(np.uint8)))
     row0, col0, row1, col1 = target.patch
     rec.log(f"{base}/patch", rr.Boxes2D(mins=[[col0 - 0.5, row0 - 0.5]], sizes=[[col1 - col0, row1 - row0]],
                                         colors=(255, 255, 255), radii=0.3, draw_order=15.0))

@@ -187,9 +187,14 @@ _MAP_STYLE = (  # drawn in this order: (channel, RGB, opacity)
 
 
 def _blend(rgb: np.ndarray, coverage: np.ndarray, colour: np.ndarray, alpha: float) -> None:
-    """rgb (H, W, 3) float32 <- over-composite `colour` with per-pixel opacity alpha * coverage."""
-    a = coverage.astype(np.float32)[..., None] * np.float32(alpha / 255.0)
-    rgb += a * (colour - rgb)
+    """rgb (H, W, 3) float32 <- over-composite `colour` with per-pixel opacity alpha * coverage.
+    Only the bounding box of the covered pixels is touched: most channels are nearly empty."""
+    rows, cols = np.flatnonzero(coverage.any(1)), np.flatnonzero(coverage.any(0))
+    if len(rows) == 0:
+        return
+    window = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+    a = coverage[window].astype(np.float32)[..., None] * np.float32(alpha / 255.0)
+    rgb[window] += a * (colour - rgb[window])
 
 
 # --- map geometry and drawing (shared by the cache and by any per-frame renderer) -------------
