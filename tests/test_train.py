@@ -1,0 +1,145 @@
+"""Training: augmentation, samples and their cache, the sampler, the loop, DDP and the CLI."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from planner_core import samples as samples_module
+from planner_core.checkpoint import load_checkpoint, read_info
+from planner_core.geometry import wrap_angle
+from planner_core.samples import METHOD_AUGMENTATION, SampleError, SampleSpec, SceneRef, TurnClass, build_samples, \
+    perturb_pose, render_scene, scene_refs
+from planner_core.sources.synthetic.families import Family
+from planner_core.targets import TARGET_CONFIGS
+from planner_core.train import TrainConfig, TrainConfigError, epoch_indices, main, train
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def straight_track(speed: float, yaw: float = 0.3):
+    t = np.arange(-10, 21) * 0.1
+    d = np.array([np.cos(yaw), np.sin(yaw)])
+    poses = np.concatenate([speed * t[:, None] * d, np.full((len(t), 1), yaw)], -1)
+    return poses[10], poses[11:], poses[:10][::-1]  # current, future (20), history (10, newest first)
+
+
+def test_perturbation_keeps_the_end_point_and_moves_the_start():
+    current, future, history = straight_track(10.0)
+    moved = perturb_pose(current, future, history, lateral_m=1.0, heading_rad=0.2)
+    assert moved is not None
+    start, new_future, new_history = moved
+    left = np.array([-np.sin(0.3), np.cos(0.3)])
+    np.testing.assert_allclose(start[:2], current[:2] + left)
+    assert start[2] == pytest.approx(0.5)
+    np.testing.assert_allclose(new_future[-1], future[-1])
+    steps = np.hypot(*np.diff(np.concatenate([start[None, :2], new_future[:, :2]]), axis=0).T)
+    assert steps.min() > 0.5 and steps.max() < 1.6  # about the logged 1 m per step, no jumps
+    assert abs(wrap_angle(new_future[0, 2] - 0.5)) < 0.15  # leaves along the perturbed heading
+    np.testing.assert_allclose(new_history[-1], history[-1])  # the past blends back into the log
+    assert perturb_pose(*straight_track(0.5), lateral_m=1.0, heading_rad=0.2) is None  # nearly standing
+
+
+def test_samples_are_consistent_and_deterministic():
+    ref = SceneRef(Family.INTERSECTION, 1004)
+    spec = SampleSpec(target=TARGET_CONFIGS["M2d"], augment=METHOD_AUGMENTATION, step_stride=15, seed=3)
+    a, b = render_scene(ref, spec), render_scene(ref, spec)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+    n = len(a["t"])
+    assert a["raster"].shape == (n, 30, 128, 128) and a["heatmap"].shape == (n, 128, 128)
+    assert np.all(np.abs(a["rotation"]) <= np.pi / 6) and np.any(a["rotation"] != 0)
+    # the last waypoint is the logged goal, in the raster frame (x along +col, y along -row)
+    goal = a["goal_px"]
+    np.testing.assert_allclose(a["waypoints"][:, -1, 0], (goal[:, 1] - 32) * 0.5, atol=1e-3)
+    np.testing.assert_allclose(a["waypoints"][:, -1, 1], (64 - goal[:, 0]) * 0.5, atol=1e-3)
+    peak = a["heatmap"].reshape(n, -1).argmax(1)
+    inside = (goal[:, 0] > 0) & (goal[:, 0] < 127) & (goal[:, 1] > 0) & (goal[:, 1] < 127)
+    assert np.all(np.abs(np.stack([peak // 128, peak % 128], -1) - goal)[inside] <= 1.0)
+    assert set(np.unique(a["turn"])) <= {TurnClass.STRAIGHT, TurnClass.LEFT, TurnClass.RIGHT}
+
+
+def test_training_seeds_only():
+    with pytest.raises(SampleError, match="1000-9999"):
+        SceneRef(Family.FOLLOW, 7)
+    with pytest.raises(TrainConfigError, match="leave the training seeds"):
+        TrainConfig(first_seed=9990, train_scenes=20)
+
+
+def test_cache_is_read_back_without_rendering(tmp_path, monkeypatch):
+    refs = scene_refs(1000, 2)
+    spec = SampleSpec(step_stride=40)
+    first = build_samples(refs, spec, tmp_path)
+
+    def fail(*args, **kwargs):
+        raise AssertionError("rendered again")
+
+    monkeypatch.setattr(samples_module, "render_scene", fail)
+    again = build_samples(refs, spec, tmp_path)
+    assert isinstance(again.raster, np.memmap) and again.heatmap is None
+    np.testing.assert_array_equal(np.asarray(again.raster), np.asarray(first.raster))
+    np.testing.assert_array_equal(again.waypoints, first.waypoints)
+    assert not list(tmp_path.glob("**/*.pkl"))
+
+
+def test_turn_balanced_epochs_split_over_ranks():
+    class Fake:
+        turn = np.array([TurnClass.STRAIGHT] * 960 + [TurnClass.LEFT] * 20 + [TurnClass.RIGHT] * 20, np.int8)
+
+        def __len__(self):
+            return len(self.turn)
+
+    fake = Fake()
+    drawn = epoch_indices(fake, True, seed=0, epoch=0, rank=0, world=1)
+    share = np.bincount(fake.turn[drawn], minlength=3) / len(drawn)
+    np.testing.assert_allclose(share, 1 / 3, atol=0.05)
+    plain = epoch_indices(fake, False, seed=0, epoch=0, rank=0, world=1)
+    assert sorted(plain) == list(range(1000))
+    r0, r1 = (epoch_indices(fake, False, 0, 0, r, 2) for r in (0, 1))
+    assert len(r0) == len(r1) == 500 and not set(r0) & set(r1)
+    assert not np.array_equal(epoch_indices(fake, False, 0, 1, 0, 1), plain)  # a new draw each epoch
+
+
+def tiny_config(tmp_path: Path, **changes) -> TrainConfig:
+    settings = dict(width=8, train_scenes=2, val_scenes=1, step_stride=40, epochs=1, batch_size=4, max_steps=2,
+                    out=str(tmp_path / "M2d.safetensors"), cache_dir=str(tmp_path / "cache"), workers=1,
+                    progress=False)
+    settings.update(changes)
+    return TrainConfig(**settings)
+
+
+def test_train_writes_a_loadable_checkpoint(tmp_path):
+    path = train("M2d", tiny_config(tmp_path))
+    network, info = load_checkpoint(path, "M2d")
+    assert info.training.steps == 2 and info.training.world_size == 1
+    assert info.training.train_seeds == (1000, 1001) and info.training.val_seeds == (1002,)
+    assert info.training.augmentation == METHOD_AUGMENTATION
+    assert info.validation.num_samples == info.training.num_val_samples > 0
+    assert info.validation.last_to_goal_median_m is not None
+    assert path.stat().st_size < 5e6
+
+
+def test_torchrun_two_processes(tmp_path):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           "-m", "planner_core.train", "M0", "--width", "8", "--train-scenes", "2", "--val-scenes", "1",
+           "--step-stride", "40", "--batch-size", "2", "--max-steps", "3", "--workers", "1", "--no-progress",
+           "--out", str(tmp_path / "M0.safetensors"), "--cache-dir", str(tmp_path / "cache")]
+    done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    info = read_info(tmp_path / "M0.safetensors")
+    assert info.training.world_size == 2 and info.training.steps == 3
+    assert done.stdout.count("wrote ") == 1  # rank 0 alone writes and reports
+
+
+def test_cli_rejects_bad_settings(capsys):
+    assert main(["M2d", "--train-scenes", "0", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("heatviz train: error: train_scenes must be an integer >= 1") and err.count("\n") == 1
+    with pytest.raises(SystemExit):
+        main(["M9"])
