@@ -1,19 +1,28 @@
-"""Closed-loop replay: the ego follows a planner while the other agents replay their logs.
+"""Closed-loop replay: the ego follows a planner while the other agents replay their logs (or,
+in the reactive mode, follow IDM along their logged paths and react to the simulated ego).
 
-`run` yields one StepRecord per 0.1 s step. The scene is never modified; the ego's state is
-the only thing that evolves, by a pure `step(state, plan)`.
+`run` yields one StepRecord per 0.1 s step, with the step's metrics and events. The scene is
+never modified; the ego's state evolves by a pure `step(state, plan, dt, limits)`, which moves
+the ego to the plan's pose at t + 0.1 s when a kinematic bicycle can get there within its
+limits, and otherwise as close as those limits allow. `run_scene` rolls a planner out and
+returns the run's arrays and its verdict (planner_core.metrics).
 """
 
 from __future__ import annotations
 
+import enum
+import math
+import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from planner_core.geometry import local_to_world, wrap_angle
+from planner_core import metrics as M
+from planner_core.geometry import local_to_world, polyline_arclength, project_to_polyline, wrap_angle, world_to_local
+from planner_core.metrics import Event, EventKind, EventLevel, Rollout, SceneResult, StepMetrics  # noqa: F401
 from planner_core.models.base import NUM_WAYPOINTS, Observation, Planner, PlanOutput
-from planner_core.scene import EgoState, Scene
+from planner_core.scene import AgentKind, EgoState, Scene, Tracks
 from planner_core.targets import TargetBuilder, TargetConfig, road_mask_of
 
 
@@ -21,14 +30,52 @@ class SimConfigError(ValueError):
     """Replay settings that do not fit the scene."""
 
 
+class EgoModel(enum.Enum):
+    KINEMATIC = "kinematic"  # a kinematic bicycle with acceleration, braking, curvature and steering-rate limits
+    IDEAL = "ideal"  # the ego lands on the plan's first pose, whatever it is
+
+
+class AgentsMode(enum.Enum):
+    LOG = "log"  # other agents replay their logs (non-reactive, as in the paper)
+    REACTIVE = "reactive"  # vehicles follow IDM along their logged paths, reacting to the ego
+
+
+@dataclass(frozen=True)
+class KinematicLimits:
+    """What the ego can do in one step. Curvature is 1/m; its rate is per second (the steering
+    rate); `heading_slip_rad` is how far the end heading may differ from the arc's (a planner's
+    yaw is never exactly its path's); `fault_brake_mps2` is the braking on a faulty plan."""
+
+    max_accel_mps2: float = 4.0
+    max_brake_mps2: float = 8.0
+    max_curvature_per_m: float = 0.3
+    max_curvature_rate_per_m_s: float = 1.5
+    heading_slip_rad: float = 0.08
+    fault_brake_mps2: float = 4.0
+    min_arc_m: float = 0.05  # below this step length, curvature is not measurable
+
+    def __post_init__(self) -> None:
+        values = (self.max_accel_mps2, self.max_brake_mps2, self.max_curvature_per_m, self.max_curvature_rate_per_m_s,
+                  self.heading_slip_rad, self.fault_brake_mps2, self.min_arc_m)
+        if not all(math.isfinite(v) and v > 0 for v in values):
+            raise SimConfigError(f"kinematic limits must be positive and finite, got {self}")
+
+
 @dataclass(frozen=True)
 class SimConfig:
     """start_step: the log step the closed loop starts at (leaves room for raster history);
-    num_steps: closed-loop steps, None for as many as the log allows with a 2 s future."""
+    num_steps: closed-loop steps, None for as many as the log allows with a 2 s future;
+    catch_planner_errors: a planner that raises is recorded as a planner fault (the ego brakes)
+    rather than ending the run."""
 
     start_step: int = 10
     num_steps: int | None = None
     history_steps: int = 10
+    ego_model: EgoModel = EgoModel.KINEMATIC
+    limits: KinematicLimits = field(default_factory=KinematicLimits)
+    agents: AgentsMode = AgentsMode.LOG
+    catch_planner_errors: bool = True
+    with_metrics: bool = True
 
     def __post_init__(self) -> None:
         if self.start_step < 0:
@@ -37,6 +84,12 @@ class SimConfig:
             raise SimConfigError(f"steps must be a positive number, got {self.num_steps}")
         if self.history_steps < 0:
             raise SimConfigError(f"history steps must be >= 0, got {self.history_steps}")
+        if not isinstance(self.ego_model, EgoModel):
+            raise SimConfigError(f"ego_model must be one of {', '.join(m.value for m in EgoModel)}, got {self.ego_model!r}")
+        if not isinstance(self.agents, AgentsMode):
+            raise SimConfigError(f"agents must be one of {', '.join(m.value for m in AgentsMode)}, got {self.agents!r}")
+        if not isinstance(self.limits, KinematicLimits):
+            raise SimConfigError(f"limits must be KinematicLimits, got {type(self.limits).__name__}")
 
 
 def max_closed_loop_steps(scene: Scene, start_step: int) -> int:
@@ -63,7 +116,8 @@ def resolve_num_steps(scene: Scene, config: SimConfig) -> int:
 
 @dataclass(frozen=True)
 class StepRecord:
-    """Everything about one closed-loop step. `t` indexes the scene's log."""
+    """Everything about one closed-loop step. `t` indexes the scene's log. `agents` are the other
+    agents as simulated at t in the reactive mode (None: they are the log's)."""
 
     t: int
     sim_time_s: float
@@ -71,19 +125,268 @@ class StepRecord:
     raster: "object | None"  # planner_core.raster.Raster
     plan: PlanOutput
     target: "object | None" = None  # planner_core.targets.Target, where the log reaches 2 s ahead
-    metrics: "object | None" = None
-    events: tuple[str, ...] = ()
+    metrics: StepMetrics | None = None
+    events: tuple[Event, ...] = ()
+    agents: "AgentRows | None" = None
 
 
-def step(state: EgoState, plan: PlanOutput, dt: float) -> EgoState:
-    """The ego one step later: it moves to the plan's first waypoint."""
-    x, y = local_to_world(state.pose, plan.waypoints[0, :2])
-    yaw = float(wrap_angle(state.yaw + plan.waypoints[0, 2]))
-    if plan.speeds is not None:
-        speed = float(plan.speeds[0])
+# --------------------------------------------------------------------------------------------
+# The ego's step
+# --------------------------------------------------------------------------------------------
+
+
+def plan_fault(plan: PlanOutput) -> str | None:
+    """Why a plan cannot be followed (non-finite waypoints or speeds), or None."""
+    if not np.isfinite(plan.waypoints).all():
+        bad = int((~np.isfinite(plan.waypoints).all(-1)).sum())
+        return f"plan has {bad} non-finite waypoints (NaN or inf); the ego brakes"
+    if plan.speeds is not None and not np.isfinite(plan.speeds).all():
+        return "plan has non-finite speeds (NaN or inf); the ego brakes"
+    return None
+
+
+def current_curvature(state: EgoState, min_arc_m: float) -> float:
+    """The curvature of the ego's last step, from its history; 0 when unknown or too short."""
+    if len(state.history) == 0 or not state.history_valid[0]:
+        return 0.0
+    px, py, pyaw = state.history[0]
+    arc = math.hypot(state.x - px, state.y - py)
+    if arc < min_arc_m:
+        return 0.0
+    return float(wrap_angle(state.yaw - pyaw)) / arc
+
+
+def _arc(state: EgoState, speed_next: float, curvature: float, dt: float) -> EgoState:
+    """Integrate the bicycle exactly over one step at constant curvature and acceleration."""
+    ds = 0.5 * (state.speed + speed_next) * dt
+    dyaw = curvature * ds
+    chord = ds * (math.sin(dyaw / 2.0) / (dyaw / 2.0) if abs(dyaw) > 1e-9 else 1.0)
+    heading = state.yaw + dyaw / 2.0
+    return state.advanced(state.x + chord * math.cos(heading), state.y + chord * math.sin(heading),
+                          float(wrap_angle(state.yaw + dyaw)), speed_next)
+
+
+def brake(state: EgoState, dt: float, decel_mps2: float, limits: KinematicLimits | None = None) -> EgoState:
+    """Brake at `decel_mps2` keeping the current curvature."""
+    kappa = current_curvature(state, (limits or KinematicLimits()).min_arc_m)
+    return _arc(state, max(state.speed - decel_mps2 * dt, 0.0), kappa, dt)
+
+
+def step(state: EgoState, plan: PlanOutput, dt: float, limits: KinematicLimits | None = None) -> EgoState:
+    """The ego one step later. `limits` None: it lands on the plan's first waypoint (ideal
+    tracking). Otherwise a kinematic bicycle: the ego lands on the waypoint when the step's
+    acceleration, curvature (of the arc through the waypoint), steering rate and heading are
+    within `limits`; else it drives the arc the limits allow towards it. A non-finite plan
+    brakes. Pure: neither `state` nor `plan` is changed."""
+    if plan_fault(plan) is not None:
+        return brake(state, dt, (limits or KinematicLimits()).fault_brake_mps2, limits)
+    wx, wy, wyaw = (float(v) for v in plan.waypoints[0])
+    dist = math.hypot(wx, wy)
+    speed_next = float(plan.speeds[0]) if plan.speeds is not None else dist / dt
+    if limits is None:
+        x, y = local_to_world(state.pose, plan.waypoints[0, :2])
+        return state.advanced(float(x), float(y), float(wrap_angle(state.yaw + wyaw)), speed_next)
+
+    v = state.speed
+    lo, hi = max(v - limits.max_brake_mps2 * dt, 0.0), v + limits.max_accel_mps2 * dt
+    kappa_prev = current_curvature(state, limits.min_arc_m)
+    kappa = 2.0 * wy / (dist * dist) if dist >= limits.min_arc_m else kappa_prev  # the arc through the waypoint
+    tol = 1e-6
+    speeds_ok = lo - tol <= speed_next <= hi + tol and lo - tol <= dist / dt <= hi + tol
+    if dist >= limits.min_arc_m:
+        path_ok = (wx > 0.0 and abs(kappa) <= limits.max_curvature_per_m + tol
+                   and abs(kappa - kappa_prev) <= limits.max_curvature_rate_per_m_s * dt + tol
+                   and abs(float(wrap_angle(wyaw - kappa * dist))) <= limits.heading_slip_rad)
     else:
-        speed = float(np.hypot(*plan.waypoints[0, :2]) / dt)
-    return state.advanced(float(x), float(y), yaw, speed)
+        path_ok = wx > -limits.min_arc_m and abs(wyaw) <= limits.max_curvature_per_m * limits.min_arc_m + limits.heading_slip_rad
+    if speeds_ok and path_ok:
+        x, y = local_to_world(state.pose, plan.waypoints[0, :2])
+        return state.advanced(float(x), float(y), float(wrap_angle(state.yaw + wyaw)), speed_next)
+
+    target_speed = speed_next if wx > 0.0 else 0.0  # no reversing: a waypoint behind means stop
+    speed_next = min(max(target_speed, lo), hi)
+    rate = limits.max_curvature_rate_per_m_s * dt
+    kappa = min(max(kappa, kappa_prev - rate, -limits.max_curvature_per_m), kappa_prev + rate, limits.max_curvature_per_m)
+    return _arc(state, speed_next, kappa, dt)
+
+
+def braking_plan(state: EgoState, dt: float, decel_mps2: float) -> PlanOutput:
+    """A plan that brakes straight ahead: what the simulator records for a planner that raised."""
+    v = state.speed - decel_mps2 * dt * np.arange(1, NUM_WAYPOINTS + 1)
+    v = np.maximum(v, 0.0)
+    s = np.cumsum(0.5 * (np.concatenate([[state.speed], v[:-1]]) + v) * dt)
+    return PlanOutput(waypoints=np.stack([s, np.zeros_like(s), np.zeros_like(s)], -1), speeds=v)
+
+
+# --------------------------------------------------------------------------------------------
+# Other agents
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class AgentRows:
+    """The other agents at one step: (N,) arrays as in Tracks (x, y, yaw, vx, vy, valid)."""
+
+    x: np.ndarray
+    y: np.ndarray
+    yaw: np.ndarray
+    vx: np.ndarray
+    vy: np.ndarray
+    valid: np.ndarray
+
+    @classmethod
+    def of_log(cls, tracks: Tracks, t: int) -> "AgentRows":
+        return cls(tracks.x[t], tracks.y[t], tracks.yaw[t], tracks.vx[t], tracks.vy[t], tracks.valid[t])
+
+
+@dataclass(frozen=True)
+class ReactiveState:
+    """Vehicles driving along their logged paths: arc length s (N,) and speed v (N,) on each."""
+
+    s: np.ndarray
+    v: np.ndarray
+
+
+class ReactiveAgents:
+    """Vehicles follow IDM along the path they drove in the log (their logged positions as a
+    polyline), aiming at the log's own progress and braking for the simulated ego when it is in
+    their path ahead. Other kinds replay the log. Built once per scene; `step` is pure."""
+
+    def __init__(self, scene: Scene) -> None:
+        from planner_core.expert import IdmParams
+
+        self.scene = scene
+        self.idm = IdmParams()
+        a = scene.agents
+        self.paths: list[np.ndarray | None] = []
+        self.path_s: list[np.ndarray | None] = []
+        self.log_s = np.zeros((a.num_steps, a.num_agents))
+        for j in range(a.num_agents):
+            valid = a.valid[:, j]
+            pts = np.stack([a.x[valid, j], a.y[valid, j]], -1)
+            if a.kind[j] != AgentKind.VEHICLE or len(pts) < 2 or polyline_arclength(pts)[-1] < 1.0:
+                self.paths.append(None)
+                self.path_s.append(None)
+                continue
+            s = polyline_arclength(pts)
+            self.paths.append(pts)
+            self.path_s.append(s)
+            self.log_s[valid, j] = s
+            self.log_s[~valid, j] = np.interp(np.flatnonzero(~valid), np.flatnonzero(valid), s)
+
+    def initial(self, t: int) -> ReactiveState:
+        a = self.scene.agents
+        return ReactiveState(self.log_s[t].copy(), np.hypot(a.vx[t], a.vy[t]))
+
+    def rows(self, state: ReactiveState, t: int) -> AgentRows:
+        log = AgentRows.of_log(self.scene.agents, t)
+        x, y, yaw, vx, vy = (arr.copy() for arr in (log.x, log.y, log.yaw, log.vx, log.vy))
+        for j, pts in enumerate(self.paths):
+            if pts is None:
+                continue
+            s_path = self.path_s[j]
+            sj = float(np.clip(state.s[j], 0.0, s_path[-1]))
+            i = min(int(np.searchsorted(s_path, sj, side="right")) - 1, len(s_path) - 2)
+            seg = pts[i + 1] - pts[i]
+            u = (sj - s_path[i]) / max(s_path[i + 1] - s_path[i], 1e-9)
+            x[j], y[j] = pts[i] + u * seg
+            heading = math.atan2(seg[1], seg[0])
+            yaw[j] = heading
+            vx[j], vy[j] = state.v[j] * math.cos(heading), state.v[j] * math.sin(heading)
+        return AgentRows(x, y, yaw, vx, vy, log.valid)
+
+    def step(self, state: ReactiveState, t: int, ego: EgoState) -> ReactiveState:
+        """The vehicles at t + 1, given the ego at t."""
+        from planner_core.expert import idm_accel
+
+        a, dt = self.scene.agents, self.scene.dt
+        s, v = state.s.copy(), state.v.copy()
+        ego_len = self.scene.ego.length
+        ego_w = self.scene.ego.width
+        for j, pts in enumerate(self.paths):
+            if pts is None:
+                continue
+            t1 = min(t + 1, a.num_steps - 1)
+            log_v = float(np.hypot(a.vx[t, j], a.vy[t, j]))
+            # track the log: the acceleration that lands on the log's position next step
+            accel_log = 2.0 * (self.log_s[t1, j] - s[j] - v[j] * dt) / (dt * dt)
+            accel = min(max(accel_log, -6.0), 3.0)
+            se, de = project_to_polyline(np.array([[ego.x, ego.y]]), pts)
+            half = 0.5 * (a.width[t, j] + ego_w) + 0.3
+            gap = float(se[0]) - s[j] - 0.5 * (a.length[t, j] + ego_len)
+            if float(se[0]) > s[j] and abs(float(de[0])) < half and gap < 60.0:
+                heading_path = self.paths_heading(j, float(se[0]))
+                ego_along = max(ego.speed * math.cos(float(wrap_angle(ego.yaw - heading_path))), 0.0)
+                accel = min(accel, float(idm_accel(v[j], max(log_v, 1.0), max(gap, 0.1), ego_along, self.idm)))
+                accel = max(accel, -8.0)
+            v_next = max(v[j] + accel * dt, 0.0)
+            s[j] = s[j] + 0.5 * (v[j] + v_next) * dt
+            v[j] = v_next
+        return ReactiveState(s, v)
+
+    def paths_heading(self, j: int, s: float) -> float:
+        pts, s_path = self.paths[j], self.path_s[j]
+        i = min(max(int(np.searchsorted(s_path, s, side="right")) - 1, 0), len(s_path) - 2)
+        d = pts[i + 1] - pts[i]
+        return math.atan2(d[1], d[0])
+
+
+def _scene_with_agents(scene: Scene, t: int, rows: AgentRows) -> Scene:
+    """The scene as a planner should see it at step t: row t of the tracks replaced."""
+    a = scene.agents
+    arrays = {name: getattr(a, name).copy() for name in ("x", "y", "yaw", "vx", "vy")}
+    for name in arrays:
+        arrays[name][t] = getattr(rows, name)
+    tracks = Tracks(**arrays, length=a.length, width=a.width, valid=a.valid, kind=a.kind, track_ids=a.track_ids)
+    return scene.replace(agents=tracks)
+
+
+# --------------------------------------------------------------------------------------------
+# The run
+# --------------------------------------------------------------------------------------------
+
+
+class _Trace:
+    """The run so far as growing lists, turned into Rollouts (the last few steps, or all)."""
+
+    def __init__(self, scene: Scene) -> None:
+        self.scene = scene
+        self.t: list[int] = []
+        self.ego: list[tuple[float, float, float, float]] = []
+        self.agents: list[AgentRows] = []
+        self.goal: list[tuple[float, float]] = []
+        self.goal_valid: list[bool] = []
+        self.fault: list[bool] = []
+
+    def add(self, t: int, ego: EgoState, agents: AgentRows, plan: PlanOutput, fault: bool) -> None:
+        self.t.append(t)
+        self.ego.append((ego.x, ego.y, ego.yaw, ego.speed))
+        self.agents.append(agents)
+        goal = plan.goal_m
+        ok = goal is not None and np.shape(goal) == (2,) and bool(np.isfinite(goal).all())
+        self.goal.append(tuple(local_to_world(ego.pose, np.asarray(goal, float))) if ok else (0.0, 0.0))
+        self.goal_valid.append(ok)
+        self.fault.append(fault)
+
+    def rollout(self, last: int | None = None) -> Rollout:
+        sl = slice(-last, None) if last else slice(None)
+        scene, a = self.scene, self.scene.agents
+        ego = np.array(self.ego[sl]).reshape(-1, 4)
+        t = np.array(self.t[sl], dtype=np.int64)
+        rows = self.agents[sl]
+        stack = lambda name: np.stack([getattr(r, name) for r in rows]).reshape(len(t), a.num_agents)  # noqa: E731
+        return Rollout(
+            t=t, dt=scene.dt, x=ego[:, 0], y=ego[:, 1], yaw=ego[:, 2], speed=ego[:, 3],
+            length=scene.ego.length, width=scene.ego.width,
+            agent_x=stack("x"), agent_y=stack("y"), agent_yaw=stack("yaw"), agent_vx=stack("vx"), agent_vy=stack("vy"),
+            agent_length=a.length[t], agent_width=a.width[t], agent_valid=stack("valid").astype(bool),
+            agent_kind=a.kind, agent_ids=a.track_ids, goal_world=np.array(self.goal[sl], float).reshape(-1, 2),
+            goal_valid=np.array(self.goal_valid[sl], bool), planner_fault=np.array(self.fault[sl], bool),
+        )
+
+
+def initial_state(scene: Scene, config: SimConfig) -> EgoState:
+    return EgoState.from_log(scene.ego, config.start_step, config.history_steps)
 
 
 def run(
@@ -92,21 +395,82 @@ def run(
     rasterizer: "object | None" = None,
     config: SimConfig = SimConfig(),
     target_config: TargetConfig | None = None,
+    start: EgoState | None = None,
+    trace: "_Trace | None" = None,
+    fault_messages: dict[int, str] | None = None,
 ) -> Iterator[StepRecord]:
     """Roll `planner` out on `scene`; yields a StepRecord per step. `rasterizer` (a
     planner_core.raster.Rasterizer for this scene) renders what the planner sees; with a
-    `target_config` each step also carries the ground truth in that raster's frame."""
+    `target_config` each step also carries the ground truth in that raster's frame. `start`
+    replaces the logged ego state at the start step (out-of-distribution starts). In the
+    reactive mode the raster still draws the logged agents; the planner's Observation.scene
+    carries the simulated ones at the current step."""
     num_steps = resolve_num_steps(scene, config)
+    limits = config.limits if config.ego_model is EgoModel.KINEMATIC else None
     planner.reset(scene)
     targets = TargetBuilder(scene) if target_config is not None and rasterizer is not None else None
-    ego = EgoState.from_log(scene.ego, config.start_step, config.history_steps)
+    ego = start if start is not None else initial_state(scene, config)
+    reactive = ReactiveAgents(scene) if config.agents is AgentsMode.REACTIVE else None
+    agent_state = reactive.initial(config.start_step) if reactive is not None else None
+    trace = trace if trace is not None else _Trace(scene)
+    monitor = M.MonitorState()
     for k in range(num_steps):
         t = config.start_step + k
+        rows = reactive.rows(agent_state, t) if reactive is not None else AgentRows.of_log(scene.agents, t)
         raster = rasterizer.rasterize(t, ego) if rasterizer is not None else None
         target = None
         if targets is not None:
             road = None if scene.map.is_empty else road_mask_of(raster)
             target = targets.build(t, raster.frame, road, target_config)
-        plan = planner.plan(Observation(scene=scene, t=t, ego=ego, raster=raster))
-        yield StepRecord(t=t, sim_time_s=k * scene.dt, ego=ego, raster=raster, plan=plan, target=target)
-        ego = step(ego, plan, scene.dt)
+        seen = _scene_with_agents(scene, t, rows) if reactive is not None else scene
+        fault = None
+        try:
+            plan = planner.plan(Observation(scene=seen, t=t, ego=ego, raster=raster))
+            fault = plan_fault(plan)
+        except Exception as err:  # noqa: BLE001 - recorded as a planner fault, see SimConfig
+            if not config.catch_planner_errors:
+                raise
+            fault = f"planner raised {type(err).__name__}: {' '.join(str(err).split())}; the ego brakes"
+            plan = braking_plan(ego, scene.dt, config.limits.fault_brake_mps2)
+        trace.add(t, ego, rows, plan, fault is not None)
+        if fault is not None and fault_messages is not None:
+            fault_messages[t] = fault
+        step_metrics, events = None, ()
+        if config.with_metrics:
+            step_metrics, events, monitor = M.monitor_step(scene, trace.rollout(M.WINDOW_STEPS), monitor, fault)
+        yield StepRecord(t=t, sim_time_s=k * scene.dt, ego=ego, raster=raster, plan=plan, target=target,
+                         metrics=step_metrics, events=events, agents=rows if reactive is not None else None)
+        if fault is not None:
+            nxt = brake(ego, scene.dt, config.limits.fault_brake_mps2, limits)
+        else:
+            nxt = step(ego, plan, scene.dt, limits)
+        if reactive is not None:
+            agent_state = reactive.step(agent_state, t, ego)
+        ego = nxt
+
+
+@dataclass(frozen=True)
+class SceneRun:
+    """One planner on one scene: the run's arrays, its verdict, its events, and the wall time."""
+
+    rollout: Rollout
+    result: SceneResult
+    events: tuple[Event, ...]
+    wall_s: float
+    planner_s: float
+
+
+def run_scene(scene: Scene, planner: Planner, config: SimConfig = SimConfig(), rasterizer: "object | None" = None,
+              start: EgoState | None = None) -> SceneRun:
+    """Roll out and judge: `run` without keeping rasters, then metrics.evaluate_rollout."""
+    started = time.perf_counter()
+    trace = _Trace(scene)
+    faults: dict[int, str] = {}
+    events: list[Event] = []
+    planner_s = 0.0
+    for record in run(scene, planner, rasterizer, config, None, start, trace, faults):
+        events.extend(record.events)
+        planner_s += record.plan.inference_s
+    rollout = trace.rollout()
+    result = M.evaluate_rollout(scene, rollout, faults)
+    return SceneRun(rollout, result, tuple(events), time.perf_counter() - started, planner_s)
