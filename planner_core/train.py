@@ -62,14 +62,19 @@ class TrainConfig:
     max_steps: stop after this many optimiser steps (None: run every epoch); augment: None for
     the model's default (DEFAULT_AUGMENTATION); waypoint_loss_weight: the heatmap models'
     second-stage L2 against their heatmap loss; out: the weights path (default
-    planner_core/weights/<model>.safetensors); cache_dir: None renders samples into memory."""
+    planner_core/weights/<model>.safetensors); cache_dir: None renders samples into memory.
+
+    The defaults are the shipped recipe, sized for 45 minutes on a 2-core CPU: 500 scenes x 31
+    samples (15.5k, a ~8.5 GB cache), 10 epochs of batch 32 (~4.8k steps; ~86 samples/s for
+    M2d at width 16, rendering ~2.5 scenes/s). The paper-size model is `--width 64` with more
+    scenes (e.g. --train-scenes 5000) under torchrun on GPUs."""
 
     width: int = DEFAULT_WIDTH
-    train_scenes: int = 300
-    val_scenes: int = 20
+    train_scenes: int = 500
+    val_scenes: int = 30
     first_seed: int = TRAIN_SEEDS.start
     step_stride: int = 5
-    epochs: int = 4
+    epochs: int = 10
     batch_size: int = 32
     lr: float = 1e-4
     max_steps: int | None = None
