@@ -416,12 +416,12 @@ def stuck_time(scene: Scene, r: Rollout) -> Series:
     """How long the ego has been under STUCK_SPEED_MPS while its log moved."""
     log_moving = scene.ego.speed[r.t] >= STUCK_SPEED_MPS
     slow = (r.speed < STUCK_SPEED_MPS) & log_moving
-    out = np.zeros(r.num_steps)
-    run = 0.0
+    steps = np.zeros(r.num_steps)
+    run = 0
     for k in range(r.num_steps):
-        run = run + r.dt if slow[k] else 0.0
-        out[k] = run
-    return Series(out, np.ones(r.num_steps, bool))
+        run = run + 1 if slow[k] else 0
+        steps[k] = run
+    return Series(steps * r.dt, np.ones(r.num_steps, bool))
 
 
 @step_metric("goal_jump_m")
@@ -559,7 +559,7 @@ class MonitorState:
     time stuck so far, the agents already collided with, and which conditions hold now."""
 
     start_s: float | None = None
-    stuck_s: float = 0.0
+    stuck_steps: int = 0
     collided: frozenset[int] = frozenset()
     off_road: bool = False
     off_route: bool = False
@@ -592,7 +592,8 @@ def monitor_step(scene: Scene, window: Rollout, state: MonitorState,
         start_s = s_now if start_s is None else start_s
         progress_m = s_now - start_s
     log_moving = scene.ego.speed[last[0]] >= STUCK_SPEED_MPS
-    stuck_s = state.stuck_s + window.dt if (window.speed[k] < STUCK_SPEED_MPS and log_moving) else 0.0
+    stuck_steps = state.stuck_steps + 1 if (window.speed[k] < STUCK_SPEED_MPS and log_moving) else 0
+    stuck_s = stuck_steps * window.dt
 
     metrics = StepMetrics(
         speed_mps=value(local["speed_mps"]), accel_mps2=value(local["accel_mps2"]), jerk_mps3=value(local["jerk_mps3"]),
@@ -619,7 +620,7 @@ def monitor_step(scene: Scene, window: Rollout, state: MonitorState,
     off_route = metrics.route_distance_m > OFF_ROUTE_DISTANCE_M
     if off_route and not state.off_route:
         events.append(Event(EventKind.OFF_ROUTE, t, EventLevel.ERROR, f"ego {metrics.route_distance_m:.1f} m from the route"))
-    if stuck_s > STUCK_DURATION_S >= state.stuck_s:
+    if stuck_s > STUCK_DURATION_S >= state.stuck_steps * window.dt:
         events.append(Event(EventKind.STUCK, t, EventLevel.WARN, f"ego stopped for {stuck_s:.1f} s while the log moves"))
     if k >= 1:
         for v in red_light_violations(scene, _tail(window, 2)):
@@ -627,8 +628,27 @@ def monitor_step(scene: Scene, window: Rollout, state: MonitorState,
                                 f"crossed the stop line of lane {v.lane_id} at red (light {v.light_id})"))
     if metrics.goal_jump_m > GOAL_JUMP_M:
         events.append(Event(EventKind.GOAL_JUMP, t, EventLevel.WARN, f"goal moved {metrics.goal_jump_m:.1f} m since the last step"))
-    new_state = MonitorState(start_s, stuck_s, frozenset(collided), bool(off_road), bool(off_route))
+    new_state = MonitorState(start_s, stuck_steps, frozenset(collided), bool(off_road), bool(off_route))
     return metrics, tuple(events), new_state
+
+
+def rollout_events(scene: Scene, r: Rollout, fault_messages: dict[int, str] | None = None) -> tuple[Event, ...]:
+    """Every event of a whole rollout, as the online monitor reports them step by step."""
+    state = MonitorState()
+    out: list[Event] = []
+    for k in range(r.num_steps):
+        window = _tail(_head(r, k + 1), WINDOW_STEPS)
+        _, events, state = monitor_step(scene, window, state, (fault_messages or {}).get(int(r.t[k])))
+        out.extend(events)
+    return tuple(out)
+
+
+def _head(r: Rollout, n: int) -> Rollout:
+    import dataclasses
+
+    per_step = ("t", "x", "y", "yaw", "speed", "agent_x", "agent_y", "agent_yaw", "agent_vx", "agent_vy", "agent_length",
+                "agent_width", "agent_valid", "goal_world", "goal_valid", "planner_fault")
+    return dataclasses.replace(r, **{name: getattr(r, name)[:n] for name in per_step})
 
 
 def _padded(s: Series, k: int) -> Series:

@@ -67,3 +67,142 @@ def test_registry_names_valid_planners():
     assert build_planner("log").name == "log"
     with pytest.raises(UnknownPlannerError, match="unknown planner 'M9'; valid planners: log, expert"):
         build_planner("M9")
+
+
+# ---------------------------------------------------------------- the kinematic ego
+
+
+def test_kinematic_step_lands_on_a_feasible_waypoint_and_limits_an_infeasible_one():
+    scene = straight_scene()
+    state = sim.EgoState.from_log(scene.ego, 10, 10)  # 10 m/s straight ahead
+    limits = sim.KinematicLimits()
+    wps = np.zeros((20, 3))
+    wps[0] = [1.01, 0.0, 0.0]  # 10.1 m/s: within +0.4 m/s per step
+    nxt = sim.step(state, PlanOutput(waypoints=wps), 0.1, limits)
+    assert (nxt.x, nxt.y, nxt.yaw) == pytest.approx((state.x + 1.01, 0.0, 0.0))
+    wps[0] = [1.0, 3.0, 0.0]  # 3 m sideways in 0.1 s
+    nxt = sim.step(state, PlanOutput(waypoints=wps), 0.1, limits)
+    # curvature from 0 can grow by 1.5 / m / s * 0.1 s; the speed to 10.4 (max accel); arc of 1.02 m
+    ds = 0.5 * (10.0 + 10.4) * 0.1
+    assert nxt.speed == pytest.approx(10.4) and nxt.yaw == pytest.approx(0.15 * ds)
+    assert nxt.y == pytest.approx((1 - np.cos(0.15 * ds)) / 0.15)  # on the circle of radius 1 / 0.15
+    wps[0] = [3.0, 0.0, 0.0]  # 30 m/s from 10
+    nxt = sim.step(state, PlanOutput(waypoints=wps), 0.1, limits)
+    assert nxt.speed == pytest.approx(10.0 + limits.max_accel_mps2 * 0.1)
+    wps[0] = [-1.0, 0.0, 0.0]  # behind: no reversing, it brakes
+    nxt = sim.step(state, PlanOutput(waypoints=wps), 0.1, limits)
+    assert nxt.speed == pytest.approx(10.0 - limits.max_brake_mps2 * 0.1) and nxt.x > state.x
+
+
+def test_step_is_pure():
+    scene = straight_scene()
+    state = sim.EgoState.from_log(scene.ego, 10, 10)
+    history = state.history.copy()
+    wps = np.zeros((20, 3))
+    wps[:, 0] = np.arange(1, 21) * 1.0
+    plan = PlanOutput(waypoints=wps)
+    a = sim.step(state, plan, 0.1, sim.KinematicLimits())
+    b = sim.step(state, plan, 0.1, sim.KinematicLimits())
+    assert (a.pose, a.speed) == (b.pose, b.speed)
+    np.testing.assert_array_equal(a.history, b.history)
+    np.testing.assert_array_equal(state.history, history)
+    np.testing.assert_array_equal(plan.waypoints, wps)
+
+
+def test_kinematic_limits_are_checked():
+    with pytest.raises(sim.SimConfigError, match="positive and finite"):
+        sim.KinematicLimits(max_accel_mps2=-1.0)
+    with pytest.raises(sim.SimConfigError, match="ego_model must be one of kinematic, ideal"):
+        sim.SimConfig(ego_model="fast")
+
+
+# ---------------------------------------------------------------- planner faults
+
+
+class NanAfter:
+    """Follows the log, then returns NaN waypoints from step `t_bad` on."""
+
+    name = "nan"
+
+    def __init__(self, t_bad: int, raise_instead: bool = False) -> None:
+        self.t_bad, self.raise_instead, self.log = t_bad, raise_instead, LogPlanner()
+
+    def reset(self, scene):
+        pass
+
+    def plan(self, obs):
+        plan = self.log.plan(obs)
+        if obs.t < self.t_bad:
+            return plan
+        if self.raise_instead:
+            raise RuntimeError("network\nexploded")
+        return PlanOutput(waypoints=np.full((20, 3), np.nan), speeds=plan.speeds)
+
+
+@pytest.mark.parametrize("raise_instead", [False, True])
+def test_a_faulty_planner_is_a_planner_fault_the_ego_brakes_and_the_scene_fails(raise_instead):
+    scene = straight_scene()
+    run = sim.run_scene(scene, NanAfter(30, raise_instead), sim.SimConfig(num_steps=60))
+    faults = [e for e in run.events if e.kind is sim.EventKind.PLANNER_FAULT]
+    assert faults[0].t == 30 and len(faults) == 40 and "\n" not in faults[0].message
+    assert ("RuntimeError" in faults[0].message) == raise_instead
+    speed = run.rollout.speed
+    k = 30 - 10
+    np.testing.assert_allclose(np.diff(speed[k:k + 20]), -0.4, atol=1e-9)  # 4 m/s^2 braking
+    assert speed[-1] == 0.0 and np.isfinite(run.rollout.x).all()
+    assert not run.result.passed
+    assert run.result.failures[0].reason.value == "planner_fault" and run.result.failures[0].t == 30
+
+
+def test_a_raising_planner_ends_the_run_when_asked():
+    with pytest.raises(RuntimeError, match="exploded"):
+        list(sim.run(straight_scene(), NanAfter(12, True), None, sim.SimConfig(catch_planner_errors=False)))
+
+
+# ---------------------------------------------------------------- reactive agents
+
+
+def test_reactive_follower_brakes_for_the_ego_instead_of_rear_ending_it():
+    scene = straight_scene(agents=[(-20.0, 0.0, 0.0, 15.0)])  # rear-ends the ego in the log replay
+    replay = sim.run_scene(scene, LogPlanner(), sim.SimConfig())
+    assert replay.result.num_rear_collisions == 1
+    reactive = sim.run_scene(scene, LogPlanner(), sim.SimConfig(agents=sim.AgentsMode.REACTIVE))
+    assert reactive.result.collisions == ()
+    gap = reactive.rollout.x - reactive.rollout.agent_x[:, 0]
+    assert gap.min() > 4.4  # bumper to bumper > 0
+    # ahead of the ego and unhindered, a reactive vehicle replays its log
+    ahead = straight_scene(agents=[(60.0, 0.0, 0.0, 12.0)])
+    run = sim.run_scene(ahead, LogPlanner(), sim.SimConfig(agents=sim.AgentsMode.REACTIVE))
+    np.testing.assert_allclose(run.rollout.agent_x[:, 0], ahead.agents.x[run.rollout.t, 0], atol=1e-6)
+
+
+# ---------------------------------------------------------------- procedural families
+
+FAMILY_SCENES = [f"{family}-{seed:04d}" for family in ("follow", "lanechange", "intersection", "nudge", "slowlead")
+                 for seed in (0, 1)]
+
+
+@pytest.fixture(scope="module")
+def family_scenes():
+    from planner_core.sources import load_scene
+
+    return {sid: load_scene(sid) for sid in FAMILY_SCENES}
+
+
+@pytest.mark.parametrize("scene_id", FAMILY_SCENES)
+def test_log_planner_reproduces_the_log_and_passes_every_family(family_scenes, scene_id):
+    scene = family_scenes[scene_id]
+    run = sim.run_scene(scene, LogPlanner(), sim.SimConfig())
+    r = run.rollout
+    np.testing.assert_allclose(r.x, scene.ego.x[r.t], atol=1e-9)
+    np.testing.assert_allclose(r.y, scene.ego.y[r.t], atol=1e-9)
+    np.testing.assert_allclose(r.speed, scene.ego.speed[r.t], atol=1e-9)
+    assert run.result.passed, run.result.failures
+    assert run.events == ()
+
+
+@pytest.mark.parametrize("scene_id", FAMILY_SCENES[::2])
+def test_expert_passes_its_own_scenes(family_scenes, scene_id):
+    run = sim.run_scene(family_scenes[scene_id], build_planner("expert"), sim.SimConfig())
+    assert run.result.passed, run.result.failures
+    assert run.result.collisions == ()
