@@ -72,6 +72,10 @@ def build_parser() -> argparse.ArgumentParser:
     p_replay.add_argument("--web-port", type=port_number, default=9090, help="port of the web viewer (--viewer web)")
     p_replay.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
+    p_train = sub.add_parser("train", add_help=False, help="train a planner (M0 M1 M2a M2b M2c M2d); "
+                             "`heatviz train --help` lists its flags")
+    p_train.add_argument("train_args", nargs=argparse.REMAINDER)
+
     p_inspect = sub.add_parser("inspect", help="one figure of a frame's raster and ground-truth heatmaps (M2a-M2d)")
     p_inspect.add_argument("scene_id", help="e.g. intersection-0003 (see `heatviz list`)")
     p_inspect.add_argument("--frame", type=int, required=True, help="log step index (0.1 s each)")
@@ -99,6 +103,13 @@ def cmd_inspect(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     print(f"wrote {out}")
     return 0
+
+
+def cmd_train(train_args: list[str]) -> int:
+    """`heatviz train ...` is planner_core.train's own command line, flags and help included."""
+    from planner_core.train import main as train_main
+
+    return train_main(train_args)
 
 
 def cmd_list(args: argparse.Namespace) -> int:
@@ -279,6 +290,9 @@ COMMANDS = {"list": cmd_list, "replay": cmd_replay, "inspect": cmd_inspect}
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["train"]:  # argparse cannot pass `--help` and friends through a subcommand
+        return cmd_train(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
