@@ -182,3 +182,10 @@ def test_web_viewer_port_in_use_is_a_clear_error(tmp_path):
         proc = heatviz("replay", "follow-0002", "--steps", "3", "--viewer", "web", "--web-port", str(port),
                        "--no-progress", "--save", str(tmp_path / "w.rrd"), cwd=tmp_path)
     assert proc.returncode == 2 and f"port {port} on 127.0.0.1 is in use" in proc.stderr
+
+
+def test_train_command_passes_through_help_and_rejects_unknown_models(tmp_path):
+    helped = heatviz("train", "--help", cwd=tmp_path)
+    assert helped.returncode == 0 and "--train-scenes" in helped.stdout and "M2d" in helped.stdout
+    bad = heatviz("train", "M9", cwd=tmp_path)
+    assert bad.returncode == 2 and "M2d" in bad.stderr
