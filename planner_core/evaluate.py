@@ -1,0 +1,453 @@
+"""Suites of scenes x planners in closed loop -> a results folder reproducing the paper's tables.
+
+`run_evaluation(EvalConfig) -> Path` runs every (scene, planner) pair, nominal and (optionally)
+from a perturbed out-of-distribution start, in worker processes, and writes:
+
+    <out>/config.json                  the EvalConfig
+    <out>/scenes/<model>/<variant>/<scene>.json   one SceneResult each (failures with steps)
+    <out>/results.csv                  one row per (scene, model, variant)
+    <out>/report.md                    Tables I-III beside the paper's figures, wall times,
+                                       the failures that dominate per model
+
+Results are sorted and every random draw is seeded by scene id, so they do not depend on the
+number of workers (only the wall times do). `main(argv) -> int` is the command line behind
+`heatviz eval`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import csv
+import dataclasses
+import enum
+import json
+import multiprocessing
+import os
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+from tqdm import tqdm
+
+from planner_core import sim
+from planner_core.metrics import SceneResult
+from planner_core.perturb import PerturbConfig, perturb
+from planner_core.scene import Category
+
+REFERENCE_PLANNERS = ("log", "expert")  # read the scene, need no raster
+
+
+class EvalError(ValueError):
+    """Evaluation settings that cannot run: unknown suite or model, missing checkpoint, no Ray."""
+
+
+class Backend(enum.Enum):
+    PROCESS = "process"
+    RAY = "ray"
+
+
+class Variant(enum.Enum):
+    NOMINAL = "nominal"
+    OOD = "ood"  # perturbed start and agents (Table III)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """What to evaluate. `scene_ids`, when given, replaces the suites' scenes (small runs);
+    Table I needs the `collision-1000` suite, Tables II and III `paper-50`."""
+
+    models: tuple[str, ...]
+    out_dir: Path
+    suites: tuple[str, ...] = ("paper-50",)
+    scene_ids: tuple[str, ...] | None = None
+    workers: int = 1
+    ood: bool = True
+    ood_seed: int = 0
+    agents: sim.AgentsMode = sim.AgentsMode.LOG
+    num_steps: int | None = None
+    backend: Backend = Backend.PROCESS
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        from planner_core.models.registry import PLANNERS
+        from planner_core.sources.synthetic.suites import SUITES
+
+        if not self.models:
+            raise EvalError(f"no models given; valid models: {', '.join(PLANNERS)}")
+        unknown = [m for m in self.models if m not in PLANNERS]
+        if unknown:
+            raise EvalError(f"unknown model {unknown[0]!r}; valid models: {', '.join(PLANNERS)}")
+        if len(set(self.models)) != len(self.models):
+            raise EvalError(f"models must be distinct, got {', '.join(self.models)}")
+        bad = [s for s in self.suites if s not in SUITES]
+        if bad:
+            raise EvalError(f"unknown suite {bad[0]!r}; valid suites: {', '.join(SUITES)}")
+        if self.workers < 1:
+            raise EvalError(f"workers must be >= 1, got {self.workers}")
+        if not isinstance(self.backend, Backend) or not isinstance(self.agents, sim.AgentsMode):
+            raise EvalError("backend must be a Backend and agents an AgentsMode")
+        if self.scene_ids is not None and not self.scene_ids:
+            raise EvalError("scene_ids, when given, must name at least one scene")
+
+
+@dataclass(frozen=True)
+class Job:
+    """One scene for all models, so that each worker builds the scene once."""
+
+    scene_id: str
+    suites: tuple[str, ...]
+    models: tuple[str, ...]
+    ood: bool
+    ood_seed: int
+    agents: sim.AgentsMode
+    num_steps: int | None
+
+
+@dataclass(frozen=True)
+class Row:
+    """One (scene, model, variant) result, flat for the CSV."""
+
+    scene_id: str
+    suites: str  # "+"-joined
+    category: str
+    model: str
+    variant: str
+    evaluated: bool  # False: an OOD case filtered out as unrealistic
+    filtered_reason: str
+    passed: bool
+    fail_reasons: str  # ";"-joined FailReason values
+    first_fail_step: int
+    collisions: int
+    at_fault_collisions: int
+    rear_collisions: int
+    red_lights: int
+    planner_faults: int
+    progress_ratio: float
+    min_ttc_s: float
+    comfortable: bool
+    score: float
+    steps: int
+    wall_s: float
+
+
+def result_json(result: SceneResult) -> dict:
+    """A SceneResult as plain JSON types (enums by value)."""
+
+    def plain(value):
+        if isinstance(value, enum.Enum):
+            return value.value
+        if dataclasses.is_dataclass(value):
+            return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        if isinstance(value, (tuple, list)):
+            return [plain(v) for v in value]
+        if isinstance(value, float):
+            return float(value)
+        return value
+
+    return plain(result)
+
+
+def evaluate_job(job: Job) -> list[tuple[Row, dict | None]]:
+    """Run one scene for every model (and its OOD variant); rows and per-scene JSON."""
+    from planner_core.models.registry import build_planner
+    from planner_core.sources import load_scene
+
+    scene = load_scene(job.scene_id)
+    config = sim.SimConfig(num_steps=job.num_steps, agents=job.agents)
+    rasterizer = None
+    if any(m not in REFERENCE_PLANNERS for m in job.models):
+        from planner_core.raster import Rasterizer
+
+        rasterizer = Rasterizer(scene)
+    cases: list[tuple[Variant, object]] = [(Variant.NOMINAL, None)]
+    if job.ood:
+        cases.append((Variant.OOD, perturb(scene, config.start_step, config.history_steps, PerturbConfig(), job.ood_seed)))
+    out = []
+    for model in job.models:
+        planner = build_planner(model)
+        for variant, case in cases:
+            base = dict(scene_id=job.scene_id, suites="+".join(job.suites), category=_category(scene.category),
+                        model=model, variant=variant.value)
+            if case is not None and case.rejected is not None:
+                out.append((Row(**base, evaluated=False, filtered_reason=case.rejected.value, passed=False, fail_reasons="",
+                                first_fail_step=-1, collisions=0, at_fault_collisions=0, rear_collisions=0, red_lights=0,
+                                planner_faults=0, progress_ratio=0.0, min_ttc_s=0.0, comfortable=False, score=0.0,
+                                steps=0, wall_s=0.0), None))
+                continue
+            the_scene = scene if case is None else case.scene
+            the_raster = rasterizer
+            if case is not None and rasterizer is not None:
+                from planner_core.raster import Rasterizer
+
+                the_raster = Rasterizer(the_scene)
+            run = sim.run_scene(the_scene, planner, config, the_raster, None if case is None else case.start)
+            r = run.result
+            row = Row(**base, evaluated=True, filtered_reason="", passed=r.passed,
+                      fail_reasons=";".join(dict.fromkeys(f.reason.value for f in r.failures)),
+                      first_fail_step=r.failures[0].t if r.failures else -1, collisions=r.num_collisions,
+                      at_fault_collisions=r.num_at_fault_collisions, rear_collisions=r.num_rear_collisions,
+                      red_lights=r.num_red_lights, planner_faults=r.num_planner_faults,
+                      progress_ratio=round(r.progress_ratio, 6), min_ttc_s=round(r.min_ttc_s, 6),
+                      comfortable=r.comfortable, score=round(r.score, 6), steps=run.rollout.num_steps,
+                      wall_s=round(run.wall_s, 4))
+            detail = result_json(r)
+            detail["events"] = [result_json(e) for e in run.events]
+            if case is not None:
+                detail["perturbation"] = {"lateral_m": case.lateral_m, "heading_rad": case.heading_rad}
+            out.append((row, detail))
+    return out
+
+
+def _category(category: Category | None) -> str:
+    return category.value if category is not None else ""
+
+
+def jobs_of(config: EvalConfig) -> list[Job]:
+    """The jobs in a fixed order: scenes in suite order, each once with the suites it is in."""
+    from planner_core.sources.synthetic.suites import suite_ids
+
+    membership: dict[str, list[str]] = {}
+    if config.scene_ids is not None:
+        for sid in config.scene_ids:
+            membership.setdefault(sid, []).extend(s for s in config.suites if sid in suite_ids(s))
+    else:
+        for suite in config.suites:
+            for sid in suite_ids(suite):
+                membership.setdefault(sid, []).append(suite)
+    # OOD (Table III) is measured on paper-50 (or on the given scenes)
+    return [Job(sid, tuple(suites), config.models,
+                config.ood and (config.scene_ids is not None or "paper-50" in suites), config.ood_seed,
+                config.agents, config.num_steps)
+            for sid, suites in membership.items()]
+
+
+def _check_checkpoints(models: Sequence[str]) -> None:
+    from planner_core.models.registry import LEARNED_IDS, shipped_weights
+
+    missing = [m for m in models if m in LEARNED_IDS and not shipped_weights(m).is_file()]
+    if missing:
+        raise EvalError(f"no shipped checkpoint for {', '.join(missing)} (expected {shipped_weights(missing[0])}); "
+                        f"train with `heatviz train {missing[0]}`")
+
+
+def _run_jobs(jobs: list[Job], config: EvalConfig) -> list[tuple[Row, dict | None]]:
+    bar = tqdm(total=len(jobs), desc="eval", unit="scene", disable=not config.progress)
+    results: list[list[tuple[Row, dict | None]]] = []
+    try:
+        if config.backend is Backend.RAY:
+            results = _run_ray(jobs, bar)
+        elif config.workers == 1:
+            for job in jobs:
+                results.append(evaluate_job(job))
+                bar.update()
+        else:
+            ctx = multiprocessing.get_context("spawn")  # no inherited torch or BLAS threads
+            with ProcessPoolExecutor(max_workers=config.workers, mp_context=ctx, initializer=_worker_init) as pool:
+                for out in pool.map(evaluate_job, jobs, chunksize=1):
+                    results.append(out)
+                    bar.update()
+    finally:
+        bar.close()
+    return [item for out in results for item in out]
+
+
+def _worker_init() -> None:
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # pragma: no cover - torch is a dependency
+        pass
+
+
+def _run_ray(jobs: list[Job], bar: tqdm) -> list[list[tuple[Row, dict | None]]]:
+    """The same jobs as Ray tasks (on the cluster `ray.init()` finds, or a local one)."""
+    try:
+        import ray
+    except ImportError:
+        raise EvalError("--backend ray needs Ray, which is not installed: pip install 'ray[default]'") from None
+    if not ray.is_initialized():
+        ray.init(address=os.environ.get("RAY_ADDRESS"), ignore_reinit_error=True, log_to_driver=False)
+    task = ray.remote(evaluate_job)
+    refs = [task.remote(job) for job in jobs]
+    done: dict = {}
+    pending = list(refs)
+    while pending:
+        ready, pending = ray.wait(pending, num_returns=1)
+        for ref in ready:
+            done[ref] = ray.get(ref)
+            bar.update()
+    return [done[ref] for ref in refs]
+
+
+# --------------------------------------------------------------------------------------------
+# Writing the results
+# --------------------------------------------------------------------------------------------
+
+# The paper's figures (DESIGN.md): collisions / rear-end in 1000 scenes, fails in 50, passes per
+# category, out-of-distribution pass rate. None where the paper gives no figure for a model.
+PAPER_TABLE_I = {"M0": (11, 9, 13), "M1": (27, 18, 21), "M2d": (8, 5, 4)}
+PAPER_TABLE_II = {"M0": (None, None, None, 5), "M2d": (8, 13, 10, 15)}
+PAPER_TABLE_III = {"M0": 0.63, "M1": 0.48, "M2d": 0.94}
+CATEGORY_ORDER = (Category.LANE_FOLLOWING, Category.LANE_CHANGING, Category.INTERSECTION, Category.FLEXIBILITY)
+CATEGORY_LABEL = {Category.LANE_FOLLOWING: "LF", Category.LANE_CHANGING: "LC", Category.INTERSECTION: "INT",
+                  Category.FLEXIBILITY: "FLEX"}
+
+
+def _write_json(path: Path, data) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
+def write_results(out_dir: Path, config: EvalConfig, items: list[tuple[Row, dict | None]], wall_s: float) -> Path:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    items = sorted(items, key=lambda it: (it[0].model, it[0].variant, it[0].scene_id))
+    _write_json(out_dir / "config.json", {f.name: (str(v) if isinstance(v, Path) else v.value if isinstance(v, enum.Enum) else v)
+                                          for f in dataclasses.fields(config) for v in [getattr(config, f.name)]})
+    for row, detail in items:
+        if detail is not None:
+            _write_json(out_dir / "scenes" / row.model / row.variant / f"{row.scene_id}.json", detail)
+    fields = [f.name for f in dataclasses.fields(Row)]
+    with open(out_dir / "results.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        for row, _ in items:
+            writer.writerow(dataclasses.asdict(row))
+    (out_dir / "report.md").write_text(report(config, [row for row, _ in items], wall_s))
+    return out_dir
+
+
+def _fmt(value, total=None) -> str:
+    if value is None:
+        return "—"
+    return f"{value}/{total}" if total is not None else str(value)
+
+
+def report(config: EvalConfig, rows: list[Row], wall_s: float) -> str:
+    """The Markdown report: Tables I-III (ours beside the paper's), wall times, failures."""
+    models = config.models
+    nominal = [r for r in rows if r.variant == Variant.NOMINAL.value]
+    in_suite = lambda r, s: s in r.suites.split("+")  # noqa: E731
+    lines = [f"# Closed-loop evaluation", "",
+             f"Models: {', '.join(models)}. Suites: {', '.join(config.suites)}"
+             + (f" (restricted to {len(config.scene_ids)} scenes)" if config.scene_ids is not None else "")
+             + f". Agents: {config.agents.value}. Total wall time {wall_s:.1f} s with {config.workers} worker(s).", ""]
+
+    lines += ["## Table I: collisions and fails", "",
+              "Collision cases / rear-end cases over `collision-1000` (scenes with at least one), total fails over "
+              "`paper-50`; paper's figures in brackets.", "",
+              "| model | collisions | rear-end | fails | paper collisions | paper rear-end | paper fails |",
+              "| --- | --- | --- | --- | --- | --- | --- |"]
+    for m in models:
+        col = [r for r in nominal if r.model == m and in_suite(r, "collision-1000")]
+        p50 = [r for r in nominal if r.model == m and in_suite(r, "paper-50")]
+        c = f"{sum(r.collisions > 0 for r in col)}/{len(col)}" if col else "not run"
+        rear = f"{sum(r.rear_collisions > 0 for r in col)}/{len(col)}" if col else "not run"
+        fails = f"{sum(not r.passed for r in p50)}/{len(p50)}" if p50 else "not run"
+        paper = PAPER_TABLE_I.get(m, (None, None, None))
+        lines.append(f"| {m} | {c} | {rear} | {fails} | {_fmt(paper[0], 1000)} | {_fmt(paper[1], 1000)} | {_fmt(paper[2], 50)} |")
+
+    lines += ["", "## Table II: pass cases per category (`paper-50`)", "",
+              "| model | " + " | ".join(CATEGORY_LABEL[c] for c in CATEGORY_ORDER) + " | paper "
+              + " | paper ".join(CATEGORY_LABEL[c] for c in CATEGORY_ORDER) + " |",
+              "| --- |" + " --- |" * (2 * len(CATEGORY_ORDER))]
+    paper_totals = (8, 13, 11, 18)
+    for m in models:
+        p50 = [r for r in nominal if r.model == m and (in_suite(r, "paper-50") or config.scene_ids is not None)]
+        ours = []
+        for cat in CATEGORY_ORDER:
+            cat_rows = [r for r in p50 if r.category == cat.value]
+            ours.append(f"{sum(r.passed for r in cat_rows)}/{len(cat_rows)}" if cat_rows else "—")
+        paper = PAPER_TABLE_II.get(m, (None,) * 4)
+        lines.append(f"| {m} | " + " | ".join(ours) + " | "
+                     + " | ".join(_fmt(p, t) for p, t in zip(paper, paper_totals)) + " |")
+
+    lines += ["", "## Table III: pass rate out of distribution", "",
+              "The ego's start shifted 1-3 m sideways and turned 0.2-0.6 rad, other agents' trajectories perturbed; "
+              "unrealistic cases filtered out and counted.", "",
+              "| model | pass rate | passed / evaluated | filtered out | paper |", "| --- | --- | --- | --- | --- |"]
+    for m in models:
+        ood = [r for r in rows if r.model == m and r.variant == Variant.OOD.value]
+        ev = [r for r in ood if r.evaluated]
+        rate = f"{sum(r.passed for r in ev) / len(ev):.0%}" if ev else "not run"
+        filtered = collections.Counter(r.filtered_reason for r in ood if not r.evaluated)
+        why = ", ".join(f"{k} {v}" for k, v in sorted(filtered.items()))
+        paper = PAPER_TABLE_III.get(m)
+        lines.append(f"| {m} | {rate} | {sum(r.passed for r in ev)}/{len(ev)} | {sum(filtered.values())}"
+                     + (f" ({why})" if why else "") + f" | {'—' if paper is None else f'{paper:.0%}'} |")
+
+    lines += ["", "## Wall time per scene", "", "| model | mean s / scene | steps / scene |", "| --- | --- | --- |"]
+    for m in models:
+        ev = [r for r in rows if r.model == m and r.evaluated]
+        if ev:
+            lines.append(f"| {m} | {sum(r.wall_s for r in ev) / len(ev):.2f} | {sum(r.steps for r in ev) / len(ev):.0f} |")
+
+    lines += ["", "## Failures by reason", "", "| model | variant | reason | scenes |", "| --- | --- | --- | --- |"]
+    for m in models:
+        for variant in Variant:
+            counts = collections.Counter(reason for r in rows if r.model == m and r.variant == variant.value
+                                         for reason in r.fail_reasons.split(";") if reason)
+            for reason, n in counts.most_common():
+                lines.append(f"| {m} | {variant.value} | {reason} | {n} |")
+    failed = [r for r in rows if r.evaluated and not r.passed]
+    if failed:
+        lines += ["", "## Failed scenes", "", "| model | variant | scene | reasons | first step |", "| --- | --- | --- | --- | --- |"]
+        lines += [f"| {r.model} | {r.variant} | {r.scene_id} | {r.fail_reasons} | {r.first_fail_step} |" for r in failed]
+    return "\n".join(lines) + "\n"
+
+
+def run_evaluation(config: EvalConfig) -> Path:
+    """Run the evaluation and write the results folder; returns its path."""
+    _check_checkpoints(config.models)
+    started = time.perf_counter()
+    items = _run_jobs(jobs_of(config), config)
+    return write_results(Path(config.out_dir), config, items, time.perf_counter() - started)
+
+
+# --------------------------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------------------------
+
+
+def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    """The `heatviz eval` arguments (pass a subparser to fill it)."""
+    p = parser or argparse.ArgumentParser(prog="heatviz eval", description="closed-loop evaluation over suites")
+    p.add_argument("--suite", nargs="+", default=["paper-50"], help="suites: paper-50, collision-1000")
+    p.add_argument("--models", nargs="+", required=True, help="planner ids, e.g. log expert M0 M2d")
+    p.add_argument("--scenes", nargs="+", default=None, help="evaluate only these scene ids")
+    p.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1) - 1))
+    p.add_argument("--out", type=Path, default=Path("results") / time.strftime("eval-%Y%m%d-%H%M%S"))
+    p.add_argument("--agents", choices=[m.value for m in sim.AgentsMode], default=sim.AgentsMode.LOG.value)
+    p.add_argument("--no-ood", action="store_true", help="skip Table III (perturbed starts)")
+    p.add_argument("--ood-seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=None, help="closed-loop steps per scene (default: all)")
+    p.add_argument("--backend", choices=[b.value for b in Backend], default=Backend.PROCESS.value)
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> EvalConfig:
+    return EvalConfig(models=tuple(args.models), out_dir=args.out, suites=tuple(args.suite),
+                      scene_ids=tuple(args.scenes) if args.scenes else None, workers=args.workers,
+                      ood=not args.no_ood, ood_seed=args.ood_seed, agents=sim.AgentsMode(args.agents),
+                      num_steps=args.steps, backend=Backend(args.backend), progress=not args.no_progress)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        out = run_evaluation(config_from_args(args))
+    except ValueError as err:  # EvalError, SceneIdError, SimConfigError, CheckpointError: one line
+        print(f"heatviz eval: error: {err}")
+        return 2
+    print(f"results in {out} (report.md, results.csv, scenes/)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
