@@ -1,0 +1,96 @@
+"""`heatviz eval` machinery on a few scenes: report files, determinism across workers, bad input."""
+
+import csv
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from planner_core import evaluate as E
+from planner_core import perturb as P
+from planner_core.sources import load_scene
+
+SCENES = ("follow-0001", "nudge-0002")
+
+
+def small_config(out_dir, workers=1, **kw):
+    return E.EvalConfig(models=("log", "expert"), out_dir=out_dir, scene_ids=SCENES, workers=workers, num_steps=30,
+                        progress=False, **kw)
+
+
+def rows_without_times(path):
+    with open(path / "results.csv") as f:
+        return [{k: v for k, v in row.items() if k != "wall_s"} for row in csv.DictReader(f)]
+
+
+@pytest.fixture(scope="module")
+def one_worker(tmp_path_factory):
+    return E.run_evaluation(small_config(tmp_path_factory.mktemp("eval1")))
+
+
+def test_a_small_evaluation_writes_every_report_file(one_worker):
+    out = one_worker
+    assert json.loads((out / "config.json").read_text())["models"] == ["log", "expert"]
+    rows = rows_without_times(out)
+    assert len(rows) == len(SCENES) * 2 * 2  # scenes x models x (nominal, ood)
+    assert {(r["model"], r["variant"]) for r in rows} == {(m, v) for m in ("log", "expert") for v in ("nominal", "ood")}
+    nominal = [r for r in rows if r["variant"] == "nominal"]
+    assert all(r["passed"] == "True" and r["steps"] == "30" for r in nominal)
+    for model in ("log", "expert"):
+        for sid in SCENES:
+            detail = json.loads((out / "scenes" / model / "nominal" / f"{sid}.json").read_text())
+            assert detail["scene_id"] == sid and detail["passed"] is True and detail["failures"] == []
+    report = (out / "report.md").read_text()
+    for heading in ("## Table I", "## Table II", "## Table III", "## Wall time per scene", "## Failures by reason"):
+        assert heading in report
+    assert "| log | not run | not run | 0/2 |" in report  # Table I: collision-1000 not in this run
+    assert "| expert | 1/1 | — | — | 1/1 |" in report  # Table II: one LF and one FLEX scene
+
+
+def test_results_do_not_depend_on_the_number_of_workers(one_worker, tmp_path):
+    two = E.run_evaluation(small_config(tmp_path, workers=2))
+    assert rows_without_times(two) == rows_without_times(one_worker)
+    for path in sorted((one_worker / "scenes").rglob("*.json")):
+        assert json.loads(path.read_text()) == json.loads((two / path.relative_to(one_worker)).read_text())
+
+
+def test_unknown_suite_or_model_lists_the_valid_ones(tmp_path, capsys):
+    with pytest.raises(E.EvalError, match="unknown model 'M9'; valid models: log, expert, M0"):
+        E.EvalConfig(models=("log", "M9"), out_dir=tmp_path)
+    with pytest.raises(E.EvalError, match="unknown suite 'paper-51'; valid suites: paper-50, collision-1000"):
+        E.EvalConfig(models=("log",), out_dir=tmp_path, suites=("paper-51",))
+    assert E.main(["--models", "nope", "--out", str(tmp_path)]) == 2
+    assert capsys.readouterr().out.strip().count("\n") == 0
+
+
+def test_ray_backend_without_ray_is_a_clear_error(tmp_path):
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        with pytest.raises(E.EvalError, match=r"needs Ray.*pip install"):
+            E.run_evaluation(dataclasses.replace(small_config(tmp_path), backend=E.Backend.RAY))
+    else:  # with Ray installed the same small run goes through a local Ray instance
+        out = E.run_evaluation(dataclasses.replace(small_config(tmp_path), backend=E.Backend.RAY, ood=False))
+        assert len(rows_without_times(out)) == len(SCENES) * 2
+
+
+def test_perturbation_is_within_the_ranges_deterministic_and_filters_unrealistic_starts():
+    scene = load_scene("follow-0001")
+    a = P.perturb(scene, 10, 10, seed=3)
+    b = P.perturb(scene, 10, 10, seed=3)
+    assert 1.0 <= abs(a.lateral_m) <= 3.0 and 0.2 <= abs(a.heading_rad) <= 0.6
+    assert (a.start.x, a.start.y, a.start.yaw, a.lateral_m) == (b.start.x, b.start.y, b.start.yaw, b.lateral_m)
+    np.testing.assert_array_equal(a.scene.agents.x, b.scene.agents.x)
+    moved = np.hypot(a.start.x - scene.ego.x[10], a.start.y - scene.ego.y[10])
+    assert moved == pytest.approx(abs(a.lateral_m))
+    assert not np.array_equal(a.scene.agents.x, scene.agents.x)  # agents perturbed
+    np.testing.assert_array_equal(a.scene.ego.x, scene.ego.x)  # the ego's log stays the reference
+    # an ego started on top of an agent is filtered out
+    a0 = scene.agents
+    j = int(np.flatnonzero(a0.valid[10])[0])
+    onto = P.perturb_start(a.start, 0.0, 0.0)
+    onto = dataclasses.replace(onto, x=float(a0.x[10, j]), y=float(a0.y[10, j]))
+    assert P._rejection(scene, onto, 10, P.PerturbConfig()) in (P.Unrealistic.START_OVERLAP, P.Unrealistic.START_OFF_ROAD)
+    with pytest.raises(P.PerturbError, match="ego_lateral_m must be a range"):
+        P.PerturbConfig(ego_lateral_m=(3.0, 1.0))
