@@ -166,3 +166,25 @@ def test_event_messages_are_one_line():
         M.Event(M.EventKind.STUCK, 3, M.EventLevel.WARN, "two\nlines")
     e = M.Event(M.EventKind.COLLISION, 46, M.EventLevel.ERROR, "front collision with agent 0", 0)
     assert str(e) == "[collision] step 46: front collision with agent 0"
+
+
+@pytest.mark.parametrize("scene_id, reasons", [
+    ("follow-0000", [M.FailReason.INSUFFICIENT_PROGRESS]),
+    ("lanechange-0000", [M.FailReason.NOT_IN_TARGET_LANE]),
+    ("intersection-0000", [M.FailReason.NO_JUNCTION_EXIT]),
+    ("nudge-0000", [M.FailReason.STUCK, M.FailReason.NOT_PAST_OBSTACLE]),
+])
+def test_an_ego_that_never_moves_fails_each_category_for_its_own_reason(scene_id, reasons):
+    from planner_core.sources import load_scene
+
+    scene = load_scene(scene_id)
+    t = np.arange(START, END + 1)
+    n = len(t)
+    e = scene.ego
+    r = M.Rollout.from_log_agents(scene, t, np.full(n, e.x[START]), np.full(n, e.y[START]), np.full(n, e.yaw[START]),
+                                  np.zeros(n))
+    result = M.evaluate_rollout(scene, r)
+    assert [f.reason for f in result.failures] == reasons
+    assert result.failures[-1].t == END  # end-of-scene rules report the last step
+    if M.FailReason.STUCK in reasons:
+        assert result.failures[0].t == START + 50  # 5.1 s under 0.5 m/s
