@@ -17,6 +17,7 @@ Timelines: `frame` (log step index) and `sim_time` (seconds since the closed loo
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -27,6 +28,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from planner_core.geometry import local_to_world
+from planner_core.metrics import Event, EventLevel
 from planner_core.models.log import log_future_world
 from planner_core.scene import AgentKind, LightState, MapData, Scene
 from planner_core.sim import StepRecord
@@ -207,8 +209,23 @@ def log_target(rec: rr.RecordingStream, planner: str, target) -> None:
     rec.log(f"{base}/sigma_px", rr.Scalars(target.sigma_px))
 
 
+TEXT_LOG_LEVELS = {EventLevel.INFO: rr.TextLogLevel.INFO, EventLevel.WARN: rr.TextLogLevel.WARN,
+                   EventLevel.ERROR: rr.TextLogLevel.ERROR}
+
+
 def log_step_scalars(rec: rr.RecordingStream, planner: str, record: StepRecord) -> None:
-    rec.log(f"{planner}/metrics/speed", rr.Scalars(record.ego.speed))
+    """Every finite per-step metric as a scalar under <planner>/metrics/<name>."""
+    if record.metrics is None:
+        rec.log(f"{planner}/metrics/speed_mps", rr.Scalars(record.ego.speed))
+        return
+    for name, value in dataclasses.asdict(record.metrics).items():
+        if value is not None and np.isfinite(value):
+            rec.log(f"{planner}/metrics/{name}", rr.Scalars(float(value)))
+
+
+def log_step_events(rec: rr.RecordingStream, planner: str, events: Sequence[Event]) -> None:
+    for event in events:
+        log_event(rec, planner, str(event), TEXT_LOG_LEVELS[event.level])
 
 
 def log_event(rec: rr.RecordingStream, planner: str, text: str, level: str = rr.TextLogLevel.INFO) -> None:
@@ -283,8 +300,7 @@ class RerunSink:
         if record.target is not None:
             log_target(rec, planner, record.target)
         log_step_scalars(rec, planner, record)
-        for event in record.events:
-            log_event(rec, planner, event, rr.TextLogLevel.WARN)
+        log_step_events(rec, planner, record.events)
 
     def log_text(self, planner: str, frame: int, sim_time_s: float, text: str,
                  level: str = rr.TextLogLevel.INFO) -> None:
