@@ -169,8 +169,8 @@ def evaluate_job(job: Job) -> list[tuple[Row, dict | None]]:
     for model in job.models:
         planner = build_planner(model)
         for variant, case in cases:
-            base = dict(scene_id=job.scene_id, suites="+".join(job.suites), category=_category(scene.category),
-                        model=model, variant=variant.value)
+            base = {"scene_id": job.scene_id, "suites": "+".join(job.suites), "category": _category(scene.category),
+                    "model": model, "variant": variant.value}
             if case is not None and case.rejected is not None:
                 out.append((Row(**base, evaluated=False, filtered_reason=case.rejected.value, passed=False, fail_reasons="",
                                 first_fail_step=-1, collisions=0, at_fault_collisions=0, rear_collisions=0, red_lights=0,
@@ -332,15 +332,15 @@ def report(config: EvalConfig, rows: list[Row], wall_s: float) -> str:
     """The Markdown report: Tables I-III (ours beside the paper's), wall times, failures."""
     models = config.models
     nominal = [r for r in rows if r.variant == Variant.NOMINAL.value]
-    in_suite = lambda r, s: s in r.suites.split("+")  # noqa: E731
-    lines = [f"# Closed-loop evaluation", "",
+    in_suite = lambda r, s: s in r.suites.split("+")
+    lines = ["# Closed-loop evaluation", "",
              f"Models: {', '.join(models)}. Suites: {', '.join(config.suites)}"
              + (f" (restricted to {len(config.scene_ids)} scenes)" if config.scene_ids is not None else "")
              + f". Agents: {config.agents.value}. Total wall time {wall_s:.1f} s with {config.workers} worker(s).", ""]
 
     lines += ["## Table I: collisions and fails", "",
-              "Collision cases / rear-end cases over `collision-1000` (scenes with at least one), total fails over "
-              "`paper-50`; paper's figures in brackets.", "",
+              ("Collision cases / rear-end cases over `collision-1000` (scenes with at least one), total fails over "
+               "`paper-50`; the paper's figures beside ours."), "",
               "| model | collisions | rear-end | fails | paper collisions | paper rear-end | paper fails |",
               "| --- | --- | --- | --- | --- | --- | --- |"]
     for m in models:
@@ -368,8 +368,8 @@ def report(config: EvalConfig, rows: list[Row], wall_s: float) -> str:
                      + " | ".join(_fmt(p, t) for p, t in zip(paper, paper_totals)) + " |")
 
     lines += ["", "## Table III: pass rate out of distribution", "",
-              "The ego's start shifted 1-3 m sideways and turned 0.2-0.6 rad, other agents' trajectories perturbed; "
-              "unrealistic cases filtered out and counted.", "",
+              ("The ego's start shifted 1-3 m sideways and turned 0.2-0.6 rad, other agents' trajectories perturbed; "
+               "unrealistic cases filtered out and counted."), "",
               "| model | pass rate | passed / evaluated | filtered out | paper |", "| --- | --- | --- | --- | --- |"]
     for m in models:
         ood = [r for r in rows if r.model == m and r.variant == Variant.OOD.value]

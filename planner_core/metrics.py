@@ -166,7 +166,7 @@ class Rollout:
 
     @classmethod
     def from_log_agents(cls, scene: Scene, t: np.ndarray, x, y, yaw, speed, goal_world=None, goal_valid=None,
-                        planner_fault=None) -> "Rollout":
+                        planner_fault=None) -> Rollout:
         """A rollout whose agents are the scene's logged ones at steps t."""
         t = np.asarray(t, dtype=np.int64)
         a = scene.agents
@@ -183,7 +183,7 @@ class Rollout:
         )
 
     @classmethod
-    def of_log(cls, scene: Scene, t: np.ndarray) -> "Rollout":
+    def of_log(cls, scene: Scene, t: np.ndarray) -> Rollout:
         """The logged ego itself at steps t, as a rollout."""
         t = np.asarray(t, dtype=np.int64)
         e = scene.ego
@@ -354,7 +354,7 @@ def time_to_collision(scene: Scene, r: Rollout) -> Series:
         return Series(out, valid)
     if len(cols) < n:
         r = _columns(r, cols)
-    taus = np.arange(1, int(round(TTC_HORIZON_S / r.dt)) + 1) * r.dt  # (H,)
+    taus = np.arange(1, round(TTC_HORIZON_S / r.dt) + 1) * r.dt  # (H,)
     ex = r.x[:, None] + np.cos(r.yaw)[:, None] * r.speed[:, None] * taus  # (K, H)
     ey = r.y[:, None] + np.sin(r.yaw)[:, None] * r.speed[:, None] * taus
     ego = box_corners(ex, ey, r.yaw[:, None], r.length, r.width)  # (K, H, 4, 2)
@@ -453,7 +453,7 @@ def _edge_samples(corners: np.ndarray, n: int = 9) -> dict[CollisionType, np.nda
     """Points along the ego's front, rear and side edges (corners (4, 2): FL, RL, RR, FR)."""
     fl, rl, rr, fr = corners
     u = np.linspace(0.0, 1.0, n)[:, None]
-    line = lambda a, b: a + u * (b - a)  # noqa: E731
+    line = lambda a, b: a + u * (b - a)
     return {CollisionType.FRONT: line(fl, fr), CollisionType.REAR: line(rl, rr),
             CollisionType.SIDE: np.concatenate([line(fl, rl), line(fr, rr)])}
 

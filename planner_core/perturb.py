@@ -142,7 +142,7 @@ def _rejection(scene: Scene, start: EgoState, t0: int, config: PerturbConfig) ->
     if (boxes_overlap(corners[None], agent_corners, margin=0.3) & a.valid[t0]).any():
         return Unrealistic.START_OVERLAP
     # full braking straight ahead: does the ego still drive into someone (not rear-ended)?
-    n = int(round(config.unavoidable_horizon_s / scene.dt))
+    n = round(config.unavoidable_horizon_s / scene.dt)
     for k in range(1, min(n, scene.num_steps - 1 - t0) + 1):
         tau = k * scene.dt
         v = max(start.speed - config.brake_mps2 * tau, 0.0)

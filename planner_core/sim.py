@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from planner_core import metrics as M
-from planner_core.geometry import local_to_world, polyline_arclength, project_to_polyline, wrap_angle, world_to_local
+from planner_core.geometry import local_to_world, polyline_arclength, project_to_polyline, wrap_angle
 from planner_core.metrics import Event, EventKind, EventLevel, Rollout, SceneResult, StepMetrics  # noqa: F401
 from planner_core.models.base import NUM_WAYPOINTS, Observation, Planner, PlanOutput
 from planner_core.scene import AgentKind, EgoState, Scene, Tracks
@@ -122,12 +122,12 @@ class StepRecord:
     t: int
     sim_time_s: float
     ego: EgoState
-    raster: "object | None"  # planner_core.raster.Raster
+    raster: object | None  # planner_core.raster.Raster
     plan: PlanOutput
-    target: "object | None" = None  # planner_core.targets.Target, where the log reaches 2 s ahead
+    target: object | None = None  # planner_core.targets.Target, where the log reaches 2 s ahead
     metrics: StepMetrics | None = None
     events: tuple[Event, ...] = ()
-    agents: "AgentRows | None" = None
+    agents: AgentRows | None = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -235,7 +235,7 @@ class AgentRows:
     valid: np.ndarray
 
     @classmethod
-    def of_log(cls, tracks: Tracks, t: int) -> "AgentRows":
+    def of_log(cls, tracks: Tracks, t: int) -> AgentRows:
         return cls(tracks.x[t], tracks.y[t], tracks.yaw[t], tracks.vx[t], tracks.vy[t], tracks.valid[t])
 
 
@@ -335,8 +335,8 @@ def _scene_with_agents(scene: Scene, t: int, rows: AgentRows) -> Scene:
     """The scene as a planner should see it at step t: row t of the tracks replaced."""
     a = scene.agents
     arrays = {name: getattr(a, name).copy() for name in ("x", "y", "yaw", "vx", "vy")}
-    for name in arrays:
-        arrays[name][t] = getattr(rows, name)
+    for name, values in arrays.items():
+        values[t] = getattr(rows, name)
     tracks = Tracks(**arrays, length=a.length, width=a.width, valid=a.valid, kind=a.kind, track_ids=a.track_ids)
     return scene.replace(agents=tracks)
 
@@ -374,7 +374,7 @@ class _Trace:
         ego = np.array(self.ego[sl]).reshape(-1, 4)
         t = np.array(self.t[sl], dtype=np.int64)
         rows = self.agents[sl]
-        stack = lambda name: np.stack([getattr(r, name) for r in rows]).reshape(len(t), a.num_agents)  # noqa: E731
+        stack = lambda name: np.stack([getattr(r, name) for r in rows]).reshape(len(t), a.num_agents)
         return Rollout(
             t=t, dt=scene.dt, x=ego[:, 0], y=ego[:, 1], yaw=ego[:, 2], speed=ego[:, 3],
             length=scene.ego.length, width=scene.ego.width,
@@ -392,11 +392,11 @@ def initial_state(scene: Scene, config: SimConfig) -> EgoState:
 def run(
     scene: Scene,
     planner: Planner,
-    rasterizer: "object | None" = None,
+    rasterizer: object | None = None,
     config: SimConfig = SimConfig(),
     target_config: TargetConfig | None = None,
     start: EgoState | None = None,
-    trace: "_Trace | None" = None,
+    trace: _Trace | None = None,
     fault_messages: dict[int, str] | None = None,
 ) -> Iterator[StepRecord]:
     """Roll `planner` out on `scene`; yields a StepRecord per step. `rasterizer` (a
@@ -427,7 +427,7 @@ def run(
         try:
             plan = planner.plan(Observation(scene=seen, t=t, ego=ego, raster=raster))
             fault = plan_fault(plan)
-        except Exception as err:  # noqa: BLE001 - recorded as a planner fault, see SimConfig
+        except Exception as err:
             if not config.catch_planner_errors:
                 raise
             fault = f"planner raised {type(err).__name__}: {' '.join(str(err).split())}; the ego brakes"
@@ -460,7 +460,7 @@ class SceneRun:
     planner_s: float
 
 
-def run_scene(scene: Scene, planner: Planner, config: SimConfig = SimConfig(), rasterizer: "object | None" = None,
+def run_scene(scene: Scene, planner: Planner, config: SimConfig = SimConfig(), rasterizer: object | None = None,
               start: EgoState | None = None) -> SceneRun:
     """Roll out and judge: `run` without keeping rasters, then metrics.evaluate_rollout."""
     started = time.perf_counter()

@@ -9,7 +9,6 @@ from planner_core import metrics as M
 from planner_core import sim
 from planner_core.models.log import LogPlanner
 from planner_core.scene import LightState
-
 from tests.handmade import straight_scene
 
 START, END = 10, 160  # the closed loop's log steps on a 181-step scene

@@ -5,7 +5,6 @@ from planner_core import sim
 from planner_core.models.base import PlanOutput
 from planner_core.models.log import LogPlanner
 from planner_core.models.registry import UnknownPlannerError, build_planner
-
 from tests.handmade import straight_scene
 
 
