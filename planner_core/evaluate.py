@@ -30,6 +30,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from planner_core import sim
@@ -143,8 +144,8 @@ def result_json(result: SceneResult) -> dict:
             return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
         if isinstance(value, (tuple, list)):
             return [plain(v) for v in value]
-        if isinstance(value, float):
-            return float(value)
+        if isinstance(value, np.generic):  # numpy bools and numbers from the metrics
+            return value.item()
         return value
 
     return plain(result)

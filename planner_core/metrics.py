@@ -489,7 +489,7 @@ def collisions(r: Rollout) -> tuple[Collision, ...]:
     for j in np.flatnonzero(overlap.any(0)):
         k = int(np.argmax(overlap[:, j]))
         kind = collision_type(ego[k], agents[k, j], (r.x[k], r.y[k], r.yaw[k]), (r.length, r.width))
-        at_fault = kind is not CollisionType.REAR and r.speed[k] >= STOPPED_SPEED_MPS
+        at_fault = bool(kind is not CollisionType.REAR and r.speed[k] >= STOPPED_SPEED_MPS)
         out.append(Collision(k, int(r.t[k]), int(r.agent_ids[j]), kind, at_fault))
     return tuple(sorted(out, key=lambda c: (c.k, c.agent_id)))
 

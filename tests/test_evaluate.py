@@ -94,3 +94,16 @@ def test_perturbation_is_within_the_ranges_deterministic_and_filters_unrealistic
     assert P._rejection(scene, onto, 10, P.PerturbConfig()) in (P.Unrealistic.START_OVERLAP, P.Unrealistic.START_OFF_ROAD)
     with pytest.raises(P.PerturbError, match="ego_lateral_m must be a range"):
         P.PerturbConfig(ego_lateral_m=(3.0, 1.0))
+
+
+def test_a_scene_result_with_collisions_and_events_is_plain_json():
+    from planner_core import sim
+    from planner_core.models.log import LogPlanner
+    from tests.handmade import straight_scene
+
+    run = sim.run_scene(straight_scene(agents=[(50.0, 0.0, 0.0, 0.0)]), LogPlanner())
+    detail = E.result_json(run.result)
+    detail["events"] = [E.result_json(e) for e in run.events]
+    back = json.loads(json.dumps(detail))
+    assert back["collisions"][0] == {"k": 36, "t": 46, "agent_id": 0, "type": "front", "at_fault": True}
+    assert back["failures"][0]["reason"] == "at_fault_collision" and back["events"][0]["kind"] == "collision"
