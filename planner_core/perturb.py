@@ -35,6 +35,7 @@ class PerturbConfig:
     agent_pace: tuple[float, float] = (0.9, 1.1)
     brake_mps2: float = 8.0
     unavoidable_horizon_s: float = 1.5
+    unavoidable_off_road_s: float = 0.3  # too soon for any steering within the ego's limits
 
     def __post_init__(self) -> None:
         for name in ("ego_lateral_m", "ego_heading_rad", "agent_pace"):
@@ -51,6 +52,7 @@ class Unrealistic(enum.Enum):
     START_OFF_ROAD = "start_off_road"
     START_OVERLAP = "start_overlap"
     UNAVOIDABLE_COLLISION = "unavoidable_collision"
+    UNAVOIDABLE_OFF_ROAD = "unavoidable_off_road"
     AGENTS_OVERLAP = "agents_overlap"
 
 
@@ -141,14 +143,19 @@ def _rejection(scene: Scene, start: EgoState, t0: int, config: PerturbConfig) ->
     agent_corners = box_corners(a.x[t0], a.y[t0], a.yaw[t0], a.length[t0], a.width[t0])
     if (boxes_overlap(corners[None], agent_corners, margin=0.3) & a.valid[t0]).any():
         return Unrealistic.START_OVERLAP
-    # full braking straight ahead: does the ego still drive into someone (not rear-ended)?
+    # full braking straight ahead: does the ego still drive into someone (not rear-ended), or
+    # off the road before it could steer?
     n = round(config.unavoidable_horizon_s / scene.dt)
+    n_road = round(config.unavoidable_off_road_s / scene.dt)
     for k in range(1, min(n, scene.num_steps - 1 - t0) + 1):
         tau = k * scene.dt
         v = max(start.speed - config.brake_mps2 * tau, 0.0)
         dist = 0.5 * (start.speed + v) * tau if v > 0 else start.speed ** 2 / (2 * config.brake_mps2)
         ex, ey = start.x + np.cos(start.yaw) * dist, start.y + np.sin(start.yaw) * dist
         box = box_corners(ex, ey, start.yaw, ego.length, ego.width)
+        if k <= n_road and scene.map.drivable_areas and \
+                distance_outside_polygons(box, scene.map.drivable_areas).max() > OFF_ROAD_TOLERANCE_M:
+            return Unrealistic.UNAVOIDABLE_OFF_ROAD
         t = t0 + k
         others = box_corners(a.x[t], a.y[t], a.yaw[t], a.length[t], a.width[t])
         hit = boxes_overlap(box[None], others) & a.valid[t]
@@ -162,10 +169,19 @@ def _rejection(scene: Scene, start: EgoState, t0: int, config: PerturbConfig) ->
 
 def perturb(scene: Scene, start_step: int, history_steps: int, config: PerturbConfig = PerturbConfig(),
             seed: int = 0) -> Perturbation:
-    """The perturbed case for `scene` and `seed` (a pure function of both)."""
+    """The perturbed case for `scene` and `seed` (a pure function of both). The shift goes to the
+    drawn side, or to the other one where the drawn side leaves the road: a shift of up to 3 m
+    off a two-lane road would be filtered out in a third of the scenes."""
     rng = seed_for(scene.id, seed)
     lateral = _signed(rng, config.ego_lateral_m)
     heading = _signed(rng, config.ego_heading_rad)
-    start = perturb_start(EgoState.from_log(scene.ego, start_step, history_steps), lateral, heading)
     perturbed = scene.replace(agents=perturb_agents(scene.agents, rng, config, scene.dt))
-    return Perturbation(perturbed, start, lateral, heading, _rejection(perturbed, start, start_step, config))
+    logged = EgoState.from_log(scene.ego, start_step, history_steps)
+    start = perturb_start(logged, lateral, heading)
+    rejected = _rejection(perturbed, start, start_step, config)
+    if rejected in (Unrealistic.START_OFF_ROAD, Unrealistic.UNAVOIDABLE_OFF_ROAD):
+        other = perturb_start(logged, -lateral, -heading)
+        other_rejected = _rejection(perturbed, other, start_step, config)
+        if other_rejected is None:
+            return Perturbation(perturbed, other, -lateral, -heading, None)
+    return Perturbation(perturbed, start, lateral, heading, rejected)
