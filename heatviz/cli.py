@@ -75,6 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
     p_train = sub.add_parser("train", add_help=False, help="train a planner (M0 M1 M2a M2b M2c M2d); "
                              "`heatviz train --help` lists its flags")
     p_train.add_argument("train_args", nargs=argparse.REMAINDER)
+    p_eval = sub.add_parser("eval", add_help=False, help="closed-loop evaluation of planners over suites "
+                            "(Tables I-III); `heatviz eval --help` lists its flags")
+    p_eval.add_argument("eval_args", nargs=argparse.REMAINDER)
 
     p_inspect = sub.add_parser("inspect", help="one figure of a frame's raster and ground-truth heatmaps (M2a-M2d)")
     p_inspect.add_argument("scene_id", help="e.g. intersection-0003 (see `heatviz list`)")
@@ -110,6 +113,13 @@ def cmd_train(train_args: list[str]) -> int:
     from planner_core.train import main as train_main
 
     return train_main(train_args)
+
+
+def cmd_eval(eval_args: list[str]) -> int:
+    """`heatviz eval ...` is planner_core.evaluate's own command line."""
+    from planner_core.evaluate import main as eval_main
+
+    return eval_main(eval_args)
 
 
 def cmd_list(args: argparse.Namespace) -> int:
@@ -293,6 +303,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["train"]:  # argparse cannot pass `--help` and friends through a subcommand
         return cmd_train(argv[1:])
+    if argv[:1] == ["eval"]:
+        return cmd_eval(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -167,6 +167,8 @@ def log_ego(rec: rr.RecordingStream, planner: str, scene: Scene, record: StepRec
 
 def log_trajectories(rec: rr.RecordingStream, planner: str, scene: Scene, record: StepRecord) -> None:
     """The plan and the log's 2 s future, in the world (3D) and in raster pixels (2D)."""
+    if not np.isfinite(record.plan.waypoints).all():  # a faulty plan: its event says so, nothing to draw
+        return
     plan_world = local_to_world(record.ego.pose, record.plan.waypoints[:, :2])
     plan_world = np.concatenate([[[record.ego.x, record.ego.y]], plan_world])
     future_world, _ = log_future_world(scene, record.t)

@@ -24,6 +24,7 @@ import enum
 import json
 import multiprocessing
 import os
+import sys
 import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -444,7 +445,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         out = run_evaluation(config_from_args(args))
     except ValueError as err:  # EvalError, SceneIdError, SimConfigError, CheckpointError: one line
-        print(f"heatviz eval: error: {err}")
+        print(f"heatviz eval: error: {err}", file=sys.stderr)
         return 2
     print(f"results in {out} (report.md, results.csv, scenes/)")
     return 0

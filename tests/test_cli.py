@@ -189,3 +189,48 @@ def test_train_command_passes_through_help_and_rejects_unknown_models(tmp_path):
     assert helped.returncode == 0 and "--train-scenes" in helped.stdout and "M2d" in helped.stdout
     bad = heatviz("train", "M9", cwd=tmp_path)
     assert bad.returncode == 2 and "M2d" in bad.stderr
+
+
+def test_eval_command_writes_report_and_rejects_unknown_models(tmp_path):
+    out = tmp_path / "ev"
+    proc = heatviz("eval", "--models", "log", "--scenes", "follow-0000", "--no-ood", "--workers", "1",
+                   "--steps", "30", "--out", str(out), "--no-progress", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert {"report.md", "results.csv", "config.json", "scenes"} <= {p.name for p in out.iterdir()}
+    assert "Table II" in (out / "report.md").read_text()
+    bad = heatviz("eval", "--models", "M9", "--scenes", "follow-0000", cwd=tmp_path)
+    assert bad.returncode == 2 and "unknown model 'M9'" in bad.stderr
+
+
+def test_sink_tolerates_a_faulty_plan_and_logs_its_event(tmp_path):
+    import numpy as np
+    import rerun as rr
+
+    from heatviz.rerun_sink import RerunSink
+    from planner_core import sim
+    from planner_core.models.base import PlanOutput
+    from planner_core.models.log import LogPlanner
+    from planner_core.raster import RasterConfig, Rasterizer
+    from planner_core.sources import load_scene
+
+    class NanFromStep15(LogPlanner):
+        name = "nan"
+
+        def plan(self, obs):
+            plan = super().plan(obs)
+            return plan if obs.t < 15 else PlanOutput(waypoints=np.full((20, 3), np.nan))
+
+    scene = load_scene("follow-0001")
+    path = tmp_path / "nan.rrd"
+    rec = rr.RecordingStream("heatviz-test")
+    rec.set_sinks(rr.FileSink(str(path)))
+    sink = RerunSink(rec, scene, ["nan"])
+    records = list(sim.run(scene, NanFromStep15(), Rasterizer(scene, RasterConfig()), sim.SimConfig(num_steps=12)))
+    for record in records:
+        sink.log_step("nan", record)
+    rec.flush()
+    rec.disconnect()
+    assert any(str(e).startswith("[planner_fault]") for r in records for e in r.events)
+    contents = read_contents(path)
+    assert contents.rows_per_entity["/nan/events"] >= 1
+    assert contents.rows_per_entity["/nan/bev/raster"] == 12
