@@ -227,8 +227,6 @@ def _open_viewer(mode: str, path: Path, web_port: int, keep_file: bool) -> None:
         print("opening the Rerun viewer (close it to finish)", flush=True)
         _run_until_interrupted([_rerun_executable(), str(path)])
         return
-    if not _port_free(web_port):
-        raise CliError(f"port {web_port} on 127.0.0.1 is in use; pass a free one with --web-port (1-65535)")
     grpc_port = _free_port()
     url = (f"http://127.0.0.1:{web_port}/?url="
            f"{urllib.parse.quote(f'rerun+http://127.0.0.1:{grpc_port}/proxy', safe='')}")
@@ -272,6 +270,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     for note in scene.notes:
         print(f"note: {note}", file=sys.stderr)
 
+    if args.viewer == "web" and not _port_free(args.web_port):  # before the replay, not after it
+        raise CliError(f"port {args.web_port} on 127.0.0.1 is in use; pass a free one with --web-port (1-65535)")
     sink_config = SinkConfig(channels=ChannelMode(args.channels))
     targets = None if args.targets == "none" else target_config(args.targets)
     path = _resolve_save_path(args, scene.id, planner.name)

@@ -182,6 +182,7 @@ def test_web_viewer_port_in_use_is_a_clear_error(tmp_path):
         proc = heatviz("replay", "follow-0002", "--steps", "3", "--viewer", "web", "--web-port", str(port),
                        "--no-progress", "--save", str(tmp_path / "w.rrd"), cwd=tmp_path)
     assert proc.returncode == 2 and f"port {port} on 127.0.0.1 is in use" in proc.stderr
+    assert not (tmp_path / "w.rrd").exists()  # refused before replaying
 
 
 def test_train_command_passes_through_help_and_rejects_unknown_models(tmp_path):
