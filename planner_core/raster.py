@@ -497,6 +497,13 @@ class AgentBoxes:
             fill_boxes(data[k], polygons[bounds[k]:bounds[k + 1]], refill[bounds[k]:bounds[k + 1]])
 
 
+def tracks_window(tracks: Tracks, start: int, stop: int) -> Tracks:
+    """Rows [start, stop) of `tracks`."""
+    rows = slice(start, stop)
+    return Tracks(*(getattr(tracks, name)[rows] for name in Tracks.FLOAT_FIELDS), valid=tracks.valid[rows],
+                  kind=tracks.kind, track_ids=tracks.track_ids)
+
+
 def draw_ego_history(
     data: np.ndarray, ego: EgoState, length: float, width: float, frame: BevFrame, history_steps: int
 ) -> None:
@@ -638,9 +645,12 @@ class Rasterizer:
 
     # Frames -------------------------------------------------------------------------------
 
-    def rasterize(self, t: int, ego: EgoState, rotation_offset_rad: float = 0.0) -> Raster:
+    def rasterize(self, t: int, ego: EgoState, rotation_offset_rad: float = 0.0,
+                  agents: Tracks | None = None) -> Raster:
         """The raster at step t seen from `ego` (its pose and history), the rendering frame turned
-        by `rotation_offset_rad` about the ego. Agents and lights come from the scene's log."""
+        by `rotation_offset_rad` about the ego. Lights come from the scene's log, and so do the
+        agents unless `agents` is given: tracks shaped like the scene's whose rows up to t hold
+        the agents to draw (the simulated ones of a reactive closed loop)."""
         if not 0 <= t < self.scene.num_steps:
             raise RasterError(f"step t must lie in [0, {self.scene.num_steps}), got {t}")
         if not np.isfinite(rotation_offset_rad):
@@ -649,7 +659,11 @@ class Rasterizer:
         frame = cfg.bev.frame(ego.pose, rotation_offset_rad)
         k = cfg.history_steps + 1
         data = np.zeros((len(self.channel_names),) + cfg.bev.shape, np.uint8)
-        self.agent_boxes.draw(data[:k], t, frame, cfg.history_steps)
+        if agents is None:
+            self.agent_boxes.draw(data[:k], t, frame, cfg.history_steps)
+        else:
+            first = max(0, t - cfg.history_steps)  # only the rows the history channels show
+            AgentBoxes.of(tracks_window(agents, first, t + 1)).draw(data[:k], t - first, frame, cfg.history_steps)
         draw_ego_history(data[k:2 * k], ego, self.scene.ego.length, self.scene.ego.width, frame, cfg.history_steps)
         window = self._window_for(frame)
         if window is not None:

@@ -331,14 +331,23 @@ class ReactiveAgents:
         return math.atan2(d[1], d[0])
 
 
-def _scene_with_agents(scene: Scene, t: int, rows: AgentRows) -> Scene:
-    """The scene as a planner should see it at step t: row t of the tracks replaced."""
-    a = scene.agents
-    arrays = {name: getattr(a, name).copy() for name in ("x", "y", "yaw", "vx", "vy")}
-    for name, values in arrays.items():
-        values[t] = getattr(rows, name)
-    tracks = Tracks(**arrays, length=a.length, width=a.width, valid=a.valid, kind=a.kind, track_ids=a.track_ids)
-    return scene.replace(agents=tracks)
+class SimulatedTracks:
+    """The agents as the closed loop has moved them so far: the scene's tracks with every row up
+    to the current step replaced by the simulated one (rows ahead keep the log)."""
+
+    MOVING_FIELDS = ("x", "y", "yaw", "vx", "vy")
+
+    def __init__(self, log: Tracks) -> None:
+        self.log = log
+        self.arrays = {name: getattr(log, name).copy() for name in self.MOVING_FIELDS}
+
+    def record(self, t: int, rows: AgentRows) -> Tracks:
+        """Store the agents at step t and return the tracks as they stand."""
+        for name, values in self.arrays.items():
+            values[t] = getattr(rows, name)
+        a = self.log
+        return Tracks(**{name: values.copy() for name, values in self.arrays.items()}, length=a.length,
+                      width=a.width, valid=a.valid, kind=a.kind, track_ids=a.track_ids)
 
 
 # --------------------------------------------------------------------------------------------
@@ -403,8 +412,8 @@ def run(
     planner_core.raster.Rasterizer for this scene) renders what the planner sees; with a
     `target_config` each step also carries the ground truth in that raster's frame. `start`
     replaces the logged ego state at the start step (out-of-distribution starts). In the
-    reactive mode the raster still draws the logged agents; the planner's Observation.scene
-    carries the simulated ones at the current step."""
+    reactive mode both the raster and the planner's Observation.scene show the simulated agents
+    (current step and history); the ground truth stays the log's."""
     num_steps = resolve_num_steps(scene, config)
     limits = config.limits if config.ego_model is EgoModel.KINEMATIC else None
     planner.reset(scene)
@@ -412,17 +421,19 @@ def run(
     ego = start if start is not None else initial_state(scene, config)
     reactive = ReactiveAgents(scene) if config.agents is AgentsMode.REACTIVE else None
     agent_state = reactive.initial(config.start_step) if reactive is not None else None
+    simulated = SimulatedTracks(scene.agents) if reactive is not None else None
     trace = trace if trace is not None else _Trace(scene)
     monitor = M.MonitorState()
     for k in range(num_steps):
         t = config.start_step + k
         rows = reactive.rows(agent_state, t) if reactive is not None else AgentRows.of_log(scene.agents, t)
-        raster = rasterizer.rasterize(t, ego) if rasterizer is not None else None
+        seen_agents = simulated.record(t, rows) if simulated is not None else None
+        raster = rasterizer.rasterize(t, ego, agents=seen_agents) if rasterizer is not None else None
         target = None
         if targets is not None:
             road = None if scene.map.is_empty else road_mask_of(raster)
             target = targets.build(t, raster.frame, road, target_config)
-        seen = _scene_with_agents(scene, t, rows) if reactive is not None else scene
+        seen = scene.replace(agents=seen_agents) if seen_agents is not None else scene
         fault = None
         try:
             plan = planner.plan(Observation(scene=seen, t=t, ego=ego, raster=raster))

@@ -175,6 +175,40 @@ def test_reactive_follower_brakes_for_the_ego_instead_of_rear_ending_it():
     np.testing.assert_allclose(run.rollout.agent_x[:, 0], ahead.agents.x[run.rollout.t, 0], atol=1e-6)
 
 
+def test_reactive_raster_and_observation_show_the_simulated_agents():
+    from planner_core.raster import RasterConfig, Rasterizer
+
+    scene = straight_scene(agents=[(-20.0, 0.0, 0.0, 15.0)])  # in the log it drives into the ego
+    rasterizer = Rasterizer(scene, RasterConfig())
+    seen = []
+
+    class Recorder(LogPlanner):
+        def plan(self, obs):
+            seen.append((obs.t, float(obs.scene.agents.x[obs.t, 0]), float(obs.scene.agents.x[obs.t - 1, 0])))
+            return super().plan(obs)
+
+    config = sim.SimConfig(agents=sim.AgentsMode.REACTIVE, num_steps=60)
+    records = list(sim.run(scene, Recorder(), rasterizer, config))
+
+    def col(record, x):
+        return record.raster.frame.world_to_pixel(np.array([x, 0.0]))[1]
+
+    # a step where the follower has fallen behind its log and both positions are in view
+    k, last = next((k, r) for k, r in enumerate(records) if k > 0
+                   and scene.agents.x[r.t, 0] - r.agents.x[0] > 3.0 and 4 < col(r, r.agents.x[0]) < 120
+                   and 4 < col(r, scene.agents.x[r.t, 0]) < 120)
+    simulated_x = float(last.agents.x[0])
+    t, now_x, before_x = seen[k]
+    assert t == last.t and now_x == pytest.approx(simulated_x)
+    assert before_x == pytest.approx(float(records[k - 1].agents.x[0]))  # history is the simulated one too
+    # the raster draws the follower where the simulation has it, not where the log does
+    cols = np.flatnonzero((last.raster.channel("agents_t0") >= 128).any(0))
+    assert abs(cols.mean() - col(last, simulated_x)) < 1.0
+    assert abs(cols.mean() - col(last, scene.agents.x[last.t, 0])) > 5.0
+    hist_cols = np.flatnonzero((last.raster.channel("agents_t-1") >= 128).any(0))
+    assert abs(hist_cols.mean() - col(last, records[k - 1].agents.x[0])) < 1.0
+
+
 # ---------------------------------------------------------------- procedural families
 
 FAMILY_SCENES = [f"{family}-{seed:04d}" for family in ("follow", "lanechange", "intersection", "nudge", "slowlead")
