@@ -252,7 +252,7 @@ def _free_port() -> int:
 
 def cmd_replay(args: argparse.Namespace) -> int:
     from heatviz.replay import record_to_file
-    from heatviz.rerun_sink import ChannelMode, SinkConfig
+    from heatviz.rerun_sink import ChannelMode, SinkConfig, verdict_line
     from planner_core.models.registry import UnknownPlannerError, build_planner
     from planner_core.sim import SimConfig, SimConfigError, resolve_num_steps
     from planner_core.targets import target_config
@@ -276,14 +276,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
     targets = None if args.targets == "none" else target_config(args.targets)
     path = _resolve_save_path(args, scene.id, planner.name)
     if path is None and args.viewer not in ("native", "web"):
-        from heatviz.replay import new_recording, run_replay
+        from heatviz.replay import run_replay
 
-        rec = new_recording(scene, [planner.name], enabled=False)
         started = time.perf_counter()
-        steps = run_replay(scene, [planner], rec, sim_config, sink_config, progress=not args.no_progress,
-                           target_config=targets)
+        steps, verdicts = run_replay(scene, [planner], None, sim_config, sink_config,
+                                     progress=not args.no_progress, target_config=targets)
         print(f"replayed {scene.id} with {planner.name}: {steps} steps in "
               f"{time.perf_counter() - started:.1f} s (nothing saved)")
+        print(verdict_line(verdicts[planner.name]))
         return 0
     with tempfile.TemporaryDirectory(prefix="heatviz-") as temp_dir:
         target = path or Path(temp_dir) / "replay.rrd"  # a viewer needs a file even with --no-save
@@ -292,6 +292,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         where = str(path) if path else "a temporary file"
         print(f"replayed {scene.id} with {planner.name}: {stats.steps} steps in {stats.wall_s:.1f} s, "
               f"saved {stats.size_bytes / 1e6:.2f} MB to {where}")
+        print(verdict_line(stats.verdicts[planner.name]))
         _open_viewer(args.viewer, target, args.web_port, keep_file=path is not None)
     return 0
 

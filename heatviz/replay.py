@@ -16,6 +16,7 @@ from heatviz.rerun_sink import RerunSink, SinkConfig
 from planner_core.models.base import Planner
 from planner_core.raster import RasterConfig, Rasterizer
 from planner_core import sim
+from planner_core.metrics import SceneResult
 from planner_core.scene import Scene
 from planner_core.targets import TargetConfig
 
@@ -26,6 +27,7 @@ class ReplayStats:
     wall_s: float
     path: Path | None
     size_bytes: int
+    verdicts: dict[str, SceneResult]
 
 
 def recording_id(scene: Scene, planner_names: Sequence[str]) -> str:
@@ -39,10 +41,9 @@ def default_recording_path(folder: Path, scene_id: str, planner_names: Sequence[
     return folder / f"{slug}-{'+'.join(planner_names)}-{stamp}.rrd"
 
 
-def new_recording(scene: Scene, planner_names: Sequence[str], enabled: bool = True) -> rr.RecordingStream:
-    """A recording stream for one replay; `enabled=False` turns every log call into a no-op."""
-    rec = rr.RecordingStream("heatviz", recording_id=recording_id(scene, planner_names),
-                             send_properties=False, default_enabled=enabled)
+def new_recording(scene: Scene, planner_names: Sequence[str]) -> rr.RecordingStream:
+    """A recording stream for one replay."""
+    rec = rr.RecordingStream("heatviz", recording_id=recording_id(scene, planner_names), send_properties=False)
     # Wall-clock timelines would make two replays of the same inputs differ.
     rec.set_log_time_enabled(False)
     rec.set_log_tick_enabled(False)
@@ -53,31 +54,37 @@ def new_recording(scene: Scene, planner_names: Sequence[str], enabled: bool = Tr
 def run_replay(
     scene: Scene,
     planners: Sequence[Planner],
-    rec: rr.RecordingStream,
+    rec: rr.RecordingStream | None,
     sim_config: sim.SimConfig = sim.SimConfig(),
     sink_config: SinkConfig = SinkConfig(),
     raster_config: RasterConfig = RasterConfig(),
     progress: bool = True,
     target_config: TargetConfig | None = None,
-) -> int:
-    """Roll every planner out on `scene`, logging each step to `rec`. Returns steps per planner."""
+) -> tuple[int, dict[str, SceneResult]]:
+    """Roll every planner out on `scene`, logging each step and, at the end, each planner's
+    verdict to `rec` (None: log nothing). Returns the steps per planner and the verdicts by
+    planner name."""
     names = [p.name for p in planners]
     num_steps = sim.resolve_num_steps(scene, sim_config)
-    sink = RerunSink(rec, scene, names, sink_config)
+    sink = RerunSink(rec, scene, names, sink_config) if rec is not None else None
     rasterizer = Rasterizer(scene, raster_config)
+    verdicts: dict[str, SceneResult] = {}
     for planner in planners:
-        sink.log_text(planner.name, sim_config.start_step, 0.0,
-                      f"replay of {scene.id} with planner {planner.name}: {num_steps} steps")
-        records = sim.run(scene, planner, rasterizer, sim_config, target_config)
-        bar = tqdm(records, total=num_steps, desc=f"{scene.id} · {planner.name}", unit="step",
+        if sink is not None:
+            sink.log_text(planner.name, sim_config.start_step, 0.0,
+                          f"replay of {scene.id} with planner {planner.name}: {num_steps} steps")
+        judged = sim.JudgedRun(scene, planner, rasterizer, sim_config, target_config)
+        bar = tqdm(judged, total=num_steps, desc=f"{scene.id} · {planner.name}", unit="step",
                    disable=not progress, leave=False)
         last = None
         for record in bar:
-            sink.log_step(planner.name, record)
+            if sink is not None:
+                sink.log_step(planner.name, record)
             last = record
-        if last is not None:
-            sink.log_text(planner.name, last.t, last.sim_time_s, f"replay finished after {num_steps} steps")
-    return num_steps
+        verdicts[planner.name] = judged.result
+        if sink is not None and last is not None:
+            sink.log_verdict(planner.name, last.t, last.sim_time_s, judged.result)
+    return num_steps, verdicts
 
 
 def record_to_file(
@@ -97,7 +104,8 @@ def record_to_file(
     rec = new_recording(scene, [p.name for p in planners])
     try:
         rec.set_sinks(rr.FileSink(str(partial)))
-        steps = run_replay(scene, planners, rec, sim_config, sink_config, raster_config, progress, target_config)
+        steps, verdicts = run_replay(scene, planners, rec, sim_config, sink_config, raster_config, progress,
+                                     target_config)
         rec.flush()
         rec.disconnect()
         os.replace(partial, path)
@@ -106,4 +114,4 @@ def record_to_file(
         partial.unlink(missing_ok=True)
         raise
     return ReplayStats(steps=steps, wall_s=time.perf_counter() - started, path=path,
-                       size_bytes=path.stat().st_size)
+                       size_bytes=path.stat().st_size, verdicts=verdicts)

@@ -234,6 +234,15 @@ def log_event(rec: rr.RecordingStream, planner: str, text: str, level: str = rr.
     rec.log(f"{planner}/events", rr.TextLog(text, level=level))
 
 
+def verdict_line(result) -> str:
+    """One line: 'PASS ...' or 'FAIL: reason at step t (message); ...'."""
+    head = f"{'PASS' if result.passed else 'FAIL'} {result.scene_id}, score {result.score:.2f}"
+    if result.passed:
+        return head
+    reasons = "; ".join(f"{f.reason.value} at step {f.t} ({f.message})" for f in result.failures)
+    return f"{head}: {reasons}"
+
+
 def blueprint(planners: Sequence[str], bev_shape: tuple[int, int], start_pose: tuple[float, float, float]) -> rrb.Blueprint:
     """One column per planner (its BEV over its events); the 3D world, whose camera rides behind
     the first planner's ego, over the shared time series."""
@@ -303,6 +312,14 @@ class RerunSink:
             log_target(rec, planner, record.target)
         log_step_scalars(rec, planner, record)
         log_step_events(rec, planner, record.events)
+
+    def log_verdict(self, planner: str, frame: int, sim_time_s: float, result) -> None:
+        """The scene's verdict (metrics.SceneResult) at the last step: a pass, or each failure
+        with its reason and step, so a person can jump there; the closed-loop score as a scalar."""
+        time_at(self.rec, frame, sim_time_s)
+        log_event(self.rec, planner, verdict_line(result),
+                  rr.TextLogLevel.INFO if result.passed else rr.TextLogLevel.ERROR)
+        self.rec.log(f"{planner}/metrics/score", rr.Scalars(result.score))
 
     def log_text(self, planner: str, frame: int, sim_time_s: float, text: str,
                  level: str = rr.TextLogLevel.INFO) -> None:

@@ -471,17 +471,35 @@ class SceneRun:
     planner_s: float
 
 
+class JudgedRun:
+    """The records of one run, followed by its verdict: iterate it like `run`; once the
+    iteration is done, `rollout` and `result` (metrics.SceneResult) hold the judged run."""
+
+    def __init__(self, scene: Scene, planner: Planner, rasterizer: object | None = None,
+                 config: SimConfig = SimConfig(), target_config: TargetConfig | None = None,
+                 start: EgoState | None = None) -> None:
+        self.scene, self.planner, self.rasterizer = scene, planner, rasterizer
+        self.config, self.target_config, self.start = config, target_config, start
+        self.rollout: Rollout | None = None
+        self.result: SceneResult | None = None
+
+    def __iter__(self) -> Iterator[StepRecord]:
+        trace = _Trace(self.scene)
+        faults: dict[int, str] = {}
+        yield from run(self.scene, self.planner, self.rasterizer, self.config, self.target_config, self.start,
+                       trace, faults)
+        self.rollout = trace.rollout()
+        self.result = M.evaluate_rollout(self.scene, self.rollout, faults)
+
+
 def run_scene(scene: Scene, planner: Planner, config: SimConfig = SimConfig(), rasterizer: object | None = None,
               start: EgoState | None = None) -> SceneRun:
     """Roll out and judge: `run` without keeping rasters, then metrics.evaluate_rollout."""
     started = time.perf_counter()
-    trace = _Trace(scene)
-    faults: dict[int, str] = {}
+    judged = JudgedRun(scene, planner, rasterizer, config, start=start)
     events: list[Event] = []
     planner_s = 0.0
-    for record in run(scene, planner, rasterizer, config, None, start, trace, faults):
+    for record in judged:
         events.extend(record.events)
         planner_s += record.plan.inference_s
-    rollout = trace.rollout()
-    result = M.evaluate_rollout(scene, rollout, faults)
-    return SceneRun(rollout, result, tuple(events), time.perf_counter() - started, planner_s)
+    return SceneRun(judged.rollout, judged.result, tuple(events), time.perf_counter() - started, planner_s)

@@ -34,6 +34,7 @@ def log_recording(replay_dir) -> Path:
                    "--no-progress", cwd=replay_dir)
     assert proc.returncode == 0, proc.stderr
     assert "open it with: rerun" in proc.stdout  # headless: says how to open the file
+    assert "PASS follow-0001" in proc.stdout  # the verdict
     return out
 
 
@@ -205,13 +206,12 @@ def test_eval_command_writes_report_and_rejects_unknown_models(tmp_path):
 
 def test_sink_tolerates_a_faulty_plan_and_logs_its_event(tmp_path):
     import numpy as np
-    import rerun as rr
 
-    from heatviz.rerun_sink import RerunSink
+    from heatviz.replay import record_to_file
+    from heatviz.rerun_sink import verdict_line
     from planner_core import sim
     from planner_core.models.base import PlanOutput
     from planner_core.models.log import LogPlanner
-    from planner_core.raster import RasterConfig, Rasterizer
     from planner_core.sources import load_scene
 
     class NanFromStep15(LogPlanner):
@@ -223,15 +223,18 @@ def test_sink_tolerates_a_faulty_plan_and_logs_its_event(tmp_path):
 
     scene = load_scene("follow-0001")
     path = tmp_path / "nan.rrd"
-    rec = rr.RecordingStream("heatviz-test")
-    rec.set_sinks(rr.FileSink(str(path)))
-    sink = RerunSink(rec, scene, ["nan"])
-    records = list(sim.run(scene, NanFromStep15(), Rasterizer(scene, RasterConfig()), sim.SimConfig(num_steps=12)))
-    for record in records:
-        sink.log_step("nan", record)
-    rec.flush()
-    rec.disconnect()
-    assert any(str(e).startswith("[planner_fault]") for r in records for e in r.events)
+    stats = record_to_file(scene, [NanFromStep15()], path, sim.SimConfig(num_steps=12), progress=False)
+    verdict = stats.verdicts["nan"]
+    assert not verdict.passed and "planner_fault" in verdict_line(verdict) and "step 15" in verdict_line(verdict)
     contents = read_contents(path)
-    assert contents.rows_per_entity["/nan/events"] >= 1
+    assert contents.rows_per_entity["/nan/events"] >= 3  # start, the fault, the verdict
+    assert "/nan/metrics/score" in contents.entities
     assert contents.rows_per_entity["/nan/bev/raster"] == 12
+
+
+def test_replay_without_saving_runs_and_prints_the_verdict(tmp_path):
+    proc = heatviz("replay", "nudge-0003", "--steps", "20", "--no-save", "--viewer", "none", "--no-progress",
+                   cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "nothing saved" in proc.stdout and "PASS nudge-0003" in proc.stdout
+    assert list(tmp_path.iterdir()) == []
