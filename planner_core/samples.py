@@ -15,6 +15,7 @@ the same cache): epochs after the first read the cache and never re-simulate or 
 
 Cache: one folder per (spec, scenes) hash holding one .npy array per field (memory-mapped when
 read; no pickle) and a manifest.json written last, whose presence marks the cache complete.
+Caches whose specs differ only in the target share one raster.npy (a hard link).
 """
 
 from __future__ import annotations
@@ -306,12 +307,42 @@ def _sample_set(spec: SampleSpec, refs: tuple[SceneRef, ...], arrays: dict[str, 
     return SampleSet(spec=spec, refs=refs, **{k: arrays.get(k) for k in FIELDS})
 
 
+def raster_key(spec: SampleSpec, refs: tuple[SceneRef, ...]) -> str:
+    """What the rasters of a cache depend on: everything but the target configuration."""
+    return cache_key(dataclasses.replace(spec, target=None), refs)
+
+
+def _raster_key_of_manifest(manifest: dict) -> str:
+    """raster_key of the spec a cache manifest records (its "key" is the full spec's JSON)."""
+    key = json.loads(manifest["key"])
+    key["spec"]["target"] = None
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
+
+
+def _cache_with_same_rasters(cache_dir: Path, key: str) -> Path | None:
+    """A complete cache folder under `cache_dir` whose rasters are those of raster key `key`."""
+    for manifest_path in sorted(cache_dir.glob("*/manifest.json")):
+        try:
+            manifest = json.loads(manifest_path.read_text())
+            if _raster_key_of_manifest(manifest) == key and (manifest_path.parent / "raster.npy").is_file():
+                return manifest_path.parent
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+    return None
+
+
 def _write_cache(folder: Path, refs: tuple[SceneRef, ...], spec: SampleSpec, workers: int, progress: bool) -> None:
+    """Render and store the samples. Models whose specs differ only in their target (M0, M1
+    and M2d; M2a-M2c) get identical rasters, by far the largest array: when a cache of the same
+    rasters exists, its raster.npy is hard-linked instead of written again."""
     tmp = folder.with_name(folder.name + f".tmp{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
+    shared = _cache_with_same_rasters(folder.parent, raster_key(spec, refs))
     chunks: dict[str, list[Path]] = {}
     for i, arrays in enumerate(_build_arrays(refs, spec, workers, progress)):
+        if shared is not None:
+            arrays.pop("raster")
         for k, v in arrays.items():  # one small file per scene and field, joined below
             p = tmp / f"{k}.{i:05d}.npy"
             np.save(p, v, allow_pickle=False)
@@ -331,6 +362,12 @@ def _write_cache(folder: Path, refs: tuple[SceneRef, ...], spec: SampleSpec, wor
         for p in paths:
             p.unlink()
         counts[k] = total
+    if shared is not None:
+        try:
+            os.link(shared / "raster.npy", tmp / "raster.npy")
+        except OSError:  # no hard links here (another file system): copy
+            shutil.copyfile(shared / "raster.npy", tmp / "raster.npy")
+        counts["raster"] = counts["t"]
     (tmp / "manifest.json").write_text(json.dumps({"key": _spec_json(spec, refs), "counts": counts}))
     try:
         os.replace(tmp, folder)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -85,6 +86,22 @@ def test_cache_is_read_back_without_rendering(tmp_path, monkeypatch):
     np.testing.assert_array_equal(np.asarray(again.raster), np.asarray(first.raster))
     np.testing.assert_array_equal(again.waypoints, first.waypoints)
     assert not list(tmp_path.glob("**/*.pkl"))
+
+
+def test_caches_that_differ_only_in_target_share_one_raster_file(tmp_path):
+    refs = scene_refs(1000, 2)
+    base = SampleSpec(step_stride=40, augment=METHOD_AUGMENTATION)  # rotation noise and perturbation drawn
+    heatmap = build_samples(refs, dataclasses.replace(base, target=TARGET_CONFIGS["M2d"]), tmp_path)
+    plain = build_samples(refs, base, tmp_path)  # e.g. M0: no heatmap, same rasters
+    folders = sorted(p.parent for p in tmp_path.glob("*/manifest.json"))
+    assert len(folders) == 2
+    inodes = {(f / "raster.npy").stat().st_ino for f in folders}
+    assert len(inodes) == 1  # one file on disk, linked from both caches
+    np.testing.assert_array_equal(np.asarray(plain.raster), np.asarray(heatmap.raster))
+    fresh = build_samples(refs, base)  # rendered in memory, no cache
+    np.testing.assert_array_equal(np.asarray(plain.raster), fresh.raster)
+    np.testing.assert_array_equal(plain.waypoints, fresh.waypoints)
+    assert plain.heatmap is None and heatmap.heatmap is not None
 
 
 def test_turn_balanced_epochs_split_over_ranks():
