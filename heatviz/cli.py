@@ -257,10 +257,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from planner_core.sim import SimConfig, SimConfigError, resolve_num_steps
     from planner_core.targets import target_config
 
+    from planner_core.checkpoint import CheckpointError
+
     try:
         planner = build_planner(args.planner)
     except UnknownPlannerError as exc:
         raise CliError(str(exc)) from None
+    except CheckpointError as exc:
+        raise CliError(str(exc), EXIT_DATA) from None
     scene = _load_scene(args.scene_id)
     try:
         sim_config = SimConfig(num_steps=args.steps)

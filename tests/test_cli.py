@@ -238,3 +238,17 @@ def test_replay_without_saving_runs_and_prints_the_verdict(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "nothing saved" in proc.stdout and "PASS nudge-0003" in proc.stdout
     assert list(tmp_path.iterdir()) == []
+
+
+def test_missing_or_damaged_checkpoint_is_one_line_exit_1(tmp_path, monkeypatch, capsys):
+    from heatviz import cli
+    from planner_core.models import registry
+
+    monkeypatch.setattr(registry, "WEIGHTS_DIR", tmp_path)
+    assert cli.main(["replay", "follow-0001", "--planner", "M2d", "--no-save", "--viewer", "none"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "M2d.safetensors: not found" in err[0] and "heatviz train M2d" in err[0]
+    (tmp_path / "M0.safetensors").write_bytes(b"not a checkpoint")
+    assert cli.main(["replay", "follow-0001", "--planner", "M0", "--no-save", "--viewer", "none"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "checkpoint" in err[0] and "/M0." in err[0]
