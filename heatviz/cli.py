@@ -60,6 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     p_replay.add_argument("--planner", default="log", help="planner id: log or expert (default: log)")
     p_replay.add_argument("--steps", type=positive_int, default=None,
                           help="closed-loop steps of 0.1 s (default: as many as the log allows, 151 steps = 15 s for built-in scenes)")
+    p_replay.add_argument("--agents", choices=["log", "reactive"], default="log",
+                          help="other agents replay their logs (default) or follow IDM and react to the ego")
     p_replay.add_argument("--targets", choices=["M2a", "M2b", "M2c", "M2d", "none"], default="M2d",
                           help="ground-truth configuration logged under <planner>/gt each step (default: M2d)")
     p_replay.add_argument("--channels", choices=[m.value for m in ChannelMode], default=ChannelMode.ALL.value,
@@ -254,7 +256,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from heatviz.replay import record_to_file
     from heatviz.rerun_sink import ChannelMode, SinkConfig, verdict_line
     from planner_core.models.registry import UnknownPlannerError, build_planner
-    from planner_core.sim import SimConfig, SimConfigError, resolve_num_steps
+    from planner_core.sim import AgentsMode, SimConfig, SimConfigError, resolve_num_steps
     from planner_core.targets import target_config
 
     from planner_core.checkpoint import CheckpointError
@@ -267,7 +269,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise CliError(str(exc), EXIT_DATA) from None
     scene = _load_scene(args.scene_id)
     try:
-        sim_config = SimConfig(num_steps=args.steps)
+        sim_config = SimConfig(num_steps=args.steps, agents=AgentsMode(args.agents))
         resolve_num_steps(scene, sim_config)
     except SimConfigError as exc:
         raise CliError(str(exc)) from None

@@ -2,7 +2,8 @@
 
 Entity layout (one subtree per planner, so planners compare side by side in one recording):
   world/map/...                 static vector map, logged once
-  world/agents                  the other agents as 3D boxes, per frame
+  world/agents                  the other agents as 3D boxes, per frame (world/<planner>/agents
+                                when they react to that planner's ego: --agents reactive)
   world/lights                  stop lines coloured by their light's state, per frame
   world/<planner>/ego           that planner's ego box; /plan and /log_future as 3D lines
   <planner>/bev/raster          composite colour image of what the planner saw
@@ -137,16 +138,18 @@ def log_lights(rec: rr.RecordingStream, scene: Scene, t: int) -> None:
         colors=[LIGHT_COLOURS[LightState(int(states[s.light_id]))] for s in stops], radii=0.25))
 
 
-def log_agents(rec: rr.RecordingStream, scene: Scene, t: int) -> None:
-    """The logged agents valid at step t as 3D boxes, labelled by track id."""
+def log_agents(rec: rr.RecordingStream, entity: str, scene: Scene, t: int, rows=None) -> None:
+    """The agents valid at step t as 3D boxes, labelled by track id: the log's, or `rows`
+    (sim.AgentRows, the simulated agents of a reactive run)."""
     a = scene.agents
-    idx = np.flatnonzero(a.valid[t])
+    x, y, yaw, valid = (a.x[t], a.y[t], a.yaw[t], a.valid[t]) if rows is None else (rows.x, rows.y, rows.yaw, rows.valid)
+    idx = np.flatnonzero(valid)
     kinds = [AgentKind(int(k)) for k in a.kind[idx]]
     heights = np.array([AGENT_HEIGHTS_M[k] for k in kinds])
-    rec.log("world/agents", rr.Boxes3D(
-        centers=np.stack([a.x[t, idx], a.y[t, idx], heights / 2], -1) if len(idx) else np.zeros((0, 3)),
+    rec.log(entity, rr.Boxes3D(
+        centers=np.stack([x[idx], y[idx], heights / 2], -1) if len(idx) else np.zeros((0, 3)),
         half_sizes=np.stack([a.length[t, idx] / 2, a.width[t, idx] / 2, heights / 2], -1) if len(idx) else np.zeros((0, 3)),
-        quaternions=_yaw_quaternions(a.yaw[t, idx]),
+        quaternions=_yaw_quaternions(yaw[idx]),
         colors=[AGENT_COLOURS[k] for k in kinds],
         labels=[str(i) for i in a.track_ids[idx]],
         show_labels=False,
@@ -300,8 +303,11 @@ class RerunSink:
             rec.send_blueprint(blueprint(self.planners, shape, record.ego.pose))
             self._blueprint_sent = True
         time_at(rec, record.t, record.sim_time_s)
+        if record.agents is not None:  # reactive agents: each planner has its own
+            log_agents(rec, f"world/{planner}/agents", self.scene, record.t, record.agents)
         if record.t not in self._logged_frames:  # the log-replayed world is shared by all planners
-            log_agents(rec, self.scene, record.t)
+            if record.agents is None:
+                log_agents(rec, "world/agents", self.scene, record.t)
             log_lights(rec, self.scene, record.t)
             self._logged_frames.add(record.t)
         colour = EGO_COLOURS[self.planners.index(planner) % len(EGO_COLOURS)]

@@ -252,3 +252,12 @@ def test_missing_or_damaged_checkpoint_is_one_line_exit_1(tmp_path, monkeypatch,
     assert cli.main(["replay", "follow-0001", "--planner", "M0", "--no-save", "--viewer", "none"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "checkpoint" in err[0] and "/M0." in err[0]
+
+
+def test_reactive_replay_logs_the_planners_own_agents(tmp_path):
+    out = tmp_path / "reactive.rrd"
+    proc = heatviz("replay", "follow-0003", "--agents", "reactive", "--steps", "10", "--channels", "none",
+                   "--targets", "none", "--save", str(out), "--no-progress", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    contents = read_contents(out)
+    assert contents.rows_per_entity["/world/log/agents"] == 10 and "/world/agents" not in contents.entities
