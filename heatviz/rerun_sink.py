@@ -30,6 +30,7 @@ import rerun.blueprint as rrb
 
 from planner_core.geometry import local_to_world
 from planner_core.metrics import Event, EventLevel
+from planner_core.plan_diagnostics import diagnose
 from planner_core.models.log import log_future_world
 from planner_core.scene import AgentKind, LightState, MapData, Scene
 from planner_core.sim import StepRecord
@@ -228,6 +229,14 @@ def log_step_scalars(rec: rr.RecordingStream, planner: str, record: StepRecord) 
             rec.log(f"{planner}/metrics/{name}", rr.Scalars(float(value)))
 
 
+def log_plan_diagnostics(rec: rr.RecordingStream, planner: str, record: StepRecord) -> None:
+    """The plan's diagnostics (heatmap max, entropy, modes, value at the logged goal, goal error,
+    loss against the ground truth, mass off road and on agents, ...) where they apply."""
+    for name, value in dataclasses.asdict(diagnose(record.plan, record.raster, record.target)).items():
+        if value is not None and np.isfinite(value):
+            rec.log(f"{planner}/metrics/{name}", rr.Scalars(float(value)))
+
+
 def log_step_events(rec: rr.RecordingStream, planner: str, events: Sequence[Event]) -> None:
     for event in events:
         log_event(rec, planner, str(event), TEXT_LOG_LEVELS[event.level])
@@ -317,6 +326,7 @@ class RerunSink:
         if record.target is not None:
             log_target(rec, planner, record.target)
         log_step_scalars(rec, planner, record)
+        log_plan_diagnostics(rec, planner, record)
         log_step_events(rec, planner, record.events)
 
     def log_verdict(self, planner: str, frame: int, sim_time_s: float, result) -> None:

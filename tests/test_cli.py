@@ -261,3 +261,32 @@ def test_reactive_replay_logs_the_planners_own_agents(tmp_path):
     assert proc.returncode == 0, proc.stderr
     contents = read_contents(out)
     assert contents.rows_per_entity["/world/log/agents"] == 10 and "/world/agents" not in contents.entities
+
+
+def test_heatmap_planner_diagnostics_are_logged(tmp_path):
+    import numpy as np
+
+    from heatviz.replay import record_to_file
+    from planner_core import sim
+    from planner_core.models.base import PlanOutput
+    from planner_core.models.log import LogPlanner
+    from planner_core.sources import load_scene
+    from planner_core.targets import target_config
+
+    class BlobPlanner(LogPlanner):
+        name = "blob"
+
+        def plan(self, obs):
+            rows, cols = np.mgrid[:128, :128]
+            heatmap = np.exp(-((rows - 64) ** 2 + (cols - 70) ** 2) / 8.0).astype(np.float32)
+            log = super().plan(obs)
+            return PlanOutput(waypoints=log.waypoints, heatmap=heatmap, goal_px=np.array([64.0, 70.0]),
+                              goal_m=np.array([19.0, 0.0]), inference_s=0.002)
+
+    path = tmp_path / "blob.rrd"
+    record_to_file(load_scene("follow-0001"), [BlobPlanner()], path, sim.SimConfig(num_steps=5), progress=False,
+                   target_config=target_config("M2d"))
+    contents = read_contents(path)
+    for name in ("heatmap_max", "heatmap_entropy_nats", "heatmap_modes", "heatmap_at_logged_goal", "goal_error_m",
+                 "target_loss", "mass_off_road", "mass_on_agents", "last_waypoint_to_goal_m", "inference_ms"):
+        assert contents.rows_per_entity[f"/blob/metrics/{name}"] == 5, name
