@@ -9,6 +9,8 @@ Entity layout (one subtree per planner, so planners compare side by side in one 
   <planner>/bev/raster          composite colour image of what the planner saw
   <planner>/bev/channels/<name> every raster channel (with --channels all)
   <planner>/bev/plan, /log_future  2D lines in raster pixels
+  <planner>/bev/heatmap         the predicted heatmap over the raster, /goal, /modes (top-k)
+  <planner>/gt/difference       predicted minus ground-truth heatmap (blue below, red above)
   <planner>/gt/heatmap, /positive, /negative, /road_mask, /loss_weight  the ground truth and its
                                 parts (colour-mapped images), /patch (loss region box), /goal, /sigma_px
   <planner>/metrics/<name>      scalars
@@ -78,6 +80,14 @@ def _colour_mapped(values: np.ndarray, vmax: float = 1.0) -> np.ndarray:
     scaled = np.clip(np.asarray(values, dtype=np.float32) / vmax, 0.0, 1.0)
     bgr = cv2.applyColorMap(np.round(scaled * 255).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def _diverging(values: np.ndarray) -> np.ndarray:
+    """(H, W) values in [-1, 1] -> (H, W, 3) uint8 RGB: blue below zero, white at zero, red above."""
+    v = np.clip(np.asarray(values, dtype=np.float32), -1.0, 1.0)[..., None]
+    white, red, blue = np.float32([255, 255, 255]), np.float32([200, 30, 40]), np.float32([40, 80, 200])
+    rgb = np.where(v >= 0, white + v * (red - white), white - v * (blue - white))
+    return np.round(rgb).astype(np.uint8)
 
 
 def _yaw_quaternions(yaw: np.ndarray) -> np.ndarray:
@@ -198,6 +208,29 @@ def log_bev(rec: rr.RecordingStream, planner: str, record: StepRecord, mode: Cha
             rec.log(f"{planner}/bev/channels/{name}", _image(channel))
 
 
+HEATMAP_OPACITY = 0.6  # over the raster composite; change it in the viewer's selection panel
+
+
+def log_heatmap(rec: rr.RecordingStream, planner: str, record: StepRecord) -> None:
+    """The predicted heatmap over the raster, the chosen goal, and the top-k alternatives with
+    their scores; with a ground truth, the signed difference predicted minus ground truth."""
+    plan = record.plan
+    if plan.heatmap is None or not np.isfinite(plan.heatmap).all():
+        return
+    base = f"{planner}/bev/heatmap"
+    rec.log(base, rr.Image(_colour_mapped(plan.heatmap), opacity=HEATMAP_OPACITY, draw_order=5.0))
+    if plan.goal_px is not None and np.isfinite(plan.goal_px).all():
+        row, col = plan.goal_px
+        rec.log(f"{base}/goal", rr.Points2D([[col, row]], colors=(255, 255, 255), radii=1.5, draw_order=22.0,
+                                            labels=[f"goal {float(plan.heatmap.max()):.2f}"]))
+    if plan.topk_goals_px is not None and len(plan.topk_goals_px):
+        scores = plan.topk_scores if plan.topk_scores is not None else np.full(len(plan.topk_goals_px), np.nan)
+        rec.log(f"{base}/modes", rr.Points2D(np.asarray(plan.topk_goals_px)[:, ::-1], colors=(255, 200, 0),
+                                             radii=1.0, draw_order=21.5, labels=[f"{s:.2f}" for s in scores]))
+    if record.target is not None:
+        rec.log(f"{planner}/gt/difference", rr.Image(_diverging(plan.heatmap - record.target.heatmap)))
+
+
 def log_target(rec: rr.RecordingStream, planner: str, target) -> None:
     """The ground-truth heatmap and its parts (planner_core.targets.Target) in raster pixels."""
     base = f"{planner}/gt"
@@ -255,6 +288,12 @@ def verdict_line(result) -> str:
     return f"{head}: {reasons}"
 
 
+# The scalars the shared plot shows by default (every metric is in the recording; add others in
+# the viewer): one plot of mixed units stays readable only with a few.
+KEY_SCALARS = ("metrics/speed_mps", "metrics/min_agent_distance_m", "metrics/goal_error_m", "metrics/heatmap_max",
+               "metrics/score", "gt/sigma_px")
+
+
 def blueprint(planners: Sequence[str], bev_shape: tuple[int, int], start_pose: tuple[float, float, float]) -> rrb.Blueprint:
     """One column per planner (its BEV over its events); the 3D world, whose camera rides behind
     the first planner's ego, over the shared time series."""
@@ -284,7 +323,7 @@ def blueprint(planners: Sequence[str], bev_shape: tuple[int, int], start_pose: t
             *columns,
             rrb.Vertical(
                 rrb.Spatial3DView(origin="world", name="world", eye_controls=eye),
-                rrb.TimeSeriesView(origin="/", name="metrics", contents=[c for p in planners for c in (f"{p}/metrics/**", f"{p}/gt/sigma_px")]),
+                rrb.TimeSeriesView(origin="/", name="metrics", contents=[f"{p}/{name}" for p in planners for name in KEY_SCALARS]),
                 row_shares=[3, 2],
             ),
         ),
@@ -325,6 +364,7 @@ class RerunSink:
         log_bev(rec, planner, record, self.config.channels)
         if record.target is not None:
             log_target(rec, planner, record.target)
+        log_heatmap(rec, planner, record)
         log_step_scalars(rec, planner, record)
         log_plan_diagnostics(rec, planner, record)
         log_step_events(rec, planner, record.events)

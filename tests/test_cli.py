@@ -281,7 +281,8 @@ def test_heatmap_planner_diagnostics_are_logged(tmp_path):
             heatmap = np.exp(-((rows - 64) ** 2 + (cols - 70) ** 2) / 8.0).astype(np.float32)
             log = super().plan(obs)
             return PlanOutput(waypoints=log.waypoints, heatmap=heatmap, goal_px=np.array([64.0, 70.0]),
-                              goal_m=np.array([19.0, 0.0]), inference_s=0.002)
+                              goal_m=np.array([19.0, 0.0]), topk_goals_px=np.array([[64.0, 70.0], [40.0, 90.0]]),
+                              topk_scores=np.array([1.0, 0.4]), inference_s=0.002)
 
     path = tmp_path / "blob.rrd"
     record_to_file(load_scene("follow-0001"), [BlobPlanner()], path, sim.SimConfig(num_steps=5), progress=False,
@@ -290,3 +291,5 @@ def test_heatmap_planner_diagnostics_are_logged(tmp_path):
     for name in ("heatmap_max", "heatmap_entropy_nats", "heatmap_modes", "heatmap_at_logged_goal", "goal_error_m",
                  "target_loss", "mass_off_road", "mass_on_agents", "last_waypoint_to_goal_m", "inference_ms"):
         assert contents.rows_per_entity[f"/blob/metrics/{name}"] == 5, name
+    for entity in ("/blob/bev/heatmap", "/blob/bev/heatmap/goal", "/blob/bev/heatmap/modes", "/blob/gt/difference"):
+        assert contents.rows_per_entity[entity] == 5, entity
