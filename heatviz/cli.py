@@ -57,7 +57,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p_replay = sub.add_parser("replay", help="replay a scene in closed loop into a Rerun recording")
     p_replay.add_argument("scene_id", help="e.g. follow-0003, nudge-0007 (see `heatviz list`)")
-    p_replay.add_argument("--planner", default="log", help="planner id: log or expert (default: log)")
+    who = p_replay.add_mutually_exclusive_group()
+    who.add_argument("--planner", default="log", help="planner id: log, expert, M0, M1, M2a-M2d (default: log)")
+    who.add_argument("--compare", nargs="+", metavar="PLANNER",
+                     help="several planners side by side in one recording, e.g. --compare M0 M2d")
     p_replay.add_argument("--steps", type=positive_int, default=None,
                           help="closed-loop steps of 0.1 s (default: as many as the log allows, 151 steps = 15 s for built-in scenes)")
     p_replay.add_argument("--agents", choices=["log", "reactive"], default="log",
@@ -146,7 +149,7 @@ def cmd_list(args: argparse.Namespace) -> int:
     return 0
 
 
-def _resolve_save_path(args: argparse.Namespace, scene_id: str, planner: str) -> Path | None:
+def _resolve_save_path(args: argparse.Namespace, scene_id: str, planners: list[str]) -> Path | None:
     from heatviz.replay import default_recording_path
 
     if args.no_save:
@@ -166,7 +169,7 @@ def _resolve_save_path(args: argparse.Namespace, scene_id: str, planner: str) ->
             folder.mkdir(exist_ok=True)
         except OSError as exc:
             raise CliError(f"cannot create {str(folder)!r} ({exc.strerror}); pass --save PATH or --no-save") from None
-        path = default_recording_path(folder, scene_id, [planner], time.time())
+        path = default_recording_path(folder, scene_id, planners, time.time())
     try:  # a real write, since permission bits say little to root or on read-only mounts
         with tempfile.NamedTemporaryFile(dir=folder, prefix=".heatviz-probe-"):
             pass
@@ -252,21 +255,28 @@ def _free_port() -> int:
         return sock.getsockname()[1]
 
 
-def cmd_replay(args: argparse.Namespace) -> int:
-    from heatviz.replay import record_to_file
-    from heatviz.rerun_sink import ChannelMode, SinkConfig, verdict_line
-    from planner_core.models.registry import UnknownPlannerError, build_planner
-    from planner_core.sim import AgentsMode, SimConfig, SimConfigError, resolve_num_steps
-    from planner_core.targets import target_config
-
+def _build_planners(planner_ids: list[str]):
     from planner_core.checkpoint import CheckpointError
+    from planner_core.models.registry import UnknownPlannerError, build_planner
 
+    if len(set(planner_ids)) != len(planner_ids):
+        raise CliError(f"--compare names a planner twice: {' '.join(planner_ids)}")
     try:
-        planner = build_planner(args.planner)
+        return [build_planner(planner_id) for planner_id in planner_ids]
     except UnknownPlannerError as exc:
         raise CliError(str(exc)) from None
     except CheckpointError as exc:
         raise CliError(str(exc), EXIT_DATA) from None
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from heatviz.replay import record_to_file, run_replay
+    from heatviz.rerun_sink import ChannelMode, SinkConfig, verdict_line
+    from planner_core.sim import AgentsMode, SimConfig, SimConfigError, resolve_num_steps
+    from planner_core.targets import target_config
+
+    planners = _build_planners(args.compare or [args.planner])
+    names = [p.name for p in planners]
     scene = _load_scene(args.scene_id)
     try:
         sim_config = SimConfig(num_steps=args.steps, agents=AgentsMode(args.agents))
@@ -280,25 +290,26 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise CliError(f"port {args.web_port} on 127.0.0.1 is in use; pass a free one with --web-port (1-65535)")
     sink_config = SinkConfig(channels=ChannelMode(args.channels))
     targets = None if args.targets == "none" else target_config(args.targets)
-    path = _resolve_save_path(args, scene.id, planner.name)
+    path = _resolve_save_path(args, scene.id, names)
+    progress = not args.no_progress
     if path is None and args.viewer not in ("native", "web"):
-        from heatviz.replay import run_replay
-
         started = time.perf_counter()
-        steps, verdicts = run_replay(scene, [planner], None, sim_config, sink_config,
-                                     progress=not args.no_progress, target_config=targets)
-        print(f"replayed {scene.id} with {planner.name}: {steps} steps in "
+        steps, verdicts = run_replay(scene, planners, None, sim_config, sink_config, progress=progress,
+                                     target_config=targets)
+        print(f"replayed {scene.id} with {', '.join(names)}: {steps} steps in "
               f"{time.perf_counter() - started:.1f} s (nothing saved)")
-        print(verdict_line(verdicts[planner.name]))
+        for name in names:
+            print(f"{name}: {verdict_line(verdicts[name])}")
         return 0
     with tempfile.TemporaryDirectory(prefix="heatviz-") as temp_dir:
         target = path or Path(temp_dir) / "replay.rrd"  # a viewer needs a file even with --no-save
-        stats = record_to_file(scene, [planner], target, sim_config, sink_config, progress=not args.no_progress,
+        stats = record_to_file(scene, planners, target, sim_config, sink_config, progress=progress,
                                target_config=targets)
         where = str(path) if path else "a temporary file"
-        print(f"replayed {scene.id} with {planner.name}: {stats.steps} steps in {stats.wall_s:.1f} s, "
+        print(f"replayed {scene.id} with {', '.join(names)}: {stats.steps} steps in {stats.wall_s:.1f} s, "
               f"saved {stats.size_bytes / 1e6:.2f} MB to {where}")
-        print(verdict_line(stats.verdicts[planner.name]))
+        for name in names:
+            print(f"{name}: {verdict_line(stats.verdicts[name])}")
         _open_viewer(args.viewer, target, args.web_port, keep_file=path is not None)
     return 0
 

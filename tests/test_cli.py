@@ -293,3 +293,19 @@ def test_heatmap_planner_diagnostics_are_logged(tmp_path):
         assert contents.rows_per_entity[f"/blob/metrics/{name}"] == 5, name
     for entity in ("/blob/bev/heatmap", "/blob/bev/heatmap/goal", "/blob/bev/heatmap/modes", "/blob/gt/difference"):
         assert contents.rows_per_entity[entity] == 5, entity
+
+
+def test_compare_puts_each_planner_in_its_own_subtree(tmp_path):
+    out = tmp_path / "compare.rrd"
+    proc = heatviz("replay", "nudge-0003", "--compare", "log", "expert", "--steps", "8", "--channels", "composite",
+                   "--save", str(out), "--no-progress", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "log: PASS nudge-0003" in proc.stdout and "expert: PASS nudge-0003" in proc.stdout
+    contents = read_contents(out)
+    for planner in ("log", "expert"):
+        for entity in (f"/{planner}/bev/raster", f"/{planner}/gt/heatmap", f"/world/{planner}/ego",
+                       f"/{planner}/events"):
+            assert contents.rows_per_entity[entity] >= 8 or entity.endswith("events"), entity
+    assert contents.rows_per_entity["/world/agents"] == 8  # the log-replayed world is logged once per frame
+    twice = heatviz("replay", "nudge-0003", "--compare", "log", "log", "--no-save", cwd=tmp_path)
+    assert twice.returncode == 2 and "names a planner twice" in twice.stderr
