@@ -22,7 +22,6 @@ import typing
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
 
 from planner_core.models.zoo import MODEL_IDS, ModelConfig, ModelKind, Network, build_network, kind_of_config, \
     model_kind, CONFIG_TYPES
