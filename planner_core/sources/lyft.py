@@ -1,0 +1,265 @@
+"""Lyft Level 5 logs in L5Kit's zarr layout: `lyft:<path to .zarr>#<scene index>`.
+
+A store holds four arrays of structured rows (zarr v2; zarr 3 cannot decode their sub-array
+fields, so this reads them with zarr 2.18):
+- `scenes`: frame_index_interval [start, stop), host, start/end time;
+- `frames`: timestamp (ns), agent_index_interval, traffic_light_faces_index_interval, the ego's
+  translation (3,) and rotation matrix (3, 3) in the world frame;
+- `agents`: centroid (2,), extent (length, width, height), yaw, velocity (2,), track_id and
+  label_probabilities (17,) over the labels listed in the store's attributes;
+- `traffic_light_faces`: face_id, traffic_light_id, status (active, inactive, unknown).
+
+A scene's agents become tracks by track id, valid where a frame lists them; each track takes the
+kind of the label with the most probability mass over its rows. The ego comes from the frames
+(yaw from the rotation matrix, speed from the positions, localisation noise smoothed: see
+real_log.smoothed_ego_path) with L5Kit's ego box. The semantic map
+is a separate file (`semantic_map.pb`) that these stores do not carry: without it the scene has
+no lanes, drivable area or route, and traffic-light faces cannot be tied to colours or lanes, so
+the light columns stay UNKNOWN; the scene's notes say so.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from planner_core.scene import AgentKind, EgoTrack, LightState, MapData, Scene
+from planner_core.sources import SceneIdError
+from planner_core.sources.real_log import (
+    LOG_DT_S,
+    AgentRows,
+    check_10hz,
+    existing_path,
+    first_appearance_columns,
+    reading,
+    require,
+    smoothed_ego_path,
+    speed_along,
+    track_velocities,
+)
+
+SOURCE = "lyft"
+EGO_LENGTH_M = 4.869  # L5Kit's EGO_EXTENT_LENGTH
+EGO_WIDTH_M = 1.852  # L5Kit's EGO_EXTENT_WIDTH
+ARRAYS = ("scenes", "frames", "agents", "traffic_light_faces")
+LABELS = (  # L5Kit's PERCEPTION_LABELS, the order of label_probabilities
+    "PERCEPTION_LABEL_NOT_SET", "PERCEPTION_LABEL_UNKNOWN", "PERCEPTION_LABEL_DONTCARE", "PERCEPTION_LABEL_CAR",
+    "PERCEPTION_LABEL_VAN", "PERCEPTION_LABEL_TRAM", "PERCEPTION_LABEL_BUS", "PERCEPTION_LABEL_TRUCK",
+    "PERCEPTION_LABEL_EMERGENCY_VEHICLE", "PERCEPTION_LABEL_OTHER_VEHICLE", "PERCEPTION_LABEL_BICYCLE",
+    "PERCEPTION_LABEL_MOTORCYCLE", "PERCEPTION_LABEL_CYCLIST", "PERCEPTION_LABEL_MOTORCYCLIST",
+    "PERCEPTION_LABEL_PEDESTRIAN", "PERCEPTION_LABEL_ANIMAL", "AVRESEARCH_LABEL_DONTCARE",
+)
+LABEL_KINDS = {
+    **{f"PERCEPTION_LABEL_{name}": AgentKind.VEHICLE
+       for name in ("CAR", "VAN", "TRAM", "BUS", "TRUCK", "EMERGENCY_VEHICLE", "OTHER_VEHICLE")},
+    **{f"PERCEPTION_LABEL_{name}": AgentKind.CYCLIST for name in ("BICYCLE", "MOTORCYCLE", "CYCLIST", "MOTORCYCLIST")},
+    "PERCEPTION_LABEL_PEDESTRIAN": AgentKind.PEDESTRIAN,
+}  # every other label (not set, unknown, don't care, animal) is AgentKind.UNKNOWN
+MAX_COORD_M = 1e6  # world coordinates beyond this are corrupt, not a city
+MAX_EXTENT_M = 100.0
+NO_MAP_NOTE = ("no semantic map in this Lyft store: map channels (drivable area, lanes, crosswalks, lights, route) "
+               "are empty, and off-road and route metrics are unavailable (NaN)")
+NO_LIGHTS_NOTE = ("traffic-light faces are read but not drawn: their colours and the lanes they control are in the "
+                  "semantic map, so light states are UNKNOWN")
+
+
+class FaceStatus:
+    """Columns of traffic_light_face_status, as in L5Kit's TL_FACE_LABELS."""
+
+    ACTIVE, INACTIVE, UNKNOWN = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class LyftSceneInfo:
+    """One scene of a store: its index, frame count, host (the car) and times in ns."""
+
+    index: int
+    num_frames: int
+    host: str
+    start_time_ns: int
+    end_time_ns: int
+
+
+@dataclass(frozen=True)
+class TrafficLightFaces:
+    """The traffic-light faces seen in a scene: face and light ids (F,), and per frame which
+    faces are listed (`seen` (T, F) bool) and active (`active` (T, F) bool)."""
+
+    face_ids: tuple[str, ...]
+    light_ids: tuple[str, ...]
+    seen: np.ndarray
+    active: np.ndarray
+
+
+def parse_lyft_id(rest: str) -> tuple[Path, int]:
+    """'<path>#<index>' or '<path>' (index 0) -> (path, index)."""
+    path, sep, index = rest.rpartition("#")
+    if not sep:
+        path, index = rest, "0"
+    if not path:
+        raise SceneIdError(f"scene id 'lyft:{rest}' names no .zarr path; expected lyft:<path to .zarr>#<scene index>")
+    if not index.isdigit():
+        raise SceneIdError(f"scene id 'lyft:{rest}': scene index {index!r} is not a whole number >= 0")
+    return Path(path).expanduser(), int(index)
+
+
+def _open(path: Path):
+    import zarr  # zarr 2.18: the only version that decodes these structured dtypes
+
+    require(path.is_dir(), path, "an L5Kit zarr store (a folder holding scenes, frames, agents, traffic_light_faces)")
+    with reading(path, "a zarr v2 group"):
+        group = zarr.open_group(str(path), mode="r")
+        present = set(group.array_keys())
+    missing = [name for name in ARRAYS if name not in present]
+    require(not missing, path, f"the L5Kit arrays {', '.join(ARRAYS)}; missing {', '.join(missing)}")
+    return group
+
+
+def _rows(group, path: Path, name: str, start: int = 0, stop: int | None = None) -> np.ndarray:
+    """Rows [start, stop) of array `name`, decoded."""
+    with reading(path / name, f"rows {start}:{'' if stop is None else stop} of the {name} array"):
+        array = group[name]
+        stop = array.shape[0] if stop is None else stop
+        require(0 <= start <= stop <= array.shape[0], path / name,
+                f"rows {start}:{stop} within its {array.shape[0]} rows")
+        return array[start:stop]
+
+
+def _fields(rows: np.ndarray, path: Path, names: tuple[str, ...]) -> None:
+    got = rows.dtype.names or ()
+    missing = [n for n in names if n not in got]
+    require(not missing, path, f"fields {', '.join(names)}; missing {', '.join(missing)}")
+
+
+def _scenes(group, path: Path) -> np.ndarray:
+    scenes = _rows(group, path, "scenes")
+    _fields(scenes, path / "scenes", ("frame_index_interval", "host", "start_time", "end_time"))
+    frames_len = group["frames"].shape[0]
+    iv = scenes["frame_index_interval"]
+    require(bool(((iv[:, 0] >= 0) & (iv[:, 0] < iv[:, 1]) & (iv[:, 1] <= frames_len)).all()), path / "scenes",
+            f"frame intervals within the {frames_len} frames")
+    return scenes
+
+
+def list_scenes(path: Path) -> tuple[LyftSceneInfo, ...]:
+    """Every scene of the store at `path`."""
+    path = Path(path)
+    scenes = _scenes(_open(path), path)
+    return tuple(LyftSceneInfo(i, int(s["frame_index_interval"][1] - s["frame_index_interval"][0]), str(s["host"]),
+                               int(s["start_time"]), int(s["end_time"])) for i, s in enumerate(scenes))
+
+
+def _frames(group, path: Path, index: int) -> tuple[np.ndarray, int]:
+    scenes = _scenes(group, path)
+    if not 0 <= index < len(scenes):
+        raise SceneIdError(f"scene index {index} is out of range: {path} has {len(scenes)} scene(s), "
+                           f"valid indices 0..{len(scenes) - 1}")
+    f0, f1 = (int(v) for v in scenes[index]["frame_index_interval"])
+    frames = _rows(group, path, "frames", f0, f1)
+    where = path / "frames"
+    _fields(frames, where, ("timestamp", "agent_index_interval", "traffic_light_faces_index_interval",
+                            "ego_translation", "ego_rotation"))
+    check_10hz(frames["timestamp"].astype(np.float64) * 1e-9, where)
+    for name in ("agent_index_interval", "traffic_light_faces_index_interval"):
+        iv = frames[name]
+        require(bool((iv[:, 0] <= iv[:, 1]).all() and (iv[1:, 0] == iv[:-1, 1]).all()), where,
+                f"{name} to run contiguously from frame to frame")
+    t, r = frames["ego_translation"], frames["ego_rotation"]
+    require(bool(np.isfinite(t).all() and (np.abs(t) < MAX_COORD_M).all()), where, "finite ego translations")
+    orthonormal = np.abs(np.einsum("tij,tkj->tik", r, r) - np.eye(3)).max() if len(r) else 0.0
+    require(bool(np.isfinite(r).all()) and orthonormal < 1e-3, where, "ego rotations that are rotation matrices")
+    return frames, index
+
+
+def _labels(group, path: Path) -> tuple[str, ...]:
+    with reading(path / ".zattrs", "the store's attributes"):
+        labels = tuple(group.attrs.get("labels", LABELS))
+    require(len(labels) == len(LABELS), path / ".zattrs", f"{len(LABELS)} agent labels, got {len(labels)}")
+    return labels
+
+
+def _agents(group, path: Path, frames: np.ndarray) -> tuple[AgentRows, np.ndarray, np.ndarray]:
+    """The scene's agent rows, each track's kind (N,) int8 and track ids (N,) int64."""
+    iv = frames["agent_index_interval"]
+    a0, a1 = int(iv[0, 0]), int(iv[-1, 1])
+    rows = _rows(group, path, "agents", a0, a1)
+    where = path / "agents"
+    _fields(rows, where, ("centroid", "extent", "yaw", "velocity", "track_id", "label_probabilities"))
+    c, e, yaw, vel, probs = (rows[n].astype(np.float64) for n in ("centroid", "extent", "yaw", "velocity",
+                                                                   "label_probabilities"))
+    require(bool(np.isfinite(c).all() and (np.abs(c) < MAX_COORD_M).all()), where, "finite agent centroids")
+    require(bool(np.isfinite(e).all() and (e >= 0).all() and (e < MAX_EXTENT_M).all()), where,
+            f"agent extents in [0, {MAX_EXTENT_M:g}) m")
+    require(bool(np.isfinite(yaw).all() and np.isfinite(vel).all()), where, "finite agent yaws and velocities")
+    require(probs.shape[1:] == (len(LABELS),) and bool(((probs >= 0) & (probs <= 1 + 1e-6)).all())
+            and bool((np.abs(probs.sum(1) - 1.0) < 1e-3).all()), where,
+            f"{len(LABELS)} label probabilities in [0, 1] summing to 1 per agent")
+    step = np.repeat(np.arange(len(frames)), iv[:, 1] - iv[:, 0])
+    track_ids, column = first_appearance_columns(rows["track_id"].astype(np.int64))
+    n = len(track_ids)
+    mass = np.zeros((n, len(LABELS)))
+    np.add.at(mass, column, probs)
+    labels = _labels(group, path)
+    kinds = np.array([LABEL_KINDS.get(name, AgentKind.UNKNOWN) for name in labels], np.int8)
+    agent_rows = AgentRows(step=step, column=column, x=c[:, 0], y=c[:, 1], yaw=yaw, vx=vel[:, 0], vy=vel[:, 1],
+                           length=e[:, 0], width=e[:, 1])
+    return agent_rows, kinds[mass.argmax(1)], track_ids
+
+
+def _faces(group, path: Path, frames: np.ndarray) -> TrafficLightFaces:
+    iv = frames["traffic_light_faces_index_interval"]
+    rows = _rows(group, path, "traffic_light_faces", int(iv[0, 0]), int(iv[-1, 1]))
+    where = path / "traffic_light_faces"
+    _fields(rows, where, ("face_id", "traffic_light_id", "traffic_light_face_status"))
+    status = rows["traffic_light_face_status"].astype(np.float64)
+    require(status.shape[1:] == (3,) and bool(np.isfinite(status).all() and (np.abs(status.sum(1) - 1.0) < 1e-3).all()),
+            where, "3 status values (active, inactive, unknown) summing to 1 per face")
+    require(bool((rows["face_id"] != "").all() and (rows["traffic_light_id"] != "").all()), where,
+            "a face id and a traffic light id on every face")
+    step = np.repeat(np.arange(len(frames)), iv[:, 1] - iv[:, 0])
+    face_ids, column = first_appearance_columns(rows["face_id"].astype(str))
+    light_of = dict(zip(rows["face_id"].astype(str).tolist(), rows["traffic_light_id"].astype(str).tolist()))
+    seen = np.zeros((len(frames), len(face_ids)), bool)
+    active = np.zeros_like(seen)
+    seen[step, column] = True
+    active[step, column] = status.argmax(1) == FaceStatus.ACTIVE
+    return TrafficLightFaces(tuple(face_ids.tolist()), tuple(light_of[f] for f in face_ids), seen, active)
+
+
+def read_traffic_light_faces(path: Path, index: int = 0) -> TrafficLightFaces:
+    """The traffic-light faces of scene `index` of the store at `path`, and their status per frame."""
+    path = Path(path)
+    group = _open(path)
+    frames, _ = _frames(group, path, index)
+    return _faces(group, path, frames)
+
+
+def ego_yaw(rotation: np.ndarray) -> np.ndarray:
+    """Yaw (T,) of rotation matrices (T, 3, 3): the heading of their x axis in the x-y plane."""
+    return np.arctan2(rotation[:, 1, 0], rotation[:, 0, 0])
+
+
+def load_lyft_scene(path: Path, index: int = 0, scene_id: str | None = None) -> Scene:
+    """Scene `index` of the store at `path` as a Scene (see the module docstring)."""
+    path = Path(path)
+    scene_id = scene_id or f"lyft:{path}#{index}"
+    existing_path(path, scene_id)
+    group = _open(path)
+    frames, index = _frames(group, path, index)
+    rows, kind, track_ids = _agents(group, path, frames)
+    num_steps = len(frames)
+    tracks = rows.to_tracks(num_steps, kind, track_ids, path / "agents")
+    # many stores leave velocity at exactly (0, 0); those rows take the velocity of the track's motion
+    vx, vy = track_velocities(tracks.x, tracks.y, tracks.valid, LOG_DT_S)
+    unset = (tracks.vx == 0.0) & (tracks.vy == 0.0)
+    tracks = dataclasses.replace(tracks, vx=np.where(unset, vx, tracks.vx), vy=np.where(unset, vy, tracks.vy))
+    x, y, yaw = smoothed_ego_path(frames["ego_translation"][:, 0], frames["ego_translation"][:, 1],
+                                  ego_yaw(frames["ego_rotation"]))
+    ego = EgoTrack(x, y, yaw, speed_along(x, y, LOG_DT_S), EGO_LENGTH_M, EGO_WIDTH_M)
+    lights = sorted(set(_faces(group, path, frames).light_ids))  # one UNKNOWN column per light
+    light_states = np.full((num_steps, len(lights)), LightState.UNKNOWN, np.int8)
+    notes = (NO_MAP_NOTE,) + ((NO_LIGHTS_NOTE,) if lights else ())
+    return Scene(scene_id, SOURCE, None, LOG_DT_S, MapData(), tracks, ego, None, light_states, notes)
