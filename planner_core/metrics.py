@@ -698,7 +698,12 @@ class Failure:
 
 @dataclass(frozen=True)
 class SceneResult:
-    """The verdict on one rollout: pass/fail with reasons, event counts, the score and its parts."""
+    """The verdict on one rollout: pass/fail with reasons, event counts, the score and its parts.
+
+    Metrics that need a map are unavailable, not zero, on a scene without one (a real log with
+    no semantic map): the progress fields are NaN when the scene has no route, and
+    `drivable_compliant` is None when its map has no drivable area. The score then counts them
+    as met (it rates what can be measured)."""
 
     scene_id: str
     category: Category | None
@@ -712,7 +717,7 @@ class SceneResult:
     progress_ratio: float
     min_ttc_s: float
     comfortable: bool
-    drivable_compliant: bool
+    drivable_compliant: bool | None
     score: float
 
     @property
@@ -868,11 +873,13 @@ def evaluate_rollout(scene: Scene, r: Rollout, fault_messages: dict[int, str] | 
     compliant = not over.any()
     score = closed_loop_score(any(c.at_fault for c in cols), compliant, ratio, min_ttc, comfortable, weights)
     failures.sort(key=lambda f: f.t)
+    if scene.route is None:  # unavailable, not zero
+        ego_progress = log_progress = ratio = math.nan
     return SceneResult(
         scene_id=scene.id, category=scene.category, passed=not failures, failures=tuple(failures), collisions=cols,
         num_red_lights=len(reds), num_planner_faults=int(r.planner_fault.sum()), progress_m=ego_progress,
         log_progress_m=log_progress, progress_ratio=ratio, min_ttc_s=min_ttc, comfortable=comfortable,
-        drivable_compliant=compliant, score=score,
+        drivable_compliant=compliant if off_road.valid.any() else None, score=score,
     )
 
 

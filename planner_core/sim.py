@@ -52,7 +52,9 @@ class KinematicLimits:
     max_curvature_rate_per_m_s: float = 1.5
     heading_slip_rad: float = 0.08
     fault_brake_mps2: float = 4.0
-    min_arc_m: float = 0.05  # below this step length, curvature is not measurable
+    # below this step length, curvature is not measurable: 1 mm of lateral noise (real localisation)
+    # makes 2 * 1 mm / d^2 of curvature, 0.8 /m at d = 5 cm but 0.05 /m at 20 cm
+    min_arc_m: float = 0.2
 
     def __post_init__(self) -> None:
         values = (self.max_accel_mps2, self.max_brake_mps2, self.max_curvature_per_m, self.max_curvature_rate_per_m_s,
