@@ -1,0 +1,548 @@
+"""`heatviz explore`: the recorded closed loop of one or more planners as a viser 3D scene with a
+GUI to scrub, play and ask the planner "what if".
+
+`record_runs` rolls the planners out (planner_core.sim, the same loop `heatviz replay` logs) and
+keeps their StepRecords. `ExploreApp(recording, planners, ServeConfig(...)).build()` serves them
+without blocking (tests query it, then `close()`); `serve_forever()` blocks until Ctrl-C. Every
+step change is one `server.atomic()` batch over nodes built once (heatviz.viser_scene); the
+probes call the planner again on the recorded step (heatviz.viser_probes).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import errno
+import ipaddress
+import math
+import socket
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import viser
+import viser.uplot
+
+from heatviz.viser_probes import (
+    MAX_HEADING_RAD,
+    MAX_LATERAL_M,
+    ChannelGroup,
+    GoalProbe,
+    ProbeError,
+    WhatIf,
+    WhatIfAnswer,
+    ground_point,
+    group_channels,
+    probe_goal,
+    what_if_plan,
+)
+from heatviz.viser_scene import CameraPreset, Layer, SceneNodes, camera_pose, step_view
+from planner_core import sim
+from planner_core.metrics import SceneResult
+from planner_core.models.base import Planner
+from planner_core.plan_diagnostics import PlanDiagnostics, diagnose
+from planner_core.raster import RasterConfig, Rasterizer
+from planner_core.scene import Scene
+from planner_core.targets import TargetConfig
+
+PLAYBACK_HZ = 10.0  # the log's rate: 1x plays in real time
+PLOT_SCALARS = (  # (label, where it comes from, scale): the plot's few key series
+    ("speed m/s", "speed_mps", "m"), ("min agent distance m", "min_agent_distance_m", "m"),
+    ("goal error m", "goal_error_m", "m"), ("heatmap max", "heatmap_max", "unit"),
+)
+
+
+class ExploreError(ValueError):
+    """Settings or requests the explorer cannot serve."""
+
+
+# --- the recorded runs ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ModelRun:
+    """One planner's closed loop: its records, their diagnostics (one per record) and verdict."""
+
+    name: str
+    records: tuple[sim.StepRecord, ...]
+    diagnostics: tuple[PlanDiagnostics, ...]
+    verdict: SceneResult
+
+    def series(self, name: str) -> np.ndarray:
+        """(T,) float64 of a StepMetrics or PlanDiagnostics field, NaN where undefined."""
+        values = []
+        for record, diag in zip(self.records, self.diagnostics):
+            source = diag if hasattr(diag, name) else record.metrics
+            value = getattr(source, name, None) if source is not None else None
+            values.append(np.nan if value is None else float(value))
+        return np.array(values)
+
+
+@dataclass(frozen=True)
+class Recording:
+    scene: Scene
+    runs: tuple[ModelRun, ...]
+    raster_config: RasterConfig
+
+    @property
+    def num_steps(self) -> int:
+        return len(self.runs[0].records)
+
+
+def record_runs(scene: Scene, planners: Sequence[Planner], sim_config: sim.SimConfig | None = None,
+                target_config: TargetConfig | None = None, raster_config: RasterConfig | None = None,
+                progress: bool = False) -> Recording:
+    """Roll every planner out on `scene` and keep what each step recorded (default settings:
+    those of `heatviz replay`, without ground truth unless `target_config`)."""
+    from tqdm import tqdm
+
+    if not planners:
+        raise ExploreError("explore needs at least one planner")
+    sim_config = sim_config or sim.SimConfig()
+    raster_config = raster_config or RasterConfig()
+    num_steps = sim.resolve_num_steps(scene, sim_config)
+    rasterizer = Rasterizer(scene, raster_config)
+    runs = []
+    for planner in planners:
+        judged = sim.JudgedRun(scene, planner, rasterizer, sim_config, target_config)
+        records = tuple(tqdm(judged, total=num_steps, desc=f"{scene.id} · {planner.name}", unit="step",
+                             disable=not progress, leave=False))
+        diagnostics = tuple(diagnose(r.plan, r.raster, r.target) for r in records)
+        runs.append(ModelRun(planner.name, records, diagnostics, judged.result))
+    return Recording(scene, tuple(runs), raster_config)
+
+
+# --- where it is served -----------------------------------------------------------------------
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+@dataclass(frozen=True)
+class ServeConfig:
+    """Where to serve: `host` must be a loopback address unless `allow_remote` (the user named
+    another host explicitly); the first free port of port .. port + port_tries - 1 is taken."""
+
+    host: str = "127.0.0.1"
+    port: int = 8080
+    port_tries: int = 10
+    allow_remote: bool = False
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.port <= 65535:
+            raise ExploreError(f"port must be 1-65535, got {self.port}")
+        if not 1 <= self.port_tries <= 1000:
+            raise ExploreError(f"port_tries must be 1-1000, got {self.port_tries}")
+        if not self.host:
+            raise ExploreError("host must be an address or name, got an empty string")
+        if not is_loopback(self.host) and not self.allow_remote:
+            raise ExploreError(f"refusing to serve on {self.host}, which is not a loopback address; "
+                               f"pass --host {self.host} explicitly to serve to other machines")
+
+
+def choose_port(host: str, port: int, tries: int) -> int:
+    """The first port of port .. port + tries - 1 that `host` can bind."""
+    last = min(port + tries - 1, 65535)
+    for candidate in range(port, last + 1):
+        with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as sock:
+            try:
+                sock.bind((host, candidate))
+                return candidate
+            except socket.gaierror as exc:
+                raise ExploreError(f"cannot serve on host {host!r}: {exc.strerror}") from None
+            except OSError as exc:
+                if exc.errno != errno.EADDRINUSE:
+                    raise ExploreError(f"cannot serve on {host}:{candidate}: {exc.strerror}") from None
+    raise ExploreError(f"ports {port}-{last} on {host} are all in use; pass a free one with --port (1-65535)")
+
+
+# --- the app ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class GuiHandles:
+    """The GUI, grouped as its folders are."""
+
+    step: viser.GuiSliderHandle
+    play: viser.GuiButtonHandle
+    speed: viser.GuiSliderHandle
+    previous: viser.GuiButtonHandle
+    next: viser.GuiButtonHandle
+    model: viser.GuiDropdownHandle | None
+    camera: viser.GuiDropdownHandle
+    layers: dict[Layer, viser.GuiCheckboxHandle]
+    heat_height: viser.GuiSliderHandle
+    metrics: viser.GuiMarkdownHandle
+    plot: viser.GuiUplotHandle
+    probe: viser.GuiMarkdownHandle
+    drop_groups: dict[ChannelGroup, viser.GuiCheckboxHandle]
+    drop_channel: viser.GuiDropdownHandle
+    lateral: viser.GuiSliderHandle
+    heading: viser.GuiSliderHandle
+    reset: viser.GuiButtonHandle
+
+
+NO_CHANNEL = "(none)"
+
+
+class ExploreApp:
+    """The viser server, scene and GUI over a Recording. `build()` starts serving (not
+    blocking); `show(index)` moves to a step; `probe_click` and `what_if` are the probes;
+    `close()` stops the server and the playback thread."""
+
+    def __init__(self, recording: Recording, planners: Sequence[Planner], serve: ServeConfig = ServeConfig(),
+                 heat_height_m: float = 4.0) -> None:
+        names = [r.name for r in recording.runs]
+        if [p.name for p in planners] != names:
+            raise ExploreError(f"planners {[p.name for p in planners]} do not match the recorded runs {names}")
+        self.recording, self.planners, self.serve = recording, tuple(planners), serve
+        self.scene = recording.scene
+        self.heat_height_m = heat_height_m
+        self.server: viser.ViserServer | None = None
+        self.nodes: SceneNodes | None = None
+        self.gui: GuiHandles | None = None
+        self.model_index = 0
+        self.step_index = 0
+        self.last_probe: GoalProbe | None = None
+        self.last_what_if: WhatIfAnswer | None = None
+        self._what_if_label = ""
+        self._rasterizer = Rasterizer(self.scene, recording.raster_config)
+        first = recording.runs[0].records[0].ego
+        self.origin = np.array([first.x, first.y])
+        self._lock = threading.RLock()
+        self._playing = threading.Event()
+        self._stopping = threading.Event()
+        self._player: threading.Thread | None = None
+        self._series = {run.name: {key: run.series(key) for _, key, _ in PLOT_SCALARS} for run in recording.runs}
+
+    # lifecycle ------------------------------------------------------------------------------
+
+    @property
+    def port(self) -> int:
+        return self.server.get_port()
+
+    @property
+    def url(self) -> str:
+        host = f"[{self.serve.host}]" if ":" in self.serve.host else self.serve.host
+        return f"http://{host}:{self.port}"
+
+    def build(self) -> ExploreApp:
+        port = choose_port(self.serve.host, self.serve.port, self.serve.port_tries)
+        self.server = viser.ViserServer(host=self.serve.host, port=port, label=f"heatviz · {self.scene.id}",
+                                        verbose=False)
+        try:
+            self.server.scene.set_up_direction("+z")
+            with self.server.atomic():
+                self.nodes = SceneNodes(self.server.scene, self.scene, self.origin,
+                                        self.recording.raster_config.bev, self.heat_height_m)
+                self.gui = self._build_gui()
+            self.server.scene.on_click()(self._on_scene_click)
+            self.server.on_client_connect(lambda client: self._move_camera([client]))
+            self.show(0)
+            self._player = threading.Thread(target=self._play_loop, name="heatviz-explore-player", daemon=True)
+            self._player.start()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def close(self) -> None:
+        """Stop playback and the server; afterwards nothing listens on the port."""
+        self._stopping.set()
+        if self._player is not None:
+            self._player.join(timeout=2.0)
+            self._player = None
+        if self.server is not None:
+            self.server.stop()
+            self.server = None
+
+    def __enter__(self) -> ExploreApp:  # noqa: PYI034
+        return self.build() if self.server is None else self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def serve_forever(self) -> None:
+        """Block until Ctrl-C (KeyboardInterrupt), then close."""
+        try:
+            while not self._stopping.wait(0.5):
+                pass
+        finally:
+            self.close()
+
+    # the shown step ---------------------------------------------------------------------------
+
+    @property
+    def run(self) -> ModelRun:
+        return self.recording.runs[self.model_index]
+
+    @property
+    def record(self) -> sim.StepRecord:
+        return self.run.records[self.step_index]
+
+    @property
+    def planner(self) -> Planner:
+        return self.planners[self.model_index]
+
+    def show(self, index: int, model: str | None = None) -> None:
+        """Show step `index` (0-based, into the records) of `model` (default: the current one)."""
+        if not 0 <= index < self.recording.num_steps:
+            raise ExploreError(f"step must be 0-{self.recording.num_steps - 1}, got {index}")
+        with self._lock:
+            if model is not None:
+                names = [r.name for r in self.recording.runs]
+                if model not in names:
+                    raise ExploreError(f"no recorded run of {model!r}; recorded: {', '.join(names)}")
+                self.model_index = names.index(model)
+            self.step_index = index
+            view = step_view(self.scene, self.record, self.origin, self.recording.raster_config.bev)
+            with self.server.atomic():
+                self.nodes.show(view)
+                self.nodes.show_probe(None, None, None)
+                self.last_probe = None
+                self._show_panel()
+                self._show_plot()
+                self._move_camera(self.server.get_clients().values())
+                self.gui.probe.content = self._probe_help()
+            if self.gui.step.value != index:
+                self.gui.step.value = index  # its callback finds the step shown and returns
+        if not self.current_what_if().is_identity:
+            self.what_if()
+
+    def _on_step(self, _event) -> None:
+        index = int(self.gui.step.value)
+        if index != self.step_index:
+            self.show(index)
+
+    # GUI ------------------------------------------------------------------------------------
+
+    def _build_gui(self) -> GuiHandles:
+        gui, n = self.server.gui, self.recording.num_steps
+        with gui.add_folder("Playback"):
+            step = gui.add_slider("step", 0, n - 1, 1, 0, hint="closed-loop step (0.1 s each)")
+            play = gui.add_button("play", icon=viser.Icon.PLAYER_PLAY)
+            previous, following = gui.add_button("< step"), gui.add_button("step >")
+            speed = gui.add_slider("speed x", 0.25, 4.0, 0.25, 1.0)
+            names = [r.name for r in self.recording.runs]
+            model = gui.add_dropdown("model", names, initial_value=names[0]) if len(names) > 1 else None
+            camera = gui.add_dropdown("camera", [c.value for c in CameraPreset],
+                                      initial_value=CameraPreset.TOP.value)
+        with gui.add_folder("Over time"):
+            plot = gui.add_uplot(self._plot_data(), self._plot_series(), title="key scalars (line: this step)",
+                                 scales={"x": {"time": False}, "m": {"auto": True}, "unit": {"range": (0.0, 1.0)}},
+                                 axes=({}, {"scale": "m"}, {"scale": "unit", "side": 1}), aspect=1.6)
+        with gui.add_folder("Step"):
+            metrics = gui.add_markdown("")
+        with gui.add_folder("Layers", expand_by_default=False):
+            layers = {layer: gui.add_checkbox(layer.value, layer in self.nodes.layers_on) for layer in Layer}
+            heat_height = gui.add_slider("heat height m", 0.0, 10.0, 0.5, self.heat_height_m)
+        with gui.add_folder("What if"):
+            probe = gui.add_markdown(self._probe_help())
+            drop_groups = {g: gui.add_checkbox(f"drop {g.value}", False) for g in ChannelGroup}
+            channels = self.recording.runs[0].records[0].raster
+            drop_channel = gui.add_dropdown("drop channel", [NO_CHANNEL, *(channels.channel_names if channels else ())],
+                                            initial_value=NO_CHANNEL)
+            lateral = gui.add_slider("ego lateral m", -MAX_LATERAL_M, MAX_LATERAL_M, 0.25, 0.0)
+            degrees = math.degrees(MAX_HEADING_RAD)
+            heading = gui.add_slider("ego heading deg", -degrees, degrees, 1.0, 0.0)
+            reset = gui.add_button("reset what-if")
+        handles = GuiHandles(step, play, speed, previous, following, model, camera, layers, heat_height, metrics,
+                             plot, probe, drop_groups, drop_channel, lateral, heading, reset)
+        step.on_update(self._on_step)
+        play.on_click(lambda _: self.set_playing(not self._playing.is_set()))
+        previous.on_click(lambda _: self.show(max(self.step_index - 1, 0)))
+        following.on_click(lambda _: self.show(min(self.step_index + 1, n - 1)))
+        if model is not None:
+            model.on_update(lambda _: self.show(self.step_index, model.value))
+        camera.on_update(lambda _: self._move_camera(self.server.get_clients().values()))
+        for layer, box in layers.items():
+            box.on_update(lambda _, layer=layer, box=box: self._toggle(layer, box.value))
+        heat_height.on_update(lambda _: self._set_heat_height(heat_height.value))
+        for control in (*drop_groups.values(), drop_channel, lateral, heading):
+            control.on_update(lambda _: self.what_if())
+        reset.on_click(lambda _: self.reset_what_if())
+        return handles
+
+    def _toggle(self, layer: Layer, visible: bool) -> None:
+        with self._lock, self.server.atomic():
+            self.nodes.toggle(layer, visible)
+
+    def _set_heat_height(self, height_m: float) -> None:
+        with self._lock, self.server.atomic():
+            self.nodes.set_heat_height(height_m)
+            if self.last_what_if is not None:
+                self._draw_what_if(self.last_what_if)
+
+    def _show_panel(self) -> None:
+        record, diag, run = self.record, self.run.diagnostics[self.step_index], self.run
+        title = (f"**{run.name}** · step {self.step_index + 1} of {self.recording.num_steps} · "
+                 f"log step {record.t} · t = {record.sim_time_s:.1f} s")
+        lines = [title, "", "| metric | value |", "| --- | --- |"]
+        values = {**(dataclasses.asdict(record.metrics) if record.metrics is not None else {}),
+                  **dataclasses.asdict(diag)}
+        lines += [f"| {name} | {value:.3g} |" for name, value in values.items()
+                  if value is not None and np.isfinite(value)]
+        lines += ["", "**events**"] + ([f"- {event}" for event in record.events] or ["- none this step"])
+        verdict = run.verdict
+        head = "PASS" if verdict.passed else "FAIL"
+        lines += ["", f"**verdict** {head}, score {verdict.score:.2f}"]
+        lines += [f"- {f.reason.value} at log step {f.t}: {f.message}" for f in verdict.failures]
+        self.gui.metrics.content = "\n".join(lines)
+
+    def _plot_series(self) -> tuple[viser.uplot.Series, ...]:
+        colours = ("#4e9af1", "#f1a24e", "#e0507a", "#55c27a")
+        series = [viser.uplot.Series(label="t s")]
+        series += [viser.uplot.Series(label=label, stroke=c, width=1.5, scale=scale)
+                   for (label, _, scale), c in zip(PLOT_SCALARS, colours)]
+        series.append(viser.uplot.Series(label="now", stroke="#222222", width=2, scale="unit"))
+        return tuple(series)
+
+    def _plot_data(self) -> tuple[np.ndarray, ...]:
+        """The series over time with the current step's time repeated once: the repeated pair
+        carries the `now` series from 0 to 1, a vertical line; NaN elsewhere draws nothing."""
+        k = self.step_index
+        times = np.array([r.sim_time_s for r in self.run.records])
+        index = np.insert(np.arange(len(times)), k + 1, k)
+        now = np.full(len(index), np.nan)
+        now[k], now[k + 1] = 0.0, 1.0
+        columns = [self._series[self.run.name][key][index] for _, key, _ in PLOT_SCALARS]
+        return (times[index], *columns, now)
+
+    def _show_plot(self) -> None:
+        self.gui.plot.data = self._plot_data()
+
+    def _move_camera(self, clients) -> None:
+        if self.gui is None or self.nodes is None or self.nodes.view is None:
+            return
+        pose = camera_pose(CameraPreset(self.gui.camera.value), self.nodes.view.ego)
+        if pose is None:
+            return
+        for client in clients:
+            with client.atomic():
+                client.camera.up_direction = pose.up
+                client.camera.position = pose.position
+                client.camera.look_at = pose.look_at
+
+    # playback -------------------------------------------------------------------------------
+
+    def set_playing(self, playing: bool) -> None:
+        if playing:
+            if self.step_index == self.recording.num_steps - 1:
+                self.show(0)
+            self._playing.set()
+        else:
+            self._playing.clear()
+        self.gui.play.label = "pause" if playing else "play"
+        self.gui.play.icon = viser.Icon.PLAYER_PAUSE if playing else viser.Icon.PLAYER_PLAY
+
+    def _play_loop(self) -> None:
+        while not self._stopping.is_set():
+            if not self._playing.wait(0.1):
+                continue
+            started = time.perf_counter()
+            if self.step_index >= self.recording.num_steps - 1:
+                self.set_playing(False)
+                continue
+            self.show(self.step_index + 1)
+            period = 1.0 / (PLAYBACK_HZ * float(self.gui.speed.value))
+            self._stopping.wait(max(period - (time.perf_counter() - started), 0.0))
+
+    # probes ---------------------------------------------------------------------------------
+
+    def _probe_help(self) -> str:
+        if self.planner_answers_goals:
+            return "Click the ground inside the raster to ask for the waypoints to that goal."
+        return f"{self.planner.name} has no goal-conditioned second stage: clicking a goal needs M2a-M2d."
+
+    @property
+    def planner_answers_goals(self) -> bool:
+        return getattr(self.planner, "has_heatmap", False)
+
+    def _on_scene_click(self, event) -> None:
+        point = ground_point(np.array(event.ray_origin), np.array(event.ray_direction))
+        if point is None:
+            self.gui.probe.content = "That click does not meet the ground; click the ground inside the raster."
+            return
+        self.probe_click(point + self.origin)
+
+    def probe_click(self, world_xy: np.ndarray) -> GoalProbe | None:
+        """Ask the current step's planner for the waypoints to the goal at world point
+        `world_xy` (2,) on the recorded raster; draws and returns the answer, or writes why not
+        into the GUI and returns None."""
+        with self._lock:
+            record = self.record
+            try:
+                probe = probe_goal(self.planner, record.raster, record.ego, np.asarray(world_xy, float))
+            except ProbeError as exc:
+                self.gui.probe.content = f"**cannot probe:** {exc}"
+                return None
+            with self.server.atomic():
+                self.nodes.show_probe(probe.goal_world, probe.waypoints_world, np.array([record.ego.x, record.ego.y]))
+                last = probe.waypoints_world[-1]
+                self.gui.probe.content = (
+                    f"**goal** ({probe.goal_px[0]:.0f}, {probe.goal_px[1]:.0f}) px: heatmap value "
+                    f"**{probe.heatmap_value:.3f}** (max {float(record.plan.heatmap.max()):.3f}); the last waypoint "
+                    f"ends {float(np.hypot(*(last - probe.goal_world))):.2f} m from it")
+            self.last_probe = probe
+            return probe
+
+    def current_what_if(self) -> WhatIf:
+        """The what-if the GUI asks for."""
+        gui = self.gui
+        names = self.record.raster.channel_names if self.record.raster is not None else ()
+        dropped = [n for g, box in gui.drop_groups.items() if box.value for n in group_channels(g, names)]
+        if gui.drop_channel.value != NO_CHANNEL and gui.drop_channel.value not in dropped:
+            dropped.append(gui.drop_channel.value)
+        return WhatIf(tuple(dropped), float(gui.lateral.value), math.radians(float(gui.heading.value)))
+
+    def what_if(self, what_if: WhatIf | None = None) -> WhatIfAnswer | None:
+        """Plan the current step again under `what_if` (default: the GUI's) and draw the answer
+        beside the BEV; the identity hides it. Returns the answer, or None."""
+        with self._lock:
+            what_if = what_if or self.current_what_if()
+            if what_if.is_identity:
+                self.last_what_if = None
+                with self.server.atomic():
+                    self.nodes.show_what_if(None, None, "")
+                return None
+            try:
+                answer = what_if_plan(self.planner, self.scene, self._rasterizer, self.record, what_if)
+            except ProbeError as exc:
+                self.gui.probe.content = f"**cannot ask what if:** {exc}"
+                return None
+            self.last_what_if = answer
+            self._what_if_label = what_if.describe()
+            with self.server.atomic():
+                self._draw_what_if(answer)
+            return answer
+
+    def _draw_what_if(self, answer: WhatIfAnswer) -> None:
+        self.nodes.show_what_if(answer.raster, answer.plan, self._what_if_label)
+        goal = answer.plan.goal_m
+        base = self.record.plan.goal_m
+        if goal is not None and base is not None:
+            self.gui.probe.content = (f"**what if** {self._what_if_label}: goal at ({goal[0]:.1f}, {goal[1]:.1f}) m "
+                                      f"ahead/left, recorded ({base[0]:.1f}, {base[1]:.1f}) m")
+
+    def reset_what_if(self) -> None:
+        gui = self.gui
+        for box in gui.drop_groups.values():
+            box.value = False
+        gui.drop_channel.value = NO_CHANNEL
+        gui.lateral.value = 0.0
+        gui.heading.value = 0.0
+        self.what_if()
+
+
+def explore(scene: Scene, planners: Sequence[Planner], serve: ServeConfig, sim_config: sim.SimConfig,
+            target_config: TargetConfig | None, progress: bool = True) -> ExploreApp:
+    """Record the runs and serve them (not blocking): the app, built."""
+    recording = record_runs(scene, planners, sim_config, target_config, progress=progress)
+    return ExploreApp(recording, planners, serve).build()
