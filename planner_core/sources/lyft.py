@@ -137,7 +137,8 @@ def _fields(rows: np.ndarray, path: Path, names: tuple[str, ...]) -> None:
 def _scenes(group, path: Path) -> np.ndarray:
     scenes = _rows(group, path, "scenes")
     _fields(scenes, path / "scenes", ("frame_index_interval", "host", "start_time", "end_time"))
-    frames_len = group["frames"].shape[0]
+    with reading(path / "frames", "the frames array's metadata"):
+        frames_len = group["frames"].shape[0]
     iv = scenes["frame_index_interval"]
     require(bool(((iv[:, 0] >= 0) & (iv[:, 0] < iv[:, 1]) & (iv[:, 1] <= frames_len)).all()), path / "scenes",
             f"frame intervals within the {frames_len} frames")
@@ -225,7 +226,7 @@ def _faces(group, path: Path, frames: np.ndarray) -> TrafficLightFaces:
     seen = np.zeros((len(frames), len(face_ids)), bool)
     active = np.zeros_like(seen)
     seen[step, column] = True
-    active[step, column] = status.argmax(1) == FaceStatus.ACTIVE
+    np.logical_or.at(active, (step, column), status.argmax(1) == FaceStatus.ACTIVE)  # a face may be listed twice
     return TrafficLightFaces(tuple(face_ids.tolist()), tuple(light_of[f] for f in face_ids), seen, active)
 
 
