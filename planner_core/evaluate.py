@@ -24,6 +24,7 @@ import enum
 import json
 import multiprocessing
 import os
+import re
 import sys
 import time
 from collections.abc import Sequence
@@ -306,6 +307,12 @@ def _write_json(path: Path, data) -> None:
     os.replace(tmp, path)
 
 
+def scene_file_stem(scene_id: str) -> str:
+    """A file name for a scene id: built-in ids as they are; a real log's id (lyft:/path#0,
+    av2:/path) has its path separators and prefix colon replaced, so it stays one file."""
+    return re.sub(r"[^A-Za-z0-9_.#-]+", "_", scene_id).strip("_")
+
+
 def write_results(out_dir: Path, config: EvalConfig, items: list[tuple[Row, dict | None]], wall_s: float) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     items = sorted(items, key=lambda it: (it[0].model, it[0].variant, it[0].scene_id))
@@ -313,7 +320,7 @@ def write_results(out_dir: Path, config: EvalConfig, items: list[tuple[Row, dict
                                           for f in dataclasses.fields(config) for v in [getattr(config, f.name)]})
     for row, detail in items:
         if detail is not None:
-            _write_json(out_dir / "scenes" / row.model / row.variant / f"{row.scene_id}.json", detail)
+            _write_json(out_dir / "scenes" / row.model / row.variant / f"{scene_file_stem(row.scene_id)}.json", detail)
     fields = [f.name for f in dataclasses.fields(Row)]
     with open(out_dir / "results.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=fields)
