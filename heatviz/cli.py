@@ -54,6 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p_list = sub.add_parser("list", help="list built-in scene families, suites and example ids")
     p_list.add_argument("--suite", help="print every scene id of this suite")
+    p_list.add_argument("--source", metavar="SOURCE",
+                        help="list the scenes of a real log: lyft:<path to .zarr> or av2:<folder>")
 
     p_replay = sub.add_parser("replay", help="replay a scene in closed loop into a Rerun recording")
     p_replay.add_argument("scene_id", help="e.g. follow-0003, nudge-0007 (see `heatviz list`)")
@@ -130,6 +132,14 @@ def cmd_eval(eval_args: list[str]) -> int:
 def cmd_list(args: argparse.Namespace) -> int:
     from planner_core.sources.synthetic import suites
 
+    if args.source:
+        from planner_core.sources import SceneIdError, describe_source
+
+        try:
+            print("\n".join(describe_source(args.source)))
+        except SceneIdError as exc:
+            raise CliError(str(exc)) from None
+        return 0
     if args.suite:
         try:
             ids = suites.suite_ids(args.suite)
@@ -145,7 +155,8 @@ def cmd_list(args: argparse.Namespace) -> int:
     for name in suites.SUITES:
         ids = suites.suite_ids(name)
         print(f"  {name:<15} {len(ids)} scenes")
-    print("\nReal logs: lyft:<path to .zarr>#<scene index>, av2:<log or scenario folder> (not yet available)")
+    print("\nReal logs: lyft:<path to .zarr>#<scene index>, av2:<log or scenario folder> "
+          "(heatviz list --source lyft:<path to .zarr> lists a store's scenes)")
     return 0
 
 
