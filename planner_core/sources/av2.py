@@ -18,6 +18,7 @@ empty, which the scene's notes say.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import json
 import math
@@ -27,8 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from planner_core.expert import LaneNetwork
-from planner_core.geometry import polyline_headings, project_to_polyline, wrap_angle
-from planner_core.scene import AgentKind, EgoTrack, Lane, MapData, Route, Scene
+from planner_core.geometry import polyline_headings, wrap_angle
+from planner_core.scene import AgentKind, EgoTrack, Lane, MapData, Route, Scene, Tracks
 from planner_core.sources.real_log import (
     LOG_DT_S,
     AgentRows,
@@ -226,15 +227,9 @@ def _sensor_scene(files: Av2Files, scene_id: str) -> Scene:
                      width=cols["width_m"][keep].astype(np.float64))
     tracks = rows.to_tracks(len(times), kind, integer_track_ids(names), path)
     vx, vy = track_velocities(tracks.x, tracks.y, tracks.valid, LOG_DT_S)
-    tracks = _with_velocity(tracks, vx, vy)
+    tracks = dataclasses.replace(tracks, vx=vx, vy=vy)
     ego_yaw = np.arctan2(rotation[:, 1, 0], rotation[:, 0, 0])
     return _scene(files, scene_id, tracks, translation[:, 0], translation[:, 1], ego_yaw)
-
-
-def _with_velocity(tracks, vx: np.ndarray, vy: np.ndarray):
-    import dataclasses
-
-    return dataclasses.replace(tracks, vx=vx, vy=vy)
 
 
 # --- scenarios ---------------------------------------------------------------------------------
@@ -440,7 +435,7 @@ def match_route(map_data: MapData, driving: frozenset[int], ego: EgoTrack) -> Ro
 # --- the scene ---------------------------------------------------------------------------------
 
 
-def _scene(files: Av2Files, scene_id: str, tracks, x: np.ndarray, y: np.ndarray, yaw: np.ndarray) -> Scene:
+def _scene(files: Av2Files, scene_id: str, tracks: Tracks, x: np.ndarray, y: np.ndarray, yaw: np.ndarray) -> Scene:
     x, y, yaw = smoothed_ego_path(x, y, wrap_angle(yaw))
     ego = EgoTrack(x, y, yaw, speed_along(x, y, LOG_DT_S), EGO_LENGTH_M, EGO_WIDTH_M)
     map_data, driving = read_map(files.map)
@@ -466,12 +461,3 @@ def describe(folder: Path) -> str:
     return (f"{find_files(Path(folder).expanduser()).layout.value}: {scene.num_steps} steps "
             f"({scene.duration_s:.1f} s), {scene.agents.num_agents} tracks, {len(scene.map.lanes)} lanes, "
             f"route of {len(scene.route.lane_ids) if scene.route else 0} lanes")
-
-
-def route_offsets(scene: Scene) -> np.ndarray:
-    """(T,) distance of the logged ego from the route polyline (a check on match_route)."""
-    if scene.route is None:
-        return np.full(scene.num_steps, np.nan)
-    _, d = project_to_polyline(np.stack([scene.ego.x, scene.ego.y], -1), scene.route.polyline)
-    return np.abs(d)
-
