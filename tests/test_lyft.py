@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -174,3 +176,14 @@ def test_missing_or_wrong_path_is_a_one_line_error(tmp_path, store):
         load_scene(f"lyft:{store.parent / 'meta.json'}")
     with pytest.raises(LogReadError, match="cannot read a zarr v2 group|missing"):
         load_scene(f"lyft:{tmp_path}")
+
+
+def test_cli_lists_the_stores_scenes_and_refuses_a_bad_path(store, tmp_path):
+    heatviz = str(Path(sys.executable).parent / "heatviz")
+    ok = subprocess.run([heatviz, "list", "--source", f"lyft:{store}"], capture_output=True, text=True, timeout=120,
+                        check=False)
+    assert ok.returncode == 0, ok.stderr
+    assert "248 frames" in ok.stdout and "host-a101" in ok.stdout
+    bad = subprocess.run([heatviz, "list", "--source", f"lyft:{tmp_path / 'missing.zarr'}"], capture_output=True,
+                         text=True, timeout=120, check=False)
+    assert bad.returncode != 0 and "does not exist" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
