@@ -7,11 +7,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from heatviz.replay import record_to_file
+from heatviz.replay import record_to_file, run_replay
 from heatviz.rerun_sink import SinkConfig
 from planner_core import sim
 from planner_core.models.registry import build_planner
-from planner_core.raster import RasterConfig, Rasterizer
 from planner_core.scene import Scene
 from planner_core.targets import target_config
 
@@ -19,10 +18,9 @@ TARGETS = target_config("M2d")  # what `heatviz replay` logs by default
 
 
 def _no_sink_loop(scene: Scene, planner_id: str, config: sim.SimConfig) -> float:
+    """The replay's own loop (same threads, targets and metrics) with nothing logged."""
     started = time.perf_counter()
-    rasterizer = Rasterizer(scene, RasterConfig())
-    for _ in sim.run(scene, build_planner(planner_id), rasterizer, config, TARGETS):
-        pass
+    run_replay(scene, [build_planner(planner_id)], None, config, progress=False, target_config=TARGETS)
     return time.perf_counter() - started
 
 

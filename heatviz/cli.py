@@ -5,12 +5,15 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import urllib.parse
+import warnings
 from pathlib import Path
 
 EXIT_DATA = 1
@@ -60,7 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
     p_replay = sub.add_parser("replay", help="replay a scene in closed loop into a Rerun recording")
     p_replay.add_argument("scene_id", help="e.g. follow-0003, nudge-0007 (see `heatviz list`)")
     who = p_replay.add_mutually_exclusive_group()
-    who.add_argument("--planner", default="log", help="planner id: log, expert, M0, M1, M2a-M2d (default: log)")
+    who.add_argument("--planner", default="M2d",
+                     help="planner id: log, expert, M0, M1, M2a-M2d (default: M2d, the shipped heatmap planner)")
     who.add_argument("--compare", nargs="+", metavar="PLANNER",
                      help="several planners side by side in one recording, e.g. --compare M0 M2d")
     p_replay.add_argument("--steps", type=positive_int, default=None,
@@ -79,6 +83,12 @@ def build_parser() -> argparse.ArgumentParser:
     p_replay.add_argument("--web-port", type=port_number, default=9090, help="port of the web viewer (--viewer web)")
     p_replay.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
+    p_view = sub.add_parser("view", help="open a saved recording (.rrd) in the Rerun viewer")
+    p_view.add_argument("path", type=Path, metavar="FILE.rrd", help="a recording written by `heatviz replay`")
+    p_view.add_argument("--viewer", choices=["auto", "native", "web", "none"], default="auto",
+                        help="auto opens the native viewer when a display exists, else says how to open the file")
+    p_view.add_argument("--web-port", type=port_number, default=9090, help="port of the web viewer (--viewer web)")
+
     p_train = sub.add_parser("train", add_help=False, help="train a planner (M0 M1 M2a M2b M2c M2d); "
                              "`heatviz train --help` lists its flags")
     p_train.add_argument("train_args", nargs=argparse.REMAINDER)
@@ -90,6 +100,24 @@ def build_parser() -> argparse.ArgumentParser:
     p_inspect.add_argument("scene_id", help="e.g. intersection-0003 (see `heatviz list`)")
     p_inspect.add_argument("--frame", type=int, required=True, help="log step index (0.1 s each)")
     p_inspect.add_argument("--out", type=Path, required=True, metavar="FILE.png", help="where to write the PNG")
+
+    p_explore = sub.add_parser("explore", help="replay a scene in closed loop, then inspect it in a viser 3D scene "
+                               "in the browser (scrub, play, what-if probes)")
+    p_explore.add_argument("scene_id", help="e.g. intersection-0003, nudge-0007 (see `heatviz list`)")
+    p_explore.add_argument("--models", nargs="+", default=["M2d"], metavar="PLANNER",
+                           help="planners to run, switchable in the GUI (default: M2d); e.g. --models M2d M0")
+    p_explore.add_argument("--steps", type=positive_int, default=None,
+                           help="closed-loop steps of 0.1 s (default: as many as the log allows)")
+    p_explore.add_argument("--agents", choices=["log", "reactive"], default="log",
+                           help="other agents replay their logs (default) or follow IDM and react to the ego")
+    p_explore.add_argument("--targets", choices=["M2a", "M2b", "M2c", "M2d", "none"], default="M2d",
+                           help="ground-truth heatmap shown as the second surface (default: M2d)")
+    p_explore.add_argument("--port", type=port_number, default=8080,
+                           help="port to serve on (default 8080; the next free one when it is taken)")
+    p_explore.add_argument("--host", default=None,
+                           help="address to serve on (default 127.0.0.1, this machine only); another address "
+                                "makes the scene reachable from other machines")
+    p_explore.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return parser
 
 
@@ -280,22 +308,30 @@ def _build_planners(planner_ids: list[str]):
         raise CliError(str(exc), EXIT_DATA) from None
 
 
-def cmd_replay(args: argparse.Namespace) -> int:
-    from heatviz.replay import record_to_file, run_replay
-    from heatviz.rerun_sink import ChannelMode, SinkConfig, verdict_line
+def _closed_loop_config(scene, steps: int | None, agents: str):
+    """The simulator settings of --steps and --agents, checked against the scene; prints the
+    scene's notes (e.g. what a real log lacks)."""
     from planner_core.sim import AgentsMode, SimConfig, SimConfigError, resolve_num_steps
-    from planner_core.targets import target_config
 
-    planners = _build_planners(args.compare or [args.planner])
-    names = [p.name for p in planners]
-    scene = _load_scene(args.scene_id)
     try:
-        sim_config = SimConfig(num_steps=args.steps, agents=AgentsMode(args.agents))
+        sim_config = SimConfig(num_steps=steps, agents=AgentsMode(agents))
         resolve_num_steps(scene, sim_config)
     except SimConfigError as exc:
         raise CliError(str(exc)) from None
     for note in scene.notes:
         print(f"note: {note}", file=sys.stderr)
+    return sim_config
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from heatviz.replay import ReplayInterrupted, record_to_file, run_replay
+    from heatviz.rerun_sink import ChannelMode, SinkConfig, verdict_line
+    from planner_core.targets import target_config
+
+    planners = _build_planners(args.compare or [args.planner])
+    names = [p.name for p in planners]
+    scene = _load_scene(args.scene_id)
+    sim_config = _closed_loop_config(scene, args.steps, args.agents)
 
     if args.viewer == "web" and not _port_free(args.web_port):  # before the replay, not after it
         raise CliError(f"port {args.web_port} on 127.0.0.1 is in use; pass a free one with --web-port (1-65535)")
@@ -312,10 +348,17 @@ def cmd_replay(args: argparse.Namespace) -> int:
         for name in names:
             print(f"{name}: {verdict_line(verdicts[name])}")
         return 0
+    flags = {"planner" if not args.compare else "compare": " ".join(names), "steps": str(args.steps or "all"),
+             "agents": args.agents, "targets": args.targets, "channels": args.channels}
     with tempfile.TemporaryDirectory(prefix="heatviz-") as temp_dir:
         target = path or Path(temp_dir) / "replay.rrd"  # a viewer needs a file even with --no-save
-        stats = record_to_file(scene, planners, target, sim_config, sink_config, progress=progress,
-                               target_config=targets)
+        try:
+            stats = record_to_file(scene, planners, target, sim_config, sink_config, progress=progress,
+                                   target_config=targets, flags=flags)
+        except ReplayInterrupted as exc:
+            kept = f"kept the recording of those steps in {path}" if path else "nothing saved (--no-save)"
+            print(f"heatviz: interrupted after {exc.steps} steps; {kept}", file=sys.stderr)
+            return 130
         where = str(path) if path else "a temporary file"
         print(f"replayed {scene.id} with {', '.join(names)}: {stats.steps} steps in {stats.wall_s:.1f} s, "
               f"saved {stats.size_bytes / 1e6:.2f} MB to {where}")
@@ -325,11 +368,81 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"list": cmd_list, "replay": cmd_replay, "inspect": cmd_inspect}
+def check_recording(path: Path) -> None:
+    """A CliError unless `path` is a complete, readable Rerun recording."""
+    import rerun.chunk as rrc
+
+    if not path.is_file():
+        raise CliError(f"recording {str(path)!r} does not exist" if not path.exists()
+                       else f"recording {str(path)!r} is not a file; give a .rrd file", EXIT_DATA)
+    try:
+        with warnings.catch_warnings():  # a file without its footer warns, then fails below
+            warnings.simplefilter("ignore")
+            for _ in rrc.RrdReader(path).stream():
+                pass
+    except (RuntimeError, OSError, ValueError) as exc:  # the reader reports bad bytes as RuntimeError
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        reason = reason.removeprefix(f"Failed to read RRD file at {path}: ")
+        raise CliError(f"{str(path)!r} is not a readable Rerun recording (.rrd): {reason}", EXIT_DATA) from None
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    path = args.path.expanduser()
+    check_recording(path)
+    if args.viewer == "web" and not _port_free(args.web_port):
+        raise CliError(f"port {args.web_port} on 127.0.0.1 is in use; pass a free one with --web-port (1-65535)")
+    _open_viewer(args.viewer, path, args.web_port, keep_file=True)
+    return 0
+
+
+def cmd_explore(args: argparse.Namespace) -> int:
+    from heatviz.viser_app import ExploreError, ServeConfig, choose_port, explore, is_loopback
+    from planner_core.targets import target_config
+
+    try:  # before the replay, not after it
+        serve = ServeConfig(host=args.host or "127.0.0.1", port=args.port, allow_remote=args.host is not None)
+        choose_port(serve.host, serve.port, serve.port_tries)
+    except ExploreError as exc:
+        raise CliError(str(exc)) from None
+    if not is_loopback(serve.host):
+        print(f"heatviz: warning: serving on {serve.host}: anyone who can reach this machine can open the scene",
+              file=sys.stderr)
+    if len(set(args.models)) != len(args.models):
+        raise CliError(f"--models names a planner twice: {' '.join(args.models)}")
+    planners = _build_planners(args.models)
+    scene = _load_scene(args.scene_id)
+    sim_config = _closed_loop_config(scene, args.steps, args.agents)
+    targets = None if args.targets == "none" else target_config(args.targets)
+    try:
+        app = explore(scene, planners, serve, sim_config, targets, progress=not args.no_progress)
+    except ExploreError as exc:
+        raise CliError(str(exc)) from None
+    try:  # Ctrl-C may come as soon as the address is out
+        print(f"serving {scene.id} ({', '.join(p.name for p in planners)}, {app.recording.num_steps} steps) "
+              f"at {app.url} (Ctrl-C to stop)", flush=True)
+        app.serve_forever()
+    except KeyboardInterrupt:
+        print("stopped the viser server", flush=True)
+    finally:
+        app.close()
+    return 0
+
+
+COMMANDS = {"list": cmd_list, "replay": cmd_replay, "inspect": cmd_inspect, "view": cmd_view, "explore": cmd_explore}
+
+
+def _interrupt_on_sigterm() -> None:
+    """SIGTERM stops a command the way Ctrl-C does, so what was recorded is kept."""
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is threading.main_thread():  # signal handlers live on the main thread
+        signal.signal(signal.SIGTERM, handler)
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    _interrupt_on_sigterm()
     if argv[:1] == ["train"]:  # argparse cannot pass `--help` and friends through a subcommand
         return cmd_train(argv[1:])
     if argv[:1] == ["eval"]:

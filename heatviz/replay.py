@@ -2,21 +2,24 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
+from datetime import timedelta
 from pathlib import Path
 
 import rerun as rr
+import torch
 from tqdm import tqdm
 
 from heatviz.rerun_sink import RerunSink, SinkConfig
-from planner_core.models.base import Planner
-from planner_core.raster import RasterConfig, Rasterizer
 from planner_core import sim
 from planner_core.metrics import SceneResult
+from planner_core.models.base import Planner
+from planner_core.raster import RasterConfig, Rasterizer
 from planner_core.scene import Scene
 from planner_core.targets import TargetConfig
 
@@ -30,6 +33,21 @@ class ReplayStats:
     verdicts: dict[str, SceneResult]
 
 
+class ReplayInterrupted(KeyboardInterrupt):
+    """Ctrl-C (or SIGTERM) during a replay after `steps` steps (all planners together); from
+    record_to_file, `stats` describes the recording, which is valid up to the interrupted step."""
+
+    def __init__(self, steps: int, stats: ReplayStats | None = None) -> None:
+        super().__init__(f"interrupted after {steps} steps")
+        self.steps, self.stats = steps, stats
+
+
+# The recording goes to a file, not to a live viewer: large chunks compress better (about a third
+# smaller for heatmaps of neighbouring steps) and cost fewer calls; nothing waits on a flush.
+FILE_BATCHING = rr.ChunkBatcherConfig(flush_tick=timedelta(seconds=5), flush_num_bytes=8 << 20,
+                                      flush_num_rows=4096)
+
+
 def recording_id(scene: Scene, planner_names: Sequence[str]) -> str:
     """Deterministic: the same scene and planners give the same recording id."""
     return f"{scene.id}|{'+'.join(planner_names)}"
@@ -41,14 +59,44 @@ def default_recording_path(folder: Path, scene_id: str, planner_names: Sequence[
     return folder / f"{slug}-{'+'.join(planner_names)}-{stamp}.rrd"
 
 
-def new_recording(scene: Scene, planner_names: Sequence[str]) -> rr.RecordingStream:
-    """A recording stream for one replay."""
-    rec = rr.RecordingStream("heatviz", recording_id=recording_id(scene, planner_names), send_properties=False)
+def checkpoint_description(planner: Planner) -> str:
+    """The weights a planner runs: file digest and training steps, or 'none' for rule-based ones."""
+    info = getattr(planner, "info", None)
+    if info is None:
+        return "none"
+    return f"{info.model_id} sha256:{info.weights_sha256[:16]} ({info.training.steps} steps, {info.code_version})"
+
+
+def new_recording(scene: Scene, planners: Sequence[Planner], flags: Mapping[str, str] | None = None,
+                  batching: rr.ChunkBatcherConfig | None = None) -> rr.RecordingStream:
+    """A recording stream for one replay, carrying what produced it as recording properties:
+    scene, planners, their checkpoints, the replay's flags and the code version."""
+    from planner_core.checkpoint import code_version
+
+    names = [p.name for p in planners]
+    rec = rr.RecordingStream("heatviz", recording_id=recording_id(scene, names), send_properties=False,
+                             batcher_config=batching)
     # Wall-clock timelines would make two replays of the same inputs differ.
     rec.set_log_time_enabled(False)
     rec.set_log_tick_enabled(False)
-    rec.send_recording_name(f"{scene.id} · {', '.join(planner_names)}")
+    rec.send_recording_name(f"{scene.id} · {', '.join(names)}")
+    flag_text = " ".join(f"--{k} {v}" for k, v in sorted((flags or {}).items()))
+    rec.send_property("heatviz", rr.AnyValues(
+        scene_id=scene.id, planners=names, checkpoints=[checkpoint_description(p) for p in planners],
+        flags=flag_text, code_version=code_version()))
     return rec
+
+
+@contextlib.contextmanager
+def inference_threads(count: int | None = None) -> Iterator[None]:
+    """Run batch-1 inference on all cores but one: Rerun encodes and writes on its own threads,
+    and a torch pool that spans every core stalls against them (about 5x slower steps on 2 cores)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(count or max(1, (os.cpu_count() or 2) - 1))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def run_replay(
@@ -66,24 +114,34 @@ def run_replay(
     planner name."""
     names = [p.name for p in planners]
     num_steps = sim.resolve_num_steps(scene, sim_config)
-    sink = RerunSink(rec, scene, names, sink_config) if rec is not None else None
+    heatmap_planners = [p.name for p in planners if getattr(p, "has_heatmap", False)]
+    sink = RerunSink(rec, scene, names, sink_config, heatmap_planners) if rec is not None else None
     rasterizer = Rasterizer(scene, raster_config)
     verdicts: dict[str, SceneResult] = {}
-    for planner in planners:
-        if sink is not None:
-            sink.log_text(planner.name, sim_config.start_step, 0.0,
-                          f"replay of {scene.id} with planner {planner.name}: {num_steps} steps")
-        judged = sim.JudgedRun(scene, planner, rasterizer, sim_config, target_config)
-        bar = tqdm(judged, total=num_steps, desc=f"{scene.id} · {planner.name}", unit="step",
-                   disable=not progress, leave=False)
-        last = None
-        for record in bar:
+    done = 0
+    with inference_threads():
+        for planner in planners:
             if sink is not None:
-                sink.log_step(planner.name, record)
-            last = record
-        verdicts[planner.name] = judged.result
-        if sink is not None and last is not None:
-            sink.log_verdict(planner.name, last.t, last.sim_time_s, judged.result)
+                sink.log_text(planner.name, sim_config.start_step, 0.0,
+                              f"replay of {scene.id} with planner {planner.name}: {num_steps} steps")
+            judged = sim.JudgedRun(scene, planner, rasterizer, sim_config, target_config)
+            bar = tqdm(judged, total=num_steps, desc=f"{scene.id} · {planner.name}", unit="step",
+                       disable=not progress, leave=False)
+            last = None
+            try:
+                for record in bar:
+                    if sink is not None:
+                        sink.log_step(planner.name, record)
+                    last = record
+                    done += 1
+            except KeyboardInterrupt:
+                if sink is not None and last is not None:
+                    sink.log_text(planner.name, last.t, last.sim_time_s,
+                                  f"interrupted after step {last.t}: the recording ends here", rr.TextLogLevel.WARN)
+                raise ReplayInterrupted(done) from None
+            verdicts[planner.name] = judged.result
+            if sink is not None and last is not None:
+                sink.log_verdict(planner.name, last.t, last.sim_time_s, judged.result)
     return num_steps, verdicts
 
 
@@ -96,22 +154,37 @@ def record_to_file(
     raster_config: RasterConfig = RasterConfig(),
     progress: bool = True,
     target_config: TargetConfig | None = None,
+    flags: Mapping[str, str] | None = None,
 ) -> ReplayStats:
     """Replay into an .rrd at `path`, written to a temporary file beside it and moved into place
-    only when complete, so a failed run leaves no partial file under `path`."""
+    only when complete, so a failed run leaves no partial file under `path`. An interrupt
+    (KeyboardInterrupt) keeps what was recorded: the file is flushed and moved into place, and
+    ReplayInterrupted carries its stats."""
     partial = path.with_name(path.name + ".partial")
     started = time.perf_counter()
-    rec = new_recording(scene, [p.name for p in planners])
+    rec = new_recording(scene, planners, flags, FILE_BATCHING)
+    finished: tuple[int, dict[str, SceneResult]] | None = None
     try:
         rec.set_sinks(rr.FileSink(str(partial)))
-        steps, verdicts = run_replay(scene, planners, rec, sim_config, sink_config, raster_config, progress,
-                                     target_config)
+        finished = run_replay(scene, planners, rec, sim_config, sink_config, raster_config, progress,
+                              target_config)
         rec.flush()
         rec.disconnect()
         os.replace(partial, path)
+    except KeyboardInterrupt as exc:
+        rec.flush()
+        rec.disconnect()
+        os.replace(partial, path)
+        if isinstance(exc, ReplayInterrupted):
+            steps = exc.steps
+        else:  # while flushing: every step was logged
+            steps = finished[0] * len(planners) if finished is not None else 0
+        raise ReplayInterrupted(steps, ReplayStats(steps=steps, wall_s=time.perf_counter() - started, path=path,
+                                                   size_bytes=path.stat().st_size, verdicts={})) from None
     except BaseException:
         rec.disconnect()
         partial.unlink(missing_ok=True)
         raise
+    steps, verdicts = finished
     return ReplayStats(steps=steps, wall_s=time.perf_counter() - started, path=path,
                        size_bytes=path.stat().st_size, verdicts=verdicts)

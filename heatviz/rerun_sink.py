@@ -9,10 +9,13 @@ Entity layout (one subtree per planner, so planners compare side by side in one 
   <planner>/bev/raster          composite colour image of what the planner saw
   <planner>/bev/channels/<name> every raster channel (with --channels all)
   <planner>/bev/plan, /log_future  2D lines in raster pixels
-  <planner>/bev/heatmap         the predicted heatmap over the raster, /goal, /modes (top-k)
+  <planner>/bev/heatmap         the predicted heatmap as a colour overlay on the raster, /goal, /modes (top-k)
+  <planner>/pred/heatmap        the predicted heatmap's values (16-bit, exact to 2e-5; hover shows them)
   <planner>/gt/difference       predicted minus ground-truth heatmap (blue below, red above)
-  <planner>/gt/heatmap, /positive, /negative, /road_mask, /loss_weight  the ground truth and its
-                                parts (colour-mapped images), /patch (loss region box), /goal, /sigma_px
+  <planner>/gt/heatmap, /positive, /negative, /loss_weight  the ground truth and its parts, as
+                                16-bit values like pred/heatmap; /road_mask, /patch (loss region
+                                box), /goal, /sigma_px
+  compare/heatmap_difference    with several heatmap planners: the first's heatmap minus the second's
   <planner>/metrics/<name>      scalars
   <planner>/events              text log
 Timelines: `frame` (log step index) and `sim_time` (seconds since the closed loop started).
@@ -32,8 +35,8 @@ import rerun.blueprint as rrb
 
 from planner_core.geometry import local_to_world
 from planner_core.metrics import Event, EventLevel
-from planner_core.plan_diagnostics import diagnose
 from planner_core.models.log import log_future_world
+from planner_core.plan_diagnostics import diagnose
 from planner_core.scene import AgentKind, LightState, MapData, Scene
 from planner_core.sim import StepRecord
 
@@ -73,6 +76,21 @@ def _image(image: np.ndarray) -> rr.Image:
     """A raw image: the recording's chunk compression packs these mostly flat rasters as small
     as PNG would, at a fraction of the encoding time."""
     return rr.Image(image)
+
+
+VALUE_SCALE = 65535  # [0, 1] values as uint16: exact to 1 / 131070, half the bytes of float32
+
+
+def _values_image(values: np.ndarray) -> rr.DepthImage:
+    """(H, W) values in [0, 1] as a 16-bit image the viewer colour-maps (viridis) and whose hover
+    shows the value itself (meter = VALUE_SCALE), so scalars can be recomputed from the recording."""
+    quantised = np.round(np.clip(values, 0.0, 1.0) * VALUE_SCALE).astype(np.uint16)
+    return rr.DepthImage(quantised, meter=VALUE_SCALE, colormap="viridis", depth_range=(0.0, 1.0))
+
+
+def decode_values(buffer: np.ndarray) -> np.ndarray:
+    """Inverse of _values_image's quantisation: uint16 -> float32 in [0, 1]."""
+    return np.asarray(buffer, dtype=np.float32) / VALUE_SCALE
 
 
 def _colour_mapped(values: np.ndarray, vmax: float = 1.0) -> np.ndarray:
@@ -212,13 +230,15 @@ HEATMAP_OPACITY = 0.6  # over the raster composite; change it in the viewer's se
 
 
 def log_heatmap(rec: rr.RecordingStream, planner: str, record: StepRecord) -> None:
-    """The predicted heatmap over the raster, the chosen goal, and the top-k alternatives with
-    their scores; with a ground truth, the signed difference predicted minus ground truth."""
+    """The predicted heatmap as an overlay on the raster and as values, the chosen goal, the top-k
+    alternatives with their scores; with a ground truth, the signed difference predicted minus
+    ground truth."""
     plan = record.plan
     if plan.heatmap is None or not np.isfinite(plan.heatmap).all():
         return
     base = f"{planner}/bev/heatmap"
     rec.log(base, rr.Image(_colour_mapped(plan.heatmap), opacity=HEATMAP_OPACITY, draw_order=5.0))
+    rec.log(f"{planner}/pred/heatmap", _values_image(plan.heatmap))
     if plan.goal_px is not None and np.isfinite(plan.goal_px).all():
         row, col = plan.goal_px
         rec.log(f"{base}/goal", rr.Points2D([[col, row]], colors=(255, 255, 255), radii=1.5, draw_order=22.0,
@@ -231,14 +251,23 @@ def log_heatmap(rec: rr.RecordingStream, planner: str, record: StepRecord) -> No
         rec.log(f"{planner}/gt/difference", rr.Image(_diverging(plan.heatmap - record.target.heatmap)))
 
 
+COMPARE_DIFFERENCE = "compare/heatmap_difference"
+
+
+def log_heatmap_difference(rec: rr.RecordingStream, first: np.ndarray, second: np.ndarray) -> None:
+    """The first heatmap planner's heatmap minus the second's at one frame (each in its own ego
+    frame: the two drive their own closed loops)."""
+    rec.log(COMPARE_DIFFERENCE, rr.Image(_diverging(first - second)))
+
+
 def log_target(rec: rr.RecordingStream, planner: str, target) -> None:
     """The ground-truth heatmap and its parts (planner_core.targets.Target) in raster pixels."""
     base = f"{planner}/gt"
-    rec.log(f"{base}/heatmap", _image(_colour_mapped(target.heatmap)))
-    rec.log(f"{base}/positive", _image(_colour_mapped(target.positive)))
-    rec.log(f"{base}/negative", _image(_colour_mapped(target.negative)))
+    rec.log(f"{base}/heatmap", _values_image(target.heatmap))
+    rec.log(f"{base}/positive", _values_image(target.positive))
+    rec.log(f"{base}/negative", _values_image(target.negative))
     rec.log(f"{base}/road_mask", _image(target.road_mask.astype(np.uint8) * 255))
-    rec.log(f"{base}/loss_weight", _image(np.round(target.loss_weight * 255).astype(np.uint8)))
+    rec.log(f"{base}/loss_weight", _values_image(target.loss_weight))
     row0, col0, row1, col1 = target.patch
     rec.log(f"{base}/patch", rr.Boxes2D(mins=[[col0 - 0.5, row0 - 0.5]], sizes=[[col1 - col0, row1 - row0]],
                                         colors=(255, 255, 255), radii=0.3, draw_order=15.0))
@@ -294,39 +323,53 @@ KEY_SCALARS = ("metrics/speed_mps", "metrics/min_agent_distance_m", "metrics/goa
                "metrics/score", "gt/sigma_px")
 
 
-def blueprint(planners: Sequence[str], bev_shape: tuple[int, int], start_pose: tuple[float, float, float]) -> rrb.Blueprint:
-    """One column per planner (its BEV over its events); the 3D world, whose camera rides behind
-    the first planner's ego, over the shared time series."""
+def _bev_bounds(bev_shape: tuple[int, int]) -> rrb.VisualBounds2D:
     height, width = bev_shape
-    columns = [
-        rrb.Vertical(
-            rrb.Spatial2DView(origin=f"{p}/bev", name=f"{p} BEV",
-                              contents=["+ $origin/**", "- $origin/channels/**"],
-                              visual_bounds=rrb.VisualBounds2D(x_range=[-0.5, width - 0.5],
-                                                               y_range=[-0.5, height - 0.5])),
-            rrb.Spatial2DView(origin=f"{p}/gt", name=f"{p} ground truth",
-                              contents=["$origin/heatmap", "$origin/patch", "$origin/goal"],
-                              visual_bounds=rrb.VisualBounds2D(x_range=[-0.5, width - 0.5],
-                                                               y_range=[-0.5, height - 0.5])),
-            rrb.TextLogView(origin=f"{p}/events", name=f"{p} events"),
-            row_shares=[3, 3, 1],
-        )
-        for p in planners
-    ]
+    return rrb.VisualBounds2D(x_range=[-0.5, width - 0.5], y_range=[-0.5, height - 0.5])
+
+
+def _planner_column(planner: str, bev_shape: tuple[int, int]) -> rrb.Vertical:
+    """BEV with the heatmap overlay, plan and goals; below it the ground truth, the predicted
+    values and their difference as tabs; then the events."""
+    bounds = _bev_bounds(bev_shape)
+    return rrb.Vertical(
+        rrb.Spatial2DView(origin=f"{planner}/bev", name=f"{planner} BEV", visual_bounds=bounds,
+                          contents=["+ $origin/**", "- $origin/channels/**"]),
+        rrb.Tabs(
+            rrb.Spatial2DView(origin=f"{planner}/gt", name=f"{planner} ground truth", visual_bounds=bounds,
+                              contents=["$origin/heatmap", "$origin/patch", "$origin/goal"]),
+            rrb.Spatial2DView(origin=f"{planner}/pred", name=f"{planner} predicted", visual_bounds=bounds,
+                              contents=["$origin/heatmap", f"{planner}/bev/heatmap/goal", f"{planner}/bev/heatmap/modes",
+                                        f"{planner}/gt/goal"]),
+            rrb.Spatial2DView(origin=f"{planner}/gt", name=f"{planner} predicted − truth", visual_bounds=bounds,
+                              contents=["$origin/difference", "$origin/goal", f"{planner}/bev/heatmap/goal"]),
+        ),
+        rrb.TextLogView(origin=f"{planner}/events", name=f"{planner} events"),
+        row_shares=[3, 3, 1],
+    )
+
+
+def blueprint(planners: Sequence[str], bev_shape: tuple[int, int], start_pose: tuple[float, float, float],
+              heatmap_pair: tuple[str, str] | None = None) -> rrb.Blueprint:
+    """One column per planner (its BEV over its ground truth over its events); the 3D world, whose
+    camera rides behind the first planner's ego, over the shared time series; with `heatmap_pair`
+    (A, B), an A − B heatmap view."""
     x, y, yaw = start_pose
     behind = np.array([x - 25.0 * np.cos(yaw), y - 25.0 * np.sin(yaw), 18.0])
     ahead = np.array([x + 15.0 * np.cos(yaw), y + 15.0 * np.sin(yaw), 0.0])
     eye = rrb.EyeControls3D(position=behind, look_target=ahead, eye_up=[0, 0, 1],
                             tracking_entity=f"world/{planners[0]}/ego")
+    right = [rrb.Spatial3DView(origin="world", name="world", eye_controls=eye),
+             rrb.TimeSeriesView(origin="/", name="metrics",
+                                contents=[f"{p}/{name}" for p in planners for name in KEY_SCALARS])]
+    shares = [3, 2]
+    if heatmap_pair is not None:
+        a, b = heatmap_pair
+        right.append(rrb.Spatial2DView(origin="compare", name=f"heatmap {a} − {b}", visual_bounds=_bev_bounds(bev_shape),
+                                       contents=["$origin/heatmap_difference"]))
+        shares = [3, 2, 2]
     return rrb.Blueprint(
-        rrb.Horizontal(
-            *columns,
-            rrb.Vertical(
-                rrb.Spatial3DView(origin="world", name="world", eye_controls=eye),
-                rrb.TimeSeriesView(origin="/", name="metrics", contents=[f"{p}/{name}" for p in planners for name in KEY_SCALARS]),
-                row_shares=[3, 2],
-            ),
-        ),
+        rrb.Horizontal(*[_planner_column(p, bev_shape) for p in planners], rrb.Vertical(*right, row_shares=shares)),
         collapse_panels=True,
     )
 
@@ -335,8 +378,13 @@ class RerunSink:
     """Feeds StepRecords of one or more planners on one scene into a Rerun recording stream."""
 
     def __init__(self, rec: rr.RecordingStream, scene: Scene, planners: Sequence[str],
-                 config: SinkConfig = SinkConfig()) -> None:
+                 config: SinkConfig = SinkConfig(), heatmap_planners: Sequence[str] = ()) -> None:
+        """`heatmap_planners`: those of `planners` that predict heatmaps; with two or more, the
+        first two are compared (compare/heatmap_difference)."""
         self.rec, self.scene, self.planners, self.config = rec, scene, tuple(planners), config
+        pair = [p for p in self.planners if p in set(heatmap_planners)][:2]
+        self.heatmap_pair: tuple[str, str] | None = (pair[0], pair[1]) if len(pair) == 2 else None
+        self._first_heatmaps: dict[int, np.ndarray] = {}  # frame -> heatmap of heatmap_pair[0]
         self._logged_frames: set[int] = set()
         self._blueprint_sent = False  # sent with the first step, which fixes the BEV size and start pose
         log_map(rec, scene.map)
@@ -348,7 +396,7 @@ class RerunSink:
         rec = self.rec
         if not self._blueprint_sent:
             shape = record.raster.data.shape[1:] if record.raster is not None else (128, 128)
-            rec.send_blueprint(blueprint(self.planners, shape, record.ego.pose))
+            rec.send_blueprint(blueprint(self.planners, shape, record.ego.pose, self.heatmap_pair))
             self._blueprint_sent = True
         time_at(rec, record.t, record.sim_time_s)
         if record.agents is not None:  # reactive agents: each planner has its own
@@ -365,9 +413,22 @@ class RerunSink:
         if record.target is not None:
             log_target(rec, planner, record.target)
         log_heatmap(rec, planner, record)
+        self._compare_heatmaps(planner, record)
         log_step_scalars(rec, planner, record)
         log_plan_diagnostics(rec, planner, record)
         log_step_events(rec, planner, record.events)
+
+    def _compare_heatmaps(self, planner: str, record: StepRecord) -> None:
+        """Planners run one after the other: keep the first's heatmaps by frame, and log the
+        difference while the second runs."""
+        heatmap = record.plan.heatmap
+        if self.heatmap_pair is None or heatmap is None or not np.isfinite(heatmap).all():
+            return
+        first, second = self.heatmap_pair
+        if planner == first:
+            self._first_heatmaps[record.t] = heatmap.astype(np.float32, copy=True)
+        elif planner == second and record.t in self._first_heatmaps:
+            log_heatmap_difference(self.rec, self._first_heatmaps.pop(record.t), heatmap)
 
     def log_verdict(self, planner: str, frame: int, sim_time_s: float, result) -> None:
         """The scene's verdict (metrics.SceneResult) at the last step: a pass, or each failure

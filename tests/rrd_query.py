@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import rerun.chunk as rrc
 
 
@@ -26,3 +27,43 @@ def read_contents(path: Path) -> RecordingContents:
         timelines.update(chunk.timeline_names)
         rows[entity] = rows.get(entity, 0) + chunk.num_rows
     return RecordingContents(frozenset(entities), frozenset(static), frozenset(timelines), rows)
+
+
+# ChannelDatatype codes of Rerun's ImageFormat, and channel counts of its ColorModel codes
+_DTYPES = {6: np.uint8, 7: np.int8, 8: np.uint16, 9: np.int16, 10: np.uint32, 11: np.int32, 33: np.float16,
+           34: np.float32, 35: np.float64}
+_CHANNELS = {None: 1, 1: 1, 2: 3, 3: 4, 4: 3, 5: 4}
+
+
+def rows_of(path: Path, entity: str, component: str) -> list[tuple[int, object]]:
+    """(frame, value) of every row of `entity` that holds `component` (e.g. "Scalars:scalars"),
+    sorted by frame; static rows have frame -1."""
+    out = []
+    for chunk in rrc.RrdReader(path).stream():
+        if str(chunk.entity_path) != entity:
+            continue
+        batch = chunk.to_record_batch()
+        if component not in batch.schema.names:
+            continue
+        frames = batch.column("frame").to_pylist() if "frame" in batch.schema.names else [-1] * batch.num_rows
+        for frame, value in zip(frames, batch.column(component).to_pylist()):
+            if value is not None:
+                out.append((frame, value))
+    return sorted(out, key=lambda row: row[0])
+
+
+def images_of(path: Path, entity: str, archetype: str = "Image") -> dict[int, np.ndarray]:
+    """frame -> decoded image array (H, W) or (H, W, C) of an Image or DepthImage entity."""
+    buffers = dict(rows_of(path, entity, f"{archetype}:buffer"))
+    formats = dict(rows_of(path, entity, f"{archetype}:format"))
+    images = {}
+    for frame, (buffer,) in buffers.items():
+        (fmt,) = formats[frame]
+        dtype, channels = _DTYPES[fmt["channel_datatype"]], _CHANNELS[fmt["color_model"]]
+        array = np.frombuffer(bytes(buffer), dtype=dtype).reshape(fmt["height"], fmt["width"], channels)
+        images[frame] = array[..., 0] if channels == 1 else array
+    return images
+
+
+def scalars_of(path: Path, entity: str) -> dict[int, float]:
+    return {frame: value[0] for frame, value in rows_of(path, entity, "Scalars:scalars")}

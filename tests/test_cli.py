@@ -67,11 +67,11 @@ def test_default_save_goes_to_recordings_folder(tmp_path):
     proc = heatviz("replay", "slowlead-0002", "--steps", "5", "--channels", "composite", "--no-progress",
                    cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    saved = list((tmp_path / "recordings").glob("slowlead-0002-log-*.rrd"))
+    saved = list((tmp_path / "recordings").glob("slowlead-0002-M2d-*.rrd"))
     assert len(saved) == 1
     contents = read_contents(saved[0])
-    assert "/log/bev/raster" in contents.entities
-    assert not any(e.startswith("/log/bev/channels/") for e in contents.entities)
+    assert "/M2d/bev/raster" in contents.entities and "/M2d/bev/heatmap" in contents.entities  # the default planner
+    assert not any(e.startswith("/M2d/bev/channels/") for e in contents.entities)
 
 
 def test_expert_replay_runs(tmp_path):
@@ -256,7 +256,7 @@ def test_missing_or_damaged_checkpoint_is_one_line_exit_1(tmp_path, monkeypatch,
 
 def test_reactive_replay_logs_the_planners_own_agents(tmp_path):
     out = tmp_path / "reactive.rrd"
-    proc = heatviz("replay", "follow-0003", "--agents", "reactive", "--steps", "10", "--channels", "none",
+    proc = heatviz("replay", "follow-0003", "--planner", "log", "--agents", "reactive", "--steps", "10", "--channels", "none",
                    "--targets", "none", "--save", str(out), "--no-progress", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     contents = read_contents(out)

@@ -1,0 +1,285 @@
+"""What a replay recording holds, read back from the .rrd: entities of every planner, scalars that
+agree with the logged arrays, the A - B heatmap view, properties, events, determinism, interrupts
+and `heatviz view`."""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from handmade import straight_scene
+from rrd_query import images_of, read_contents, rows_of, scalars_of
+
+from heatviz.replay import ReplayInterrupted, record_to_file
+from heatviz.rerun_sink import COMPARE_DIFFERENCE, decode_values
+from planner_core.bev import BevConfig
+from planner_core.models.learned import LearnedPlanner
+from planner_core.models.registry import build_planner
+from planner_core.models.zoo import build_network, default_model_config
+from planner_core.raster import RasterConfig, channel_names
+from planner_core.sim import SimConfig
+from planner_core.sources import load_scene
+from planner_core.targets import target_config
+
+SCENE = "follow-0001"
+STEPS = 12
+RERUN = shutil.which("rerun", path=str(Path(sys.executable).parent)) or "rerun"
+HEATVIZ = shutil.which("heatviz", path=str(Path(sys.executable).parent)) or "heatviz"
+
+
+def untrained_heatmap_planner(model_id: str = "M2c") -> LearnedPlanner:
+    """A second heatmap planner (random weights, fixed seed) to compare against the shipped M2d."""
+    torch.manual_seed(0)
+    channels = channel_names(RasterConfig())
+    return LearnedPlanner(build_network(default_model_config(model_id, len(channels))), model_id, channels)
+
+
+@pytest.fixture(scope="module")
+def compare_recording(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("rec") / "compare.rrd"
+    record_to_file(load_scene(SCENE), [build_planner("M2d"), untrained_heatmap_planner(), build_planner("expert")],
+                   path, SimConfig(num_steps=STEPS), progress=False, target_config=target_config("M2d"),
+                   flags={"compare": "M2d M2c expert"})
+    return path
+
+
+def test_recording_verifies_with_rerun(compare_recording):
+    proc = subprocess.run([RERUN, "rrd", "verify", str(compare_recording)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+
+
+@pytest.mark.parametrize("planner", ["M2d", "M2c"])
+def test_every_entity_of_a_heatmap_planner_is_there_on_both_timelines(compare_recording, planner):
+    contents = read_contents(compare_recording)
+    assert {"frame", "sim_time"} <= contents.timelines
+    per_step = [f"/{planner}/bev/raster", f"/{planner}/bev/heatmap", f"/{planner}/bev/heatmap/goal",
+                f"/{planner}/bev/heatmap/modes", f"/{planner}/bev/plan", f"/{planner}/bev/log_future",
+                f"/{planner}/pred/heatmap", f"/{planner}/gt/heatmap", f"/{planner}/gt/positive",
+                f"/{planner}/gt/negative", f"/{planner}/gt/road_mask", f"/{planner}/gt/loss_weight",
+                f"/{planner}/gt/patch", f"/{planner}/gt/goal", f"/{planner}/gt/difference",
+                f"/world/{planner}/ego", f"/world/{planner}/plan", f"/world/{planner}/log_future"]
+    per_step += [f"/{planner}/bev/channels/{name}" for name in channel_names(RasterConfig())]
+    for entity in per_step:
+        assert entity in contents.entities, entity
+        assert contents.rows_per_entity[entity] >= STEPS, entity
+    for name in ("heatmap_max", "heatmap_entropy_nats", "heatmap_modes", "heatmap_at_logged_goal", "goal_error_m",
+                 "target_loss", "mass_off_road", "mass_on_agents", "last_waypoint_to_goal_m", "speed_mps",
+                 "accel_mps2", "min_agent_distance_m", "inference_ms"):
+        assert f"/{planner}/metrics/{name}" in contents.entities, name
+    assert {"/world/map/drivable_area", "/world/map/lane_boundaries"} <= contents.static_entities
+    assert f"/{planner}/events" in contents.entities
+
+
+def test_images_have_the_raster_shape(compare_recording):
+    shape = BevConfig().shape
+    raster = images_of(compare_recording, "/M2d/bev/raster")
+    heatmap = images_of(compare_recording, "/M2d/pred/heatmap", "DepthImage")
+    assert len(raster) == STEPS and len(heatmap) == STEPS
+    assert all(image.shape == (*shape, 3) and image.dtype == np.uint8 for image in raster.values())
+    assert all(image.shape == shape and image.dtype == np.uint16 for image in heatmap.values())
+    channel = images_of(compare_recording, "/M2d/bev/channels/drivable_area")
+    assert all(image.shape == shape for image in channel.values())
+    assert any(image.any() for image in channel.values())
+
+
+def test_heatmap_scalars_agree_with_the_logged_heatmap(compare_recording):
+    heatmaps = {f: decode_values(h) for f, h in images_of(compare_recording, "/M2d/pred/heatmap", "DepthImage").items()}
+    maxima = scalars_of(compare_recording, "/M2d/metrics/heatmap_max")
+    assert set(maxima) == set(heatmaps)
+    for frame, heatmap in heatmaps.items():
+        assert maxima[frame] == pytest.approx(float(heatmap.max()), abs=1e-4)
+    # the chosen goal is the logged heatmap's argmax within the goal search box
+    goals = dict(rows_of(compare_recording, "/M2d/bev/heatmap/goal", "Points2D:positions"))
+    for frame, ((col, row),) in goals.items():
+        assert heatmaps[frame][round(row), round(col)] == pytest.approx(maxima[frame], abs=1e-4)
+
+
+def test_goal_error_agrees_with_the_logged_goals(compare_recording):
+    pixel_size_m = BevConfig().pixel_size_m
+    chosen = dict(rows_of(compare_recording, "/M2d/bev/heatmap/goal", "Points2D:positions"))
+    logged = dict(rows_of(compare_recording, "/M2d/gt/goal", "Points2D:positions"))
+    errors = scalars_of(compare_recording, "/M2d/metrics/goal_error_m")
+    assert set(errors) == set(chosen) == set(logged)
+    for frame, error in errors.items():
+        pixels = np.hypot(*(np.subtract(chosen[frame][0], logged[frame][0])))
+        # the logged goal's metres are exact, its pixel is rounded: at most half a pixel diagonal apart
+        assert error == pytest.approx(pixels * pixel_size_m, abs=0.5 * np.sqrt(2) * pixel_size_m + 1e-6)
+
+
+def test_ground_truth_parts_are_exact_values(compare_recording):
+    gt = {f: decode_values(h) for f, h in images_of(compare_recording, "/M2d/gt/heatmap", "DepthImage").items()}
+    weights = {f: decode_values(w) for f, w in images_of(compare_recording, "/M2d/gt/loss_weight", "DepthImage").items()}
+    config = target_config("M2d")
+    for frame, heatmap in gt.items():
+        assert heatmap.max() == pytest.approx(1.0, abs=1e-4)  # the kernel peaks at the goal
+        np.testing.assert_allclose(np.unique(np.round(weights[frame], 4)), sorted({config.relaxed_weight, 1.0}),
+                                   atol=1e-4)
+
+
+def test_the_first_two_heatmap_planners_get_an_a_minus_b_view(compare_recording):
+    differences = images_of(compare_recording, f"/{COMPARE_DIFFERENCE}")
+    assert set(differences) == set(images_of(compare_recording, "/M2c/pred/heatmap", "DepthImage"))
+    m2d = images_of(compare_recording, "/M2d/pred/heatmap", "DepthImage")
+    m2c = images_of(compare_recording, "/M2c/pred/heatmap", "DepthImage")
+    for frame, image in differences.items():
+        delta = decode_values(m2d[frame]) - decode_values(m2c[frame])
+        red_above = image[..., 0].astype(int) > image[..., 2].astype(int)
+        assert np.array_equal(red_above[np.abs(delta) > 0.05], (delta > 0)[np.abs(delta) > 0.05])
+
+
+def test_blueprint_and_properties_are_sent(compare_recording):
+    import rerun.chunk as rrc
+
+    reader = rrc.RrdReader(compare_recording)
+    assert len(reader.blueprints()) == 1 and len(reader.recordings()) == 1
+    (props,) = rows_of(compare_recording, "/__properties/heatviz", "scene_id")
+    assert props[1] == [SCENE]
+    (planners,) = rows_of(compare_recording, "/__properties/heatviz", "planners")
+    assert planners[1] == ["M2d", "M2c", "expert"]
+    (checkpoints,) = rows_of(compare_recording, "/__properties/heatviz", "checkpoints")
+    assert checkpoints[1][0].startswith("M2d sha256:") and checkpoints[1][2] == "none"
+    (flags,) = rows_of(compare_recording, "/__properties/heatviz", "flags")
+    assert flags[1] == ["--compare M2d M2c expert"]
+
+
+def test_a_scene_built_to_collide_logs_the_collision_and_the_failing_verdict(tmp_path):
+    scene = straight_scene(agents=[(50.0, 0.0, 0.0, 0.0)])  # a stopped car in the ego's lane
+    path = tmp_path / "crash.rrd"
+    stats = record_to_file(scene, [build_planner("log")], path, SimConfig(num_steps=45), progress=False)
+    assert not stats.verdicts["log"].passed
+    events = rows_of(path, "/log/events", "TextLog:text")
+    levels = dict(rows_of(path, "/log/events", "TextLog:level"))
+    collisions = [(frame, text[0]) for frame, text in events if "collision" in text[0]]
+    assert collisions and collisions[0][0] == 46 and levels[46] == ["ERROR"]
+    assert events[-1][1][0].startswith("FAIL handmade-straight")
+
+
+def _data_only(path: Path, out: Path, planners: list[str]) -> Path:
+    """The recording without its wall-clock measurements (inference time)."""
+    drops = [arg for p in planners for arg in ("--drop-entity", f"/{p}/metrics/inference_ms")]
+    subprocess.run([RERUN, "rrd", "filter", *drops, "-o", str(out), str(path)], check=True, capture_output=True)
+    return out
+
+
+def test_the_same_command_twice_gives_equal_data(tmp_path):
+    paths = []
+    for run in ("a", "b"):
+        path = tmp_path / f"{run}.rrd"
+        proc = subprocess.run([HEATVIZ, "replay", "nudge-0003", "--compare", "M2d", "expert", "--steps", "6",
+                               "--channels", "composite", "--save", str(path), "--viewer", "none", "--no-progress"],
+                              capture_output=True, text=True)
+        assert proc.returncode == 0, proc.stderr
+        paths.append(_data_only(path, tmp_path / f"{run}-data.rrd", ["M2d", "expert"]))
+    same = subprocess.run([RERUN, "rrd", "compare", "--unordered", *map(str, paths)], capture_output=True, text=True)
+    assert same.returncode == 0, same.stdout + same.stderr
+    other = tmp_path / "c.rrd"
+    subprocess.run([HEATVIZ, "replay", "nudge-0003", "--compare", "M2d", "expert", "--steps", "7", "--channels",
+                    "composite", "--save", str(other), "--viewer", "none", "--no-progress"], check=True,
+                   capture_output=True)
+    differs = subprocess.run([RERUN, "rrd", "compare", "--unordered", str(paths[0]),
+                              str(_data_only(other, tmp_path / "c-data.rrd", ["M2d", "expert"]))], capture_output=True)
+    assert differs.returncode != 0  # the comparison can fail
+
+
+def _wait_for_progress(proc: subprocess.Popen, steps: int, timeout_s: float = 180.0) -> str:
+    """Read the progress bar on stderr until it shows `steps` steps done; returns what was read."""
+    seen, deadline = b"", time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        chunk = os.read(proc.stderr.fileno(), 4096)
+        if not chunk:
+            break
+        seen += chunk
+        done = [int(m) for m in re.findall(rb"\| *(\d+)/151", seen)]
+        if done and max(done) >= steps:
+            break
+    return seen.decode(errors="replace")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_an_interrupted_replay_keeps_a_valid_recording_of_the_steps_done(tmp_path, sig):
+    path = tmp_path / "cut.rrd"
+    proc = subprocess.Popen([HEATVIZ, "replay", "intersection-0002", "--compare", "M2d", "expert", "--save",
+                             str(path), "--viewer", "none"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    _wait_for_progress(proc, 10)
+    proc.send_signal(sig)
+    _, rest = proc.communicate(timeout=60)
+    err = rest.decode(errors="replace")
+    assert proc.returncode == 130, err
+    partial = path.with_name(path.name + ".partial")
+    assert path.is_file() and not partial.exists()
+    verify = subprocess.run([RERUN, "rrd", "verify", str(path)], capture_output=True, text=True)
+    assert verify.returncode == 0, verify.stderr
+    message = err.strip().splitlines()[-1]
+    assert message.startswith("heatviz: interrupted after") and str(path) in message
+    steps = int(message.split("interrupted after ")[1].split()[0])
+    assert 10 <= steps < 2 * 151
+    logged = len(images_of(path, "/M2d/bev/raster")) + len(images_of(path, "/expert/bev/raster"))
+    assert steps - 1 <= logged <= steps  # the interrupted step may be cut short
+    last = "/M2d/events" if steps < 151 else "/expert/events"
+    texts = [text[0] for _, text in rows_of(path, last, "TextLog:text")]
+    assert texts[-1].startswith("interrupted after step")
+
+
+def test_record_to_file_raises_replay_interrupted_with_the_file_kept(tmp_path):
+    class Interrupting:
+        name = "stopper"
+
+        def __init__(self):
+            self.inner, self.calls = build_planner("log"), 0
+
+        def reset(self, scene):
+            self.inner.reset(scene)
+
+        def plan(self, obs):
+            self.calls += 1
+            if self.calls == 4:
+                raise KeyboardInterrupt
+            return self.inner.plan(obs)
+
+    path = tmp_path / "stopped.rrd"
+    with pytest.raises(ReplayInterrupted) as caught:
+        record_to_file(load_scene(SCENE), [Interrupting()], path, SimConfig(num_steps=20), progress=False)
+    assert caught.value.steps == 3 and caught.value.stats.path == path
+    assert path.is_file() and caught.value.stats.size_bytes == path.stat().st_size
+    assert len(images_of(path, "/stopper/bev/raster")) == 3
+
+
+def run_view(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    return subprocess.run([HEATVIZ, "view", *args], capture_output=True, text=True, cwd=cwd, env=env, timeout=60)
+
+
+def test_view_headless_says_how_to_open_the_file(compare_recording, tmp_path):
+    proc = run_view(str(compare_recording), cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == f"open it with: rerun {compare_recording}"
+
+
+@pytest.mark.parametrize("make, expected", [
+    (lambda d: d / "missing.rrd", "does not exist"),
+    (lambda d: d, "is not a file"),
+    (lambda d: (d / "notes.rrd").write_text("hello") and d / "notes.rrd", "not a readable Rerun recording"),
+    (lambda d: (d / "empty.rrd").write_bytes(b"") or d / "empty.rrd", "not a readable Rerun recording"),
+])
+def test_view_rejects_what_is_not_a_recording(tmp_path, make, expected):
+    proc = run_view(str(make(tmp_path)), cwd=tmp_path)
+    assert proc.returncode == 1
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and expected in lines[0], proc.stderr
+
+
+def test_view_rejects_a_truncated_recording(compare_recording, tmp_path):
+    cut = tmp_path / "cut.rrd"
+    cut.write_bytes(compare_recording.read_bytes()[: compare_recording.stat().st_size // 2])
+    proc = run_view(str(cut), cwd=tmp_path)
+    assert proc.returncode == 1 and "not a readable Rerun recording" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
