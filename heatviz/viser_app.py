@@ -47,9 +47,9 @@ from planner_core.scene import Scene
 from planner_core.targets import TargetConfig
 
 PLAYBACK_HZ = 10.0  # the log's rate: 1x plays in real time
-PLOT_SCALARS = (  # (label, where it comes from, scale): the plot's few key series
-    ("speed m/s", "speed_mps", "m"), ("min agent distance m", "min_agent_distance_m", "m"),
-    ("goal error m", "goal_error_m", "m"), ("heatmap max", "heatmap_max", "unit"),
+PLOT_SCALARS = (  # (label, field of StepMetrics or PlanDiagnostics): the plot's few key series
+    ("speed m/s", "speed_mps"), ("min agent distance m", "min_agent_distance_m"),
+    ("goal error m", "goal_error_m"), ("heatmap max", "heatmap_max"),
 )
 
 
@@ -111,6 +111,16 @@ def record_runs(scene: Scene, planners: Sequence[Planner], sim_config: sim.SimCo
         diagnostics = tuple(diagnose(r.plan, r.raster, r.target) for r in records)
         runs.append(ModelRun(planner.name, records, diagnostics, judged.result))
     return Recording(scene, tuple(runs), raster_config)
+
+
+def scaled_series(values: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """(T,) values -> the same mapped onto [0, 1] by their finite range (lo, hi), and lo, hi (NaN
+    when none is finite): one plot axis then holds series of different units."""
+    finite = values[np.isfinite(values)]
+    if not len(finite):
+        return np.full(len(values), np.nan), np.nan, np.nan
+    lo, hi = float(finite.min()), float(finite.max())
+    return (values - lo) / (hi - lo if hi > lo else 1.0), lo, hi
 
 
 # --- where it is served -----------------------------------------------------------------------
@@ -220,7 +230,7 @@ class ExploreApp:
         self._playing = threading.Event()
         self._stopping = threading.Event()
         self._player: threading.Thread | None = None
-        self._series = {run.name: {key: run.series(key) for _, key, _ in PLOT_SCALARS} for run in recording.runs}
+        self._series = {run.name: [scaled_series(run.series(key)) for _, key in PLOT_SCALARS] for run in recording.runs}
 
     # lifecycle ------------------------------------------------------------------------------
 
@@ -239,6 +249,9 @@ class ExploreApp:
                                         verbose=False)
         try:
             self.server.scene.set_up_direction("+z")
+            # no shadows and no environment map: they cost software renderers (headless browsers) seconds a frame
+            self.server.scene.configure_default_lights(cast_shadow=False)
+            self.server.scene.configure_environment_map(None)
             with self.server.atomic():
                 self.nodes = SceneNodes(self.server.scene, self.scene, self.origin,
                                         self.recording.raster_config.bev, self.heat_height_m)
@@ -291,8 +304,9 @@ class ExploreApp:
     def planner(self) -> Planner:
         return self.planners[self.model_index]
 
-    def show(self, index: int, model: str | None = None) -> None:
-        """Show step `index` (0-based, into the records) of `model` (default: the current one)."""
+    def show(self, index: int, model: str | None = None, move_slider: bool = True) -> None:
+        """Show step `index` (0-based, into the records) of `model` (default: the current one);
+        `move_slider` False when the slider itself asked (it already shows the step)."""
         if not 0 <= index < self.recording.num_steps:
             raise ExploreError(f"step must be 0-{self.recording.num_steps - 1}, got {index}")
         with self._lock:
@@ -308,18 +322,19 @@ class ExploreApp:
                 self.nodes.show_probe(None, None, None)
                 self.last_probe = None
                 self._show_panel()
-                self._show_plot()
+                self._show_plot(model_changed=model is not None)
                 self._move_camera(self.server.get_clients().values())
                 self.gui.probe.content = self._probe_help()
-            if self.gui.step.value != index:
+            if move_slider and self.gui.step.value != index:
                 self.gui.step.value = index  # its callback finds the step shown and returns
         if not self.current_what_if().is_identity:
             self.what_if()
 
     def _on_step(self, _event) -> None:
-        index = int(self.gui.step.value)
-        if index != self.step_index:
-            self.show(index)
+        with self._lock:  # a fast drag queues many updates: each shows the slider's latest value
+            index = int(self.gui.step.value)
+            if index != self.step_index:
+                self.show(index, move_slider=False)
 
     # GUI ------------------------------------------------------------------------------------
 
@@ -335,9 +350,10 @@ class ExploreApp:
             camera = gui.add_dropdown("camera", [c.value for c in CameraPreset],
                                       initial_value=CameraPreset.TOP.value)
         with gui.add_folder("Over time"):
-            plot = gui.add_uplot(self._plot_data(), self._plot_series(), title="key scalars (line: this step)",
-                                 scales={"x": {"time": False}, "m": {"auto": True}, "unit": {"range": (0.0, 1.0)}},
-                                 axes=({}, {"scale": "m"}, {"scale": "unit", "side": 1}), aspect=1.6)
+            plot = gui.add_uplot(self._plot_data(), self._plot_series(),
+                                 title="key scalars, each over its range (line: this step)",
+                                 scales={"x": {"time": False}, "y": {"auto": False, "range": (0.0, 1.0)}},
+                                 aspect=1.6)
         with gui.add_folder("Step"):
             metrics = gui.add_markdown("")
         with gui.add_folder("Layers", expand_by_default=False):
@@ -399,23 +415,25 @@ class ExploreApp:
     def _plot_series(self) -> tuple[viser.uplot.Series, ...]:
         colours = ("#4e9af1", "#f1a24e", "#e0507a", "#55c27a")
         series = [viser.uplot.Series(label="t s")]
-        series += [viser.uplot.Series(label=label, stroke=c, width=1.5, scale=scale)
-                   for (label, _, scale), c in zip(PLOT_SCALARS, colours)]
-        series.append(viser.uplot.Series(label="now", stroke="#222222", width=2, scale="unit"))
+        for (label, _), (_, lo, hi), colour in zip(PLOT_SCALARS, self._series[self.run.name], colours):
+            span = f"{lo:.3g} to {hi:.3g}" if np.isfinite(lo) else "none"
+            series.append(viser.uplot.Series(label=f"{label} ({span})", stroke=colour, width=1.5, scale="y"))
+        series.append(viser.uplot.Series(label="now", stroke="#222222", width=2, scale="y"))
         return tuple(series)
 
     def _plot_data(self) -> tuple[np.ndarray, ...]:
-        """The series over time with the current step's time repeated once: the repeated pair
-        carries the `now` series from 0 to 1, a vertical line; NaN elsewhere draws nothing."""
+        """The scaled series over time with the current step's time repeated once: the repeated
+        pair carries the `now` series from 0 to 1, a vertical line; NaN elsewhere draws nothing."""
         k = self.step_index
         times = np.array([r.sim_time_s for r in self.run.records])
         index = np.insert(np.arange(len(times)), k + 1, k)
         now = np.full(len(index), np.nan)
         now[k], now[k + 1] = 0.0, 1.0
-        columns = [self._series[self.run.name][key][index] for _, key, _ in PLOT_SCALARS]
-        return (times[index], *columns, now)
+        return (times[index], *(values[index] for values, _, _ in self._series[self.run.name]), now)
 
-    def _show_plot(self) -> None:
+    def _show_plot(self, model_changed: bool = False) -> None:
+        if model_changed:
+            self.gui.plot.series = self._plot_series()
         self.gui.plot.data = self._plot_data()
 
     def _move_camera(self, clients) -> None:

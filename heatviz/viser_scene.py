@@ -346,10 +346,11 @@ class SceneNodes:
         size = (bev.width_px * bev.pixel_size_m, bev.height_px * bev.pixel_size_m)
         for root in ("/bev", "/what_if"):
             self._add(api.add_frame(root, show_axes=False))
-            self._add(api.add_image(f"{root}/raster", blank, *size, format="png", position=bev_image_centre(bev)))
+            self._add(api.add_image(f"{root}/raster", blank, *size, format="png", position=bev_image_centre(bev),
+                                    cast_shadow=False, receive_shadow=False))
         flat = self._glb(np.zeros(bev.shape, np.float32), 0.0)
         for name in ("/bev/heatmap", "/bev/ground_truth", "/what_if/heatmap"):
-            self._add(api.add_glb(name, flat))
+            self._add(api.add_glb(name, flat, cast_shadow=False, receive_shadow=False))
         self._add(api.add_frame("/goals", show_axes=False))
         self._add(api.add_point_cloud("/goals/topk", np.zeros((1, 3), np.float32), TOPK_COLOUR, point_size=0.9,
                                       point_shape="circle", precision="float32"))
