@@ -17,6 +17,7 @@ from benchmarks.raster_bench import measure_raster
 from benchmarks.replay_bench import measure_replay
 from benchmarks.scenes_bench import measure_scene_generation
 from benchmarks.targets_bench import measure_targets
+from benchmarks.viser_bench import measure_viser
 from planner_core.sources import load_scene
 from planner_core.sources.synthetic.suites import suite_ids
 
@@ -40,6 +41,8 @@ def run(quick: bool) -> dict:
     replay_scene = load_scene(suite_ids("paper-50")[0])
     replay = [measure_replay(replay_scene, planner, repeats=max(repeats // 2, 1), num_steps=20 if quick else None)
               for planner in ("log", "expert")]
+    viser = [measure_viser(load_scene(raster_scenes[1]), "M2d", repeats=1 if quick else 3, num_steps=frames,
+                           with_browser=not quick)]
     generation = measure_scene_generation(range(1000, 1002 if quick else 1010))
     return {
         "machine": {"python": platform.python_version(), "platform": platform.platform(),
@@ -50,6 +53,7 @@ def run(quick: bool) -> dict:
         "targets": targets,
         "replay": replay,
         "scene_generation": generation,
+        "viser": viser,
     }
 
 
@@ -73,6 +77,13 @@ def table(results: dict) -> str:
     for r in results["scene_generation"]:
         rows.append((f"scene generation ms, {r['family']} ({r['scenes']} seeds)",
                      f"median {r['median_ms']:.0f}, max {r['max_ms']:.0f}", "report", ""))
+    for r in results["viser"]:
+        browser = (f"with a headless browser: median {r['browser_step_ms_median']:.1f}"
+                   if "browser_step_ms_median" in r else "no browser measured")
+        rows.append((f"viser slider step ms, {r['scene']} · {r['planner']} ({r['steps']} steps)",
+                     f"median {r['step_ms_median']:.1f}, p90 {r['step_ms_p90']:.1f}", "<= 100 ms", browser))
+        rows.append((f"viser served scene memory, {r['steps']} steps", f"+{r['rss_added_bytes'] / 1e6:.0f} MB RSS",
+                     "report", f"record arrays {r['records_array_bytes'] / 1e6:.0f} MB"))
     widths = [max(len(row[i]) for row in rows) for i in range(4)]
     lines = [" | ".join(cell.ljust(w) for cell, w in zip(row, widths)) for row in rows]
     lines.insert(1, "-+-".join("-" * w for w in widths))
