@@ -85,7 +85,7 @@ def _values_image(values: np.ndarray) -> rr.DepthImage:
     """(H, W) values in [0, 1] as a 16-bit image the viewer colour-maps (viridis) and whose hover
     shows the value itself (meter = VALUE_SCALE), so scalars can be recomputed from the recording."""
     quantised = np.round(np.clip(values, 0.0, 1.0) * VALUE_SCALE).astype(np.uint16)
-    return rr.DepthImage(quantised, meter=VALUE_SCALE, colormap="viridis", depth_range=(0.0, 1.0))
+    return rr.DepthImage(quantised, meter=VALUE_SCALE, colormap="viridis", depth_range=(0.0, VALUE_SCALE))  # raw units
 
 
 def decode_values(buffer: np.ndarray) -> np.ndarray:
@@ -98,6 +98,15 @@ def _colour_mapped(values: np.ndarray, vmax: float = 1.0) -> np.ndarray:
     scaled = np.clip(np.asarray(values, dtype=np.float32) / vmax, 0.0, 1.0)
     bgr = cv2.applyColorMap(np.round(scaled * 255).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def _overlay(values: np.ndarray) -> np.ndarray:
+    """(H, W) values in [0, 1] -> (H, W, 4) uint8 RGBA: viridis colour, alpha the squared value, so
+    the raster shows through where the heatmap is cold and the modes stand out."""
+    alpha = np.round(np.clip(values, 0.0, 1.0) ** 2 * 255).astype(np.uint8)
+    rgba = np.concatenate([_colour_mapped(values), alpha[..., None]], -1)
+    rgba[alpha == 0] = 0  # one value for every fully transparent pixel: compresses to nothing
+    return rgba
 
 
 def _diverging(values: np.ndarray) -> np.ndarray:
@@ -226,7 +235,7 @@ def log_bev(rec: rr.RecordingStream, planner: str, record: StepRecord, mode: Cha
             rec.log(f"{planner}/bev/channels/{name}", _image(channel))
 
 
-HEATMAP_OPACITY = 0.6  # over the raster composite; change it in the viewer's selection panel
+HEATMAP_OPACITY = 0.8  # on top of the alpha ramp; change it in the viewer's selection panel
 
 
 def log_heatmap(rec: rr.RecordingStream, planner: str, record: StepRecord) -> None:
@@ -237,7 +246,7 @@ def log_heatmap(rec: rr.RecordingStream, planner: str, record: StepRecord) -> No
     if plan.heatmap is None or not np.isfinite(plan.heatmap).all():
         return
     base = f"{planner}/bev/heatmap"
-    rec.log(base, rr.Image(_colour_mapped(plan.heatmap), opacity=HEATMAP_OPACITY, draw_order=5.0))
+    rec.log(base, rr.Image(_overlay(plan.heatmap), opacity=HEATMAP_OPACITY, draw_order=5.0))
     rec.log(f"{planner}/pred/heatmap", _values_image(plan.heatmap))
     if plan.goal_px is not None and np.isfinite(plan.goal_px).all():
         row, col = plan.goal_px
