@@ -350,7 +350,7 @@ def test_headless_chromium_loads_the_page_scrubs_and_renders(app, tmp_path):
         assert slider.get_attribute("aria-valuenow") == str(app.step_index)
         shot = tmp_path / "viser_explore.png"
         browser.save_screenshot(str(shot))  # the first capture waits for the software renderer to catch up
-        time.sleep(1.0)
+        time.sleep(2.5)  # textures and meshes decode asynchronously in the page
         browser.save_screenshot(str(shot))
     finally:
         browser.quit()
