@@ -15,6 +15,7 @@ import dataclasses
 import enum
 import hashlib
 import json
+import math
 import os
 import subprocess
 import types
@@ -22,15 +23,23 @@ import typing
 from dataclasses import dataclass
 from pathlib import Path
 
-
-from planner_core.models.zoo import MODEL_IDS, ModelConfig, ModelKind, Network, build_network, kind_of_config, \
-    model_kind, CONFIG_TYPES
+from planner_core.models.zoo import (
+    CONFIG_TYPES,
+    MODEL_IDS,
+    ModelConfig,
+    ModelKind,
+    Network,
+    build_network,
+    kind_of_config,
+    model_kind,
+)
 from planner_core.raster import RasterConfig
 from planner_core.samples import AugmentConfig
 
 FORMAT = "heatviz-checkpoint/1"
 WEIGHTS_SUFFIX = ".safetensors"
 SIDECAR_SUFFIX = ".json"
+MAX_SIDECAR_BYTES = 1 << 20  # a sidecar is a few kB; anything far larger is not one (and is not parsed)
 
 
 class CheckpointError(ValueError):
@@ -59,6 +68,18 @@ class TrainingRecord:
     wall_time_s: float
     samples_per_s: float
     augmentation: AugmentConfig
+    interrupted: bool = False  # stopped by Ctrl-C / SIGTERM after `steps` steps, before the planned end
+
+    def __post_init__(self) -> None:
+        counts = {name: getattr(self, name) for name in ("num_train_samples", "num_val_samples", "steps", "epochs")}
+        low = [name for name, value in counts.items() if value < 0]
+        if low:
+            raise CheckpointError(f"training.{low[0]} must be >= 0, got {counts[low[0]]}")
+        for name in ("step_stride", "batch_size", "world_size"):
+            if getattr(self, name) < 1:
+                raise CheckpointError(f"training.{name} must be >= 1, got {getattr(self, name)}")
+        if not self.lr > 0 or self.wall_time_s < 0 or self.samples_per_s < 0:
+            raise CheckpointError("training.lr must be > 0 and its wall time and rate >= 0")
 
 
 @dataclass(frozen=True)
@@ -148,12 +169,13 @@ def from_json_value(hint, value, where: str):
         fields = {f.name: f for f in dataclasses.fields(hint)}
         hints = typing.get_type_hints(hint)
         unknown = sorted(set(value) - set(fields))
-        missing = sorted(set(fields) - set(value))
+        missing = sorted(set(fields) - set(value) - {name for name, f in fields.items() if _has_default(f)})
         if unknown:
             raise _SchemaError(f"{where}: unknown key {unknown[0]!r}")
         if missing:
             raise _SchemaError(f"{where}: missing key {missing[0]!r}")
-        kwargs = {name: from_json_value(hints[name], value[name], f"{where}.{name}") for name in fields}
+        kwargs = {name: from_json_value(hints[name], value[name], f"{where}.{name}") for name in fields
+                  if name in value}
         try:
             return hint(**kwargs)
         except (ValueError, TypeError) as e:
@@ -183,12 +205,19 @@ def from_json_value(hint, value, where: str):
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise _SchemaError(f"{where}: expected a number")
+        if not math.isfinite(value):  # Python's json reads NaN and Infinity; no field may hold them
+            raise _SchemaError(f"{where}: expected a finite number, got {value!r}")
         return float(value)
     if hint is str:
         if not isinstance(value, str):
             raise _SchemaError(f"{where}: expected a string")
         return value
     raise _SchemaError(f"{where}: unsupported type {hint}")
+
+
+def _has_default(f: dataclasses.Field) -> bool:
+    """A field added after the format's first checkpoints: older sidecars may leave it out."""
+    return f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
 
 
 def info_to_json(info: CheckpointInfo) -> dict:
@@ -234,14 +263,15 @@ def code_version() -> str:
         from importlib.metadata import version
 
         text = f"heatviz {version('heatviz')}"
-    except Exception:
+    except Exception:  # noqa: BLE001 - any failure to find the version means "not installed"
         text = "heatviz (not installed)"
     root = Path(__file__).resolve().parents[1]
     try:
-        sha = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
+        sha = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], check=False,
+                             capture_output=True,
                              text=True, timeout=5).stdout.strip()
         dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=5).stdout.strip()
+                               check=False, capture_output=True, text=True, timeout=5).stdout.strip()
         if sha:
             text += f" git {sha}" + ("+dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
@@ -282,8 +312,14 @@ def read_info(weights_path: str | os.PathLike) -> CheckpointInfo:
     for p, what in ((path, "weights file"), (side, "sidecar")):
         if not p.is_file():
             raise CheckpointError(f"checkpoint {p}: {what} not found")
+    size = side.stat().st_size
+    if size > MAX_SIDECAR_BYTES:
+        raise CheckpointError(f"checkpoint {side}: sidecar is {size} bytes, more than a sidecar's "
+                              f"{MAX_SIDECAR_BYTES} at most (not a heatviz sidecar)")
     try:
-        data = json.loads(side.read_text())
+        data = json.loads(side.read_bytes())
+    except RecursionError:
+        raise CheckpointError(f"checkpoint {side}: sidecar is not valid JSON (nested too deeply)") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CheckpointError(f"checkpoint {side}: sidecar is not valid JSON (truncated or edited?): "
                               f"{_one_line(e)}") from None

@@ -4,14 +4,19 @@
 from a perturbed out-of-distribution start, in worker processes, and writes:
 
     <out>/config.json                  the EvalConfig
+    <out>/jobs/<scene>.json            one scene's rows and results with the settings they were
+                                       run under, written as soon as the scene is done
     <out>/scenes/<model>/<variant>/<scene>.json   one SceneResult each (failures with steps)
     <out>/results.csv                  one row per (scene, model, variant)
     <out>/report.md                    Tables I-III beside the paper's figures, wall times,
                                        the failures that dominate per model
 
 Results are sorted and every random draw is seeded by scene id, so they do not depend on the
-number of workers (only the wall times do). `main(argv) -> int` is the command line behind
-`heatviz eval`.
+number of workers (only the wall times do). Ctrl-C or SIGTERM stops a run with the scenes
+already done kept in `jobs/`; `resume=True` (`--resume`) skips the scenes whose job file was
+written under the same settings (scene, suites, models and their checkpoints, OOD, agents,
+steps), so an interrupted run finishes with the results of an uninterrupted one. `main(argv) ->
+int` is the command line behind `heatviz eval`.
 """
 
 from __future__ import annotations
@@ -25,10 +30,10 @@ import json
 import multiprocessing
 import os
 import re
+import shlex
 import sys
 import time
-from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,6 +41,7 @@ import numpy as np
 from tqdm import tqdm
 
 from planner_core import sim
+from planner_core.interrupts import EXIT_INTERRUPTED, ignore_stop_signals, sigterm_raises_keyboard_interrupt
 from planner_core.metrics import SceneResult
 from planner_core.perturb import PerturbConfig, perturb
 from planner_core.scene import Category
@@ -45,6 +51,15 @@ REFERENCE_PLANNERS = ("log", "expert")  # read the scene, need no raster
 
 class EvalError(ValueError):
     """Evaluation settings that cannot run: unknown suite or model, missing checkpoint, no Ray."""
+
+
+class EvalInterrupted(KeyboardInterrupt):
+    """Ctrl-C or SIGTERM during run_evaluation: `done` of `total` scenes have their results in
+    `out_dir`/jobs (those kept from an earlier run included); resume=True finishes the run."""
+
+    def __init__(self, done: int, total: int, out_dir: Path) -> None:
+        super().__init__(f"interrupted after {done} of {total} scenes")
+        self.done, self.total, self.out_dir = done, total, out_dir
 
 
 class Backend(enum.Enum):
@@ -73,6 +88,7 @@ class EvalConfig:
     num_steps: int | None = None
     backend: Backend = Backend.PROCESS
     progress: bool = True
+    resume: bool = False  # skip scenes whose results out_dir/jobs holds under the same settings
 
     def __post_init__(self) -> None:
         from planner_core.models.registry import PLANNERS
@@ -236,28 +252,48 @@ def _check_checkpoints(models: Sequence[str]) -> None:
                         f"train with `heatviz train {missing[0]}`")
 
 
-def _run_jobs(jobs: list[Job], config: EvalConfig) -> list[tuple[Row, dict | None]]:
+Items = list[tuple[Row, dict | None]]
+
+
+def _indexed(numbered: tuple[int, Job]) -> tuple[int, Items]:
+    index, job = numbered
+    return index, evaluate_job(job)
+
+
+def _run_jobs(jobs: list[Job], config: EvalConfig, on_done: Callable[[Job, Items], None] | None = None) -> list[Items]:
+    """Every job's items, in the order of `jobs`; `on_done(job, items)` is called as each job
+    finishes (in the order they finish), so that an interrupted run keeps what it did."""
+    if not jobs:
+        return []
     bar = tqdm(total=len(jobs), desc="eval", unit="scene", disable=not config.progress)
-    results: list[list[tuple[Row, dict | None]]] = []
+    results: dict[int, Items] = {}
+
+    def finished(index: int, items: Items) -> None:
+        results[index] = items
+        if on_done is not None:
+            on_done(jobs[index], items)
+        bar.update()
+
     try:
         if config.backend is Backend.RAY:
-            results = _run_ray(jobs, bar)
+            for index, items in enumerate(_run_ray(jobs, bar)):
+                finished(index, items)
         elif config.workers == 1:
-            for job in jobs:
-                results.append(evaluate_job(job))
-                bar.update()
+            for index, job in enumerate(jobs):
+                finished(index, evaluate_job(job))
         else:
             ctx = multiprocessing.get_context("spawn")  # no inherited torch or BLAS threads
-            with ProcessPoolExecutor(max_workers=config.workers, mp_context=ctx, initializer=_worker_init) as pool:
-                for out in pool.map(evaluate_job, jobs, chunksize=1):
-                    results.append(out)
-                    bar.update()
+            with ctx.Pool(min(config.workers, len(jobs)), initializer=_worker_init) as pool:
+                for index, items in pool.imap_unordered(_indexed, enumerate(jobs), chunksize=1):
+                    finished(index, items)
+            # leaving the block terminates the workers, on Ctrl-C too
     finally:
         bar.close()
-    return [item for out in results for item in out]
+    return [results[i] for i in range(len(jobs))]
 
 
 def _worker_init() -> None:
+    ignore_stop_signals()  # Ctrl-C reaches the whole process group; the parent stops the workers
     try:
         import torch
 
@@ -282,7 +318,6 @@ def _run_ray(jobs: list[Job], bar: tqdm) -> list[list[tuple[Row, dict | None]]]:
         ready, pending = ray.wait(pending, num_returns=1)
         for ref in ready:
             done[ref] = ray.get(ref)
-            bar.update()
     return [done[ref] for ref in refs]
 
 
@@ -313,11 +348,15 @@ def scene_file_stem(scene_id: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.#-]+", "_", scene_id).strip("_")
 
 
+def _write_config(out_dir: Path, config: EvalConfig) -> None:
+    _write_json(out_dir / "config.json", {f.name: (str(v) if isinstance(v, Path) else v.value if isinstance(v, enum.Enum) else v)
+                                          for f in dataclasses.fields(config) for v in [getattr(config, f.name)]})
+
+
 def write_results(out_dir: Path, config: EvalConfig, items: list[tuple[Row, dict | None]], wall_s: float) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     items = sorted(items, key=lambda it: (it[0].model, it[0].variant, it[0].scene_id))
-    _write_json(out_dir / "config.json", {f.name: (str(v) if isinstance(v, Path) else v.value if isinstance(v, enum.Enum) else v)
-                                          for f in dataclasses.fields(config) for v in [getattr(config, f.name)]})
+    _write_config(out_dir, config)
     for row, detail in items:
         if detail is not None:
             _write_json(out_dir / "scenes" / row.model / row.variant / f"{scene_file_stem(row.scene_id)}.json", detail)
@@ -410,12 +449,81 @@ def report(config: EvalConfig, rows: list[Row], wall_s: float) -> str:
     return "\n".join(lines) + "\n"
 
 
+JOBS_DIR = "jobs"
+
+
+def job_settings(job: Job, checkpoints: dict[str, str]) -> dict:
+    """What a job's results depend on, as JSON: the job itself and the digests of its learned
+    models' checkpoints."""
+    settings = {f.name: getattr(job, f.name) for f in dataclasses.fields(Job)}
+    settings["agents"] = job.agents.value
+    settings["suites"], settings["models"] = list(job.suites), list(job.models)
+    settings["checkpoints"] = {m: checkpoints[m] for m in job.models if m in checkpoints}
+    return settings
+
+
+def _job_path(out_dir: Path, job: Job) -> Path:
+    return out_dir / JOBS_DIR / f"{scene_file_stem(job.scene_id)}.json"
+
+
+def write_job(out_dir: Path, job: Job, settings: dict, items: Items) -> None:
+    """One finished job: its job file, then its per-scene result files."""
+    _write_json(_job_path(out_dir, job), {"settings": settings, "items": [
+        {"row": dataclasses.asdict(row), "detail": detail} for row, detail in items]})
+    for row, detail in items:
+        if detail is not None:
+            _write_json(out_dir / "scenes" / row.model / row.variant / f"{scene_file_stem(row.scene_id)}.json", detail)
+
+
+def read_job(out_dir: Path, job: Job, settings: dict) -> Items | None:
+    """The items of a job file written under `settings`, or None (no file, other settings, or a
+    file that is not one: the job is then run again)."""
+    path = _job_path(out_dir, job)
+    try:
+        data = json.loads(path.read_text())
+        if data["settings"] != settings:
+            return None
+        fields = {f.name for f in dataclasses.fields(Row)}
+        items = [(Row(**item["row"]), item["detail"]) for item in data["items"] if set(item["row"]) == fields]
+        return items if len(items) == len(data["items"]) else None
+    except (OSError, ValueError, TypeError, KeyError):
+        return None
+
+
+def _checkpoint_digests(models: Sequence[str]) -> dict[str, str]:
+    from planner_core.checkpoint import read_info
+    from planner_core.models.registry import LEARNED_IDS, shipped_weights
+
+    return {m: read_info(shipped_weights(m)).weights_sha256 for m in models if m in LEARNED_IDS}
+
+
 def run_evaluation(config: EvalConfig) -> Path:
-    """Run the evaluation and write the results folder; returns its path."""
+    """Run the evaluation and write the results folder; returns its path. Raises
+    EvalInterrupted on Ctrl-C (or SIGTERM, under `heatviz eval`) with the finished scenes kept."""
     _check_checkpoints(config.models)
+    out_dir = Path(config.out_dir)
     started = time.perf_counter()
-    items = _run_jobs(jobs_of(config), config)
-    return write_results(Path(config.out_dir), config, items, time.perf_counter() - started)
+    jobs = jobs_of(config)
+    digests = _checkpoint_digests(config.models)
+    settings = {job.scene_id: job_settings(job, digests) for job in jobs}
+    kept = {job.scene_id: items for job in jobs if config.resume
+            for items in [read_job(out_dir, job, settings[job.scene_id])] if items is not None}
+    if config.resume and config.progress:
+        print(f"resuming {out_dir}: {len(kept)} of {len(jobs)} scenes already done", file=sys.stderr)
+    _write_config(out_dir, config)
+    todo = [job for job in jobs if job.scene_id not in kept]
+    done: dict[str, Items] = dict(kept)
+
+    def on_done(job: Job, items: Items) -> None:
+        write_job(out_dir, job, settings[job.scene_id], items)
+        done[job.scene_id] = items
+
+    try:
+        _run_jobs(todo, config, on_done)
+    except KeyboardInterrupt:
+        raise EvalInterrupted(len(done), len(jobs), out_dir) from None
+    items = [item for job in jobs for item in done[job.scene_id]]
+    return write_results(out_dir, config, items, time.perf_counter() - started)
 
 
 # --------------------------------------------------------------------------------------------
@@ -436,6 +544,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument("--ood-seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=None, help="closed-loop steps per scene (default: all)")
     p.add_argument("--backend", choices=[b.value for b in Backend], default=Backend.PROCESS.value)
+    p.add_argument("--resume", action="store_true",
+                   help="finish an interrupted run in --out: skip the scenes it already did under the same settings")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -444,16 +554,30 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
     return EvalConfig(models=tuple(args.models), out_dir=args.out, suites=tuple(args.suite),
                       scene_ids=tuple(args.scenes) if args.scenes else None, workers=args.workers,
                       ood=not args.no_ood, ood_seed=args.ood_seed, agents=sim.AgentsMode(args.agents),
-                      num_steps=args.steps, backend=Backend(args.backend), progress=not args.no_progress)
+                      num_steps=args.steps, backend=Backend(args.backend), progress=not args.no_progress,
+                      resume=args.resume)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
+    sigterm_raises_keyboard_interrupt()
+    out_given = any(a == "--out" or a.startswith("--out=") for a in argv)
+    if args.resume and not out_given:
+        print("heatviz eval: error: --resume needs the --out folder of the run to finish", file=sys.stderr)
+        return 2
     try:
         out = run_evaluation(config_from_args(args))
     except ValueError as err:  # EvalError, SceneIdError, SimConfigError, CheckpointError: one line
         print(f"heatviz eval: error: {err}", file=sys.stderr)
         return 2
+    except EvalInterrupted as stop:
+        again = [a for a in argv if a != "--resume"]
+        if not out_given:
+            again += ["--out", str(stop.out_dir)]
+        print(f"heatviz eval: interrupted after {stop.done} of {stop.total} scenes; their results are kept in "
+              f"{stop.out_dir / JOBS_DIR}; finish with: heatviz eval {shlex.join(again)} --resume", file=sys.stderr)
+        return EXIT_INTERRUPTED
     print(f"results in {out} (report.md, results.csv, scenes/)")
     return 0
 

@@ -28,12 +28,27 @@ import torch.distributed as dist
 from torch import nn
 
 from planner_core.checkpoint import FORMAT, CheckpointInfo, TrainingRecord, code_version, save_checkpoint
+from planner_core.interrupts import EXIT_INTERRUPTED, sigterm_raises_keyboard_interrupt, stop_signals_ignored
 from planner_core.losses import heatmap_l2_loss, max_margin_loss, relaxed_hourglass_loss, waypoint_l2_loss
-from planner_core.models.zoo import DEFAULT_WIDTH, MODEL_IDS, ModelKind, Network, build_network, \
-    default_model_config, model_kind
+from planner_core.models.zoo import (
+    DEFAULT_WIDTH,
+    MODEL_IDS,
+    ModelKind,
+    Network,
+    build_network,
+    default_model_config,
+    model_kind,
+)
 from planner_core.raster import RasterConfig, channel_names
-from planner_core.samples import METHOD_AUGMENTATION, NO_AUGMENTATION, AugmentConfig, SampleSet, SampleSpec, \
-    build_samples, scene_refs
+from planner_core.samples import (
+    METHOD_AUGMENTATION,
+    NO_AUGMENTATION,
+    AugmentConfig,
+    SampleSet,
+    SampleSpec,
+    build_samples,
+    scene_refs,
+)
 from planner_core.sources.synthetic.suites import TRAIN_SEEDS
 from planner_core.targets import TARGET_CONFIGS, TargetConfig, TargetLoss, loss_region_of
 
@@ -51,6 +66,16 @@ DEFAULT_AUGMENTATION: dict[str, AugmentConfig] = {
 
 class TrainConfigError(ValueError):
     """Training settings that cannot be run."""
+
+
+class TrainInterrupted(KeyboardInterrupt):
+    """Ctrl-C or SIGTERM during train() after `steps` of `total_steps` optimiser steps; `path` is
+    the checkpoint written with those weights (its sidecar says interrupted), None when nothing
+    was written (stopped before the first step, or not the writing rank)."""
+
+    def __init__(self, steps: int, total_steps: int, path: Path | None) -> None:
+        super().__init__(f"interrupted after {steps} of {total_steps} steps")
+        self.steps, self.total_steps, self.path = steps, total_steps, path
 
 
 @dataclass(frozen=True)
@@ -158,7 +183,7 @@ class Objective:
     waypoint_weight: float
 
     @classmethod
-    def of(cls, model_id: str, raster: RasterConfig, waypoint_weight: float) -> "Objective":
+    def of(cls, model_id: str, raster: RasterConfig, waypoint_weight: float) -> Objective:
         kind = model_kind(model_id)
         target = TARGET_CONFIGS[model_id] if kind is ModelKind.HEATMAP else None
         region = None if target is None else torch.from_numpy(loss_region_of(target, raster.bev)[1])
@@ -288,41 +313,57 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
         total_steps = min(total_steps, config.max_steps)
     epochs = math.ceil(total_steps / steps_per_epoch)
     bar = tqdm(total=total_steps, desc=f"training {model_id}", unit="step", disable=not show)
-    step, start = 0, time.perf_counter()
-    for epoch in range(epochs):
-        model.train()
-        order = epoch_indices(train_set, augment.turn_balance, config.seed, epoch, d.rank, d.world)
-        for k in range(steps_per_epoch):
-            if step >= total_steps:
-                break
-            batch = make_batch(train_set, order[k * config.batch_size:(k + 1) * config.batch_size], device)
-            loss, parts = objective.loss(model, batch)
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            optimiser.step()
-            step += 1
-            bar.update()
-            bar.set_postfix(epoch=epoch, loss=f"{float(loss.detach()):.4g}", **{k: f"{v:.3g}" for k, v in parts.items()})
-        if d.is_main and val_set is not None and show:
-            bar.write(f"epoch {epoch}: validation loss {validation_loss(network, objective, val_set, device):.4g}")
+    step, epoch, start = 0, 0, time.perf_counter()
+    stopped = False  # Ctrl-C or SIGTERM: keep the weights of the last finished step
+    try:
+        for epoch in range(epochs):
+            model.train()
+            order = epoch_indices(train_set, augment.turn_balance, config.seed, epoch, d.rank, d.world)
+            for k in range(steps_per_epoch):
+                if step >= total_steps:
+                    break
+                batch = make_batch(train_set, order[k * config.batch_size:(k + 1) * config.batch_size], device)
+                loss, parts = objective.loss(model, batch)
+                optimiser.zero_grad(set_to_none=True)
+                loss.backward()
+                optimiser.step()
+                step += 1
+                bar.update()
+                bar.set_postfix(epoch=epoch, loss=f"{float(loss.detach()):.4g}",
+                                **{k: f"{v:.3g}" for k, v in parts.items()})
+            if d.is_main and val_set is not None and show:
+                bar.write(f"epoch {epoch}: validation loss {validation_loss(network, objective, val_set, device):.4g}")
+    except KeyboardInterrupt:
+        stopped = True
     bar.close()
     wall = time.perf_counter() - start
     path = config.weights_path(model_id)
     if d.is_main:
-        figures = openloop_figures(network, val_set, device=device) if val_set is not None else None
+        figures = None
+        if not stopped and val_set is not None:
+            try:
+                figures = openloop_figures(network, val_set, device=device)
+            except KeyboardInterrupt:
+                stopped = True
+        if stopped and step == 0:
+            raise TrainInterrupted(0, total_steps, None)
         info = CheckpointInfo(
             format=FORMAT, model_id=model_id, model_kind=objective.kind, architecture=network.config,
             raster_channels=channel_names(config.raster), raster_config=config.raster,
             training=TrainingRecord(
                 train_seeds=tuple(r.seed for r in train_refs), val_seeds=tuple(r.seed for r in val_refs),
                 num_train_samples=len(train_set), num_val_samples=0 if val_set is None else len(val_set),
-                step_stride=config.step_stride, steps=step, epochs=epochs, batch_size=config.batch_size, lr=config.lr,
-                world_size=d.world, wall_time_s=round(wall, 2),
+                step_stride=config.step_stride, steps=step, epochs=epoch + 1 if step else 0,
+                batch_size=config.batch_size, lr=config.lr, world_size=d.world, wall_time_s=round(wall, 2),
                 samples_per_s=round(step * config.batch_size * d.world / max(wall, 1e-9), 2), augmentation=augment,
+                interrupted=stopped,
             ),
             validation=figures, code_version=code_version(), weights_sha256="", weights_bytes=0,
         )
-        save_checkpoint(path, network.cpu(), info)
+        with stop_signals_ignored():  # a second Ctrl-C must not leave half a checkpoint
+            save_checkpoint(path, network.cpu(), info)
+    if stopped:  # the other ranks were interrupted too: no barrier to wait at
+        raise TrainInterrupted(step, total_steps, path if d.is_main else None)
     _barrier(d)
     return path
 
@@ -378,15 +419,28 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 def main(argv: list[str] | None = None) -> int:
     """`heatviz train MODEL_ID [flags]`: trains, prints the checkpoint path and its open-loop
-    figures; returns the exit status (2 with a one-line message on bad settings)."""
+    figures; returns the exit status (2 with a one-line message on bad settings; 130 on Ctrl-C or
+    SIGTERM, with the weights of the last step written, marked interrupted)."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    sigterm_raises_keyboard_interrupt()
     try:
         config = config_from_args(args)
         path = train(args.model_id, config)
     except (TrainConfigError, ValueError) as e:
         print(f"heatviz train: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as stop:
+        if isinstance(stop, TrainInterrupted) and stop.path is not None:
+            print(f"heatviz train: interrupted after {stop.steps} of {stop.total_steps} steps; wrote {stop.path} "
+                  f"(its sidecar says interrupted, {stop.steps} steps)", file=sys.stderr)
+        elif int(os.environ.get("RANK", "0")) == 0:
+            steps = stop.steps if isinstance(stop, TrainInterrupted) else 0
+            print(f"heatviz train: interrupted after {steps} steps, before any weights were trained; "
+                  f"no checkpoint written", file=sys.stderr)
+        if dist.is_initialized():
+            dist.destroy_process_group()
+        return EXIT_INTERRUPTED
     if int(os.environ.get("RANK", "0")) == 0:
         from planner_core.checkpoint import read_info
 

@@ -1,0 +1,162 @@
+"""Ctrl-C (SIGINT) and SIGTERM during `heatviz eval` and `heatviz train`, sent to the real
+command: eval keeps the scenes it finished and `--resume` completes the run with the results of
+an uninterrupted one; train writes a loadable checkpoint of its last step, marked interrupted.
+(The replay's interrupts are tested in test_replay_recording.py.)"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from planner_core import evaluate as E
+from planner_core.checkpoint import load_checkpoint, read_info
+
+HEATVIZ = Path(sys.executable).parent / "heatviz"
+SCENES = ("follow-0001", "nudge-0002", "lanechange-0003", "intersection-0004", "slowlead-0005")
+STEPS = "30"
+
+
+def heatviz(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([str(HEATVIZ), *args], check=False, capture_output=True, text=True, timeout=600)
+
+
+def eval_args(out: Path, workers: int = 1) -> list[str]:
+    return ["eval", "--models", "log", "expert", "--scenes", *SCENES, "--workers", str(workers), "--steps", STEPS,
+            "--no-ood", "--out", str(out), "--no-progress"]
+
+
+def wait_for(condition, timeout_s: float = 120.0, what: str = "") -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
+def results_without_times(out: Path) -> list[dict]:
+    with open(out / "results.csv") as f:
+        return [{k: v for k, v in row.items() if k != "wall_s"} for row in csv.DictReader(f)]
+
+
+def report_without_times(out: Path) -> str:
+    """report.md with its wall-time figures (which differ between any two runs) blanked."""
+    text = (out / "report.md").read_text()
+    text = re.sub(r"Total wall time [\d.]+ s", "Total wall time _ s", text)
+    return re.sub(r"^(\| \w+ \| )[\d.]+( \| \d+ \|)$", r"\1_\2", text, flags=re.MULTILINE)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("whole") / "eval"
+    proc = heatviz(*eval_args(out))
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_an_interrupted_eval_keeps_its_scenes_and_resume_gives_the_uninterrupted_report(uninterrupted, tmp_path,
+                                                                                        sig):
+    out = tmp_path / "eval"
+    jobs = out / E.JOBS_DIR
+    proc = subprocess.Popen([str(HEATVIZ), *eval_args(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        wait_for(lambda: jobs.is_dir() and len(list(jobs.glob("*.json"))) >= 2 or proc.poll() is not None,
+                 what="two finished scenes")
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    kept = sorted(p.stem for p in jobs.glob("*.json"))
+    assert 2 <= len(kept) < len(SCENES), kept  # stopped mid-run, with what was done kept
+    line = err.strip().splitlines()[-1]
+    assert line.startswith(f"heatviz eval: interrupted after {len(kept)} of {len(SCENES)} scenes") and "--resume" in line
+    assert not (out / "report.md").exists() and not list(out.rglob("*.partial"))
+    for stem in kept:  # each kept scene's results are whole, for every model
+        data = json.loads((jobs / f"{stem}.json").read_text())
+        assert [item["row"]["model"] for item in data["items"]] == ["log", "expert"]
+        assert all(json.loads((out / "scenes" / m / "nominal" / f"{stem}.json").read_text())["scene_id"] == stem
+                   for m in ("log", "expert"))
+    stamps = {p.name: p.stat().st_mtime_ns for p in jobs.glob("*.json")}
+
+    resumed = heatviz(*eval_args(out), "--resume")
+    assert resumed.returncode == 0, resumed.stderr
+    assert {p.name: p.stat().st_mtime_ns for p in jobs.glob("*.json") if p.name in stamps} == stamps  # not re-run
+    assert len(list(jobs.glob("*.json"))) == len(SCENES)
+    assert results_without_times(out) == results_without_times(uninterrupted)
+    assert report_without_times(out) == report_without_times(uninterrupted)
+    for path in sorted((uninterrupted / "scenes").rglob("*.json")):
+        assert json.loads((out / path.relative_to(uninterrupted)).read_text()) == json.loads(path.read_text())
+
+
+def test_resume_reruns_scenes_done_under_other_settings(uninterrupted, tmp_path, capsys):
+    out = tmp_path / "eval"
+    config = E.EvalConfig(models=("log",), out_dir=out, scene_ids=SCENES[:2], num_steps=20, ood=False, progress=False)
+    E.run_evaluation(config)
+    first = {p.name: p.stat().st_mtime_ns for p in (out / E.JOBS_DIR).glob("*.json")}
+    (out / E.JOBS_DIR / f"{SCENES[1]}.json").write_text('{"settings": ')  # a damaged job file is run again
+    E.run_evaluation(dataclasses.replace(config, resume=True, num_steps=25))  # other steps: both run again
+    again = {p.name: p.stat().st_mtime_ns for p in (out / E.JOBS_DIR).glob("*.json")}
+    assert all(again[name] != stamp for name, stamp in first.items())
+    assert {r["steps"] for r in results_without_times(out)} == {"25"}
+    assert E.main(["--models", "log", "--scenes", SCENES[0], "--resume"]) == 2
+    assert "--resume needs the --out folder" in capsys.readouterr().err
+
+
+def test_eval_results_are_the_same_with_one_or_two_workers(uninterrupted, tmp_path):
+    out = tmp_path / "two"
+    proc = heatviz(*eval_args(out, workers=2))
+    assert proc.returncode == 0, proc.stderr
+    assert results_without_times(out) == results_without_times(uninterrupted)
+    assert report_without_times(out).replace("2 worker(s)", "1 worker(s)") == report_without_times(uninterrupted)
+
+
+def _progress(proc: subprocess.Popen, at_least: int, timeout_s: float = 240.0) -> str:
+    """Read train's progress bar on stderr until it shows `at_least` steps done."""
+    seen, deadline = b"", time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        chunk = os.read(proc.stderr.fileno(), 4096)
+        if not chunk:
+            break
+        seen += chunk
+        done = [int(m) for m in re.findall(rb"\| *(\d+)/50 ", seen)]
+        if done and max(done) >= at_least:
+            break
+    return seen.decode(errors="replace")
+
+
+def test_an_interrupted_training_writes_a_loadable_checkpoint_marked_interrupted(tmp_path):
+    """SIGINT (SIGTERM takes the same path: it raises KeyboardInterrupt, as the eval test shows)."""
+    out = tmp_path / "M2d.safetensors"  # never planner_core/weights/
+    proc = subprocess.Popen([str(HEATVIZ), "train", "M2d", "--train-scenes", "2", "--val-scenes", "1", "--epochs", "50",
+                             "--width", "4", "--no-cache", "--workers", "1", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        seen = _progress(proc, 3)
+        proc.send_signal(signal.SIGINT)
+        _, rest = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    err = seen + rest.decode(errors="replace")
+    assert proc.returncode == 130, err
+    info = read_info(out)
+    assert info.training.interrupted and 3 <= info.training.steps < 50
+    assert info.validation is None  # no open-loop figures for a cut run
+    line = err.strip().splitlines()[-1]
+    assert line == (f"heatviz train: interrupted after {info.training.steps} of 50 steps; wrote {out} "
+                    f"(its sidecar says interrupted, {info.training.steps} steps)")
+    network, loaded = load_checkpoint(out, "M2d")
+    assert loaded == info and network.config.encoder.width == 4
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["M2d.json", "M2d.safetensors"]  # no .tmp left behind
