@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from benchmarks.raster_bench import measure_raster
-from benchmarks.replay_bench import measure_replay
+from benchmarks.replay_bench import measure_recording_sizes, measure_replay
 from benchmarks.scenes_bench import measure_scene_generation
 from benchmarks.targets_bench import measure_targets
 from benchmarks.viser_bench import measure_viser
@@ -40,7 +40,8 @@ def run(quick: bool) -> dict:
                for scene_id in raster_scenes]
     replay_scene = load_scene(suite_ids("paper-50")[0])
     replay = [measure_replay(replay_scene, planner, repeats=max(repeats // 2, 1), num_steps=20 if quick else None)
-              for planner in ("log", "expert")]
+              for planner in ("M2d", "log")]
+    sizes = measure_recording_sizes(replay_scene, "M2d", num_steps=20 if quick else None)
     viser = [measure_viser(load_scene(raster_scenes[1]), "M2d", repeats=1 if quick else 3, num_steps=frames,
                            with_browser=not quick)]
     generation = measure_scene_generation(range(1000, 1002 if quick else 1010))
@@ -52,6 +53,7 @@ def run(quick: bool) -> dict:
         "raster": raster,
         "targets": targets,
         "replay": replay,
+        "recording_sizes": sizes,
         "scene_generation": generation,
         "viser": viser,
     }
@@ -74,6 +76,10 @@ def table(results: dict) -> str:
         rows.append((f"recording size {r['scene']} · {r['planner']}",
                      f"{r['rrd_bytes'] / 1e6:.2f} MB, {r['rrd_bytes_per_step'] / 1e3:.1f} KB/step",
                      "<= 150 KB/step", ""))
+    sizes = results["recording_sizes"]
+    rows.append((f"recording KB/step by --channels, {sizes['scene']} · {sizes['planner']}",
+                 ", ".join(f"{mode} {size / 1e3:.0f}" for mode, size in sizes["rrd_bytes_per_step_by_channels"].items()),
+                 "<= 150 KB at the default (all)", ""))
     for r in results["scene_generation"]:
         rows.append((f"scene generation ms, {r['family']} ({r['scenes']} seeds)",
                      f"median {r['median_ms']:.0f}, max {r['max_ms']:.0f}", "report", ""))

@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 
 from heatviz.replay import record_to_file, run_replay
-from heatviz.rerun_sink import SinkConfig
+from heatviz.rerun_sink import ChannelMode, SinkConfig
 from planner_core import sim
 from planner_core.models.registry import build_planner
 from planner_core.scene import Scene
@@ -55,3 +55,16 @@ def measure_replay(scene: Scene, planner_id: str, repeats: int, num_steps: int |
         "rrd_bytes": statistics.median(sizes),
         "rrd_bytes_per_step": statistics.median(sizes) / steps,
     }
+
+
+def measure_recording_sizes(scene: Scene, planner_id: str, num_steps: int | None = None) -> dict:
+    """Recording bytes per step per planner at each --channels setting (targets M2d)."""
+    config = sim.SimConfig(num_steps=num_steps)
+    steps = sim.resolve_num_steps(scene, config)
+    sizes = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for mode in ChannelMode:
+            stats = record_to_file(scene, [build_planner(planner_id)], Path(tmp) / f"{mode.value}.rrd", config,
+                                   SinkConfig(channels=mode), progress=False, target_config=TARGETS)
+            sizes[mode.value] = stats.size_bytes / steps
+    return {"scene": scene.id, "planner": planner_id, "steps": steps, "rrd_bytes_per_step_by_channels": sizes}
