@@ -36,7 +36,7 @@ import rerun.blueprint as rrb
 from planner_core.geometry import local_to_world
 from planner_core.metrics import Event, EventLevel
 from planner_core.models.log import log_future_world
-from planner_core.plan_diagnostics import diagnose
+from planner_core.plan_diagnostics import diagnose, drawable_heatmap
 from planner_core.scene import AgentKind, LightState, MapData, Scene
 from planner_core.sim import StepRecord
 
@@ -243,21 +243,23 @@ def log_heatmap(rec: rr.RecordingStream, planner: str, record: StepRecord) -> No
     alternatives with their scores; with a ground truth, the signed difference predicted minus
     ground truth."""
     plan = record.plan
-    if plan.heatmap is None or not np.isfinite(plan.heatmap).all():
+    heatmap = drawable_heatmap(plan, record.raster.frame.config.shape if record.raster is not None else None)
+    if heatmap is None:  # none, or a faulty one: the planner-fault event says what was wrong
         return
     base = f"{planner}/bev/heatmap"
-    rec.log(base, rr.Image(_overlay(plan.heatmap), opacity=HEATMAP_OPACITY, draw_order=5.0))
-    rec.log(f"{planner}/pred/heatmap", _values_image(plan.heatmap))
-    if plan.goal_px is not None and np.isfinite(plan.goal_px).all():
+    rec.log(base, rr.Image(_overlay(heatmap), opacity=HEATMAP_OPACITY, draw_order=5.0))
+    rec.log(f"{planner}/pred/heatmap", _values_image(heatmap))
+    if plan.goal_px is not None and np.shape(plan.goal_px) == (2,) and np.isfinite(plan.goal_px).all():
         row, col = plan.goal_px
         rec.log(f"{base}/goal", rr.Points2D([[col, row]], colors=(255, 255, 255), radii=1.5, draw_order=22.0,
-                                            labels=[f"goal {float(plan.heatmap.max()):.2f}"]))
-    if plan.topk_goals_px is not None and len(plan.topk_goals_px):
-        scores = plan.topk_scores if plan.topk_scores is not None else np.full(len(plan.topk_goals_px), np.nan)
-        rec.log(f"{base}/modes", rr.Points2D(np.asarray(plan.topk_goals_px)[:, ::-1], colors=(255, 200, 0),
+                                            labels=[f"goal {float(heatmap.max()):.2f}"]))
+    modes = np.asarray(plan.topk_goals_px if plan.topk_goals_px is not None else np.zeros((0, 2)), np.float64)
+    if modes.ndim == 2 and modes.shape[1] == 2 and len(modes) and np.isfinite(modes).all():
+        scores = plan.topk_scores if plan.topk_scores is not None else np.full(len(modes), np.nan)
+        rec.log(f"{base}/modes", rr.Points2D(modes[:, ::-1], colors=(255, 200, 0),
                                              radii=1.0, draw_order=21.5, labels=[f"{s:.2f}" for s in scores]))
-    if record.target is not None:
-        rec.log(f"{planner}/gt/difference", rr.Image(_diverging(plan.heatmap - record.target.heatmap)))
+    if record.target is not None and record.target.heatmap.shape == heatmap.shape:
+        rec.log(f"{planner}/gt/difference", rr.Image(_diverging(heatmap - record.target.heatmap)))
 
 
 COMPARE_DIFFERENCE = "compare/heatmap_difference"
@@ -430,8 +432,8 @@ class RerunSink:
     def _compare_heatmaps(self, planner: str, record: StepRecord) -> None:
         """Planners run one after the other: keep the first's heatmaps by frame, and log the
         difference while the second runs."""
-        heatmap = record.plan.heatmap
-        if self.heatmap_pair is None or heatmap is None or not np.isfinite(heatmap).all():
+        heatmap = drawable_heatmap(record.plan, record.raster.frame.config.shape if record.raster is not None else None)
+        if self.heatmap_pair is None or heatmap is None:
             return
         first, second = self.heatmap_pair
         if planner == first:

@@ -55,17 +55,33 @@ def count_modes(heatmap: np.ndarray, radius_px: int = MODE_RADIUS_PX) -> int:
     return count - 1  # label 0 is the background
 
 
+def drawable_heatmap(plan: PlanOutput, shape: tuple[int, int] | None = None) -> np.ndarray | None:
+    """The plan's heatmap when it can be shown and measured: (H, W) = `shape` (the raster's, where
+    known) and finite everywhere; None otherwise (no heatmap, or a faulty one, which the
+    simulator records as a planner fault)."""
+    h = plan.heatmap
+    if h is None:
+        return None
+    h = np.asarray(h)
+    if h.ndim != 2 or (shape is not None and h.shape != tuple(shape)) or not np.isfinite(h).all():
+        return None
+    return h
+
+
 def _inside(pixel: np.ndarray, shape: tuple[int, int]) -> tuple[int, int] | None:
-    r, c = int(round(float(pixel[0]))), int(round(float(pixel[1])))
+    r, c = round(float(pixel[0])), round(float(pixel[1]))
     return (r, c) if 0 <= r < shape[0] and 0 <= c < shape[1] else None
 
 
 def diagnose(plan: PlanOutput, raster=None, target=None) -> PlanDiagnostics:
     """Diagnostics of `plan` at one step; `raster` (planner_core.raster.Raster) gives the road
     and the agents, `target` (planner_core.targets.Target) the ground truth."""
-    h = plan.heatmap
-    finite = h is not None and bool(np.isfinite(h).all())
-    goal_m = plan.goal_m if plan.goal_m is not None else None
+    shape = raster.frame.config.shape if raster is not None else None
+    if shape is None and target is not None:
+        shape = target.heatmap.shape
+    h = drawable_heatmap(plan, shape)
+    finite = h is not None
+    goal_m = plan.goal_m if plan.goal_m is not None and np.shape(plan.goal_m) == (2,) else None
     last_to_goal = None
     if goal_m is not None and np.isfinite(plan.waypoints).all():
         last_to_goal = float(np.hypot(*(plan.waypoints[-1, :2] - goal_m)))

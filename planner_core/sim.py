@@ -137,13 +137,33 @@ class StepRecord:
 # --------------------------------------------------------------------------------------------
 
 
-def plan_fault(plan: PlanOutput) -> str | None:
-    """Why a plan cannot be followed (non-finite waypoints or speeds), or None."""
+def plan_fault(plan: PlanOutput, heatmap_shape: tuple[int, int] | None = None) -> str | None:
+    """Why a plan cannot be followed, or None: non-finite waypoints or speeds, speeds that are not
+    one per waypoint, a non-finite goal, or a heatmap that is not finite or not (H, W) =
+    `heatmap_shape` (the raster's, where known). A broken heatmap or goal makes the waypoints
+    conditioned on it untrustworthy too, so every such plan is a planner fault (the ego brakes)."""
     if not np.isfinite(plan.waypoints).all():
         bad = int((~np.isfinite(plan.waypoints).all(-1)).sum())
         return f"plan has {bad} non-finite waypoints (NaN or inf); the ego brakes"
-    if plan.speeds is not None and not np.isfinite(plan.speeds).all():
-        return "plan has non-finite speeds (NaN or inf); the ego brakes"
+    if plan.speeds is not None:
+        speeds = np.asarray(plan.speeds)
+        if speeds.shape != (NUM_WAYPOINTS,):
+            return f"plan has speeds of shape {speeds.shape}, expected ({NUM_WAYPOINTS},); the ego brakes"
+        if not np.isfinite(speeds).all():
+            return "plan has non-finite speeds (NaN or inf); the ego brakes"
+    for name in ("goal_m", "goal_px"):
+        goal = getattr(plan, name)
+        if goal is not None and not (np.shape(goal) == (2,) and np.isfinite(goal).all()):
+            return f"plan's {name} is {np.asarray(goal).tolist()!r}, not 2 finite numbers; the ego brakes"
+    if plan.heatmap is not None:
+        heatmap = np.asarray(plan.heatmap)
+        expected = heatmap_shape if heatmap_shape is not None else heatmap.shape[:2]
+        if heatmap.ndim != 2 or heatmap.shape != tuple(expected):
+            return (f"plan's heatmap has shape {heatmap.shape}, expected {tuple(expected)} (the raster's); "
+                    f"the ego brakes")
+        finite = np.isfinite(heatmap)
+        if not finite.all():
+            return f"plan's heatmap has {int((~finite).sum())} non-finite pixels (NaN or inf); the ego brakes"
     return None
 
 
@@ -439,7 +459,7 @@ def run(
         fault = None
         try:
             plan = planner.plan(Observation(scene=seen, t=t, ego=ego, raster=raster))
-            fault = plan_fault(plan)
+            fault = plan_fault(plan, raster.frame.config.shape if raster is not None else None)
         except Exception as err:
             if not config.catch_planner_errors:
                 raise
