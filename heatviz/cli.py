@@ -81,6 +81,13 @@ def build_parser() -> argparse.ArgumentParser:
     p_replay.add_argument("--viewer", choices=["auto", "native", "web", "none"], default="auto",
                           help="open a viewer when done: auto opens the native viewer when a display exists")
     p_replay.add_argument("--web-port", type=port_number, default=9090, help="port of the web viewer (--viewer web)")
+    p_replay.add_argument("--viser", action="store_true",
+                          help="after the recording, serve the same closed loop as a viser 3D scene "
+                               "(as `heatviz explore`; --viser-port, --host)")
+    p_replay.add_argument("--viser-port", type=port_number, default=8080,
+                          help="port of the viser scene (default 8080; the next free one when taken)")
+    p_replay.add_argument("--host", default=None,
+                          help="address the viser scene serves on (default 127.0.0.1, this machine only)")
     p_replay.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
     p_view = sub.add_parser("view", help="open a saved recording (.rrd) in the Rerun viewer")
@@ -335,6 +342,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     if args.viewer == "web" and not _port_free(args.web_port):  # before the replay, not after it
         raise CliError(f"port {args.web_port} on 127.0.0.1 is in use; pass a free one with --web-port (1-65535)")
+    serve = _viser_serve_config(args.host, args.viser_port) if args.viser else None
     sink_config = SinkConfig(channels=ChannelMode(args.channels))
     targets = None if args.targets == "none" else target_config(args.targets)
     path = _resolve_save_path(args, scene.id, names)
@@ -347,7 +355,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
               f"{time.perf_counter() - started:.1f} s (nothing saved)")
         for name in names:
             print(f"{name}: {verdict_line(verdicts[name])}")
-        return 0
+        return _serve_viser(scene, planners, serve, sim_config, targets, progress) if serve else 0
     flags = {"planner" if not args.compare else "compare": " ".join(names), "steps": str(args.steps or "all"),
              "agents": args.agents, "targets": args.targets, "channels": args.channels}
     with tempfile.TemporaryDirectory(prefix="heatviz-") as temp_dir:
@@ -365,7 +373,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         for name in names:
             print(f"{name}: {verdict_line(stats.verdicts[name])}")
         _open_viewer(args.viewer, target, args.web_port, keep_file=path is not None)
-    return 0
+    return _serve_viser(scene, planners, serve, sim_config, targets, progress) if serve else 0
 
 
 def check_recording(path: Path) -> None:
@@ -395,26 +403,28 @@ def cmd_view(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_explore(args: argparse.Namespace) -> int:
-    from heatviz.viser_app import ExploreError, ServeConfig, choose_port, explore, is_loopback
-    from planner_core.targets import target_config
+def _viser_serve_config(host: str | None, port: int):
+    """Where viser serves: loopback unless --host says otherwise (with a warning); checked before
+    any closed loop runs."""
+    from heatviz.viser_app import ExploreError, ServeConfig, choose_port, is_loopback
 
-    try:  # before the replay, not after it
-        serve = ServeConfig(host=args.host or "127.0.0.1", port=args.port, allow_remote=args.host is not None)
+    try:
+        serve = ServeConfig(host=host or "127.0.0.1", port=port, allow_remote=host is not None)
         choose_port(serve.host, serve.port, serve.port_tries)
     except ExploreError as exc:
         raise CliError(str(exc)) from None
     if not is_loopback(serve.host):
         print(f"heatviz: warning: serving on {serve.host}: anyone who can reach this machine can open the scene",
               file=sys.stderr)
-    if len(set(args.models)) != len(args.models):
-        raise CliError(f"--models names a planner twice: {' '.join(args.models)}")
-    planners = _build_planners(args.models)
-    scene = _load_scene(args.scene_id)
-    sim_config = _closed_loop_config(scene, args.steps, args.agents)
-    targets = None if args.targets == "none" else target_config(args.targets)
+    return serve
+
+
+def _serve_viser(scene, planners, serve, sim_config, targets, progress: bool) -> int:
+    """Run the closed loops for the viser scene, serve it until Ctrl-C, then stop listening."""
+    from heatviz.viser_app import ExploreError, explore
+
     try:
-        app = explore(scene, planners, serve, sim_config, targets, progress=not args.no_progress)
+        app = explore(scene, planners, serve, sim_config, targets, progress=progress)
     except ExploreError as exc:
         raise CliError(str(exc)) from None
     try:  # Ctrl-C may come as soon as the address is out
@@ -426,6 +436,19 @@ def cmd_explore(args: argparse.Namespace) -> int:
     finally:
         app.close()
     return 0
+
+
+def cmd_explore(args: argparse.Namespace) -> int:
+    from planner_core.targets import target_config
+
+    serve = _viser_serve_config(args.host, args.port)  # before the replay, not after it
+    if len(set(args.models)) != len(args.models):
+        raise CliError(f"--models names a planner twice: {' '.join(args.models)}")
+    planners = _build_planners(args.models)
+    scene = _load_scene(args.scene_id)
+    sim_config = _closed_loop_config(scene, args.steps, args.agents)
+    targets = None if args.targets == "none" else target_config(args.targets)
+    return _serve_viser(scene, planners, serve, sim_config, targets, progress=not args.no_progress)
 
 
 COMMANDS = {"list": cmd_list, "replay": cmd_replay, "inspect": cmd_inspect, "view": cmd_view, "explore": cmd_explore}

@@ -47,6 +47,7 @@ from planner_core.scene import Scene
 from planner_core.targets import TargetConfig
 
 PLAYBACK_HZ = 10.0  # the log's rate: 1x plays in real time
+SETTLE_S = 0.4  # a step unchanged this long is sent once more (see _resend_when_settled)
 PLOT_SCALARS = (  # (label, field of StepMetrics or PlanDiagnostics): the plot's few key series
     ("speed m/s", "speed_mps"), ("min agent distance m", "min_agent_distance_m"),
     ("goal error m", "goal_error_m"), ("heatmap max", "heatmap_max"),
@@ -230,6 +231,7 @@ class ExploreApp:
         self._playing = threading.Event()
         self._stopping = threading.Event()
         self._player: threading.Thread | None = None
+        self._shown_at: float | None = None  # when the step last changed, until it is sent again settled
         self._series = {run.name: [scaled_series(run.series(key)) for _, key in PLOT_SCALARS] for run in recording.runs}
 
     # lifecycle ------------------------------------------------------------------------------
@@ -315,6 +317,7 @@ class ExploreApp:
                 if model not in names:
                     raise ExploreError(f"no recorded run of {model!r}; recorded: {', '.join(names)}")
                 self.model_index = names.index(model)
+            self._shown_at = time.monotonic() if index != self.step_index else self._shown_at
             self.step_index = index
             view = step_view(self.scene, self.record, self.origin, self.recording.raster_config.bev)
             with self.server.atomic():
@@ -463,6 +466,7 @@ class ExploreApp:
     def _play_loop(self) -> None:
         while not self._stopping.is_set():
             if not self._playing.wait(0.1):
+                self._resend_when_settled()
                 continue
             started = time.perf_counter()
             if self.step_index >= self.recording.num_steps - 1:
@@ -471,6 +475,17 @@ class ExploreApp:
             self.show(self.step_index + 1)
             period = 1.0 / (PLAYBACK_HZ * float(self.gui.speed.value))
             self._stopping.wait(max(period - (time.perf_counter() - started), 0.0))
+
+    def _resend_when_settled(self) -> None:
+        """After a fast drag a browser may finish decoding an older step's texture and mesh last
+        and keep showing them: once the step has stood still for SETTLE_S, send it once more."""
+        with self._lock:
+            if self._shown_at is None or time.monotonic() - self._shown_at < SETTLE_S:
+                return
+            self._shown_at = None
+            view = step_view(self.scene, self.record, self.origin, self.recording.raster_config.bev)
+            with self.server.atomic():
+                self.nodes.show(view)
 
     # probes ---------------------------------------------------------------------------------
 
