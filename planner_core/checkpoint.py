@@ -153,12 +153,13 @@ def from_json_value(hint, value, where: str):
     origin = typing.get_origin(hint)
     if origin in (typing.Union, types.UnionType):
         errors = []
-        for option in typing.get_args(hint):
+        options = [o for o in typing.get_args(hint) if value is None or o is not type(None)]
+        for option in options:
             try:
                 return from_json_value(option, value, where)
             except _SchemaError as e:
                 errors.append(str(e))
-        raise _SchemaError(errors[-1] if len(errors) == 1 else f"{where}: {value!r} fits none of {hint}")
+        raise _SchemaError(errors[0] if len(errors) == 1 else f"{where}: {str(value)[:80]} fits none of {hint}")
     if hint is type(None):
         if value is not None:
             raise _SchemaError(f"{where}: expected null")

@@ -115,7 +115,26 @@ def _open(path: Path):
         present = set(group.array_keys())
     missing = [name for name in ARRAYS if name not in present]
     require(not missing, path, f"the L5Kit arrays {', '.join(ARRAYS)}; missing {', '.join(missing)}")
+    for name in ARRAYS:
+        _check_codecs(group, path / name, name)
     return group
+
+
+# Codecs that only decompress bytes. Any other (numcodecs' Pickle, JSON, MsgPack object codecs)
+# decodes objects, and Pickle runs whatever code a crafted chunk holds: refused before any read.
+SAFE_CODECS = frozenset({"blosc", "zstd", "lz4", "zlib", "gzip", "bz2", "lzma"})
+
+
+def _check_codecs(group, where: Path, name: str) -> None:
+    with reading(where, "the array's metadata (.zarray)"):
+        array = group[name]
+        codecs = ([array.compressor] if array.compressor is not None else []) + list(array.filters or [])
+        ids = [codec.codec_id for codec in codecs]
+        has_objects = array.dtype.hasobject
+    unsafe = [i for i in ids if i not in SAFE_CODECS]
+    require(not unsafe and not has_objects, where,
+            f"plain numeric rows compressed with {', '.join(sorted(SAFE_CODECS))}; got "
+            + (f"codec {unsafe[0]!r}" if unsafe else "an object dtype") + " (refused: it could run code)")
 
 
 def _rows(group, path: Path, name: str, start: int = 0, stop: int | None = None) -> np.ndarray:
