@@ -4,6 +4,9 @@ heatmap planners the distance from the last waypoint to the goal it was given (t
 
 from __future__ import annotations
 
+import time
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 
@@ -54,3 +57,73 @@ def openloop_figures(network: Network, samples: SampleSet, batch_size: int = 32,
         goal_error_mean_m=float(goal_err.mean()), ade_m=float(ade.mean()), fde_m=float(fde.mean()),
         last_to_goal_median_m=float(np.median(last)) if isinstance(network, HeatmapPlanner) else None,
     )
+
+
+# --- the open-loop table of the shipped models: python -m planner_core.evaluate_openloop ----------
+
+HELD_OUT_FIRST_SEED = 9000  # training draws from 1000 on (500 scenes + 30 validation by default)
+
+
+@torch.no_grad()
+def inference_ms(network: Network, samples: SampleSet, repeats: int = 30) -> float:
+    """Median batch-1 CPU time of one inference, after a warm-up."""
+    from planner_core.train import make_batch
+
+    batch = make_batch(samples, np.array([0]), torch.device("cpu"))
+    times = []
+    for i in range(repeats + 3):
+        started = time.perf_counter()
+        predict(network, batch.raster, batch.speed, batch.rotation)
+        if i >= 3:
+            times.append(1e3 * (time.perf_counter() - started))
+    return float(np.median(times))
+
+
+def openloop_table(model_ids: Sequence[str], scenes: int, step_stride: int, first_seed: int = HELD_OUT_FIRST_SEED,
+                   progress: bool = True) -> str:
+    """A Markdown table of every model's parameters, batch-1 inference time and open-loop figures on
+    the same held-out samples (procedural scenes from `first_seed`, one sample every `step_stride`)."""
+    from planner_core.checkpoint import load_checkpoint
+    from planner_core.models.registry import shipped_weights
+    from planner_core.samples import SampleSpec, build_samples, scene_refs
+    from planner_core.targets import TARGET_CONFIGS
+
+    samples = build_samples(scene_refs(first_seed, scenes), SampleSpec(target=TARGET_CONFIGS["M2d"],
+                                                                       step_stride=step_stride), progress=progress)
+    rows = ["| model | parameters | inference ms (batch 1) | goal error median / mean m | ADE m | FDE m "
+            "| last waypoint to goal m |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for model_id in model_ids:
+        network, _ = load_checkpoint(shipped_weights(model_id), model_id)
+        figures = openloop_figures(network, samples)
+        last = "—" if figures.last_to_goal_median_m is None else f"{figures.last_to_goal_median_m:.2f}"
+        params = sum(p.numel() for p in network.parameters())
+        rows.append(f"| {model_id} | {params / 1e6:.2f} M | {inference_ms(network, samples):.1f} "
+                    f"| {figures.goal_error_median_m:.2f} / {figures.goal_error_mean_m:.2f} | {figures.ade_m:.2f} "
+                    f"| {figures.fde_m:.2f} | {last} |")
+    return (f"Open loop on {len(samples)} held-out samples (scenes {first_seed}-{first_seed + scenes - 1}, "
+            f"every {step_stride} steps):\n\n" + "\n".join(rows))
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    from planner_core.models.registry import shipped_weights
+    from planner_core.models.zoo import MODEL_IDS
+
+    parser = argparse.ArgumentParser(prog="python -m planner_core.evaluate_openloop",
+                                     description="open-loop figures of the shipped models on held-out scenes")
+    parser.add_argument("--models", nargs="+", choices=MODEL_IDS, default=None,
+                        help="default: every model with shipped weights")
+    parser.add_argument("--scenes", type=int, default=30, help="held-out procedural scenes (default 30)")
+    parser.add_argument("--step-stride", type=int, default=5, help="one sample every N steps (default 5)")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    models = args.models or [m for m in MODEL_IDS if shipped_weights(m).is_file()]
+    if not models:
+        parser.error("no shipped weights in planner_core/weights; train one with `heatviz train MODEL_ID`")
+    print(openloop_table(models, args.scenes, args.step_stride, progress=not args.no_progress))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -362,3 +362,22 @@ def test_headless_chromium_loads_the_page_scrubs_and_renders(app, tmp_path):
     assert len(colours) > 200 and counts.max() / counts.sum() < 0.8, "the 3D view looks blank"
     ARTIFACTS.mkdir(exist_ok=True)
     shutil.copy(shot, ARTIFACTS / shot.name)
+
+
+# --- real driving logs ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("relative", ["lyft/single_scene.zarr", "av2/sensor/adcf7d18-0510-35b0-a2fa-b4cea13a6d76",
+                                      "av2/forecasting/0a1e6f0a-1817-4a98-b02e-db8c9327d151"])
+def test_real_logs_explore_like_built_in_scenes(relative):
+    from real_data import real_data
+
+    path = real_data(relative)
+    scene_id = f"lyft:{path}" if relative.startswith("lyft") else f"av2:{path}"
+    planners = [build_planner("M2d"), build_planner("log")]
+    recording = record_runs(load_scene(scene_id), planners, sim.SimConfig(num_steps=6), target_config("M2d"))
+    with ExploreApp(recording, planners, ServeConfig(port=free_port())) as app:
+        app.show(5)
+        assert app.record.t == recording.runs[0].records[5].t
+        app.show(2, "log")
+        assert app.run.name == "log" and app.step_index == 2
