@@ -21,6 +21,8 @@ the light columns stay UNKNOWN; the scene's notes say so.
 from __future__ import annotations
 
 import dataclasses
+import math
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -137,27 +139,74 @@ def _check_codecs(group, where: Path, name: str) -> None:
             + (f"codec {unsafe[0]!r}" if unsafe else "an object dtype") + " (refused: it could run code)")
 
 
+MAX_READ_BYTES = 1 << 29  # one read of one array (a scene's rows are a few MB); more is a corrupt header
+
+
 def _rows(group, path: Path, name: str, start: int = 0, stop: int | None = None) -> np.ndarray:
-    """Rows [start, stop) of array `name`, decoded."""
+    """Rows [start, stop) of array `name`, decoded: a 1-D array of structured rows."""
     with reading(path / name, f"rows {start}:{'' if stop is None else stop} of the {name} array"):
         array = group[name]
+        require(len(array.shape) == 1 and array.dtype.names is not None, path / name,
+                f"a 1-D array of structured rows, got shape {array.shape} of {array.dtype}")
         stop = array.shape[0] if stop is None else stop
         require(0 <= start <= stop <= array.shape[0], path / name,
                 f"rows {start}:{stop} within its {array.shape[0]} rows")
-        return array[start:stop]
+        chunk_bytes = math.prod(array.chunks) * array.dtype.itemsize
+        require((stop - start) * array.dtype.itemsize <= MAX_READ_BYTES and chunk_bytes <= MAX_READ_BYTES,
+                path / name, f"rows and chunks of at most {MAX_READ_BYTES >> 20} MiB")
+        _check_blosc_chunks(array, path / name, start, stop)
+        rows = array[start:stop]
+    require(rows.shape == (stop - start,), path / name, f"{stop - start} rows, decoded {rows.shape}")
+    return rows
 
 
-def _fields(rows: np.ndarray, path: Path, names: tuple[str, ...]) -> None:
-    got = rows.dtype.names or ()
-    missing = [n for n in names if n not in got]
-    require(not missing, path, f"fields {', '.join(names)}; missing {', '.join(missing)}")
+BLOSC_HEADER = struct.Struct("<BBBBIII")  # version, codec version, flags, typesize, nbytes, blocksize, cbytes
+
+
+def _check_blosc_chunks(array, where: Path, start: int, stop: int) -> None:
+    """The blosc chunks holding rows [start, stop) have headers that agree with their file sizes
+    and the array's chunk size. c-blosc trusts the header's compressed size and reads past the end
+    of a chunk whose header claims more (a segmentation fault, not an exception): checked first."""
+    if array.compressor is None or array.compressor.codec_id != "blosc" or stop <= start:
+        return
+    rows_per_chunk = array.chunks[0]
+    expected = rows_per_chunk * array.dtype.itemsize
+    for i in range(start // rows_per_chunk, -(-stop // rows_per_chunk)):
+        key = f"{array.path}/{i}" if array.path else str(i)
+        if key not in array.store:
+            continue  # a missing chunk reads as the fill value; the values are checked later
+        data = array.store[key]
+        require(len(data) >= BLOSC_HEADER.size, where / str(i), "a blosc chunk (a 16-byte header at least)")
+        _, _, _, _, nbytes, blocksize, cbytes = BLOSC_HEADER.unpack_from(data)
+        require(cbytes == len(data) and nbytes == expected and 0 < blocksize <= nbytes, where / str(i),
+                f"a blosc chunk of {expected} bytes whose header matches its file of {len(data)} bytes "
+                f"(header: {nbytes} bytes in {cbytes}, blocks of {blocksize})")
+
+
+TEXT = "text"
+
+
+def _fields(rows: np.ndarray, path: Path, spec: dict[str, tuple[int, ...] | str]) -> None:
+    """The rows have each field of `spec`: numbers of that sub-shape, or TEXT (strings)."""
+    got = rows.dtype.fields or {}
+    missing = [n for n in spec if n not in got]
+    require(not missing, path, f"fields {', '.join(spec)}; missing {', '.join(missing)}")
+    for name, shape in spec.items():
+        dtype = got[name][0]
+        if shape == TEXT:
+            require(dtype.kind in "US", path, f"field {name} as text, got {dtype}")
+        else:
+            require(dtype.base.kind in "iuf" and dtype.shape == shape, path,
+                    f"field {name} as numbers of shape {shape}, got {dtype}")
 
 
 def _scenes(group, path: Path) -> np.ndarray:
     scenes = _rows(group, path, "scenes")
-    _fields(scenes, path / "scenes", ("frame_index_interval", "host", "start_time", "end_time"))
+    _fields(scenes, path / "scenes", {"frame_index_interval": (2,), "host": TEXT, "start_time": (), "end_time": ()})
     with reading(path / "frames", "the frames array's metadata"):
-        frames_len = group["frames"].shape[0]
+        shape = group["frames"].shape
+    require(len(shape) == 1 and isinstance(shape[0], int), path / "frames", f"a 1-D array, got shape {shape}")
+    frames_len = shape[0]
     iv = scenes["frame_index_interval"]
     require(bool(((iv[:, 0] >= 0) & (iv[:, 0] < iv[:, 1]) & (iv[:, 1] <= frames_len)).all()), path / "scenes",
             f"frame intervals within the {frames_len} frames")
@@ -180,8 +229,8 @@ def _frames(group, path: Path, index: int) -> tuple[np.ndarray, int]:
     f0, f1 = (int(v) for v in scenes[index]["frame_index_interval"])
     frames = _rows(group, path, "frames", f0, f1)
     where = path / "frames"
-    _fields(frames, where, ("timestamp", "agent_index_interval", "traffic_light_faces_index_interval",
-                            "ego_translation", "ego_rotation"))
+    _fields(frames, where, {"timestamp": (), "agent_index_interval": (2,), "traffic_light_faces_index_interval": (2,),
+                            "ego_translation": (3,), "ego_rotation": (3, 3)})
     check_10hz(frames["timestamp"].astype(np.float64) * 1e-9, where)
     for name in ("agent_index_interval", "traffic_light_faces_index_interval"):
         iv = frames[name]
@@ -197,7 +246,8 @@ def _frames(group, path: Path, index: int) -> tuple[np.ndarray, int]:
 def _labels(group, path: Path) -> tuple[str, ...]:
     with reading(path / ".zattrs", "the store's attributes"):
         labels = tuple(group.attrs.get("labels", LABELS))
-    require(len(labels) == len(LABELS), path / ".zattrs", f"{len(LABELS)} agent labels, got {len(labels)}")
+    require(len(labels) == len(LABELS) and all(isinstance(label, str) for label in labels), path / ".zattrs",
+            f"{len(LABELS)} agent labels as text, got {len(labels)}")
     return labels
 
 
@@ -207,7 +257,8 @@ def _agents(group, path: Path, frames: np.ndarray) -> tuple[AgentRows, np.ndarra
     a0, a1 = int(iv[0, 0]), int(iv[-1, 1])
     rows = _rows(group, path, "agents", a0, a1)
     where = path / "agents"
-    _fields(rows, where, ("centroid", "extent", "yaw", "velocity", "track_id", "label_probabilities"))
+    _fields(rows, where, {"centroid": (2,), "extent": (3,), "yaw": (), "velocity": (2,), "track_id": (),
+                          "label_probabilities": (len(LABELS),)})
     c, e, yaw, vel, probs = (rows[n].astype(np.float64) for n in ("centroid", "extent", "yaw", "velocity",
                                                                    "label_probabilities"))
     require(bool(np.isfinite(c).all() and (np.abs(c) < MAX_COORD_M).all()), where, "finite agent centroids")
@@ -233,7 +284,7 @@ def _faces(group, path: Path, frames: np.ndarray) -> TrafficLightFaces:
     iv = frames["traffic_light_faces_index_interval"]
     rows = _rows(group, path, "traffic_light_faces", int(iv[0, 0]), int(iv[-1, 1]))
     where = path / "traffic_light_faces"
-    _fields(rows, where, ("face_id", "traffic_light_id", "traffic_light_face_status"))
+    _fields(rows, where, {"face_id": TEXT, "traffic_light_id": TEXT, "traffic_light_face_status": (3,)})
     status = rows["traffic_light_face_status"].astype(np.float64)
     require(status.shape[1:] == (3,) and bool(np.isfinite(status).all() and (np.abs(status.sum(1) - 1.0) < 1e-3).all()),
             where, "3 status values (active, inactive, unknown) summing to 1 per face")
