@@ -13,7 +13,8 @@ from planner_core.scene import EgoState
 from planner_core.sources import load_scene
 from planner_core.targets import TARGET_CONFIGS
 
-SHIPPED = ("M2d",)  # grows as the other models are trained (issue 4)
+SHIPPED = ("M0", "M2d")  # grows as the other models are trained (issue 4)
+HEATMAP_MODELS = ("M2a", "M2b", "M2c", "M2d")
 HELD_OUT_FIRST_SEED = 9000  # training used seeds from 1000 on; validation the next 30
 
 
@@ -25,7 +26,7 @@ def test_shipped_files_fit_the_size_budget():
 
 
 @pytest.mark.parametrize("model_id", SHIPPED)
-def test_shipped_planner_loads_and_its_heatmap_lies_in_unit_range(model_id):
+def test_shipped_planner_loads_and_gives_a_plan(model_id):
     info = read_info(WEIGHTS_DIR / f"{model_id}.safetensors")
     assert info.model_id == model_id
     planner = build_planner(model_id)
@@ -34,7 +35,12 @@ def test_shipped_planner_loads_and_its_heatmap_lies_in_unit_range(model_id):
     ego = EgoState.from_log(scene.ego, 60, 10)
     raster = Rasterizer(scene, RasterConfig()).rasterize(60, ego)
     plan = planner.plan(Observation(scene=scene, t=60, ego=ego, raster=raster))
-    assert plan.heatmap.shape == (128, 128) and plan.heatmap.min() >= 0.0 and plan.heatmap.max() <= 1.0
+    if model_id in HEATMAP_MODELS:
+        assert plan.heatmap.shape == (128, 128) and plan.heatmap.min() >= 0.0 and plan.heatmap.max() <= 1.0
+    else:
+        assert plan.heatmap is None
+    if model_id == "M1":
+        assert plan.extras["cost_map"].shape == (128, 128) and np.isfinite(plan.extras["cost_map"]).all()
     assert plan.waypoints.shape == (20, 3) and np.isfinite(plan.waypoints).all()
 
 
@@ -46,3 +52,12 @@ def test_shipped_m2d_finds_the_goal_and_reaches_it_open_loop():
     assert figures.num_samples >= 60
     assert figures.goal_error_median_m < 2.0
     assert figures.last_to_goal_median_m < 1.5
+
+
+@pytest.mark.parametrize("model_id", [m for m in SHIPPED if m not in HEATMAP_MODELS])
+def test_shipped_baselines_follow_the_log_open_loop(model_id):
+    network, _ = load_checkpoint(WEIGHTS_DIR / f"{model_id}.safetensors", model_id)
+    samples = build_samples(scene_refs(HELD_OUT_FIRST_SEED, 5), SampleSpec(target=None, step_stride=10))
+    figures = openloop_figures(network, samples)
+    assert figures.goal_error_median_m < 2.0 and figures.fde_m < 3.0
+    assert figures.last_to_goal_median_m is None
