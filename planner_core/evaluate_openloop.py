@@ -4,6 +4,7 @@ heatmap planners the distance from the last waypoint to the goal it was given (t
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Sequence
 
@@ -62,20 +63,27 @@ def openloop_figures(network: Network, samples: SampleSet, batch_size: int = 32,
 # --- the open-loop table of the shipped models: python -m planner_core.evaluate_openloop ----------
 
 HELD_OUT_FIRST_SEED = 9000  # training draws from 1000 on (500 scenes + 30 validation by default)
+INFERENCE_THREADS = max(1, (os.cpu_count() or 2) - 1)
 
 
 @torch.no_grad()
 def inference_ms(network: Network, samples: SampleSet, repeats: int = 30) -> float:
-    """Median batch-1 CPU time of one inference, after a warm-up."""
+    """Median batch-1 CPU time of one inference, after a warm-up, on all cores but one (as
+    `heatviz replay` runs them: a pool over every core stalls against any other busy thread)."""
     from planner_core.train import make_batch
 
     batch = make_batch(samples, np.array([0]), torch.device("cpu"))
-    times = []
-    for i in range(repeats + 3):
-        started = time.perf_counter()
-        predict(network, batch.raster, batch.speed, batch.rotation)
-        if i >= 3:
-            times.append(1e3 * (time.perf_counter() - started))
+    before = torch.get_num_threads()
+    torch.set_num_threads(INFERENCE_THREADS)
+    try:
+        times = []
+        for i in range(repeats + 3):
+            started = time.perf_counter()
+            predict(network, batch.raster, batch.speed, batch.rotation)
+            if i >= 3:
+                times.append(1e3 * (time.perf_counter() - started))
+    finally:
+        torch.set_num_threads(before)
     return float(np.median(times))
 
 
@@ -100,7 +108,7 @@ def openloop_table(model_ids: Sequence[str], scenes: int, step_stride: int, firs
         rows.append(f"| {model_id} | {params / 1e6:.2f} M | {inference_ms(network, samples):.1f} "
                     f"| {figures.goal_error_median_m:.2f} / {figures.goal_error_mean_m:.2f} | {figures.ade_m:.2f} "
                     f"| {figures.fde_m:.2f} | {last} |")
-    return (f"Open loop on {len(samples)} held-out samples (scenes {first_seed}-{first_seed + scenes - 1}, "
+    return (f"Inference on {INFERENCE_THREADS} thread(s). Open loop on {len(samples)} held-out samples (scenes {first_seed}-{first_seed + scenes - 1}, "
             f"every {step_stride} steps):\n\n" + "\n".join(rows))
 
 
