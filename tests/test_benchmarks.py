@@ -1,27 +1,110 @@
 """The benchmark harness runs (quick mode) and reports well-formed figures; no timing asserted."""
 
 import json
+import os
+import sys
 
-from benchmarks.__main__ import main, table
+import numpy as np
+import pytest
+import torch
+
+from benchmarks.__main__ import main, table, verdict
+from benchmarks.inference_bench import shipped_models
+from benchmarks.lyft_bench import MissingDataError, lyft_scene_id
+from benchmarks.memory_bench import ChildError, run_child
+from benchmarks.train_bench import shipped_width
+from planner_core.models.registry import WEIGHTS_DIR
+
+
+def _weights_state() -> dict:
+    return {p.name: p.stat().st_mtime_ns for p in WEIGHTS_DIR.iterdir()}
 
 
 def test_quick_benchmark_writes_json_and_table(tmp_path, capsys):
     out = tmp_path / "quick.json"
+    weights_before = _weights_state()
     assert main(["--quick", "--out", str(out)]) == 0
+    assert _weights_state() == weights_before  # training wrote its checkpoint elsewhere
     results = json.loads(out.read_text())
     assert results["quick"] is True
-    assert len(results["raster"]) == 2 and len(results["replay"]) == 2
+    assert len(results["load_average"]["start"]) == 3 and len(results["load_average"]["end"]) == 3
+
+    lyft = lyft_scene_id()
+    assert [r["scene"] for r in results["raster"]][2:] == ([lyft] if lyft else [])
+    assert (results["notes"] == []) == (lyft is not None)
     for r in results["raster"]:
         assert r["frames"] == 20 and r["median_ms"] > 0 and r["p90_ms"] >= r["median_ms"]
-        assert r["naive_median_ms"] > 0 and r["ratio_to_naive"] > 0
-    assert [r["scene"] for r in results["targets"]] == [r["scene"] for r in results["raster"]]
+        assert r["naive_median_ms"] > 0 and r["ratio_to_naive"] > 0 and r["agents_per_frame"] > 0
+    if lyft:
+        assert results["raster"][2]["agents_per_frame"] > 50  # the real log is the crowded one
+    assert [r["scene"] for r in results["targets"]] == [r["scene"] for r in results["raster"][:2]]
     assert all(r["median_ms"] > 0 for r in results["targets"])
+
+    assert [r["model"] for r in results["inference"]] == list(shipped_models())
+    for r in results["inference"]:
+        assert r["parameters"] > 0
+        assert r["replay_threads"]["threads"] == max(1, (os.cpu_count() or 2) - 1)
+        assert r["default_threads"]["threads"] == torch.get_num_threads()
+        assert all(r[k]["median_ms"] > 0 for k in ("replay_threads", "default_threads"))
+
     for r in results["replay"]:
-        assert r["steps"] == 20 and r["rrd_bytes"] > 0 and r["logging_overhead_ratio"] > 0
-        assert r["planner"] in ("log", "expert")
+        assert r["steps"] == 10 and r["rrd_bytes"] > 0 and r["logging_overhead_ratio"] > 0
+    assert [r["planner"] for r in results["replay"]] == ["M2d", "log"]
+
+    memory = results["peak_memory"]
+    assert [r["process"] for r in memory] == ["replay, no sink", "eval worker"]
+    assert all(50e6 < r["max_rss_bytes"] < 1e12 and r["wall_s"] > 0 for r in memory)
+
+    training = results["training"]
+    assert training["width"] == shipped_width("M2d") and training["steps"] == 1
+    assert training["samples"] >= training["batch_size"] and training["samples_per_s_median"] > 0
+    evaluation = results["evaluation"]
+    assert evaluation["scenes"] == 2 and evaluation["workers"] == 2 and evaluation["scenes_per_min"] > 0
+
     assert [r["family"] for r in results["scene_generation"]] == ["follow", "lanechange", "intersection", "nudge",
                                                                   "slowlead"]
-    assert all(r["median_ms"] > 0 and r["scenes"] == 2 for r in results["scene_generation"])
+    assert all(r["median_ms"] > 0 and r["scenes"] == 1 for r in results["scene_generation"])
+
     printed = capsys.readouterr().out
-    assert "raster ms/frame" in printed and "recording size" in printed and "target ms/sample" in printed
-    assert table(results).count("\n") >= 6
+    for words in ("raster ms/frame", "recording size", "target ms/sample", "inference ms", "peak RSS",
+                  "samples/s", "scenes/min", "load average"):
+        assert words in printed
+    lines = table(results).splitlines()
+    assert lines[0].startswith("`python -m benchmarks --quick`")
+    header = next(line for line in lines if line.startswith("figure"))
+    assert [cell.strip() for cell in header.split("|")] == ["figure", "measured", "budget", "verdict",
+                                                             "baseline / notes"]
+    raster_rows = [line for line in lines if line.startswith("raster ms/frame")]
+    assert all(line.split("|")[3].strip() in ("ok", "over budget") for line in raster_rows)
+
+
+def test_verdict_marks_figures_against_their_budget():
+    assert verdict(1.9, 2.0) == "ok" and verdict(2.0, 2.0) == "ok" and verdict(2.1, 2.0) == "over budget"
+    assert verdict(15.0, 15.0, at_least=True) == "ok" and verdict(14.0, 15.0, at_least=True) == "over budget"
+
+
+def test_child_peak_memory_is_the_childs_own(tmp_path):
+    ballast = np.ones(64_000_000)  # 512 MB in this process: a child forked from it must not report it
+    small = run_child([sys.executable, "-c", "pass"])
+    large = run_child([sys.executable, "-c", "import numpy as np; a = np.ones(32_000_000); a.sum()"])
+    assert small.max_rss_bytes < ballast.nbytes / 4
+    assert large.max_rss_bytes >= 256e6 > small.max_rss_bytes
+    assert small.wall_s > 0
+
+
+def test_child_failures_are_one_line_errors():
+    with pytest.raises(ChildError, match="exited with 3: no such scene"):
+        run_child([sys.executable, "-c", "import sys; print('no such scene', file=sys.stderr); sys.exit(3)"])
+    with pytest.raises(ChildError, match="ran past 1 s"):
+        run_child([sys.executable, "-c", "import time; time.sleep(30)"], timeout_s=1)
+
+
+def test_missing_lyft_store_is_a_note_or_an_error_when_data_is_required(tmp_path, monkeypatch):
+    monkeypatch.setenv("HEATVIZ_SHARED_DATA", str(tmp_path))
+    monkeypatch.delenv("HEATVIZ_REQUIRE_DATA", raising=False)
+    assert lyft_scene_id() is None
+    monkeypatch.setenv("HEATVIZ_REQUIRE_DATA", "1")
+    with pytest.raises(MissingDataError, match="single_scene.zarr not found and HEATVIZ_REQUIRE_DATA=1"):
+        lyft_scene_id()
+    (tmp_path / "lyft" / "single_scene.zarr").mkdir(parents=True)
+    assert lyft_scene_id() == f"lyft:{tmp_path.resolve() / 'lyft' / 'single_scene.zarr'}#0"
