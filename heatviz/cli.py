@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import os
 import shutil
 import signal
@@ -16,8 +17,11 @@ import urllib.parse
 import warnings
 from pathlib import Path
 
-EXIT_DATA = 1
-EXIT_USAGE = 2
+from planner_core.command_line import EXIT_DATA, EXIT_USAGE
+
+PROBE_BYTES = 4096  # written and synced in the recordings folder before a replay starts
+# Rerun's file writer logs its own failure lines; heatviz reports a failed write as its one line
+RERUN_LOG_FILTER = "warn,re_log_encoding::rrd=off,re_sdk::recording_stream=off"
 
 
 class CliError(Exception):
@@ -50,8 +54,9 @@ def port_number(text: str) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from heatviz.rerun_sink import ChannelMode
+    from planner_core.command_line import OneLineArgumentParser
 
-    parser = argparse.ArgumentParser(
+    parser = OneLineArgumentParser(
         prog="heatviz", description="Visual debugger for target-conditioned neural planners.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -128,13 +133,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _scene_error(exc: Exception) -> CliError:
+    """A scene id naming nothing is a usage error (2); a real log that cannot be read, data (1)."""
+    from planner_core.sources.real_log import LogReadError
+
+    return CliError(str(exc), EXIT_DATA if isinstance(exc, LogReadError) else EXIT_USAGE)
+
+
 def _load_scene(scene_id: str):
     from planner_core.sources import SceneIdError, load_scene
 
     try:
         return load_scene(scene_id)
     except SceneIdError as exc:
-        raise CliError(str(exc)) from None
+        raise _scene_error(exc) from None
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
@@ -173,7 +185,7 @@ def cmd_list(args: argparse.Namespace) -> int:
         try:
             print("\n".join(describe_source(args.source)))
         except SceneIdError as exc:
-            raise CliError(str(exc)) from None
+            raise _scene_error(exc) from None
         return 0
     if args.suite:
         try:
@@ -216,11 +228,14 @@ def _resolve_save_path(args: argparse.Namespace, scene_id: str, planners: list[s
         except OSError as exc:
             raise CliError(f"cannot create {str(folder)!r} ({exc.strerror}); pass --save PATH or --no-save") from None
         path = default_recording_path(folder, scene_id, planners, time.time())
-    try:  # a real write, since permission bits say little to root or on read-only mounts
-        with tempfile.NamedTemporaryFile(dir=folder, prefix=".heatviz-probe-"):
-            pass
+    try:  # a real write, since permission bits say little to root or on read-only mounts; a full disk
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".heatviz-probe-") as probe:  # fails it too
+            probe.write(bytes(PROBE_BYTES))
+            probe.flush()
+            os.fsync(probe.fileno())
     except OSError as exc:
-        raise CliError(f"cannot save to {str(path)!r}: folder {str(folder)!r} is not writable "
+        state = "is full" if exc.errno in (errno.ENOSPC, errno.EDQUOT) else "is not writable"
+        raise CliError(f"cannot save to {str(path)!r}: folder {str(folder)!r} {state} "
                        f"({exc.strerror}); pass --save PATH to a writable place or --no-save") from None
     return path
 
@@ -331,7 +346,7 @@ def _closed_loop_config(scene, steps: int | None, agents: str):
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from heatviz.replay import ReplayInterrupted, record_to_file, run_replay
+    from heatviz.replay import RecordingWriteError, ReplayInterrupted, record_to_file, run_replay
     from heatviz.rerun_sink import ChannelMode, SinkConfig, verdict_line
     from planner_core.targets import target_config
 
@@ -367,6 +382,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
             kept = f"kept the recording of those steps in {path}" if path else "nothing saved (--no-save)"
             print(f"heatviz: interrupted after {exc.steps} steps; {kept}", file=sys.stderr)
             return 130
+        except RecordingWriteError as exc:
+            raise CliError(f"{exc}; free some space or pass --save PATH elsewhere", EXIT_DATA) from None
         where = str(path) if path else "a temporary file"
         print(f"replayed {scene.id} with {', '.join(names)}: {stats.steps} steps in {stats.wall_s:.1f} s, "
               f"saved {stats.size_bytes / 1e6:.2f} MB to {where}")
@@ -465,6 +482,7 @@ def _interrupt_on_sigterm() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    os.environ.setdefault("RUST_LOG", RERUN_LOG_FILTER)  # read when rerun starts its logger
     _interrupt_on_sigterm()
     if argv[:1] == ["train"]:  # argparse cannot pass `--help` and friends through a subcommand
         return cmd_train(argv[1:])

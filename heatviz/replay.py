@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import os
 import re
+import shutil
 import time
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -31,6 +32,11 @@ class ReplayStats:
     path: Path | None
     size_bytes: int
     verdicts: dict[str, SceneResult]
+
+
+class RecordingWriteError(OSError):
+    """The recording could not be written to its file (the disk filled up, a file-size limit, the
+    folder went away); no partial file is left under the recording's path."""
 
 
 class ReplayInterrupted(KeyboardInterrupt):
@@ -145,6 +151,18 @@ def run_replay(
     return num_steps, verdicts
 
 
+def _flush(rec: rr.RecordingStream, path: Path) -> None:
+    """Flush and close the file sink; RecordingWriteError when Rerun's file writer failed (it
+    stops at the first failed write and says so only here)."""
+    try:
+        rec.flush()
+        rec.disconnect()
+    except RuntimeError as exc:
+        free = shutil.disk_usage(path.parent).free if path.parent.is_dir() else 0
+        why = f"the disk is full ({free} bytes free)" if free < (1 << 20) else f"the file writer failed ({exc})"
+        raise RecordingWriteError(f"cannot write the recording {path}: {why}; nothing was saved") from None
+
+
 def record_to_file(
     scene: Scene,
     planners: Sequence[Planner],
@@ -168,12 +186,14 @@ def record_to_file(
         rec.set_sinks(rr.FileSink(str(partial)))
         finished = run_replay(scene, planners, rec, sim_config, sink_config, raster_config, progress,
                               target_config)
-        rec.flush()
-        rec.disconnect()
+        _flush(rec, path)
         os.replace(partial, path)
     except KeyboardInterrupt as exc:
-        rec.flush()
-        rec.disconnect()
+        try:
+            _flush(rec, path)
+        except RecordingWriteError:
+            partial.unlink(missing_ok=True)
+            raise
         os.replace(partial, path)
         if isinstance(exc, ReplayInterrupted):
             steps = exc.steps
@@ -182,7 +202,8 @@ def record_to_file(
         raise ReplayInterrupted(steps, ReplayStats(steps=steps, wall_s=time.perf_counter() - started, path=path,
                                                    size_bytes=path.stat().st_size, verdicts={})) from None
     except BaseException:
-        rec.disconnect()
+        with contextlib.suppress(RuntimeError):  # a failed file writer fails again here
+            rec.disconnect()
         partial.unlink(missing_ok=True)
         raise
     steps, verdicts = finished

@@ -41,6 +41,7 @@ import numpy as np
 from tqdm import tqdm
 
 from planner_core import sim
+from planner_core.command_line import EXIT_DATA, EXIT_USAGE, OneLineArgumentParser
 from planner_core.interrupts import EXIT_INTERRUPTED, ignore_stop_signals, sigterm_raises_keyboard_interrupt
 from planner_core.metrics import SceneResult
 from planner_core.perturb import PerturbConfig, perturb
@@ -533,7 +534,7 @@ def run_evaluation(config: EvalConfig) -> Path:
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     """The `heatviz eval` arguments (pass a subparser to fill it)."""
-    p = parser or argparse.ArgumentParser(prog="heatviz eval", description="closed-loop evaluation over suites")
+    p = parser or OneLineArgumentParser(prog="heatviz eval", description="closed-loop evaluation over suites")
     p.add_argument("--suite", nargs="+", default=["paper-50"], help="suites: paper-50, collision-1000")
     p.add_argument("--models", nargs="+", required=True, help="planner ids, e.g. log expert M0 M2d")
     p.add_argument("--scenes", nargs="+", default=None, help="evaluate only these scene ids")
@@ -565,12 +566,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     out_given = any(a == "--out" or a.startswith("--out=") for a in argv)
     if args.resume and not out_given:
         print("heatviz eval: error: --resume needs the --out folder of the run to finish", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     try:
         out = run_evaluation(config_from_args(args))
     except ValueError as err:  # EvalError, SceneIdError, SimConfigError, CheckpointError: one line
+        from planner_core.checkpoint import CheckpointError
+        from planner_core.sources.real_log import LogReadError
+
         print(f"heatviz eval: error: {err}", file=sys.stderr)
-        return 2
+        return EXIT_DATA if isinstance(err, (CheckpointError, LogReadError)) else EXIT_USAGE
     except EvalInterrupted as stop:
         again = [a for a in argv if a != "--resume"]
         if not out_given:

@@ -28,6 +28,7 @@ import torch.distributed as dist
 from torch import nn
 
 from planner_core.checkpoint import FORMAT, CheckpointInfo, TrainingRecord, code_version, save_checkpoint
+from planner_core.command_line import EXIT_USAGE, OneLineArgumentParser
 from planner_core.interrupts import EXIT_INTERRUPTED, sigterm_raises_keyboard_interrupt, stop_signals_ignored
 from planner_core.losses import heatmap_l2_loss, max_margin_loss, relaxed_hourglass_loss, waypoint_l2_loss
 from planner_core.models.zoo import (
@@ -388,7 +389,7 @@ def validation_loss(network: Network, objective: Objective, samples: SampleSet, 
 
 def build_parser() -> argparse.ArgumentParser:
     defaults = TrainConfig()
-    p = argparse.ArgumentParser(prog="heatviz train", description="Train a learned planner and write its checkpoint.")
+    p = OneLineArgumentParser(prog="heatviz train", description="Train a learned planner and write its checkpoint.")
     p.add_argument("model_id", choices=MODEL_IDS, help="the model to train")
     p.add_argument("--width", type=int, default=defaults.width, help="ResNet18 width (64 = the paper's)")
     p.add_argument("--train-scenes", type=int, default=defaults.train_scenes, help="procedural training scenes")
@@ -429,7 +430,7 @@ def main(argv: list[str] | None = None) -> int:
         path = train(args.model_id, config)
     except (TrainConfigError, ValueError) as e:
         print(f"heatviz train: error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     except KeyboardInterrupt as stop:
         if isinstance(stop, TrainInterrupted) and stop.path is not None:
             print(f"heatviz train: interrupted after {stop.steps} of {stop.total_steps} steps; wrote {stop.path} "

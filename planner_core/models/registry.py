@@ -39,11 +39,19 @@ def _learned(model_id: str) -> Planner:
     and the command that trains it."""
     from planner_core.checkpoint import CheckpointError
     from planner_core.models.learned import LearnedPlanner
+    from planner_core.raster import RasterConfig, channel_names
 
     path = shipped_weights(model_id)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path}: not found; train it with `heatviz train {model_id}`")
-    return LearnedPlanner.from_checkpoint(path, model_id)
+    planner = LearnedPlanner.from_checkpoint(path, model_id)
+    rendered = channel_names(RasterConfig())  # what replays and evaluations render
+    if planner.info.raster_channels != rendered or planner.info.raster_config != RasterConfig():
+        raise CheckpointError(
+            f"checkpoint {path}: trained on {len(planner.info.raster_channels)} raster channels "
+            f"[{', '.join(planner.info.raster_channels)}] of another raster configuration than the "
+            f"{len(rendered)} channels heatviz renders; retrain it with `heatviz train {model_id}`")
+    return planner
 
 
 PLANNERS: dict[str, Callable[[], Planner]] = {
