@@ -107,6 +107,8 @@ class EvalConfig:
             raise EvalError(f"unknown suite {bad[0]!r}; valid suites: {', '.join(SUITES)}")
         if self.workers < 1:
             raise EvalError(f"workers must be >= 1, got {self.workers}")
+        if self.num_steps is not None and (isinstance(self.num_steps, bool) or self.num_steps < 1):
+            raise EvalError(f"steps must be a positive number, got {self.num_steps}")
         if not isinstance(self.backend, Backend) or not isinstance(self.agents, sim.AgentsMode):
             raise EvalError("backend must be a Backend and agents an AgentsMode")
         if self.scene_ids is not None and not self.scene_ids:
@@ -511,11 +513,11 @@ def run_evaluation(config: EvalConfig) -> Path:
             for items in [read_job(out_dir, job, settings[job.scene_id])] if items is not None}
     if config.resume and config.progress:
         print(f"resuming {out_dir}: {len(kept)} of {len(jobs)} scenes already done", file=sys.stderr)
-    _write_config(out_dir, config)
     todo = [job for job in jobs if job.scene_id not in kept]
     done: dict[str, Items] = dict(kept)
 
-    def on_done(job: Job, items: Items) -> None:
+    def on_done(job: Job, items: Items) -> None:  # the folder appears with the first result, not before
+        _write_config(out_dir, config)
         write_job(out_dir, job, settings[job.scene_id], items)
         done[job.scene_id] = items
 

@@ -35,6 +35,7 @@ from planner_core.sources.real_log import (
     AgentRows,
     LogReadError,
     check_10hz,
+    check_plausible_motion,
     existing_path,
     first_appearance_columns,
     integer_track_ids,
@@ -436,6 +437,7 @@ def match_route(map_data: MapData, driving: frozenset[int], ego: EgoTrack) -> Ro
 
 
 def _scene(files: Av2Files, scene_id: str, tracks: Tracks, x: np.ndarray, y: np.ndarray, yaw: np.ndarray) -> Scene:
+    check_plausible_motion(x, y, np.ones(len(x), bool), files.poses or files.tracks, "the ego")
     x, y, yaw = smoothed_ego_path(x, y, wrap_angle(yaw))
     ego = EgoTrack(x, y, yaw, speed_along(x, y, LOG_DT_S), EGO_LENGTH_M, EGO_WIDTH_M)
     map_data, driving = read_map(files.map)

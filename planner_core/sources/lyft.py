@@ -34,6 +34,7 @@ from planner_core.sources.real_log import (
     LOG_DT_S,
     AgentRows,
     check_10hz,
+    check_plausible_motion,
     existing_path,
     first_appearance_columns,
     reading,
@@ -327,8 +328,9 @@ def load_lyft_scene(path: Path, index: int = 0, scene_id: str | None = None) -> 
     vx, vy = track_velocities(tracks.x, tracks.y, tracks.valid, LOG_DT_S)
     unset = (tracks.vx == 0.0) & (tracks.vy == 0.0)
     tracks = dataclasses.replace(tracks, vx=np.where(unset, vx, tracks.vx), vy=np.where(unset, vy, tracks.vy))
-    x, y, yaw = smoothed_ego_path(frames["ego_translation"][:, 0], frames["ego_translation"][:, 1],
-                                  ego_yaw(frames["ego_rotation"]))
+    translation = frames["ego_translation"]
+    check_plausible_motion(translation[:, 0], translation[:, 1], np.ones(num_steps, bool), path / "frames", "the ego")
+    x, y, yaw = smoothed_ego_path(translation[:, 0], translation[:, 1], ego_yaw(frames["ego_rotation"]))
     ego = EgoTrack(x, y, yaw, speed_along(x, y, LOG_DT_S), EGO_LENGTH_M, EGO_WIDTH_M)
     lights = sorted(set(_faces(group, path, frames).light_ids))  # one UNKNOWN column per light
     light_states = np.full((num_steps, len(lights)), LightState.UNKNOWN, np.int8)

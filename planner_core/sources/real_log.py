@@ -23,6 +23,9 @@ from planner_core.sources import SceneIdError
 LOG_DT_S = 0.1  # every real log here is 10 Hz
 STEP_TOLERANCE = 0.25  # a step may differ from LOG_DT_S by this fraction (sensor jitter is ~1%)
 MIN_BOX_SIZE_M = 0.05  # boxes smaller than this (tiny detections) are drawn at this size
+# A track or the ego moving further than this in one 0.1 s step (200 m/s) is a corrupt value, not
+# motion; the real logs here move at most 8.4 m in a step (a Lyft tracking jump).
+MAX_STEP_M = 20.0
 
 
 class LogReadError(SceneIdError, SceneError):
@@ -66,6 +69,15 @@ def check_10hz(timestamps_s: np.ndarray, path: Path | str) -> None:
     worst = float(np.abs(steps - LOG_DT_S).max()) if len(steps) else 0.0
     require(bool(np.isfinite(steps).all()) and worst <= STEP_TOLERANCE * LOG_DT_S, path,
             f"frames every {LOG_DT_S} s (10 Hz), got steps from {steps.min():.4g} to {steps.max():.4g} s")
+
+
+def check_plausible_motion(x: np.ndarray, y: np.ndarray, valid: np.ndarray, path: Path | str, what: str) -> None:
+    """Positions (T, ...) with validity (T, ...) must not move more than MAX_STEP_M between two
+    valid consecutive steps: a flipped bit in a coordinate that stays finite shows up here."""
+    both = valid[1:] & valid[:-1]
+    step = np.hypot(np.diff(x, axis=0), np.diff(y, axis=0))[both]
+    worst = float(step.max()) if step.size else 0.0
+    require(worst <= MAX_STEP_M, path, f"{what} moving at most {MAX_STEP_M:g} m per 0.1 s step, got {worst:.1f} m")
 
 
 def speed_along(x: np.ndarray, y: np.ndarray, dt: float) -> np.ndarray:
@@ -127,6 +139,7 @@ class AgentRows:
             grid = np.zeros((num_steps, n))
             grid[self.step, self.column] = values
             arrays[name] = grid
+        check_plausible_motion(arrays["x"], arrays["y"], valid, path, "agents")
         return Tracks(**arrays, valid=valid, kind=np.asarray(kind, np.int8), track_ids=np.asarray(track_ids, np.int64))
 
 
