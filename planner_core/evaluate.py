@@ -263,18 +263,15 @@ def _indexed(numbered: tuple[int, Job]) -> tuple[int, Items]:
     return index, evaluate_job(job)
 
 
-def _run_jobs(jobs: list[Job], config: EvalConfig, on_done: Callable[[Job, Items], None] | None = None) -> list[Items]:
-    """Every job's items, in the order of `jobs`; `on_done(job, items)` is called as each job
-    finishes (in the order they finish), so that an interrupted run keeps what it did."""
+def _run_jobs(jobs: list[Job], config: EvalConfig, on_done: Callable[[Job, Items], None]) -> None:
+    """Run every job; `on_done(job, items)` is called as each finishes (in the order they finish,
+    so that an interrupted run keeps what it did)."""
     if not jobs:
-        return []
+        return
     bar = tqdm(total=len(jobs), desc="eval", unit="scene", disable=not config.progress)
-    results: dict[int, Items] = {}
 
     def finished(index: int, items: Items) -> None:
-        results[index] = items
-        if on_done is not None:
-            on_done(jobs[index], items)
+        on_done(jobs[index], items)
         bar.update()
 
     try:
@@ -292,7 +289,6 @@ def _run_jobs(jobs: list[Job], config: EvalConfig, on_done: Callable[[Job, Items
             # leaving the block terminates the workers, on Ctrl-C too
     finally:
         bar.close()
-    return [results[i] for i in range(len(jobs))]
 
 
 def _worker_init() -> None:
@@ -516,8 +512,9 @@ def run_evaluation(config: EvalConfig) -> Path:
     todo = [job for job in jobs if job.scene_id not in kept]
     done: dict[str, Items] = dict(kept)
 
-    def on_done(job: Job, items: Items) -> None:  # the folder appears with the first result, not before
-        _write_config(out_dir, config)
+    def on_done(job: Job, items: Items) -> None:
+        if len(done) == len(kept):  # the folder appears with the first result, not before
+            _write_config(out_dir, config)
         write_job(out_dir, job, settings[job.scene_id], items)
         done[job.scene_id] = items
 
