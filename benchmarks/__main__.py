@@ -16,7 +16,7 @@ from pathlib import Path
 
 from benchmarks.eval_bench import measure_evaluation
 from benchmarks.inference_bench import measure_inference, shipped_models
-from benchmarks.lyft_bench import lyft_scene_id, missing_note
+from benchmarks.lyft_bench import MissingDataError, lyft_scene_id, missing_note
 from benchmarks.memory_bench import measure_eval_worker_memory, measure_replay_memory
 from benchmarks.raster_bench import measure_raster
 from benchmarks.replay_bench import measure_recording_sizes, measure_replay
@@ -55,11 +55,12 @@ def run(quick: bool) -> dict:
     for scene_id in raster_scenes + ([lyft] if lyft else []):
         scene = load_scene(scene_id)
         result = measure_raster(scene, start=10, steps=frames or scene.num_steps, repeats=repeats)
-        raster.append({**result, "agents_per_frame": agents_per_frame(scene, 10, result["frames"])})
+        raster.append({**result, "agents_per_frame": agents_per_frame(scene, 10, result["frames"]),
+                       "map_polygons": len(scene.map.lanes) + len(scene.map.drivable_areas) + len(scene.map.crosswalks)})
     targets = [measure_targets(load_scene(scene_id), start=10, steps=frames or 151, repeats=repeats)
                for scene_id in raster_scenes]
     replay_scene = load_scene(suite_ids("paper-50")[0])
-    inference = [measure_inference(model, replay_scene, frames=2 if quick else 20, repeats=1 if quick else 3)
+    inference = [measure_inference(model, replay_scene, frames=1 if quick else 20, repeats=1 if quick else 3)
                  for model in shipped_models()]
     replay = [measure_replay(replay_scene, planner, repeats=max(repeats // 2, 1), num_steps=replay_steps)
               for planner in ("M2d", "log")]
@@ -105,6 +106,12 @@ def verdict(value: float, limit: float, at_least: bool = False) -> str:
     return "ok" if (value >= limit if at_least else value <= limit) else "over budget"
 
 
+def _shown(scene_id: str) -> str:
+    """A scene id for the table: a real log's store path cut to its file name."""
+    source, sep, rest = scene_id.partition(":")
+    return f"{source}:{Path(rest).name}" if sep and "/" in rest else scene_id
+
+
 def _load(values: list[float]) -> str:
     return " ".join(f"{v:.2f}" for v in values)
 
@@ -112,10 +119,13 @@ def _load(values: list[float]) -> str:
 def table(results: dict) -> str:
     rows = [("figure", "measured", "budget", "verdict", "baseline / notes")]
     for r in results["raster"]:
-        rows.append((f"raster ms/frame, {r['scene']} ({r['agents_per_frame']:.0f} agents a frame, {r['frames']} frames)",
+        no_map = "" if r["map_polygons"] else ", no map"
+        rows.append(((f"raster ms/frame, {_shown(r['scene'])} ({r['agents_per_frame']:.0f} agents a frame{no_map}, "
+                     f"{r['frames']} frames)"),
                      f"median {r['median_ms']:.2f}, p90 {r['p90_ms']:.2f}", "median <= 2 ms",
                      verdict(r["median_ms"], 2.0),
-                     f"naive {r['naive_median_ms']:.2f} ms, ratio {r['ratio_to_naive']:.2f}"))
+                     (f"naive {r['naive_median_ms']:.2f} ms, ratio {r['ratio_to_naive']:.2f}; "
+                     f"best of {r['repeats']} per frame: median {r['best_median_ms']:.2f}")))
     for r in results["targets"]:
         rows.append((f"M2d target ms/sample, {r['scene']} ({r['samples']} samples)",
                      f"median {r['median_ms']:.2f}, p90 {r['p90_ms']:.2f}", "median <= 2 ms",
@@ -187,7 +197,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None,
                         help="JSON output (default: benchmarks/results/latest.json, or quick.json with --quick)")
     args = parser.parse_args(argv)
-    results = run(args.quick)
+    try:
+        results = run(args.quick)
+    except MissingDataError as err:
+        print(f"python -m benchmarks: error: {err}", file=sys.stderr)
+        return 2
     out = args.out or RESULTS_DIR / ("quick.json" if args.quick else "latest.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2))

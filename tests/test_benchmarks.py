@@ -37,6 +37,7 @@ def test_quick_benchmark_writes_json_and_table(tmp_path, capsys):
         assert r["naive_median_ms"] > 0 and r["ratio_to_naive"] > 0 and r["agents_per_frame"] > 0
     if lyft:
         assert results["raster"][2]["agents_per_frame"] > 50  # the real log is the crowded one
+    assert all(r["map_polygons"] > 0 for r in results["raster"][:2])
     assert [r["scene"] for r in results["targets"]] == [r["scene"] for r in results["raster"][:2]]
     assert all(r["median_ms"] > 0 for r in results["targets"])
 
@@ -97,6 +98,15 @@ def test_child_failures_are_one_line_errors():
         run_child([sys.executable, "-c", "import sys; print('no such scene', file=sys.stderr); sys.exit(3)"])
     with pytest.raises(ChildError, match="ran past 1 s"):
         run_child([sys.executable, "-c", "import time; time.sleep(30)"], timeout_s=1)
+
+
+def test_benchmarks_refuse_to_run_without_required_data(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("HEATVIZ_SHARED_DATA", str(tmp_path))
+    monkeypatch.setenv("HEATVIZ_REQUIRE_DATA", "1")
+    assert main(["--quick", "--out", str(tmp_path / "quick.json")]) == 2
+    error = capsys.readouterr().err.strip()
+    assert error.startswith("python -m benchmarks: error: real data") and "\n" not in error
+    assert not (tmp_path / "quick.json").exists()
 
 
 def test_missing_lyft_store_is_a_note_or_an_error_when_data_is_required(tmp_path, monkeypatch):
