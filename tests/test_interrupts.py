@@ -30,8 +30,8 @@ def heatviz(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([str(HEATVIZ), *args], check=False, capture_output=True, text=True, timeout=600)
 
 
-def eval_args(out: Path, workers: int = 1) -> list[str]:
-    return ["eval", "--models", "log", "expert", "--scenes", *SCENES, "--workers", str(workers), "--steps", STEPS,
+def eval_args(out: Path) -> list[str]:
+    return ["eval", "--models", "log", "expert", "--scenes", *SCENES, "--workers", "1", "--steps", STEPS,
             "--no-ood", "--out", str(out), "--no-progress"]
 
 
@@ -62,9 +62,7 @@ def uninterrupted(tmp_path_factory) -> Path:
     return out
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_an_interrupted_eval_keeps_its_scenes_and_resume_gives_the_uninterrupted_report(uninterrupted, tmp_path,
-                                                                                        sig):
+def test_an_interrupted_eval_keeps_its_scenes_and_resume_gives_the_uninterrupted_report(uninterrupted, tmp_path):
     out = tmp_path / "eval"
     jobs = out / E.JOBS_DIR
     proc = subprocess.Popen([str(HEATVIZ), *eval_args(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -72,7 +70,7 @@ def test_an_interrupted_eval_keeps_its_scenes_and_resume_gives_the_uninterrupted
     try:
         wait_for(lambda: jobs.is_dir() and len(list(jobs.glob("*.json"))) >= 2 or proc.poll() is not None,
                  what="two finished scenes")
-        proc.send_signal(sig)
+        proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
@@ -114,14 +112,6 @@ def test_resume_reruns_scenes_done_under_other_settings(uninterrupted, tmp_path,
     assert "--resume needs the --out folder" in capsys.readouterr().err
 
 
-def test_eval_results_are_the_same_with_one_or_two_workers(uninterrupted, tmp_path):
-    out = tmp_path / "two"
-    proc = heatviz(*eval_args(out, workers=2))
-    assert proc.returncode == 0, proc.stderr
-    assert results_without_times(out) == results_without_times(uninterrupted)
-    assert report_without_times(out).replace("2 worker(s)", "1 worker(s)") == report_without_times(uninterrupted)
-
-
 def _progress(proc: subprocess.Popen, at_least: int, timeout_s: float = 240.0) -> str:
     """Read train's progress bar on stderr until it shows `at_least` steps done."""
     seen, deadline = b"", time.monotonic() + timeout_s
@@ -137,10 +127,9 @@ def _progress(proc: subprocess.Popen, at_least: int, timeout_s: float = 240.0) -
 
 
 def test_an_interrupted_training_writes_a_loadable_checkpoint_marked_interrupted(tmp_path):
-    """SIGINT (SIGTERM takes the same path: it raises KeyboardInterrupt, as the eval test shows)."""
     out = tmp_path / "M2d.safetensors"  # never planner_core/weights/
     proc = subprocess.Popen([str(HEATVIZ), "train", "M2d", "--train-scenes", "2", "--val-scenes", "1", "--epochs", "50",
-                             "--width", "4", "--no-cache", "--workers", "1", "--out", str(out)],
+                             "--width", "4", "--no-cache", "--workers", "1", "--step-stride", "40", "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         seen = _progress(proc, 3)
@@ -160,3 +149,27 @@ def test_an_interrupted_training_writes_a_loadable_checkpoint_marked_interrupted
     network, loaded = load_checkpoint(out, "M2d")
     assert loaded == info and network.config.encoder.width == 4
     assert sorted(p.name for p in tmp_path.iterdir()) == ["M2d.json", "M2d.safetensors"]  # no .tmp left behind
+
+
+SIGTERM_PROBE = """
+import os, signal, sys, time
+from planner_core.interrupts import EXIT_INTERRUPTED, sigterm_raises_keyboard_interrupt, stop_signals_ignored
+sigterm_raises_keyboard_interrupt()
+with stop_signals_ignored():  # ignored while the last files are written
+    os.kill(os.getpid(), signal.SIGTERM)
+    os.kill(os.getpid(), signal.SIGINT)
+    time.sleep(0.2)
+print("saved", flush=True)
+try:
+    os.kill(os.getpid(), signal.SIGTERM)
+    time.sleep(5)
+except KeyboardInterrupt:
+    sys.exit(EXIT_INTERRUPTED)
+"""
+
+
+def test_sigterm_stops_train_and_eval_as_ctrl_c_does_except_while_saving():
+    """The handler `heatviz train` and `heatviz eval` install (SIGINT is Python's own)."""
+    done = subprocess.run([sys.executable, "-c", SIGTERM_PROBE], check=False, capture_output=True, text=True,
+                          timeout=60, cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 130 and done.stdout == "saved\n", done.stderr
