@@ -78,6 +78,7 @@ def test_an_interrupted_eval_keeps_its_scenes_and_resume_gives_the_uninterrupted
     assert proc.returncode == 130, err
     kept = sorted(p.stem for p in jobs.glob("*.json"))
     assert 2 <= len(kept) < len(SCENES), kept  # stopped mid-run, with what was done kept
+    print(f"\neval interrupted: {len(kept)} of {len(SCENES)} scenes kept")
     line = err.strip().splitlines()[-1]
     assert line.startswith(f"heatviz eval: interrupted after {len(kept)} of {len(SCENES)} scenes") and "--resume" in line
     assert not (out / "report.md").exists() and not list(out.rglob("*.partial"))
@@ -130,7 +131,8 @@ def test_an_interrupted_training_writes_a_loadable_checkpoint_marked_interrupted
     out = tmp_path / "M2d.safetensors"  # never planner_core/weights/
     proc = subprocess.Popen([str(HEATVIZ), "train", "M2d", "--train-scenes", "2", "--val-scenes", "1", "--epochs", "50",
                              "--width", "4", "--no-cache", "--workers", "1", "--step-stride", "40", "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            env=dict(os.environ, OMP_NUM_THREADS="1"))  # a 2-core machine shared with others
     try:
         seen = _progress(proc, 3)
         proc.send_signal(signal.SIGINT)
@@ -142,6 +144,7 @@ def test_an_interrupted_training_writes_a_loadable_checkpoint_marked_interrupted
     assert proc.returncode == 130, err
     info = read_info(out)
     assert info.training.interrupted and 3 <= info.training.steps < 50
+    print(f"\ntrain interrupted: checkpoint of step {info.training.steps} of 50 kept")
     assert info.validation is None  # no open-loop figures for a cut run
     line = err.strip().splitlines()[-1]
     assert line == (f"heatviz train: interrupted after {info.training.steps} of 50 steps; wrote {out} "
