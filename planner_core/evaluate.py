@@ -33,7 +33,7 @@ import re
 import shlex
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -276,7 +276,7 @@ def _run_jobs(jobs: list[Job], config: EvalConfig, on_done: Callable[[Job, Items
 
     try:
         if config.backend is Backend.RAY:
-            for index, items in enumerate(_run_ray(jobs, bar)):
+            for index, items in _run_ray(jobs):
                 finished(index, items)
         elif config.workers == 1:
             for index, job in enumerate(jobs):
@@ -301,23 +301,27 @@ def _worker_init() -> None:
         pass
 
 
-def _run_ray(jobs: list[Job], bar: tqdm) -> list[list[tuple[Row, dict | None]]]:
-    """The same jobs as Ray tasks (on the cluster `ray.init()` finds, or a local one)."""
+def _run_ray(jobs: list[Job]) -> Iterator[tuple[int, Items]]:
+    """The same jobs as Ray tasks (on the cluster `ray.init()` finds through RAY_ADDRESS, or a
+    local one), yielded as (index, items) in the order they finish."""
     try:
         import ray
     except ImportError:
-        raise EvalError("--backend ray needs Ray, which is not installed: pip install 'ray[default]'") from None
+        raise EvalError("--backend ray needs Ray, which is not installed: pip install 'heatviz[ray]'") from None
     if not ray.is_initialized():
-        ray.init(address=os.environ.get("RAY_ADDRESS"), ignore_reinit_error=True, log_to_driver=False)
-    task = ray.remote(evaluate_job)
-    refs = [task.remote(job) for job in jobs]
-    done: dict = {}
-    pending = list(refs)
-    while pending:
-        ready, pending = ray.wait(pending, num_returns=1)
-        for ref in ready:
-            done[ref] = ray.get(ref)
-    return [done[ref] for ref in refs]
+        ray.init(address=os.environ.get("RAY_ADDRESS"), ignore_reinit_error=True, log_to_driver=False,
+                 include_dashboard=False)
+    task = ray.remote(num_cpus=1)(evaluate_job)
+    index_of = {task.remote(job): index for index, job in enumerate(jobs)}
+    pending = list(index_of)
+    try:
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            for ref in ready:
+                yield index_of[ref], ray.get(ref)
+    finally:
+        for ref in pending:  # interrupted: stop what has not run
+            ray.cancel(ref, force=True)
 
 
 # --------------------------------------------------------------------------------------------

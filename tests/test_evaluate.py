@@ -3,6 +3,7 @@
 import csv
 import dataclasses
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -64,15 +65,21 @@ def test_unknown_suite_or_model_lists_the_valid_ones(tmp_path, capsys):
     assert capsys.readouterr().out.strip().count("\n") == 0
 
 
-def test_ray_backend_without_ray_is_a_clear_error(tmp_path):
+def test_ray_backend_without_ray_is_a_clear_error(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray raises ImportError
+    with pytest.raises(E.EvalError, match=r"needs Ray.*pip install 'heatviz\[ray\]'"):
+        E.run_evaluation(dataclasses.replace(small_config(tmp_path), backend=E.Backend.RAY))
+
+
+def test_ray_backend_gives_the_results_of_the_process_backend_on_a_local_ray_instance(tmp_path, one_worker):
+    import ray
+
     try:
-        import ray  # noqa: F401
-    except ImportError:
-        with pytest.raises(E.EvalError, match=r"needs Ray.*pip install"):
-            E.run_evaluation(dataclasses.replace(small_config(tmp_path), backend=E.Backend.RAY))
-    else:  # with Ray installed the same small run goes through a local Ray instance
-        out = E.run_evaluation(dataclasses.replace(small_config(tmp_path), backend=E.Backend.RAY, ood=False))
-        assert len(rows_without_times(out)) == len(SCENES) * 2
+        out = E.run_evaluation(dataclasses.replace(small_config(tmp_path), backend=E.Backend.RAY))
+    finally:
+        ray.shutdown()
+    assert rows_without_times(out) == rows_without_times(one_worker)
+    assert len(rows_without_times(out)) >= len(SCENES) * 2
 
 
 def test_perturbation_is_within_the_ranges_deterministic_and_filters_unrealistic_starts():
