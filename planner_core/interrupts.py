@@ -43,6 +43,24 @@ def stop_signals_ignored() -> Iterator[None]:
             signal.signal(sig, handler)
 
 
+@contextlib.contextmanager
+def stop_signals_deferred() -> Iterator[None]:
+    """Hold SIGINT and SIGTERM inside the block (one optimiser step: the weights are never half
+    updated); a signal that came in raises KeyboardInterrupt when the block is done."""
+    if not _on_main_thread():
+        yield
+        return
+    received: list[int] = []
+    previous = {sig: signal.signal(sig, lambda signum, frame: received.append(signum)) for sig in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    if received:
+        raise KeyboardInterrupt
+
+
 def ignore_stop_signals() -> None:
     """For worker processes: leave Ctrl-C (sent to the whole process group) to the parent, which
     stops the workers itself."""

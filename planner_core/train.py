@@ -29,7 +29,12 @@ from torch import nn
 
 from planner_core.checkpoint import FORMAT, CheckpointInfo, TrainingRecord, code_version, save_checkpoint
 from planner_core.command_line import EXIT_USAGE, OneLineArgumentParser
-from planner_core.interrupts import EXIT_INTERRUPTED, sigterm_raises_keyboard_interrupt, stop_signals_ignored
+from planner_core.interrupts import (
+    EXIT_INTERRUPTED,
+    sigterm_raises_keyboard_interrupt,
+    stop_signals_deferred,
+    stop_signals_ignored,
+)
 from planner_core.losses import heatmap_l2_loss, max_margin_loss, relaxed_hourglass_loss, waypoint_l2_loss
 from planner_core.models.zoo import (
     DEFAULT_WIDTH,
@@ -323,12 +328,13 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
             for k in range(steps_per_epoch):
                 if step >= total_steps:
                     break
-                batch = make_batch(train_set, order[k * config.batch_size:(k + 1) * config.batch_size], device)
-                loss, parts = objective.loss(model, batch)
-                optimiser.zero_grad(set_to_none=True)
-                loss.backward()
-                optimiser.step()
-                step += 1
+                with stop_signals_deferred():  # a checkpoint of `step` steps holds exactly those
+                    batch = make_batch(train_set, order[k * config.batch_size:(k + 1) * config.batch_size], device)
+                    loss, parts = objective.loss(model, batch)
+                    optimiser.zero_grad(set_to_none=True)
+                    loss.backward()
+                    optimiser.step()
+                    step += 1
                 bar.update()
                 bar.set_postfix(epoch=epoch, loss=f"{float(loss.detach()):.4g}",
                                 **{k: f"{v:.3g}" for k, v in parts.items()})

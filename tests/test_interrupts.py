@@ -156,8 +156,16 @@ def test_an_interrupted_training_writes_a_loadable_checkpoint_marked_interrupted
 
 SIGTERM_PROBE = """
 import os, signal, sys, time
-from planner_core.interrupts import EXIT_INTERRUPTED, sigterm_raises_keyboard_interrupt, stop_signals_ignored
+from planner_core.interrupts import EXIT_INTERRUPTED, sigterm_raises_keyboard_interrupt, stop_signals_deferred, \
+    stop_signals_ignored
 sigterm_raises_keyboard_interrupt()
+try:
+    with stop_signals_deferred():  # held until the optimiser step is done
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.2)
+        print("step done", flush=True)
+except KeyboardInterrupt:
+    print("then stopped", flush=True)
 with stop_signals_ignored():  # ignored while the last files are written
     os.kill(os.getpid(), signal.SIGTERM)
     os.kill(os.getpid(), signal.SIGINT)
@@ -172,7 +180,8 @@ except KeyboardInterrupt:
 
 
 def test_sigterm_stops_train_and_eval_as_ctrl_c_does_except_while_saving():
-    """The handler `heatviz train` and `heatviz eval` install (SIGINT is Python's own)."""
+    """The handler `heatviz train` and `heatviz eval` install (SIGINT is Python's own), a signal
+    held until an optimiser step is done, and signals ignored while a checkpoint is written."""
     done = subprocess.run([sys.executable, "-c", SIGTERM_PROBE], check=False, capture_output=True, text=True,
                           timeout=60, cwd=Path(__file__).resolve().parents[1])
-    assert done.returncode == 130 and done.stdout == "saved\n", done.stderr
+    assert done.returncode == 130 and done.stdout == "step done\nthen stopped\nsaved\n", done.stderr
