@@ -20,6 +20,7 @@ import shutil
 from collections.abc import Callable
 from pathlib import Path
 
+import pytest
 import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -174,42 +175,35 @@ SCENE_ERRORS = (SceneIdError,)  # LogReadError is a SceneIdError
 # --- the readers ------------------------------------------------------------------------------
 
 
-def test_lyft_zarr_chunks(tmp_path_factory):
-    store = copied(LYFT, tmp_path_factory)
-    report("lyft chunks", fuzz(store, LYFT_CHUNKS, byte_mutation, lambda: load_scene(f"lyft:{store}#0"),
-                               SCENE_ERRORS, Scene))
+SCENE_TARGETS = {  # name -> (log, files (glob patterns under the log), mutation)
+    "lyft zarr chunks": (LYFT, LYFT_CHUNKS, byte_mutation),
+    "lyft zarr metadata": (LYFT, LYFT_METADATA, any_mutation),
+    "av2 feather tables": (SENSOR, SENSOR_TABLES, byte_mutation),
+    "av2 parquet scenario": (SCENARIO, ("scenario_*.parquet",), byte_mutation),
+    "av2 map json": (SCENARIO, ("log_map_archive_*.json",), any_mutation),
+}
 
 
-def test_lyft_zarr_metadata(tmp_path_factory):
-    store = copied(LYFT, tmp_path_factory)
-    report("lyft metadata", fuzz(store, LYFT_METADATA, any_mutation, lambda: load_scene(f"lyft:{store}#0"),
-                                 SCENE_ERRORS, Scene))
+@pytest.mark.parametrize("target", list(SCENE_TARGETS))
+def test_scene_readers(target, tmp_path_factory):
+    log, patterns, mutate = SCENE_TARGETS[target]
+    root = copied(log, tmp_path_factory)
+    files = tuple(str(p.relative_to(root)) for pattern in patterns for p in sorted(root.glob(pattern)))
+    assert len(files) == len(patterns)
+    scene_id = f"lyft:{root}#0" if log == LYFT else f"av2:{root}"
+    report(target, fuzz(root, files, mutate, lambda: load_scene(scene_id), SCENE_ERRORS, Scene))
 
 
-def test_av2_feather_tables(tmp_path_factory):
-    folder = copied(SENSOR, tmp_path_factory)
-    report("av2 feather", fuzz(folder, SENSOR_TABLES, byte_mutation, lambda: load_scene(f"av2:{folder}"),
-                               SCENE_ERRORS, Scene))
-
-
-def test_av2_parquet_scenario(tmp_path_factory):
-    folder = copied(SCENARIO, tmp_path_factory)
-    table = (next(folder.glob("scenario_*.parquet")).name,)
-    report("av2 parquet", fuzz(folder, table, byte_mutation, lambda: load_scene(f"av2:{folder}"), SCENE_ERRORS, Scene))
-
-
-def test_av2_map_json(tmp_path_factory):
-    folder = copied(SCENARIO, tmp_path_factory)
-    vector_map = (next(folder.glob("log_map_archive_*.json")).name,)
-    report("av2 map json", fuzz(folder, vector_map, any_mutation, lambda: load_scene(f"av2:{folder}"), SCENE_ERRORS,
-                                Scene))
-
-
-def test_checkpoint_sidecar(tmp_path_factory):
+def saved_checkpoint(tmp_path_factory) -> Path:
+    """A small M2d checkpoint (width 4) in a folder of its own; its weights path."""
     torch.manual_seed(0)
     network = build_network(default_model_config("M2d", len(CHANNELS), width=4))
     folder = tmp_path_factory.mktemp("fuzz-checkpoint")
-    weights = save_checkpoint(folder / "M2d.safetensors", network, make_info("M2d", network))
+    return save_checkpoint(folder / "M2d.safetensors", network, make_info("M2d", network))
+
+
+def test_checkpoint_sidecar(tmp_path_factory):
+    weights = saved_checkpoint(tmp_path_factory)
 
     def read():
         info = read_info(weights)
@@ -217,15 +211,12 @@ def test_checkpoint_sidecar(tmp_path_factory):
         assert again == info and all(math.isfinite(p) for p in (info.training.lr, info.training.wall_time_s))
         return info
 
-    report("checkpoint sidecar", fuzz(folder, (sidecar_path(weights).name,), any_mutation, read, (CheckpointError,),
-                                      CheckpointInfo))
+    report("checkpoint sidecar", fuzz(weights.parent, (sidecar_path(weights).name,), any_mutation, read,
+                                      (CheckpointError,), CheckpointInfo))
 
 
 def test_checkpoint_weights(tmp_path_factory):
     """The weights file too: the sidecar's hash refuses any changed byte before safetensors parses it."""
-    torch.manual_seed(0)
-    network = build_network(default_model_config("M2d", len(CHANNELS), width=4))
-    folder = tmp_path_factory.mktemp("fuzz-weights")
-    weights = save_checkpoint(folder / "M2d.safetensors", network, make_info("M2d", network))
-    report("checkpoint weights", fuzz(folder, (weights.name,), byte_mutation, lambda: load_checkpoint(weights)[1],
-                                      (CheckpointError,), CheckpointInfo))
+    weights = saved_checkpoint(tmp_path_factory)
+    report("checkpoint weights", fuzz(weights.parent, (weights.name,), byte_mutation,
+                                      lambda: load_checkpoint(weights)[1], (CheckpointError,), CheckpointInfo))
