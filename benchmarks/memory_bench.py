@@ -3,11 +3,12 @@ fresh child process, read from the kernel's accounting of that child when it exi
 
 `run_child(argv)` runs a command and returns its wall time and peak RSS (`os.wait4`: the
 largest of that child and the descendants it waited for, no other process mixed in; started
-from a small launcher so that this process's own size does not leak into the figure). `measure_replay_memory` runs
-`heatviz replay` twice, with nothing logged (`--no-save`) and logging to an .rrd at the default
-settings; `measure_eval_worker_memory` runs `python -m benchmarks.memory_bench eval-worker`,
-which is what one `heatviz eval` pool worker does: one torch thread, then `evaluate_job` for
-each scene in turn (nominal and, by default, the perturbed start). Importing this module runs nothing.
+from a small launcher so that this process's own size does not leak into the figure).
+`measure_replay_memory` runs `heatviz replay` with nothing logged (`--no-save`) and, by default,
+again logging to an .rrd at the default settings; `measure_eval_worker_memory` runs
+`python -m benchmarks.memory_bench eval-worker`, which is what one `heatviz eval` pool worker
+does: one torch thread, then `evaluate_job` for each scene in turn (nominal and, by default, the
+perturbed start). Importing this module runs nothing.
 """
 
 from __future__ import annotations
