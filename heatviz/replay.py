@@ -7,13 +7,12 @@ import os
 import re
 import shutil
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from datetime import timedelta
 from pathlib import Path
 
 import rerun as rr
-import torch
 from tqdm import tqdm
 
 from heatviz.rerun_sink import RerunSink, SinkConfig
@@ -23,6 +22,7 @@ from planner_core.models.base import Planner
 from planner_core.raster import RasterConfig, Rasterizer
 from planner_core.scene import Scene
 from planner_core.targets import TargetConfig
+from planner_core.threads import inference_threads
 
 
 @dataclass(frozen=True)
@@ -91,18 +91,6 @@ def new_recording(scene: Scene, planners: Sequence[Planner], flags: Mapping[str,
         scene_id=scene.id, planners=names, checkpoints=[checkpoint_description(p) for p in planners],
         flags=flag_text, code_version=code_version()))
     return rec
-
-
-@contextlib.contextmanager
-def inference_threads(count: int | None = None) -> Iterator[None]:
-    """Run batch-1 inference on all cores but one: Rerun encodes and writes on its own threads,
-    and a torch pool that spans every core stalls against them (about 5x slower steps on 2 cores)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(count or max(1, (os.cpu_count() or 2) - 1))
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 def run_replay(

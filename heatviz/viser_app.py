@@ -45,6 +45,7 @@ from planner_core.plan_diagnostics import PlanDiagnostics, diagnose
 from planner_core.raster import RasterConfig, Rasterizer
 from planner_core.scene import Scene
 from planner_core.targets import TargetConfig
+from planner_core.threads import inference_threads
 
 PLAYBACK_HZ = 10.0  # the log's rate: 1x plays in real time
 SETTLE_S = 0.4  # a step unchanged this long is sent once more (see _resend_when_settled)
@@ -105,12 +106,13 @@ def record_runs(scene: Scene, planners: Sequence[Planner], sim_config: sim.SimCo
     num_steps = sim.resolve_num_steps(scene, sim_config)
     rasterizer = Rasterizer(scene, raster_config)
     runs = []
-    for planner in planners:
-        judged = sim.JudgedRun(scene, planner, rasterizer, sim_config, target_config)
-        records = tuple(tqdm(judged, total=num_steps, desc=f"{scene.id} · {planner.name}", unit="step",
-                             disable=not progress, leave=False))
-        diagnostics = tuple(diagnose(r.plan, r.raster, r.target) for r in records)
-        runs.append(ModelRun(planner.name, records, diagnostics, judged.result))
+    with inference_threads():
+        for planner in planners:
+            judged = sim.JudgedRun(scene, planner, rasterizer, sim_config, target_config)
+            records = tuple(tqdm(judged, total=num_steps, desc=f"{scene.id} · {planner.name}", unit="step",
+                                 disable=not progress, leave=False))
+            diagnostics = tuple(diagnose(r.plan, r.raster, r.target) for r in records)
+            runs.append(ModelRun(planner.name, records, diagnostics, judged.result))
     return Recording(scene, tuple(runs), raster_config)
 
 

@@ -46,6 +46,7 @@ from planner_core.interrupts import EXIT_INTERRUPTED, ignore_stop_signals, sigte
 from planner_core.metrics import SceneResult
 from planner_core.perturb import PerturbConfig, perturb
 from planner_core.scene import Category
+from planner_core.threads import inference_threads
 
 REFERENCE_PLANNERS = ("log", "expert")  # read the scene, need no raster
 
@@ -279,8 +280,9 @@ def _run_jobs(jobs: list[Job], config: EvalConfig, on_done: Callable[[Job, Items
             for index, items in _run_ray(jobs):
                 finished(index, items)
         elif config.workers == 1:
-            for index, job in enumerate(jobs):
-                finished(index, evaluate_job(job))
+            with inference_threads():  # as the worker processes do (1 thread each), less one core
+                for index, job in enumerate(jobs):
+                    finished(index, evaluate_job(job))
         else:
             ctx = multiprocessing.get_context("spawn")  # no inherited torch or BLAS threads
             with ctx.Pool(min(config.workers, len(jobs)), initializer=_worker_init) as pool:

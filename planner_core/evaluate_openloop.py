@@ -4,7 +4,6 @@ heatmap planners the distance from the last waypoint to the goal it was given (t
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Sequence
 
@@ -16,6 +15,7 @@ from planner_core.models.costmap import CostMapPlanner
 from planner_core.models.heatmap import HeatmapPlanner, PixelGrid
 from planner_core.models.zoo import Network
 from planner_core.samples import SampleSet
+from planner_core.threads import inference_threads, spare_core_threads
 
 
 @torch.no_grad()
@@ -63,7 +63,6 @@ def openloop_figures(network: Network, samples: SampleSet, batch_size: int = 32,
 # --- the open-loop table of the shipped models: python -m planner_core.evaluate_openloop ----------
 
 HELD_OUT_FIRST_SEED = 9000  # training draws from 1000 on (500 scenes + 30 validation by default)
-INFERENCE_THREADS = max(1, (os.cpu_count() or 2) - 1)
 
 
 @torch.no_grad()
@@ -73,17 +72,13 @@ def inference_ms(network: Network, samples: SampleSet, repeats: int = 30) -> flo
     from planner_core.train import make_batch
 
     batch = make_batch(samples, np.array([0]), torch.device("cpu"))
-    before = torch.get_num_threads()
-    torch.set_num_threads(INFERENCE_THREADS)
-    try:
-        times = []
+    times = []
+    with inference_threads():
         for i in range(repeats + 3):
             started = time.perf_counter()
             predict(network, batch.raster, batch.speed, batch.rotation)
             if i >= 3:
                 times.append(1e3 * (time.perf_counter() - started))
-    finally:
-        torch.set_num_threads(before)
     return float(np.median(times))
 
 
@@ -108,7 +103,7 @@ def openloop_table(model_ids: Sequence[str], scenes: int, step_stride: int, firs
         rows.append(f"| {model_id} | {params / 1e6:.2f} M | {inference_ms(network, samples):.1f} "
                     f"| {figures.goal_error_median_m:.2f} / {figures.goal_error_mean_m:.2f} | {figures.ade_m:.2f} "
                     f"| {figures.fde_m:.2f} | {last} |")
-    return (f"Inference on {INFERENCE_THREADS} thread(s). Open loop on {len(samples)} held-out samples (scenes {first_seed}-{first_seed + scenes - 1}, "
+    return (f"Inference on {spare_core_threads()} thread(s). Open loop on {len(samples)} held-out samples (scenes {first_seed}-{first_seed + scenes - 1}, "
             f"every {step_stride} steps):\n\n" + "\n".join(rows))
 
 
