@@ -42,6 +42,7 @@ from tqdm import tqdm
 
 from planner_core import sim
 from planner_core.command_line import EXIT_DATA, EXIT_USAGE, OneLineArgumentParser
+from planner_core.expert import ExpertError
 from planner_core.interrupts import EXIT_INTERRUPTED, ignore_stop_signals, sigterm_raises_keyboard_interrupt
 from planner_core.metrics import SceneResult
 from planner_core.perturb import PerturbConfig, perturb
@@ -173,6 +174,9 @@ def result_json(result: SceneResult) -> dict:
     return plain(result)
 
 
+PLANNER_CANNOT_DRIVE = "planner_cannot_drive"  # the planner refused the scene (the expert without a lane map)
+
+
 def evaluate_job(job: Job) -> list[tuple[Row, dict | None]]:
     """Run one scene for every model (and its OOD variant); rows and per-scene JSON."""
     from planner_core.models.registry import build_planner
@@ -206,7 +210,15 @@ def evaluate_job(job: Job) -> list[tuple[Row, dict | None]]:
                 from planner_core.raster import Rasterizer
 
                 the_raster = Rasterizer(the_scene)
-            run = sim.run_scene(the_scene, planner, config, the_raster, None if case is None else case.start)
+            try:
+                run = sim.run_scene(the_scene, planner, config, the_raster, None if case is None else case.start)
+            except ExpertError as exc:  # e.g. the expert on a log without a lane map: this model fails here
+                out.append((Row(**base, evaluated=True, filtered_reason="", passed=False,
+                                fail_reasons=PLANNER_CANNOT_DRIVE, first_fail_step=config.start_step, collisions=0,
+                                at_fault_collisions=0, rear_collisions=0, red_lights=0, planner_faults=0,
+                                progress_ratio=0.0, min_ttc_s=0.0, comfortable=False, score=0.0, steps=0, wall_s=0.0),
+                            {"passed": False, "failures": [{"reason": PLANNER_CANNOT_DRIVE, "message": str(exc)}]}))
+                continue
             r = run.result
             row = Row(**base, evaluated=True, filtered_reason="", passed=r.passed,
                       fail_reasons=";".join(dict.fromkeys(f.reason.value for f in r.failures)),

@@ -114,3 +114,15 @@ def test_a_scene_result_with_collisions_and_events_is_plain_json():
     back = json.loads(json.dumps(detail))
     assert back["collisions"][0] == {"k": 36, "t": 46, "agent_id": 0, "type": "front", "at_fault": True}
     assert back["failures"][0]["reason"] == "at_fault_collision" and back["events"][0]["kind"] == "collision"
+
+
+def test_a_planner_that_cannot_drive_a_scene_fails_it_and_the_run_goes_on(tmp_path):
+    from real_data import real_data
+
+    scene_id = f"lyft:{real_data('lyft/single_scene.zarr')}#0"  # no lane map: the expert refuses it
+    out = E.run_evaluation(E.EvalConfig(models=("expert", "log"), out_dir=tmp_path, scene_ids=(scene_id,),
+                                        num_steps=10, ood=False, progress=False))
+    rows = {r["model"]: r for r in rows_without_times(out)}
+    assert rows["expert"]["passed"] == "False" and rows["expert"]["fail_reasons"] == E.PLANNER_CANNOT_DRIVE
+    assert rows["log"]["passed"] == "True"
+    assert "planner_cannot_drive" in (out / "report.md").read_text()
