@@ -354,6 +354,8 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
                 stopped = True
         if stopped and step == 0:
             raise TrainInterrupted(0, total_steps, None)
+        if stopped:  # beside the finished checkpoint (e.g. the shipped one), never over it
+            path = interrupted_path(path)
         info = CheckpointInfo(
             format=FORMAT, model_id=model_id, model_kind=objective.kind, architecture=network.config,
             raster_channels=channel_names(config.raster), raster_config=config.raster,
@@ -373,6 +375,11 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
         raise TrainInterrupted(step, total_steps, path if d.is_main else None)
     _barrier(d)
     return path
+
+
+def interrupted_path(path: Path) -> Path:
+    """Where an interrupted run writes its weights: M2d.safetensors -> M2d.interrupted.safetensors."""
+    return path.with_name(f"{path.stem}.interrupted{path.suffix}")
 
 
 @torch.no_grad()

@@ -142,16 +142,18 @@ def test_an_interrupted_training_writes_a_loadable_checkpoint_marked_interrupted
             proc.kill()
     err = seen + rest.decode(errors="replace")
     assert proc.returncode == 130, err
-    info = read_info(out)
+    kept = tmp_path / "M2d.interrupted.safetensors"  # beside a finished checkpoint, never over it
+    info = read_info(kept)
     assert info.training.interrupted and 3 <= info.training.steps < 50
     print(f"\ntrain interrupted: checkpoint of step {info.training.steps} of 50 kept")
     assert info.validation is None  # no open-loop figures for a cut run
     line = err.strip().splitlines()[-1]
-    assert line == (f"heatviz train: interrupted after {info.training.steps} of 50 steps; wrote {out} "
+    assert line == (f"heatviz train: interrupted after {info.training.steps} of 50 steps; wrote {kept} "
                     f"(its sidecar says interrupted, {info.training.steps} steps)")
-    network, loaded = load_checkpoint(out, "M2d")
+    network, loaded = load_checkpoint(kept, "M2d")
     assert loaded == info and network.config.encoder.width == 4
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["M2d.json", "M2d.safetensors"]  # no .tmp left behind
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["M2d.interrupted.json", "M2d.interrupted.safetensors"]
+    assert not out.exists()  # no .tmp left behind, nothing under the finished name
 
 
 SIGTERM_PROBE = """

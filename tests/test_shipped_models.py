@@ -21,7 +21,7 @@ HELD_OUT_FIRST_SEED = 9000  # training used seeds from 1000 on; validation the n
 def test_shipped_files_fit_the_size_budget():
     sizes = {m: (WEIGHTS_DIR / f"{m}.safetensors").stat().st_size for m in SHIPPED}
     assert all(size <= 5_000_000 for size in sizes.values()), sizes
-    total = sum(p.stat().st_size for p in WEIGHTS_DIR.glob("*.safetensors"))
+    total = sum(p.stat().st_size for p in WEIGHTS_DIR.glob("*.safetensors") if ".interrupted" not in p.name)
     assert total <= 30_000_000
 
 
