@@ -35,6 +35,7 @@ from heatviz.rerun_sink import (
 from planner_core.bev import BevConfig, BevFrame
 from planner_core.geometry import local_to_world
 from planner_core.models.log import log_future_world
+from planner_core.plan_diagnostics import drawable_heatmap
 from planner_core.scene import AgentKind, LightState, Scene
 from planner_core.sim import AgentRows, StepRecord
 
@@ -254,7 +255,7 @@ def step_view(scene: Scene, record: StepRecord, origin: np.ndarray, bev: BevConf
     topk = np.zeros((0, 3))
     if plan.topk_goals_px is not None and len(plan.topk_goals_px):
         topk = _lift(frame.pixel_to_world(np.asarray(plan.topk_goals_px, float)), origin, LINE_Z)
-    heatmap = plan.heatmap if plan.heatmap is not None and np.isfinite(plan.heatmap).all() else None
+    heatmap = drawable_heatmap(plan, bev.shape)  # None for a faulty one (the step's event says so)
     rows = record.agents if record.agents is not None else AgentRows.of_log(scene.agents, record.t)
     return StepView(
         ego=(e.x - origin[0], e.y - origin[1], e.yaw), bev_frame=frame,

@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import pytest
+from progress_bars import read_until_done
 
 from planner_core import evaluate as E
 from planner_core.checkpoint import load_checkpoint, read_info
@@ -113,20 +114,6 @@ def test_resume_reruns_scenes_done_under_other_settings(uninterrupted, tmp_path,
     assert "--resume needs the --out folder" in capsys.readouterr().err
 
 
-def _progress(proc: subprocess.Popen, at_least: int, timeout_s: float = 240.0) -> str:
-    """Read train's progress bar on stderr until it shows `at_least` steps done."""
-    seen, deadline = b"", time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        chunk = os.read(proc.stderr.fileno(), 4096)
-        if not chunk:
-            break
-        seen += chunk
-        done = [int(m) for m in re.findall(rb"\| *(\d+)/50 ", seen)]
-        if done and max(done) >= at_least:
-            break
-    return seen.decode(errors="replace")
-
-
 def test_an_interrupted_training_writes_a_loadable_checkpoint_marked_interrupted(tmp_path):
     out = tmp_path / "M2d.safetensors"  # never planner_core/weights/
     proc = subprocess.Popen([str(HEATVIZ), "train", "M2d", "--train-scenes", "2", "--val-scenes", "1", "--epochs", "50",
@@ -134,7 +121,7 @@ def test_an_interrupted_training_writes_a_loadable_checkpoint_marked_interrupted
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             env=dict(os.environ, OMP_NUM_THREADS="1"))  # a 2-core machine shared with others
     try:
-        seen = _progress(proc, 3)
+        seen = read_until_done(proc, 3, total=50)
         proc.send_signal(signal.SIGINT)
         _, rest = proc.communicate(timeout=120)
     finally:

@@ -5,18 +5,17 @@ and `heatviz view`."""
 from __future__ import annotations
 
 import os
-import re
 import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from handmade import straight_scene
+from progress_bars import read_until_done
 from rrd_query import images_of, read_contents, rows_of, scalars_of
 
 from heatviz.replay import ReplayInterrupted, record_to_file
@@ -190,26 +189,12 @@ def test_the_same_command_twice_gives_equal_data(tmp_path):
     assert differs.returncode != 0  # the comparison can fail
 
 
-def _wait_for_progress(proc: subprocess.Popen, steps: int, timeout_s: float = 180.0) -> str:
-    """Read the progress bar on stderr until it shows `steps` steps done; returns what was read."""
-    seen, deadline = b"", time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        chunk = os.read(proc.stderr.fileno(), 4096)
-        if not chunk:
-            break
-        seen += chunk
-        done = [int(m) for m in re.findall(rb"\| *(\d+)/151", seen)]
-        if done and max(done) >= steps:
-            break
-    return seen.decode(errors="replace")
-
-
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_an_interrupted_replay_keeps_a_valid_recording_of_the_steps_done(tmp_path, sig):
     path = tmp_path / "cut.rrd"
     proc = subprocess.Popen([HEATVIZ, "replay", "intersection-0002", "--compare", "M2d", "expert", "--save",
                              str(path), "--viewer", "none"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    _wait_for_progress(proc, 10)
+    read_until_done(proc, 10, total=151, timeout_s=180.0)
     proc.send_signal(sig)
     _, rest = proc.communicate(timeout=60)
     err = rest.decode(errors="replace")
