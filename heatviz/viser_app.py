@@ -514,7 +514,8 @@ class ExploreApp:
         with self._lock:
             record = self.record
             try:
-                probe = probe_goal(self.planner, record.raster, record.ego, np.asarray(world_xy, float))
+                with inference_threads():  # as the recorded steps ran: equal inputs give equal answers
+                    probe = probe_goal(self.planner, record.raster, record.ego, np.asarray(world_xy, float))
             except ProbeError as exc:
                 self.gui.probe.content = f"**cannot probe:** {exc}"
                 return None
@@ -548,7 +549,8 @@ class ExploreApp:
                     self.nodes.show_what_if(None, None, "")
                 return None
             try:
-                answer = what_if_plan(self.planner, self.scene, self._rasterizer, self.record, what_if)
+                with inference_threads():
+                    answer = what_if_plan(self.planner, self.scene, self._rasterizer, self.record, what_if)
             except ProbeError as exc:
                 self.gui.probe.content = f"**cannot ask what if:** {exc}"
                 return None
