@@ -52,6 +52,17 @@ def port_number(text: str) -> int:
     return value
 
 
+def _add_closed_loop_flags(parser: argparse.ArgumentParser, targets_help: str) -> None:
+    """--steps, --agents and --targets, shared by the commands that run a closed loop."""
+    parser.add_argument("--steps", type=positive_int, default=None,
+                        help="closed-loop steps of 0.1 s (default: as many as the log allows, 151 steps = 15 s "
+                             "for built-in scenes)")
+    parser.add_argument("--agents", choices=["log", "reactive"], default="log",
+                        help="other agents replay their logs (default) or follow IDM and react to the ego")
+    parser.add_argument("--targets", choices=["M2a", "M2b", "M2c", "M2d", "none"], default="M2d",
+                        help=f"{targets_help} (default: M2d)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from heatviz.rerun_sink import ChannelMode
     from planner_core.command_line import OneLineArgumentParser
@@ -72,12 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="planner id: log, expert, M0, M1, M2a-M2d (default: M2d, the shipped heatmap planner)")
     who.add_argument("--compare", nargs="+", metavar="PLANNER",
                      help="several planners side by side in one recording, e.g. --compare M0 M2d")
-    p_replay.add_argument("--steps", type=positive_int, default=None,
-                          help="closed-loop steps of 0.1 s (default: as many as the log allows, 151 steps = 15 s for built-in scenes)")
-    p_replay.add_argument("--agents", choices=["log", "reactive"], default="log",
-                          help="other agents replay their logs (default) or follow IDM and react to the ego")
-    p_replay.add_argument("--targets", choices=["M2a", "M2b", "M2c", "M2d", "none"], default="M2d",
-                          help="ground-truth configuration logged under <planner>/gt each step (default: M2d)")
+    _add_closed_loop_flags(p_replay, targets_help="ground-truth configuration logged under <planner>/gt each step")
     p_replay.add_argument("--channels", choices=[m.value for m in ChannelMode], default=ChannelMode.ALL.value,
                           help="raster images to log each step (default: all)")
     save = p_replay.add_mutually_exclusive_group()
@@ -118,12 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
     p_explore.add_argument("scene_id", help="e.g. intersection-0003, nudge-0007 (see `heatviz list`)")
     p_explore.add_argument("--models", nargs="+", default=["M2d"], metavar="PLANNER",
                            help="planners to run, switchable in the GUI (default: M2d); e.g. --models M2d M0")
-    p_explore.add_argument("--steps", type=positive_int, default=None,
-                           help="closed-loop steps of 0.1 s (default: as many as the log allows)")
-    p_explore.add_argument("--agents", choices=["log", "reactive"], default="log",
-                           help="other agents replay their logs (default) or follow IDM and react to the ego")
-    p_explore.add_argument("--targets", choices=["M2a", "M2b", "M2c", "M2d", "none"], default="M2d",
-                           help="ground-truth heatmap shown as the second surface (default: M2d)")
+    _add_closed_loop_flags(p_explore, targets_help="ground-truth heatmap shown as the second surface")
     p_explore.add_argument("--port", type=port_number, default=8080,
                            help="port to serve on (default 8080; the next free one when it is taken)")
     p_explore.add_argument("--host", default=None,
