@@ -4,8 +4,8 @@
 from a perturbed out-of-distribution start, in worker processes, and writes:
 
     <out>/config.json                  the EvalConfig
-    <out>/jobs/<scene>.json            one scene's rows and results with the settings they were
-                                       run under, written as soon as the scene is done
+    <out>/jobs/<model>/<scene>.json    one model's rows and results on one scene, with the
+                                       settings they were run under, written as soon as done
     <out>/scenes/<model>/<variant>/<scene>.json   one SceneResult each (failures with steps)
     <out>/results.csv                  one row per (scene, model, variant)
     <out>/report.md                    Tables I-III beside the paper's figures, wall times,
@@ -13,10 +13,11 @@ from a perturbed out-of-distribution start, in worker processes, and writes:
 
 Results are sorted and every random draw is seeded by scene id, so they do not depend on the
 number of workers (only the wall times do). Ctrl-C or SIGTERM stops a run with the scenes
-already done kept in `jobs/`; `resume=True` (`--resume`) skips the scenes whose job file was
-written under the same settings (scene, suites, models and their checkpoints, OOD, agents,
-steps), so an interrupted run finishes with the results of an uninterrupted one. `main(argv) ->
-int` is the command line behind `heatviz eval`.
+already done kept in `jobs/`; `resume=True` (`--resume`) skips each (scene, model) whose job
+file was written under the same settings (scene, suites, model and its checkpoint, OOD, agents,
+steps), so an interrupted run finishes with the results of an uninterrupted one, and a model
+added to a finished folder (or run into it by another process) is the only one that runs.
+`main(argv) -> int` is the command line behind `heatviz eval`.
 """
 
 from __future__ import annotations
@@ -119,7 +120,8 @@ class EvalConfig:
 
 @dataclass(frozen=True)
 class Job:
-    """One scene for all models, so that each worker builds the scene once."""
+    """One scene for some models, so that each worker builds the scene once; results are
+    kept per (scene, model)."""
 
     scene_id: str
     suites: tuple[str, ...]
@@ -469,40 +471,42 @@ def report(config: EvalConfig, rows: list[Row], wall_s: float) -> str:
 JOBS_DIR = "jobs"
 
 
-def job_settings(job: Job, checkpoints: dict[str, str]) -> dict:
-    """What a job's results depend on, as JSON: the job itself and the digests of its learned
-    models' checkpoints."""
-    settings = {f.name: getattr(job, f.name) for f in dataclasses.fields(Job)}
+def job_settings(job: Job, model: str, checkpoints: dict[str, str]) -> dict:
+    """What one model's results on a job's scene depend on, as JSON: the job with that model
+    alone, and the digest of its checkpoint when it is learned."""
+    settings = {f.name: getattr(job, f.name) for f in dataclasses.fields(Job) if f.name != "models"}
     settings["agents"] = job.agents.value
-    settings["suites"], settings["models"] = list(job.suites), list(job.models)
-    settings["checkpoints"] = {m: checkpoints[m] for m in job.models if m in checkpoints}
+    settings["suites"], settings["model"] = list(job.suites), model
+    if model in checkpoints:
+        settings["checkpoint"] = checkpoints[model]
     return settings
 
 
-def _job_path(out_dir: Path, job: Job) -> Path:
-    return out_dir / JOBS_DIR / f"{scene_file_stem(job.scene_id)}.json"
+def _job_path(out_dir: Path, scene_id: str, model: str) -> Path:
+    return out_dir / JOBS_DIR / model / f"{scene_file_stem(scene_id)}.json"
 
 
-def write_job(out_dir: Path, job: Job, settings: dict, items: Items) -> None:
-    """One finished job: its job file, then its per-scene result files."""
-    _write_json(_job_path(out_dir, job), {"settings": settings, "items": [
+def write_job(out_dir: Path, scene_id: str, model: str, settings: dict, items: Items) -> None:
+    """One model's finished scene: its job file, then its per-scene result files."""
+    _write_json(_job_path(out_dir, scene_id, model), {"settings": settings, "items": [
         {"row": dataclasses.asdict(row), "detail": detail} for row, detail in items]})
     for row, detail in items:
         if detail is not None:
             _write_json(out_dir / "scenes" / row.model / row.variant / f"{scene_file_stem(row.scene_id)}.json", detail)
 
 
-def read_job(out_dir: Path, job: Job, settings: dict) -> Items | None:
+def read_job(out_dir: Path, scene_id: str, model: str, settings: dict) -> Items | None:
     """The items of a job file written under `settings`, or None (no file, other settings, or a
-    file that is not one: the job is then run again)."""
-    path = _job_path(out_dir, job)
+    file that is not one: that model runs on that scene again)."""
+    path = _job_path(out_dir, scene_id, model)
     try:
         data = json.loads(path.read_text())
         if data["settings"] != settings:
             return None
         fields = {f.name for f in dataclasses.fields(Row)}
-        items = [(Row(**item["row"]), item["detail"]) for item in data["items"] if set(item["row"]) == fields]
-        return items if len(items) == len(data["items"]) else None
+        items = [(Row(**item["row"]), item["detail"]) for item in data["items"]
+                 if set(item["row"]) == fields and item["row"]["model"] == model]
+        return items if items and len(items) == len(data["items"]) else None
     except (OSError, ValueError, TypeError, KeyError):
         return None
 
@@ -522,25 +526,32 @@ def run_evaluation(config: EvalConfig) -> Path:
     started = time.perf_counter()
     jobs = jobs_of(config)
     digests = _checkpoint_digests(config.models)
-    settings = {job.scene_id: job_settings(job, digests) for job in jobs}
-    kept = {job.scene_id: items for job in jobs if config.resume
-            for items in [read_job(out_dir, job, settings[job.scene_id])] if items is not None}
+    settings = {(job.scene_id, m): job_settings(job, m, digests) for job in jobs for m in job.models}
+    done: dict[tuple[str, str], Items] = {
+        key: items for key in settings if config.resume
+        for items in [read_job(out_dir, *key, settings[key])] if items is not None}
+    todo = [dataclasses.replace(job, models=missing) for job in jobs
+            for missing in [tuple(m for m in job.models if (job.scene_id, m) not in done)] if missing]
     if config.resume and config.progress:
-        print(f"resuming {out_dir}: {len(kept)} of {len(jobs)} scenes already done", file=sys.stderr)
-    todo = [job for job in jobs if job.scene_id not in kept]
-    done: dict[str, Items] = dict(kept)
+        print(f"resuming {out_dir}: {len(done)} of {len(settings)} (scene, model) results already done; "
+              f"{len(todo)} scenes to run", file=sys.stderr)
+    written = [False]
 
     def on_done(job: Job, items: Items) -> None:
-        if len(done) == len(kept):  # the folder appears with the first result, not before
+        if not written[0]:  # the folder appears with the first result, not before
             _write_config(out_dir, config)
-        write_job(out_dir, job, settings[job.scene_id], items)
-        done[job.scene_id] = items
+            written[0] = True
+        for model in job.models:
+            key = (job.scene_id, model)
+            done[key] = [item for item in items if item[0].model == model]
+            write_job(out_dir, *key, settings[key], done[key])
 
     try:
         _run_jobs(todo, config, on_done)
     except KeyboardInterrupt:
-        raise EvalInterrupted(len(done), len(jobs), out_dir) from None
-    items = [item for job in jobs for item in done[job.scene_id]]
+        whole = sum(all((job.scene_id, m) in done for m in job.models) for job in jobs)
+        raise EvalInterrupted(whole, len(jobs), out_dir) from None
+    items = [item for job in jobs for m in job.models for item in done[(job.scene_id, m)]]
     return write_results(out_dir, config, items, time.perf_counter() - started)
 
 

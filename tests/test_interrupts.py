@@ -69,7 +69,7 @@ def test_an_interrupted_eval_keeps_its_scenes_and_resume_gives_the_uninterrupted
     proc = subprocess.Popen([str(HEATVIZ), *eval_args(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     try:
-        wait_for(lambda: jobs.is_dir() and len(list(jobs.glob("*.json"))) >= 2 or proc.poll() is not None,
+        wait_for(lambda: len(list((jobs / "expert").glob("*.json"))) >= 2 or proc.poll() is not None,
                  what="two finished scenes")
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
@@ -77,23 +77,24 @@ def test_an_interrupted_eval_keeps_its_scenes_and_resume_gives_the_uninterrupted
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 130, err
-    kept = sorted(p.stem for p in jobs.glob("*.json"))
+    kept = sorted(p.stem for p in (jobs / "expert").glob("*.json"))  # each scene runs log, then expert
     assert 2 <= len(kept) < len(SCENES), kept  # stopped mid-run, with what was done kept
+    assert set(kept) <= {p.stem for p in (jobs / "log").glob("*.json")}
     print(f"\neval interrupted: {len(kept)} of {len(SCENES)} scenes kept")
     line = err.strip().splitlines()[-1]
     assert line.startswith(f"heatviz eval: interrupted after {len(kept)} of {len(SCENES)} scenes") and "--resume" in line
     assert not (out / "report.md").exists() and not list(out.rglob("*.partial"))
     for stem in kept:  # each kept scene's results are whole, for every model
-        data = json.loads((jobs / f"{stem}.json").read_text())
-        assert [item["row"]["model"] for item in data["items"]] == ["log", "expert"]
-        assert all(json.loads((out / "scenes" / m / "nominal" / f"{stem}.json").read_text())["scene_id"] == stem
-                   for m in ("log", "expert"))
-    stamps = {p.name: p.stat().st_mtime_ns for p in jobs.glob("*.json")}
+        for model in ("log", "expert"):
+            data = json.loads((jobs / model / f"{stem}.json").read_text())
+            assert {item["row"]["model"] for item in data["items"]} == {model} and data["settings"]["model"] == model
+            assert json.loads((out / "scenes" / model / "nominal" / f"{stem}.json").read_text())["scene_id"] == stem
+    stamps = {str(p): p.stat().st_mtime_ns for p in jobs.rglob("*.json")}
 
     resumed = heatviz(*eval_args(out), "--resume")
     assert resumed.returncode == 0, resumed.stderr
-    assert {p.name: p.stat().st_mtime_ns for p in jobs.glob("*.json") if p.name in stamps} == stamps  # not re-run
-    assert len(list(jobs.glob("*.json"))) == len(SCENES)
+    assert {str(p): p.stat().st_mtime_ns for p in jobs.rglob("*.json") if str(p) in stamps} == stamps  # not re-run
+    assert len(list(jobs.rglob("*.json"))) == 2 * len(SCENES)
     assert results_without_times(out) == results_without_times(uninterrupted)
     assert report_without_times(out) == report_without_times(uninterrupted)
     for path in sorted((uninterrupted / "scenes").rglob("*.json")):
@@ -104,14 +105,37 @@ def test_resume_reruns_scenes_done_under_other_settings(uninterrupted, tmp_path,
     out = tmp_path / "eval"
     config = E.EvalConfig(models=("log",), out_dir=out, scene_ids=SCENES[:2], num_steps=20, ood=False, progress=False)
     E.run_evaluation(config)
-    first = {p.name: p.stat().st_mtime_ns for p in (out / E.JOBS_DIR).glob("*.json")}
-    (out / E.JOBS_DIR / f"{SCENES[1]}.json").write_text('{"settings": ')  # a damaged job file is run again
+    jobs = out / E.JOBS_DIR / "log"
+    first = {p.name: p.stat().st_mtime_ns for p in jobs.glob("*.json")}
+    (jobs / f"{SCENES[1]}.json").write_text('{"settings": ')  # a damaged job file is run again
     E.run_evaluation(dataclasses.replace(config, resume=True, num_steps=25))  # other steps: both run again
-    again = {p.name: p.stat().st_mtime_ns for p in (out / E.JOBS_DIR).glob("*.json")}
+    again = {p.name: p.stat().st_mtime_ns for p in jobs.glob("*.json")}
     assert all(again[name] != stamp for name, stamp in first.items())
     assert {r["steps"] for r in results_without_times(out)} == {"25"}
     assert E.main(["--models", "log", "--scenes", SCENES[0], "--resume"]) == 2
     assert "--resume needs the --out folder" in capsys.readouterr().err
+
+
+def test_resume_with_an_added_model_runs_only_that_model(tmp_path, monkeypatch):
+    """A finished folder given one more model: the new model runs on every scene, the results
+    already there are kept as they are, and the report holds both models."""
+    out = tmp_path / "eval"
+    config = E.EvalConfig(models=("log",), out_dir=out, scene_ids=SCENES[:2], num_steps=15, ood=False, progress=False)
+    E.run_evaluation(config)
+    kept = {p.name: p.stat().st_mtime_ns for p in (out / E.JOBS_DIR / "log").glob("*.json")}
+    ran: list[tuple[str, tuple[str, ...]]] = []
+    real_evaluate_job = E.evaluate_job
+
+    def recording(job):
+        ran.append((job.scene_id, job.models))
+        return real_evaluate_job(job)
+
+    monkeypatch.setattr(E, "evaluate_job", recording)
+    E.run_evaluation(dataclasses.replace(config, models=("log", "expert"), resume=True))
+    assert ran == [(SCENES[0], ("expert",)), (SCENES[1], ("expert",))]
+    assert {p.name: p.stat().st_mtime_ns for p in (out / E.JOBS_DIR / "log").glob("*.json")} == kept
+    rows = results_without_times(out)
+    assert sorted((r["scene_id"], r["model"]) for r in rows) == sorted((s, m) for s in SCENES[:2] for m in ("log", "expert"))
 
 
 def test_an_interrupted_training_writes_a_loadable_checkpoint_marked_interrupted(tmp_path):

@@ -9,7 +9,7 @@ import torch
 from planner_core.bev import BevConfig
 from planner_core.models.base import NUM_WAYPOINTS, PlanOutput
 from planner_core.models.costmap import LatticeConfig, lattice, rotate_poses
-from planner_core.models.heatmap import PixelGrid, nms_topk
+from planner_core.models.heatmap import PixelGrid, _window_max, nms_topk
 from planner_core.models.learned import LearnedPlanner, PlannerInputError
 from planner_core.models.resnet import ModelConfigError
 from planner_core.models.zoo import MODEL_IDS, UnknownModelError, build_network, default_model_config, model_kind, \
@@ -114,6 +114,18 @@ def test_nms_topk_finds_separate_peaks():
     px, scores = nms_topk(heat, 2, radius_px=2)
     assert px[0].tolist() == [[5, 5], [20, 25]]
     assert scores[0].tolist() == pytest.approx([0.9, 0.7])
+
+
+@pytest.mark.parametrize("radius", [0, 1, 4, 9])
+def test_nms_window_max_equals_a_square_max_pool(radius):
+    """The separable shift-max nms_topk uses is max_pool2d's square window, value for value,
+    with -inf (outside the search region) and ties."""
+    gen = torch.Generator().manual_seed(radius)
+    heat = torch.rand(3, 40, 57, generator=gen).round(decimals=1)  # many ties
+    heat[1, :, :7] = -torch.inf
+    expected = torch.nn.functional.max_pool2d(heat[:, None], 2 * radius + 1, 1, radius)[:, 0]
+    pooled = _window_max(_window_max(heat, radius, -2), radius, -1)
+    assert torch.equal(pooled, expected)
 
 
 def test_lattice_kinematics():
