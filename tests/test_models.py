@@ -12,9 +12,16 @@ from planner_core.models.costmap import LatticeConfig, lattice, rotate_poses
 from planner_core.models.heatmap import PixelGrid, _window_max, nms_topk
 from planner_core.models.learned import LearnedPlanner, PlannerInputError
 from planner_core.models.resnet import ModelConfigError
-from planner_core.models.zoo import MODEL_IDS, UnknownModelError, build_network, default_model_config, model_kind, \
-    ModelKind, parameter_count
-from planner_core.raster import Rasterizer, RasterConfig, channel_names
+from planner_core.models.zoo import (
+    MODEL_IDS,
+    ModelKind,
+    UnknownModelError,
+    build_network,
+    default_model_config,
+    model_kind,
+    parameter_count,
+)
+from planner_core.raster import RasterConfig, Rasterizer, channel_names
 from planner_core.samples import SampleSpec, render_scene, scene_refs
 from planner_core.sim import SimConfig, run
 from planner_core.sources import load_scene
