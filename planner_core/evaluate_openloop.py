@@ -1,11 +1,13 @@
 """Open-loop figures of a learned planner on held-out samples (ISSUE 4, item 7): goal error
 (the model's goal to the logged goal), ADE and FDE of the waypoints against the log, and for the
-heatmap planners the distance from the last waypoint to the goal it was given (the argmax)."""
+heatmap planners the distance from the last waypoint to the goal it was given (the argmax), and
+whether their heatmap has a goal peak at all: its value at the logged goal against its maximum."""
 
 from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -15,6 +17,7 @@ from planner_core.models.costmap import CostMapPlanner
 from planner_core.models.heatmap import HeatmapPlanner, PixelGrid
 from planner_core.models.zoo import Network
 from planner_core.samples import SampleSet
+from planner_core.targets import ROAD_COVERAGE_THRESHOLD
 from planner_core.threads import inference_threads, spare_core_threads
 
 
@@ -60,6 +63,40 @@ def openloop_figures(network: Network, samples: SampleSet, batch_size: int = 32,
     )
 
 
+@dataclass(frozen=True)
+class PeakFigures:
+    """Medians over samples of a heatmap planner's heatmap: at the logged goal's pixel, its
+    maximum inside the goal search box, and its median over the drivable area (the target's 0.5
+    plateau). A heatmap with a goal peak has at_goal and maximum well above on_road; one that
+    learned only the road has all three near 0.5, and its argmax lands anywhere on the road."""
+
+    at_goal: float
+    maximum: float
+    on_road: float
+
+
+@torch.no_grad()
+def peak_figures(network: HeatmapPlanner, samples: SampleSet, batch_size: int = 32) -> PeakFigures:
+    from planner_core.train import make_batch
+
+    network.eval()
+    at_goal, maximum, on_road = [], [], []
+    r0, c0, r1, c1 = network.config.goal_search_box
+    road_channel = samples.channel_names.index("drivable_area")
+    for start in range(0, len(samples), batch_size):
+        idx = np.arange(start, min(start + batch_size, len(samples)))
+        batch = make_batch(samples, idx, torch.device("cpu"))
+        heatmap = network.infer(batch.raster).heatmap.numpy()  # (B, H, W)
+        h, w = heatmap.shape[1:]
+        rows, cols = np.clip(np.rint(samples.goal_px[idx]).astype(int), 0, [h - 1, w - 1]).T
+        at_goal.append(heatmap[np.arange(len(idx)), rows, cols])
+        maximum.append(heatmap[:, r0:r1, c0:c1].reshape(len(idx), -1).max(-1))
+        road = samples.raster[idx, road_channel] >= ROAD_COVERAGE_THRESHOLD
+        on_road.extend(float(np.median(m[r])) if r.any() else np.nan for m, r in zip(heatmap, road))
+    return PeakFigures(float(np.median(np.concatenate(at_goal))), float(np.median(np.concatenate(maximum))),
+                       float(np.nanmedian(on_road)))
+
+
 # --- the open-loop table of the shipped models: python -m planner_core.evaluate_openloop ----------
 
 HELD_OUT_FIRST_SEED = 9000  # training draws from 1000 on (500 scenes + 30 validation by default)
@@ -93,16 +130,21 @@ def openloop_table(model_ids: Sequence[str], scenes: int, step_stride: int, firs
 
     samples = build_samples(scene_refs(first_seed, scenes), SampleSpec(target=TARGET_CONFIGS["M2d"],
                                                                        step_stride=step_stride), progress=progress)
-    rows = ["| model | parameters | inference ms (batch 1) | goal error median / mean m | ADE m | FDE m "
-            "| last waypoint to goal m |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    rows = [("| model | parameters | inference ms (batch 1) | goal error median / mean m | ADE m | FDE m "
+             "| last waypoint to goal m | heatmap at goal / max / on road |"),
+            "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for model_id in model_ids:
         network, _ = load_checkpoint(shipped_weights(model_id), model_id)
         figures = openloop_figures(network, samples)
         last = "—" if figures.last_to_goal_median_m is None else f"{figures.last_to_goal_median_m:.2f}"
         params = sum(p.numel() for p in network.parameters())
+        peaks = "—"
+        if isinstance(network, HeatmapPlanner):
+            p = peak_figures(network, samples)
+            peaks = f"{p.at_goal:.2f} / {p.maximum:.2f} / {p.on_road:.2f}"
         rows.append(f"| {model_id} | {params / 1e6:.2f} M | {inference_ms(network, samples):.1f} "
                     f"| {figures.goal_error_median_m:.2f} / {figures.goal_error_mean_m:.2f} | {figures.ade_m:.2f} "
-                    f"| {figures.fde_m:.2f} | {last} |")
+                    f"| {figures.fde_m:.2f} | {last} | {peaks} |")
     return (f"Inference on {spare_core_threads()} thread(s). Open loop on {len(samples)} held-out samples (scenes {first_seed}-{first_seed + scenes - 1}, "
             f"every {step_stride} steps):\n\n" + "\n".join(rows))
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from planner_core.checkpoint import load_checkpoint, read_info
-from planner_core.evaluate_openloop import openloop_figures
+from planner_core.evaluate_openloop import openloop_figures, peak_figures
 from planner_core.models.base import Observation
 from planner_core.models.registry import WEIGHTS_DIR, build_planner
 from planner_core.raster import RasterConfig, Rasterizer
@@ -52,6 +52,8 @@ def test_shipped_m2d_finds_the_goal_and_reaches_it_open_loop():
     assert figures.num_samples >= 60
     assert figures.goal_error_median_m < 2.0
     assert figures.last_to_goal_median_m < 1.5
+    peaks = peak_figures(network, samples)  # a goal peak well above the road's plateau
+    assert peaks.maximum >= peaks.at_goal > peaks.on_road + 0.2 and 0.3 < peaks.on_road < 0.7
 
 
 @pytest.mark.parametrize("model_id", [m for m in SHIPPED if m not in HEATMAP_MODELS])
