@@ -14,8 +14,8 @@ from a perturbed out-of-distribution start, in worker processes, and writes:
 Results are sorted and every random draw is seeded by scene id, so they do not depend on the
 number of workers (only the wall times do). Ctrl-C or SIGTERM stops a run with the scenes
 already done kept in `jobs/`; `resume=True` (`--resume`) skips each (scene, model) whose job
-file was written under the same settings (scene, suites, model and its checkpoint, OOD, agents,
-steps), so an interrupted run finishes with the results of an uninterrupted one, and a model
+file was written under the same settings (scene, model and its checkpoint, OOD, agents, steps;
+not the suites, which do not change a result), so an interrupted run finishes with the results of an uninterrupted one, and a model
 added to a finished folder (or run into it by another process) is the only one that runs.
 `main(argv) -> int` is the command line behind `heatviz eval`.
 """
@@ -473,10 +473,11 @@ JOBS_DIR = "jobs"
 
 def job_settings(job: Job, model: str, checkpoints: dict[str, str]) -> dict:
     """What one model's results on a job's scene depend on, as JSON: the job with that model
-    alone, and the digest of its checkpoint when it is learned."""
-    settings = {f.name: getattr(job, f.name) for f in dataclasses.fields(Job) if f.name != "models"}
+    alone, and the digest of its checkpoint when it is learned. Not the suites the scene is in
+    (a collision-1000 run's results serve a later run over paper-50 and collision-1000)."""
+    settings = {f.name: getattr(job, f.name) for f in dataclasses.fields(Job) if f.name not in ("models", "suites")}
     settings["agents"] = job.agents.value
-    settings["suites"], settings["model"] = list(job.suites), model
+    settings["model"] = model
     if model in checkpoints:
         settings["checkpoint"] = checkpoints[model]
     return settings
@@ -495,16 +496,18 @@ def write_job(out_dir: Path, scene_id: str, model: str, settings: dict, items: I
             _write_json(out_dir / "scenes" / row.model / row.variant / f"{scene_file_stem(row.scene_id)}.json", detail)
 
 
-def read_job(out_dir: Path, scene_id: str, model: str, settings: dict) -> Items | None:
-    """The items of a job file written under `settings`, or None (no file, other settings, or a
-    file that is not one: that model runs on that scene again)."""
-    path = _job_path(out_dir, scene_id, model)
+def read_job(out_dir: Path, job: Job, model: str, settings: dict) -> Items | None:
+    """The items of `model` on `job`'s scene from a job file written under `settings` (any suites
+    it recorded aside), with the job's suites; or None (no file, other settings, or a file that is
+    not one: that model runs on that scene again)."""
+    path = _job_path(out_dir, job.scene_id, model)
     try:
         data = json.loads(path.read_text())
-        if data["settings"] != settings:
+        if {k: v for k, v in data["settings"].items() if k != "suites"} != settings:
             return None
         fields = {f.name for f in dataclasses.fields(Row)}
-        items = [(Row(**item["row"]), item["detail"]) for item in data["items"]
+        suites = "+".join(job.suites)
+        items = [(dataclasses.replace(Row(**item["row"]), suites=suites), item["detail"]) for item in data["items"]
                  if set(item["row"]) == fields and item["row"]["model"] == model]
         return items if items and len(items) == len(data["items"]) else None
     except (OSError, ValueError, TypeError, KeyError):
@@ -528,8 +531,8 @@ def run_evaluation(config: EvalConfig) -> Path:
     digests = _checkpoint_digests(config.models)
     settings = {(job.scene_id, m): job_settings(job, m, digests) for job in jobs for m in job.models}
     done: dict[tuple[str, str], Items] = {
-        key: items for key in settings if config.resume
-        for items in [read_job(out_dir, *key, settings[key])] if items is not None}
+        (job.scene_id, m): items for job in jobs for m in job.models if config.resume
+        for items in [read_job(out_dir, job, m, settings[(job.scene_id, m)])] if items is not None}
     todo = [dataclasses.replace(job, models=missing) for job in jobs
             for missing in [tuple(m for m in job.models if (job.scene_id, m) not in done)] if missing]
     if config.resume and config.progress:

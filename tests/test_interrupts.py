@@ -198,3 +198,18 @@ def test_sigterm_stops_train_and_eval_as_ctrl_c_does_except_while_saving():
     done = subprocess.run([sys.executable, "-c", SIGTERM_PROBE], check=False, capture_output=True, text=True,
                           timeout=60, cwd=Path(__file__).resolve().parents[1])
     assert done.returncode == 130 and done.stdout == "step done\nthen stopped\nsaved\n", done.stderr
+
+
+def test_results_serve_a_later_run_over_more_suites(tmp_path, monkeypatch):
+    """A scene's results do not depend on the suites it is counted in: a collision-1000 run's
+    scenes are not run again by a run over paper-50 and collision-1000, and take its suites."""
+    out = tmp_path / "eval"
+    config = E.EvalConfig(models=("log",), out_dir=out, suites=("collision-1000",), scene_ids=SCENES[:2], num_steps=15,
+                          ood=False, progress=False)
+    E.run_evaluation(config)
+    assert {r["suites"] for r in results_without_times(out)} == {"collision-1000"}
+    ran = []
+    monkeypatch.setattr(E, "evaluate_job", lambda job: ran.append(job) or [])
+    E.run_evaluation(dataclasses.replace(config, suites=("paper-50", "collision-1000"), resume=True))
+    assert ran == []
+    assert {r["suites"] for r in results_without_times(out)} == {"paper-50+collision-1000"}
