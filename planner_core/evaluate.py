@@ -10,6 +10,7 @@ from a perturbed out-of-distribution start, in worker processes, and writes:
     <out>/results.csv                  one row per (scene, model, variant)
     <out>/report.md                    Tables I-III beside the paper's figures, wall times,
                                        the failures that dominate per model
+    <out>/failures.png, wall_times.png the last two as pictures (report.md shows them)
 
 Results are sorted and every random draw is seeded by scene id, so they do not depend on the
 number of workers (only the wall times do). Ctrl-C or SIGTERM stops a run with the scenes
@@ -43,6 +44,7 @@ from tqdm import tqdm
 
 from planner_core import sim
 from planner_core.command_line import EXIT_DATA, EXIT_USAGE, OneLineArgumentParser
+from planner_core.eval_figures import FAILURES_PNG, WALL_TIMES_PNG, write_figures
 from planner_core.expert import ExpertError
 from planner_core.interrupts import EXIT_INTERRUPTED, ignore_stop_signals, sigterm_raises_keyboard_interrupt
 from planner_core.metrics import SceneResult
@@ -385,7 +387,9 @@ def write_results(out_dir: Path, config: EvalConfig, items: list[tuple[Row, dict
         writer.writeheader()
         for row, _ in items:
             writer.writerow(dataclasses.asdict(row))
-    (out_dir / "report.md").write_text(report(config, [row for row, _ in items], wall_s))
+    rows = [row for row, _ in items]
+    write_figures(out_dir, config.models, rows)
+    (out_dir / "report.md").write_text(report(config, rows, wall_s))
     return out_dir
 
 
@@ -448,13 +452,16 @@ def report(config: EvalConfig, rows: list[Row], wall_s: float) -> str:
         lines.append(f"| {m} | {rate} | {sum(r.passed for r in ev)}/{len(ev)} | {sum(filtered.values())}"
                      + (f" ({why})" if why else "") + f" | {'—' if paper is None else f'{paper:.0%}'} |")
 
-    lines += ["", "## Wall time per scene", "", "| model | mean s / scene | steps / scene |", "| --- | --- | --- |"]
+    lines += ["", "## Wall time per scene", "", f"![wall time per scene]({WALL_TIMES_PNG})", "",
+              "| model | mean s / scene | steps / scene |", "| --- | --- | --- |"]
     for m in models:
         ev = [r for r in rows if r.model == m and r.evaluated]
         if ev:
             lines.append(f"| {m} | {sum(r.wall_s for r in ev) / len(ev):.2f} | {sum(r.steps for r in ev) / len(ev):.0f} |")
 
-    lines += ["", "## Failures by reason", "", "| model | variant | reason | scenes |", "| --- | --- | --- | --- |"]
+    lines += ["", "## Failures by reason", "", f"![failed scenes by their first failure]({FAILURES_PNG})", "",
+              "Every reason a scene failed for (a scene can fail for several):", "",
+              "| model | variant | reason | scenes |", "| --- | --- | --- | --- |"]
     for m in models:
         for variant in Variant:
             counts = collections.Counter(reason for r in rows if r.model == m and r.variant == variant.value

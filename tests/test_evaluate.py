@@ -7,9 +7,11 @@ import sys
 
 import numpy as np
 import pytest
+from matplotlib import pyplot as plt
 
 from planner_core import evaluate as E
 from planner_core import perturb as P
+from planner_core.eval_figures import first_failure_counts
 from planner_core.sources import load_scene
 
 SCENES = ("follow-0001", "nudge-0002")
@@ -47,6 +49,32 @@ def test_a_small_evaluation_writes_every_report_file(one_worker):
         assert heading in report
     assert "| log | not run | not run | 0/2 |" in report  # Table I: collision-1000 not in this run
     assert "| expert | 1/1 | — | — | 1/1 |" in report  # Table II: one LF and one FLEX scene
+
+
+def test_the_report_shows_its_figures_and_they_are_pictures(one_worker):
+    report = (one_worker / "report.md").read_text()
+    for name in (E.FAILURES_PNG, E.WALL_TIMES_PNG):
+        assert f"]({name})" in report
+        image = plt.imread(one_worker / name)
+        assert image.ndim == 3 and image.shape[0] > 200 and image.shape[1] > 200
+        assert image[..., :3].std() > 0.05  # drawn on, not blank
+    assert not list(one_worker.glob("*.partial*"))
+
+
+def test_failures_count_each_scene_once_by_its_first_failure():
+    def row(model, variant, passed, reasons, evaluated=True):
+        return E.Row(scene_id="s", suites="paper-50", category="", model=model, variant=variant, evaluated=evaluated,
+                     filtered_reason="", passed=passed, fail_reasons=reasons, first_fail_step=-1, collisions=0,
+                     at_fault_collisions=0, rear_collisions=0, red_lights=0, planner_faults=0, progress_ratio=0.0,
+                     min_ttc_s=0.0, comfortable=True, score=0.0, steps=1, wall_s=1.0)
+
+    rows = [row("M0", "nominal", False, "off_road;off_route"), row("M0", "nominal", False, "off_route;off_road"),
+            row("M0", "nominal", False, "off_road"), row("M0", "nominal", True, ""),
+            row("M0", "ood", False, "collision"), row("M1", "nominal", False, "collision"),
+            row("M0", "nominal", False, "", evaluated=False)]
+    assert first_failure_counts(rows, "M0", "nominal") == {"off_road": 2, "off_route": 1}
+    assert first_failure_counts(rows, "M0", "ood") == {"collision": 1}
+    assert first_failure_counts(rows, "M1", "ood") == {}
 
 
 def test_results_do_not_depend_on_the_number_of_workers(one_worker, tmp_path):
