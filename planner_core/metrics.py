@@ -357,14 +357,22 @@ def time_to_collision(scene: Scene, r: Rollout) -> Series:
     taus = np.arange(1, round(TTC_HORIZON_S / r.dt) + 1) * r.dt  # (H,)
     ex = r.x[:, None] + np.cos(r.yaw)[:, None] * r.speed[:, None] * taus  # (K, H)
     ey = r.y[:, None] + np.sin(r.yaw)[:, None] * r.speed[:, None] * taus
-    ego = box_corners(ex, ey, r.yaw[:, None], r.length, r.width)  # (K, H, 4, 2)
     ax = r.agent_x[:, None, :] + r.agent_vx[:, None, :] * taus[None, :, None]  # (K, H, N)
     ay = r.agent_y[:, None, :] + r.agent_vy[:, None, :] * taus[None, :, None]
-    agents = box_corners(ax, ay, r.agent_yaw[:, None, :], r.agent_length[:, None, :], r.agent_width[:, None, :])
     now = boxes_overlap(r.ego_corners()[:, None], r.agent_corners())  # (K, N)
     # as nuPlan, only collisions the ego would cause count: the agent ahead of the ego's centre then
     ahead = (np.cos(r.yaw)[:, None, None] * (ax - ex[..., None]) + np.sin(r.yaw)[:, None, None] * (ay - ey[..., None])) > 0
-    hit = boxes_overlap(ego[:, :, None], agents) & r.agent_valid[:, None, :] & ~now[:, None, :] & ahead  # (K, H, N)
+    # boxes whose circumscribed circles are apart cannot overlap: the box test runs on the rest only
+    reach_now = 0.5 * (np.hypot(r.length, r.width) + np.hypot(r.agent_length, r.agent_width))  # (K, N)
+    close = np.hypot(ax - ex[..., None], ay - ey[..., None]) <= reach_now[:, None, :] + 1e-9
+    candidate = close & r.agent_valid[:, None, :] & ~now[:, None, :] & ahead  # (K, H, N)
+    k_i, h_i, n_i = np.nonzero(candidate)
+    hit = np.zeros_like(candidate)
+    if len(k_i):
+        ego = box_corners(ex[k_i, h_i], ey[k_i, h_i], r.yaw[k_i], r.length, r.width)  # (M, 4, 2)
+        agents = box_corners(ax[k_i, h_i, n_i], ay[k_i, h_i, n_i], r.agent_yaw[k_i, n_i], r.agent_length[k_i, n_i],
+                             r.agent_width[k_i, n_i])
+        hit[k_i, h_i, n_i] = boxes_overlap(ego, agents)
     any_hit = hit.any(-1)  # (K, H)
     first = np.where(any_hit.any(-1), taus[np.argmax(any_hit, -1)], TTC_HORIZON_S)
     return Series(np.minimum(out, first), valid)

@@ -145,6 +145,41 @@ def test_time_to_collision_at_constant_velocity():
     assert ttc.values[0] == pytest.approx(1.8) and ttc.valid.all()
 
 
+def brute_force_ttc(r):
+    """time_to_collision's definition, every pair of boxes at every look-ahead step tested."""
+    from planner_core.geometry import box_corners, boxes_overlap
+
+    taus = np.arange(1, round(M.TTC_HORIZON_S / r.dt) + 1) * r.dt
+    out = np.full(r.num_steps, M.TTC_HORIZON_S)
+    for k in range(r.num_steps):
+        now = boxes_overlap(box_corners(r.x[k], r.y[k], r.yaw[k], r.length, r.width)[None],
+                            box_corners(r.agent_x[k], r.agent_y[k], r.agent_yaw[k], r.agent_length[k], r.agent_width[k]))
+        for tau in taus:
+            ex, ey = r.x[k] + np.cos(r.yaw[k]) * r.speed[k] * tau, r.y[k] + np.sin(r.yaw[k]) * r.speed[k] * tau
+            ax, ay = r.agent_x[k] + r.agent_vx[k] * tau, r.agent_y[k] + r.agent_vy[k] * tau
+            ahead = np.cos(r.yaw[k]) * (ax - ex) + np.sin(r.yaw[k]) * (ay - ey) > 0
+            hit = boxes_overlap(box_corners(ex, ey, r.yaw[k], r.length, r.width)[None],
+                                box_corners(ax, ay, r.agent_yaw[k], r.agent_length[k], r.agent_width[k]))
+            if (hit & r.agent_valid[k] & ~now & ahead).any():
+                out[k] = tau
+                break
+    return out
+
+
+@pytest.mark.parametrize("scene_id", ["follow-0003", "nudge-0001", "intersection-0002", "slowlead-0004"])
+def test_time_to_collision_equals_the_brute_force_test_of_every_pair(scene_id):
+    """The circle pre-filter skips only pairs that cannot overlap: the same TTC as testing every
+    pair, on logged drives moved sideways and sped up so that agents come close."""
+    from planner_core.sources import load_scene
+
+    scene = load_scene(scene_id)
+    base = log_run(scene).rollout
+    for lateral, speedup in ((0.0, 1.0), (1.5, 1.6), (-2.5, 2.5)):
+        r = dataclasses.replace(base, x=base.x - lateral * np.sin(base.yaw), y=base.y + lateral * np.cos(base.yaw),
+                                speed=base.speed * speedup)
+        np.testing.assert_array_equal(M.time_to_collision(scene, r).values, brute_force_ttc(r))
+
+
 def test_per_step_metrics_are_finite_where_valid_and_named():
     scene = straight_scene(agents=[(60.0, 3.5, 0.0, 10.0)])
     run = sim.run(scene, LogPlanner(), None, sim.SimConfig(num_steps=5))
