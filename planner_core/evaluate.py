@@ -584,7 +584,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument("--steps", type=int, default=None, help="closed-loop steps per scene (default: all)")
     p.add_argument("--backend", choices=[b.value for b in Backend], default=Backend.PROCESS.value)
     p.add_argument("--resume", action="store_true",
-                   help="finish an interrupted run in --out: skip the scenes it already did under the same settings")
+                   help="reuse the results in --out: each (scene, model) already done under the same settings is "
+                        "kept, so an interrupted run finishes and an added model or suite runs only what is new")
     p.add_argument("--no-progress", action="store_true")
     return p
 
