@@ -621,7 +621,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"heatviz eval: interrupted after {stop.done} of {stop.total} scenes; their results are kept in "
               f"{stop.out_dir / JOBS_DIR}; finish with: heatviz eval {shlex.join(again)} --resume", file=sys.stderr)
         return EXIT_INTERRUPTED
-    print(f"results in {out} (report.md, results.csv, scenes/)")
+    tables = (out / "report.md").read_text().split("\n## Wall time per scene")[0]
+    print(tables.rstrip() + "\n")
+    print(f"results in {out} (report.md with wall times and failures, results.csv, scenes/, {FAILURES_PNG})")
     return 0
 
 

@@ -154,3 +154,13 @@ def test_a_planner_that_cannot_drive_a_scene_fails_it_and_the_run_goes_on(tmp_pa
     assert rows["expert"]["passed"] == "False" and rows["expert"]["fail_reasons"] == E.PLANNER_CANNOT_DRIVE
     assert rows["log"]["passed"] == "True"
     assert "planner_cannot_drive" in (out / "report.md").read_text()
+
+
+def test_the_command_prints_the_tables_and_where_the_results_are(tmp_path, capsys):
+    out = tmp_path / "eval"
+    assert E.main(["--models", "log", "--scenes", "follow-0001", "--steps", "10", "--no-ood", "--workers", "1",
+                   "--no-progress", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert printed.index("## Table I") < printed.index("## Table II") < printed.index("## Table III")
+    assert "| log | not run | not run | 0/1 |" in printed and "## Wall time" not in printed
+    assert printed.strip().splitlines()[-1].startswith(f"results in {out} ")
