@@ -18,6 +18,7 @@ from benchmarks.eval_bench import measure_evaluation
 from benchmarks.inference_bench import measure_inference, shipped_models
 from benchmarks.lyft_bench import MissingDataError, lyft_scene_id, missing_note
 from benchmarks.memory_bench import measure_eval_worker_memory, measure_replay_memory
+from benchmarks.nms_bench import measure_nms
 from benchmarks.raster_bench import measure_raster
 from benchmarks.replay_bench import measure_recording_sizes, measure_replay
 from benchmarks.scenes_bench import measure_scene_generation
@@ -62,6 +63,7 @@ def run(quick: bool) -> dict:
     replay_scene = load_scene(suite_ids("paper-50")[0])
     inference = [measure_inference(model, replay_scene, frames=1 if quick else 20, repeats=1 if quick else 3)
                  for model in shipped_models()]
+    nms = measure_nms(repeats=20 if quick else 200)
     replay = [measure_replay(replay_scene, planner, repeats=max(repeats // 2, 1), num_steps=replay_steps)
               for planner in ("M2d", "log")]
     sizes = measure_recording_sizes(replay_scene, "M2d", num_steps=replay_steps)
@@ -86,6 +88,7 @@ def run(quick: bool) -> dict:
         "raster": raster,
         "targets": targets,
         "inference": inference,
+        "nms": nms,
         "replay": replay,
         "recording_sizes": sizes,
         "peak_memory": memory,
@@ -139,6 +142,11 @@ def table(results: dict) -> str:
                          f"median <= {budget:.0f} ms" if budget else "report",
                          verdict(t["median_ms"], budget) if budget else "",
                          f"{r['parameters'] / 1e6:.2f} M parameters, {r['frames']} frames of {r['scene']}"))
+    n = results["nms"]
+    rows.append((f"goal search (NMS top-{n['k']}, radius {n['radius_px']} px) ms, {n['shape'][0]}x{n['shape'][1]} heatmap",
+                 f"median {n['median_ms']:.2f}", "report", "",
+                 (f"square max_pool2d {n['max_pool_median_ms']:.2f} ms, {n['speedup']:.1f}x; same goals: "
+                  f"{'yes' if n['same_goals'] else 'NO'}; {n['threads']} thread(s)")))
     for r in results["replay"]:
         judged = r["planner"] == JUDGED_PLANNER
         fast, light = r["replay_steps_per_s"] >= 15, r["logging_overhead_ratio"] <= 1.3

@@ -48,6 +48,10 @@ def test_quick_benchmark_writes_json_and_table(tmp_path, capsys):
         assert r["default_threads"]["threads"] == torch.get_num_threads()
         assert all(r[k]["median_ms"] > 0 for k in ("replay_threads", "default_threads"))
 
+    nms = results["nms"]
+    assert nms["same_goals"] is True and nms["median_ms"] > 0 and nms["max_pool_median_ms"] > 0
+    assert nms["speedup"] == pytest.approx(nms["max_pool_median_ms"] / nms["median_ms"])
+
     for r in results["replay"]:
         assert r["steps"] == 10 and r["rrd_bytes"] > 0 and r["logging_overhead_ratio"] > 0
     assert [r["planner"] for r in results["replay"]] == ["M2d", "log"]
@@ -67,7 +71,7 @@ def test_quick_benchmark_writes_json_and_table(tmp_path, capsys):
     assert all(r["median_ms"] > 0 and r["scenes"] == 1 for r in results["scene_generation"])
 
     printed = capsys.readouterr().out
-    for words in ("raster ms/frame", "recording size", "target ms/sample", "inference ms", "peak RSS",
+    for words in ("raster ms/frame", "goal search", "recording size", "target ms/sample", "inference ms", "peak RSS",
                   "samples/s", "scenes/min", "load average"):
         assert words in printed
     lines = table(results).splitlines()
