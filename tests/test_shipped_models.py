@@ -13,7 +13,7 @@ from planner_core.scene import EgoState
 from planner_core.sources import load_scene
 from planner_core.targets import TARGET_CONFIGS
 
-SHIPPED = ("M0", "M1", "M2a", "M2c", "M2d")  # grows as the other models are trained (issue 4)
+SHIPPED = ("M0", "M1", "M2a", "M2b", "M2c", "M2d")
 HEATMAP_MODELS = ("M2a", "M2b", "M2c", "M2d")
 HELD_OUT_FIRST_SEED = 9000  # training used seeds from 1000 on; validation the next 30
 
