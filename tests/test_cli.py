@@ -139,7 +139,7 @@ def test_bad_flags_exit_2_and_leave_nothing(tmp_path, args, expected):
     assert list(tmp_path.iterdir()) == [] or list(tmp_path.rglob("*.rrd*")) == []
 
 
-def test_web_viewer_serves_on_loopback_and_stops_on_ctrl_c(tmp_path):
+def test_web_viewer_serves_on_loopback_and_stops_on_ctrl_c(tmp_path, sessions):
     import signal
     import socket
     import time
@@ -149,9 +149,9 @@ def test_web_viewer_serves_on_loopback_and_stops_on_ctrl_c(tmp_path):
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    proc = subprocess.Popen([str(HEATVIZ), "replay", "follow-0002", "--steps", "5", "--viewer", "web",
-                             "--web-port", str(port), "--no-progress", "--save", str(tmp_path / "w.rrd")],
-                            cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = sessions.popen([str(HEATVIZ), "replay", "follow-0002", "--steps", "5", "--viewer", "web",
+                           "--web-port", str(port), "--no-progress", "--save", str(tmp_path / "w.rrd")],
+                          cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = ""
         deadline = time.monotonic() + 120

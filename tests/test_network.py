@@ -15,6 +15,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.processes import Sessions
+
 HEATVIZ = Path(sys.executable).parent / "heatviz"
 LISTEN = "0A"
 LOOPBACK = {"127.0.0.1", "::1"}
@@ -82,12 +84,22 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
+_SESSIONS = Sessions()
+
+
+@pytest.fixture(autouse=True)
+def _reap_servers():
+    """Kill what a test's commands left running (its own checks come first)."""
+    yield
+    _SESSIONS.reap()
+
+
 def serve_then_interrupt(args: list[str], ready: str, cwd: Path, expected_ports: int) -> tuple[set, str, int]:
     """Start `heatviz <args>`, wait for the `ready` line and for its listening sockets, send
     SIGINT; returns (what it listened on, its output, its exit status)."""
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    proc = subprocess.Popen([str(HEATVIZ), *args], cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+    proc = _SESSIONS.popen([str(HEATVIZ), *args], cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                           text=True)
     lines, bound = [], set()
     try:
         deadline = time.monotonic() + 180
