@@ -290,11 +290,11 @@ def test_app_close_leaves_nothing_listening(recording, planners):
 
 
 @pytest.mark.parametrize("command", [["explore", "--port"], ["replay", "--no-save", "--viser", "--viser-port"]])
-def test_cli_explore_serves_until_interrupted_then_stops_listening(command):
+def test_cli_explore_serves_until_interrupted_then_stops_listening(command, sessions):
     port = free_port()
-    process = subprocess.Popen([sys.executable, "-m", "heatviz.cli", command[0], "follow-0003", "--steps", "3",
-                                *command[1:], str(port), "--no-progress"], cwd=REPO, stdout=subprocess.PIPE,
-                               stderr=subprocess.STDOUT, text=True)
+    process = sessions.popen([sys.executable, "-m", "heatviz.cli", command[0], "follow-0003", "--steps", "3",
+                              *command[1:], str(port), "--no-progress"], cwd=REPO, stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT, text=True)
     try:
         lines = []
         deadline = time.monotonic() + 60

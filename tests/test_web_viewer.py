@@ -66,13 +66,13 @@ def screenshot_when_drawn(browser, path: Path, timeout_s: float = 150.0) -> np.n
     return image
 
 
-def test_web_viewer_renders_a_compare_recording_in_headless_chromium(tmp_path):
+def test_web_viewer_renders_a_compare_recording_in_headless_chromium(tmp_path, sessions):
     recording = tmp_path / "compare.rrd"
     record_to_file(load_scene("nudge-0003"), [build_planner("M2d"), build_planner("expert")], recording,
                    SimConfig(num_steps=15), progress=False, target_config=target_config("M2d"))
     port = free_port()
-    server = subprocess.Popen([HEATVIZ, "view", str(recording), "--viewer", "web", "--web-port", str(port)],
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    server = sessions.popen([HEATVIZ, "view", str(recording), "--viewer", "web", "--web-port", str(port)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     browser = None
     try:
         line = server.stdout.readline()
