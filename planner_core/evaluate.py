@@ -16,9 +16,9 @@ Results are sorted and every random draw is seeded by scene id, so they do not d
 number of workers (only the wall times do). Ctrl-C or SIGTERM stops a run with the scenes
 already done kept in `jobs/`; `resume=True` (`--resume`) skips each (scene, model) whose job
 file was written under the same settings (scene, model and its checkpoint, OOD, agents, steps;
-not the suites, which do not change a result), so an interrupted run finishes with the results of an uninterrupted one, and a model
-added to a finished folder (or run into it by another process) is the only one that runs.
-`main(argv) -> int` is the command line behind `heatviz eval`.
+not the suites, which do not change a result). So an interrupted run finishes with the results
+of an uninterrupted one, and a model added to a finished folder (or run into it by another
+process) is the only one that runs. `main(argv) -> int` is the command line behind `heatviz eval`.
 """
 
 from __future__ import annotations
