@@ -363,8 +363,8 @@ def time_to_collision(scene: Scene, r: Rollout) -> Series:
     # as nuPlan, only collisions the ego would cause count: the agent ahead of the ego's centre then
     ahead = (np.cos(r.yaw)[:, None, None] * (ax - ex[..., None]) + np.sin(r.yaw)[:, None, None] * (ay - ey[..., None])) > 0
     # boxes whose circumscribed circles are apart cannot overlap: the box test runs on the rest only
-    reach_now = 0.5 * (np.hypot(r.length, r.width) + np.hypot(r.agent_length, r.agent_width))  # (K, N)
-    close = np.hypot(ax - ex[..., None], ay - ey[..., None]) <= reach_now[:, None, :] + 1e-9
+    touching_distance = 0.5 * (np.hypot(r.length, r.width) + np.hypot(r.agent_length, r.agent_width))  # (K, N) centres
+    close = np.hypot(ax - ex[..., None], ay - ey[..., None]) <= touching_distance[:, None, :] + 1e-9
     candidate = close & r.agent_valid[:, None, :] & ~now[:, None, :] & ahead  # (K, H, N)
     k_i, h_i, n_i = np.nonzero(candidate)
     hit = np.zeros_like(candidate)
