@@ -20,7 +20,7 @@ from pathlib import Path
 from planner_core.command_line import EXIT_DATA, EXIT_USAGE
 
 PROBE_BYTES = 4096  # written and synced in the recordings folder before a replay starts
-# Rerun's file writer logs its own failure lines; heatviz reports a failed write as its one line
+# Rerun logs its own lines about failed sinks; heatviz reports a failed write as its one line
 RERUN_LOG_FILTER = "warn,re_log_encoding::rrd=off,re_sdk::recording_stream=off"
 
 

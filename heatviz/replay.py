@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import os
 import re
 import shutil
@@ -139,15 +138,28 @@ def run_replay(
     return num_steps, verdicts
 
 
-def _flush(rec: rr.RecordingStream, path: Path) -> None:
-    """Flush and close the file sink; RecordingWriteError when Rerun's file writer failed (it
-    stops at the first failed write and says so only here)."""
+def _encoded(rec: rr.RecordingStream, stream: rr.BinaryStream) -> bytes:
+    """Everything logged to `rec`, flushed and encoded as one RRD stream; `rec` is closed.
+
+    The recording is written by us rather than by Rerun's FileSink: that sink writes on a thread of
+    its own, stops at its first failed write, and a flush can then wait on it for ever (one replay
+    in forty under a file-size limit). Memory holds the encoded recording, as large as its file,
+    until it is written.
+    """
+    data = stream.read(flush=True) or b""
+    rec.disconnect()
+    return data
+
+
+def _write_file(data: bytes, partial: Path, path: Path) -> None:
+    """`data` written to `partial`; RecordingWriteError naming why a write failed, and no file."""
     try:
-        rec.flush()
-        rec.disconnect()
-    except RuntimeError as exc:
+        with open(partial, "wb") as file:
+            file.write(data)
+    except OSError as exc:
+        partial.unlink(missing_ok=True)
         free = shutil.disk_usage(path.parent).free if path.parent.is_dir() else 0
-        why = f"the disk is full ({free} bytes free)" if free < (1 << 20) else f"the file writer failed ({exc})"
+        why = f"the disk is full ({free} bytes free)" if free < (1 << 20) else exc.strerror or str(exc)
         raise RecordingWriteError(f"cannot write the recording {path}: {why}; nothing was saved") from None
 
 
@@ -170,28 +182,25 @@ def record_to_file(
     started = time.perf_counter()
     rec = new_recording(scene, planners, flags, FILE_BATCHING)
     finished: tuple[int, dict[str, SceneResult]] | None = None
+    stream = rec.binary_stream()
+    data: bytes | None = None
     try:
-        rec.set_sinks(rr.FileSink(str(partial)))
         finished = run_replay(scene, planners, rec, sim_config, sink_config, raster_config, progress,
                               target_config)
-        _flush(rec, path)
+        data = _encoded(rec, stream)
+        _write_file(data, partial, path)
         os.replace(partial, path)
     except KeyboardInterrupt as exc:
-        try:
-            _flush(rec, path)
-        except RecordingWriteError:
-            partial.unlink(missing_ok=True)
-            raise
+        _write_file(data if data is not None else _encoded(rec, stream), partial, path)
         os.replace(partial, path)
         if isinstance(exc, ReplayInterrupted):
             steps = exc.steps
-        else:  # while flushing: every step was logged
+        else:  # while encoding or writing: every step was logged
             steps = finished[0] * len(planners) if finished is not None else 0
         raise ReplayInterrupted(steps, ReplayStats(steps=steps, wall_s=time.perf_counter() - started, path=path,
                                                    size_bytes=path.stat().st_size, verdicts={})) from None
     except BaseException:
-        with contextlib.suppress(RuntimeError):  # a failed file writer fails again here
-            rec.disconnect()
+        rec.disconnect()
         partial.unlink(missing_ok=True)
         raise
     steps, verdicts = finished

@@ -317,7 +317,7 @@ def test_a_disk_that_fills_during_the_replay_is_one_line_and_leaves_no_file(tmp_
                           check=False)
     err = proc.stderr.strip().splitlines()
     assert proc.returncode == 1 and len(err) == 1, proc.stderr
-    assert err[0].startswith(f"heatviz: error: cannot write the recording {out}: ") and "nothing was saved" in err[0]
+    assert err[0].startswith(f"heatviz: error: cannot write the recording {out}: File too large; nothing was saved")
     assert list(tmp_path.iterdir()) == []  # neither the recording nor its .partial
 
 
