@@ -404,10 +404,15 @@ def report(config: EvalConfig, rows: list[Row], wall_s: float) -> str:
     models = config.models
     nominal = [r for r in rows if r.variant == Variant.NOMINAL.value]
     in_suite = lambda r, s: s in r.suites.split("+")
+    if config.scene_ids is None:
+        scenes = f"Suites: {', '.join(config.suites)}"
+    else:  # the named scenes need not be in the suites
+        in_suites = len({r.scene_id for r in nominal if r.suites})
+        scenes = (f"Scenes: {len(config.scene_ids)} named with --scenes, {in_suites} of them in "
+                  f"{' or '.join(config.suites)}")
     lines = ["# Closed-loop evaluation", "",
-             f"Models: {', '.join(models)}. Suites: {', '.join(config.suites)}"
-             + (f" (restricted to {len(config.scene_ids)} scenes)" if config.scene_ids is not None else "")
-             + f". Agents: {config.agents.value}. Total wall time {wall_s:.1f} s with {config.workers} worker(s).", ""]
+             f"Models: {', '.join(models)}. {scenes}. Agents: {config.agents.value}. "
+             f"Total wall time {wall_s:.1f} s with {config.workers} worker(s).", ""]
 
     lines += ["## Table I: collisions and fails", "",
               ("Collision cases / rear-end cases over `collision-1000` (scenes with at least one), total fails over "

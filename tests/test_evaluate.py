@@ -47,6 +47,7 @@ def test_a_small_evaluation_writes_every_report_file(one_worker):
     report = (out / "report.md").read_text()
     for heading in ("## Table I", "## Table II", "## Table III", "## Wall time per scene", "## Failures by reason"):
         assert heading in report
+    assert "Scenes: 2 named with --scenes, 2 of them in paper-50. Agents: log." in report
     assert "| log | not run | not run | 0/2 |" in report  # Table I: collision-1000 not in this run
     assert "| expert | 1/1 | — | — | 1/1 |" in report  # Table II: one LF and one FLEX scene
 
