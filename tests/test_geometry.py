@@ -60,6 +60,14 @@ def test_polyline_projection_and_interpolation():
     assert len(r) == 21 and np.allclose(r[0], line[0]) and np.allclose(r[-1], line[-1])
 
 
+def test_points_past_the_last_vertex_project_onto_the_extended_last_segment():
+    line = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])
+    # 3 m past the end, 1 m to the right of the last segment (which heads +y); and one on its line
+    s, d = g.project_to_polyline(np.array([[11.0, 13.0], [10.0, 25.0]]), line)
+    np.testing.assert_allclose(s, [23.0, 35.0])
+    np.testing.assert_allclose(d, [-1.0, 0.0], atol=1e-12)
+
+
 def test_points_in_polygon_concave():
     u_shape = np.array([[0, 0], [3, 0], [3, 3], [2, 3], [2, 1], [1, 1], [1, 3], [0, 3]], float)
     inside = g.points_in_polygon(np.array([[0.5, 2.0], [1.5, 2.0], [2.5, 0.5], [4.0, 1.0]]), u_shape)
