@@ -331,6 +331,20 @@ def _build_planners(planner_ids: list[str]):
         raise CliError(str(exc), EXIT_DATA) from None
 
 
+def _check_planners_accept(scene, planners) -> None:
+    """Each planner takes the scene before any step runs (the expert needs a lane map and a
+    route), so a refusal is one line with nothing recorded."""
+    from planner_core.expert import ExpertError
+    from planner_core.models.registry import PLANNERS
+
+    for planner in planners:
+        try:
+            planner.reset(scene)
+        except ExpertError as exc:
+            others = ", ".join(p for p in PLANNERS if p != planner.name)
+            raise CliError(f"{exc}; planners that drive it: {others}") from None
+
+
 def _closed_loop_config(scene, steps: int | None, agents: str):
     """The simulator settings of --steps and --agents, checked against the scene; prints the
     scene's notes (e.g. what a real log lacks)."""
@@ -354,6 +368,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     planners = _build_planners(args.compare or [args.planner])
     names = [p.name for p in planners]
     scene = _load_scene(args.scene_id)
+    _check_planners_accept(scene, planners)
     sim_config = _closed_loop_config(scene, args.steps, args.agents)
 
     if args.viewer == "web" and not _port_free(args.web_port):  # before the replay, not after it
@@ -464,6 +479,7 @@ def cmd_explore(args: argparse.Namespace) -> int:
         raise CliError(f"--models names a planner twice: {' '.join(args.models)}")
     planners = _build_planners(args.models)
     scene = _load_scene(args.scene_id)
+    _check_planners_accept(scene, planners)
     sim_config = _closed_loop_config(scene, args.steps, args.agents)
     targets = None if args.targets == "none" else target_config(args.targets)
     return _serve_viser(scene, planners, serve, sim_config, targets, progress=not args.no_progress)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import shutil
@@ -200,6 +201,9 @@ def record_to_file(
         raise ReplayInterrupted(steps, ReplayStats(steps=steps, wall_s=time.perf_counter() - started, path=path,
                                                    size_bytes=path.stat().st_size, verdicts={})) from None
     except BaseException:
+        if data is None:  # read what was logged and drop it: left in the stream, Rerun warns as it drops it
+            with contextlib.suppress(Exception):  # the error being raised is the one to report
+                _encoded(rec, stream)
         rec.disconnect()
         partial.unlink(missing_ok=True)
         raise
