@@ -145,6 +145,22 @@ def test_a_scene_result_with_collisions_and_events_is_plain_json():
     assert back["failures"][0]["reason"] == "at_fault_collision" and back["events"][0]["kind"] == "collision"
 
 
+def test_a_job_runs_the_other_agents_it_names(monkeypatch):
+    from tests.handmade import straight_scene
+
+    # a car 20 m behind at 15 m/s, the ego at 10 m/s: replayed, it drives into the ego at t = 32;
+    # following IDM, it brakes behind it
+    scene = straight_scene(agents=[(-20.0, 0.0, 0.0, 15.0)])
+    monkeypatch.setattr("planner_core.sources.load_scene", lambda *args, **kwargs: scene)
+    rear = {}
+    for agents in E.sim.AgentsMode:
+        job = E.Job(scene_id=scene.id, suites=("handmade",), models=("log",), ood=False, ood_seed=0, agents=agents,
+                    num_steps=40)
+        ((row, _),) = E.evaluate_job(job)
+        rear[agents] = (row.collisions, row.rear_collisions)
+    assert rear == {E.sim.AgentsMode.LOG: (1, 1), E.sim.AgentsMode.REACTIVE: (0, 0)}
+
+
 def test_a_planner_that_cannot_drive_a_scene_fails_it_and_the_run_goes_on(tmp_path):
     from real_data import real_data
 
@@ -165,3 +181,24 @@ def test_the_command_prints_the_tables_and_where_the_results_are(tmp_path, capsy
     assert printed.index("## Table I") < printed.index("## Table II") < printed.index("## Table III")
     assert "| log | not run | not run | 0/1 |" in printed and "## Wall time" not in printed
     assert printed.strip().splitlines()[-1].startswith(f"results in {out} ")
+
+
+def test_the_agent_threshold_reaches_each_scene_and_a_lyft_scenes_resume_settings(tmp_path, monkeypatch):
+    from tests.handmade import straight_scene
+
+    config = E.EvalConfig(models=("log",), out_dir=tmp_path, scene_ids=("follow-0001", "lyft:/x.zarr#0"), ood=False,
+                          progress=False, agent_threshold=-1.0)
+    follow, lyft = E.jobs_of(config)
+    assert (follow.agent_threshold, lyft.agent_threshold) == (-1.0, -1.0)
+    assert E.job_settings(lyft, "log", {})["agent_threshold"] == -1.0
+    assert "agent_threshold" not in E.job_settings(follow, "log", {})  # procedural results do not depend on it
+    loaded = []
+    monkeypatch.setattr("planner_core.sources.load_scene",
+                        lambda scene_id, agent_threshold: loaded.append((scene_id, agent_threshold)) or straight_scene())
+    E.evaluate_job(dataclasses.replace(lyft, num_steps=5))
+    assert loaded == [("lyft:/x.zarr#0", -1.0)]
+    args = E.build_parser().parse_args(["--models", "log", "--agent-threshold", "0.25"])
+    assert E.config_from_args(args).agent_threshold == 0.25
+    assert E.config_from_args(E.build_parser().parse_args(["--models", "log"])).agent_threshold == 0.5
+    with pytest.raises(E.EvalError, match=r"agent threshold must be a number in \[-1, 1\] .*got 2.0"):
+        E.EvalConfig(models=("log",), out_dir=tmp_path, agent_threshold=2.0)
