@@ -63,6 +63,14 @@ def _add_closed_loop_flags(parser: argparse.ArgumentParser, targets_help: str) -
                         help=f"{targets_help} (default: M2d)")
 
 
+def _add_agent_threshold(parser: argparse.ArgumentParser) -> None:
+    from planner_core.command_line import AGENT_THRESHOLD_HELP, agent_threshold_arg
+    from planner_core.sources import LYFT_AGENT_THRESHOLD
+
+    parser.add_argument("--agent-threshold", type=agent_threshold_arg, default=LYFT_AGENT_THRESHOLD,
+                        metavar="P", help=AGENT_THRESHOLD_HELP)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from heatviz.rerun_sink import ChannelMode
     from planner_core.command_line import OneLineArgumentParser
@@ -84,6 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
     who.add_argument("--compare", nargs="+", metavar="PLANNER",
                      help="several planners side by side in one recording, e.g. --compare M0 M2d")
     _add_closed_loop_flags(p_replay, targets_help="ground-truth configuration logged under <planner>/gt each step")
+    _add_agent_threshold(p_replay)
     p_replay.add_argument("--channels", choices=[m.value for m in ChannelMode], default=ChannelMode.ALL.value,
                           help="raster images to log each step (default: all)")
     save = p_replay.add_mutually_exclusive_group()
@@ -118,6 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     p_inspect.add_argument("scene_id", help="e.g. intersection-0003 (see `heatviz list`)")
     p_inspect.add_argument("--frame", type=int, required=True, help="log step index (0.1 s each)")
     p_inspect.add_argument("--out", type=Path, required=True, metavar="FILE.png", help="where to write the PNG")
+    _add_agent_threshold(p_inspect)
 
     p_explore = sub.add_parser("explore", help="replay a scene in closed loop, then inspect it in a viser 3D scene "
                                "in the browser (scrub, play, what-if probes)")
@@ -125,6 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
     p_explore.add_argument("--models", nargs="+", default=["M2d"], metavar="PLANNER",
                            help="planners to run, switchable in the GUI (default: M2d); e.g. --models M2d M0")
     _add_closed_loop_flags(p_explore, targets_help="ground-truth heatmap shown as the second surface")
+    _add_agent_threshold(p_explore)
     p_explore.add_argument("--port", type=port_number, default=8080,
                            help="port to serve on (default 8080; the next free one when it is taken)")
     p_explore.add_argument("--host", default=None,
@@ -141,11 +152,11 @@ def _scene_error(exc: Exception) -> CliError:
     return CliError(str(exc), EXIT_DATA if isinstance(exc, LogReadError) else EXIT_USAGE)
 
 
-def _load_scene(scene_id: str):
+def _load_scene(scene_id: str, agent_threshold: float):
     from planner_core.sources import SceneIdError, load_scene
 
     try:
-        return load_scene(scene_id)
+        return load_scene(scene_id, agent_threshold)
     except SceneIdError as exc:
         raise _scene_error(exc) from None
 
@@ -154,7 +165,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     from heatviz.inspect import InspectError, inspect_figure
     from planner_core.targets import TargetError
 
-    scene = _load_scene(args.scene_id)
+    scene = _load_scene(args.scene_id, args.agent_threshold)
     try:
         out = inspect_figure(scene, args.frame, args.out.expanduser())
     except (InspectError, TargetError) as exc:
@@ -367,7 +378,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     planners = _build_planners(args.compare or [args.planner])
     names = [p.name for p in planners]
-    scene = _load_scene(args.scene_id)
+    scene = _load_scene(args.scene_id, args.agent_threshold)
     _check_planners_accept(scene, planners)
     sim_config = _closed_loop_config(scene, args.steps, args.agents)
 
@@ -388,7 +399,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
             print(f"{name}: {verdict_line(verdicts[name])}")
         return _serve_viser(scene, planners, serve, sim_config, targets, progress) if serve else 0
     flags = {"planner" if not args.compare else "compare": " ".join(names), "steps": str(args.steps or "all"),
-             "agents": args.agents, "targets": args.targets, "channels": args.channels}
+             "agents": args.agents, "targets": args.targets, "channels": args.channels,
+             "agent-threshold": f"{args.agent_threshold:g}"}
     with tempfile.TemporaryDirectory(prefix="heatviz-") as temp_dir:
         target = path or Path(temp_dir) / "replay.rrd"  # a viewer needs a file even with --no-save
         try:
@@ -478,7 +490,7 @@ def cmd_explore(args: argparse.Namespace) -> int:
     if len(set(args.models)) != len(args.models):
         raise CliError(f"--models names a planner twice: {' '.join(args.models)}")
     planners = _build_planners(args.models)
-    scene = _load_scene(args.scene_id)
+    scene = _load_scene(args.scene_id, args.agent_threshold)
     _check_planners_accept(scene, planners)
     sim_config = _closed_loop_config(scene, args.steps, args.agents)
     targets = None if args.targets == "none" else target_config(args.targets)

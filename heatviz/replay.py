@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import re
 import shutil
@@ -90,6 +91,8 @@ def new_recording(scene: Scene, planners: Sequence[Planner], flags: Mapping[str,
     rec.send_property("heatviz", rr.AnyValues(
         scene_id=scene.id, planners=names, checkpoints=[checkpoint_description(p) for p in planners],
         flags=flag_text, code_version=code_version()))
+    if scene.agent_filter is not None:  # a real log's agents kept and dropped (Lyft's label filter)
+        rec.send_property("agent_filter", rr.AnyValues(**dataclasses.asdict(scene.agent_filter)))
     return rec
 
 

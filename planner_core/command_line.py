@@ -15,3 +15,22 @@ class OneLineArgumentParser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(EXIT_USAGE, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
+
+
+def agent_threshold_arg(text: str) -> float:
+    """`--agent-threshold`: a number in [-1, 1] (argparse type; see sources.check_agent_threshold)."""
+    from planner_core.sources import AGENT_THRESHOLD_RANGE
+
+    low, high = AGENT_THRESHOLD_RANGE
+    try:
+        value = float(text)
+    except ValueError:
+        value = None
+    if value is None or not low <= value <= high:  # NaN fails the comparison too
+        raise argparse.ArgumentTypeError(f"expected a label probability threshold in [{low:g}, {high:g}] "
+                                         f"(-1 keeps every agent), got {text!r}")
+    return value
+
+
+AGENT_THRESHOLD_HELP = ("Lyft logs: keep an agent where its label probabilities over the known classes sum above this, "
+                        "as L5Kit's filter_agents_threshold (default 0.5; -1 keeps every agent)")

@@ -15,10 +15,11 @@ from a perturbed out-of-distribution start, in worker processes, and writes:
 Results are sorted and every random draw is seeded by scene id, so they do not depend on the
 number of workers (only the wall times do). Ctrl-C or SIGTERM stops a run with the scenes
 already done kept in `jobs/`; `resume=True` (`--resume`) skips each (scene, model) whose job
-file was written under the same settings (scene, model and its checkpoint, OOD, agents, steps;
-not the suites, which do not change a result). So an interrupted run finishes with the results
-of an uninterrupted one, and a model added to a finished folder (or run into it by another
-process) is the only one that runs. `main(argv) -> int` is the command line behind `heatviz eval`.
+file was written under the same settings (scene, model and its checkpoint, OOD, agents, steps,
+a Lyft scene's agent threshold; not the suites, which do not change a result). So an interrupted
+run finishes with the results of an uninterrupted one, and a model added to a finished folder
+(or run into it by another process) is the only one that runs.
+`main(argv) -> int` is the command line behind `heatviz eval`.
 """
 
 from __future__ import annotations
@@ -43,13 +44,15 @@ import numpy as np
 from tqdm import tqdm
 
 from planner_core import sim
-from planner_core.command_line import EXIT_DATA, EXIT_USAGE, OneLineArgumentParser
+from planner_core.command_line import (AGENT_THRESHOLD_HELP, EXIT_DATA, EXIT_USAGE, OneLineArgumentParser,
+                                       agent_threshold_arg)
 from planner_core.eval_figures import FAILURES_PNG, WALL_TIMES_PNG, write_figures
 from planner_core.expert import ExpertError
 from planner_core.interrupts import EXIT_INTERRUPTED, ignore_stop_signals, sigterm_raises_keyboard_interrupt
 from planner_core.metrics import SceneResult
 from planner_core.perturb import PerturbConfig, perturb
 from planner_core.scene import Category
+from planner_core.sources import LYFT_AGENT_THRESHOLD, check_agent_threshold
 from planner_core.threads import inference_threads
 
 REFERENCE_PLANNERS = ("log", "expert")  # read the scene, need no raster
@@ -95,6 +98,7 @@ class EvalConfig:
     backend: Backend = Backend.PROCESS
     progress: bool = True
     resume: bool = False  # skip scenes whose results out_dir/jobs holds under the same settings
+    agent_threshold: float = LYFT_AGENT_THRESHOLD  # Lyft agents' label filter (sources.check_agent_threshold)
 
     def __post_init__(self) -> None:
         from planner_core.models.registry import PLANNERS
@@ -118,6 +122,10 @@ class EvalConfig:
             raise EvalError("backend must be a Backend and agents an AgentsMode")
         if self.scene_ids is not None and not self.scene_ids:
             raise EvalError("scene_ids, when given, must name at least one scene")
+        try:
+            check_agent_threshold(self.agent_threshold)
+        except ValueError as exc:
+            raise EvalError(str(exc)) from None
 
 
 @dataclass(frozen=True)
@@ -132,6 +140,7 @@ class Job:
     ood_seed: int
     agents: sim.AgentsMode
     num_steps: int | None
+    agent_threshold: float = LYFT_AGENT_THRESHOLD
 
 
 @dataclass(frozen=True)
@@ -186,7 +195,7 @@ def evaluate_job(job: Job) -> list[tuple[Row, dict | None]]:
     from planner_core.models.registry import build_planner
     from planner_core.sources import load_scene
 
-    scene = load_scene(job.scene_id)
+    scene = load_scene(job.scene_id, job.agent_threshold)
     config = sim.SimConfig(num_steps=job.num_steps, agents=job.agents)
     rasterizer = None
     if any(m not in REFERENCE_PLANNERS for m in job.models):
@@ -259,7 +268,7 @@ def jobs_of(config: EvalConfig) -> list[Job]:
     # OOD (Table III) is measured on paper-50 (or on the given scenes)
     return [Job(sid, tuple(suites), config.models,
                 config.ood and (config.scene_ids is not None or "paper-50" in suites), config.ood_seed,
-                config.agents, config.num_steps)
+                config.agents, config.num_steps, config.agent_threshold)
             for sid, suites in membership.items()]
 
 
@@ -489,6 +498,8 @@ def job_settings(job: Job, model: str, checkpoints: dict[str, str]) -> dict:
     (a collision-1000 run's results serve a later run over paper-50 and collision-1000)."""
     settings = {f.name: getattr(job, f.name) for f in dataclasses.fields(Job) if f.name not in ("models", "suites")}
     settings["agents"] = job.agents.value
+    if not job.scene_id.startswith("lyft:"):  # only Lyft logs carry the label probabilities it filters
+        del settings["agent_threshold"]
     settings["model"] = model
     if model in checkpoints:
         settings["checkpoint"] = checkpoints[model]
@@ -591,6 +602,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument("--resume", action="store_true",
                    help="reuse the results in --out: each (scene, model) already done under the same settings is "
                         "kept, so an interrupted run finishes and an added model or suite runs only what is new")
+    p.add_argument("--agent-threshold", type=agent_threshold_arg, default=LYFT_AGENT_THRESHOLD, metavar="P",
+                   help=AGENT_THRESHOLD_HELP)
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -600,7 +613,7 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
                       scene_ids=tuple(args.scenes) if args.scenes else None, workers=args.workers,
                       ood=not args.no_ood, ood_seed=args.ood_seed, agents=sim.AgentsMode(args.agents),
                       num_steps=args.steps, backend=Backend(args.backend), progress=not args.no_progress,
-                      resume=args.resume)
+                      resume=args.resume, agent_threshold=args.agent_threshold)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -215,8 +215,28 @@ class Route:
 
 
 @dataclass(frozen=True)
+class AgentFilter:
+    """Which of a log's agent rows (one per agent per frame) became tracks: `rule` in words, its
+    `threshold`, and the tracks and rows kept and dropped. A track is kept where at least one of
+    its rows is; it is valid at the frames whose rows are kept."""
+
+    rule: str
+    threshold: float
+    tracks_kept: int
+    tracks_dropped: int
+    rows_kept: int
+    rows_dropped: int
+
+    def __post_init__(self) -> None:
+        counts = (self.tracks_kept, self.tracks_dropped, self.rows_kept, self.rows_dropped)
+        _check(all(c >= 0 for c in counts), f"agent filter counts must be >= 0, got {counts}")
+        _check(self.tracks_kept <= self.rows_kept, "an agent filter keeps at least one row per kept track")
+
+
+@dataclass(frozen=True)
 class Scene:
-    """One driving scene. `light_states` is (T, n_lights) int8 of LightState."""
+    """One driving scene. `light_states` is (T, n_lights) int8 of LightState. `agent_filter`
+    says how a real log's agents were filtered (None: every agent of the source is a track)."""
 
     id: str
     source: str
@@ -228,6 +248,7 @@ class Scene:
     route: Route | None
     light_states: np.ndarray
     notes: tuple[str, ...] = field(default=())  # facts a user should know, e.g. "no semantic map"
+    agent_filter: AgentFilter | None = None
 
     def __post_init__(self) -> None:
         t = self.ego.x.shape[0]

@@ -105,6 +105,18 @@ USAGE_ROWS = {
     "eval steps beyond the log": (["eval", "--models", "log", "--scenes", "follow-0001", "--steps", "1000",
                                    "--workers", "1", "--no-ood", "--out", "{tmp}/ev", "--no-progress"],
                                   "steps must be in 1..151 for scene follow-0001"),
+    "agent threshold above 1": (["replay", "lyft:{lyft}#0", "--agent-threshold", "1.5", *NO_OUTPUT],
+                                "argument --agent-threshold: expected a label probability threshold in [-1, 1] "
+                                "(-1 keeps every agent), got '1.5'"),
+    "agent threshold not a number (inspect)": (["inspect", "follow-0001", "--frame", "10", "--out", "{tmp}/f.png",
+                                                "--agent-threshold", "half"],
+                                               "argument --agent-threshold: expected a label probability threshold "
+                                               "in [-1, 1] (-1 keeps every agent), got 'half'"),
+    "agent threshold nan (explore)": (["explore", "follow-0001", "--agent-threshold", "nan", "--port", "{port}"],
+                                      "argument --agent-threshold: expected a label probability threshold in [-1, 1]"),
+    "agent threshold below -1 (eval)": (["eval", "--models", "log", "--agent-threshold=-2", "--out", "{tmp}/ev"],
+                                        "argument --agent-threshold: expected a label probability threshold in "
+                                        "[-1, 1] (-1 keeps every agent), got '-2'"),
 }
 
 

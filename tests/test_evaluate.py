@@ -181,3 +181,24 @@ def test_the_command_prints_the_tables_and_where_the_results_are(tmp_path, capsy
     assert printed.index("## Table I") < printed.index("## Table II") < printed.index("## Table III")
     assert "| log | not run | not run | 0/1 |" in printed and "## Wall time" not in printed
     assert printed.strip().splitlines()[-1].startswith(f"results in {out} ")
+
+
+def test_the_agent_threshold_reaches_each_scene_and_a_lyft_scenes_resume_settings(tmp_path, monkeypatch):
+    from tests.handmade import straight_scene
+
+    config = E.EvalConfig(models=("log",), out_dir=tmp_path, scene_ids=("follow-0001", "lyft:/x.zarr#0"), ood=False,
+                          progress=False, agent_threshold=-1.0)
+    follow, lyft = E.jobs_of(config)
+    assert (follow.agent_threshold, lyft.agent_threshold) == (-1.0, -1.0)
+    assert E.job_settings(lyft, "log", {})["agent_threshold"] == -1.0
+    assert "agent_threshold" not in E.job_settings(follow, "log", {})  # procedural results do not depend on it
+    loaded = []
+    monkeypatch.setattr("planner_core.sources.load_scene",
+                        lambda scene_id, threshold: loaded.append((scene_id, threshold)) or straight_scene())
+    E.evaluate_job(dataclasses.replace(lyft, num_steps=5))
+    assert loaded == [("lyft:/x.zarr#0", -1.0)]
+    args = E.build_parser().parse_args(["--models", "log", "--agent-threshold", "0.25"])
+    assert E.config_from_args(args).agent_threshold == 0.25
+    assert E.config_from_args(E.build_parser().parse_args(["--models", "log"])).agent_threshold == 0.5
+    with pytest.raises(E.EvalError, match=r"agent threshold must be a number in \[-1, 1\] .*got 2.0"):
+        E.EvalConfig(models=("log",), out_dir=tmp_path, agent_threshold=2.0)

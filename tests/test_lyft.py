@@ -19,6 +19,7 @@ from planner_core.sources import SceneIdError, describe_source, load_scene
 from planner_core.sources.lyft import EGO_LENGTH_M, LABEL_KINDS, LABELS, load_lyft_scene, read_traffic_light_faces
 from planner_core.sources.real_log import LogReadError
 from tests.real_data import assert_box_drawn, corrupt_copy, isolated_vehicle, real_data, rerun_executable
+from tests.rrd_query import rows_of
 
 STORE = "lyft/single_scene.zarr"
 
@@ -41,7 +42,13 @@ def scene(store):
     return load_scene(f"lyft:{store}#0")
 
 
-def test_counts_match_the_file(scene, raw):
+@pytest.fixture(scope="module")
+def unfiltered(store):
+    return load_scene(f"lyft:{store}#0", agent_threshold=-1.0)
+
+
+def test_counts_match_the_file(unfiltered, raw):
+    scene = unfiltered
     assert len(raw["frames"]) == 248 and len(raw["agents"]) == 20_802  # the README's figures
     assert scene.num_steps == len(raw["frames"])
     assert int(scene.agents.valid.sum()) == len(raw["agents"])  # every agent row is one valid entry
@@ -49,6 +56,54 @@ def test_counts_match_the_file(scene, raw):
     per_frame = np.diff(raw["frames"]["agent_index_interval"], axis=1)[:, 0]
     np.testing.assert_array_equal(scene.agents.valid.sum(1), per_frame)
     assert scene.dt == pytest.approx(0.1)
+    assert scene.agent_filter.tracks_dropped == 0 and scene.agent_filter.rows_dropped == 0
+
+
+def kept_rows(raw, threshold):
+    """(frame, track id) of the agent rows L5Kit keeps, computed from the raw array: label
+    probabilities summed over CAR (index 3) to ANIMAL (index 15) above the threshold."""
+    rows = raw["agents"]
+    keep = rows["label_probabilities"][:, 3:16].astype(np.float64).sum(1) > threshold
+    frame = np.repeat(np.arange(len(raw["frames"])), np.diff(raw["frames"]["agent_index_interval"], axis=1)[:, 0])
+    return frame[keep], rows["track_id"][keep].astype(np.int64)
+
+
+@pytest.mark.parametrize("threshold", [0.5, 0.0, 0.99])
+def test_agents_per_frame_are_the_rows_l5kit_keeps(store, raw, threshold):
+    scene = load_scene(f"lyft:{store}#0", agent_threshold=threshold)
+    frame, track = kept_rows(raw, threshold)
+    np.testing.assert_array_equal(scene.agents.valid.sum(1), np.bincount(frame, minlength=248))
+    t, j = np.nonzero(scene.agents.valid)  # each track valid exactly at the frames of its kept rows
+    assert sorted(zip(t.tolist(), scene.agents.track_ids[j].tolist())) == sorted(zip(frame.tolist(), track.tolist()))
+    f = scene.agent_filter
+    assert (f.threshold, f.rows_kept, f.rows_dropped) == (threshold, len(frame), len(raw["agents"]) - len(frame))
+    assert (f.tracks_kept, f.tracks_kept + f.tracks_dropped) == (len(np.unique(track)),
+                                                                 len(np.unique(raw["agents"]["track_id"])))
+
+
+def test_the_default_filter_drops_the_unknown_tracks_and_says_so(scene, raw):
+    rows = raw["agents"]
+    unknown = rows["label_probabilities"].argmax(1) == LABELS.index("PERCEPTION_LABEL_UNKNOWN")
+    ids = rows["track_id"].astype(np.int64)
+    dropped = np.setdiff1d(ids, scene.agents.track_ids)
+    only_unknown = np.setdiff1d(ids[unknown], ids[~unknown])  # tracks none of whose rows is a known class
+    np.testing.assert_array_equal(dropped, only_unknown)
+    assert scene.agent_filter.tracks_dropped == len(dropped) > 1000
+    assert not np.isin(scene.agents.kind, [AgentKind.UNKNOWN]).any()
+    assert scene.agents.width[scene.agents.valid].max() < 5.0  # the 20 m wide UNKNOWN slabs are gone
+    per_frame = scene.agents.valid.sum(1)
+    note = [n for n in scene.notes if n.startswith("agents filtered as L5Kit does")]
+    assert note == [f"agents filtered as L5Kit does (label probability of a known class > 0.5; --agent-threshold -1 "
+                    f"keeps all): kept {scene.agents.num_agents} of {len(np.unique(ids))} tracks, "
+                    f"dropped {len(dropped)}; "
+                    f"kept {int(per_frame.sum())} of {len(rows)} rows, {per_frame.min()}-{per_frame.max()} "
+                    f"(median {np.median(per_frame):g}) agents a frame of 52-145 (median 79)"]
+
+
+def test_an_agent_threshold_outside_its_range_is_refused(store):
+    for bad in (1.5, -1.01, float("nan"), True):
+        with pytest.raises(ValueError, match=r"agent threshold must be a number in \[-1, 1\]"):
+            load_scene(f"lyft:{store}#0", agent_threshold=bad)
 
 
 def test_scene_id_defaults_to_index_0(store, scene):
@@ -68,7 +123,8 @@ def test_first_ego_pose_equals_the_files(scene, raw):
     assert np.hypot(scene.ego.x - t[:, 0], scene.ego.y - t[:, 1]).max() < 0.1
 
 
-def test_agent_rows_land_in_their_tracks(scene, raw):
+def test_agent_rows_land_in_their_tracks(unfiltered, raw):
+    scene = unfiltered
     rows = raw["agents"]
     f = raw["frames"][100]
     a0, a1 = f["agent_index_interval"]
@@ -133,6 +189,13 @@ def test_replay_writes_a_recording_rerun_verifies(scene, tmp_path):
     out = tmp_path / "lyft.rrd"
     stats = record_to_file(scene, [LogPlanner()], out, sim.SimConfig(num_steps=3), progress=False)
     assert stats.steps == 3 and out.stat().st_size > 0
+    f = scene.agent_filter
+    for name, value in (("threshold", 0.5), ("tracks_kept", f.tracks_kept), ("tracks_dropped", f.tracks_dropped),
+                        ("rows_kept", f.rows_kept), ("rows_dropped", f.rows_dropped)):
+        assert rows_of(out, "/__properties/agent_filter", name) == [(-1, [value])], name
+    notes = [text for _, (text,) in rows_of(out, "/scene/notes", "TextLog:text")]
+    assert any(note.startswith("agents filtered as L5Kit does") and f"dropped {f.tracks_dropped}" in note
+               for note in notes)
     proc = subprocess.run([rerun_executable(), "rrd", "verify", str(out)], capture_output=True, text=True,
                           timeout=120, check=False)
     assert proc.returncode == 0, proc.stderr

@@ -13,6 +13,7 @@ files raise its subclass real_log.LogReadError, which names the file.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from planner_core.scene import Scene
@@ -23,6 +24,20 @@ class SceneIdError(ValueError):
 
 
 REAL_DATA_PREFIXES = ("lyft", "av2")
+# L5Kit's default filter_agents_threshold: a Lyft agent row is kept where its label probabilities
+# over the known classes sum above it (sources/lyft.py, agent_label_filter)
+LYFT_AGENT_THRESHOLD = 0.5
+AGENT_THRESHOLD_RANGE = (-1.0, 1.0)  # probabilities sum to 1: -1 keeps every agent row
+
+
+def check_agent_threshold(threshold: float) -> float:
+    """`threshold` if it is a number in AGENT_THRESHOLD_RANGE, else a ValueError saying so."""
+    low, high = AGENT_THRESHOLD_RANGE
+    if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or math.isnan(threshold) \
+            or not low <= threshold <= high:
+        raise ValueError(f"agent threshold must be a number in [{low:g}, {high:g}] (-1 keeps every agent), "
+                         f"got {threshold!r}")
+    return float(threshold)
 
 
 def _split(scene_id: str) -> tuple[str, str]:
@@ -40,14 +55,17 @@ def _split(scene_id: str) -> tuple[str, str]:
     return prefix, rest
 
 
-def load_scene(scene_id: str) -> Scene:
-    """The scene a scene id names. Raises SceneIdError with a one-line explanation."""
+def load_scene(scene_id: str, agent_threshold: float = LYFT_AGENT_THRESHOLD) -> Scene:
+    """The scene a scene id names. Raises SceneIdError with a one-line explanation.
+    `agent_threshold` is the Lyft agents' label filter (check_agent_threshold); the other
+    sources carry no label probabilities and keep every agent."""
+    check_agent_threshold(agent_threshold)
     prefix, rest = _split(scene_id)
     if prefix == "lyft":
         from planner_core.sources.lyft import load_lyft_scene, parse_lyft_id
 
         path, index = parse_lyft_id(rest)
-        return load_lyft_scene(path, index, scene_id)
+        return load_lyft_scene(path, index, scene_id, agent_threshold)
     if prefix == "av2":
         from planner_core.sources.av2 import load_av2_scene
 

@@ -9,8 +9,11 @@ fields, so this reads them with zarr 2.18):
   label_probabilities (17,) over the labels listed in the store's attributes;
 - `traffic_light_faces`: face_id, traffic_light_id, status (active, inactive, unknown).
 
-A scene's agents become tracks by track id, valid where a frame lists them; each track takes the
-kind of the label with the most probability mass over its rows. The ego comes from the frames
+A scene's agents are filtered as L5Kit filters them (`agent_label_filter`: rows whose labels are
+not likely enough a known class, mostly UNKNOWN perception clutter, are dropped) and become
+tracks by track id, valid where a frame lists a kept row; each track takes the kind of the label
+with the most probability mass over its kept rows. The scene's notes and `agent_filter` say how
+many tracks and rows were kept and dropped. The ego comes from the frames
 (yaw from the rotation matrix, speed from the positions, localisation noise smoothed: see
 real_log.smoothed_ego_path) with L5Kit's ego box. The semantic map
 is a separate file (`semantic_map.pb`) that these stores do not carry: without it the scene has
@@ -28,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from planner_core.scene import AgentKind, EgoTrack, LightState, MapData, Scene
-from planner_core.sources import SceneIdError
+from planner_core.scene import AgentFilter, AgentKind, EgoTrack, LightState, MapData, Scene
+from planner_core.sources import LYFT_AGENT_THRESHOLD, SceneIdError, check_agent_threshold
 from planner_core.sources.real_log import (
     LOG_DT_S,
     AgentRows,
@@ -61,6 +64,12 @@ LABEL_KINDS = {
     **{f"PERCEPTION_LABEL_{name}": AgentKind.CYCLIST for name in ("BICYCLE", "MOTORCYCLE", "CYCLIST", "MOTORCYCLIST")},
     "PERCEPTION_LABEL_PEDESTRIAN": AgentKind.PEDESTRIAN,
 }  # every other label (not set, unknown, don't care, animal) is AgentKind.UNKNOWN
+# L5Kit's PERCEPTION_LABELS_TO_KEEP (l5kit/data/filter.py): the labels of agents of some sort
+KEPT_LABELS = tuple(f"PERCEPTION_LABEL_{name}" for name in (
+    "CAR", "VAN", "TRAM", "BUS", "TRUCK", "EMERGENCY_VEHICLE", "OTHER_VEHICLE", "BICYCLE", "MOTORCYCLE", "CYCLIST",
+    "MOTORCYCLIST", "PEDESTRIAN", "ANIMAL"))
+FILTER_RULE = ("L5Kit's filter_agents_by_labels: an agent row is kept where its label probabilities summed over "
+               "CAR..ANIMAL exceed the threshold")
 MAX_COORD_M = 1e6  # world coordinates beyond this are corrupt, not a city
 MAX_EXTENT_M = 100.0
 NO_MAP_NOTE = ("no semantic map in this Lyft store: map channels (drivable area, lanes, crosswalks, lights, route) "
@@ -249,11 +258,36 @@ def _labels(group, path: Path) -> tuple[str, ...]:
         labels = tuple(group.attrs.get("labels", LABELS))
     require(len(labels) == len(LABELS) and all(isinstance(label, str) for label in labels), path / ".zattrs",
             f"{len(LABELS)} agent labels as text, got {len(labels)}")
+    missing = [name for name in KEPT_LABELS if name not in labels]
+    require(not missing, path / ".zattrs",
+            f"agent labels including {', '.join(KEPT_LABELS)}; missing {', '.join(missing)}")
     return labels
 
 
-def _agents(group, path: Path, frames: np.ndarray) -> tuple[AgentRows, np.ndarray, np.ndarray]:
-    """The scene's agent rows, each track's kind (N,) int8 and track ids (N,) int64."""
+def agent_label_filter(probabilities: np.ndarray, labels: tuple[str, ...], threshold: float) -> np.ndarray:
+    """(R,) bool: the rows L5Kit keeps (filter_agents_by_labels), those whose label probabilities
+    (R, len(labels)) summed over KEPT_LABELS exceed `threshold` (strictly; a negative one keeps
+    every row)."""
+    columns = [labels.index(name) for name in KEPT_LABELS]
+    return probabilities[:, columns].sum(1) > threshold
+
+
+def filter_note(summary: AgentFilter, kept_per_frame: np.ndarray, all_per_frame: np.ndarray) -> str:
+    """One line saying what the label filter kept: tracks, rows, and agents a frame (T,)."""
+    def spread(counts: np.ndarray) -> str:
+        return f"{counts.min()}-{counts.max()} (median {np.median(counts):g})"
+
+    return (f"agents filtered as L5Kit does (label probability of a known class > {summary.threshold:g}; "
+            f"--agent-threshold -1 keeps all): kept {summary.tracks_kept} of "
+            f"{summary.tracks_kept + summary.tracks_dropped} tracks, dropped {summary.tracks_dropped}; kept "
+            f"{summary.rows_kept} of {summary.rows_kept + summary.rows_dropped} rows, {spread(kept_per_frame)} agents "
+            f"a frame of {spread(all_per_frame)}")
+
+
+def _agents(group, path: Path, frames: np.ndarray,
+            threshold: float) -> tuple[AgentRows, np.ndarray, np.ndarray, AgentFilter, str]:
+    """The scene's agent rows that pass the label filter at `threshold`, each track's kind (N,)
+    int8 and track ids (N,) int64, what the filter kept and the note that says so."""
     iv = frames["agent_index_interval"]
     a0, a1 = int(iv[0, 0]), int(iv[-1, 1])
     rows = _rows(group, path, "agents", a0, a1)
@@ -270,15 +304,20 @@ def _agents(group, path: Path, frames: np.ndarray) -> tuple[AgentRows, np.ndarra
             and bool((np.abs(probs.sum(1) - 1.0) < 1e-3).all()), where,
             f"{len(LABELS)} label probabilities in [0, 1] summing to 1 per agent")
     step = np.repeat(np.arange(len(frames)), iv[:, 1] - iv[:, 0])
-    track_ids, column = first_appearance_columns(rows["track_id"].astype(np.int64))
+    labels = _labels(group, path)
+    keep = agent_label_filter(probs, labels, threshold)
+    all_ids = rows["track_id"].astype(np.int64)
+    track_ids, column = first_appearance_columns(all_ids[keep])
     n = len(track_ids)
     mass = np.zeros((n, len(LABELS)))
-    np.add.at(mass, column, probs)
-    labels = _labels(group, path)
+    np.add.at(mass, column, probs[keep])
     kinds = np.array([LABEL_KINDS.get(name, AgentKind.UNKNOWN) for name in labels], np.int8)
-    agent_rows = AgentRows(step=step, column=column, x=c[:, 0], y=c[:, 1], yaw=yaw, vx=vel[:, 0], vy=vel[:, 1],
-                           length=e[:, 0], width=e[:, 1])
-    return agent_rows, kinds[mass.argmax(1)], track_ids
+    agent_rows = AgentRows(step=step[keep], column=column, x=c[keep, 0], y=c[keep, 1], yaw=yaw[keep], vx=vel[keep, 0],
+                           vy=vel[keep, 1], length=e[keep, 0], width=e[keep, 1])
+    summary = AgentFilter(FILTER_RULE, float(threshold), n, len(np.unique(all_ids)) - n, int(keep.sum()),
+                          int((~keep).sum()))
+    per_frame = np.bincount(step[keep], minlength=len(frames)), iv[:, 1] - iv[:, 0]
+    return agent_rows, kinds[mass.argmax(1)], track_ids, summary, filter_note(summary, *per_frame)
 
 
 def _faces(group, path: Path, frames: np.ndarray) -> TrafficLightFaces:
@@ -314,14 +353,17 @@ def ego_yaw(rotation: np.ndarray) -> np.ndarray:
     return np.arctan2(rotation[:, 1, 0], rotation[:, 0, 0])
 
 
-def load_lyft_scene(path: Path, index: int = 0, scene_id: str | None = None) -> Scene:
-    """Scene `index` of the store at `path` as a Scene (see the module docstring)."""
+def load_lyft_scene(path: Path, index: int = 0, scene_id: str | None = None,
+                    agent_threshold: float = LYFT_AGENT_THRESHOLD) -> Scene:
+    """Scene `index` of the store at `path` as a Scene (see the module docstring), its agents
+    filtered by label at `agent_threshold` (in [-1, 1]; -1 keeps every agent)."""
+    check_agent_threshold(agent_threshold)
     path = Path(path)
     scene_id = scene_id or f"lyft:{path}#{index}"
     existing_path(path, scene_id)
     group = _open(path)
     frames, index = _frames(group, path, index)
-    rows, kind, track_ids = _agents(group, path, frames)
+    rows, kind, track_ids, agent_filter, filter_line = _agents(group, path, frames, agent_threshold)
     num_steps = len(frames)
     tracks = rows.to_tracks(num_steps, kind, track_ids, path / "agents")
     # many stores leave velocity at exactly (0, 0); those rows take the velocity of the track's motion
@@ -334,5 +376,5 @@ def load_lyft_scene(path: Path, index: int = 0, scene_id: str | None = None) -> 
     ego = EgoTrack(x, y, yaw, speed_along(x, y, LOG_DT_S), EGO_LENGTH_M, EGO_WIDTH_M)
     lights = sorted(set(_faces(group, path, frames).light_ids))  # one UNKNOWN column per light
     light_states = np.full((num_steps, len(lights)), LightState.UNKNOWN, np.int8)
-    notes = (NO_MAP_NOTE,) + ((NO_LIGHTS_NOTE,) if lights else ())
-    return Scene(scene_id, SOURCE, None, LOG_DT_S, MapData(), tracks, ego, None, light_states, notes)
+    notes = (NO_MAP_NOTE,) + ((NO_LIGHTS_NOTE,) if lights else ()) + (filter_line,)
+    return Scene(scene_id, SOURCE, None, LOG_DT_S, MapData(), tracks, ego, None, light_states, notes, agent_filter)
