@@ -12,7 +12,7 @@ a temporary file in the same folder, so a failure leaves no half-written file.
 from __future__ import annotations
 
 import os
-import tempfile
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -176,11 +176,12 @@ def _draw_overlay(fig: Figure, ax, raster: Raster, tg: Target) -> None:
 
 
 def _write_png_atomically(fig: Figure, out_path: Path) -> None:
-    handle, tmp = tempfile.mkstemp(prefix=f".{out_path.name}.", suffix=".tmp", dir=out_path.parent)
-    os.close(handle)
+    """Through a temporary file beside `out_path`, opened as `open` would: its mode, and so the
+    PNG's, is 0666 less the umask (tempfile.mkstemp's 0600 would stick to the PNG)."""
+    tmp = out_path.with_name(f".{out_path.name}.{uuid.uuid4().hex}.tmp")
     try:
         fig.savefig(tmp, format="png", dpi=_DPI)
         os.replace(tmp, out_path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise

@@ -283,8 +283,9 @@ def code_version() -> str:
 def save_checkpoint(weights_path: str | os.PathLike, network: Network, info: CheckpointInfo) -> Path:
     """Write the network's tensors to `weights_path` (.safetensors) and the sidecar beside it;
     the sidecar's weights_sha256 and weights_bytes are filled in here. Both files are written to
-    temporary names first and moved into place, the sidecar last."""
-    from safetensors.torch import save_file
+    temporary names first and moved into place, the sidecar last, both by `open` (safetensors'
+    own save_file creates its file 0600 whatever the umask)."""
+    from safetensors.torch import save
 
     path = Path(weights_path)
     if path.suffix != WEIGHTS_SUFFIX:
@@ -292,7 +293,7 @@ def save_checkpoint(weights_path: str | os.PathLike, network: Network, info: Che
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     state = {k: v.detach().contiguous().cpu() for k, v in network.state_dict().items()}
-    save_file(state, str(tmp), metadata={"format": FORMAT, "model_id": info.model_id})
+    tmp.write_bytes(save(state, metadata={"format": FORMAT, "model_id": info.model_id}))
     info = dataclasses.replace(info, weights_sha256=sha256_of(tmp), weights_bytes=tmp.stat().st_size)
     os.replace(tmp, path)
     side = sidecar_path(path)

@@ -5,10 +5,11 @@ from __future__ import annotations
 import struct
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from handmade import straight_scene
-from heatviz.inspect import INSPECT_SIZE_PX, InspectError, inspect_figure, inspect_targets
+from heatviz.inspect import INSPECT_SIZE_PX, InspectError, draw_inspect, inspect_figure, inspect_targets
 from planner_core.targets import TARGET_CONFIGS, TargetError
 
 SCENE = straight_scene(ego_speed=10.0, agents=[(-10.0, 0.0, 0.0, 10.0), (15.0, 3.5, 0.0, 6.0)])
@@ -35,6 +36,25 @@ def test_inspect_shows_every_configuration_in_the_raster_frame():
     for tg in targets.values():
         assert tg.shape == raster.shape and tg.t == 40
     assert list(targets["M2d"].followers) == [0] and list(targets["M2d"].negative_agents) == [1]
+
+
+def test_each_panel_shows_its_own_array():
+    raster, targets = inspect_targets(SCENE, 40)
+    figure = draw_inspect(SCENE, 40, raster, targets)
+
+    def shown(title_start: str) -> np.ndarray:
+        (ax,) = [ax for ax in figure.axes if ax.get_title().startswith(title_start)]
+        return np.asarray(ax.images[0].get_array())
+
+    for name, tg in targets.items():
+        np.testing.assert_array_equal(shown(f"{name} target  ·"), tg.heatmap)
+    assert not np.array_equal(targets["M2a"].heatmap, targets["M2d"].heatmap)  # so the check above tells them apart
+    main = targets["M2d"]
+    np.testing.assert_array_equal(shown("raster composite"), raster.composite())
+    np.testing.assert_array_equal(shown("M2d positive kernel"), main.positive)
+    np.testing.assert_array_equal(shown("M2d negative kernels"), main.negative)
+    np.testing.assert_array_equal(shown("M2d road mask"), main.road_mask)
+    np.testing.assert_array_equal(shown("M2d loss weight"), main.loss_weight)
 
 
 def test_a_bad_frame_leaves_nothing_written(tmp_path):
