@@ -8,8 +8,8 @@ from a perturbed out-of-distribution start, in worker processes, and writes:
                                        settings they were run under, written as soon as done
     <out>/scenes/<model>/<variant>/<scene>.json   one SceneResult each (failures with steps)
     <out>/results.csv                  one row per (scene, model, variant)
-    <out>/report.md                    Tables I-III beside the paper's figures, wall times,
-                                       the failures that dominate per model
+    <out>/report.md                    Tables I-III beside the paper's figures, the real logs'
+                                       verdicts, wall times, the failures that dominate per model
     <out>/failures.png, wall_times.png the last two as pictures (report.md shows them)
 
 Results are sorted and every random draw is seeded by scene id, so they do not depend on the
@@ -51,7 +51,7 @@ from planner_core.expert import ExpertError
 from planner_core.interrupts import EXIT_INTERRUPTED, ignore_stop_signals, sigterm_raises_keyboard_interrupt
 from planner_core.metrics import SceneResult
 from planner_core.perturb import PerturbConfig, perturb
-from planner_core.scene import Category
+from planner_core.scene import Category, LightState, Scene
 from planner_core.sources import LYFT_AGENT_THRESHOLD, check_agent_threshold
 from planner_core.threads import inference_threads
 
@@ -168,6 +168,8 @@ class Row:
     score: float
     steps: int
     wall_s: float
+    failure_steps: str = ""  # ";"-joined reason@step, every failure in step order
+    unavailable: str = ""  # ";"-joined Unavailable values: checks the scene's data cannot support
 
 
 def result_json(result: SceneResult) -> dict:
@@ -190,6 +192,32 @@ def result_json(result: SceneResult) -> dict:
 PLANNER_CANNOT_DRIVE = "planner_cannot_drive"  # the planner refused the scene (the expert without a lane map)
 
 
+class Unavailable(enum.Enum):
+    """A check a scene's data cannot support; the verdict and score count it as met."""
+
+    OFF_ROAD = "off_road"  # no drivable area
+    ROUTE = "route"  # no route: off-route, progress and the category's end-of-scene rules
+    RED_LIGHT = "red_light"  # no signalised stop line whose light the log knows
+
+
+UNAVAILABLE_LABEL = {Unavailable.OFF_ROAD: "off-road (no map)", Unavailable.ROUTE: "route and progress (no route)",
+                     Unavailable.RED_LIGHT: "red lights (no lights)"}
+
+
+def unavailable_checks(scene: Scene) -> tuple[Unavailable, ...]:
+    """The checks `scene` cannot support, in Unavailable's order."""
+    signalised = sorted({stop.light_id for stop in scene.map.stop_lines if stop.light_id is not None})
+    lights = bool((scene.light_states[:, signalised] != LightState.UNKNOWN).any()) if signalised else False
+    missing = {Unavailable.OFF_ROAD: not scene.map.drivable_areas, Unavailable.ROUTE: scene.route is None,
+               Unavailable.RED_LIGHT: not lights}
+    return tuple(check for check in Unavailable if missing[check])
+
+
+def failure_steps(failures) -> str:
+    """A SceneResult's failures as "reason@step;..." (the CSV's failure_steps)."""
+    return ";".join(f"{f.reason.value}@{f.t}" for f in failures)
+
+
 def evaluate_job(job: Job) -> list[tuple[Row, dict | None]]:
     """Run one scene for every model (and its OOD variant); rows and per-scene JSON."""
     from planner_core.models.registry import build_planner
@@ -206,11 +234,12 @@ def evaluate_job(job: Job) -> list[tuple[Row, dict | None]]:
     if job.ood:
         cases.append((Variant.OOD, perturb(scene, config.start_step, config.history_steps, PerturbConfig(), job.ood_seed)))
     out = []
+    unavailable = ";".join(check.value for check in unavailable_checks(scene))
     for model in job.models:
         planner = build_planner(model)
         for variant, case in cases:
             base = {"scene_id": job.scene_id, "suites": "+".join(job.suites), "category": _category(scene.category),
-                    "model": model, "variant": variant.value}
+                    "model": model, "variant": variant.value, "unavailable": unavailable}
             if case is not None and case.rejected is not None:
                 out.append((Row(**base, evaluated=False, filtered_reason=case.rejected.value, passed=False, fail_reasons="",
                                 first_fail_step=-1, collisions=0, at_fault_collisions=0, rear_collisions=0, red_lights=0,
@@ -228,6 +257,7 @@ def evaluate_job(job: Job) -> list[tuple[Row, dict | None]]:
             except ExpertError as exc:  # e.g. the expert on a log without a lane map: this model fails here
                 out.append((Row(**base, evaluated=True, filtered_reason="", passed=False,
                                 fail_reasons=PLANNER_CANNOT_DRIVE, first_fail_step=config.start_step, collisions=0,
+                                failure_steps=f"{PLANNER_CANNOT_DRIVE}@{config.start_step}",
                                 at_fault_collisions=0, rear_collisions=0, red_lights=0, planner_faults=0,
                                 progress_ratio=0.0, min_ttc_s=0.0, comfortable=False, score=0.0, steps=0, wall_s=0.0),
                             {"passed": False, "failures": [{"reason": PLANNER_CANNOT_DRIVE, "message": str(exc)}]}))
@@ -236,6 +266,7 @@ def evaluate_job(job: Job) -> list[tuple[Row, dict | None]]:
             row = Row(**base, evaluated=True, filtered_reason="", passed=r.passed,
                       fail_reasons=";".join(dict.fromkeys(f.reason.value for f in r.failures)),
                       first_fail_step=r.failures[0].t if r.failures else -1, collisions=r.num_collisions,
+                      failure_steps=failure_steps(r.failures),
                       at_fault_collisions=r.num_at_fault_collisions, rear_collisions=r.num_rear_collisions,
                       red_lights=r.num_red_lights, planner_faults=r.num_planner_faults,
                       progress_ratio=round(r.progress_ratio, 6), min_ttc_s=round(r.min_ttc_s, 6),
@@ -408,6 +439,52 @@ def _fmt(value, total=None) -> str:
     return f"{value}/{total}" if total is not None else str(value)
 
 
+def is_real_log(scene_id: str) -> bool:
+    from planner_core.sources import REAL_DATA_PREFIXES
+
+    return scene_id.partition(":")[0] in REAL_DATA_PREFIXES
+
+
+def _failures_cell(failure_steps_text: str) -> str:
+    """"reason@12;reason@30;other@31" -> "reason (steps 12, 30), other (step 31)"."""
+    steps: dict[str, list[str]] = {}
+    for item in filter(None, failure_steps_text.split(";")):
+        reason, _, step = item.rpartition("@")
+        steps.setdefault(reason, []).append(step)
+    return ", ".join(f"{reason} (step{'s' if len(at) > 1 else ''} {', '.join(at)})" for reason, at in steps.items()) or "—"
+
+
+def _verdict_cell(row: Row) -> str:
+    if not row.evaluated:
+        return f"filtered out ({row.filtered_reason})"
+    return "PASS" if row.passed else "FAIL"
+
+
+def real_logs_section(config: EvalConfig, rows: list[Row]) -> list[str]:
+    """The "Real logs" table: per real log (lyft:, av2:), planner and variant, the verdict, every
+    failure with its log step, the score and the checks the log cannot support; no lines when
+    the run has no real log."""
+    real = [r for r in rows if is_real_log(r.scene_id)]
+    if not real:
+        return []
+    scene_order = {sid: i for i, sid in enumerate(config.scene_ids or ())}
+    variants = [v.value for v in Variant]
+    real.sort(key=lambda r: (scene_order.get(r.scene_id, len(scene_order)), r.scene_id, config.models.index(r.model),
+                             variants.index(r.variant)))
+    lines = ["", "## Real logs", "",
+             ("Each real log per planner: the verdict, every failure with the log step it happened at, the "
+              "closed-loop score, and the checks the log's data cannot support (counted as met). Real logs have no "
+              "category, so only the rules for every scene apply."), "",
+             "| log | planner | variant | verdict | failures (log step) | score | unavailable checks |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for r in real:
+        unavailable = ", ".join(UNAVAILABLE_LABEL[Unavailable(u)] for u in filter(None, r.unavailable.split(";")))
+        lines.append(f"| {r.scene_id} | {r.model} | {r.variant} | {_verdict_cell(r)} | "
+                     f"{_failures_cell(r.failure_steps) if r.evaluated else '—'} | "
+                     f"{f'{r.score:.2f}' if r.evaluated else '—'} | {unavailable or 'none'} |")
+    return lines
+
+
 def report(config: EvalConfig, rows: list[Row], wall_s: float) -> str:
     """The Markdown report: Tables I-III (ours beside the paper's), wall times, failures."""
     models = config.models
@@ -465,6 +542,8 @@ def report(config: EvalConfig, rows: list[Row], wall_s: float) -> str:
         paper = PAPER_TABLE_III.get(m)
         lines.append(f"| {m} | {rate} | {sum(r.passed for r in ev)}/{len(ev)} | {sum(filtered.values())}"
                      + (f" ({why})" if why else "") + f" | {'—' if paper is None else f'{paper:.0%}'} |")
+
+    lines += real_logs_section(config, rows)
 
     lines += ["", "## Wall time per scene", "", f"![wall time per scene]({WALL_TIMES_PNG})", "",
               "| model | mean s / scene | steps / scene |", "| --- | --- | --- |"]
@@ -592,6 +671,9 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument("--suite", nargs="+", default=["paper-50"], help="suites: paper-50, collision-1000")
     p.add_argument("--models", nargs="+", required=True, help="planner ids, e.g. log expert M0 M2d")
     p.add_argument("--scenes", nargs="+", default=None, help="evaluate only these scene ids")
+    p.add_argument("--scenes-from", nargs="+", default=None, type=Path, metavar="FOLDER",
+                   help="evaluate every real log under these folders (with --scenes' ids): each AV2 log or "
+                        "scenario folder and every scene of each .zarr store")
     p.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1) - 1))
     p.add_argument("--out", type=Path, default=Path("results") / time.strftime("eval-%Y%m%d-%H%M%S"))
     p.add_argument("--agents", choices=[m.value for m in sim.AgentsMode], default=sim.AgentsMode.LOG.value)
@@ -608,9 +690,19 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     return p
 
 
+def scene_ids_of(args: argparse.Namespace) -> tuple[str, ...] | None:
+    """--scenes, then the real logs found under each --scenes-from folder, each id once; None
+    when neither is given (the suites' scenes)."""
+    from planner_core.sources.discover import real_log_ids
+
+    found = [sid for folder in args.scenes_from or () for sid in real_log_ids(folder)]
+    ids = tuple(dict.fromkeys([*(args.scenes or ()), *found]))
+    return ids or None
+
+
 def config_from_args(args: argparse.Namespace) -> EvalConfig:
     return EvalConfig(models=tuple(args.models), out_dir=args.out, suites=tuple(args.suite),
-                      scene_ids=tuple(args.scenes) if args.scenes else None, workers=args.workers,
+                      scene_ids=scene_ids_of(args), workers=args.workers,
                       ood=not args.no_ood, ood_seed=args.ood_seed, agents=sim.AgentsMode(args.agents),
                       num_steps=args.steps, backend=Backend(args.backend), progress=not args.no_progress,
                       resume=args.resume, agent_threshold=args.agent_threshold)
