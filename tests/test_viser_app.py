@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import trimesh
 
+import heatviz.cli
 from heatviz.cli import main
 from heatviz.viser_app import ExploreApp, ExploreError, ServeConfig, choose_port, record_runs
 from heatviz.viser_probes import ChannelGroup, ProbeError, WhatIf, ground_point, perturbed_ego
@@ -33,7 +34,9 @@ from heatviz.viser_scene import (
     height_field_glb,
 )
 from planner_core import sim
+from planner_core.geometry import wrap_angle
 from planner_core.models.registry import build_planner
+from planner_core.scene import EgoState
 from planner_core.sources import load_scene
 from planner_core.targets import target_config
 
@@ -52,6 +55,17 @@ def planners():
 def recording(planners):
     scene = load_scene(SCENE_ID)
     return record_runs(scene, planners, sim.SimConfig(num_steps=STEPS), target_config("M2d"))
+
+
+def wait_for(condition, timeout_s: float) -> bool:
+    """Whether `condition()` came true, polled until it does; `timeout_s` only stops a test that
+    would otherwise hang, it is no claim about speed."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
 
 
 def free_port() -> int:
@@ -228,10 +242,21 @@ def test_moving_the_ego_rerasterizes_from_the_moved_pose(app):
     after = answer.raster.channel("lane_boundaries").astype(int)
     assert np.abs(after[14:-10, 10:-10] - before[10:-14, 10:-10]).max() <= 2
     assert np.abs(after - before).max() > 100
-    app.gui.heading.value = 10.0
-    assert answer.ego.yaw != app.last_what_if.ego.yaw and app.last_what_if.plan.heatmap is not None
+    app.gui.heading.value = 10.0  # degrees, counter-clockwise; the 2 m shift stays
+    turned = app.last_what_if
+    assert turned.ego.yaw == pytest.approx(float(wrap_angle(record.ego.yaw + math.radians(10.0))))
+    assert (turned.ego.x, turned.ego.y) == (answer.ego.x, answer.ego.y) and turned.plan.heatmap is not None
     with pytest.raises(ProbeError, match=r"lateral offset must lie in \[-5, 5\] m, got 9"):
         perturbed_ego(record.ego, 9.0, 0.0)
+
+
+def test_perturbed_ego_shifts_left_and_turns_counter_clockwise_across_the_pi_seam():
+    ego = EgoState(10.0, 5.0, 3.0, 7.0, np.zeros((2, 3)), np.ones(2, bool))
+    moved = perturbed_ego(ego, 1.0, 0.25)  # left of a heading of 3 rad is (-sin 3, cos 3)
+    assert (moved.x, moved.y) == pytest.approx((10.0 - math.sin(3.0), 5.0 + math.cos(3.0)))
+    assert moved.yaw == pytest.approx(3.25 - 2.0 * math.pi)  # wrapped to (-pi, pi]
+    assert perturbed_ego(ego, -1.0, -0.25).yaw == pytest.approx(2.75)  # right, clockwise
+    assert moved.speed == 7.0 and moved.history is ego.history
 
 
 # --- serving --------------------------------------------------------------------------------
@@ -250,7 +275,12 @@ def test_serve_config_and_ports():
             choose_port("127.0.0.1", port, 1)
 
 
-def test_cli_refuses_busy_ports_before_replaying(capsys):
+def test_cli_refuses_busy_ports_before_replaying(capsys, monkeypatch):
+    def replay_begins(*args):
+        raise AssertionError("the planners were built or the scene loaded before the ports were checked")
+
+    monkeypatch.setattr(heatviz.cli, "_build_planners", replay_begins)  # what a replay does first
+    monkeypatch.setattr(heatviz.cli, "_load_scene", replay_begins)
     port = free_port()
     sockets = []
     try:
@@ -258,9 +288,7 @@ def test_cli_refuses_busy_ports_before_replaying(capsys):
             sock = socket.socket()
             sock.bind(("127.0.0.1", p))
             sockets.append(sock)
-        started = time.perf_counter()
         assert main(["explore", SCENE_ID, "--port", str(port)]) == 2
-        assert time.perf_counter() - started < 5.0  # no replay ran
     except OSError:
         pytest.fail("could not occupy ten consecutive test ports")
     finally:
@@ -283,8 +311,7 @@ def test_app_close_leaves_nothing_listening(recording, planners):
     port = app.port
     assert listening(port)
     app.set_playing(True)
-    time.sleep(0.35)
-    assert app.step_index > 0  # playing advanced the slider
+    assert wait_for(lambda: app.step_index > 0, 60.0), "playing did not advance the step slider"
     app.close()
     assert not listening(port)
 
