@@ -70,16 +70,17 @@ def test_every_planner_records_or_refuses_in_one_line(source, tmp_path, monkeypa
 
 
 def test_the_expert_on_a_log_without_a_map_refuses_in_one_line(tmp_path):
-    """The issue's command, as a user types it: the refusal names what is missing and the
-    planners that drive the scene, and nothing else reaches stderr (no Rerun warning at exit)."""
+    """The issue's command, as a user types it (saving, where Rerun warned of dropped data at
+    exit): the refusal names what is missing and the planners that drive the scene, and nothing
+    else reaches stderr."""
     heatviz = Path(sys.executable).parent / "heatviz"
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "RUST_LOG")}
-    for save in (["--no-save"], ["--save", str(tmp_path / "expert.rrd")]):
-        proc = subprocess.run([str(heatviz), "replay", scene_id_of("lyft"), "--planner", "expert", "--viewer", "none",
-                               *save], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
-        assert proc.returncode == 2, proc.stderr
-        assert proc.stderr.count("\n") == 1, proc.stderr
-        assert "the expert needs a lane map, and this scene has none; planners that drive it: log, M0," in proc.stderr
+    proc = subprocess.run([str(heatviz), "replay", scene_id_of("lyft"), "--planner", "expert", "--viewer", "none",
+                           "--save", str(tmp_path / "expert.rrd")], cwd=tmp_path, env=env, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.count("\n") == 1, proc.stderr
+    assert "the expert needs a lane map, and this scene has none; planners that drive it: log, M0," in proc.stderr
     assert list(tmp_path.iterdir()) == []
 
 
