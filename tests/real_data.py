@@ -1,6 +1,7 @@
 """Where the real driving logs are (DESIGN.md, "Real data"): `$HEATVIZ_SHARED_DATA`, default
 `../shared/data` beside the repository. Without them a test is skipped, unless
-HEATVIZ_REQUIRE_DATA=1 (as in CI), where their absence fails it."""
+HEATVIZ_REQUIRE_DATA is set to 1, true, yes or on (any case; CI sets 1), where their absence
+fails it. 0, false, no, off or empty skip; any other value fails the test, never a silent skip."""
 
 from __future__ import annotations
 
@@ -14,17 +15,33 @@ REPO = Path(__file__).resolve().parents[1]
 RERUN = REPO / ".venv" / "bin" / "rerun"
 
 
+REQUIRE_DATA_VARIABLE = "HEATVIZ_REQUIRE_DATA"
+_YES, _NO = ("1", "true", "yes", "on"), ("", "0", "false", "no", "off")
+
+
+def data_required() -> bool:
+    """Whether HEATVIZ_REQUIRE_DATA asks for the real data; fails the test on a value that is
+    neither a yes nor a no."""
+    raw = os.environ.get(REQUIRE_DATA_VARIABLE, "")
+    value = raw.strip().lower()
+    if value not in _YES + _NO:
+        pytest.fail(f"{REQUIRE_DATA_VARIABLE}={raw!r} is neither yes ({', '.join(_YES)}) nor no "
+                    f"({', '.join(v for v in _NO if v)} or empty)", pytrace=False)
+    return value in _YES
+
+
 def shared_data() -> Path:
     return Path(os.environ.get("HEATVIZ_SHARED_DATA", REPO.parent / "shared" / "data")).resolve()
 
 
 def real_data(relative: str) -> Path:
-    """The path `relative` under the shared data folder; skips (or fails under
-    HEATVIZ_REQUIRE_DATA=1) when it is not there."""
+    """The path `relative` under the shared data folder; skips (or fails when data_required())
+    when it is not there."""
+    required = data_required()
     path = shared_data() / relative
     if not path.exists():
         message = f"real data {path} not found (set HEATVIZ_SHARED_DATA to the folder holding lyft/ and av2/)"
-        if os.environ.get("HEATVIZ_REQUIRE_DATA") == "1":
+        if required:
             pytest.fail(message)
         pytest.skip(message)
     return path

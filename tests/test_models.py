@@ -101,7 +101,7 @@ def test_deterministic_for_a_fixed_seed():
     x = torch.rand(1, CHANNELS, 128, 128)
     a, b, c = network("M2d", 3), network("M2d", 3), network("M2d", 4)
     assert torch.equal(a.infer(x).heatmap, b.infer(x).heatmap)
-    assert torch.equal(a.infer(x).waypoints, a.infer(x).waypoints)
+    assert torch.equal(a.infer(x).waypoints, b.infer(x).waypoints)
     assert not torch.equal(a.infer(x).heatmap, c.infer(x).heatmap)
 
 
