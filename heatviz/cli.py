@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import errno
 import os
+import re
+import shlex
 import shutil
 import signal
 import socket
@@ -272,18 +274,59 @@ def _rerun_executable() -> str:
     return found
 
 
-def _run_until_interrupted(command: list[str]) -> None:
-    """Run a viewer in the foreground; Ctrl-C stops it and waits until it has exited."""
-    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        process.wait()
-    except KeyboardInterrupt:
-        process.terminate()
+VIEWER_START_S = 2.0  # a native viewer that cannot open its window (no display) exits well within this
+
+
+def _viewer_reason(log) -> str:
+    """Why a viewer exited, from what it wrote to `log` (a binary file): its last `Error:` line
+    without the source location, else its last line."""
+    log.seek(0)
+    lines = [line.strip() for line in log.read().decode(errors="replace").splitlines() if line.strip()]
+    errors = [line for line in lines if line.startswith("Error:")]
+    reason = (errors or lines or [""])[-1].removeprefix("Error: ")
+    return re.sub(r"os error at \S+: ", "", reason).rstrip(".")
+
+
+def _viewer_failed(what: str, code: int, reason: str, hint: str) -> CliError:
+    return CliError(f"{what} exited with code {code}{f' ({reason})' if reason else ''}; {hint}", EXIT_DATA)
+
+
+def _run_until_interrupted(command: list[str]) -> tuple[int, str] | None:
+    """Run a viewer in the foreground; Ctrl-C stops it and waits until it has exited. Its exit
+    code and reason (_viewer_reason) when it ended by itself, None when Ctrl-C stopped it."""
+    with tempfile.TemporaryFile() as log:
+        process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=log)
         try:
-            process.wait(timeout=10)
+            code = process.wait()
+        except KeyboardInterrupt:
+            process.terminate()
+            try:
+                process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+            return None
+        return code, _viewer_reason(log)
+
+
+def _start_viewer(path: Path) -> None:
+    """The native viewer on `path`, left running on its own; a CliError when it exits with an
+    error within VIEWER_START_S (no display, most often)."""
+    with tempfile.TemporaryFile() as log:  # the viewer keeps writing its log here once we are gone
+        viewer = subprocess.Popen([_rerun_executable(), str(path)], start_new_session=True,
+                                  stdout=subprocess.DEVNULL, stderr=log)
+        try:
+            code = viewer.wait(timeout=VIEWER_START_S)
         except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
+            code = 0  # still running: its window is open
+        if code != 0:
+            raise _viewer_failed("the Rerun viewer", code, _viewer_reason(log),
+                                 f"to view it without a display, open it in a browser: {_web_view_command(path)}")
+    print("opened the Rerun viewer")
+
+
+def _web_view_command(path: Path) -> str:
+    return f"heatviz view {shlex.quote(str(path))} --viewer web"
 
 
 def _has_display() -> bool:
@@ -294,23 +337,27 @@ def _open_viewer(mode: str, path: Path, web_port: int, keep_file: bool) -> None:
     if mode == "auto":
         mode = "native" if _has_display() else "none"
     if mode == "none":
-        print(f"open it with: rerun {path}")
+        print(f"open it with: rerun {shlex.quote(str(path))} (needs a display)\n"
+              f"or in a browser: {_web_view_command(path)}")
         return
     if mode == "native" and keep_file:
-        subprocess.Popen([_rerun_executable(), str(path)], start_new_session=True,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        print("opened the Rerun viewer")
+        _start_viewer(path)
         return
     if mode == "native":  # the file is temporary: keep this process alive while the viewer reads it
         print("opening the Rerun viewer (close it to finish)", flush=True)
-        _run_until_interrupted([_rerun_executable(), str(path)])
+        ended = _run_until_interrupted([_rerun_executable(), str(path)])
+        if ended is not None and ended[0] != 0:
+            raise _viewer_failed("the Rerun viewer", *ended, "the recording was temporary (--no-save): replay with "
+                                 "--viewer web, or with --save PATH and open it with heatviz view PATH --viewer web")
         return
     grpc_port = _free_port()
     url = (f"http://127.0.0.1:{web_port}/?url="
            f"{urllib.parse.quote(f'rerun+http://127.0.0.1:{grpc_port}/proxy', safe='')}")
     print(f"serving the Rerun web viewer at {url} (Ctrl-C to stop)", flush=True)
-    _run_until_interrupted([_rerun_executable(), "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
-                            "--web-viewer-port", str(web_port), str(path)])
+    ended = _run_until_interrupted([_rerun_executable(), "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
+                                    "--web-viewer-port", str(web_port), str(path)])
+    if ended is not None and ended[0] != 0:
+        raise _viewer_failed("the Rerun web viewer", *ended, "nothing is served")
 
 
 def _port_free(port: int) -> bool:

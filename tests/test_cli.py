@@ -33,7 +33,8 @@ def log_recording(replay_dir) -> Path:
     proc = heatviz("replay", "follow-0001", "--planner", "log", "--steps", "30", "--save", str(out),
                    "--no-progress", cwd=replay_dir)
     assert proc.returncode == 0, proc.stderr
-    assert "open it with: rerun" in proc.stdout  # headless: says how to open the file
+    # headless: says how to open the file, with a display and without one
+    assert f"open it with: rerun {out} (needs a display)\nor in a browser: heatviz view {out} --viewer web\n" in proc.stdout
     assert "PASS follow-0001" in proc.stdout  # the verdict
     return out
 
@@ -61,6 +62,19 @@ def test_replay_recording_entities_and_timelines(log_recording):
     assert "/world/agents" not in contents.static_entities
     assert contents.rows_per_entity["/log/bev/raster"] == 30
     assert contents.rows_per_entity["/world/agents"] == 30
+
+
+def test_a_native_viewer_without_a_display_is_an_error_that_names_the_web_viewer(log_recording, tmp_path):
+    proc = heatviz("view", str(log_recording), "--viewer", "native", cwd=tmp_path)  # no DISPLAY: it dies at once
+    assert proc.returncode == 1 and "opened" not in proc.stdout, proc.stdout
+    (line,) = proc.stderr.strip().splitlines()
+    assert line.startswith("heatviz: error: the Rerun viewer exited with code 1 (")
+    assert line.endswith(f"open it in a browser: heatviz view {log_recording} --viewer web")
+    proc = heatviz("replay", "follow-0001", "--planner", "log", "--steps", "3", "--no-save", "--viewer", "native",
+                   "--channels", "none", "--no-progress", cwd=tmp_path)
+    assert proc.returncode == 1
+    (line,) = proc.stderr.strip().splitlines()
+    assert line.startswith("heatviz: error: the Rerun viewer exited with code 1 (") and "replay with --viewer web" in line
 
 
 def test_default_save_goes_to_recordings_folder(tmp_path):
