@@ -1,10 +1,14 @@
 """Scene + ego state -> the planner's BEV raster: agent and ego boxes over history, map layers,
 traffic-light states and the route, as uint8 channels (C, H, W) in one `BevFrame`.
 
-The map is static, so a `Rasterizer` draws it once per scene into a world-aligned image at
-`map_pixel_size_m` (the "map window", itself a `BevFrame` with yaw 0) and each frame warps that
-image into the BEV with one `cv2.warpAffine` per 4-layer stack. Boxes move every frame and are
-drawn directly, all boxes of a channel in one `cv2.fillPoly` call with sub-pixel coordinates.
+The map is static, so a `Rasterizer` draws it once per scene into world-aligned tiles at
+`map_pixel_size_m` on a fixed lattice (tile (i, j) always holds the same world square, drawn on
+its own), and each frame warps the mosaic of the tiles its view needs into the BEV with one
+`cv2.warpAffine` per 4-layer stack. Which tiles a frame uses depends on its pose alone, so a
+frame's raster is a pure function of (scene, pose, time, config): the same bytes whatever was
+rasterized before (a cache placed where the ego happened to be would resample the map on another
+grid). Boxes move every frame and are drawn directly, all boxes of a channel in one `cv2.fillPoly`
+call with sub-pixel coordinates.
 
 Pixel values are coverage in 0..255 (anti-aliased edges). Two choices, measured in
 tests/test_raster.py and benchmarks/raster_bench.py:
@@ -66,18 +70,15 @@ class RasterConfig:
     """What the raster holds and how it is drawn.
 
     history_steps: past frames (0.1 s apart) drawn for agents and ego besides the current one.
-    map_pixel_size_m: resolution of the cached world-aligned map image (at most the BEV's).
-    map_margin_m: extra map drawn around what the ego's logged track can see, so a closed-loop
-        ego that leaves its log rarely forces the cache to be redrawn.
-    max_map_window_px: largest side of the cached map image; larger scenes cache a window
-        around the current view and move it when the view leaves it.
+    map_pixel_size_m: resolution of the cached world-aligned map tiles (at most the BEV's).
+    map_tile_px: side of one map tile in cache pixels; the tiles cover the world on a fixed
+        lattice, and a frame warps the mosaic of the 2x2 to 3x3 tiles its view reaches.
     """
 
     bev: BevConfig = field(default_factory=BevConfig)
     history_steps: int = 10
     map_pixel_size_m: float = 0.25
-    map_margin_m: float = 30.0
-    max_map_window_px: int = 4096
+    map_tile_px: int = 256
 
     def __post_init__(self) -> None:
         if not isinstance(self.bev, BevConfig):
@@ -90,14 +91,9 @@ class RasterConfig:
                 f"map_pixel_size_m must lie in (0, bev.pixel_size_m = {self.bev.pixel_size_m}], "
                 f"got {self.map_pixel_size_m}"
             )
-        if not self.map_margin_m >= 0:
-            raise RasterError(f"map_margin_m must be >= 0, got {self.map_margin_m}")
-        need_px = int(np.ceil(2 * self.view_reach_m / self.map_pixel_size_m)) + 4
-        if not self.max_map_window_px >= need_px:
-            raise RasterError(
-                f"max_map_window_px must hold the whole view ({need_px} px at map_pixel_size_m = "
-                f"{self.map_pixel_size_m}), got {self.max_map_window_px}"
-            )
+        if isinstance(self.map_tile_px, bool) or not isinstance(self.map_tile_px, (int, np.integer)) \
+                or not 16 <= self.map_tile_px <= 4096:
+            raise RasterError(f"map_tile_px must be an integer in [16, 4096], got {self.map_tile_px!r}")
 
     @property
     def view_reach_m(self) -> float:
@@ -520,22 +516,37 @@ def draw_ego_history(
 # --- the per-scene rasterizer -------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class _MapWindow:
-    """The cached map: a world-aligned frame (yaw 0, pixel (0, 0) at the top-left corner) and its
-    layers, `static` (Hm, Wm, 4) = drivable, boundaries, centrelines, crosswalks, and `light_masks`
-    per light id: (row0, col0, crop) with crop the light's lane areas inside the window."""
+_TILE_PAD_PX = 8  # a tile is drawn this much larger and cropped, so no line is clipped at its edge
+_TILE_CACHE_SIZE = 64  # tiles a Rasterizer keeps (about 0.4 MB each), least recently used out first
 
-    frame: BevFrame
-    bounds: np.ndarray  # (4,) world box the window's pixels cover
+
+@dataclass(frozen=True)
+class _Tile:
+    """The map inside one lattice square, in cache pixels: `static` (P, P, 4) = drivable,
+    boundaries, centrelines, crosswalks; `route` (P, P); `light_masks` per light id the
+    (row0, col0, crop) of its lane areas inside the tile, or None where it has none."""
+
     static: np.ndarray
     route: np.ndarray
     light_masks: tuple[tuple[int, int, np.ndarray] | None, ...]
 
 
+@dataclass(frozen=True)
+class _Mosaic:
+    """The tiles (i0..i1) x (j0..j1) side by side: a world-aligned frame (yaw 0, pixel (0, 0) at
+    the top-left pixel centre), its `static` (Hm, Wm, 4) and `route` (Hm, Wm) layers, and per
+    light id the pieces (row0, col0, crop) of its lane areas."""
+
+    tiles: tuple[int, int, int, int]  # i0, j0, i1, j1
+    frame: BevFrame
+    static: np.ndarray
+    route: np.ndarray
+    light_masks: tuple[tuple[tuple[int, int, np.ndarray], ...], ...]
+
+
 class Rasterizer:
-    """Draws rasters of one scene. Built once per scene: prepares the map geometry and caches the
-    map in a world-aligned window around where the ego's log can see; `rasterize` warps it."""
+    """Draws rasters of one scene. Built once per scene: prepares the map geometry; the map is
+    drawn lazily into fixed world tiles, which `rasterize` warps into each frame."""
 
     def __init__(self, scene: Scene, config: RasterConfig = RasterConfig()) -> None:
         if not isinstance(config, RasterConfig):
@@ -550,77 +561,95 @@ class Rasterizer:
         self._line_width_m = config.bev.pixel_size_m
         pad = self._line_width_m + 2 * config.map_pixel_size_m  # line width, interpolation support
         self._map_bounds = None if self.geometry.is_empty else self.geometry.bounds + np.array([-pad, -pad, pad, pad])
-        self._window: _MapWindow | None = None
+        self._tiles: OrderedDict[tuple[int, int], _Tile] = OrderedDict()
+        self._mosaic: _Mosaic | None = None
         self._light_stacks: OrderedDict[bytes, np.ndarray] = OrderedDict()  # light states -> (Hm, Wm, 4)
-        if self._map_bounds is not None:
-            ego = scene.ego
-            track = np.array([ego.x.min(), ego.y.min(), ego.x.max(), ego.y.max()])
-            if not self._build_window(track, config.view_reach_m + config.map_margin_m):
-                self._build_window(np.array([ego.x[0], ego.y[0], ego.x[0], ego.y[0]]), self._point_window_grow_m)
 
-    # The map window -----------------------------------------------------------------------
+    # The map tiles ------------------------------------------------------------------------
 
     @property
-    def _point_window_grow_m(self) -> float:
-        """How far a window around one point reaches: the view and margin, or what fits."""
-        cfg = self.config
-        fits = 0.5 * (cfg.max_map_window_px - 2) * cfg.map_pixel_size_m
-        return min(cfg.view_reach_m + cfg.map_margin_m, fits)
+    def _tile_m(self) -> float:
+        return self.config.map_tile_px * self.config.map_pixel_size_m
 
-    def _needed(self, around: np.ndarray, grow_m: float) -> np.ndarray | None:
-        """World box (4,) of the map within grow_m of box `around` (4,), or None if no map there."""
-        mb = self._map_bounds
-        lo = np.maximum(around[:2] - grow_m, mb[:2])
-        hi = np.minimum(around[2:] + grow_m, mb[2:])
-        return None if (lo >= hi).any() else np.concatenate([lo, hi])
+    def _tile_frame(self, i: int, j: int, pad_px: int) -> BevFrame:
+        """The world-aligned frame of tile (i, j) grown by pad_px on each side. Lattice pixel
+        centres sit at integer multiples of map_pixel_size_m: tile (i, j) holds columns
+        i P .. (i + 1) P - 1 and rows (from the top) of y = ((j + 1) P - 1) s down to j P s."""
+        p, s = self.config.map_tile_px, self.config.map_pixel_size_m
+        side = p + 2 * pad_px
+        config = BevConfig(height_px=side, width_px=side, pixel_size_m=s, ego_fraction_col=0.0, ego_fraction_row=0.0)
+        return config.frame(((i * p - pad_px) * s, ((j + 1) * p - 1 + pad_px) * s, 0.0))
 
-    def _build_window(self, around: np.ndarray, grow_m: float) -> bool:
-        """Cache the map within grow_m of box `around` (4,). False (nothing built) when that holds
-        no map or would exceed max_map_window_px."""
-        cfg = self.config
-        box = self._needed(around, grow_m)
-        if box is None:
-            return False
-        size_px = np.ceil((box[2:] - box[:2]) / cfg.map_pixel_size_m).astype(int) + 1  # (width, height)
-        if size_px.max() > cfg.max_map_window_px:
-            return False
-        window_config = BevConfig(
-            height_px=max(int(size_px[1]), 8), width_px=max(int(size_px[0]), 8),
-            pixel_size_m=cfg.map_pixel_size_m, ego_fraction_col=0.0, ego_fraction_row=0.0,
-        )
-        frame = window_config.frame((float(box[0]), float(box[3]), 0.0))  # pixel (0, 0) at (xmin, ymax)
-        static = np.ascontiguousarray(render_static_layers(self.geometry, frame, self._line_width_m).transpose(1, 2, 0))
-        route = render_lane_areas(self.geometry, frame, self._route_lanes)
+    def _tile(self, i: int, j: int) -> _Tile:
+        """Tile (i, j), drawn on first use and kept (least recently used out first)."""
+        key = (i, j)
+        tile = self._tiles.get(key)
+        if tile is not None:
+            self._tiles.move_to_end(key)
+            return tile
+        frame, crop = self._tile_frame(i, j, _TILE_PAD_PX), slice(_TILE_PAD_PX, _TILE_PAD_PX + self.config.map_tile_px)
+        static = render_static_layers(self.geometry, frame, self._line_width_m)[:, crop, crop]
+        route = render_lane_areas(self.geometry, frame, self._route_lanes)[crop, crop]
         light_masks = []
         for light in range(self._n_lights):
             mask = render_lane_areas(self.geometry, frame, np.flatnonzero(self.geometry.lane_light_ids == light))
+            mask = mask[crop, crop]
             rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
             light_masks.append(
                 None if len(rows) == 0
                 else (int(rows[0]), int(cols[0]), mask[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1].copy())
             )
-        self._window = _MapWindow(frame, frame_world_bounds(frame), static, route, tuple(light_masks))
-        self._light_stacks.clear()
-        return True
+        tile = _Tile(np.ascontiguousarray(static.transpose(1, 2, 0)), np.ascontiguousarray(route), tuple(light_masks))
+        self._tiles[key] = tile
+        if len(self._tiles) > _TILE_CACHE_SIZE:
+            self._tiles.popitem(last=False)
+        return tile
 
-    def _window_for(self, frame: BevFrame) -> _MapWindow | None:
-        """The map window covering `frame` (moved there first if the frame leaves it), or None
-        when the frame sees no map."""
+    def _tiles_for(self, frame: BevFrame) -> tuple[int, int, int, int] | None:
+        """The tile range (i0, j0, i1, j1) that holds the map a frame at this pose can sample
+        (its view reach, whatever the rotation, and the interpolation's neighbours), or None
+        when no map lies there. A function of the pose alone."""
         if self._map_bounds is None:
             return None
         x, y = frame.ego_pose[:2]
-        here = np.array([x, y, x, y])
-        need = self._needed(here, self.config.view_reach_m)
-        if need is None:
+        reach = self.config.view_reach_m + 2 * self.config.map_pixel_size_m
+        mb = self._map_bounds
+        lo = np.maximum(np.array([x, y]) - reach, mb[:2])
+        hi = np.minimum(np.array([x, y]) + reach, mb[2:])
+        if (lo >= hi).any():
             return None
-        if self._window is not None:
-            wb = self._window.bounds
-            if (need[:2] >= wb[:2]).all() and (need[2:] <= wb[2:]).all():
-                return self._window
-        self._build_window(here, self._point_window_grow_m)
-        return self._window
+        s = self.config.map_pixel_size_m
+        # tile i holds lattice columns whose pixels span [(i P - 0.5) s, ((i + 1) P - 0.5) s)
+        i0, j0 = np.floor((lo / s + 0.5) / self.config.map_tile_px).astype(int)
+        i1, j1 = np.floor((hi / s + 0.5) / self.config.map_tile_px).astype(int)
+        return int(i0), int(j0), int(i1), int(j1)
 
-    def _lights_and_route(self, window: _MapWindow, states: np.ndarray) -> np.ndarray:
+    def _mosaic_of(self, tiles: tuple[int, int, int, int]) -> _Mosaic:
+        """The tiles side by side (the last mosaic is kept: consecutive frames share it)."""
+        if self._mosaic is not None and self._mosaic.tiles == tiles:
+            return self._mosaic
+        i0, j0, i1, j1 = tiles
+        p = self.config.map_tile_px
+        height, width = (j1 - j0 + 1) * p, (i1 - i0 + 1) * p
+        static = np.zeros((height, width, 4), np.uint8)
+        route = np.zeros((height, width), np.uint8)
+        pieces: list[list[tuple[int, int, np.ndarray]]] = [[] for _ in range(self._n_lights)]
+        for j in range(j0, j1 + 1):
+            for i in range(i0, i1 + 1):
+                tile, r0, c0 = self._tile(i, j), (j1 - j) * p, (i - i0) * p
+                static[r0:r0 + p, c0:c0 + p] = tile.static
+                route[r0:r0 + p, c0:c0 + p] = tile.route
+                for light, mask in enumerate(tile.light_masks):
+                    if mask is not None:
+                        pieces[light].append((r0 + mask[0], c0 + mask[1], mask[2]))
+        config = BevConfig(height_px=height, width_px=width, pixel_size_m=self.config.map_pixel_size_m,
+                           ego_fraction_col=0.0, ego_fraction_row=0.0)
+        frame = config.frame(self._tile_frame(i0, j1, 0).ego_pose)
+        self._mosaic = _Mosaic(tiles, frame, static, route, tuple(tuple(p) for p in pieces))
+        self._light_stacks.clear()
+        return self._mosaic
+
+    def _lights_and_route(self, mosaic: _Mosaic, states: np.ndarray) -> np.ndarray:
         """(Hm, Wm, 4) uint8 = light_red, light_yellow, light_green, route for one vector of
         light states, built on first use and kept (within _LIGHT_STACK_BUDGET_BYTES, least
         recently used out first) for the few distinct vectors a signal cycle has."""
@@ -629,15 +658,13 @@ class Rasterizer:
         if stack is not None:
             self._light_stacks.move_to_end(key)
             return stack
-        stack = np.zeros(window.static.shape, np.uint8)
-        stack[..., 3] = window.route
+        stack = np.zeros(mosaic.static.shape, np.uint8)
+        stack[..., 3] = mosaic.route
         for channel, state in enumerate(LIGHT_CHANNELS):
             for light in np.flatnonzero(states == state):
-                if window.light_masks[light] is None:
-                    continue
-                r0, c0, crop = window.light_masks[light]
-                region = stack[r0:r0 + crop.shape[0], c0:c0 + crop.shape[1], channel]
-                np.maximum(region, crop, out=region)
+                for r0, c0, crop in mosaic.light_masks[light]:
+                    region = stack[r0:r0 + crop.shape[0], c0:c0 + crop.shape[1], channel]
+                    np.maximum(region, crop, out=region)
         self._light_stacks[key] = stack
         if len(self._light_stacks) > max(1, _LIGHT_STACK_BUDGET_BYTES // stack.nbytes):
             self._light_stacks.popitem(last=False)
@@ -665,15 +692,16 @@ class Rasterizer:
             first = max(0, t - cfg.history_steps)  # only the rows the history channels show
             AgentBoxes.of(tracks_window(agents, first, t + 1)).draw(data[:k], t - first, frame, cfg.history_steps)
         draw_ego_history(data[k:2 * k], ego, self.scene.ego.length, self.scene.ego.width, frame, cfg.history_steps)
-        window = self._window_for(frame)
-        if window is not None:
-            # pixel in the window <- pixel in the BEV: both transforms are BevFrame's
-            bev_to_window = (window.frame.uv_from_world @ frame.world_from_uv)[:2]
+        tiles = self._tiles_for(frame)
+        if tiles is not None:
+            mosaic = self._mosaic_of(tiles)
+            # pixel in the mosaic <- pixel in the BEV: both transforms are BevFrame's
+            bev_to_mosaic = (mosaic.frame.uv_from_world @ frame.world_from_uv)[:2]
             size = (cfg.bev.width_px, cfg.bev.height_px)
             flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
-            static = cv2.warpAffine(window.static, bev_to_window, size, flags=flags, borderValue=0)
+            static = cv2.warpAffine(mosaic.static, bev_to_mosaic, size, flags=flags, borderValue=0)
             dynamic = cv2.warpAffine(
-                self._lights_and_route(window, self.scene.light_states[t]), bev_to_window, size, flags=flags,
+                self._lights_and_route(mosaic, self.scene.light_states[t]), bev_to_mosaic, size, flags=flags,
                 borderValue=0,
             )
             m = 2 * k

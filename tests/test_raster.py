@@ -112,8 +112,8 @@ def test_channel_names_are_ordered_agents_ego_then_map():
         ({"history_steps": 2.5}, "history_steps"),
         ({"map_pixel_size_m": 0.0}, "map_pixel_size_m"),
         ({"map_pixel_size_m": 1.0}, "map_pixel_size_m"),
-        ({"map_margin_m": -1.0}, "map_margin_m"),
-        ({"max_map_window_px": 400}, "max_map_window_px"),
+        ({"map_tile_px": 8}, "map_tile_px"),
+        ({"map_tile_px": 256.0}, "map_tile_px"),
         ({"bev": "128x128"}, "BevConfig"),
     ],
 )
@@ -400,19 +400,58 @@ def test_cached_map_matches_direct_drawing(ego_pose, offset, t):
             assert 0.92 < mass < 1.08, (name, mass)
 
 
-def test_map_window_moves_with_an_ego_that_leaves_it():
-    # a window too small for the logged track: the cache follows the ego and still matches
+def test_the_tiled_map_follows_an_ego_that_leaves_its_log_and_still_matches():
+    # a 2 km road: the ego jumps far beyond what its log sees, and the map still matches the direct drawing
     map_data = MapData(lanes=tuple(straight_lane(i + 1, 50.0 + 3.5 * i, x0=0.0, x1=2000.0) for i in range(2)))
     scene = _scene(num_steps=5, map_data=map_data)
-    config = RasterConfig(max_map_window_px=700)
-    rasterizer = Rasterizer(scene, config)
-    for x in (100.0, 400.0, 1500.0, 120.0):
-        raster = rasterizer.rasterize(0, _still_ego((x, 51.0, 0.0)))
+    rasterizer = Rasterizer(scene)
+    for x in (100.0, 400.0, 1500.0, 120.0, 63.9, 64.1):
+        raster = rasterizer.rasterize(0, _still_ego((x, 51.0, 0.3)))
         direct = render_map_channels(rasterizer.geometry, raster.frame, np.zeros(0, np.int8),
                                      np.zeros(0, int), line_width_m=0.5)
         a, b = raster.channel("drivable_area") >= 128, direct[0] >= 128
-        assert (a & b).sum() / (a | b).sum() > 0.95
-        assert rasterizer._window.frame.config.width_px <= 700
+        assert (a & b).sum() / (a | b).sum() > 0.95, x
+        i0, j0, i1, j1 = rasterizer._mosaic.tiles  # the view reaches 2 or 3 tiles per axis
+        assert 2 <= i1 - i0 + 1 <= 3 and 1 <= j1 - j0 + 1 <= 3
+
+
+def _walk_and_compare(scene: Scene, frames: list[tuple[int, EgoState]], rng: np.random.Generator) -> None:
+    """Each (t, ego) rasterized by a fresh Rasterizer equals, byte for byte, the same request made
+    to one Rasterizer after a random walk of other poses and times."""
+    fresh = [Rasterizer(scene).rasterize(t, ego).data for t, ego in frames]
+    walked = Rasterizer(scene)
+    x, y = scene.ego.x, scene.ego.y
+    for _ in range(3):
+        for k in rng.permutation(len(frames)):
+            for _ in range(int(rng.integers(1, 6))):  # other poses first, some far from the log
+                t = int(rng.integers(0, scene.num_steps))
+                spot = (x[t] + rng.uniform(-150, 150), y[t] + rng.uniform(-150, 150), rng.uniform(-np.pi, np.pi))
+                walked.rasterize(t, _still_ego(spot), rotation_offset_rad=float(rng.uniform(-0.5, 0.5)))
+            t, ego = frames[k]
+            assert np.array_equal(walked.rasterize(t, ego).data, fresh[k]), (t, ego.pose)
+
+
+def test_a_pose_rasterizes_to_the_same_bytes_whatever_was_rasterized_before():
+    from planner_core.sources import load_scene
+
+    rng = np.random.default_rng(7)
+    for scene_id in ("intersection-0003", "slowlead-0002"):  # lights and a route; a long straight drive
+        scene = load_scene(scene_id)
+        steps = (0, scene.num_steps // 2, scene.num_steps - 1)
+        frames = [(t, EgoState.from_log(scene.ego, t, 10)) for t in steps]
+        # and poses the log never visits: beside it, and past where it ends
+        frames.append((steps[1], _still_ego((scene.ego.x[0] + 3.0, scene.ego.y[0] - 2.0, scene.ego.yaw[0] + 0.4))))
+        frames.append((steps[2], _still_ego((scene.ego.x[-1] + 120.0, scene.ego.y[-1] + 40.0, 1.0))))
+        _walk_and_compare(scene, frames, rng)
+
+
+def test_a_pose_beside_a_tile_edge_rasterizes_the_same_from_either_side():
+    # the ego crosses a tile edge (64 m at the defaults): a frame just before and after the
+    # crossing uses another mosaic, yet poses met again give the same bytes
+    map_data = MapData(lanes=tuple(straight_lane(i + 1, 50.0 + 3.5 * i, x0=0.0, x1=600.0) for i in range(3)))
+    scene = _scene(num_steps=5, map_data=map_data)
+    frames = [(0, _still_ego((x, 53.0, 0.1))) for x in (127.9, 128.0, 128.1, 191.99, 192.01)]
+    _walk_and_compare(scene, frames, np.random.default_rng(3))
 
 
 # --- display ------------------------------------------------------------------------------------
