@@ -246,7 +246,8 @@ def run_view(*args: str, cwd: Path) -> subprocess.CompletedProcess:
 def test_view_headless_says_how_to_open_the_file(compare_recording, tmp_path):
     proc = run_view(str(compare_recording), cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.strip() == f"open it with: rerun {compare_recording}"
+    assert proc.stdout.splitlines() == [f"open it with: rerun {compare_recording} (needs a display)",
+                                        f"or in a browser: heatviz view {compare_recording} --viewer web"]
 
 
 @pytest.mark.parametrize("make, expected", [
