@@ -62,11 +62,10 @@ def test_every_planner_records_or_refuses_in_one_line(source, tmp_path, monkeypa
         out, err = capfd.readouterr()
         assert_recorded_or_refused_in_one_line(code, out, err, planner, rrd)
         outcomes[planner] = code
-    assert outcomes["log"] == 0  # the log planner retraces every source's log
-    if source == "lyft":  # no lane map in a Lyft store: the expert's refusal, not a crash
-        assert outcomes["expert"] == 2
-    else:
-        assert outcomes["expert"] == 0
+    # every planner drives every source, except the expert on a Lyft store (no lane map): its
+    # refusal, not a crash
+    refusals = {"expert": 2} if source == "lyft" else {}
+    assert outcomes == {planner: refusals.get(planner, 0) for planner in PLANNERS}
 
 
 def test_the_expert_on_a_log_without_a_map_refuses_in_one_line(tmp_path):
