@@ -36,6 +36,14 @@ TTC_THRESHOLD_S = 0.95  # nuPlan's time-to-collision limit
 MIN_PROGRESS_RATIO = 0.2  # nuPlan's "making progress" multiplier
 LANE_FOLLOWING_PROGRESS = 0.8
 COMFORT_SMOOTHING_STEPS = 5
+# Divergence from the log: the ego more than LOG_DIVERGENCE_M from its logged pose (same log step)
+# for more than LOG_DIVERGENCE_S. 8 m is about two car lengths behind or two lanes beside where the
+# log drove, past which the log-replayed agents were recorded around a different ego; 2 s lets a
+# nudge or a brief hesitation pass. L5Kit's closed-loop validators allow 30 m from the logged pose
+# but also only 4 m from the logged path; the one time-aligned bound here sits between the two.
+# It is a failure only where no map can judge the ego's path (map_checks_unavailable).
+LOG_DIVERGENCE_M = 8.0
+LOG_DIVERGENCE_S = 2.0
 
 
 @dataclass(frozen=True)
@@ -76,6 +84,7 @@ class EventKind(enum.Enum):
     STUCK = "stuck"
     GOAL_JUMP = "goal_jump"
     PLANNER_FAULT = "planner_fault"
+    DIVERGED_FROM_LOG = "diverged_from_log"
 
 
 class EventLevel(enum.Enum):
@@ -252,6 +261,13 @@ def _smoothed(values: np.ndarray, steps: int) -> np.ndarray:
     pad = steps // 2
     padded = np.pad(values, pad, mode="edge")
     return np.convolve(padded, np.ones(steps) / steps, mode="valid")[: len(values)]
+
+
+def _run_steps(mask: np.ndarray) -> np.ndarray:
+    """(K,) int: for how many steps in a row, up to and including each, `mask` (K,) has held."""
+    index = np.arange(len(mask))
+    last_break = np.maximum.accumulate(np.where(mask, -1, index))
+    return np.where(mask, index - last_break, 0)
 
 
 def _derivative(values: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -432,6 +448,30 @@ def stuck_time(scene: Scene, r: Rollout) -> Series:
     return Series(steps * r.dt, np.ones(r.num_steps, bool))
 
 
+@step_metric("log_distance_m")
+def log_distance(scene: Scene, r: Rollout) -> Series:
+    """Distance between the ego's centre and the logged ego's at the same log step."""
+    return Series(np.hypot(r.x - scene.ego.x[r.t], r.y - scene.ego.y[r.t]), np.ones(r.num_steps, bool))
+
+
+def divergence_steps(dt: float) -> int:
+    """The steps of LOG_DIVERGENCE_S: a run of more than these far from the log has diverged."""
+    return round(LOG_DIVERGENCE_S / dt)
+
+
+@step_metric("diverged_s")
+def diverged_time(scene: Scene, r: Rollout) -> Series:
+    """How long the ego has been more than LOG_DIVERGENCE_M from its logged pose, without a break."""
+    far = log_distance(scene, r).values > LOG_DIVERGENCE_M
+    return Series(_run_steps(far) * r.dt, np.ones(r.num_steps, bool))
+
+
+def map_checks_unavailable(scene: Scene) -> bool:
+    """Neither the off-road nor the route check can judge the ego's path: the scene has no
+    drivable area and no route (a Lyft log without its semantic map)."""
+    return not scene.map.drivable_areas and scene.route is None
+
+
 @step_metric("goal_jump_m")
 def goal_jump(scene: Scene, r: Rollout) -> Series:
     """How far the chosen goal moved (world frame) since the previous step."""
@@ -559,18 +599,22 @@ class StepMetrics:
     off_road_m: float
     stuck_s: float
     goal_jump_m: float
+    log_distance_m: float
+    diverged_s: float
 
 
 @dataclass(frozen=True)
 class MonitorState:
     """What the online monitor carries from step to step: the route position at the start, the
-    time stuck so far, the agents already collided with, and which conditions hold now."""
+    time stuck and diverged from the log so far, the agents already collided with, and which
+    conditions hold now."""
 
     start_s: float | None = None
     stuck_steps: int = 0
     collided: frozenset[int] = frozenset()
     off_road: bool = False
     off_route: bool = False
+    diverged_steps: int = 0
 
 
 WINDOW_STEPS = 3  # enough for jerk (two differences)
@@ -586,7 +630,7 @@ def monitor_step(scene: Scene, window: Rollout, state: MonitorState,
     t = int(window.t[k])
     local = {name: compute_metric(name, scene, window)
              for name in ("speed_mps", "accel_mps2", "jerk_mps3", "yaw_rate_rps", "lat_accel_mps2",
-                          "min_agent_distance_m", "route_distance_m", "goal_jump_m")}
+                          "min_agent_distance_m", "route_distance_m", "goal_jump_m", "log_distance_m")}
     local["off_road_m"] = _padded(off_road_distance(scene, _tail(window, 1)), k)
     last = window.t[k:k + 1]
     ttc = time_to_collision(scene, _tail(window, 1))
@@ -602,13 +646,16 @@ def monitor_step(scene: Scene, window: Rollout, state: MonitorState,
     log_moving = scene.ego.speed[last[0]] >= STUCK_SPEED_MPS
     stuck_steps = state.stuck_steps + 1 if (window.speed[k] < STUCK_SPEED_MPS and log_moving) else 0
     stuck_s = stuck_steps * window.dt
+    log_distance_m = value(local["log_distance_m"])
+    diverged_steps = state.diverged_steps + 1 if log_distance_m > LOG_DIVERGENCE_M else 0
 
     metrics = StepMetrics(
         speed_mps=value(local["speed_mps"]), accel_mps2=value(local["accel_mps2"]), jerk_mps3=value(local["jerk_mps3"]),
         yaw_rate_rps=value(local["yaw_rate_rps"]), lat_accel_mps2=value(local["lat_accel_mps2"]),
         min_agent_distance_m=value(local["min_agent_distance_m"]), ttc_s=value(ttc, 0),
         route_distance_m=value(local["route_distance_m"]), progress_m=progress_m, off_road_m=value(local["off_road_m"]),
-        stuck_s=stuck_s, goal_jump_m=value(local["goal_jump_m"]),
+        stuck_s=stuck_s, goal_jump_m=value(local["goal_jump_m"]), log_distance_m=log_distance_m,
+        diverged_s=diverged_steps * window.dt,
     )
 
     events: list[Event] = []
@@ -636,8 +683,19 @@ def monitor_step(scene: Scene, window: Rollout, state: MonitorState,
                                 f"crossed the stop line of lane {v.lane_id} at red (light {v.light_id})"))
     if metrics.goal_jump_m > GOAL_JUMP_M:
         events.append(Event(EventKind.GOAL_JUMP, t, EventLevel.WARN, f"goal moved {metrics.goal_jump_m:.1f} m since the last step"))
-    new_state = MonitorState(start_s, stuck_steps, frozenset(collided), bool(off_road), bool(off_route))
+    if diverged_steps == divergence_steps(window.dt) + 1:
+        events.append(_divergence_event(scene, t, log_distance_m, diverged_steps * window.dt))
+    new_state = MonitorState(start_s, stuck_steps, frozenset(collided), bool(off_road), bool(off_route),
+                             diverged_steps)
     return metrics, tuple(events), new_state
+
+
+def _divergence_event(scene: Scene, t: int, distance_m: float, duration_s: float) -> Event:
+    """A warning; an error where no map can judge the path, since the verdict then fails it."""
+    counts = map_checks_unavailable(scene)
+    return Event(EventKind.DIVERGED_FROM_LOG, t, EventLevel.ERROR if counts else EventLevel.WARN,
+                 f"ego {distance_m:.1f} m from its logged pose, more than {LOG_DIVERGENCE_M:g} m for {duration_s:.1f} s"
+                 + ("; no map to judge its path by, so a failure" if counts else ""))
 
 
 def rollout_events(scene: Scene, r: Rollout, fault_messages: dict[int, str] | None = None) -> tuple[Event, ...]:
@@ -695,6 +753,7 @@ class FailReason(enum.Enum):
     NO_JUNCTION_EXIT = "no_junction_exit"
     NOT_PAST_OBSTACLE = "not_past_obstacle"
     STUCK = "stuck"
+    DIVERGED_FROM_LOG = "diverged_from_log"
 
 
 @dataclass(frozen=True)
@@ -838,7 +897,8 @@ def _past(scene: Scene, r: Rollout, j: int) -> bool:
 def evaluate_rollout(scene: Scene, r: Rollout, fault_messages: dict[int, str] | None = None,
                      weights: ScoreWeights = ScoreWeights()) -> SceneResult:
     """Pass/fail with reasons, counts and the score. Rules for every scene: no at-fault
-    collision, off-road, off-route, red-light violation or planner fault; then per category:
+    collision, off-road, off-route, red-light violation or planner fault, and where no map can
+    judge the path (map_checks_unavailable) no divergence from the log; then per category:
     lane following needs LANE_FOLLOWING_PROGRESS of the log's progress; lane changing the target
     lane by the end; intersection the exit by the route's lane; flexibility to be past the parked
     or slow vehicle and never stuck. The end-of-scene rules ask for what the log achieved: a log
@@ -861,6 +921,7 @@ def evaluate_rollout(scene: Scene, r: Rollout, fault_messages: dict[int, str] | 
         k = int(np.argmax(r.planner_fault))
         msg = (fault_messages or {}).get(int(r.t[k]), "planner fault")
         failures.append(Failure(FailReason.PLANNER_FAULT, int(r.t[k]), f"{int(r.planner_fault.sum())} faulty plans, first: {msg}"))
+    failures += _divergence_failures(scene, r)
 
     log = Rollout.of_log(scene, r.t)
     ego_progress = log_progress = 0.0
@@ -889,6 +950,20 @@ def evaluate_rollout(scene: Scene, r: Rollout, fault_messages: dict[int, str] | 
         log_progress_m=log_progress, progress_ratio=ratio, min_ttc_s=min_ttc, comfortable=comfortable,
         drivable_compliant=compliant if off_road.valid.any() else None, score=score,
     )
+
+
+def _divergence_failures(scene: Scene, r: Rollout) -> list[Failure]:
+    """Diverged from the log (see LOG_DIVERGENCE_M), where no map check can see it."""
+    if not map_checks_unavailable(scene):
+        return []
+    distance = log_distance(scene, r).values
+    over = _run_steps(distance > LOG_DIVERGENCE_M) > divergence_steps(r.dt)
+    if not over.any():
+        return []
+    k = int(np.argmax(over))
+    return [Failure(FailReason.DIVERGED_FROM_LOG, int(r.t[k]),
+                    f"{distance[k]:.1f} m from the logged ego, more than {LOG_DIVERGENCE_M:g} m for over "
+                    f"{LOG_DIVERGENCE_S:g} s, and no map to judge its path by")]
 
 
 def _category_failures(scene: Scene, r: Rollout, log: Rollout, ratio: float, last_t: int) -> list[Failure]:

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from planner_core.metrics import LOG_DIVERGENCE_M, LOG_DIVERGENCE_S
 from planner_core.scene import AgentFilter, AgentKind, EgoTrack, LightState, MapData, Scene
 from planner_core.sources import LYFT_AGENT_THRESHOLD, SceneIdError, check_agent_threshold
 from planner_core.sources.real_log import (
@@ -73,7 +74,9 @@ FILTER_RULE = ("L5Kit's filter_agents_by_labels: an agent row is kept where its 
 MAX_COORD_M = 1e6  # world coordinates beyond this are corrupt, not a city
 MAX_EXTENT_M = 100.0
 NO_MAP_NOTE = ("no semantic map in this Lyft store: map channels (drivable area, lanes, crosswalks, lights, route) "
-               "are empty, and off-road and route metrics are unavailable (NaN)")
+               "are empty, and off-road and route metrics are unavailable (NaN); more than "
+               f"{LOG_DIVERGENCE_M:g} m from the logged ego for over {LOG_DIVERGENCE_S:g} s (diverged_from_log) fails "
+               "the scene instead")
 NO_LIGHTS_NOTE = ("traffic-light faces are read but not drawn: their colours and the lanes they control are in the "
                   "semantic map, so light states are UNKNOWN")
 
