@@ -7,9 +7,11 @@ pixels say how good each position is as the ego's goal 2 s ahead. For M2c/M2d
     heatmap = clip(0.5 + 0.5 * positive - 0.5 * sum(negatives), 0, 1) * road_mask
 
 with `positive` a Gaussian kernel at the ego's logged position at t + 2 s (the goal) and one
-negative kernel at each other agent's logged position at t + 2 s, except agents driving behind
-the ego in its own lane (they follow it, see `TargetBuilder.followers`). M2a/M2b keep only the
-positive kernel on zeros. M2b/M2d choose the positive kernel's sigma adaptively. The relaxed
+negative kernel over each other agent's logged box at t + 2 s (`box_kernels`: 1 on the box,
+falling off with the distance from it), except agents driving behind the ego in its own lane
+(they follow it, see `TargetBuilder.followers`). M2a/M2b keep only the positive kernel on
+zeros. M2b/M2d choose the positive kernel's sigma adaptively: the largest whose core disc
+misses every other agent's box at t + 2 s (`adaptive_sigma`). The relaxed
 hourglass weight is 0.6 where the heatmap is exactly 0.5 (drivable, neither goal nor agent), 1
 elsewhere; M2d's loss sees only the centre patch.
 
@@ -55,7 +57,7 @@ class Composition(enum.Enum):
 
 class SigmaRule(enum.Enum):
     FIXED = "fixed"  # TargetConfig.fixed_sigma_px
-    ADAPTIVE = "adaptive"  # the largest candidate whose support misses every other agent's future box
+    ADAPTIVE = "adaptive"  # the largest candidate whose core disc misses every other agent's future box
 
 
 class TargetLoss(enum.Enum):
@@ -129,7 +131,10 @@ class FollowerRule:
 @dataclass(frozen=True)
 class TargetConfig:
     """How one model variant's target is built. Sigmas are in pixels; `sigma_candidates_px` are
-    tried largest first by the adaptive rule, whose fallback is the smallest."""
+    tried largest first by the adaptive rule, whose fallback is the smallest, and each must keep
+    its core disc, of radius `core_radius_sigmas` sigmas around the goal, clear of footprints
+    (see adaptive_sigma). `negative_sigma_px` is how fast a negative kernel falls off outside
+    its agent's box (see box_kernels)."""
 
     name: str
     composition: Composition
@@ -138,11 +143,16 @@ class TargetConfig:
     loss_region: LossRegion
     fixed_sigma_px: float = 3.0
     sigma_candidates_px: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 5.0)
-    negative_sigma_px: float = 3.0
+    # 1 m, about the ego's half width: a goal that close to a box puts the ego's box into it (the
+    # kernel is 0.61 there, 0 beyond 3 m). Not the 1.5 m of the old centred kernel: with the whole
+    # box at 1, that would darken the next lane's centre beside a car to 0.38 (the old kernel: 0.47;
+    # this one: 0.48).
+    negative_sigma_px: float = 2.0
     horizon_s: float = 2.0
     relaxed_weight: float = 0.6
     patch: PatchConfig = field(default_factory=PatchConfig)
     followers: FollowerRule = field(default_factory=FollowerRule)
+    core_radius_sigmas: float = 1.0
 
     def __post_init__(self) -> None:
         if not (isinstance(self.name, str) and self.name):
@@ -159,6 +169,8 @@ class TargetConfig:
         if not (len(cands) >= 1 and all(np.isfinite(c) and 0 < c <= 20 for c in cands)
                 and all(a < b for a, b in zip(cands, cands[1:]))):
             raise TargetError(f"sigma_candidates_px must be increasing values in (0, 20] px, got {cands!r}")
+        if not (np.isfinite(self.core_radius_sigmas) and 0 < self.core_radius_sigmas <= 3):
+            raise TargetError(f"core_radius_sigmas must lie in (0, 3], got {self.core_radius_sigmas!r}")
         if not (np.isfinite(self.horizon_s) and self.horizon_s > 0):
             raise TargetError(f"horizon_s must be a positive number, got {self.horizon_s!r}")
         if not 0 < self.relaxed_weight <= 1:
@@ -202,9 +214,10 @@ class Target:
     sigma_px: the positive kernel's sigma. goal_px (2,) the goal's sub-pixel (row, col);
     goal_pixel the pixel the kernel is centred on (may lie outside the image); goal_ego_m (2,)
     the goal in the ego frame (metres). negative_agents (K,) int64 agent indices that got a
-    negative kernel, negative_px (K, 2) their kernels' centre pixels; followers (F,) int64
+    negative kernel, negative_px (K, 2) the pixels of their boxes' centres; followers (F,) int64
     agents left out as followers; footprints_px (M, 4, 2) the (row, col) corners of every other
-    valid agent's box at t + horizon (what the adaptive sigma avoids), footprint_agents (M,).
+    valid agent's box at t + horizon (what the adaptive sigma's core disc avoids, and what the
+    negative kernels cover), footprint_agents (M,).
     """
 
     t: int
@@ -286,21 +299,80 @@ def splat_kernels(centres: np.ndarray, sigma_px: float, shape: tuple[int, int]) 
     return np.bincount(flat[inside], weights=values[inside], minlength=h * w).reshape(h, w)
 
 
+def box_distance_sq(points: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """(K, P) squared distance from points (K, P, 2) to box k's corners (K, 4, 2) (the
+    geometry.box_corners order FL, RL, RR, FR, in any one frame): 0 inside and on the box."""
+    origin = corners[:, 1]  # rear-left; edges to front-left (length) and to rear-right (width)
+    rel = points - origin[:, None]  # (K, P, 2)
+    d2 = np.zeros(points.shape[:2])
+    for edge in (corners[:, 0] - origin, corners[:, 2] - origin):  # (K, 2)
+        size = np.sqrt((edge**2).sum(-1))[:, None]  # (K, 1)
+        along = np.einsum("kpi,ki->kp", rel, edge) / np.maximum(size, 1e-12)  # (K, P) position along it
+        d2 += np.maximum(np.maximum(-along, along - size), 0.0) ** 2
+    return d2
+
+
+def box_kernels(corners_px: np.ndarray, sigma_px: float, shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) float64: the sum of one kernel per box `corners_px` (K, 4, 2) (row, col), each
+    exp(-d^2 / (2 sigma^2)) on pixel centres with d the distance to the box (so 1 on the box),
+    cut where d > 3 sigma, and at the image border (boxes may lie partly or wholly outside).
+
+    The paper centres a fixed-sigma Gaussian on each agent, which covers a car but barely marks
+    a 10 m truck, whose ends are as much an obstacle as its middle. The distance to the box
+    sizes the kernel by the agent's footprint and keeps the Gaussian's fall-off around it; for a
+    box shrunk to a point it is the paper's kernel, with a round cut instead of a square one."""
+    h, w = shape
+    corners_px = np.asarray(corners_px, np.float64).reshape(-1, 4, 2)
+    if len(corners_px) == 0:
+        return np.zeros(shape)
+    reach = 3.0 * sigma_px
+    low = np.floor(corners_px.min(1) - reach).astype(np.int64)  # (K, 2) each kernel's window
+    size = (np.ceil(corners_px.max(1) + reach).astype(np.int64) - low).max(0) + 1  # one (rows, cols) for all
+    rows = low[:, :1] + np.arange(size[0])  # (K, S0)
+    cols = low[:, 1:] + np.arange(size[1])  # (K, S1)
+    points = np.stack(np.broadcast_arrays(rows[:, :, None], cols[:, None, :]), -1).astype(np.float64)
+    d2 = box_distance_sq(points.reshape(len(corners_px), -1, 2), corners_px).reshape(points.shape[:3])  # (K, S0, S1)
+    kept = (d2 <= reach**2 + 1e-9) & ((rows >= 0) & (rows < h))[:, :, None] & ((cols >= 0) & (cols < w))[:, None, :]
+    flat = rows[:, :, None] * w + cols[:, None, :]
+    values = np.exp(-d2 / (2.0 * sigma_px**2))
+    return np.bincount(flat[kept], weights=values[kept], minlength=h * w).reshape(h, w)
+
+
 def goal_pixel_of(pixel: np.ndarray) -> np.ndarray:
     """(..., 2) int64: the pixel whose area holds each sub-pixel (row, col), halves rounded up."""
     return np.floor(np.asarray(pixel, np.float64) + 0.5).astype(np.int64)
 
 
-def adaptive_sigma(goal_pixel: np.ndarray, footprint_hits: np.ndarray, candidates: tuple[float, ...]) -> float:
-    """The largest candidate sigma whose 3-sigma square around `goal_pixel` holds no footprint
-    pixel; the smallest candidate when every one does.
+def core_window_radius_px(config: TargetConfig) -> int:
+    """Half side of the footprint window the adaptive rule looks at, centred on the goal pixel:
+    it holds every pixel centre within the largest candidate's core radius of the sub-pixel goal
+    (which lies within half a pixel of the goal pixel on each axis)."""
+    return int(np.ceil(config.core_radius_sigmas * config.sigma_candidates_px[-1] - 1e-9))
 
-    footprint_hits (S, S) bool, S = 2 R + 1 with R the largest candidate's radius: the footprint
-    pixels in the window centred on the goal pixel."""
-    r_max = (footprint_hits.shape[0] - 1) // 2
-    rows, cols = np.nonzero(footprint_hits)
-    nearest = int(np.maximum(np.abs(rows - r_max), np.abs(cols - r_max)).min()) if len(rows) else r_max + 1
-    fitting = [s for s in candidates if kernel_radius_px(s) < nearest]
+
+def footprint_clearance_px(goal_px: np.ndarray, goal_pixel: np.ndarray, footprint_hits: np.ndarray) -> float:
+    """Distance in pixels from the sub-pixel goal `goal_px` (2,) (row, col) to the nearest
+    footprint pixel centre of `footprint_hits` (S, S) bool, the window centred on `goal_pixel`
+    (see footprint_window); inf when the window holds none."""
+    radius = (footprint_hits.shape[0] - 1) // 2
+    hits = np.argwhere(footprint_hits) + (np.asarray(goal_pixel) - radius)  # (K, 2) image pixels
+    if len(hits) == 0:
+        return float("inf")
+    return float(np.sqrt(((hits - np.asarray(goal_px, np.float64)) ** 2).sum(1)).min())
+
+
+def adaptive_sigma(clearance_px: float, candidates: tuple[float, ...], core_radius_sigmas: float = 1.0) -> float:
+    """The largest candidate sigma whose core disc, of radius `core_radius_sigmas` sigmas around
+    the goal, holds no footprint pixel: core_radius_sigmas * sigma < clearance_px (a pixel on
+    the disc's rim counts as inside); the smallest candidate when every disc holds one.
+
+    The paper keeps "the largest sigma that doesn't incur collision". Collision is tested with
+    the kernel's core, not its 3-sigma support: the support of sigma 5 is a square of 7.5 m half
+    width, so testing it dropped sigma to 1 (a 3 x 3 px target the network cannot learn) beside
+    every agent in the next lane. Beyond its 1-sigma core the kernel is below exp(-1/2) = 0.61
+    of its peak, and where that tail reaches an agent, the agent's negative kernel is subtracted
+    from it, so the tail never makes an agent's box a goal."""
+    fitting = [s for s in candidates if core_radius_sigmas * s < clearance_px]
     return float(fitting[-1]) if fitting else float(candidates[0])
 
 
@@ -309,7 +381,7 @@ def footprint_window(frame: BevFrame, goal_pixel: np.ndarray, radius_px: int, co
     a footprint: their centre lies inside one of the boxes `corners` (M, 4, 2) (world, the
     geometry.box_corners order), or the box's centre lies in their area (so boxes smaller than
     a pixel still count). Pixels outside the image count like any other: a box beyond the
-    border still blocks the part of a kernel it touches."""
+    border still blocks a core disc it touches."""
     offsets = np.arange(-radius_px, radius_px + 1)
     size = len(offsets)
     goal_world = frame.pixel_to_world(np.asarray(goal_pixel, np.float64))
@@ -495,21 +567,23 @@ class TargetBuilder:
         goal_pixel = goal_pixel_of(goal_px)
         others = np.flatnonzero(tracks.valid[future])
         corners = self._corners[future, others]  # (M, 4, 2)
+        corners_px = frame.world_to_pixel(corners).reshape(-1, 4, 2)
 
         if config.sigma_rule is SigmaRule.ADAPTIVE:
-            r_max = kernel_radius_px(config.sigma_candidates_px[-1])
-            sigma = adaptive_sigma(goal_pixel, footprint_window(frame, goal_pixel, r_max, corners),
-                                   config.sigma_candidates_px)
+            hits = footprint_window(frame, goal_pixel, core_window_radius_px(config), corners)
+            sigma = adaptive_sigma(footprint_clearance_px(goal_px, goal_pixel, hits), config.sigma_candidates_px,
+                                   config.core_radius_sigmas)
         else:
             sigma = float(config.fixed_sigma_px)
         positive = splat_kernels(goal_pixel[None], sigma, shape)
 
         if config.composition is Composition.ROAD_AND_AGENTS:
             followers = self.followers(t, frame, others, config.followers)
-            negative_agents = np.setdiff1d(others, followers)
+            kept = ~np.isin(others, followers)
+            negative_agents = others[kept]
             negative_px = goal_pixel_of(frame.world_to_pixel(
                 np.stack([tracks.x[future, negative_agents], tracks.y[future, negative_agents]], -1)))
-            negative = splat_kernels(negative_px, config.negative_sigma_px, shape)
+            negative = box_kernels(corners_px[kept], config.negative_sigma_px, shape)
             heatmap = np.clip(BASE_VALUE + KERNEL_SCALE * positive - KERNEL_SCALE * negative, 0.0, 1.0) * road
         else:
             followers = negative_agents = np.zeros(0, np.int64)
@@ -527,7 +601,7 @@ class TargetBuilder:
             goal_pixel=(int(goal_pixel[0]), int(goal_pixel[1])),
             goal_ego_m=world_to_local(frame.ego_pose, goal_world), negative_agents=negative_agents.astype(np.int64),
             negative_px=negative_px.reshape(-1, 2), followers=followers.astype(np.int64),
-            footprints_px=frame.world_to_pixel(corners).reshape(-1, 4, 2), footprint_agents=others.astype(np.int64),
+            footprints_px=corners_px, footprint_agents=others.astype(np.int64),
         )
 
 

@@ -31,8 +31,11 @@ from planner_core.targets import (
     TargetConfig,
     TargetError,
     TargetLoss,
+    adaptive_sigma,
+    box_kernels,
     build_target,
     build_target_from_raster,
+    footprint_clearance_px,
     kernel_radius_px,
     splat_kernels,
     target_config,
@@ -59,6 +62,14 @@ def px(x: float, y: float) -> tuple[int, int]:
 def target(scene, t: int, config: TargetConfig, road: np.ndarray | None = None, rotation: float = 0.0):
     frame = BEV.frame(scene.ego.pose(t), rotation)
     return build_target(scene, t, frame, road_mask() if road is None else road, config)
+
+
+def with_sizes(scene, sizes: list[tuple[float, float]]):
+    """The scene with agent i's box sized sizes[i] = (length, width) m at every step."""
+    tracks = scene.agents
+    length = np.broadcast_to(np.array([s[0] for s in sizes]), tracks.length.shape).copy()
+    width = np.broadcast_to(np.array([s[1] for s in sizes]), tracks.width.shape).copy()
+    return scene.replace(agents=dataclasses.replace(tracks, length=length, width=width))
 
 
 # --- hand-computed pixels -----------------------------------------------------------------------
@@ -116,15 +127,58 @@ def test_off_road_pixel_is_zero_even_under_the_goal_kernel(config):
 
 
 @pytest.mark.parametrize("config", ROAD_CONFIGS, ids=lambda c: c.name)
-def test_negative_kernel_centre_is_zero_when_alone_on_the_road(config):
-    scene = straight_scene(ego_speed=10.0, agents=[(30.0, 3.5, 0.0, 5.0)])  # at t + 20: x = 40 m, lane 2
+def test_negative_kernel_is_one_on_the_box_and_falls_off_with_the_distance_from_it(config):
+    """A 4 x 2 m car in lane 2 at x = 40 m at t + 20: its box spans x 38..42, y 2.5..4.5 (rows 55..59,
+    cols 108..116); outside it the kernel is exp(-d^2 / 8) with d the distance in px (sigma 2 px)."""
+    scene = straight_scene(ego_speed=10.0, agents=[(30.0, 3.5, 0.0, 5.0)])
     tg = target(scene, 0, config)
-    row, col = px(40.0, 3.5)  # seen from the ego at t = 0
-    assert list(tg.negative_agents) == [0] and tuple(tg.negative_px[0]) == (row, col)
-    assert tg.negative[row, col] == 1.0 and tg.positive[row, col] == 0.0
-    assert tg.heatmap[row, col] == 0.0
-    r = kernel_radius_px(config.negative_sigma_px)
-    assert tg.heatmap[row, col + r + 1] == 0.5 and 0.0 < tg.heatmap[row, col + r] < 0.5
+    assert config.negative_sigma_px == 2.0
+    assert list(tg.negative_agents) == [0] and tuple(tg.negative_px[0]) == px(40.0, 3.5) == (57, 112)
+    assert (tg.negative[56:59, 109:116] == 1.0).all() and (tg.heatmap[56:59, 109:116] == 0.0).all()
+    assert tg.negative[px(43.0, 3.5)] == pytest.approx(np.exp(-4 / 8))  # 1 m = 2 px ahead of the front
+    assert tg.negative[px(44.5, 3.5)] == pytest.approx(np.exp(-25 / 8))  # 5 px: inside the 3-sigma cut
+    assert tg.negative[px(45.5, 3.5)] == 0.0 and tg.heatmap[px(45.5, 3.5)] == 0.5  # 7 px: cut
+    assert tg.negative[px(40.0, 6.0)] == pytest.approx(np.exp(-9 / 8))  # 3 px beside it
+    assert tg.negative[px(43.0, 5.5)] == pytest.approx(np.exp(-8 / 8))  # 2 px ahead and 2 px beside the corner
+    assert tg.heatmap[px(43.0, 3.5)] == pytest.approx(0.5 - 0.5 * np.exp(-4 / 8))
+
+
+def test_negative_kernels_are_sized_by_the_footprint():
+    """A 4 x 2 m car at x = 10.25 m, y = 3.6 m and a 10 x 2.5 m truck at x = 35.25 m, y = 3.5 m, both
+    standing: pixel centres inside the car's box (x 8.25..12.25, y 2.6..4.6) are 8 cols x 4 rows,
+    inside the truck's (x 30.25..40.25, y 2.25..4.75) 20 cols x 5 rows, and all of them are 1."""
+    scene = with_sizes(straight_scene(ego_speed=10.0, agents=[(10.25, 3.6, 0.0, 0.0), (35.25, 3.5, 0.0, 0.0)]),
+                       [(4.0, 2.0), (10.0, 2.5)])
+    tg = target(scene, 0, TARGET_CONFIGS["M2d"])
+    car, truck = tg.negative[:, :px(20.0, 0.0)[1]], tg.negative[:, px(20.0, 0.0)[1]:]  # 15 m apart
+    assert (car == 1.0).sum() == 8 * 4 and (truck == 1.0).sum() == 20 * 5
+    assert tg.negative[px(30.5, 3.5)] == 1.0 and tg.negative[px(40.0, 3.5)] == 1.0  # both ends of the truck
+    assert tg.negative[px(41.5, 3.5)] == pytest.approx(np.exp(-2.5**2 / 8))  # 1.25 m past its front
+    assert truck.sum() > 2.0 * car.sum()
+    # the kernel before, a Gaussian of sigma 3 px on the truck's centre pixel (57, 103), left its
+    # ends 10 and 9 px away at 0 and exp(-81 / 18) = 0.011
+    before = splat_kernels(np.array([[57, 103]]), 3.0, BEV.shape)
+    assert before[px(30.5, 3.5)] == 0.0 and before[px(40.0, 3.5)] == pytest.approx(np.exp(-81 / 18))
+
+
+def test_box_kernel_of_a_turned_box_measures_the_distance_to_its_edges():
+    # a 4 x 4 px square standing on a corner, centre (10, 24): FL, RL, RR, FR in (row, col)
+    square = np.array([[[6.0, 24.0], [10.0, 20.0], [14.0, 24.0], [10.0, 28.0]]])
+    k = box_kernels(square, 2.0, (32, 48))
+    assert k[10, 24] == 1.0 and k[8, 22] == 1.0  # the centre and a point of an edge
+    assert k[10, 30] == pytest.approx(np.exp(-4 / 8))  # 2 px beyond the corner at (10, 28)
+    assert k[6, 20] == pytest.approx(np.exp(-8 / 8))  # sqrt(8) px off the edge from (10, 20) to (6, 24)
+    assert k[10, 33] == pytest.approx(np.exp(-25 / 8)) and k[10, 35] == 0.0  # 5 px kept, 7 px cut
+    assert (box_kernels(np.zeros((0, 4, 2)), 2.0, (32, 48)) == 0).all()
+
+
+def test_box_kernels_at_the_border_are_the_same_kernel_cut():
+    box = np.array([[[-3.0, 3.0], [-3.0, -3.0], [2.0, -3.0], [2.0, 3.0]]])  # around the corner pixel (0, 0)
+    cut = box_kernels(box, 2.0, (20, 20))
+    whole = box_kernels(box + 10.0, 2.0, (30, 30))
+    np.testing.assert_array_equal(cut, whole[10:, 10:])
+    assert cut[0, 0] == 1.0 and np.count_nonzero(cut) == np.count_nonzero(whole[10:, 10:]) > 0
+    assert (box_kernels(box - 10.0, 2.0, (20, 20)) == 0).all()  # 7 px outside the image: nothing reaches in
 
 
 def test_overlapping_kernels_stay_in_0_1():
@@ -160,16 +214,53 @@ def test_adaptive_sigma_is_5_with_nothing_nearby(config):
     assert target(far, 0, config).sigma_px == 5.0
 
 
-@pytest.mark.parametrize("agent_y, sigma", [(6.2, 3.0), (3.6, 1.0), (11.2, 5.0), (8.4, 4.0)])
-def test_adaptive_sigma_shrinks_when_a_future_footprint_sits_next_to_the_goal(agent_y, sigma):
-    """An agent alongside the goal at t + 20, its 2 m wide box from y - 1 to y + 1: the nearest
-    footprint pixel is the first row whose centre has y >= agent_y - 1, k = ceil(2 (y - 1)) rows
-    above the goal; the largest sigma in 1..5 with floor(3 sigma) < k wins. y = 6.2: k = 11, 3 px
-    (9 < 11, 12 >= 11); y = 3.6: k = 6, only 1 px; y = 11.2: k = 21, 5 px; y = 8.4: k = 15, 4 px."""
+@pytest.mark.parametrize("agent_y, sigma", [(3.4, 4.0), (3.6, 5.0), (2.9, 3.0), (2.4, 2.0), (1.9, 1.0)])
+def test_adaptive_sigma_keeps_the_1_sigma_core_clear_of_a_footprint_next_to_the_goal(agent_y, sigma):
+    """An agent alongside the goal (64, 72) at t + 20, its 2 m wide box from y - 1 to y + 1: the
+    nearest footprint pixel is the first row whose centre has y >= agent_y - 1, k = ceil(2 (y - 1))
+    rows above the goal; the largest sigma in 1..5 whose 1-sigma disc misses it (sigma < k) wins.
+    y = 3.4 (a car in the next lane): k = 5, 4 px; y = 3.6: k = 6, 5 px; y = 2.9: k = 4, 3 px;
+    y = 2.4: k = 3, 2 px; y = 1.9: k = 2, 1 px. The 3-sigma square gave 1 px for every one of them."""
     scene = straight_scene(ego_speed=10.0, agents=[(0.0, agent_y, 0.0, 10.0)])
     for name in ("M2b", "M2d"):
         assert target(scene, 0, TARGET_CONFIGS[name]).sigma_px == sigma
     assert target(scene, 0, TARGET_CONFIGS["M2c"]).sigma_px == TARGET_CONFIGS["M2c"].fixed_sigma_px
+
+
+def test_adaptive_sigma_measures_the_core_from_the_sub_pixel_goal():
+    """The goal 20.2 m ahead is at col 72.4 (its kernel on col 72); a standing car's box x 14.2..18.2
+    in lane 1 holds the pixel centre at col 68 (x = 18 m), 4.4 px from the goal: sigma 4 (the
+    goal pixel, 4 px away, would allow only 3)."""
+    scene = straight_scene(ego_speed=10.1, agents=[(16.2, 0.0, 0.0, 0.0)])
+    tg = target(scene, 0, TARGET_CONFIGS["M2d"])
+    assert tg.goal_pixel == (64, 72) and tg.goal_px[1] == pytest.approx(72.4)
+    assert tg.sigma_px == 4.0
+
+
+def test_adaptive_sigma_core_is_a_disc_not_a_square():
+    """A standing car, box x 21.4..25.4, y 1.4..3.4: its pixel centre nearest the goal (64, 72) is
+    (61, 75) (x 21.5, y 1.5), 3 px up and 3 across: sqrt(18) = 4.24 px, so sigma 4 (a square core
+    of half side 3 would allow 2). A core of 2 sigma allows 2 (4 < 4.24 < 6)."""
+    scene = straight_scene(ego_speed=10.0, agents=[(23.4, 2.4, 0.0, 0.0)])
+    assert target(scene, 0, TARGET_CONFIGS["M2d"]).sigma_px == 4.0
+    wide_core = dataclasses.replace(TARGET_CONFIGS["M2d"], core_radius_sigmas=2.0)
+    assert target(scene, 0, wide_core).sigma_px == 2.0
+    fewer = dataclasses.replace(TARGET_CONFIGS["M2d"], sigma_candidates_px=(1.5, 3.0, 6.0))
+    assert target(scene, 0, fewer).sigma_px == 3.0
+
+
+def test_adaptive_sigma_rule_on_clearances():
+    candidates = (1.0, 2.0, 3.0, 4.0, 5.0)
+    assert adaptive_sigma(4.4, candidates) == 4.0
+    assert adaptive_sigma(5.0, candidates) == 4.0  # a pixel on the rim of the 5 px disc is inside it
+    assert adaptive_sigma(float("inf"), candidates) == 5.0
+    assert adaptive_sigma(0.0, candidates) == 1.0 and adaptive_sigma(0.9, candidates) == 1.0  # the fallback
+    assert adaptive_sigma(4.4, candidates, core_radius_sigmas=2.0) == 2.0
+    window = np.zeros((5, 5), bool)
+    window[0, 4] = True  # offset (-2, +2) from the goal pixel (10, 10): pixel (8, 12)
+    assert footprint_clearance_px(np.array([10.2, 9.9]), np.array([10, 10]), window) == pytest.approx(
+        np.hypot(2.2, 2.1))
+    assert footprint_clearance_px(np.array([10.0, 10.0]), np.array([10, 10]), np.zeros((5, 5), bool)) == np.inf
 
 
 def test_adaptive_sigma_falls_back_to_the_smallest_when_a_footprint_covers_the_goal():
@@ -179,12 +270,10 @@ def test_adaptive_sigma_falls_back_to_the_smallest_when_a_footprint_covers_the_g
 
 
 def test_adaptive_sigma_sees_boxes_smaller_than_a_pixel():
-    scene = straight_scene(ego_speed=10.0, agents=[(20.25, 4.25, np.pi / 4, 0.0)])
-    scene = scene.replace(agents=dataclasses.replace(scene.agents, length=np.full_like(scene.agents.length, 0.3),
-                                                     width=np.full_like(scene.agents.width, 0.3)))
-    # a 0.3 m square turned 45 degrees between four pixel centres, 8 rows above the goal: the pixel
-    # its centre falls in blocks sigma 3 (radius 9), though no pixel centre lies in the box
-    assert target(scene, 0, TARGET_CONFIGS["M2d"]).sigma_px == 2.0
+    scene = with_sizes(straight_scene(ego_speed=10.0, agents=[(20.25, 1.75, np.pi / 4, 0.0)]), [(0.3, 0.3)])
+    # a 0.3 m square turned 45 degrees between four pixel centres: no pixel centre lies in the box,
+    # but the pixel its centre falls in, (61, 73), is sqrt(10) = 3.16 px from the goal (64, 72)
+    assert target(scene, 0, TARGET_CONFIGS["M2d"]).sigma_px == 3.0
 
 
 # --- followers ----------------------------------------------------------------------------------
@@ -328,6 +417,8 @@ def test_bad_inputs_raise_clear_errors():
         dataclasses.replace(TARGET_CONFIGS["M2d"], sigma_candidates_px=(3.0, 2.0))
     with pytest.raises(TargetError, match="fixed_sigma_px"):
         dataclasses.replace(TARGET_CONFIGS["M2a"], fixed_sigma_px=0.0)
+    with pytest.raises(TargetError, match=r"core_radius_sigmas must lie in \(0, 3\]"):
+        dataclasses.replace(TARGET_CONFIGS["M2d"], core_radius_sigmas=0.0)
     with pytest.raises(TargetError, match="whole number of steps"):
         TargetBuilder(scene).build(10, BEV.frame(scene.ego.pose(10)), None,
                                    dataclasses.replace(TARGET_CONFIGS["M2a"], horizon_s=2.05))
@@ -346,6 +437,7 @@ def test_configs_are_the_papers_variants():
     assert (d.composition, d.sigma_rule, d.loss, d.loss_region) == (
         Composition.ROAD_AND_AGENTS, SigmaRule.ADAPTIVE, TargetLoss.RELAXED_HOURGLASS, LossRegion.CENTRE_PATCH)
     assert d.sigma_candidates_px == (1.0, 2.0, 3.0, 4.0, 5.0) and d.relaxed_weight == 0.6
+    assert d.core_radius_sigmas == 1.0 and d.negative_sigma_px == 2.0
 
 
 # --- invariants over random scenes --------------------------------------------------------------
@@ -390,35 +482,50 @@ def test_invariants_over_random_scenes(ego_speed, agents, t, rotation, name):
     else:
         assert (tg.heatmap == tg.positive).all() and (tg.heatmap[~support_of(tg)] == 0).all()
 
+        for i in tg.negative_agents:  # the kernel is 1 on every pixel centre of the agent's box
+            on_box = points_in_polygon(pixel_centres_world(frame), agent_box(scene, t + 20, i, -1e-6))
+            assert (tg.negative.ravel()[on_box] >= 1.0).all()
+
     if config.sigma_rule is SigmaRule.ADAPTIVE:
         candidates = config.sigma_candidates_px
         assert tg.sigma_px in candidates
         k = candidates.index(tg.sigma_px)
         # boxes shrunk / grown by 1 um leave out the pixel centres that sit exactly on an edge
-        assert k == 0 or not support_hits_footprint(tg, scene, t, frame, candidates[k], -1e-6)
-        assert all(support_hits_footprint(tg, scene, t, frame, s, 1e-6) for s in candidates[k + 1:])
+        assert k == 0 or not core_hits_footprint(tg, scene, t, frame, candidates[k], -1e-6)
+        assert all(core_hits_footprint(tg, scene, t, frame, s, 1e-6) for s in candidates[k + 1:])
 
 
 def support_of(tg) -> np.ndarray:
     return tg.positive > 0
 
 
-def support_hits_footprint(tg, scene, t: int, frame, sigma: float, grow_m: float) -> bool:
-    """Whether a pixel centre of the 3-sigma square around the goal pixel lies in another
-    agent's box at t + 20 grown by `grow_m` on each side, or a box centre lies in one of its
-    pixels: an independent check with geometry.points_in_polygon."""
-    r = kernel_radius_px(sigma)
+def pixel_centres_world(frame) -> np.ndarray:
+    """(H * W, 2) the world position of every pixel centre, row-major."""
+    rows, cols = np.meshgrid(np.arange(BEV.shape[0]), np.arange(BEV.shape[1]), indexing="ij")
+    return frame.pixel_to_world(np.stack([rows.ravel(), cols.ravel()], -1).astype(float))
+
+
+def agent_box(scene, f: int, i: int, grow_m: float) -> np.ndarray:
+    a = scene.agents
+    return box_corners(a.x[f, i], a.y[f, i], a.yaw[f, i], a.length[f, i] + 2 * grow_m, a.width[f, i] + 2 * grow_m)
+
+
+def core_hits_footprint(tg, scene, t: int, frame, sigma: float, grow_m: float) -> bool:
+    """Whether a pixel centre within 1 sigma of the sub-pixel goal lies in another agent's box
+    at t + 20 grown by `grow_m` on each side, or is the pixel a box centre lies in: an
+    independent check with geometry.points_in_polygon."""
+    r = int(np.ceil(sigma)) + 1
     offsets = np.arange(-r, r + 1)
     rows, cols = np.meshgrid(tg.goal_pixel[0] + offsets, tg.goal_pixel[1] + offsets, indexing="ij")
-    centres = frame.pixel_to_world(np.stack([rows.ravel(), cols.ravel()], -1).astype(float))
+    pixels = np.stack([rows.ravel(), cols.ravel()], -1).astype(float)
+    pixels = pixels[np.hypot(*(pixels - tg.goal_px).T) <= sigma]  # the closed 1-sigma disc
+    centres = frame.pixel_to_world(pixels)
     a, f = scene.agents, t + 20
     for i in np.flatnonzero(a.valid[f]):
-        box = box_corners(a.x[f, i], a.y[f, i], a.yaw[f, i], a.length[f, i] + 2 * grow_m, a.width[f, i] + 2 * grow_m)
-        if points_in_polygon(centres, box).any():
+        if points_in_polygon(centres, agent_box(scene, f, i, grow_m)).any():
             return True
-        centre = box_corners(a.x[f, i], a.y[f, i], a.yaw[f, i], a.length[f, i], a.width[f, i]).mean(0)
-        centre_px = np.floor(frame.world_to_pixel(centre) + 0.5)
-        if (np.abs(centre_px - np.array(tg.goal_pixel)) <= r).all():
+        centre_px = np.floor(frame.world_to_pixel(np.array([a.x[f, i], a.y[f, i]])) + 0.5)
+        if (np.abs(pixels - centre_px) < 0.5).all(1).any():
             return True
     return False
 
