@@ -1,22 +1,25 @@
 """Rerun's web viewer, served by `heatviz view --viewer web` on 127.0.0.1, opened in Debian's
-headless Chromium: it renders a compare recording into a canvas that is not blank. The
-screenshot is kept under tests/artifacts/."""
+headless Chromium: each panel of a compare recording shows its data (the BEV panels the
+planners' rasters, pixel for pixel up to the viewer's zoom; the ground-truth panels the target
+heatmaps; the world and the metrics something coloured, not an empty panel). The screenshot is
+kept under tests/artifacts/."""
 
 from __future__ import annotations
 
-import os
 import re
 import shutil
 import socket
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from heatviz.replay import record_to_file
+from heatviz.rerun_sink import HEATMAP_OPACITY
 from planner_core.models.registry import build_planner
 from planner_core.sim import SimConfig
 from planner_core.sources import load_scene
@@ -46,34 +49,117 @@ def chromium_driver(width: int = 1280, height: int = 720):
     return webdriver.Chrome(options=options, service=Service(driver))
 
 
-def screenshot_when_drawn(browser, path: Path, timeout_s: float = 150.0) -> np.ndarray:
-    """Screenshots until the page shows the viewer's panels (many distinct colours), as RGB."""
+def screenshot(browser, path: Path) -> np.ndarray | None:
+    """The page as RGB (also written to `path`), or None while the renderer is too busy to answer."""
     import cv2
     from selenium.common.exceptions import TimeoutException
 
-    deadline, image = time.monotonic() + timeout_s, None
-    while time.monotonic() < deadline:
-        time.sleep(5)
-        try:  # the software rasterizer can keep the renderer busy past the driver's 10 s
-            png = browser.get_screenshot_as_png()
-        except TimeoutException:
-            continue
-        image = cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-        path.write_bytes(png)
-        if len(np.unique(image.reshape(-1, 3) // 8, axis=0)) > 200:
-            break
-    assert image is not None, "no screenshot within the time limit"
-    return image
+    try:  # the software rasterizer can keep the renderer busy past the driver's 10 s
+        png = browser.get_screenshot_as_png()
+    except TimeoutException:
+        return None
+    path.write_bytes(png)
+    return cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
 
-def test_web_viewer_renders_a_compare_recording_in_headless_chromium(tmp_path, sessions):
+def viridis(values: np.ndarray) -> np.ndarray:
+    from matplotlib import colormaps
+
+    return np.round(colormaps["viridis"](np.clip(values, 0.0, 1.0))[..., :3] * 255).astype(np.uint8)
+
+
+@dataclass(frozen=True)
+class ExpectedPanels:
+    """What the last frame's image panels should show, rendered here from the closed loops
+    themselves (not read back from the recording, which a logging bug would spoil alike)."""
+
+    bev: dict[str, np.ndarray]  # planner -> (H, W, 3) uint8: its raster composite, a heatmap over it
+    ground_truth: dict[str, np.ndarray]  # planner -> the target heatmap in viridis
+
+
+def expected_panels(scene, planner_ids, config: SimConfig) -> ExpectedPanels:
+    from planner_core import sim
+    from planner_core.raster import Rasterizer
+
+    bev, ground_truth = {}, {}
+    for planner_id in planner_ids:
+        *_, last = sim.run(scene, build_planner(planner_id), Rasterizer(scene), config, target_config("M2d"))
+        image = last.raster.composite().astype(np.float64)
+        if last.plan.heatmap is not None:  # viridis over the raster, opacity the squared value
+            alpha = np.clip(last.plan.heatmap, 0.0, 1.0)[..., None] ** 2 * HEATMAP_OPACITY
+            image = image * (1.0 - alpha) + viridis(last.plan.heatmap) * alpha
+        bev[planner_id] = np.round(image).astype(np.uint8)
+        ground_truth[planner_id] = viridis(last.target.heatmap)
+    return ExpectedPanels(bev, ground_truth)
+
+
+def match(region: np.ndarray, template: np.ndarray, scale: float) -> float:
+    """The best normalised correlation of `template`, scaled by `scale`, anywhere in `region`."""
+    import cv2
+
+    size = round(template.shape[1] * scale), round(template.shape[0] * scale)
+    if size[0] > region.shape[1] or size[1] > region.shape[0]:
+        return 0.0
+    scores = cv2.matchTemplate(region, cv2.resize(template, size, interpolation=cv2.INTER_NEAREST),
+                               cv2.TM_CCOEFF_NORMED)
+    return float(np.nan_to_num(scores).max())
+
+
+def display_scale(region: np.ndarray, template: np.ndarray) -> float:
+    """The zoom at which the viewer draws `template` in `region` (coarse, then fine)."""
+    coarse = max(np.arange(1.0, 4.0, 0.1), key=lambda s: match(region, template, s))
+    return float(max(np.arange(coarse - 0.1, coarse + 0.1, 0.01), key=lambda s: match(region, template, s)))
+
+
+def saturated_pixels(region: np.ndarray) -> int:
+    """Coloured pixels: the viewer's own chrome, and a 'No data' panel, are greys."""
+    import cv2
+
+    hsv = cv2.cvtColor(np.ascontiguousarray(region), cv2.COLOR_RGB2HSV)
+    return int(((hsv[..., 1] > 100) & (hsv[..., 2] > 60)).sum())
+
+
+def panel_problems(image: np.ndarray, expected: ExpectedPanels, planner_ids) -> list[str]:
+    """What the screenshot fails to show, one line per panel; empty when every panel shows its data.
+
+    The blueprint (heatviz.rerun_sink.blueprint) lays the page out in equal columns, one per
+    planner and the last for the 3D world over the metrics; a planner's column holds its BEV
+    over its ground-truth tabs (rows 3:3) over its events."""
+    height, width = image.shape[:2]
+    columns = len(planner_ids) + 1
+
+    def column(i: int, top: float, bottom: float) -> np.ndarray:
+        return image[int(top * height):int(bottom * height), i * width // columns:(i + 1) * width // columns]
+
+    bev_thresholds = {"expert": 0.9, "M2d": 0.7}  # M2d's BEV carries labelled goals over the heatmap
+    scale = display_scale(column(planner_ids.index("expert"), 0.0, 0.5), expected.bev["expert"])
+    problems = []
+    for i, planner_id in enumerate(planner_ids):
+        score = match(column(i, 0.0, 0.5), expected.bev[planner_id], scale)
+        if score < bev_thresholds[planner_id]:
+            problems.append(f"{planner_id} BEV: correlation {score:.2f} with its raster < {bev_thresholds[planner_id]}")
+        score = match(column(i, 1 / 3, 5 / 6), expected.ground_truth[planner_id], scale)
+        if score < 0.7:
+            problems.append(f"{planner_id} ground truth: correlation {score:.2f} with its target heatmap < 0.7")
+    for name, top, bottom in (("world", 0.15, 0.5), ("metrics", 0.68, 0.88)):
+        coloured = saturated_pixels(column(columns - 1, top, bottom))
+        if coloured < 200:
+            problems.append(f"{name}: {coloured} coloured pixels, an empty panel")
+    return problems
+
+
+def test_web_viewer_shows_a_compare_recording_in_its_panels_in_headless_chromium(tmp_path, sessions):
+    scene, planner_ids, config = load_scene("nudge-0003"), ["M2d", "expert"], SimConfig(num_steps=15)
     recording = tmp_path / "compare.rrd"
-    record_to_file(load_scene("nudge-0003"), [build_planner("M2d"), build_planner("expert")], recording,
-                   SimConfig(num_steps=15), progress=False, target_config=target_config("M2d"))
+    record_to_file(scene, [build_planner(p) for p in planner_ids], recording, config, progress=False,
+                   target_config=target_config("M2d"))
+    expected = expected_panels(scene, planner_ids, config)
     port = free_port()
     server = sessions.popen([HEATVIZ, "view", str(recording), "--viewer", "web", "--web-port", str(port)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     browser = None
+    ARTIFACTS.mkdir(exist_ok=True)
+    shot = ARTIFACTS / "web_viewer_compare.png"
     try:
         line = server.stdout.readline()
         url = re.search(r"(http://127\.0\.0\.1:\d+/\S+)", line)
@@ -81,12 +167,14 @@ def test_web_viewer_renders_a_compare_recording_in_headless_chromium(tmp_path, s
         browser = chromium_driver()
         browser.get(url.group(1))
         assert browser.execute_script("return document.querySelectorAll('canvas').length") >= 1
-        ARTIFACTS.mkdir(exist_ok=True)
-        shot = ARTIFACTS / "web_viewer_compare.png"
-        image = screenshot_when_drawn(browser, shot)
-        colours = len(np.unique(image.reshape(-1, 3) // 8, axis=0))
-        assert colours > 200, f"the viewer drew {colours} colours: blank or still loading (see {shot})"
-        assert image.std() > 20
+        # the viewer opens at the end of the timeline; wait until it has drawn every panel, then check
+        deadline, problems = time.monotonic() + 180, ["no screenshot"]  # the deadline only stops a hang
+        while problems and time.monotonic() < deadline:
+            time.sleep(5)
+            image = screenshot(browser, shot)
+            if image is not None:
+                problems = panel_problems(image, expected, planner_ids)
+        assert not problems, f"the viewer does not show the recording (see {shot}): " + "; ".join(problems)
     finally:
         if browser is not None:
             browser.quit()
@@ -94,7 +182,6 @@ def test_web_viewer_renders_a_compare_recording_in_headless_chromium(tmp_path, s
         server.wait(timeout=30)
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", port))  # free again
-    assert os.path.exists(shot)
 
 
 @pytest.mark.parametrize("bad", ["--web-port=0", "--web-port=70000"])
