@@ -3,9 +3,10 @@
 `inspect_figure(scene, t, out_path)` writes a PNG of INSPECT_SIZE_PX: the top row holds the
 raster composite (the logged ego's goal 2 s ahead, the other agents' boxes 2 s ahead, who got a
 negative kernel and who was left out as a follower) and the target heatmap of every heatmap
-model, M2a to M2d; the bottom row takes M2d apart: positive kernel, summed negative kernels,
-road mask, relaxed-hourglass weight map, and the target over the raster, with the centre patch
-outlined. Drawn with matplotlib's Agg canvas (no display, no pyplot state) and written through
+model, M2a to M2d; the bottom row takes M2d apart: positive kernel (with the core disc its
+adaptive sigma kept clear of the other agents' boxes), summed negative kernels (one over each
+agent's box), road mask, relaxed-hourglass weight map, and the target over the raster, with the
+centre patch outlined. Drawn with matplotlib's Agg canvas (no display, no pyplot state) and written through
 a temporary file in the same folder, so a failure leaves no half-written file.
 """
 
@@ -18,17 +19,20 @@ from pathlib import Path
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
-from matplotlib.patches import Polygon, Rectangle
+from matplotlib.patches import Circle, Polygon, Rectangle
 
 from planner_core.raster import Raster, RasterConfig, Rasterizer
 from planner_core.scene import EgoState, Scene
-from planner_core.targets import TARGET_CONFIGS, Target, TargetBuilder, TargetConfig, road_mask_of
+from planner_core.targets import TARGET_CONFIGS, SigmaRule, Target, TargetBuilder, TargetConfig, road_mask_of
 
 INSPECT_SIZE_PX = (2000, 820)  # (width, height) of the written PNG
+ZOOM_HALF_PX = 18  # the positive kernel's panel shows this many pixels around the goal on each side
 _DPI = 100
 _HEATMAP_CMAP = "magma"
 _GOAL_STYLE = dict(marker="o", s=170, facecolors="none", edgecolors="#39ff14", linewidths=1.8)
 _PATCH_COLOUR = "#00e5ff"
+_CORE_COLOUR = "#ff9f1c"
+_BOX_COLOUR = "#ff4d4d"
 
 
 class InspectError(ValueError):
@@ -86,13 +90,15 @@ def draw_inspect(scene: Scene, t: int, raster: Raster, targets: dict[str, Target
 
     n = len(main.followers)
     followers = f", {n} follower{'s' if n > 1 else ''} left out" if n else ""
-    _show(fig, axes[1, 0], main.positive, f"M2d positive kernel at the goal\nσ = {main.sigma_px:g} px, "
-          f"cut at 3σ", "viridis", 0.0, 1.0)
-    h, w = main.shape
-    in_view = int(((main.negative_px >= 0) & (main.negative_px < (h, w))).all(1).sum())
-    _show(fig, axes[1, 1], main.negative, f"M2d negative kernels (sum): agents at t + 2 s\n"
-          f"{in_view} in view of {len(main.negative_agents)}{followers}", "viridis", 0.0,
-          max(1.0, float(main.negative.max())))
+    _show(fig, axes[1, 0], main.positive, f"M2d positive kernel at the goal (zoomed), cut at 3σ\n"
+          f"{_sigma_note(main)}", "viridis", 0.0, 1.0)
+    _outline_boxes(axes[1, 0], main, main.footprint_agents)
+    _ring_core(axes[1, 0], main)
+    negative_sigma_m = main.config.negative_sigma_px * raster.frame.config.pixel_size_m
+    _show(fig, axes[1, 1], main.negative, f"M2d negative kernels (sum): agents' boxes at t + 2 s\n1 on the box, "
+          f"σ = {negative_sigma_m:g} m outside; {_boxes_in_view(main)} in view of {len(main.negative_agents)}"
+          f"{followers}", "viridis", 0.0, max(1.0, float(main.negative.max())))
+    _outline_boxes(axes[1, 1], main, main.negative_agents)
     _show(fig, axes[1, 2], main.road_mask.astype(np.float32), "M2d road mask\n(drivable area, off-road = 0)",
           "gray", 0.0, 1.0, ticks=(0.0, 1.0))
     weight = main.loss_weight.astype(np.float32)
@@ -103,7 +109,31 @@ def draw_inspect(scene: Scene, t: int, raster: Raster, targets: dict[str, Target
     for ax in axes[1]:
         _mark_goal(ax, main)
         _outline_patch(ax, main)
+    _zoom_on_goal(axes[1, 0], main)
     return fig
+
+
+def _sigma_note(tg: Target) -> str:
+    """What sigma the positive kernel has and, for the adaptive rule, what was tested to get it."""
+    if tg.config.sigma_rule is not SigmaRule.ADAPTIVE:
+        return f"σ = {tg.sigma_px:g} px (fixed)"
+    core = tg.config.core_radius_sigmas
+    candidates = ", ".join(f"{c:g}" for c in tg.config.sigma_candidates_px)
+    return (f"σ = {tg.sigma_px:g} px: largest of {candidates} whose\n{core:g}σ core (ring) holds no agent's box "
+            f"at t + 2 s")
+
+
+def _core_radius_px(tg: Target) -> float:
+    """The radius of the core disc the adaptive rule kept clear (0 for a fixed sigma)."""
+    return tg.config.core_radius_sigmas * tg.sigma_px if tg.config.sigma_rule is SigmaRule.ADAPTIVE else 0.0
+
+
+def _boxes_in_view(tg: Target) -> int:
+    """How many of the negative agents' boxes overlap the image."""
+    h, w = tg.shape
+    boxes = tg.footprints_px[np.isin(tg.footprint_agents, tg.negative_agents)]  # (K, 4, 2)
+    low, high = boxes.min(1), boxes.max(1)
+    return int(((high >= -0.5) & (low <= np.array([h, w]) - 0.5)).all(1).sum())
 
 
 def _describe(config: TargetConfig) -> str:
@@ -134,6 +164,28 @@ def _mark_goal(ax, tg: Target) -> None:
     _keep_view(ax, tg)
 
 
+def _ring_core(ax, tg: Target) -> None:
+    if _core_radius_px(tg) > 0:
+        ax.add_patch(Circle((tg.goal_px[1], tg.goal_px[0]), _core_radius_px(tg), fill=False, edgecolor=_CORE_COLOUR,
+                            linewidth=1.4))
+
+
+def _outline_boxes(ax, tg: Target, agents: np.ndarray) -> None:
+    """The boxes at t + 2 s of `agents` (indices among tg.footprint_agents)."""
+    for corners in tg.footprints_px[np.isin(tg.footprint_agents, agents)]:
+        ax.add_patch(Polygon(corners[:, ::-1], closed=True, fill=False, edgecolor=_BOX_COLOUR, linewidth=0.9))
+
+
+def _zoom_on_goal(ax, tg: Target) -> None:
+    """Show the ZOOM_HALF_PX pixels around a goal in the image on each side (its kernel reaches
+    3 sigma, 15 px at most); the whole image when the goal lies outside it."""
+    row, col = tg.goal_pixel
+    h, w = tg.shape
+    if 0 <= row < h and 0 <= col < w:
+        ax.set_xlim(col - ZOOM_HALF_PX - 0.5, col + ZOOM_HALF_PX + 0.5)
+        ax.set_ylim(row + ZOOM_HALF_PX + 0.5, row - ZOOM_HALF_PX - 0.5)
+
+
 def _outline_patch(ax, tg: Target) -> None:
     row0, col0, row1, col1 = tg.patch
     ax.add_patch(Rectangle((col0 - 0.5, row0 - 0.5), col1 - col0, row1 - row0, fill=False, edgecolor=_PATCH_COLOUR,
@@ -147,16 +199,18 @@ def _keep_view(ax, tg: Target) -> None:
 
 
 def _draw_composite(ax, raster: Raster, tg: Target) -> None:
-    """The raster composite, the agents' boxes 2 s ahead (red: negative kernel, white: follower)
-    and the goal."""
+    """The raster composite, the agents' boxes 2 s ahead (red: negative kernel, white: follower),
+    the goal and the core disc of its kernel."""
     ax.imshow(raster.composite(), interpolation="nearest")
     negative = set(tg.negative_agents.tolist())
     for agent, corners in zip(tg.footprint_agents.tolist(), tg.footprints_px):
-        colour = "#ff4d4d" if agent in negative else "white"
+        colour = _BOX_COLOUR if agent in negative else "white"
         ax.add_patch(Polygon(corners[:, ::-1], closed=True, fill=False, edgecolor=colour, linewidth=1.5,
                              linestyle=":" if agent not in negative else "-"))
     ax.scatter([tg.goal_px[1]], [tg.goal_px[0]], label="goal: logged ego in 2 s", **_GOAL_STYLE)
-    ax.plot([], [], color="#ff4d4d", linewidth=1.1, label="agents in 2 s (negative kernel)")
+    _ring_core(ax, tg)
+    ax.plot([], [], color=_CORE_COLOUR, linewidth=1.1, label=f"goal kernel's {tg.config.core_radius_sigmas:g}σ core")
+    ax.plot([], [], color=_BOX_COLOUR, linewidth=1.1, label="agents in 2 s (negative kernel)")
     ax.plot([], [], color="white", linewidth=1.1, linestyle=":", label="followers in 2 s (no kernel)")
     ax.legend(loc="lower left", fontsize=7.5, framealpha=0.75, facecolor="#222", labelcolor="white",
               edgecolor="none", borderaxespad=0.3)

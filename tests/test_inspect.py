@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from matplotlib.patches import Circle, Polygon
 
 from handmade import straight_scene
 from heatviz.inspect import INSPECT_SIZE_PX, InspectError, draw_inspect, inspect_figure, inspect_targets
@@ -55,6 +56,35 @@ def test_each_panel_shows_its_own_array():
     np.testing.assert_array_equal(shown("M2d negative kernels"), main.negative)
     np.testing.assert_array_equal(shown("M2d road mask"), main.road_mask)
     np.testing.assert_array_equal(shown("M2d loss weight"), main.loss_weight)
+
+
+def test_the_positive_panel_rings_the_core_the_adaptive_sigma_kept_clear():
+    """A car in the next lane alongside the goal (64, 72) at t + 2 s, its box from y = 2.4 m, so
+    its nearest pixel centre is 5 px above the goal: sigma 4, whose 1-sigma disc misses it."""
+    scene = straight_scene(ego_speed=10.0, agents=[(0.0, 3.4, 0.0, 10.0)])
+    raster, targets = inspect_targets(scene, 0)
+    figure = draw_inspect(scene, 0, raster, targets)
+
+    def panel(title_start: str):
+        (ax,) = [ax for ax in figure.axes if ax.get_title().startswith(title_start)]
+        return ax
+
+    positive = panel("M2d positive kernel")
+    title = positive.get_title().replace("\n", " ")
+    assert "σ = 4 px: largest of 1, 2, 3, 4, 5 whose 1σ core (ring) holds no agent's box" in title
+    (ring,) = [p for p in positive.patches if isinstance(p, Circle)]
+    assert ring.center == pytest.approx((72.0, 64.0)) and ring.radius == 4.0  # (col, row)
+    assert len([p for p in positive.patches if isinstance(p, Polygon)]) == 1  # the car's box beside it
+    assert positive.get_xlim() == (72 - 18.5, 72 + 18.5)  # zoomed on the goal
+    negative = panel("M2d negative kernels")
+    assert "1 on the box, σ = 1 m outside; 1 in view of 1" in negative.get_title().replace("\n", " ")
+    np.testing.assert_array_equal(negative.images[0].get_array(), targets["M2d"].negative)
+    assert targets["M2d"].negative[px_of(raster, 20.0, 3.4)] == 1.0  # the car's centre at t + 2 s
+
+
+def px_of(raster, x: float, y: float) -> tuple[int, int]:
+    row, col = np.floor(raster.frame.ego_to_pixel(np.array([x, y])) + 0.5).astype(int)
+    return int(row), int(col)
 
 
 def test_a_bad_frame_leaves_nothing_written(tmp_path):
