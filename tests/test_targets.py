@@ -538,3 +538,20 @@ def test_targets_benchmark_reports_per_sample_times():
     assert 0.0 < result["best_median_ms"] <= result["p90_ms"] and result["median_ms"] <= result["p90_ms"]
     with pytest.raises(ValueError, match=r"start must lie in \[0, 21\)"):
         measure_targets(straight_scene(num_steps=41), start=21, steps=4)
+
+
+def test_sigma_benchmark_compares_with_the_rule_it_replaced():
+    from benchmarks.targets_sigma import Tally, square_support_sigma, tally_scene
+
+    # a car in the next lane beside the goal at every step: its box's nearest pixel centre is 5 rows
+    # above the goal, which the 3-sigma square of every sigma but 1 (floor(3 sigma) >= 5) reaches
+    scene = straight_scene(ego_speed=10.0, agents=[(0.0, 3.4, 0.0, 10.0)])
+    a = scene.agents
+    corners = box_corners(a.x[20], a.y[20], a.yaw[20], a.length[20], a.width[20])
+    tg = target(scene, 0, TARGET_CONFIGS["M2d"])
+    assert square_support_sigma(BEV.frame(scene.ego.pose(0)), np.array(tg.goal_pixel), corners,
+                                (1.0, 2.0, 3.0, 4.0, 5.0)) == 1.0
+    tally = Tally()
+    tally_scene(tally, scene, "straight", 10, TARGET_CONFIGS["M2d"])  # states 0, 10, ..., 160
+    assert tally.sigmas["straight", "before"] == {1.0: 17} and tally.sigmas["straight", "after"] == {4.0: 17}
+    assert len(tally.masses["car in the scenes"]) == 17
