@@ -35,6 +35,7 @@ from planner_core.models.zoo import (
 )
 from planner_core.raster import RasterConfig
 from planner_core.samples import AugmentConfig
+from planner_core.sampling import SampleMix, SamplingConfig
 
 FORMAT = "heatviz-checkpoint/1"
 WEIGHTS_SUFFIX = ".safetensors"
@@ -69,6 +70,10 @@ class TrainingRecord:
     samples_per_s: float
     augmentation: AugmentConfig
     interrupted: bool = False  # stopped by Ctrl-C / SIGTERM after `steps` steps, before the planned end
+    # the sampler's draw weights (planner_core.sampling); None: every sample drawn once an epoch, or
+    # a checkpoint from before issue 17, whose turn_balance equalised the turn classes uncapped
+    sampling: SamplingConfig | None = None
+    mix: SampleMix | None = None  # the expected mix of an epoch's draws; None before issue 17
 
     def __post_init__(self) -> None:
         counts = {name: getattr(self, name) for name in ("num_train_samples", "num_val_samples", "steps", "epochs")}

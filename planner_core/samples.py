@@ -3,12 +3,13 @@
 A sample is one step t of a scene: the raster seen from the (possibly perturbed) ego, rendered
 in a frame turned by a rotation noise, the logged 2 s future as 20 waypoints in that raster's
 frame ("raster metres", see planner_core.models.heatmap), the logged goal's pixel, the ego's
-speed, its turn class, and for the heatmap models the ground-truth heatmap of their
+speed, its turn class, whether it is an interaction or an overtake frame (planner_core.hard_cases,
+of the logged scene at t), and for the heatmap models the ground-truth heatmap of their
 TargetConfig. Augmentation follows the method (DESIGN.md): rotation noise uniform in
 (-max, max) via the Rasterizer's rotation_offset_rad; with probability p a ChauffeurNet-style
 pose perturbation (the current pose shifted sideways and turned, the future re-interpolated to
 the fixed logged end point 2 s ahead, the past blended back into the log); and turn classes
-(heading change over 2 s beyond 0.4 rad) that the training sampler balances.
+(heading change over 2 s beyond 0.4 rad) that the training sampler weights (planner_core.sampling).
 
 Augmentation is drawn once per sample when the cache is built (seeded, so the same spec gives
 the same cache): epochs after the first read the cache and never re-simulate or re-render.
@@ -31,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from planner_core.geometry import wrap_angle
+from planner_core.hard_cases import is_interaction, is_overtake
 from planner_core.models.base import NUM_WAYPOINTS
 from planner_core.models.log import log_future_world, world_poses_to_ego
 from planner_core.raster import Rasterizer, RasterConfig, channel_names
@@ -42,7 +44,7 @@ from planner_core.targets import TargetBuilder, TargetConfig, road_mask_of
 TURN_THRESHOLD_RAD = 0.4
 FIRST_STEP = 10  # a full second of raster history
 MIN_PERTURB_TRAVEL_M = 3.0  # a nearly standing ego's future cannot be re-interpolated sensibly
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: interaction and overtake flags
 
 
 class SampleError(ValueError):
@@ -56,10 +58,12 @@ class TurnClass:
 
 @dataclass(frozen=True)
 class AugmentConfig:
-    """turn_balance: the sampler draws straight / left / right equally often; rotation_max_rad:
-    rotation noise U(-max, max) of the rendering frame; perturb_prob: chance of a pose
-    perturbation, shifting the ego sideways by U(-perturb_lateral_m, perturb_lateral_m) and
-    turning it by U(-perturb_heading_rad, perturb_heading_rad)."""
+    """turn_balance: the training sampler weights its draws (turn classes against going straight,
+    capped, and hard cases up; TrainConfig.sampling, planner_core.sampling), else it draws every
+    sample once an epoch; rotation_max_rad: rotation noise U(-max, max) of the rendering frame;
+    perturb_prob: chance of a pose perturbation, shifting the ego sideways by
+    U(-perturb_lateral_m, perturb_lateral_m) and turning it by
+    U(-perturb_heading_rad, perturb_heading_rad)."""
 
     turn_balance: bool = False
     rotation_max_rad: float = 0.0
@@ -181,7 +185,7 @@ def render_scene(ref: SceneRef, spec: SampleSpec, scene: Scene | None = None) ->
     builder = TargetBuilder(scene) if spec.target is not None else None
     aug = spec.augment
     out: dict[str, list] = {k: [] for k in ("raster", "heatmap", "waypoints", "goal_px", "speed", "rotation",
-                                            "turn", "perturbed", "t")}
+                                            "turn", "interaction", "overtake", "perturbed", "t")}
     for t in steps:
         t = int(t)
         ego = EgoState.from_log(scene.ego, t, spec.raster.history_steps)
@@ -205,6 +209,8 @@ def render_scene(ref: SceneRef, spec: SampleSpec, scene: Scene | None = None) ->
         out["speed"].append(np.float32(ego.speed))
         out["rotation"].append(np.float32(rotation))
         out["turn"].append(np.int8(turn_class(scene, t)))
+        out["interaction"].append(is_interaction(scene, t))
+        out["overtake"].append(is_overtake(scene, t))
         out["perturbed"].append(perturbed)
         out["t"].append(np.int16(t))
         if builder is not None:
@@ -218,7 +224,8 @@ def render_scene(ref: SceneRef, spec: SampleSpec, scene: Scene | None = None) ->
 # --- the cache and the sample set ------------------------------------------------------------------
 
 
-FIELDS = ("raster", "heatmap", "waypoints", "goal_px", "speed", "rotation", "turn", "perturbed", "t", "scene")
+FIELDS = ("raster", "heatmap", "waypoints", "goal_px", "speed", "rotation", "turn", "interaction", "overtake",
+          "perturbed", "t", "scene")
 
 
 def _spec_json(spec: SampleSpec, refs: tuple[SceneRef, ...]) -> str:
@@ -237,7 +244,8 @@ class SampleSet:
     """Samples as arrays (memory-mapped when they come from the cache), N along axis 0:
     raster (N, C, H, W) uint8; heatmap (N, H, W) float32 or None; waypoints (N, 20, 3) float32
     in raster metres; goal_px (N, 2) float32 (row, col) of the logged goal; speed (N,),
-    rotation (N,) float32; turn (N,) int8 (TurnClass); perturbed (N,) bool; t (N,) int16 the
+    rotation (N,) float32; turn (N,) int8 (TurnClass); interaction, overtake (N,) bool (the
+    logged frame's hard cases, planner_core.hard_cases); perturbed (N,) bool; t (N,) int16 the
     scene step; scene (N,) int32 the scene seed."""
 
     spec: SampleSpec
@@ -249,6 +257,8 @@ class SampleSet:
     speed: np.ndarray
     rotation: np.ndarray
     turn: np.ndarray
+    interaction: np.ndarray
+    overtake: np.ndarray
     perturbed: np.ndarray
     t: np.ndarray
     scene: np.ndarray

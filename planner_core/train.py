@@ -46,6 +46,7 @@ from planner_core.models.zoo import (
     model_kind,
 )
 from planner_core.raster import RasterConfig, channel_names
+from planner_core.sampling import HARD_CASE_SAMPLING, SamplingConfig, format_mix, mix_of, weights_of
 from planner_core.samples import (
     METHOD_AUGMENTATION,
     NO_AUGMENTATION,
@@ -89,7 +90,8 @@ class TrainConfig:
     """width: the ResNet18 width (64 = the paper's); train_scenes / val_scenes: procedural
     scenes from first_seed on (families cycling), validation after training; step_stride:
     one sample every this many steps of a scene; epochs over the training samples (each epoch
-    draws len(train samples) of them, turn-balanced when the augmentation says so);
+    draws len(train samples) of them, weighted by `sampling` where the augmentation's
+    turn_balance says so, else each once);
     max_steps: stop after this many optimiser steps (None: run every epoch); augment: None for
     the model's default (DEFAULT_AUGMENTATION); waypoint_loss_weight: the heatmap models'
     second-stage L2 against their heatmap loss; out: the weights path (default
@@ -111,6 +113,7 @@ class TrainConfig:
     max_steps: int | None = None
     seed: int = 0
     augment: AugmentConfig | None = None
+    sampling: SamplingConfig = HARD_CASE_SAMPLING
     waypoint_loss_weight: float = 0.1
     raster: RasterConfig = field(default_factory=RasterConfig)
     out: str | None = None
@@ -136,9 +139,15 @@ class TrainConfig:
             raise TrainConfigError(f"waypoint_loss_weight must be >= 0, got {self.waypoint_loss_weight!r}")
         if self.augment is not None and not isinstance(self.augment, AugmentConfig):
             raise TrainConfigError(f"augment must be an AugmentConfig or None, got {self.augment!r}")
+        if not isinstance(self.sampling, SamplingConfig):
+            raise TrainConfigError(f"sampling must be a SamplingConfig, got {self.sampling!r}")
 
     def augmentation(self, model_id: str) -> AugmentConfig:
         return DEFAULT_AUGMENTATION[model_id] if self.augment is None else self.augment
+
+    def sampling_of(self, model_id: str) -> SamplingConfig | None:
+        """The draw weights `model_id` trains with; None: every sample once an epoch."""
+        return self.sampling if self.augmentation(model_id).turn_balance else None
 
     def weights_path(self, model_id: str) -> Path:
         return Path(self.out) if self.out is not None else WEIGHTS_DIR / f"{model_id}.safetensors"
@@ -216,16 +225,15 @@ class Objective:
         return heat + self.waypoint_weight * wp, {"heatmap": float(heat.detach()), "waypoints": float(wp.detach())}
 
 
-def epoch_indices(samples: SampleSet, balance: bool, seed: int, epoch: int, rank: int, world: int) -> np.ndarray:
-    """This rank's sample indices for one epoch: len(samples) draws, turn classes equally likely
-    (with replacement) when `balance`, else a permutation; split evenly over the ranks (every
-    rank gets the same count, so the ranks step together)."""
+def epoch_indices(samples: SampleSet, weights: np.ndarray | None, seed: int, epoch: int, rank: int,
+                  world: int) -> np.ndarray:
+    """This rank's sample indices for one epoch: len(samples) draws, with replacement and
+    probability proportional to `weights` (N,) (planner_core.sampling.draw_weights), or a
+    permutation when None; split evenly over the ranks (every rank gets the same count, so the
+    ranks step together)."""
     rng = np.random.default_rng([seed, epoch])
     n = len(samples)
-    if balance:
-        turn = samples.turn.astype(np.int64)
-        counts = np.bincount(turn, minlength=3)
-        weights = 1.0 / counts[turn]
+    if weights is not None:
         order = rng.choice(n, size=n, replace=True, p=weights / weights.sum())
     else:
         order = rng.permutation(n)
@@ -302,6 +310,11 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
         _barrier(d)
     train_set = samples_of(train_refs, spec)
     val_set = samples_of(val_refs, val_spec) if val_refs else None
+    sampling = config.sampling_of(model_id)
+    weights = weights_of(train_set, sampling)
+    mix = mix_of(train_set, weights)
+    if d.is_main:
+        print(format_mix(mix, f"{model_id} training mix"), flush=True)
 
     torch.manual_seed(config.seed)
     network = build_network(default_model_config(model_id, len(channel_names(config.raster)), config.raster.bev,
@@ -324,7 +337,8 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
     try:
         for epoch in range(epochs):
             model.train()
-            order = epoch_indices(train_set, augment.turn_balance, config.seed, epoch, d.rank, d.world)
+            order = epoch_indices(train_set, None if sampling is None else weights, config.seed, epoch, d.rank,
+                                  d.world)
             for k in range(steps_per_epoch):
                 if step >= total_steps:
                     break
@@ -365,7 +379,7 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
                 step_stride=config.step_stride, steps=step, epochs=epoch + 1 if step else 0,
                 batch_size=config.batch_size, lr=config.lr, world_size=d.world, wall_time_s=round(wall, 2),
                 samples_per_s=round(step * config.batch_size * d.world / max(wall, 1e-9), 2), augmentation=augment,
-                interrupted=stopped,
+                interrupted=stopped, sampling=sampling, mix=mix,
             ),
             validation=figures, code_version=code_version(), weights_sha256="", weights_bytes=0,
         )
@@ -414,6 +428,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=defaults.lr)
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps")
     p.add_argument("--seed", type=int, default=defaults.seed)
+    sampling = defaults.sampling
+    p.add_argument("--turn-cap", type=float, default=sampling.turn_cap,
+                   help="a turning sample weighs at most this many straight ones (M0, M1, M2d)")
+    p.add_argument("--interaction-weight", type=float, default=sampling.interaction_weight,
+                   help="weight factor of interaction frames (a slow agent within 30 m in the ego's path)")
+    p.add_argument("--overtake-weight", type=float, default=sampling.overtake_weight,
+                   help="weight factor of overtake frames (the ego gets past slower traffic within 2 s)")
     p.add_argument("--out", default=None, help="weights path (default planner_core/weights/<MODEL_ID>.safetensors)")
     p.add_argument("--cache-dir", default=defaults.cache_dir, help="sample cache folder")
     p.add_argument("--no-cache", action="store_true", help="render samples into memory, write no cache")
@@ -427,6 +448,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         width=args.width, train_scenes=args.train_scenes, val_scenes=args.val_scenes, first_seed=args.first_seed,
         step_stride=args.step_stride, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
         max_steps=args.max_steps, seed=args.seed, out=args.out,
+        sampling=SamplingConfig(turn_cap=args.turn_cap, interaction_weight=args.interaction_weight,
+                                overtake_weight=args.overtake_weight),
         cache_dir=None if args.no_cache else args.cache_dir, workers=args.workers, progress=not args.no_progress,
     )
 

@@ -14,6 +14,7 @@ import pytest
 from planner_core import samples as samples_module
 from planner_core.checkpoint import load_checkpoint, read_info
 from planner_core.geometry import wrap_angle
+from planner_core.sampling import EQUALISED_SAMPLING, HARD_CASE_SAMPLING, draw_weights
 from planner_core.samples import METHOD_AUGMENTATION, SampleError, SampleSpec, SceneRef, TurnClass, build_samples, \
     perturb_pose, render_scene, scene_refs
 from planner_core.sources.synthetic.families import Family
@@ -104,7 +105,7 @@ def test_caches_that_differ_only_in_target_share_one_raster_file(tmp_path):
     assert plain.heatmap is None and heatmap.heatmap is not None
 
 
-def test_turn_balanced_epochs_split_over_ranks():
+def test_weighted_epochs_split_over_ranks():
     class Fake:
         turn = np.array([TurnClass.STRAIGHT] * 960 + [TurnClass.LEFT] * 20 + [TurnClass.RIGHT] * 20, np.int8)
 
@@ -112,14 +113,19 @@ def test_turn_balanced_epochs_split_over_ranks():
             return len(self.turn)
 
     fake = Fake()
-    drawn = epoch_indices(fake, True, seed=0, epoch=0, rank=0, world=1)
-    share = np.bincount(fake.turn[drawn], minlength=3) / len(drawn)
-    np.testing.assert_allclose(share, 1 / 3, atol=0.05)
-    plain = epoch_indices(fake, False, seed=0, epoch=0, rank=0, world=1)
+    none = np.zeros(1000, bool)
+    for sampling, expected in ((EQUALISED_SAMPLING, [1 / 3] * 3), (HARD_CASE_SAMPLING, np.array([960, 80, 80]) / 1120)):
+        weights = draw_weights(fake.turn, none, none, sampling)
+        drawn = np.concatenate([epoch_indices(fake, weights, seed=0, epoch=e, rank=0, world=1) for e in range(20)])
+        share = np.bincount(fake.turn[drawn], minlength=3) / len(drawn)
+        np.testing.assert_allclose(share, expected, atol=0.01)
+    plain = epoch_indices(fake, None, seed=0, epoch=0, rank=0, world=1)
     assert sorted(plain) == list(range(1000))
-    r0, r1 = (epoch_indices(fake, False, 0, 0, r, 2) for r in (0, 1))
+    r0, r1 = (epoch_indices(fake, None, 0, 0, r, 2) for r in (0, 1))
     assert len(r0) == len(r1) == 500 and not set(r0) & set(r1)
-    assert not np.array_equal(epoch_indices(fake, False, 0, 1, 0, 1), plain)  # a new draw each epoch
+    assert not np.array_equal(epoch_indices(fake, None, 0, 1, 0, 1), plain)  # a new draw each epoch
+    w0, w1 = (epoch_indices(fake, weights, 0, 0, r, 2) for r in (0, 1))
+    assert len(w0) == len(w1) == 500
 
 
 def tiny_config(tmp_path: Path, **changes) -> TrainConfig:
@@ -130,12 +136,17 @@ def tiny_config(tmp_path: Path, **changes) -> TrainConfig:
     return TrainConfig(**settings)
 
 
-def test_train_writes_a_loadable_checkpoint(tmp_path):
+def test_train_writes_a_loadable_checkpoint(tmp_path, capsys):
     path = train("M2d", tiny_config(tmp_path))
+    printed = capsys.readouterr().out
     network, info = load_checkpoint(path, "M2d")
     assert info.training.steps == 2 and info.training.world_size == 1
     assert info.training.train_seeds == (1000, 1001) and info.training.val_seeds == (1002,)
     assert info.training.augmentation == METHOD_AUGMENTATION
+    mix = info.training.mix  # the mix of the draws: printed at the start, kept in the sidecar
+    assert info.training.sampling == HARD_CASE_SAMPLING and mix.num_samples == info.training.num_train_samples
+    assert [p.samples for p in mix.families] == [4, 4, 0, 0, 0]  # follow-1000 and lanechange-1001, 4 steps each
+    assert printed.startswith("M2d training mix (8 samples;") and "family    follow" in printed
     assert info.validation.num_samples == info.training.num_val_samples > 0
     assert info.validation.last_to_goal_median_m is not None
     assert path.stat().st_size < 5e6
