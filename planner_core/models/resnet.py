@@ -53,6 +53,23 @@ class EncoderConfig:
         return 8 * self.width
 
 
+class Projection(nn.Sequential):
+    """The shortcut of a block that changes the width or the resolution: a 1x1 convolution of
+    stride `stride`, then batch norm. It subsamples its input and convolves at stride 1, which is
+    the strided convolution exactly (same weights, same output), because oneDNN's strided 1x1
+    backward-weights kernel, the one torch's CPU builds run on channels-last tensors, sizes its
+    workspace by the input channels but fills it in blocks of 8 (AVX2) or 16 (AVX-512): with
+    fewer input channels than that (width 4) it writes past the buffer, so training crashes,
+    hangs or gets wrong gradients at its first step (uxlfoundation/oneDNN#6035)."""
+
+    def __init__(self, in_ch: int, out_ch: int, stride: int) -> None:
+        super().__init__(nn.Conv2d(in_ch, out_ch, 1, bias=False), nn.BatchNorm2d(out_ch))
+        self.stride = stride
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return super().forward(x[:, :, ::self.stride, ::self.stride])
+
+
 class BasicBlock(nn.Module):
     """Two 3x3 convolutions with batch norm and an identity (or 1x1 projection) shortcut."""
 
@@ -64,7 +81,7 @@ class BasicBlock(nn.Module):
         self.bn2 = nn.BatchNorm2d(out_ch)
         self.shortcut = nn.Identity()
         if stride != 1 or in_ch != out_ch:
-            self.shortcut = nn.Sequential(nn.Conv2d(in_ch, out_ch, 1, stride, bias=False), nn.BatchNorm2d(out_ch))
+            self.shortcut = Projection(in_ch, out_ch, stride)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = torch.relu(self.bn1(self.conv1(x)))
