@@ -138,7 +138,8 @@ def test_resume_with_an_added_model_runs_only_that_model(tmp_path, monkeypatch):
     assert sorted((r["scene_id"], r["model"]) for r in rows) == sorted((s, m) for s in SCENES[:2] for m in ("log", "expert"))
 
 
-def test_an_interrupted_training_writes_a_loadable_checkpoint_marked_interrupted(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_an_interrupted_training_writes_a_loadable_checkpoint_marked_interrupted(tmp_path, sig):
     out = tmp_path / "M2d.safetensors"  # never planner_core/weights/
     proc = subprocess.Popen([str(HEATVIZ), "train", "M2d", "--train-scenes", "2", "--val-scenes", "1", "--epochs", "50",
                              "--width", "4", "--no-cache", "--workers", "1", "--step-stride", "40", "--out", str(out)],
@@ -146,7 +147,7 @@ def test_an_interrupted_training_writes_a_loadable_checkpoint_marked_interrupted
                             env=dict(os.environ, OMP_NUM_THREADS="1"))  # a 2-core machine shared with others
     try:
         seen = read_until_done(proc, 3, total=50)
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         _, rest = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
