@@ -1,7 +1,8 @@
 """The training sampler's draw weights and the mix of draws they give (issue 17, item 4).
 
-`draw_weights` turns a sample set's arrays into one weight per sample: the weight of its turn
-class times its hard-case factor. Turn classes (planner_core.samples.turn_class) are weighted
+`draw_weights` turns a sample set's arrays into one weight per sample: the larger of its turn
+class's weight and its hard-case factor (never their product, so that no sample weighs more than
+the largest single factor). Turn classes (planner_core.samples.turn_class) are weighted
 against going straight, as the method says, but capped: full equalisation (the rule before,
 TurnWeighting.EQUALISE) sent 72% of the draws to the few turning samples of intersection
 scenes, each drawn 15-25 times an epoch, and starved every other family; no weighting at all
@@ -39,14 +40,16 @@ class TurnWeighting(enum.Enum):
 class SamplingConfig:
     """How the training sampler weights a sample (see draw_weights). turn_cap: under CAPPED, the
     most a turn class's sample weighs against a straight one. interaction_weight /
-    overtake_weight: the factor of an interaction / overtake frame's weight (a frame that is
-    both gets the larger, not the product).
+    overtake_weight: the weight of an interaction / overtake frame against a plain straight one
+    (a sample with several reasons gets the largest of their weights, not the product).
 
-    Defaults: turns capped at 4x, the issue's figure. Hard cases 3x: on the training seeds they
-    are about one frame in ten (nudge frames with the parked car ahead, the passes of slowlead
-    scenes), so 3x gives them about a quarter of the draws, each drawn about 3 times an epoch
-    and about as often as a capped turn sample: enough to be seen, too few repeats to be
-    learnt by heart (the equalised turns were drawn 15-25 times an epoch)."""
+    Defaults: turns capped at 4x, the issue's figure. Hard cases 3x: on the recipe's 500
+    training scenes they are one frame in ten (7.1% interaction, mostly nudge frames with the
+    parked car ahead; 2.9% overtake, the passes of slowlead scenes), and 3x gives them about a
+    quarter of the draws (16.9% and 6.7%), each drawn about 2.3 times an epoch, a capped turn
+    sample about 3 times: often enough to matter, too few repeats to be learnt by heart (the
+    equalised turns were drawn up to 29 times an epoch). `python -m benchmarks.training_mix`
+    prints these figures."""
 
     turns: TurnWeighting = TurnWeighting.CAPPED
     turn_cap: float = 4.0
@@ -87,7 +90,7 @@ def turn_class_weights(turn: np.ndarray, config: SamplingConfig) -> np.ndarray:
 def draw_weights(turn: np.ndarray, interaction: np.ndarray, overtake: np.ndarray,
                  config: SamplingConfig) -> np.ndarray:
     """(N,) float64 weight of each sample: turn (N,) TurnClass, interaction and overtake (N,)
-    bool. weight = turn_class_weights[turn] * max(1, interaction_weight if interaction,
+    bool. weight = max(turn_class_weights[turn], interaction_weight if interaction,
     overtake_weight if overtake)."""
     turn = np.asarray(turn, np.int64)
     interaction, overtake = np.asarray(interaction, bool), np.asarray(overtake, bool)
@@ -96,9 +99,9 @@ def draw_weights(turn: np.ndarray, interaction: np.ndarray, overtake: np.ndarray
                             f"{interaction.shape}, {overtake.shape}")
     if turn.size and not ((turn >= 0) & (turn <= 2)).all():
         raise SamplingError("turn holds values that are not turn classes (0, 1, 2)")
-    hard = np.maximum(np.where(interaction, config.interaction_weight, 1.0),
-                      np.where(overtake, config.overtake_weight, 1.0))
-    return turn_class_weights(turn, config)[turn] * hard
+    hard = np.maximum(np.where(interaction, config.interaction_weight, 0.0),
+                      np.where(overtake, config.overtake_weight, 0.0))
+    return np.maximum(turn_class_weights(turn, config)[turn], hard)
 
 
 def weights_of(samples: SampleSet, config: SamplingConfig | None) -> np.ndarray:

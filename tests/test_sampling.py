@@ -135,29 +135,33 @@ def test_turn_weights_are_capped_equalised_or_off():
     np.testing.assert_allclose(turn_class_weights(turns(0, 5, 3), SamplingConfig()), [1.0, 1.0, 1.0])
 
 
-def test_no_class_weighs_more_than_the_cap_times_straight():
+def test_no_turn_class_weighs_more_than_the_cap_times_straight():
     rng = np.random.default_rng(0)
     for cap in (1.0, 2.5, 4.0, 10.0):
         for _ in range(20):
             turn = rng.choice(3, size=int(rng.integers(20, 400)), p=rng.dirichlet([8.0, 1.0, 1.0])).astype(np.int8)
-            weights = draw_weights(turn, np.zeros(len(turn), bool), np.zeros(len(turn), bool),
-                                   SamplingConfig(turn_cap=cap))
-            straight = weights[turn == S]
-            assert np.all(straight == 1.0) and weights.max() <= cap * straight.max()
+            hard = rng.random(len(turn)) < 0.1
+            weights = draw_weights(turn, hard, np.zeros(len(turn), bool), SamplingConfig(turn_cap=cap))
+            straight = weights[(turn == S) & ~hard]
+            assert np.all(straight == 1.0) and weights.max() <= max(cap, 3.0) * straight.max()
+            assert np.all(weights[hard] >= 3.0)
             counts = np.bincount(turn, minlength=3)
             for c in (L, R):  # below the cap a class keeps equalisation's weight
-                if counts[c] and counts[S]:
-                    assert weights[turn == c][0] == pytest.approx(min(cap, counts[S] / counts[c]))
+                plain = (turn == c) & ~hard
+                if plain.any() and counts[S]:
+                    assert weights[plain][0] == pytest.approx(min(cap, counts[S] / counts[c]))
 
 
-def test_hard_cases_take_the_larger_factor_on_top_of_the_turn_weight():
+def test_a_sample_takes_the_largest_of_its_turn_and_hard_case_weights():
     turn = np.array([S, S, S, S, L, S, S, S, S, S], np.int8)  # 9 straight, 1 left: the left is capped at 4
     interaction = np.array([0, 1, 0, 1, 1, 0, 0, 0, 0, 0], bool)
     overtake = np.array([0, 0, 1, 1, 0, 0, 0, 0, 0, 0], bool)
     weights = draw_weights(turn, interaction, overtake, SamplingConfig(interaction_weight=2.0, overtake_weight=5.0))
-    np.testing.assert_allclose(weights, [1, 2, 5, 5, 8, 1, 1, 1, 1, 1])
+    np.testing.assert_allclose(weights, [1, 2, 5, 5, 4, 1, 1, 1, 1, 1])
+    np.testing.assert_allclose(draw_weights(turn, interaction, overtake, SamplingConfig(interaction_weight=6.0)),
+                               [1, 6, 3, 6, 6, 1, 1, 1, 1, 1])
     np.testing.assert_allclose(draw_weights(turn, interaction, overtake, HARD_CASE_SAMPLING),
-                               [1, 3, 3, 3, 12, 1, 1, 1, 1, 1])
+                               [1, 3, 3, 3, 4, 1, 1, 1, 1, 1])
     with pytest.raises(SamplingError, match="alike"):
         draw_weights(turn, interaction[:3], overtake, HARD_CASE_SAMPLING)
     with pytest.raises(SamplingError, match="not turn classes"):
@@ -219,7 +223,7 @@ def test_mix_counts_and_shares_of_a_small_seed_range(small_set):
     by_hand = np.empty(n)  # the rule written out sample by sample
     for i in range(n):
         w = 1.0 if turn[i] == S else min(4.0, straight / int((turn == turn[i]).sum()))
-        by_hand[i] = w * (3.0 if small_set.interaction[i] or small_set.overtake[i] else 1.0)
+        by_hand[i] = max(w, 3.0 if small_set.interaction[i] or small_set.overtake[i] else 1.0)
     np.testing.assert_allclose(weights, by_hand)
     total = by_hand.sum()
     family = sample_families(small_set)
@@ -297,3 +301,25 @@ def test_sidecar_keeps_the_mix_and_older_sidecars_load_without_it(tmp_path, smal
     side.write_text(json.dumps(data))
     old = read_info(path).training
     assert old.sampling is None and old.mix is None
+
+
+def test_benchmark_prints_the_mix_before_and_after(capsys):
+    from benchmarks.training_mix import main as mix_main
+
+    assert mix_main(["--scenes", "5", "--stride", "40"]) == 0  # one scene per family, 4 samples each
+    out = capsys.readouterr().out
+    tables = out.split("\n\n")[1:4]
+    assert [t.splitlines()[0].split(" (")[0] for t in tables] == [
+        "uniform", "before: turn classes equalised", "after: turns capped at 4x, interaction x3, overtake x3"]
+
+    def share(table: str, name: str) -> str:
+        rows = [line for line in table.splitlines()[1:] if name in line.split()]
+        return rows[0].split("->")[1].strip()
+
+    # intersection-1002 turns left at step 130 only (1 of 20 samples), nudge-1003 has the parked car
+    # ahead at steps 10 and 50 (2 interaction frames), slowlead-1004 passes its leader between steps
+    # 65 and 80 (no overtake frame at this stride); after: weights 17 x 1, 2 x 3 and 4 for the left
+    assert [share(t, "left") for t in tables] == ["5.0%", "50.0%", f"{4 / 27:.1%}"]
+    assert [share(t, "straight") for t in tables] == ["95.0%", "50.0%", f"{23 / 27:.1%}"]
+    assert [share(t, "interaction") for t in tables] == ["10.0%", f"{2 / 38:.1%}", f"{6 / 27:.1%}"]
+    assert [share(t, "overtake") for t in tables] == ["0.0%"] * 3
