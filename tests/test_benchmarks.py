@@ -36,7 +36,8 @@ def test_quick_benchmark_writes_json_and_table(tmp_path, capsys):
         assert r["frames"] == 20 and r["median_ms"] > 0 and r["p90_ms"] >= r["median_ms"]
         assert r["naive_median_ms"] > 0 and r["ratio_to_naive"] > 0 and r["agents_per_frame"] > 0
     if lyft:
-        assert results["raster"][2]["agents_per_frame"] > 50  # the real log is the crowded one
+        # the real log is the crowded one, even with the agents L5Kit's label filter drops left out
+        assert results["raster"][2]["agents_per_frame"] > max(r["agents_per_frame"] for r in results["raster"][:2])
     assert all(r["map_polygons"] > 0 for r in results["raster"][:2])
     assert [r["scene"] for r in results["targets"]] == [r["scene"] for r in results["raster"][:2]]
     assert all(r["median_ms"] > 0 for r in results["targets"])

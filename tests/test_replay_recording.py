@@ -96,10 +96,14 @@ def test_heatmap_scalars_agree_with_the_logged_heatmap(compare_recording):
     assert set(maxima) == set(heatmaps)
     for frame, heatmap in heatmaps.items():
         assert maxima[frame] == pytest.approx(float(heatmap.max()), abs=1e-4)
-    # the chosen goal is the logged heatmap's argmax within the goal search box
+    # the chosen goal is the logged heatmap's argmax within the goal search box (the whole
+    # heatmap's maximum may lie outside it, where the model was never trained)
+    r0, c0, r1, c1 = build_planner("M2d").network.config.goal_search_box
     goals = dict(rows_of(compare_recording, "/M2d/bev/heatmap/goal", "Points2D:positions"))
     for frame, ((col, row),) in goals.items():
-        assert heatmaps[frame][round(row), round(col)] == pytest.approx(maxima[frame], abs=1e-4)
+        assert r0 <= round(row) < r1 and c0 <= round(col) < c1
+        box_max = float(heatmaps[frame][r0:r1, c0:c1].max())
+        assert heatmaps[frame][round(row), round(col)] == pytest.approx(box_max, abs=1e-4)
 
 
 def test_goal_error_agrees_with_the_logged_goals(compare_recording):

@@ -61,8 +61,15 @@ def test_samples_are_consistent_and_deterministic():
     np.testing.assert_allclose(a["waypoints"][:, -1, 0], (goal[:, 1] - 32) * 0.5, atol=1e-3)
     np.testing.assert_allclose(a["waypoints"][:, -1, 1], (64 - goal[:, 0]) * 0.5, atol=1e-3)
     peak = a["heatmap"].reshape(n, -1).argmax(1)
+    off = np.abs(np.stack([peak // 128, peak % 128], -1) - goal).max(1)
     inside = (goal[:, 0] > 0) & (goal[:, 0] < 127) & (goal[:, 1] > 0) & (goal[:, 1] < 127)
-    assert np.all(np.abs(np.stack([peak // 128, peak % 128], -1) - goal)[inside] <= 1.0)
+    # the peak is at the goal, unless another agent's negative kernel reaches it and lowers its
+    # side of the goal kernel: then the peak moves off it, by less than the kernel's core (1 m)
+    rows, cols = np.clip(np.round(goal).astype(int), 0, 127).T
+    at_goal = a["heatmap"][np.arange(n), rows, cols]
+    lowered = at_goal < 1.0 - 1e-3
+    assert np.all(off[inside & ~lowered] <= 1.0)
+    assert np.all(off[inside & lowered] <= 2.0) and lowered.mean() < 0.25
     assert set(np.unique(a["turn"])) <= {TurnClass.STRAIGHT, TurnClass.LEFT, TurnClass.RIGHT}
 
 
