@@ -16,7 +16,7 @@ LYFT_STORE = Path("lyft") / "single_scene.zarr"
 
 
 class MissingDataError(ValueError):
-    """The real data a benchmark needs is not there while HEATVIZ_REQUIRE_DATA=1."""
+    """The real data a benchmark needs is not there while HEATVIZ_REQUIRE_DATA asks for it."""
 
 
 def shared_data() -> Path:
@@ -29,10 +29,24 @@ def lyft_scene_id(index: int = 0) -> str | None:
     store = shared_data() / LYFT_STORE
     if store.exists():
         return f"lyft:{store}#{index}"
-    if os.environ.get("HEATVIZ_REQUIRE_DATA") == "1":
-        raise MissingDataError(f"real data {store} not found and HEATVIZ_REQUIRE_DATA=1 "
+    if data_required():
+        raise MissingDataError(f"real data {store} not found and HEATVIZ_REQUIRE_DATA asks for it "
                                f"(set HEATVIZ_SHARED_DATA to the folder holding lyft/)")
     return None
+
+
+_YES, _NO = ("1", "true", "yes", "on"), ("", "0", "false", "no", "off")
+
+
+def data_required() -> bool:
+    """Whether HEATVIZ_REQUIRE_DATA asks for the real data, read as the tests read it
+    (tests/real_data.py): 1, true, yes or on in any case; a value neither yes nor no is an error."""
+    raw = os.environ.get("HEATVIZ_REQUIRE_DATA", "")
+    value = raw.strip().lower()
+    if value not in _YES + _NO:
+        raise MissingDataError(f"HEATVIZ_REQUIRE_DATA={raw!r} is neither yes ({', '.join(_YES)}) nor no "
+                               f"({', '.join(v for v in _NO if v)} or empty)")
+    return value in _YES
 
 
 def missing_note() -> str:

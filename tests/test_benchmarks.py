@@ -118,8 +118,16 @@ def test_missing_lyft_store_is_a_note_or_an_error_when_data_is_required(tmp_path
     monkeypatch.setenv("HEATVIZ_SHARED_DATA", str(tmp_path))
     monkeypatch.delenv("HEATVIZ_REQUIRE_DATA", raising=False)
     assert lyft_scene_id() is None
-    monkeypatch.setenv("HEATVIZ_REQUIRE_DATA", "1")
-    with pytest.raises(MissingDataError, match="single_scene.zarr not found and HEATVIZ_REQUIRE_DATA=1"):
+    for yes in ("1", "true", "YES", " on "):  # spelled as the tests accept it
+        monkeypatch.setenv("HEATVIZ_REQUIRE_DATA", yes)
+        with pytest.raises(MissingDataError, match="single_scene.zarr not found and HEATVIZ_REQUIRE_DATA asks"):
+            lyft_scene_id()
+    for no in ("0", "false", "No", ""):
+        monkeypatch.setenv("HEATVIZ_REQUIRE_DATA", no)
+        assert lyft_scene_id() is None
+    monkeypatch.setenv("HEATVIZ_REQUIRE_DATA", "maybe")
+    with pytest.raises(MissingDataError, match=r"HEATVIZ_REQUIRE_DATA='maybe' is neither yes \(1, true, yes, on\)"):
         lyft_scene_id()
+    monkeypatch.setenv("HEATVIZ_REQUIRE_DATA", "1")
     (tmp_path / "lyft" / "single_scene.zarr").mkdir(parents=True)
     assert lyft_scene_id() == f"lyft:{tmp_path.resolve() / 'lyft' / 'single_scene.zarr'}#0"
