@@ -72,7 +72,8 @@ class RasterConfig:
     history_steps: past frames (0.1 s apart) drawn for agents and ego besides the current one.
     map_pixel_size_m: resolution of the cached world-aligned map tiles (at most the BEV's).
     map_tile_px: side of one map tile in cache pixels; the tiles cover the world on a fixed
-        lattice, and a frame warps the mosaic of the 2x2 to 3x3 tiles its view reaches.
+        lattice, and a frame warps the mosaic of the tiles its view reaches (2x2 to 3x3 at the
+        defaults: 64 m tiles for a view that reaches 58 m from the ego).
     """
 
     bev: BevConfig = field(default_factory=BevConfig)
