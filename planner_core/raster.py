@@ -74,12 +74,17 @@ class RasterConfig:
     map_tile_px: side of one map tile in cache pixels; the tiles cover the world on a fixed
         lattice, and a frame warps the mosaic of the tiles its view reaches (2x2 to 3x3 at the
         defaults: 64 m tiles for a view that reaches 58 m from the ego).
+    route_neighbours: the route channel also holds, at half value, the same-direction lanes
+        beside the route's lanes: the lanes the ego may legitimately pass or overtake in, which
+        a logged drive uses (so input and label agree), while the route itself (full value)
+        still says which lane to be in at the end. False: the route's lanes only.
     """
 
     bev: BevConfig = field(default_factory=BevConfig)
     history_steps: int = 10
     map_pixel_size_m: float = 0.25
     map_tile_px: int = 256
+    route_neighbours: bool = True
 
     def __post_init__(self) -> None:
         if not isinstance(self.bev, BevConfig):
@@ -95,6 +100,8 @@ class RasterConfig:
         if isinstance(self.map_tile_px, bool) or not isinstance(self.map_tile_px, (int, np.integer)) \
                 or not 16 <= self.map_tile_px <= 4096:
             raise RasterError(f"map_tile_px must be an integer in [16, 4096], got {self.map_tile_px!r}")
+        if not isinstance(self.route_neighbours, (bool, np.bool_)):
+            raise RasterError(f"route_neighbours must be true or false, got {self.route_neighbours!r}")
 
     @property
     def view_reach_m(self) -> float:
@@ -350,6 +357,25 @@ def route_lane_ids(scene: Scene) -> tuple[int, ...]:
     return () if scene.route is None else tuple(scene.route.lane_ids)
 
 
+def route_neighbour_lane_ids(scene: Scene) -> tuple[int, ...]:
+    """The same-direction lanes directly beside a route lane that are not on the route."""
+    route = route_lane_ids(scene)
+    lanes = scene.map.lanes_by_id
+    beside = {n for lane_id in route if lane_id in lanes
+              for n in (lanes[lane_id].left_neighbour, lanes[lane_id].right_neighbour) if n is not None}
+    return tuple(sorted(beside - set(route)))
+
+
+def render_route(geometry: MapGeometry, frame: BevFrame, route_lanes: np.ndarray,
+                 neighbour_lanes: np.ndarray) -> np.ndarray:
+    """(H, W) uint8: the route's lanes at 255, the lanes beside them at 128."""
+    route = render_lane_areas(geometry, frame, route_lanes)
+    if len(neighbour_lanes):
+        beside = render_lane_areas(geometry, frame, neighbour_lanes).astype(np.uint16)
+        route = np.maximum(route, ((beside + 1) // 2).astype(np.uint8))
+    return route
+
+
 def light_lane_indices(geometry: MapGeometry, light_states_t: np.ndarray) -> dict[LightState, np.ndarray]:
     """For each drawn light state, the lanes (indices into geometry) whose light is in it;
     light_states_t (n_lights,) int8 of LightState."""
@@ -360,14 +386,16 @@ def light_lane_indices(geometry: MapGeometry, light_states_t: np.ndarray) -> dic
 
 
 def render_map_channels(
-    geometry: MapGeometry, frame: BevFrame, light_states_t: np.ndarray, route_lanes: np.ndarray, line_width_m: float
+    geometry: MapGeometry, frame: BevFrame, light_states_t: np.ndarray, route_lanes: np.ndarray, line_width_m: float,
+    route_neighbours: np.ndarray = np.zeros(0, np.int64),
 ) -> np.ndarray:
-    """(8, H, W) uint8: the MAP_CHANNELS drawn directly in `frame`, no cache. `route_lanes`
-    are lane indices into geometry. The reference the cached `Rasterizer` is tested against."""
+    """(8, H, W) uint8: the MAP_CHANNELS drawn directly in `frame`, no cache. `route_lanes` and
+    `route_neighbours` are lane indices into geometry. The reference the cached `Rasterizer` is
+    tested against."""
     static = render_static_layers(geometry, frame, line_width_m)
     lights = light_lane_indices(geometry, light_states_t)
     dynamic = [render_lane_areas(geometry, frame, lights[state]) for state in LIGHT_CHANNELS]
-    return np.concatenate([static, np.stack(dynamic + [render_lane_areas(geometry, frame, route_lanes)])])
+    return np.concatenate([static, np.stack(dynamic + [render_route(geometry, frame, route_lanes, route_neighbours)])])
 
 
 # --- boxes ---------------------------------------------------------------------------------------
@@ -558,6 +586,8 @@ class Rasterizer:
         self.geometry = MapGeometry.from_map(scene.map)
         self.agent_boxes = AgentBoxes.of(scene.agents)
         self._route_lanes = self.geometry.lane_indices(route_lane_ids(scene))
+        self._route_neighbours = self.geometry.lane_indices(route_neighbour_lane_ids(scene) if config.route_neighbours
+                                                             else ())
         self._n_lights = scene.light_states.shape[1]
         self._line_width_m = config.bev.pixel_size_m
         pad = self._line_width_m + 2 * config.map_pixel_size_m  # line width, interpolation support
@@ -590,7 +620,7 @@ class Rasterizer:
             return tile
         frame, crop = self._tile_frame(i, j, _TILE_PAD_PX), slice(_TILE_PAD_PX, _TILE_PAD_PX + self.config.map_tile_px)
         static = render_static_layers(self.geometry, frame, self._line_width_m)[:, crop, crop]
-        route = render_lane_areas(self.geometry, frame, self._route_lanes)[crop, crop]
+        route = render_route(self.geometry, frame, self._route_lanes, self._route_neighbours)[crop, crop]
         light_masks = []
         for light in range(self._n_lights):
             mask = render_lane_areas(self.geometry, frame, np.flatnonzero(self.geometry.lane_light_ids == light))

@@ -282,7 +282,8 @@ class Scene:
 class EgoState:
     """The ego's current pose and speed, and its past poses for the raster's history channels.
 
-    history: (H, 3) float64 of (x, y, yaw), row k the pose k+1 steps ago; history_valid (H,) bool.
+    history: (H, 3) float64 of (x, y, yaw), row k the pose k+1 steps ago; history_valid (H,) bool;
+    accel: the last step's acceleration in m/s2 (what a controller's jerk limit starts from).
     """
 
     x: float
@@ -291,9 +292,11 @@ class EgoState:
     speed: float
     history: np.ndarray
     history_valid: np.ndarray
+    accel: float = 0.0
 
     def __post_init__(self) -> None:
-        _check(all(np.isfinite(v) for v in (self.x, self.y, self.yaw, self.speed)), "ego state has non-finite values")
+        _check(all(np.isfinite(v) for v in (self.x, self.y, self.yaw, self.speed, self.accel)),
+               "ego state has non-finite values")
         _check(self.history.ndim == 2 and self.history.shape[1] == 3, f"ego history must be (H, 3), got {self.history.shape}")
         _check(self.history_valid.shape == (self.history.shape[0],) and self.history_valid.dtype == np.bool_,
                "ego history_valid must be (H,) bool")
@@ -303,16 +306,19 @@ class EgoState:
         return self.x, self.y, self.yaw
 
     @classmethod
-    def from_log(cls, ego: EgoTrack, t: int, history_steps: int) -> "EgoState":
-        """The logged ego at step t with up to `history_steps` past poses."""
+    def from_log(cls, ego: EgoTrack, t: int, history_steps: int, dt: float | None = None) -> "EgoState":
+        """The logged ego at step t with up to `history_steps` past poses; with `dt`, its
+        acceleration is the log's over the last step (0 at the log's first step)."""
         past = np.arange(t - 1, t - 1 - history_steps, -1)
         valid = past >= 0
         idx = np.clip(past, 0, None)
         history = np.stack([ego.x[idx], ego.y[idx], ego.yaw[idx]], -1) if history_steps else np.zeros((0, 3))
-        return cls(float(ego.x[t]), float(ego.y[t]), float(ego.yaw[t]), float(ego.speed[t]), history, valid)
+        accel = float(ego.speed[t] - ego.speed[t - 1]) / dt if dt and t > 0 else 0.0
+        return cls(float(ego.x[t]), float(ego.y[t]), float(ego.yaw[t]), float(ego.speed[t]), history, valid, accel)
 
-    def advanced(self, x: float, y: float, yaw: float, speed: float) -> "EgoState":
-        """The state one step later at the given pose: the current pose joins the history."""
+    def advanced(self, x: float, y: float, yaw: float, speed: float, accel: float = 0.0) -> "EgoState":
+        """The state one step later at the given pose and speed, reached with `accel`: the
+        current pose joins the history."""
         history = np.concatenate([[[self.x, self.y, self.yaw]], self.history[:-1]]) if len(self.history) else self.history
         valid = np.concatenate([[True], self.history_valid[:-1]]) if len(self.history_valid) else self.history_valid
-        return EgoState(float(x), float(y), float(yaw), float(speed), history, valid)
+        return EgoState(float(x), float(y), float(yaw), float(speed), history, valid, float(accel))

@@ -2,10 +2,12 @@
 in the reactive mode, follow IDM along their logged paths and react to the simulated ego).
 
 `run` yields one StepRecord per 0.1 s step, with the step's metrics and events. The scene is
-never modified; the ego's state evolves by a pure `step(state, plan, dt, limits)`, which moves
-the ego to the plan's pose at t + 0.1 s when a kinematic bicycle can get there within its
-limits, and otherwise as close as those limits allow. `run_scene` rolls a planner out and
-returns the run's arrays and its verdict (planner_core.metrics).
+never modified; the ego's state evolves by pure functions. A learned planner's plan is driven
+by the shared controller (planner_core.tracker: pure pursuit and a speed profile within
+acceleration, jerk and curvature limits); the reference planners (log, expert), whose plans are
+feasible by construction, are landed on exactly by `step`, which moves the ego to the plan's
+pose at t + 0.1 s when a kinematic bicycle can get there within its limits. `run_scene` rolls a
+planner out and returns the run's arrays and its verdict (planner_core.metrics).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from planner_core.metrics import Event, EventKind, EventLevel, Rollout, SceneRes
 from planner_core.models.base import NUM_WAYPOINTS, Observation, Planner, PlanOutput
 from planner_core.scene import AgentKind, EgoState, Scene, Tracks
 from planner_core.targets import TargetBuilder, TargetConfig, road_mask_of
+from planner_core.tracker import TrackerLimits, integrate_arc, track
 
 
 class SimConfigError(ValueError):
@@ -31,7 +34,8 @@ class SimConfigError(ValueError):
 
 
 class EgoModel(enum.Enum):
-    KINEMATIC = "kinematic"  # a kinematic bicycle with acceleration, braking, curvature and steering-rate limits
+    TRACKER = "tracker"  # the shared controller drives the plan (reference planners land on theirs, as in WAYPOINT)
+    WAYPOINT = "waypoint"  # the ego lands on the plan's first pose when a kinematic bicycle can get there within its limits
     IDEAL = "ideal"  # the ego lands on the plan's first pose, whatever it is
 
 
@@ -73,8 +77,9 @@ class SimConfig:
     start_step: int = 10
     num_steps: int | None = None
     history_steps: int = 10
-    ego_model: EgoModel = EgoModel.KINEMATIC
+    ego_model: EgoModel = EgoModel.TRACKER
     limits: KinematicLimits = field(default_factory=KinematicLimits)
+    tracker: TrackerLimits = field(default_factory=TrackerLimits)
     agents: AgentsMode = AgentsMode.LOG
     catch_planner_errors: bool = True
     with_metrics: bool = True
@@ -92,6 +97,8 @@ class SimConfig:
             raise SimConfigError(f"agents must be one of {', '.join(m.value for m in AgentsMode)}, got {self.agents!r}")
         if not isinstance(self.limits, KinematicLimits):
             raise SimConfigError(f"limits must be KinematicLimits, got {type(self.limits).__name__}")
+        if not isinstance(self.tracker, TrackerLimits):
+            raise SimConfigError(f"tracker must be TrackerLimits, got {type(self.tracker).__name__}")
 
 
 def max_closed_loop_steps(scene: Scene, start_step: int) -> int:
@@ -178,20 +185,10 @@ def current_curvature(state: EgoState, min_arc_m: float) -> float:
     return float(wrap_angle(state.yaw - pyaw)) / arc
 
 
-def _arc(state: EgoState, speed_next: float, curvature: float, dt: float) -> EgoState:
-    """Integrate the bicycle exactly over one step at constant curvature and acceleration."""
-    ds = 0.5 * (state.speed + speed_next) * dt
-    dyaw = curvature * ds
-    chord = ds * (math.sin(dyaw / 2.0) / (dyaw / 2.0) if abs(dyaw) > 1e-9 else 1.0)
-    heading = state.yaw + dyaw / 2.0
-    return state.advanced(state.x + chord * math.cos(heading), state.y + chord * math.sin(heading),
-                          float(wrap_angle(state.yaw + dyaw)), speed_next)
-
-
 def brake(state: EgoState, dt: float, decel_mps2: float, limits: KinematicLimits | None = None) -> EgoState:
     """Brake at `decel_mps2` keeping the current curvature."""
     kappa = current_curvature(state, (limits or KinematicLimits()).min_arc_m)
-    return _arc(state, max(state.speed - decel_mps2 * dt, 0.0), kappa, dt)
+    return integrate_arc(state, max(state.speed - decel_mps2 * dt, 0.0), kappa, dt)
 
 
 def step(state: EgoState, plan: PlanOutput, dt: float, limits: KinematicLimits | None = None) -> EgoState:
@@ -207,7 +204,8 @@ def step(state: EgoState, plan: PlanOutput, dt: float, limits: KinematicLimits |
     speed_next = float(plan.speeds[0]) if plan.speeds is not None else dist / dt
     if limits is None:
         x, y = local_to_world(state.pose, plan.waypoints[0, :2])
-        return state.advanced(float(x), float(y), float(wrap_angle(state.yaw + wyaw)), speed_next)
+        return state.advanced(float(x), float(y), float(wrap_angle(state.yaw + wyaw)), speed_next,
+                              (speed_next - state.speed) / dt)
 
     v = state.speed
     lo, hi = max(v - limits.max_brake_mps2 * dt, 0.0), v + limits.max_accel_mps2 * dt
@@ -223,13 +221,34 @@ def step(state: EgoState, plan: PlanOutput, dt: float, limits: KinematicLimits |
         path_ok = wx > -limits.min_arc_m and abs(wyaw) <= limits.max_curvature_per_m * limits.min_arc_m + limits.heading_slip_rad
     if speeds_ok and path_ok:
         x, y = local_to_world(state.pose, plan.waypoints[0, :2])
-        return state.advanced(float(x), float(y), float(wrap_angle(state.yaw + wyaw)), speed_next)
+        return state.advanced(float(x), float(y), float(wrap_angle(state.yaw + wyaw)), speed_next,
+                              (speed_next - state.speed) / dt)
 
     target_speed = speed_next if wx > 0.0 else 0.0  # no reversing: a waypoint behind means stop
     speed_next = min(max(target_speed, lo), hi)
     rate = limits.max_curvature_rate_per_m_s * dt
     kappa = min(max(kappa, kappa_prev - rate, -limits.max_curvature_per_m), kappa_prev + rate, limits.max_curvature_per_m)
-    return _arc(state, speed_next, kappa, dt)
+    return integrate_arc(state, speed_next, kappa, dt)
+
+
+def follows_plan_exactly(planner: Planner) -> bool:
+    """Whether the simulator lands the ego on this planner's plans rather than tracking them:
+    the reference planners say so (`follows_plan_exactly = True`), so that the log retraces
+    itself and the expert stays the reference it is."""
+    return bool(getattr(planner, "follows_plan_exactly", False))
+
+
+def ego_step(state: EgoState, plan: PlanOutput, dt: float, config: SimConfig, exact: bool) -> EgoState:
+    """The ego one step later under `config.ego_model`: the shared tracker drives the plan, or
+    (WAYPOINT, and reference planners under TRACKER) `step` lands on its first pose within the
+    kinematic limits, or (IDEAL) it lands there whatever it is. A faulty plan brakes."""
+    if plan_fault(plan) is not None:
+        return brake(state, dt, config.limits.fault_brake_mps2, config.limits)
+    if config.ego_model is EgoModel.IDEAL:
+        return step(state, plan, dt, None)
+    if config.ego_model is EgoModel.WAYPOINT or exact:
+        return step(state, plan, dt, config.limits)
+    return track(state, plan, dt, config.tracker, current_curvature(state, config.limits.min_arc_m))
 
 
 def braking_plan(state: EgoState, dt: float, decel_mps2: float) -> PlanOutput:
@@ -417,7 +436,7 @@ class _Trace:
 
 
 def initial_state(scene: Scene, config: SimConfig) -> EgoState:
-    return EgoState.from_log(scene.ego, config.start_step, config.history_steps)
+    return EgoState.from_log(scene.ego, config.start_step, config.history_steps, scene.dt)
 
 
 def run(
@@ -437,7 +456,8 @@ def run(
     reactive mode both the raster and the planner's Observation.scene show the simulated agents
     (current step and history); the ground truth stays the log's."""
     num_steps = resolve_num_steps(scene, config)
-    limits = config.limits if config.ego_model is EgoModel.KINEMATIC else None
+    limits = None if config.ego_model is EgoModel.IDEAL else config.limits
+    exact = follows_plan_exactly(planner)
     planner.reset(scene)
     targets = TargetBuilder(scene) if target_config is not None and rasterizer is not None else None
     ego = start if start is not None else initial_state(scene, config)
@@ -476,7 +496,7 @@ def run(
         if fault is not None:
             nxt = brake(ego, scene.dt, config.limits.fault_brake_mps2, limits)
         else:
-            nxt = step(ego, plan, scene.dt, limits)
+            nxt = ego_step(ego, plan, scene.dt, config, exact)
         if reactive is not None:
             agent_state = reactive.step(agent_state, t, ego)
         ego = nxt

@@ -118,7 +118,7 @@ def _recorded_run(scene, planners, config):
 
 @pytest.mark.parametrize("scene_id, ego_model, before", [
     ("long-road", sim.EgoModel.IDEAL, "racer"),  # the racer takes the ego far from anything cached
-    ("lanechange-0002", sim.EgoModel.KINEMATIC, "M1"),  # as replays drive
+    ("lanechange-0002", sim.EgoModel.WAYPOINT, "M1"),  # as replays drive
 ])
 def test_a_replay_gives_a_planner_the_same_run_beside_others_as_alone(scene_id, ego_model, before):
     scene = _long_road_scene() if scene_id == "long-road" else load_scene(scene_id)

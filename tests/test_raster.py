@@ -470,3 +470,31 @@ def test_composite_is_an_rgb_image_with_distinct_ego_and_agents():
     assert b[56, 52] > r[56, 52] + 60  # agent: blue
     assert g[73, 10] > r[73, 10] + 40  # lane 3 under a green light
     assert r[10, 10] < 40 and g[10, 10] < 40  # off the road: dark
+
+
+def test_the_route_channel_holds_the_overtaking_lane_the_log_drives_in():
+    from planner_core.raster import route_neighbour_lane_ids
+    from planner_core.sources import load_scene
+
+    scene = load_scene("slowlead-9001")  # a fresh seed: the ego's lane has a slow leader, a free lane to its left
+    lanes = scene.map.lanes_by_id
+    beside = route_neighbour_lane_ids(scene)
+    assert beside and all(lanes[i].left_neighbour in scene.route.lane_ids or lanes[i].right_neighbour
+                          in scene.route.lane_ids for i in beside)
+    assert not set(beside) & set(scene.route.lane_ids)
+    wide, narrow = Rasterizer(scene), Rasterizer(scene, RasterConfig(route_neighbours=False))
+    # where the logged drive is over the 2 s after each step, as the route channel shows it
+    on_wide, on_narrow = [], []
+    for t in range(10, scene.num_steps - 20, 10):
+        ego = EgoState.from_log(scene.ego, t, 10)
+        a, b = wide.rasterize(t, ego), narrow.rasterize(t, ego)
+        px = np.rint(a.frame.world_to_pixel(np.stack([scene.ego.x[t + 20], scene.ego.y[t + 20]]))).astype(int)
+        if 0 <= px[0] < 128 and 0 <= px[1] < 128:
+            on_wide.append(int(a.channel("route")[px[0], px[1]]))
+            on_narrow.append(int(b.channel("route")[px[0], px[1]]))
+        values = set(np.unique(a.channel("route")).tolist())
+        assert values <= set(range(256)) and (128 in values or 255 in values)
+        assert (a.channel("route") >= b.channel("route")).all()  # the route itself is unchanged
+        assert (a.channel("route")[b.channel("route") == 255] == 255).all()
+    # the log overtakes: in the narrow route its goal leaves the route, in the wide one never
+    assert min(on_wide) >= 128 and min(on_narrow) == 0

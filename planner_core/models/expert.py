@@ -27,6 +27,7 @@ class ExpertPlanner:
     """Planner protocol around Expert. Built per scene in `reset` (lane geometry, desired speed)."""
 
     name = "expert"
+    follows_plan_exactly = True  # a reference: its plans are feasible by construction, landed on as they are
 
     def __init__(self, config: ExpertConfig = ExpertConfig()) -> None:
         self.expert = Expert(config)

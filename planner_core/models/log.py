@@ -26,6 +26,7 @@ class LogPlanner:
     """Follows the log exactly: its plan is the logged 2 s future in the current ego frame."""
 
     name = "log"
+    follows_plan_exactly = True  # the simulator lands on the plan: the log retraces itself
 
     def reset(self, scene: Scene) -> None:
         pass

@@ -1,0 +1,130 @@
+"""The controller every learned planner drives through.
+
+A plan is 20 poses over 2 s; a real vehicle does not jump onto the first of them. The tracker
+turns the plan into one step of a kinematic bicycle, as a car's own controller would:
+
+- steering by pure pursuit: the arc through the plan's point `lookahead_s` of the ego's current
+  speed ahead (at least `min_lookahead_m`) along the plan's path;
+- speed from the plan's timing: the constant acceleration that puts the ego where the plan is
+  at `speed_horizon_s`, i.e. a = 2 (s_plan(T) - v T) / T^2;
+- limits, all documented in TrackerLimits: acceleration in [-max_brake, +max_accel], its change
+  by at most max_jerk per second, curvature at most max_curvature, its change by at most
+  max_curvature_rate per second.
+
+It sees only the plan and the ego's own state: no agents, no map, no safety filter, so that what
+the ego does is what the model planned, executed as a car can. `track` is pure.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from planner_core.geometry import wrap_angle
+from planner_core.models.base import PlanOutput
+from planner_core.scene import EgoState
+
+
+STOP_SPEED_MPS = 0.1
+
+
+class TrackerConfigError(ValueError):
+    """Tracker limits that are not positive and finite."""
+
+
+@dataclass(frozen=True)
+class TrackerLimits:
+    """lookahead_s: pure pursuit aims this many seconds of the current speed ahead along the plan
+    (min_lookahead_m at least, so that a slow ego still steers smoothly); speed_horizon_s: the
+    plan's time whose position sets the acceleration. The limits are a comfortable passenger
+    car's: 2 m/s2 forward, 6 m/s2 braking (a firm stop; the kinematic limit is 8), jerk 10 m/s3
+    (braking builds up to 6 m/s2 within 0.6 s), curvature 0.3 /m (a 3.3 m radius) changing by at
+    most 1.5 /m a second."""
+
+    lookahead_s: float = 1.0
+    min_lookahead_m: float = 3.0
+    speed_horizon_s: float = 1.0
+    max_accel_mps2: float = 2.0
+    max_brake_mps2: float = 6.0
+    max_jerk_mps3: float = 10.0
+    max_curvature_per_m: float = 0.3
+    max_curvature_rate_per_m_s: float = 1.5
+
+    def __post_init__(self) -> None:
+        for name, value in vars(self).items():
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise TrackerConfigError(f"tracker limit {name} must be positive and finite, got {value!r}")
+        if self.speed_horizon_s > 2.0:
+            raise TrackerConfigError(f"speed_horizon_s must be within the plan's 2 s, got {self.speed_horizon_s}")
+
+
+def plan_path(plan: PlanOutput) -> tuple[np.ndarray, np.ndarray]:
+    """The plan's path from the ego: points (21, 2) starting at the origin, and their arc lengths (21,)."""
+    points = np.concatenate([np.zeros((1, 2)), np.asarray(plan.waypoints, np.float64)[:, :2]])
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(points, axis=0).T))])
+    return points, arc
+
+
+def point_at_arc(points: np.ndarray, arc: np.ndarray, s: float, end_yaw: float) -> np.ndarray:
+    """The point at arc length s along the path; beyond its end, straight on along `end_yaw`
+    (a plan that slows down is shorter than the lookahead)."""
+    if s >= arc[-1]:
+        return points[-1] + (s - arc[-1]) * np.array([math.cos(end_yaw), math.sin(end_yaw)])
+    i = int(np.searchsorted(arc, s, side="right")) - 1
+    u = (s - arc[i]) / max(arc[i + 1] - arc[i], 1e-12)
+    return points[i] + u * (points[i + 1] - points[i])
+
+
+def pursuit_curvature(target: np.ndarray) -> float:
+    """The curvature of the arc from the ego (at the origin, heading +x) through `target`:
+    2 y / d^2. A target behind the ego gives the tightest turn towards its side (handled by the
+    caller's clamp) through the same formula's sign."""
+    x, y = float(target[0]), float(target[1])
+    d2 = x * x + y * y
+    if d2 < 1e-9:
+        return 0.0
+    if x <= 0.0:
+        return math.copysign(1e3, y) if abs(y) > 1e-9 else 0.0
+    return 2.0 * y / d2
+
+
+def plan_progress(plan: PlanOutput, dt: float, horizon_s: float) -> float:
+    """How far along its path the plan is at horizon_s (linear between waypoints)."""
+    _, arc = plan_path(plan)
+    times = dt * np.arange(len(arc))
+    return float(np.interp(horizon_s, times, arc))
+
+
+def integrate_arc(state: EgoState, speed_next: float, curvature: float, dt: float) -> EgoState:
+    """The kinematic bicycle over one step, exactly, at constant curvature and acceleration;
+    the step's acceleration becomes the state's."""
+    ds = 0.5 * (state.speed + speed_next) * dt
+    dyaw = curvature * ds
+    chord = ds * (math.sin(dyaw / 2.0) / (dyaw / 2.0) if abs(dyaw) > 1e-9 else 1.0)
+    heading = state.yaw + dyaw / 2.0
+    return state.advanced(state.x + chord * math.cos(heading), state.y + chord * math.sin(heading),
+                          float(wrap_angle(state.yaw + dyaw)), speed_next, (speed_next - state.speed) / dt)
+
+
+def track(state: EgoState, plan: PlanOutput, dt: float, limits: TrackerLimits, curvature_now: float) -> EgoState:
+    """The ego one step later, following `plan` (finite, checked by the caller) within `limits`.
+    `curvature_now` is the ego's current curvature (the steering's state)."""
+    v = state.speed
+    points, arc = plan_path(plan)
+    end_yaw = float(plan.waypoints[-1, 2])
+    lookahead = max(limits.min_lookahead_m, v * limits.lookahead_s)
+    kappa = pursuit_curvature(point_at_arc(points, arc, lookahead, end_yaw))
+    rate = limits.max_curvature_rate_per_m_s * dt
+    kappa = min(max(kappa, curvature_now - rate, -limits.max_curvature_per_m),
+                curvature_now + rate, limits.max_curvature_per_m)
+
+    horizon = limits.speed_horizon_s
+    accel = 2.0 * (plan_progress(plan, dt, horizon) - v * horizon) / (horizon * horizon)
+    jerk = limits.max_jerk_mps3 * dt
+    accel = min(max(accel, state.accel - jerk, -limits.max_brake_mps2), state.accel + jerk, limits.max_accel_mps2)
+    speed_next = max(v + accel * dt, 0.0)
+    if accel < 0.0 and speed_next < STOP_SPEED_MPS and v <= limits.max_brake_mps2 * dt:
+        speed_next = 0.0  # braking to a plan that stands still: stop rather than creep towards 0 for ever
+    return integrate_arc(state, speed_next, kappa, dt)

@@ -1,0 +1,131 @@
+"""The shared controller (planner_core.tracker) and how the simulator uses it."""
+
+import math
+
+import numpy as np
+import pytest
+
+from planner_core import sim
+from planner_core.models.base import PlanOutput
+from planner_core.models.expert import ExpertPlanner
+from planner_core.models.log import LogPlanner
+from planner_core.scene import EgoState
+from planner_core.tracker import TrackerConfigError, TrackerLimits, plan_progress, pursuit_curvature, track
+from tests.handmade import straight_scene
+
+DT = 0.1
+
+
+def _ego(speed: float, accel: float = 0.0) -> EgoState:
+    return EgoState(0.0, 0.0, 0.0, speed, np.zeros((2, 3)), np.zeros(2, bool), accel)
+
+
+def _circle_plan(radius: float, speed: float) -> PlanOutput:
+    """20 poses on a circle through the origin, tangent to +x, turning left, at constant speed."""
+    s = speed * DT * np.arange(1, 21)
+    phi = s / radius
+    return PlanOutput(np.stack([radius * np.sin(phi), radius * (1 - np.cos(phi)), phi], -1))
+
+
+def test_pursuit_on_a_circle_steers_its_curvature_and_keeps_the_speed():
+    # a 20 m circle at the ego's own 10 m/s: the lookahead point (10 m along) lies on the circle,
+    # and the arc from the ego through it is the circle itself (2 y / d^2 = 1 / R)
+    nxt = track(_ego(10.0), _circle_plan(20.0, 10.0), DT, TrackerLimits(), curvature_now=0.0)
+    assert nxt.speed == pytest.approx(10.0, abs=1e-3)
+    # 1 m along a 20 m circle: x = R sin(1/R), y = R (1 - cos(1/R)), yaw 1/R
+    assert nxt.x == pytest.approx(20 * math.sin(0.05), abs=1e-3)
+    assert nxt.y == pytest.approx(20 * (1 - math.cos(0.05)), abs=1e-4)
+    assert nxt.yaw == pytest.approx(0.05, abs=1e-4)
+
+
+def test_pursuit_curvature_by_hand():
+    assert pursuit_curvature(np.array([4.0, 2.0])) == pytest.approx(2 * 2.0 / 20.0)
+    assert pursuit_curvature(np.array([5.0, -1.0])) == pytest.approx(-2.0 / 26.0)
+    assert pursuit_curvature(np.array([-1.0, 2.0])) > 0.3  # behind and left: the tightest left turn
+    assert pursuit_curvature(np.zeros(2)) == 0.0
+
+
+def test_a_faster_plan_accelerates_within_the_jerk_limit():
+    # the plan runs at 12 m/s, the ego at 10: reaching the plan's 1 s point asks 4 m/s2, the jerk
+    # limit allows 10 m/s3 * 0.1 s = 1 m/s2 from rest, so the ego gains 0.1 m/s
+    straight = PlanOutput(np.stack([12.0 * DT * np.arange(1, 21), np.zeros(20), np.zeros(20)], -1))
+    assert plan_progress(straight, DT, 1.0) == pytest.approx(12.0)
+    nxt = track(_ego(10.0), straight, DT, TrackerLimits(), curvature_now=0.0)
+    assert nxt.speed == pytest.approx(10.1)
+    assert nxt.accel == pytest.approx(1.0)
+    assert nxt.x == pytest.approx(0.5 * (10.0 + 10.1) * DT)
+    # already accelerating at 1.5 m/s2: capped at the 2 m/s2 limit
+    assert track(_ego(10.0, 1.5), straight, DT, TrackerLimits(), 0.0).accel == pytest.approx(2.0)
+
+
+def test_a_stop_plan_brakes_up_to_the_limit_and_never_reverses():
+    stop = PlanOutput(np.zeros((20, 3)))
+    ego = _ego(3.0)
+    speeds, accels = [], []
+    for _ in range(30):
+        ego = track(ego, stop, DT, TrackerLimits(), 0.0)
+        speeds.append(ego.speed)
+        accels.append(ego.accel)
+    assert min(accels) >= -6.0 - 1e-9
+    assert accels[0] == pytest.approx(-1.0)  # the brake builds up at 10 m/s3
+    assert speeds[-1] == 0.0 and min(speeds) >= 0.0
+    assert all(b <= a for a, b in zip(speeds, speeds[1:]))
+
+
+def test_random_plans_never_break_the_limits():
+    rng = np.random.default_rng(0)
+    limits = TrackerLimits()
+    ego = _ego(8.0)
+    kappa = 0.0
+    for _ in range(300):
+        waypoints = np.cumsum(rng.normal([1.0, 0.0, 0.0], [1.5, 1.5, 0.3], (20, 3)), 0)  # wild plans
+        nxt = track(ego, PlanOutput(waypoints), DT, limits, kappa)
+        accel = (nxt.speed - ego.speed) / DT
+        assert accel == pytest.approx(nxt.accel)
+        assert -limits.max_brake_mps2 - 1e-9 <= accel <= limits.max_accel_mps2 + 1e-9
+        assert abs(accel - ego.accel) <= limits.max_jerk_mps3 * DT + 1e-9 or nxt.speed == 0.0
+        ds = 0.5 * (ego.speed + nxt.speed) * DT
+        if ds > 1e-6:
+            new_kappa = math.remainder(nxt.yaw - ego.yaw, 2 * math.pi) / ds
+            assert abs(new_kappa) <= limits.max_curvature_per_m + 1e-9
+            assert abs(new_kappa - kappa) <= limits.max_curvature_rate_per_m_s * DT + 1e-9
+            kappa = new_kappa
+        ego = nxt
+
+
+@pytest.mark.parametrize("field, value", [("max_accel_mps2", 0.0), ("lookahead_s", float("nan")),
+                                          ("max_jerk_mps3", -1.0), ("speed_horizon_s", 3.0)])
+def test_bad_limits_are_refused_with_their_name(field, value):
+    with pytest.raises(TrackerConfigError, match=field):
+        TrackerLimits(**{field: value})
+
+
+def test_reference_planners_are_landed_on_and_learned_ones_tracked():
+    assert sim.follows_plan_exactly(LogPlanner()) and sim.follows_plan_exactly(ExpertPlanner())
+    assert sim.SimConfig().ego_model is sim.EgoModel.TRACKER
+
+    class Straight:
+        name = "straight"
+
+        def reset(self, scene):
+            pass
+
+        def plan(self, obs):  # 15 m/s from an ego logged at 10 m/s: a jump the tracker smooths
+            return PlanOutput(np.stack([1.5 * np.arange(1, 21), np.zeros(20), np.zeros(20)], -1))
+
+    assert not sim.follows_plan_exactly(Straight())
+    scene = straight_scene()
+    tracked = [r.ego.speed for r in sim.run(scene, Straight(), None, sim.SimConfig(num_steps=12))]
+    landed = [r.ego.speed for r in sim.run(scene, Straight(), None,
+                                           sim.SimConfig(num_steps=12, ego_model=sim.EgoModel.WAYPOINT))]
+    assert landed[1] == pytest.approx(min(15.0, 10.0 + 0.4))  # the waypoint model's 4 m/s2
+    assert np.diff(tracked).max() <= 0.2 + 1e-9  # the tracker's 2 m/s2
+    assert tracked[-1] > tracked[0]
+
+
+def test_a_replay_state_carries_the_logged_acceleration():
+    scene = straight_scene()
+    speed = scene.ego.speed.copy()
+    speed[10] = speed[9] + 0.3
+    scene = scene.replace(ego=scene.ego.__class__(scene.ego.x, scene.ego.y, scene.ego.yaw, speed))
+    assert sim.initial_state(scene, sim.SimConfig()).accel == pytest.approx(3.0)
