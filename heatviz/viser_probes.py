@@ -117,7 +117,7 @@ def probe_goal(planner: Planner, raster: Raster, ego: EgoState, goal_world: np.n
     if not (0 <= row < h and 0 <= col < w):
         raise ProbeError(f"the point ({goal[0]:.1f}, {goal[1]:.1f}) lies outside the raster "
                          f"(pixel row {row}, col {col}; the raster is {h}x{w}): click inside it")
-    plan = planner.plan_for_goal(raster, px)
+    plan = planner.plan_for_goal(raster, px, ego.speed)
     return GoalProbe(goal, px, float(plan.heatmap[row, col]), plan, local_to_world(ego.pose, plan.waypoints[:, :2]))
 
 

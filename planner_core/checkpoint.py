@@ -35,6 +35,7 @@ from planner_core.models.zoo import (
 )
 from planner_core.raster import RasterConfig
 from planner_core.samples import AugmentConfig
+from planner_core.goal_jitter import GoalJitter
 from planner_core.sampling import SampleMix, SamplingConfig
 
 FORMAT = "heatviz-checkpoint/1"
@@ -74,6 +75,7 @@ class TrainingRecord:
     # a checkpoint from before issue 17, whose turn_balance equalised the turn classes uncapped
     sampling: SamplingConfig | None = None
     mix: SampleMix | None = None  # the expected mix of an epoch's draws; None before issue 17
+    goal_jitter: GoalJitter | None = None  # the second stage's off-log goals (heatmap models); None: logged goals only
 
     def __post_init__(self) -> None:
         counts = {name: getattr(self, name) for name in ("num_train_samples", "num_val_samples", "steps", "epochs")}

@@ -26,12 +26,12 @@ def predict(network: Network, raster: torch.Tensor, speed: torch.Tensor,
             rotation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Waypoints (B, 20, 3) and goal (B, 2), raster metres, of a network at inference."""
     if isinstance(network, HeatmapPlanner):
-        out = network.infer(raster)
+        out = network.infer(raster, speed=speed)
         return out.waypoints, out.goal_m
     if isinstance(network, CostMapPlanner):
         out = network.infer(raster, speed, rotation)
         return out.waypoints, out.waypoints[:, -1, :2]
-    waypoints = network.infer(raster)
+    waypoints = network.infer(raster, speed)
     return waypoints, waypoints[:, -1, :2]
 
 
@@ -86,7 +86,7 @@ def peak_figures(network: HeatmapPlanner, samples: SampleSet, batch_size: int = 
     for start in range(0, len(samples), batch_size):
         idx = np.arange(start, min(start + batch_size, len(samples)))
         batch = make_batch(samples, idx, torch.device("cpu"))
-        heatmap = network.infer(batch.raster).heatmap.numpy()  # (B, H, W)
+        heatmap = network.infer(batch.raster, speed=batch.speed).heatmap.numpy()  # (B, H, W)
         h, w = heatmap.shape[1:]
         rows, cols = np.clip(np.rint(samples.goal_px[idx]).astype(int), 0, [h - 1, w - 1]).T
         at_goal.append(heatmap[np.arange(len(idx)), rows, cols])

@@ -35,6 +35,7 @@ from planner_core.interrupts import (
     stop_signals_deferred,
     stop_signals_ignored,
 )
+from planner_core.goal_jitter import GoalJitter, jitter_goals
 from planner_core.losses import heatmap_l2_loss, max_margin_loss, relaxed_hourglass_loss, waypoint_l2_loss
 from planner_core.models.zoo import (
     DEFAULT_WIDTH,
@@ -94,7 +95,9 @@ class TrainConfig:
     turn_balance says so, else each once);
     max_steps: stop after this many optimiser steps (None: run every epoch); augment: None for
     the model's default (DEFAULT_AUGMENTATION); waypoint_loss_weight: the heatmap models'
-    second-stage L2 against their heatmap loss; out: the weights path (default
+    second-stage L2 against their heatmap loss; goal_jitter: the heatmap models' second stage
+    also learns goals moved around the logged one (planner_core.goal_jitter; None: logged goals
+    only); out: the weights path (default
     planner_core/weights/<model>.safetensors); cache_dir: None renders samples into memory.
 
     The defaults are the shipped recipe, sized for 45 minutes on a 2-core CPU: 500 scenes x 31
@@ -115,6 +118,7 @@ class TrainConfig:
     augment: AugmentConfig | None = None
     sampling: SamplingConfig = HARD_CASE_SAMPLING
     waypoint_loss_weight: float = 0.1
+    goal_jitter: GoalJitter | None = GoalJitter()
     raster: RasterConfig = field(default_factory=RasterConfig)
     out: str | None = None
     cache_dir: str | None = str(DEFAULT_CACHE_DIR)
@@ -141,6 +145,8 @@ class TrainConfig:
             raise TrainConfigError(f"augment must be an AugmentConfig or None, got {self.augment!r}")
         if not isinstance(self.sampling, SamplingConfig):
             raise TrainConfigError(f"sampling must be a SamplingConfig, got {self.sampling!r}")
+        if self.goal_jitter is not None and not isinstance(self.goal_jitter, GoalJitter):
+            raise TrainConfigError(f"goal_jitter must be a GoalJitter or None, got {self.goal_jitter!r}")
 
     def augmentation(self, model_id: str) -> AugmentConfig:
         return DEFAULT_AUGMENTATION[model_id] if self.augment is None else self.augment
@@ -148,6 +154,10 @@ class TrainConfig:
     def sampling_of(self, model_id: str) -> SamplingConfig | None:
         """The draw weights `model_id` trains with; None: every sample once an epoch."""
         return self.sampling if self.augmentation(model_id).turn_balance else None
+
+    def goal_jitter_of(self, model_id: str) -> GoalJitter | None:
+        """The goal jitter `model_id` trains its second stage with (heatmap models only)."""
+        return self.goal_jitter if model_kind(model_id) is ModelKind.HEATMAP else None
 
     def weights_path(self, model_id: str) -> Path:
         return Path(self.out) if self.out is not None else WEIGHTS_DIR / f"{model_id}.safetensors"
@@ -167,6 +177,14 @@ class Batch:
     goal_m: torch.Tensor
     speed: torch.Tensor
     rotation: torch.Tensor
+
+
+def with_jittered_goals(batch: Batch, jitter: GoalJitter, rng: np.random.Generator) -> Batch:
+    """The batch with a share of its goals moved and their waypoints re-timed (planner_core.goal_jitter)."""
+    goals, waypoints = jitter_goals(batch.waypoints.cpu().numpy(), jitter, rng)
+    device = batch.waypoints.device
+    return dataclasses.replace(batch, goal_m=torch.from_numpy(goals).to(device),
+                               waypoints=torch.from_numpy(waypoints).to(device))
 
 
 def make_batch(samples: SampleSet, indices: np.ndarray, device: torch.device) -> Batch:
@@ -208,14 +226,14 @@ class Objective:
         """The training loss of one batch through `network` (the model or its DDP wrapper) and
         its parts as floats."""
         if self.kind is ModelKind.REGRESSION:
-            loss = waypoint_l2_loss(network(batch.raster), batch.waypoints)
+            loss = waypoint_l2_loss(network(batch.raster, batch.speed), batch.waypoints)
             return loss, {"waypoints": float(loss.detach())}
         if self.kind is ModelKind.COST_MAP:
             costs, log_cost, margins, cost_map = network(batch.raster, batch.speed, batch.rotation, batch.waypoints)
             hinge = max_margin_loss(costs, margins, expert_cost=log_cost)
             loss = hinge + COST_MAP_REGULARISER * cost_map.pow(2).mean()
             return loss, {"max_margin": float(hinge.detach())}
-        heatmap, waypoints = network(batch.raster, batch.goal_m)
+        heatmap, waypoints = network(batch.raster, batch.goal_m, batch.speed)
         region = self.region.to(heatmap.device).expand_as(heatmap)
         if self.target.loss is TargetLoss.RELAXED_HOURGLASS:
             heat = relaxed_hourglass_loss(heatmap, batch.heatmap, region, self.target.relaxed_weight)
@@ -313,8 +331,12 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
     sampling = config.sampling_of(model_id)
     weights = weights_of(train_set, sampling)
     mix = mix_of(train_set, weights)
+    goal_jitter = config.goal_jitter_of(model_id)
     if d.is_main:
         print(format_mix(mix, f"{model_id} training mix"), flush=True)
+        if goal_jitter is not None:
+            print(f"{model_id} second stage: {goal_jitter.prob:.0%} of the goals moved by up to "
+                  f"{goal_jitter.max_offset_m:g} m on each axis, paths re-timed to reach them", flush=True)
 
     torch.manual_seed(config.seed)
     network = build_network(default_model_config(model_id, len(channel_names(config.raster)), config.raster.bev,
@@ -344,6 +366,8 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
                     break
                 with stop_signals_deferred():  # a checkpoint of `step` steps holds exactly those
                     batch = make_batch(train_set, order[k * config.batch_size:(k + 1) * config.batch_size], device)
+                    if goal_jitter is not None:
+                        batch = with_jittered_goals(batch, goal_jitter, np.random.default_rng([config.seed, d.rank, step]))
                     loss, parts = objective.loss(model, batch)
                     optimiser.zero_grad(set_to_none=True)
                     loss.backward()
@@ -379,7 +403,7 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
                 step_stride=config.step_stride, steps=step, epochs=epoch + 1 if step else 0,
                 batch_size=config.batch_size, lr=config.lr, world_size=d.world, wall_time_s=round(wall, 2),
                 samples_per_s=round(step * config.batch_size * d.world / max(wall, 1e-9), 2), augmentation=augment,
-                interrupted=stopped, sampling=sampling, mix=mix,
+                interrupted=stopped, sampling=sampling, mix=mix, goal_jitter=goal_jitter,
             ),
             validation=figures, code_version=code_version(), weights_sha256="", weights_bytes=0,
         )
@@ -435,6 +459,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="weight factor of interaction frames (a slow agent within 30 m in the ego's path)")
     p.add_argument("--overtake-weight", type=float, default=sampling.overtake_weight,
                    help="weight factor of overtake frames (the ego gets past slower traffic within 2 s)")
+    jitter = defaults.goal_jitter
+    p.add_argument("--goal-jitter", type=float, default=jitter.prob, metavar="SHARE",
+                   help="share of the heatmap models' training goals moved off the log, paths re-timed (0: none)")
+    p.add_argument("--goal-jitter-m", type=float, default=jitter.max_offset_m, metavar="METRES",
+                   help="how far a jittered goal moves, at most, on each axis")
     p.add_argument("--out", default=None, help="weights path (default planner_core/weights/<MODEL_ID>.safetensors)")
     p.add_argument("--cache-dir", default=defaults.cache_dir, help="sample cache folder")
     p.add_argument("--no-cache", action="store_true", help="render samples into memory, write no cache")
@@ -450,6 +479,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         max_steps=args.max_steps, seed=args.seed, out=args.out,
         sampling=SamplingConfig(turn_cap=args.turn_cap, interaction_weight=args.interaction_weight,
                                 overtake_weight=args.overtake_weight),
+        goal_jitter=GoalJitter(args.goal_jitter, args.goal_jitter_m) if args.goal_jitter != 0 else None,
         cache_dir=None if args.no_cache else args.cache_dir, workers=args.workers, progress=not args.no_progress,
     )
 

@@ -46,8 +46,9 @@ def test_round_trip_gives_the_same_outputs(saved):
     path, net = saved
     loaded, info = load_checkpoint(path, "M2d")
     x = torch.rand(1, len(CHANNELS), 128, 128)
-    assert torch.equal(loaded.infer(x).heatmap, net.infer(x).heatmap)
-    assert torch.equal(loaded.infer(x).waypoints, net.infer(x).waypoints)
+    v = torch.full((len(x),), 7.0)
+    assert torch.equal(loaded.infer(x, speed=v).heatmap, net.infer(x, speed=v).heatmap)
+    assert torch.equal(loaded.infer(x, speed=v).waypoints, net.infer(x, speed=v).waypoints)
     assert info.architecture == net.config and info.raster_channels == CHANNELS
     assert info.training.augmentation == METHOD_AUGMENTATION and info.validation.ade_m == 0.5
     assert info.weights_bytes == path.stat().st_size and len(info.weights_sha256) == 64
@@ -135,7 +136,7 @@ def test_wrong_raster_channels(saved):
     scene = load_scene("follow-1003")
     raster = Rasterizer(scene, RasterConfig(history_steps=2)).rasterize(20, EgoState.from_log(scene.ego, 20, 2))
     with pytest.raises(RasterChannelError, match=r"expects raster channels \[agents_t0, agents_t-1, .*route\], got"):
-        planner.waypoints_for_goal(raster, np.array([64.0, 60.0]))
+        planner.waypoints_for_goal(raster, np.array([64.0, 60.0]), 5.0)
 
 
 def test_registry_ids_and_missing_shipped_weights(tmp_path, monkeypatch):

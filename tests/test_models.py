@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -60,8 +62,9 @@ def test_shapes_and_value_ranges(model_id):
     net = network(model_id)
     x = torch.rand(2, CHANNELS, 128, 128)
     kind = model_kind(model_id)
+    speed = torch.tensor([5.0, 0.0])
     if kind is ModelKind.HEATMAP:
-        out = net.infer(x)
+        out = net.infer(x, speed=speed)
         assert out.heatmap.shape == (2, 128, 128)
         assert float(out.heatmap.min()) >= 0.0 and float(out.heatmap.max()) <= 1.0
         assert out.waypoints.shape == (2, NUM_WAYPOINTS, 3)
@@ -79,9 +82,28 @@ def test_shapes_and_value_ranges(model_id):
         assert torch.allclose(out.costs.min(1).values, -out.topk_scores[:, 0])
         assert out.waypoints.shape == (2, NUM_WAYPOINTS, 3) and (out.speeds >= 0).all()
     else:
-        out = net.infer(x)
+        out = net.infer(x, speed)
         assert out.shape == (2, NUM_WAYPOINTS, 3)
         assert torch.isfinite(out).all()
+    if kind is not ModelKind.COST_MAP:  # M0 and the second stage take the speed, and need it
+        with pytest.raises(ModelConfigError, match="takes the ego's speed"):
+            net.infer(x)
+        with pytest.raises(ModelConfigError, match=r"one value per batch row \(2\), got 3"):
+            net.infer(x, speed=torch.tensor([1.0, 2.0, 3.0]))
+
+
+def test_the_speed_reaches_the_second_stage_and_old_configs_do_without():
+    torch.manual_seed(0)
+    net = network("M2d")
+    x = torch.rand(1, CHANNELS, 128, 128)
+    goal = torch.tensor([[60.0, 70.0]])
+    slow, fast = (net.infer(x, goal, torch.tensor([v])).waypoints for v in (2.0, 12.0))
+    assert not torch.allclose(slow, fast)  # the speed changes the plan to the same goal
+    old = build_network(dataclasses.replace(net.config, speed_input=False)).eval()
+    assert old.waypoint_mlp[0].in_features == net.waypoint_mlp[0].in_features - 1
+    assert old.infer(x, goal).waypoints.shape == (1, NUM_WAYPOINTS, 3)  # no speed needed
+    m0 = build_network(dataclasses.replace(network("M0").config, speed_input=False))
+    assert m0.head[0].in_features == net.config.encoder.embedding_dim
 
 
 def test_parameter_counts_scale_with_width():
@@ -100,9 +122,10 @@ def test_unknown_model_lists_valid_ids():
 def test_deterministic_for_a_fixed_seed():
     x = torch.rand(1, CHANNELS, 128, 128)
     a, b, c = network("M2d", 3), network("M2d", 3), network("M2d", 4)
-    assert torch.equal(a.infer(x).heatmap, b.infer(x).heatmap)
-    assert torch.equal(a.infer(x).waypoints, b.infer(x).waypoints)
-    assert not torch.equal(a.infer(x).heatmap, c.infer(x).heatmap)
+    v = torch.zeros(len(x))
+    assert torch.equal(a.infer(x, speed=v).heatmap, b.infer(x, speed=v).heatmap)
+    assert torch.equal(a.infer(x, speed=v).waypoints, b.infer(x, speed=v).waypoints)
+    assert not torch.equal(a.infer(x, speed=v).heatmap, c.infer(x, speed=v).heatmap)
 
 
 def test_pixel_grid_matches_bev_frame():
@@ -202,16 +225,16 @@ def test_waypoints_for_goal_and_rotated_rasters(scene):
     ego = EgoState.from_log(scene.ego, 40, 10)
     raster = rasterizer.rasterize(40, ego)
     goal_px = np.array([60.0, 80.0])
-    plan = planner.plan_for_goal(raster, goal_px)
+    plan = planner.plan_for_goal(raster, goal_px, ego.speed)
     np.testing.assert_allclose(plan.goal_px, goal_px)
     np.testing.assert_allclose(plan.goal_m, raster.frame.pixel_to_ego(goal_px))
-    assert planner.waypoints_for_goal(raster, goal_px).shape == (20, 3)
+    assert planner.waypoints_for_goal(raster, goal_px, ego.speed).shape == (20, 3)
     # the same picture turned: the ego-frame plan of the goal's world point turns back with it
     turned = rasterizer.rasterize(40, ego, rotation_offset_rad=0.4)
     world = raster.frame.pixel_to_world(goal_px)
-    plan_turned = planner.plan_for_goal(turned, turned.frame.world_to_pixel(world))
+    plan_turned = planner.plan_for_goal(turned, turned.frame.world_to_pixel(world), ego.speed)
     np.testing.assert_allclose(plan_turned.goal_m, plan.goal_m, atol=1e-6)
     with pytest.raises(PlannerInputError, match="only the heatmap models"):
-        LearnedPlanner(network("M0"), "M0", channel_names(RasterConfig())).plan_for_goal(raster, goal_px)
+        LearnedPlanner(network("M0"), "M0", channel_names(RasterConfig())).plan_for_goal(raster, goal_px, 5.0)
     with pytest.raises(PlannerInputError, match="row, col"):
-        planner.plan_for_goal(raster, np.array([1.0, np.nan]))
+        planner.plan_for_goal(raster, np.array([1.0, np.nan]), 5.0)

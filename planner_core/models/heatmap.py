@@ -1,7 +1,9 @@
 """M2, the heatmap planner: a ResNet18 encoder and a UNet decoder regress a goal heatmap over
 the BEV (sigmoid, one value in [0, 1] per pixel); a two-layer MLP takes the pooled encoder
 embedding and a goal and regresses the 20 waypoints that reach it. Trained with the logged goal
-(teacher forcing), run with the heatmap's argmax. M2a-M2d share this network; they differ in
+(teacher forcing) or one jittered around it with a re-timed path (planner_core.goal_jitter), run
+with the heatmap's argmax. With `speed_input` the MLP also takes the ego's current speed, so that
+it can reach a goal at a speed the ego can get to from where it is. M2a-M2d share this network; they differ in
 their targets, loss and augmentation (planner_core.targets, planner_core.train).
 
 Frames: goals and waypoints are in *raster metres*, the frame of the raster's axes with the ego
@@ -25,6 +27,7 @@ from planner_core.models.resnet import EncoderConfig, ModelConfigError, ResNet18
 from planner_core.models.unet import UNetDecoder
 
 GOAL_SCALE_M = 20.0  # goals enter the MLP divided by this
+SPEED_SCALE_MPS = 10.0  # so does the ego's speed
 RESIDUAL_SCALE_M = 5.0  # the MLP's xy residuals are multiplied by this
 
 
@@ -56,7 +59,8 @@ class HeatmapPlannerConfig:
     """encoder: the ResNet18's input channels and width; bev: the raster grid; hidden_dim: the
     waypoint MLP's hidden layer; goal_search_box: (row0, col0, row1, col1), half-open, where the
     argmax goal and the top-k goals are searched (the loss region the model was trained on; the
-    whole image for models trained on it); top_k and nms_radius_px: alternative goals."""
+    whole image for models trained on it); top_k and nms_radius_px: alternative goals;
+    speed_input: the MLP takes the ego's speed (False: checkpoints from before it did)."""
 
     encoder: EncoderConfig
     bev: BevConfig
@@ -64,8 +68,11 @@ class HeatmapPlannerConfig:
     hidden_dim: int = 256
     top_k: int = 5
     nms_radius_px: int = 4
+    speed_input: bool = False
 
     def __post_init__(self) -> None:
+        if not isinstance(self.speed_input, bool):
+            raise ModelConfigError(f"speed_input must be true or false, got {self.speed_input!r}")
         if not isinstance(self.encoder, EncoderConfig) or not isinstance(self.bev, BevConfig):
             raise ModelConfigError("heatmap planner config needs an EncoderConfig and a BevConfig")
         r0, c0, r1, c1 = self.goal_search_box
@@ -76,6 +83,16 @@ class HeatmapPlannerConfig:
         for name in ("hidden_dim", "top_k", "nms_radius_px"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ModelConfigError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
+
+
+def speed_column(speed: torch.Tensor | None, batch: int) -> torch.Tensor:
+    """The ego's speed (B,) as a (B, 1) column; a model that takes the speed needs it."""
+    if speed is None:
+        raise ModelConfigError("this model takes the ego's speed: pass speed (B,) in m/s")
+    speed = torch.as_tensor(speed).reshape(-1, 1)
+    if speed.shape[0] != batch:
+        raise ModelConfigError(f"speed must hold one value per batch row ({batch}), got {speed.shape[0]}")
+    return speed
 
 
 def _window_max(x: torch.Tensor, radius: int, dim: int) -> torch.Tensor:
@@ -122,7 +139,8 @@ class HeatmapPlanner(nn.Module):
         self.encoder = ResNet18Encoder(config.encoder)
         self.decoder = UNetDecoder(config.encoder, out_channels=1)
         self.waypoint_mlp = nn.Sequential(
-            nn.Linear(config.encoder.embedding_dim + 2, config.hidden_dim), nn.ReLU(inplace=True),
+            nn.Linear(config.encoder.embedding_dim + 2 + int(config.speed_input), config.hidden_dim),
+            nn.ReLU(inplace=True),
             nn.Linear(config.hidden_dim, NUM_WAYPOINTS * 3),
         )
         fraction = torch.arange(1, NUM_WAYPOINTS + 1, dtype=torch.float32) / NUM_WAYPOINTS
@@ -134,17 +152,23 @@ class HeatmapPlanner(nn.Module):
         heatmap = torch.sigmoid(self.decoder(features))[:, 0]  # (B, H, W)
         return heatmap, pooled_embedding(features)
 
-    def waypoints_for_goal(self, embedding: torch.Tensor, goal_m: torch.Tensor) -> torch.Tensor:
-        """embedding (B, 8w), goal_m (B, 2) raster metres -> waypoints (B, 20, 3)."""
-        out = self.waypoint_mlp(torch.cat([embedding, goal_m / GOAL_SCALE_M], -1)).view(-1, NUM_WAYPOINTS, 3)
+    def waypoints_for_goal(self, embedding: torch.Tensor, goal_m: torch.Tensor,
+                           speed: torch.Tensor | None = None) -> torch.Tensor:
+        """embedding (B, 8w), goal_m (B, 2) raster metres, speed (B,) m/s (where the config
+        takes it) -> waypoints (B, 20, 3)."""
+        inputs = [embedding, goal_m / GOAL_SCALE_M]
+        if self.config.speed_input:
+            inputs.append(speed_column(speed, len(goal_m)).to(goal_m.dtype) / SPEED_SCALE_MPS)
+        out = self.waypoint_mlp(torch.cat(inputs, -1)).view(-1, NUM_WAYPOINTS, 3)
         xy = self.fraction[None, :, None] * goal_m[:, None, :] + RESIDUAL_SCALE_M * out[..., :2]  # (B, 20, 2)
         return torch.cat([xy, out[..., 2:]], -1)
 
-    def forward(self, raster: torch.Tensor, goal_m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Training forward (teacher forcing): raster (B, C, H, W), the logged goal (B, 2) ->
-        heatmap (B, H, W) and waypoints (B, 20, 3)."""
+    def forward(self, raster: torch.Tensor, goal_m: torch.Tensor,
+                speed: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Training forward (teacher forcing): raster (B, C, H, W), the goal (B, 2), the ego's
+        speed (B,) -> heatmap (B, H, W) and waypoints (B, 20, 3)."""
         heatmap, embedding = self.encode(raster)
-        return heatmap, self.waypoints_for_goal(embedding, goal_m)
+        return heatmap, self.waypoints_for_goal(embedding, goal_m, speed)
 
     def search_scores(self, heatmap: torch.Tensor) -> torch.Tensor:
         """heatmap (B, H, W) with -inf outside goal_search_box."""
@@ -154,14 +178,16 @@ class HeatmapPlanner(nn.Module):
         return scores
 
     @torch.no_grad()
-    def infer(self, raster: torch.Tensor, goal_px: torch.Tensor | None = None) -> HeatmapInference:
-        """raster (B, C, H, W) -> the plan of the argmax goal, or of `goal_px` (B, 2) (row, col)
-        when given (the what-if probe: the second stage on a goal the caller chooses)."""
+    def infer(self, raster: torch.Tensor, goal_px: torch.Tensor | None = None,
+              speed: torch.Tensor | None = None) -> HeatmapInference:
+        """raster (B, C, H, W), the ego's speed (B,) -> the plan of the argmax goal, or of
+        `goal_px` (B, 2) (row, col) when given (the what-if probe: the second stage on a goal
+        the caller chooses)."""
         heatmap, embedding = self.encode(raster)
         topk_px, topk_scores = nms_topk(self.search_scores(heatmap), self.config.top_k, self.config.nms_radius_px)
         if goal_px is None:
             goal_px = topk_px[:, 0]
         goal_px = goal_px.to(heatmap.dtype)
         goal_m = self.grid.to_metres(goal_px)
-        return HeatmapInference(heatmap, goal_px, goal_m, self.waypoints_for_goal(embedding, goal_m),
+        return HeatmapInference(heatmap, goal_px, goal_m, self.waypoints_for_goal(embedding, goal_m, speed),
                                 topk_px, topk_scores)

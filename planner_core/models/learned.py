@@ -85,12 +85,13 @@ class LearnedPlanner:
         x = self._input(raster)
         rotation = float(raster.frame.rotation_offset_rad)
         net = self.network
+        speed = torch.tensor([float(obs.ego.speed)])
         with torch.no_grad():
             if isinstance(net, HeatmapPlanner):
-                out = net.infer(x)
+                out = net.infer(x, speed=speed)
                 return self._heatmap_plan(raster, out, start)
             if isinstance(net, CostMapPlanner):
-                out = net.infer(x, torch.tensor([float(obs.ego.speed)]), torch.tensor([rotation]))
+                out = net.infer(x, speed, torch.tensor([rotation]))
                 waypoints = raster_to_ego(out.waypoints[0].numpy(), rotation)
                 goal_px = out.goal_px[0].numpy().astype(np.float64)
                 return PlanOutput(
@@ -102,7 +103,7 @@ class LearnedPlanner:
                     inference_s=time.perf_counter() - start,
                 )
             assert isinstance(net, RegressionPlanner)
-            waypoints = raster_to_ego(net.infer(x)[0].numpy(), rotation)
+            waypoints = raster_to_ego(net.infer(x, speed)[0].numpy(), rotation)
         return PlanOutput(waypoints=waypoints, goal_px=raster.frame.ego_to_pixel(waypoints[-1, :2]),
                           goal_m=waypoints[-1, :2].copy(), inference_s=time.perf_counter() - start)
 
@@ -117,9 +118,10 @@ class LearnedPlanner:
             inference_s=time.perf_counter() - start,
         )
 
-    def plan_for_goal(self, raster: Raster, goal_px: np.ndarray) -> PlanOutput:
+    def plan_for_goal(self, raster: Raster, goal_px: np.ndarray, speed: float) -> PlanOutput:
         """The plan of a heatmap model with its second stage run on `goal_px` (2,) (row, col),
-        a goal the caller picks (the debugger's what-if probe); heatmap and top-k as usual."""
+        a goal the caller picks (the debugger's what-if probe), from the ego's `speed` (m/s);
+        heatmap and top-k as usual."""
         if not self.has_heatmap:
             raise PlannerInputError(f"{self.name} has no goal-conditioned second stage; "
                                     "only the heatmap models M2a-M2d take a goal")
@@ -128,12 +130,14 @@ class LearnedPlanner:
             raise PlannerInputError(f"goal_px must be a finite (row, col) pair, got {goal_px!r}")
         start = time.perf_counter()
         x = self._input(raster)
-        out = self.network.infer(x, torch.from_numpy(goal[None]).float())
+        if not np.isfinite(speed) or speed < 0:
+            raise PlannerInputError(f"speed must be a finite number >= 0 (m/s), got {speed!r}")
+        out = self.network.infer(x, torch.from_numpy(goal[None]).float(), torch.tensor([float(speed)]))
         return self._heatmap_plan(raster, out, start)
 
-    def waypoints_for_goal(self, raster: Raster, goal_px: np.ndarray) -> np.ndarray:
-        """(20, 3) ego-frame waypoints that reach `goal_px` (row, col) (see plan_for_goal)."""
-        return self.plan_for_goal(raster, goal_px).waypoints
+    def waypoints_for_goal(self, raster: Raster, goal_px: np.ndarray, speed: float) -> np.ndarray:
+        """(20, 3) ego-frame waypoints that reach `goal_px` (row, col) from `speed` (see plan_for_goal)."""
+        return self.plan_for_goal(raster, goal_px, speed).waypoints
 
 
 def check_channels_plain(model_id: str, expected: tuple[str, ...], got: tuple[str, ...]) -> None:

@@ -63,15 +63,16 @@ def kind_of_config(config: ModelConfig) -> ModelKind:
 def default_model_config(model_id: str, in_channels: int, bev: BevConfig = BevConfig(),
                          width: int = DEFAULT_WIDTH) -> ModelConfig:
     """The configuration of `model_id` for rasters of `in_channels` channels on grid `bev`. The
-    heatmap models search their goal where their loss was computed (M2d: the centre patch)."""
+    heatmap models search their goal where their loss was computed (M2d: the centre patch); M0
+    and the heatmap models' second stage take the ego's speed (M1's lattice starts from it)."""
     kind = model_kind(model_id)
     encoder = EncoderConfig(in_channels=in_channels, width=width)
     if kind is ModelKind.REGRESSION:
-        return RegressionPlannerConfig(encoder)
+        return RegressionPlannerConfig(encoder, speed_input=True)
     if kind is ModelKind.COST_MAP:
         return CostMapPlannerConfig(encoder, bev)
     box, _ = loss_region_of(target_config(model_id), bev)
-    return HeatmapPlannerConfig(encoder, bev, goal_search_box=tuple(int(v) for v in box))
+    return HeatmapPlannerConfig(encoder, bev, goal_search_box=tuple(int(v) for v in box), speed_input=True)
 
 
 def build_network(config: ModelConfig) -> Network:
