@@ -19,7 +19,7 @@ import urllib.parse
 import warnings
 from pathlib import Path
 
-from planner_core.command_line import EXIT_DATA, EXIT_USAGE
+from planner_core.command_line import EXIT_DATA, EXIT_USAGE, add_driving_flags, goal_selection_of
 
 PROBE_BYTES = 4096  # written and synced in the recordings folder before a replay starts
 # Rerun logs its own lines about failed sinks; heatviz reports a failed write as its one line
@@ -63,6 +63,7 @@ def _add_closed_loop_flags(parser: argparse.ArgumentParser, targets_help: str) -
                         help="other agents replay their logs (default) or follow IDM and react to the ego")
     parser.add_argument("--targets", choices=["M2a", "M2b", "M2c", "M2d", "none"], default="M2d",
                         help=f"{targets_help} (default: M2d)")
+    add_driving_flags(parser)
 
 
 def _add_agent_threshold(parser: argparse.ArgumentParser) -> None:
@@ -375,14 +376,19 @@ def _free_port() -> int:
         return sock.getsockname()[1]
 
 
-def _build_planners(planner_ids: list[str]):
+def _build_planners(planner_ids: list[str], args: argparse.Namespace):
     from planner_core.checkpoint import CheckpointError
+    from planner_core.goal_selection import GoalSelectionError
     from planner_core.models.registry import UnknownPlannerError, build_planner
 
     if len(set(planner_ids)) != len(planner_ids):
         raise CliError(f"--compare names a planner twice: {' '.join(planner_ids)}")
     try:
-        return [build_planner(planner_id) for planner_id in planner_ids]
+        selection = goal_selection_of(args)
+    except GoalSelectionError as exc:
+        raise CliError(str(exc)) from None
+    try:
+        return [build_planner(planner_id, selection) for planner_id in planner_ids]
     except UnknownPlannerError as exc:
         raise CliError(str(exc)) from None
     except CheckpointError as exc:
@@ -403,13 +409,13 @@ def _check_planners_accept(scene, planners) -> None:
             raise CliError(f"{exc}; planners that drive it: {others}") from None
 
 
-def _closed_loop_config(scene, steps: int | None, agents: str):
-    """The simulator settings of --steps and --agents, checked against the scene; prints the
-    scene's notes (e.g. what a real log lacks)."""
-    from planner_core.sim import AgentsMode, SimConfig, SimConfigError, resolve_num_steps
+def _closed_loop_config(scene, steps: int | None, agents: str, ego_model: str = "tracker"):
+    """The simulator settings of --steps, --agents and --ego-model, checked against the scene;
+    prints the scene's notes (e.g. what a real log lacks)."""
+    from planner_core.sim import AgentsMode, EgoModel, SimConfig, SimConfigError, resolve_num_steps
 
     try:
-        sim_config = SimConfig(num_steps=steps, agents=AgentsMode(agents))
+        sim_config = SimConfig(num_steps=steps, agents=AgentsMode(agents), ego_model=EgoModel(ego_model))
         resolve_num_steps(scene, sim_config)
     except SimConfigError as exc:
         raise CliError(str(exc)) from None
@@ -423,11 +429,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from heatviz.rerun_sink import ChannelMode, SinkConfig, verdict_line
     from planner_core.targets import target_config
 
-    planners = _build_planners(args.compare or [args.planner])
+    planners = _build_planners(args.compare or [args.planner], args)
     names = [p.name for p in planners]
     scene = _load_scene(args.scene_id, args.agent_threshold)
     _check_planners_accept(scene, planners)
-    sim_config = _closed_loop_config(scene, args.steps, args.agents)
+    sim_config = _closed_loop_config(scene, args.steps, args.agents, args.ego_model)
 
     if args.viewer == "web" and not _port_free(args.web_port):  # before the replay, not after it
         raise CliError(f"port {args.web_port} on 127.0.0.1 is in use; pass a free one with --web-port (1-65535)")
@@ -536,10 +542,10 @@ def cmd_explore(args: argparse.Namespace) -> int:
     serve = _viser_serve_config(args.host, args.port)  # before the replay, not after it
     if len(set(args.models)) != len(args.models):
         raise CliError(f"--models names a planner twice: {' '.join(args.models)}")
-    planners = _build_planners(args.models)
+    planners = _build_planners(args.models, args)
     scene = _load_scene(args.scene_id, args.agent_threshold)
     _check_planners_accept(scene, planners)
-    sim_config = _closed_loop_config(scene, args.steps, args.agents)
+    sim_config = _closed_loop_config(scene, args.steps, args.agents, args.ego_model)
     targets = None if args.targets == "none" else target_config(args.targets)
     return _serve_viser(scene, planners, serve, sim_config, targets, progress=not args.no_progress)
 

@@ -20,7 +20,8 @@ from heatviz.rerun_sink import RerunSink, SinkConfig
 from planner_core import sim
 from planner_core.metrics import SceneResult
 from planner_core.models.base import Planner
-from planner_core.raster import RasterConfig, Rasterizer
+from planner_core.models.learned import Rasterizers
+from planner_core.raster import RasterConfig
 from planner_core.scene import Scene
 from planner_core.targets import TargetConfig
 from planner_core.threads import inference_threads
@@ -113,7 +114,7 @@ def run_replay(
     num_steps = sim.resolve_num_steps(scene, sim_config)
     heatmap_planners = [p.name for p in planners if getattr(p, "has_heatmap", False)]
     sink = RerunSink(rec, scene, names, sink_config, heatmap_planners) if rec is not None else None
-    rasterizer = Rasterizer(scene, raster_config)
+    rasterizers = Rasterizers(scene, raster_config)  # each checkpoint sees the raster it was trained on
     verdicts: dict[str, SceneResult] = {}
     done = 0
     with inference_threads():
@@ -121,7 +122,7 @@ def run_replay(
             if sink is not None:
                 sink.log_text(planner.name, sim_config.start_step, 0.0,
                               f"replay of {scene.id} with planner {planner.name}: {num_steps} steps")
-            judged = sim.JudgedRun(scene, planner, rasterizer, sim_config, target_config)
+            judged = sim.JudgedRun(scene, planner, rasterizers.for_planner(planner), sim_config, target_config)
             bar = tqdm(judged, total=num_steps, desc=f"{scene.id} · {planner.name}", unit="step",
                        disable=not progress, leave=False)
             last = None

@@ -42,7 +42,8 @@ from planner_core import sim
 from planner_core.metrics import SceneResult
 from planner_core.models.base import Planner
 from planner_core.plan_diagnostics import PlanDiagnostics, diagnose
-from planner_core.raster import RasterConfig, Rasterizer
+from planner_core.models.learned import Rasterizers
+from planner_core.raster import RasterConfig
 from planner_core.scene import Scene
 from planner_core.targets import TargetConfig
 from planner_core.threads import inference_threads
@@ -104,11 +105,11 @@ def record_runs(scene: Scene, planners: Sequence[Planner], sim_config: sim.SimCo
     sim_config = sim_config or sim.SimConfig()
     raster_config = raster_config or RasterConfig()
     num_steps = sim.resolve_num_steps(scene, sim_config)
-    rasterizer = Rasterizer(scene, raster_config)
+    rasterizers = Rasterizers(scene, raster_config)  # each checkpoint sees the raster it was trained on
     runs = []
     with inference_threads():
         for planner in planners:
-            judged = sim.JudgedRun(scene, planner, rasterizer, sim_config, target_config)
+            judged = sim.JudgedRun(scene, planner, rasterizers.for_planner(planner), sim_config, target_config)
             records = tuple(tqdm(judged, total=num_steps, desc=f"{scene.id} · {planner.name}", unit="step",
                                  disable=not progress, leave=False))
             diagnostics = tuple(diagnose(r.plan, r.raster, r.target) for r in records)
@@ -226,7 +227,7 @@ class ExploreApp:
         self.last_probe: GoalProbe | None = None
         self.last_what_if: WhatIfAnswer | None = None
         self._what_if_label = ""
-        self._rasterizer = Rasterizer(self.scene, recording.raster_config)
+        self._rasterizers = Rasterizers(self.scene, recording.raster_config)
         first = recording.runs[0].records[0].ego
         self.origin = np.array([first.x, first.y])
         self._lock = threading.RLock()
@@ -550,7 +551,8 @@ class ExploreApp:
                 return None
             try:
                 with inference_threads():
-                    answer = what_if_plan(self.planner, self.scene, self._rasterizer, self.record, what_if)
+                    rasterizer = self._rasterizers.for_planner(self.planner)
+                    answer = what_if_plan(self.planner, self.scene, rasterizer, self.record, what_if)
             except ProbeError as exc:
                 self.gui.probe.content = f"**cannot ask what if:** {exc}"
                 return None

@@ -34,3 +34,26 @@ def agent_threshold_arg(text: str) -> float:
 
 AGENT_THRESHOLD_HELP = ("Lyft logs: keep an agent where its label probabilities over the known classes sum above this, "
                         "as L5Kit's filter_agents_threshold (default 0.5; -1 keeps every agent)")
+
+
+def add_driving_flags(parser: argparse.ArgumentParser) -> None:
+    """--ego-model and the heatmap models' goal selection (--goal-blur, --goal-reachable,
+    --goal-hysteresis), shared by the commands that drive planners in closed loop."""
+    parser.add_argument("--ego-model", choices=["tracker", "waypoint", "ideal"], default="tracker",
+                        help="how a learned planner's plan moves the ego: the shared tracker (default; pure pursuit "
+                             "and a speed profile within limits), landing on the first waypoint where a kinematic "
+                             "bicycle can (before the tracker), or landing on it whatever it is")
+    parser.add_argument("--goal-blur", type=float, default=0.0, metavar="PX",
+                        help="heatmap models: blur the heatmap by a Gaussian of this sigma before the argmax (default 0)")
+    parser.add_argument("--goal-reachable", action="store_true",
+                        help="heatmap models: only goals the ego can reach in 2 s from its speed")
+    parser.add_argument("--goal-hysteresis", type=float, default=0.0, metavar="F",
+                        help="heatmap models: keep last step's goal while its score is within this fraction of the "
+                             "best (default 0)")
+
+
+def goal_selection_of(args: argparse.Namespace):
+    """The GoalSelection of the parsed --goal-* flags; raises GoalSelectionError (a ValueError)."""
+    from planner_core.goal_selection import GoalSelection
+
+    return GoalSelection(blur_sigma_px=args.goal_blur, reachable=args.goal_reachable, hysteresis=args.goal_hysteresis)

@@ -45,11 +45,13 @@ from tqdm import tqdm
 
 from planner_core import sim
 from planner_core.command_line import (AGENT_THRESHOLD_HELP, EXIT_DATA, EXIT_USAGE, OneLineArgumentParser,
-                                       agent_threshold_arg)
+                                       agent_threshold_arg, add_driving_flags, goal_selection_of)
 from planner_core.eval_figures import FAILURES_PNG, WALL_TIMES_PNG, write_figures
 from planner_core.expert import ExpertError
+from planner_core.goal_selection import ARGMAX, GoalSelection
 from planner_core.interrupts import EXIT_INTERRUPTED, ignore_stop_signals, sigterm_raises_keyboard_interrupt
 from planner_core.metrics import SceneResult
+from planner_core.models.registry import HEATMAP_IDS
 from planner_core.perturb import PerturbConfig, perturb
 from planner_core.scene import Category, LightState, Scene
 from planner_core.sources import LYFT_AGENT_THRESHOLD, check_agent_threshold
@@ -99,6 +101,8 @@ class EvalConfig:
     progress: bool = True
     resume: bool = False  # skip scenes whose results out_dir/jobs holds under the same settings
     agent_threshold: float = LYFT_AGENT_THRESHOLD  # Lyft agents' label filter (sources.check_agent_threshold)
+    ego_model: sim.EgoModel = sim.EgoModel.TRACKER  # how learned planners' plans move the ego
+    goal_selection: GoalSelection = ARGMAX  # the heatmap models' goal rule
 
     def __post_init__(self) -> None:
         from planner_core.models.registry import PLANNERS
@@ -120,6 +124,8 @@ class EvalConfig:
             raise EvalError(f"steps must be a positive number, got {self.num_steps}")
         if not isinstance(self.backend, Backend) or not isinstance(self.agents, sim.AgentsMode):
             raise EvalError("backend must be a Backend and agents an AgentsMode")
+        if not isinstance(self.ego_model, sim.EgoModel) or not isinstance(self.goal_selection, GoalSelection):
+            raise EvalError("ego_model must be an EgoModel and goal_selection a GoalSelection")
         if self.scene_ids is not None and not self.scene_ids:
             raise EvalError("scene_ids, when given, must name at least one scene")
         try:
@@ -141,6 +147,8 @@ class Job:
     agents: sim.AgentsMode
     num_steps: int | None
     agent_threshold: float = LYFT_AGENT_THRESHOLD
+    ego_model: sim.EgoModel = sim.EgoModel.TRACKER
+    goal_selection: GoalSelection = ARGMAX
 
 
 @dataclass(frozen=True)
@@ -224,19 +232,18 @@ def evaluate_job(job: Job) -> list[tuple[Row, dict | None]]:
     from planner_core.sources import load_scene
 
     scene = load_scene(job.scene_id, job.agent_threshold)
-    config = sim.SimConfig(num_steps=job.num_steps, agents=job.agents)
-    rasterizer = None
-    if any(m not in REFERENCE_PLANNERS for m in job.models):
-        from planner_core.raster import Rasterizer
+    config = sim.SimConfig(num_steps=job.num_steps, agents=job.agents, ego_model=job.ego_model)
+    from planner_core.models.learned import Rasterizers
 
-        rasterizer = Rasterizer(scene)
+    needs_raster = any(m not in REFERENCE_PLANNERS for m in job.models)
+    rasterizers = Rasterizers(scene)
     cases: list[tuple[Variant, object]] = [(Variant.NOMINAL, None)]
     if job.ood:
         cases.append((Variant.OOD, perturb(scene, config.start_step, config.history_steps, PerturbConfig(), job.ood_seed)))
     out = []
     unavailable = ";".join(check.value for check in unavailable_checks(scene))
     for model in job.models:
-        planner = build_planner(model)
+        planner = build_planner(model, job.goal_selection)
         for variant, case in cases:
             base = {"scene_id": job.scene_id, "suites": "+".join(job.suites), "category": _category(scene.category),
                     "model": model, "variant": variant.value, "unavailable": unavailable}
@@ -247,11 +254,9 @@ def evaluate_job(job: Job) -> list[tuple[Row, dict | None]]:
                                 steps=0, wall_s=0.0), None))
                 continue
             the_scene = scene if case is None else case.scene
-            the_raster = rasterizer
-            if case is not None and rasterizer is not None:
-                from planner_core.raster import Rasterizer
-
-                the_raster = Rasterizer(the_scene)
+            the_raster = None
+            if needs_raster:  # the perturbed scene is another scene: its own rasterizer
+                the_raster = (rasterizers if case is None else Rasterizers(the_scene)).for_planner(planner)
             try:
                 run = sim.run_scene(the_scene, planner, config, the_raster, None if case is None else case.start)
             except ExpertError as exc:  # e.g. the expert on a log without a lane map: this model fails here
@@ -299,7 +304,7 @@ def jobs_of(config: EvalConfig) -> list[Job]:
     # OOD (Table III) is measured on paper-50 (or on the given scenes)
     return [Job(sid, tuple(suites), config.models,
                 config.ood and (config.scene_ids is not None or "paper-50" in suites), config.ood_seed,
-                config.agents, config.num_steps, config.agent_threshold)
+                config.agents, config.num_steps, config.agent_threshold, config.ego_model, config.goal_selection)
             for sid, suites in membership.items()]
 
 
@@ -410,8 +415,14 @@ def scene_file_stem(scene_id: str) -> str:
 
 
 def _write_config(out_dir: Path, config: EvalConfig) -> None:
-    _write_json(out_dir / "config.json", {f.name: (str(v) if isinstance(v, Path) else v.value if isinstance(v, enum.Enum) else v)
-                                          for f in dataclasses.fields(config) for v in [getattr(config, f.name)]})
+    def plain(v):
+        if isinstance(v, Path):
+            return str(v)
+        if isinstance(v, enum.Enum):
+            return v.value
+        return dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v
+
+    _write_json(out_dir / "config.json", {f.name: plain(getattr(config, f.name)) for f in dataclasses.fields(config)})
 
 
 def write_results(out_dir: Path, config: EvalConfig, items: list[tuple[Row, dict | None]], wall_s: float) -> Path:
@@ -498,6 +509,7 @@ def report(config: EvalConfig, rows: list[Row], wall_s: float) -> str:
                   f"{' or '.join(config.suites)}")
     lines = ["# Closed-loop evaluation", "",
              f"Models: {', '.join(models)}. {scenes}. Agents: {config.agents.value}. "
+             f"Ego: {config.ego_model.value}; heatmap goals: {config.goal_selection.describe()}. "
              f"Total wall time {wall_s:.1f} s with {config.workers} worker(s).", ""]
 
     lines += ["## Table I: collisions and fails", "",
@@ -577,6 +589,11 @@ def job_settings(job: Job, model: str, checkpoints: dict[str, str]) -> dict:
     (a collision-1000 run's results serve a later run over paper-50 and collision-1000)."""
     settings = {f.name: getattr(job, f.name) for f in dataclasses.fields(Job) if f.name not in ("models", "suites")}
     settings["agents"] = job.agents.value
+    settings["ego_model"] = job.ego_model.value  # always: results from before the tracker are not reused
+    if model in HEATMAP_IDS:
+        settings["goal_selection"] = dataclasses.asdict(job.goal_selection)
+    else:
+        del settings["goal_selection"]
     if not job.scene_id.startswith("lyft:"):  # only Lyft logs carry the label probabilities it filters
         del settings["agent_threshold"]
     settings["model"] = model
@@ -686,6 +703,7 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
                         "kept, so an interrupted run finishes and an added model or suite runs only what is new")
     p.add_argument("--agent-threshold", type=agent_threshold_arg, default=LYFT_AGENT_THRESHOLD, metavar="P",
                    help=AGENT_THRESHOLD_HELP)
+    add_driving_flags(p)
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -705,7 +723,8 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
                       scene_ids=scene_ids_of(args), workers=args.workers,
                       ood=not args.no_ood, ood_seed=args.ood_seed, agents=sim.AgentsMode(args.agents),
                       num_steps=args.steps, backend=Backend(args.backend), progress=not args.no_progress,
-                      resume=args.resume, agent_threshold=args.agent_threshold)
+                      resume=args.resume, agent_threshold=args.agent_threshold,
+                      ego_model=sim.EgoModel(args.ego_model), goal_selection=goal_selection_of(args))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

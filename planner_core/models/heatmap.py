@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from planner_core.bev import BevConfig
+from planner_core.goal_selection import ARGMAX, GoalSelection, gaussian_blur, keep_previous, reachable_mask
 from planner_core.models.base import NUM_WAYPOINTS
 from planner_core.models.resnet import EncoderConfig, ModelConfigError, ResNet18Encoder, pooled_embedding
 from planner_core.models.unet import UNetDecoder
@@ -177,16 +178,43 @@ class HeatmapPlanner(nn.Module):
         scores[:, r0:r1, c0:c1] = heatmap[:, r0:r1, c0:c1]
         return scores
 
+    def selection_scores(self, heatmap: torch.Tensor, speed: torch.Tensor | None,
+                         selection: GoalSelection) -> torch.Tensor:
+        """The scores the goal is chosen from: the heatmap (blurred where `selection` says so)
+        inside goal_search_box, and inside the reach band of each row's speed where it says
+        so; -inf elsewhere. A reach band that leaves nothing in the box is ignored."""
+        scores = self.search_scores(gaussian_blur(heatmap, selection.blur_sigma_px))
+        if selection.reachable:
+            if speed is None:
+                raise ModelConfigError("a reachability mask needs the ego's speed: pass speed (B,) in m/s")
+            mask = reachable_mask(self.pixel_distance_m, torch.as_tensor(speed).reshape(-1), selection.reach_margin_m)
+            masked = scores.masked_fill(~mask, -torch.inf)
+            empty = ~torch.isfinite(masked.flatten(1)).any(1)
+            scores = torch.where(empty[:, None, None], scores, masked)
+        return scores
+
+    @property
+    def pixel_distance_m(self) -> torch.Tensor:
+        """(H, W) distance of each pixel centre from the ego, metres."""
+        h, w = self.config.bev.shape
+        rows, cols = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32),
+                                    indexing="ij")
+        xy = self.grid.to_metres(torch.stack([rows, cols], -1))
+        return torch.hypot(xy[..., 0], xy[..., 1])
+
     @torch.no_grad()
     def infer(self, raster: torch.Tensor, goal_px: torch.Tensor | None = None,
-              speed: torch.Tensor | None = None) -> HeatmapInference:
-        """raster (B, C, H, W), the ego's speed (B,) -> the plan of the argmax goal, or of
-        `goal_px` (B, 2) (row, col) when given (the what-if probe: the second stage on a goal
-        the caller chooses)."""
+              speed: torch.Tensor | None = None, selection: GoalSelection = ARGMAX,
+              previous_goal_px: torch.Tensor | None = None) -> HeatmapInference:
+        """raster (B, C, H, W), the ego's speed (B,) -> the plan of the goal `selection` picks
+        (the argmax by default; `previous_goal_px` (B, 2), NaN where none, is last step's goal
+        in this raster's pixels, for hysteresis), or of `goal_px` (B, 2) (row, col) when given
+        (the what-if probe: the second stage on a goal the caller chooses)."""
         heatmap, embedding = self.encode(raster)
-        topk_px, topk_scores = nms_topk(self.search_scores(heatmap), self.config.top_k, self.config.nms_radius_px)
+        scores = self.selection_scores(heatmap, speed, selection)
+        topk_px, topk_scores = nms_topk(scores, self.config.top_k, self.config.nms_radius_px)
         if goal_px is None:
-            goal_px = topk_px[:, 0]
+            goal_px = keep_previous(scores, topk_px[:, 0], previous_goal_px, selection.hysteresis)
         goal_px = goal_px.to(heatmap.dtype)
         goal_m = self.grid.to_metres(goal_px)
         return HeatmapInference(heatmap, goal_px, goal_m, self.waypoints_for_goal(embedding, goal_m, speed),

@@ -17,12 +17,13 @@ import numpy as np
 import torch
 
 from planner_core.checkpoint import CheckpointInfo, check_channels, load_checkpoint
+from planner_core.goal_selection import ARGMAX, GoalSelection
 from planner_core.models.base import Observation, PlanOutput
 from planner_core.models.costmap import CostMapPlanner
 from planner_core.models.heatmap import HeatmapPlanner
 from planner_core.models.regression import RegressionPlanner
 from planner_core.models.zoo import Network
-from planner_core.raster import Raster
+from planner_core.raster import Raster, RasterConfig, Rasterizer
 from planner_core.scene import Scene
 
 
@@ -51,23 +52,31 @@ class LearnedPlanner:
     """A trained network as a Planner. `channels` are the raster channels it was trained on."""
 
     def __init__(self, network: Network, model_id: str, channels: tuple[str, ...],
-                 info: CheckpointInfo | None = None) -> None:
+                 info: CheckpointInfo | None = None, goal_selection: GoalSelection = ARGMAX) -> None:
         self.network = network.eval().to(memory_format=torch.channels_last)  # the input's layout
         self.name = model_id
         self.channels = tuple(channels)
         self.info = info
+        if not isinstance(goal_selection, GoalSelection):
+            raise PlannerInputError(f"goal_selection must be a GoalSelection, got {goal_selection!r}")
+        if not goal_selection.is_argmax and not isinstance(network, HeatmapPlanner):
+            raise PlannerInputError(f"{model_id} has no heatmap: goal selection options ({goal_selection.describe()}) "
+                                    "apply to the heatmap models M2a-M2d only")
+        self.goal_selection = goal_selection
+        self._previous_goal_world: np.ndarray | None = None  # for hysteresis
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, model_id: str | None = None) -> "LearnedPlanner":
+    def from_checkpoint(cls, path: str | Path, model_id: str | None = None,
+                        goal_selection: GoalSelection = ARGMAX) -> "LearnedPlanner":
         network, info = load_checkpoint(path, model_id)
-        return cls(network, info.model_id, info.raster_channels, info)
+        return cls(network, info.model_id, info.raster_channels, info, goal_selection)
 
     @property
     def has_heatmap(self) -> bool:
         return isinstance(self.network, HeatmapPlanner)
 
     def reset(self, scene: Scene) -> None:
-        pass  # the networks keep no state between steps
+        self._previous_goal_world = None  # the networks keep no state; hysteresis keeps last step's goal
 
     def _input(self, raster) -> torch.Tensor:
         if not isinstance(raster, Raster):
@@ -88,8 +97,14 @@ class LearnedPlanner:
         speed = torch.tensor([float(obs.ego.speed)])
         with torch.no_grad():
             if isinstance(net, HeatmapPlanner):
-                out = net.infer(x, speed=speed)
-                return self._heatmap_plan(raster, out, start)
+                previous = None
+                if self._previous_goal_world is not None:
+                    previous = torch.tensor(np.array(raster.frame.world_to_pixel(self._previous_goal_world))[None]).float()
+                out = net.infer(x, speed=speed, selection=self.goal_selection, previous_goal_px=previous)
+                plan = self._heatmap_plan(raster, out, start)
+                if self.goal_selection.hysteresis > 0.0:
+                    self._previous_goal_world = np.asarray(raster.frame.pixel_to_world(plan.goal_px), np.float64)
+                return plan
             if isinstance(net, CostMapPlanner):
                 out = net.infer(x, speed, torch.tensor([rotation]))
                 waypoints = raster_to_ego(out.waypoints[0].numpy(), rotation)
@@ -138,6 +153,26 @@ class LearnedPlanner:
     def waypoints_for_goal(self, raster: Raster, goal_px: np.ndarray, speed: float) -> np.ndarray:
         """(20, 3) ego-frame waypoints that reach `goal_px` (row, col) from `speed` (see plan_for_goal)."""
         return self.plan_for_goal(raster, goal_px, speed).waypoints
+
+
+def raster_config_for(planner: object, default: RasterConfig) -> RasterConfig:
+    """The raster a planner sees: a checkpoint's own (the one it was trained on), else `default`."""
+    info = getattr(planner, "info", None)
+    return info.raster_config if isinstance(info, CheckpointInfo) else default
+
+
+class Rasterizers:
+    """One Rasterizer per raster configuration the planners of one scene need, built on first use."""
+
+    def __init__(self, scene: Scene, default: RasterConfig = RasterConfig()) -> None:
+        self.scene, self.default = scene, default
+        self._by_config: dict[RasterConfig, Rasterizer] = {}
+
+    def for_planner(self, planner: object) -> Rasterizer:
+        config = raster_config_for(planner, self.default)
+        if config not in self._by_config:
+            self._by_config[config] = Rasterizer(self.scene, config)
+        return self._by_config[config]
 
 
 def check_channels_plain(model_id: str, expected: tuple[str, ...], got: tuple[str, ...]) -> None:

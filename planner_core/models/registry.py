@@ -34,9 +34,10 @@ def shipped_weights(model_id: str) -> Path:
     return WEIGHTS_DIR / f"{model_id}.safetensors"
 
 
-def _learned(model_id: str) -> Planner:
+def _learned(model_id: str, goal_selection=None) -> Planner:
     """The shipped checkpoint of `model_id`; a missing one is a CheckpointError naming the file
-    and the command that trains it."""
+    and the command that trains it. `goal_selection` (goal_selection.GoalSelection) replaces the
+    argmax of the heatmap models."""
     from planner_core.checkpoint import CheckpointError
     from planner_core.models.learned import LearnedPlanner
     from planner_core.raster import RasterConfig, channel_names
@@ -44,12 +45,16 @@ def _learned(model_id: str) -> Planner:
     path = shipped_weights(model_id)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path}: not found; train it with `heatviz train {model_id}`")
-    planner = LearnedPlanner.from_checkpoint(path, model_id)
-    rendered = channel_names(RasterConfig())  # what replays and evaluations render
-    if planner.info.raster_channels != rendered or planner.info.raster_config != RasterConfig():
+    from planner_core.goal_selection import ARGMAX
+
+    planner = LearnedPlanner.from_checkpoint(path, model_id, goal_selection or ARGMAX)
+    # each checkpoint is shown the raster it was trained on (learned.raster_config_for), but on
+    # the grid and with the channels that replays display and compare side by side
+    rendered = channel_names(RasterConfig())
+    if planner.info.raster_channels != rendered or planner.info.raster_config.bev != RasterConfig().bev:
         raise CheckpointError(
             f"checkpoint {path}: trained on {len(planner.info.raster_channels)} raster channels "
-            f"[{', '.join(planner.info.raster_channels)}] of another raster configuration than the "
+            f"[{', '.join(planner.info.raster_channels)}] on another grid or with other channels than the "
             f"{len(rendered)} channels heatviz renders; retrain it with `heatviz train {model_id}`")
     return planner
 
@@ -59,11 +64,18 @@ PLANNERS: dict[str, Callable[[], Planner]] = {
 }
 
 
-def build_planner(planner_id: str) -> Planner:
+HEATMAP_IDS = ("M2a", "M2b", "M2c", "M2d")
+
+
+def build_planner(planner_id: str, goal_selection=None) -> Planner:
+    """The planner `planner_id` names. `goal_selection` (goal_selection.GoalSelection, None for
+    the argmax) applies to the heatmap models and is ignored by the others."""
     try:
         factory = PLANNERS[planner_id]
     except (KeyError, TypeError):
         raise UnknownPlannerError(
             f"unknown planner {planner_id!r}; valid planners: {', '.join(PLANNERS)}"
         ) from None
+    if goal_selection is not None and planner_id in HEATMAP_IDS:
+        return factory(goal_selection=goal_selection)
     return factory()

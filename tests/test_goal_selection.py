@@ -1,0 +1,123 @@
+"""The heatmap models' goal selection: the argmax (default) and its blur, reachability and
+hysteresis options."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from planner_core.goal_selection import (
+    ARGMAX,
+    GoalSelection,
+    GoalSelectionError,
+    gaussian_blur,
+    keep_previous,
+    reach_band_m,
+)
+from planner_core.models.learned import LearnedPlanner, PlannerInputError
+from planner_core.models.zoo import build_network, default_model_config
+from planner_core.raster import RasterConfig, channel_names
+
+CHANNELS = channel_names(RasterConfig())
+
+
+def _net(model_id: str = "M2d"):
+    torch.manual_seed(0)
+    return build_network(default_model_config(model_id, len(CHANNELS), width=8)).eval()
+
+
+def test_the_default_is_the_papers_argmax():
+    assert ARGMAX.is_argmax and ARGMAX.describe() == "argmax"
+    assert GoalSelection(blur_sigma_px=2.0, hysteresis=0.1).describe() == "argmax after blur 2 px, hysteresis 0.1"
+
+
+def test_blur_keeps_a_flat_map_and_prefers_a_broad_hill_to_a_lone_spike():
+    flat = torch.full((1, 32, 32), 0.4)
+    assert torch.allclose(gaussian_blur(flat, 2.0), flat)
+    assert torch.equal(gaussian_blur(flat, 0.0), flat)
+    heat = torch.zeros(1, 32, 32)
+    heat[0, 5, 5] = 0.9  # a lone spike
+    rows, cols = torch.meshgrid(torch.arange(32.0), torch.arange(32.0), indexing="ij")
+    heat[0] += 0.7 * torch.exp(-((rows - 20) ** 2 + (cols - 22) ** 2) / (2 * 3.0**2))  # a broad hill
+    assert divmod(int(heat.flatten().argmax()), 32) == (5, 5)
+    assert divmod(int(gaussian_blur(heat, 2.0).flatten().argmax()), 32) == (20, 22)
+
+
+@pytest.mark.parametrize("speed, near, far", [
+    (15.0, 30.0 - 12.0 - 3.0, 30.0 + 4.0 + 3.0),  # brakes 6 m/s2 for 2 s, or accelerates 2 m/s2; 3 m margin
+    (10.0, 100.0 / 12.0 - 3.0, 20.0 + 4.0 + 3.0),  # stops within 2 s: v^2 / 2b
+    (3.0, 0.0, 6.0 + 4.0 + 3.0),  # stops within 0.5 s: 0.75 m, less the margin
+    (0.0, 0.0, 7.0),
+])
+def test_the_reach_band_by_hand(speed, near, far):
+    assert reach_band_m(speed, 3.0) == pytest.approx((near, far))
+
+
+def test_reachable_goals_lie_in_the_band_and_an_empty_band_is_ignored():
+    net = _net()
+    heat = torch.rand(2, 128, 128)
+    dist = net.pixel_distance_m
+    scores = net.selection_scores(heat, torch.tensor([10.0, 0.0]), GoalSelection(reachable=True))
+    plain = net.selection_scores(heat, None, ARGMAX)
+    inside = torch.isfinite(scores)
+    assert inside.any(dim=(1, 2)).all()
+    assert (dist[inside[0]] >= 100.0 / 12.0 - 3.0 - 1e-5).all() and (dist[inside[0]] <= 27.0 + 1e-5).all()
+    assert (dist[inside[1]] <= 7.0 + 1e-5).all()
+    assert torch.equal(scores[inside], plain[inside])
+    # a band far beyond the search box leaves nothing there: the plain scores stand
+    far = net.selection_scores(heat, torch.tensor([60.0, 60.0]), GoalSelection(reachable=True))
+    assert torch.equal(far, plain)
+    with pytest.raises(Exception, match="needs the ego's speed"):
+        net.selection_scores(heat, None, GoalSelection(reachable=True))
+
+
+def test_hysteresis_keeps_last_goal_while_it_is_nearly_as_good():
+    scores = torch.zeros(3, 8, 8)
+    scores[:, 2, 2] = 1.0  # the best
+    scores[0, 5, 5] = 0.95  # last goal, 5% short: kept at 0.1
+    scores[1, 5, 5] = 0.8  # 20% short: not kept
+    best = torch.tensor([[2, 2]] * 3)
+    previous = torch.tensor([[5.0, 5.0], [5.0, 5.0], [np.nan, np.nan]])
+    out = keep_previous(scores, best, previous, 0.1)
+    assert out.tolist() == [[5, 5], [2, 2], [2, 2]]
+    assert torch.equal(keep_previous(scores, best, previous, 0.0), best)
+
+
+def test_a_planner_with_hysteresis_carries_its_goal_in_the_world_and_forgets_it_on_reset():
+    from planner_core.models.base import Observation
+    from planner_core.raster import Rasterizer
+    from planner_core.scene import EgoState
+    from planner_core.sources import load_scene
+
+    scene = load_scene("follow-1003")
+    planner = LearnedPlanner(_net(), "M2d", CHANNELS, goal_selection=GoalSelection(hysteresis=0.5))
+    rasterizer = Rasterizer(scene)
+    planner.reset(scene)
+    goals = []
+    for t in (20, 21):
+        ego = EgoState.from_log(scene.ego, t, 10)
+        plan = planner.plan(Observation(scene, t, ego, rasterizer.rasterize(t, ego)))
+        goals.append(rasterizer.rasterize(t, ego).frame.pixel_to_world(plan.goal_px))
+    assert planner._previous_goal_world is not None
+    planner.reset(scene)
+    assert planner._previous_goal_world is None
+    assert np.hypot(*(goals[1] - goals[0])) < 1.0  # held within a pixel's rounding in the world
+
+
+def test_options_are_refused_where_there_is_no_heatmap_and_bad_values_are_named():
+    with pytest.raises(PlannerInputError, match="heatmap models M2a-M2d only"):
+        LearnedPlanner(_net("M0"), "M0", CHANNELS, goal_selection=GoalSelection(blur_sigma_px=2.0))
+    for kwargs, word in (({"blur_sigma_px": -1.0}, "blur"), ({"hysteresis": 1.0}, "hysteresis"),
+                         ({"reach_margin_m": float("nan")}, "margin")):
+        with pytest.raises(GoalSelectionError, match=word):
+            GoalSelection(**kwargs)
+
+
+def test_the_command_line_names_a_bad_goal_option_in_one_line():
+    out = subprocess.run([sys.executable, "-m", "planner_core.evaluate", "--models", "M2d", "--scenes", "follow-0000",
+                          "--goal-hysteresis", "1.5", "--out", "/nonexistent/never-written"],
+                         capture_output=True, text=True)
+    assert out.returncode == 2
+    assert out.stderr.strip().splitlines() == ["heatviz eval: error: goal hysteresis must be in [0, 1), got 1.5"]
