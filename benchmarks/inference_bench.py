@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from planner_core.models.base import Observation
-from planner_core.models.registry import LEARNED_IDS, build_planner, shipped_weights
+from planner_core.models.registry import TRAINED_IDS, build_planner, shipped_weights
 from planner_core.raster import Rasterizer
 from planner_core.scene import EgoState, Scene
 from planner_core.threads import inference_threads
@@ -24,7 +24,7 @@ from planner_core.threads import inference_threads
 
 def shipped_models() -> tuple[str, ...]:
     """The learned models that have a checkpoint in planner_core/weights/ now, in registry order."""
-    return tuple(m for m in LEARNED_IDS if shipped_weights(m).is_file())
+    return tuple(m for m in TRAINED_IDS if shipped_weights(m).is_file())
 
 
 def _time_plans(planner, observations: list[Observation], repeats: int) -> np.ndarray:

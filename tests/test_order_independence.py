@@ -104,13 +104,14 @@ def _long_road_scene():
 
 def _recorded_run(scene, planners, config):
     """Each planner's (t, pose, raster, plan waypoints) per step and its verdict, as a replay
-    drives them: one rasterizer for the scene, the planners one after another."""
-    from heatviz.replay import Rasterizer
+    drives them: one rasterizer per raster configuration for the scene, the planners one after
+    another."""
+    from heatviz.replay import Rasterizers
 
-    rasterizer = Rasterizer(scene)
+    rasterizers = Rasterizers(scene)
     out = {}
     for planner in planners:
-        judged = sim.JudgedRun(scene, planner, rasterizer, config)
+        judged = sim.JudgedRun(scene, planner, rasterizers.for_planner(planner), config)
         steps = [(r.t, r.ego.pose, r.raster.data.copy(), r.plan.waypoints.copy()) for r in judged]
         out[planner.name] = (steps, E.result_json(judged.result))
     return out
@@ -118,7 +119,7 @@ def _recorded_run(scene, planners, config):
 
 @pytest.mark.parametrize("scene_id, ego_model, before", [
     ("long-road", sim.EgoModel.IDEAL, "racer"),  # the racer takes the ego far from anything cached
-    ("lanechange-0002", sim.EgoModel.WAYPOINT, "M1"),  # as replays drive
+    ("lanechange-0002", sim.EgoModel.TRACKER, "M1"),  # as replays drive
 ])
 def test_a_replay_gives_a_planner_the_same_run_beside_others_as_alone(scene_id, ego_model, before):
     scene = _long_road_scene() if scene_id == "long-road" else load_scene(scene_id)

@@ -10,7 +10,12 @@ from pathlib import Path
 from planner_core.models.base import Planner
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
-LEARNED_IDS = ("M0", "M1", "M2a", "M2b", "M2c", "M2d")
+TRAINED_IDS = ("M0", "M1", "M2a", "M2b", "M2c", "M2d")  # what `heatviz train` makes
+# Earlier checkpoints kept for before/after comparisons (planner id -> the model they hold):
+# M2d-prev is the M2d of before issue 17 (no speed input, logged goals only, the old targets,
+# training mix and route), which drove by landing on its first waypoint.
+ARCHIVED_IDS = {"M2d-prev": "M2d"}
+LEARNED_IDS = TRAINED_IDS + tuple(ARCHIVED_IDS)
 
 
 class UnknownPlannerError(ValueError):
@@ -42,12 +47,15 @@ def _learned(model_id: str, goal_selection=None) -> Planner:
     from planner_core.models.learned import LearnedPlanner
     from planner_core.raster import RasterConfig, channel_names
 
-    path = shipped_weights(model_id)
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint {path}: not found; train it with `heatviz train {model_id}`")
     from planner_core.goal_selection import ARGMAX
 
-    planner = LearnedPlanner.from_checkpoint(path, model_id, goal_selection or ARGMAX)
+    path = shipped_weights(model_id)
+    if not path.is_file():
+        how = f"train it with `heatviz train {model_id}`" if model_id in TRAINED_IDS else \
+            "it is an archived checkpoint: restore it from the repository (git checkout -- planner_core/weights)"
+        raise CheckpointError(f"checkpoint {path}: not found; {how}")
+    planner = LearnedPlanner.from_checkpoint(path, ARCHIVED_IDS.get(model_id, model_id), goal_selection or ARGMAX)
+    planner.name = model_id
     # each checkpoint is shown the raster it was trained on (learned.raster_config_for), but on
     # the grid and with the channels that replays display and compare side by side
     rendered = channel_names(RasterConfig())
@@ -64,7 +72,7 @@ PLANNERS: dict[str, Callable[[], Planner]] = {
 }
 
 
-HEATMAP_IDS = ("M2a", "M2b", "M2c", "M2d")
+HEATMAP_IDS = ("M2a", "M2b", "M2c", "M2d", "M2d-prev")
 
 
 def build_planner(planner_id: str, goal_selection=None) -> Planner:
