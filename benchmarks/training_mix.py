@@ -2,8 +2,8 @@
 sampler's mix of draws on the default recipe's training scenes, before and after issue 17.
 
 For every sample the recipe would render (scenes S..S+N-1, families cycling; one sample every K
-steps) it takes the turn class, the interaction and overtake flags and the ego's speed from the
-logged scene, exactly as planner_core.samples.render_scene does, without rendering a raster,
+steps) it takes the turn class, the interaction, overtake and red-light flags and the ego's
+speed from the logged scene, exactly as planner_core.samples.render_scene does, without rendering a raster,
 and prints the mix (planner_core.sampling.format_mix) under
 - uniform draws (every sample once an epoch: M2a-M2c),
 - the rule before issue 17 (turn classes equalised, EQUALISED_SAMPLING),
@@ -19,7 +19,7 @@ import argparse
 
 import numpy as np
 
-from planner_core.hard_cases import is_interaction, is_overtake
+from planner_core.hard_cases import is_interaction, is_overtake, is_red_light
 from planner_core.sampling import (EQUALISED_SAMPLING, HARD_CASE_SAMPLING, SampleMix, SamplingConfig, draw_weights,
                                    format_mix, sample_mix)
 from planner_core.samples import SampleSpec, SceneRef, scene_refs, turn_class
@@ -29,22 +29,23 @@ from planner_core.train import TrainConfig
 
 
 def frames_of(ref: SceneRef, spec: SampleSpec) -> dict[str, np.ndarray]:
-    """The sampled steps of one scene: family, turn, interaction, overtake, speed (each (n,))."""
+    """The sampled steps of one scene: family, turn, interaction, overtake, red_light, speed (each (n,))."""
     scene = load_scene(ref.id)
     steps = [int(t) for t in spec.steps(scene.num_steps)]
     return {"family": np.full(len(steps), list(Family).index(ref.family)),
             "turn": np.array([turn_class(scene, t) for t in steps], np.int64),
             "interaction": np.array([is_interaction(scene, t) for t in steps], bool),
             "overtake": np.array([is_overtake(scene, t) for t in steps], bool),
+            "red_light": np.array([is_red_light(scene, t) for t in steps], bool),
             "speed": scene.ego.speed[steps]}
 
 
 def report(name: str, frames: dict[str, np.ndarray], sampling: SamplingConfig | None) -> SampleMix:
     n = len(frames["turn"])
     weights = np.ones(n) if sampling is None else draw_weights(frames["turn"], frames["interaction"],
-                                                               frames["overtake"], sampling)
-    mix = sample_mix(frames["family"], frames["turn"], frames["interaction"], frames["overtake"], frames["speed"],
-                     weights)
+                                                               frames["overtake"], frames["red_light"], sampling)
+    mix = sample_mix(frames["family"], frames["turn"], frames["interaction"], frames["overtake"],
+                     frames["red_light"], frames["speed"], weights)
     nudge_ahead = (frames["family"] == list(Family).index(Family.NUDGE)) & frames["interaction"]
     print(format_mix(mix, name))
     print(f"  nudge frames with the parked car ahead: {nudge_ahead.sum()} samples, "
@@ -67,7 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     report("uniform (every sample once an epoch)", frames, None)
     report("before: turn classes equalised", frames, EQUALISED_SAMPLING)
     report(f"after: turns capped at {HARD_CASE_SAMPLING.turn_cap:g}x, interaction x"
-           f"{HARD_CASE_SAMPLING.interaction_weight:g}, overtake x{HARD_CASE_SAMPLING.overtake_weight:g}",
+           f"{HARD_CASE_SAMPLING.interaction_weight:g}, overtake x{HARD_CASE_SAMPLING.overtake_weight:g}, "
+           f"red light x{HARD_CASE_SAMPLING.red_light_weight:g}",
            frames, HARD_CASE_SAMPLING)
     return 0
 

@@ -42,6 +42,10 @@ FORMAT = "heatviz-checkpoint/1"
 WEIGHTS_SUFFIX = ".safetensors"
 SIDECAR_SUFFIX = ".json"
 MAX_SIDECAR_BYTES = 1 << 20  # a sidecar is a few kB; anything far larger is not one (and is not parsed)
+# dataclass field metadata: the value a field takes when a sidecar leaves it out, where that is not
+# its default (e.g. SamplingConfig.red_light_weight: 3.0 for new runs, 1.0 for the checkpoints
+# trained before the red-light flag, which did not up-weight those frames)
+JSON_ABSENT = "json_absent"
 
 
 class CheckpointError(ValueError):
@@ -184,6 +188,9 @@ def from_json_value(hint, value, where: str):
             raise _SchemaError(f"{where}: missing key {missing[0]!r}")
         kwargs = {name: from_json_value(hints[name], value[name], f"{where}.{name}") for name in fields
                   if name in value}
+        # a field whose default is for new runs can say what its absence in an older sidecar means
+        kwargs.update({name: f.metadata[JSON_ABSENT] for name, f in fields.items()
+                       if name not in value and JSON_ABSENT in f.metadata})
         try:
             return hint(**kwargs)
         except (ValueError, TypeError) as e:

@@ -1,8 +1,10 @@
-"""Hard cases of a scene at step t: interaction frames and overtakes (issue 17, the training mix).
+"""Hard cases of a scene at step t: interaction frames, overtakes and red lights (issue 17, the
+training mix).
 
-Both are pure functions of the scene's logged arrays at step t (the ego's logged track and the
-agents' tracks; no map, no raster, no augmentation), so a training sample carries the flags of
-the logged situation it was rendered from, whatever pose perturbation it got.
+All are pure functions of the logged scene at step t (the ego's logged track, the agents'
+tracks, and for red lights the map's stop lines and the logged light states; no raster, no
+augmentation), so a training sample carries the flags of the logged situation it was rendered
+from, whatever pose perturbation it got.
 
 - The ego's path: its logged positions over the 2 s horizon (t .. t+20), then straight on along
   its last logged heading; the part of it from the ego's front bumper to PATH_AHEAD_M beyond.
@@ -20,8 +22,16 @@ the logged situation it was rendered from, whatever pose perturbation it got.
   drive gets past slower traffic within 2 s. In the slowlead family the expert leaves its lane
   within the first second, before the first sampled step, so at sampled steps the leader is
   beside the path, not in it: the frames that show the overtake are those of the pass.
+- A red-light stop: a signalised stop line (scene.map.stop_lines, light_id not None) whose light
+  is red or yellow at t and that the ego's path crosses in its lane's direction (the path's
+  segment that crosses it within 90 degrees of the lane's heading near the line, the direction
+  test of planner_core.metrics.red_light_violations). A stop line the front bumper has passed is
+  behind the path, so the frames are those of the approach, including those standing at the line
+  (the path runs on straight past a logged stop). Why: M2d runs red lights in closed loop, and
+  the frames approaching a red or yellow light are the ones that teach the braking. An unknown
+  light state (LightState.UNKNOWN) is not one to brake for.
 A frame is an interaction frame when it has an interaction agent, an overtake frame when it has
-an overtaken agent.
+an overtaken agent, a red-light frame when it has a red-light stop.
 """
 
 from __future__ import annotations
@@ -29,8 +39,9 @@ from __future__ import annotations
 import numpy as np
 
 from planner_core.geometry import interpolate_polyline, world_to_local, wrap_angle
+from planner_core.metrics import heading_near, segments_cross
 from planner_core.models.base import NUM_WAYPOINTS
-from planner_core.scene import Scene
+from planner_core.scene import LightState, Scene
 
 PATH_AHEAD_M = 30.0
 PATH_SPACING_M = 0.5  # path points this far apart: a box (>= 0.5 m long) cannot slip between two
@@ -39,6 +50,7 @@ SLOW_SPEED_MPS = 2.0
 SLOW_SPEED_FRACTION = 0.5
 MOVING_SPEED_MPS = 0.5  # an overtaken agent moves; passing a standing one is a nudge (interaction)
 SAME_DIRECTION_RAD = np.pi / 4
+STOP_LIGHT_STATES = (LightState.RED, LightState.YELLOW)  # the lights a red-light frame brakes for
 PASS_LATERAL_M = 5.25  # one and a half lanes of 3.5 m: traffic in the same or the next lane
 
 
@@ -108,9 +120,36 @@ def overtaken_agents(scene: Scene, t: int) -> np.ndarray:
     return passed
 
 
+def red_light_stops(scene: Scene, t: int) -> np.ndarray:
+    """(S,) bool, one per scene.map.stop_lines: signalised, its light red or yellow at t, and
+    crossed by the ego's path in its lane's direction (see the module docstring)."""
+    stops = scene.map.stop_lines
+    out = np.zeros(len(stops), bool)
+    lit = [i for i, stop in enumerate(stops) if stop.light_id is not None
+           and int(scene.light_states[t, stop.light_id]) in STOP_LIGHT_STATES]
+    if not lit:
+        return out
+    path = ego_path(scene, t)
+    p0, p1 = path[:-1], path[1:]
+    lanes = scene.map.lanes_by_id
+    for i in lit:
+        stop = stops[i]
+        crossing = np.flatnonzero(segments_cross(p0, p1, stop.points[0], stop.points[1]))
+        if not len(crossing):
+            continue
+        _, lane_heading = heading_near(lanes[stop.lane_id].centreline, stop.points.mean(0))
+        d = p1[crossing] - p0[crossing]
+        out[i] = bool((np.cos(np.arctan2(d[:, 1], d[:, 0]) - lane_heading) > 0.0).any())
+    return out
+
+
 def is_interaction(scene: Scene, t: int) -> bool:
     return bool(interaction_agents(scene, t).any())
 
 
 def is_overtake(scene: Scene, t: int) -> bool:
     return bool(overtaken_agents(scene, t).any())
+
+
+def is_red_light(scene: Scene, t: int) -> bool:
+    return bool(red_light_stops(scene, t).any())

@@ -243,7 +243,7 @@ def distance_outside_polygons(points: np.ndarray, polygons: tuple[np.ndarray, ..
     return np.where(inside, 0.0, dist)
 
 
-def _segments_cross(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
+def segments_cross(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
     """Whether segments p0-p1 (K, 2) cross the segment q0-q1 (2,), touching included. (K,)."""
 
     def orient(a, b, c):
@@ -561,9 +561,9 @@ def red_light_violations(scene: Scene, r: Rollout) -> tuple[RedLightViolation, .
     for stop in scene.map.stop_lines:
         if stop.light_id is None:
             continue
-        crossed = _segments_cross(bumper[:-1], bumper[1:], stop.points[0], stop.points[1])
+        crossed = segments_cross(bumper[:-1], bumper[1:], stop.points[0], stop.points[1])
         lane = lanes[stop.lane_id].centreline
-        _, lane_heading = _heading_near(lane, stop.points.mean(0))
+        _, lane_heading = heading_near(lane, stop.points.mean(0))
         along = np.cos(wrap_angle(r.yaw[1:] - lane_heading)) > 0.0
         red = scene.light_states[r.t[1:], stop.light_id] == LightState.RED
         for k in np.flatnonzero(crossed & along & red):
@@ -571,7 +571,9 @@ def red_light_violations(scene: Scene, r: Rollout) -> tuple[RedLightViolation, .
     return tuple(sorted(out, key=lambda v: v.k))
 
 
-def _heading_near(polyline: np.ndarray, point: np.ndarray) -> tuple[int, float]:
+def heading_near(polyline: np.ndarray, point: np.ndarray) -> tuple[int, float]:
+    """(j, heading): the segment j of `polyline` (V, 2) that starts at (or, at the end, just
+    before) its vertex nearest `point`, and that segment's heading (rad)."""
     i = int(np.argmin(np.linalg.norm(polyline - point, axis=-1)))
     j = min(i, len(polyline) - 2)
     d = polyline[j + 1] - polyline[j]

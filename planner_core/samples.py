@@ -3,8 +3,8 @@
 A sample is one step t of a scene: the raster seen from the (possibly perturbed) ego, rendered
 in a frame turned by a rotation noise, the logged 2 s future as 20 waypoints in that raster's
 frame ("raster metres", see planner_core.models.heatmap), the logged goal's pixel, the ego's
-speed, its turn class, whether it is an interaction or an overtake frame (planner_core.hard_cases,
-of the logged scene at t), and for the heatmap models the ground-truth heatmap of their
+speed, its turn class, whether it is an interaction, an overtake or a red-light frame
+(planner_core.hard_cases, of the logged scene at t), and for the heatmap models the ground-truth heatmap of their
 TargetConfig. Augmentation follows the method (DESIGN.md): rotation noise uniform in
 (-max, max) via the Rasterizer's rotation_offset_rad; with probability p a ChauffeurNet-style
 pose perturbation (the current pose shifted sideways and turned, the future re-interpolated to
@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from planner_core.geometry import wrap_angle
-from planner_core.hard_cases import is_interaction, is_overtake
+from planner_core.hard_cases import is_interaction, is_overtake, is_red_light
 from planner_core.models.base import NUM_WAYPOINTS
 from planner_core.models.log import log_future_world, world_poses_to_ego
 from planner_core.raster import Rasterizer, RasterConfig, channel_names
@@ -44,7 +44,7 @@ from planner_core.targets import TargetBuilder, TargetConfig, road_mask_of
 TURN_THRESHOLD_RAD = 0.4
 FIRST_STEP = 10  # a full second of raster history
 MIN_PERTURB_TRAVEL_M = 3.0  # a nearly standing ego's future cannot be re-interpolated sensibly
-CACHE_VERSION = 2  # 2: interaction and overtake flags
+CACHE_VERSION = 3  # 2: interaction and overtake flags; 3: red-light flags, training scenes driven by late-overtaking experts
 
 
 class SampleError(ValueError):
@@ -185,7 +185,7 @@ def render_scene(ref: SceneRef, spec: SampleSpec, scene: Scene | None = None) ->
     builder = TargetBuilder(scene) if spec.target is not None else None
     aug = spec.augment
     out: dict[str, list] = {k: [] for k in ("raster", "heatmap", "waypoints", "goal_px", "speed", "rotation",
-                                            "turn", "interaction", "overtake", "perturbed", "t")}
+                                            "turn", "interaction", "overtake", "red_light", "perturbed", "t")}
     for t in steps:
         t = int(t)
         ego = EgoState.from_log(scene.ego, t, spec.raster.history_steps)
@@ -211,6 +211,7 @@ def render_scene(ref: SceneRef, spec: SampleSpec, scene: Scene | None = None) ->
         out["turn"].append(np.int8(turn_class(scene, t)))
         out["interaction"].append(is_interaction(scene, t))
         out["overtake"].append(is_overtake(scene, t))
+        out["red_light"].append(is_red_light(scene, t))
         out["perturbed"].append(perturbed)
         out["t"].append(np.int16(t))
         if builder is not None:
@@ -225,7 +226,7 @@ def render_scene(ref: SceneRef, spec: SampleSpec, scene: Scene | None = None) ->
 
 
 FIELDS = ("raster", "heatmap", "waypoints", "goal_px", "speed", "rotation", "turn", "interaction", "overtake",
-          "perturbed", "t", "scene")
+          "red_light", "perturbed", "t", "scene")
 
 
 def _spec_json(spec: SampleSpec, refs: tuple[SceneRef, ...]) -> str:
@@ -244,8 +245,8 @@ class SampleSet:
     """Samples as arrays (memory-mapped when they come from the cache), N along axis 0:
     raster (N, C, H, W) uint8; heatmap (N, H, W) float32 or None; waypoints (N, 20, 3) float32
     in raster metres; goal_px (N, 2) float32 (row, col) of the logged goal; speed (N,),
-    rotation (N,) float32; turn (N,) int8 (TurnClass); interaction, overtake (N,) bool (the
-    logged frame's hard cases, planner_core.hard_cases); perturbed (N,) bool; t (N,) int16 the
+    rotation (N,) float32; turn (N,) int8 (TurnClass); interaction, overtake, red_light (N,) bool
+    (the logged frame's hard cases, planner_core.hard_cases); perturbed (N,) bool; t (N,) int16 the
     scene step; scene (N,) int32 the scene seed."""
 
     spec: SampleSpec
@@ -259,6 +260,7 @@ class SampleSet:
     turn: np.ndarray
     interaction: np.ndarray
     overtake: np.ndarray
+    red_light: np.ndarray
     perturbed: np.ndarray
     t: np.ndarray
     scene: np.ndarray

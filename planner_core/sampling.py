@@ -6,19 +6,19 @@ the largest single factor). Turn classes (planner_core.samples.turn_class) are w
 against going straight, as the method says, but capped: full equalisation (the rule before,
 TurnWeighting.EQUALISE) sent 72% of the draws to the few turning samples of intersection
 scenes, each drawn 15-25 times an epoch, and starved every other family; no weighting at all
-lost intersections in a fine-tune. Interaction and overtake frames (planner_core.hard_cases)
-are up-weighted by a factor.
+lost intersections in a fine-tune. Interaction, overtake and red-light frames
+(planner_core.hard_cases) are up-weighted by a factor.
 
 `SampleMix` is what an epoch's draws hold, in expectation: the share of draws per family, per
-turn class, of interaction and overtake frames, and the draws' median ego speed. `heatviz train`
-prints it (`format_mix`) and saves it in the checkpoint's sidecar.
+turn class, of interaction, overtake and red-light frames, and the draws' median ego speed.
+`heatviz train` prints it (`format_mix`) and saves it in the checkpoint's sidecar.
 """
 
 from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -40,26 +40,34 @@ class TurnWeighting(enum.Enum):
 class SamplingConfig:
     """How the training sampler weights a sample (see draw_weights). turn_cap: under CAPPED, the
     most a turn class's sample weighs against a straight one. interaction_weight /
-    overtake_weight: the weight of an interaction / overtake frame against a plain straight one
-    (a sample with several reasons gets the largest of their weights, not the product).
+    overtake_weight / red_light_weight: the weight of an interaction / overtake / red-light
+    frame against a plain straight one (a sample with several reasons gets the largest of their
+    weights, not the product).
 
     Defaults: turns capped at 4x, the issue's figure. Hard cases 3x: on the recipe's 500
     training scenes they are one frame in ten (7.1% interaction, mostly nudge frames with the
     parked car ahead; 2.9% overtake, the passes of slowlead scenes), and 3x gives them about a
     quarter of the draws (16.9% and 6.7%), each drawn about 2.3 times an epoch, a capped turn
     sample about 3 times: often enough to matter, too few repeats to be learnt by heart (the
-    equalised turns were drawn up to 29 times an epoch). `python -m benchmarks.training_mix`
-    prints these figures."""
+    equalised turns were drawn up to 29 times an epoch). These figures predate the red-light
+    flag. Red-light frames (approaching a red or yellow light, or standing at it) are up-weighted
+    3x too: M2d runs red lights in closed loop, and they are the frames that teach the braking.
+    `python -m benchmarks.training_mix` prints the figures, red-light frames included.
+
+    A sidecar written before the red-light flag has no red_light_weight: it reads as 1.0 (the
+    "json_absent" metadata, planner_core.checkpoint.from_json_value), as those checkpoints did
+    not up-weight red-light frames; the default 3.0 is for new training runs."""
 
     turns: TurnWeighting = TurnWeighting.CAPPED
     turn_cap: float = 4.0
     interaction_weight: float = 3.0
     overtake_weight: float = 3.0
+    red_light_weight: float = field(default=3.0, metadata={"json_absent": 1.0})
 
     def __post_init__(self) -> None:
         if not isinstance(self.turns, TurnWeighting):
             raise SamplingError(f"turns must be one of {[w.value for w in TurnWeighting]}, got {self.turns!r}")
-        for name in ("turn_cap", "interaction_weight", "overtake_weight"):
+        for name in ("turn_cap", "interaction_weight", "overtake_weight", "red_light_weight"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
                     or not 1.0 <= value <= 100.0:
@@ -67,7 +75,8 @@ class SamplingConfig:
 
 
 HARD_CASE_SAMPLING = SamplingConfig()
-EQUALISED_SAMPLING = SamplingConfig(TurnWeighting.EQUALISE, interaction_weight=1.0, overtake_weight=1.0)
+EQUALISED_SAMPLING = SamplingConfig(TurnWeighting.EQUALISE, interaction_weight=1.0, overtake_weight=1.0,
+                                    red_light_weight=1.0)
 
 
 # --- weights ----------------------------------------------------------------------------------------
@@ -87,20 +96,22 @@ def turn_class_weights(turn: np.ndarray, config: SamplingConfig) -> np.ndarray:
     return weights
 
 
-def draw_weights(turn: np.ndarray, interaction: np.ndarray, overtake: np.ndarray,
+def draw_weights(turn: np.ndarray, interaction: np.ndarray, overtake: np.ndarray, red_light: np.ndarray,
                  config: SamplingConfig) -> np.ndarray:
-    """(N,) float64 weight of each sample: turn (N,) TurnClass, interaction and overtake (N,)
-    bool. weight = max(turn_class_weights[turn], interaction_weight if interaction,
-    overtake_weight if overtake)."""
+    """(N,) float64 weight of each sample: turn (N,) TurnClass, interaction, overtake and
+    red_light (N,) bool. weight = max(turn_class_weights[turn], interaction_weight if
+    interaction, overtake_weight if overtake, red_light_weight if red_light)."""
     turn = np.asarray(turn, np.int64)
     interaction, overtake = np.asarray(interaction, bool), np.asarray(overtake, bool)
-    if not (turn.ndim == 1 and interaction.shape == overtake.shape == turn.shape):
-        raise SamplingError(f"turn, interaction and overtake must be (N,) alike, got {turn.shape}, "
-                            f"{interaction.shape}, {overtake.shape}")
+    red_light = np.asarray(red_light, bool)
+    if not (turn.ndim == 1 and interaction.shape == overtake.shape == red_light.shape == turn.shape):
+        raise SamplingError(f"turn, interaction, overtake and red_light must be (N,) alike, got {turn.shape}, "
+                            f"{interaction.shape}, {overtake.shape}, {red_light.shape}")
     if turn.size and not ((turn >= 0) & (turn <= 2)).all():
         raise SamplingError("turn holds values that are not turn classes (0, 1, 2)")
-    hard = np.maximum(np.where(interaction, config.interaction_weight, 0.0),
-                      np.where(overtake, config.overtake_weight, 0.0))
+    hard = np.maximum.reduce([np.where(interaction, config.interaction_weight, 0.0),
+                              np.where(overtake, config.overtake_weight, 0.0),
+                              np.where(red_light, config.red_light_weight, 0.0)])
     return np.maximum(turn_class_weights(turn, config)[turn], hard)
 
 
@@ -108,7 +119,7 @@ def weights_of(samples: SampleSet, config: SamplingConfig | None) -> np.ndarray:
     """draw_weights of a sample set; None: every sample weighs 1 (each drawn once an epoch)."""
     if config is None:
         return np.ones(len(samples))
-    return draw_weights(samples.turn, samples.interaction, samples.overtake, config)
+    return draw_weights(samples.turn, samples.interaction, samples.overtake, samples.red_light, config)
 
 
 # --- the mix ----------------------------------------------------------------------------------------
@@ -126,8 +137,9 @@ class MixShare:
 @dataclass(frozen=True)
 class SampleMix:
     """The expected mix of an epoch's draws over `num_samples` samples: per family (Family
-    order), per turn class (TurnClass order), interaction and overtake frames; the median ego
-    speed of the draws and of the samples themselves (m/s)."""
+    order), per turn class (TurnClass order), interaction, overtake and red-light frames; the
+    median ego speed of the draws and of the samples themselves (m/s). red_light is None in the
+    sidecars written before the red-light flag (their mix did not count those frames)."""
 
     num_samples: int
     families: tuple[MixShare, ...]
@@ -136,6 +148,7 @@ class SampleMix:
     overtake: MixShare
     median_speed_mps: float
     sample_median_speed_mps: float
+    red_light: MixShare | None = None
 
 
 def weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
@@ -146,14 +159,15 @@ def weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
 
 
 def sample_mix(family: np.ndarray, turn: np.ndarray, interaction: np.ndarray, overtake: np.ndarray,
-               speed: np.ndarray, weights: np.ndarray) -> SampleMix:
+               red_light: np.ndarray, speed: np.ndarray, weights: np.ndarray) -> SampleMix:
     """The mix of draws with probability proportional to `weights` (N,): family (N,) index into
-    Family, turn (N,) TurnClass, interaction and overtake (N,) bool, speed (N,) m/s."""
+    Family, turn (N,) TurnClass, interaction, overtake and red_light (N,) bool, speed (N,) m/s."""
     family, turn = np.asarray(family, np.int64), np.asarray(turn, np.int64)
     interaction, overtake = np.asarray(interaction, bool), np.asarray(overtake, bool)
+    red_light = np.asarray(red_light, bool)
     speed, weights = np.asarray(speed, np.float64), np.asarray(weights, np.float64)
     n = len(weights)
-    if n == 0 or not all(a.shape == (n,) for a in (family, turn, interaction, overtake, speed)):
+    if n == 0 or not all(a.shape == (n,) for a in (family, turn, interaction, overtake, red_light, speed)):
         raise SamplingError("the mix needs at least one sample and (N,) arrays alike")
     if not (np.isfinite(weights).all() and (weights >= 0).all() and weights.sum() > 0):
         raise SamplingError("weights must be finite, >= 0 and not all 0")
@@ -167,6 +181,7 @@ def sample_mix(family: np.ndarray, turn: np.ndarray, interaction: np.ndarray, ov
         families=tuple(part(f.value, family == i) for i, f in enumerate(Family)),
         turns=tuple(part(name, turn == i) for i, name in enumerate(TurnClass.NAMES)),
         interaction=part("interaction", interaction), overtake=part("overtake", overtake),
+        red_light=part("red_light", red_light),
         median_speed_mps=round(weighted_median(speed, weights), 3),
         sample_median_speed_mps=round(float(np.median(speed)), 3),
     )
@@ -181,14 +196,15 @@ def sample_families(samples: SampleSet) -> np.ndarray:
 
 
 def mix_of(samples: SampleSet, weights: np.ndarray) -> SampleMix:
-    return sample_mix(sample_families(samples), samples.turn, samples.interaction, samples.overtake, samples.speed,
-                      weights)
+    return sample_mix(sample_families(samples), samples.turn, samples.interaction, samples.overtake,
+                      samples.red_light, samples.speed, weights)
 
 
 def format_mix(mix: SampleMix, title: str = "training mix") -> str:
     """A short table: each part's samples, its share of the samples and of the draws."""
     lines = [f"{title} ({mix.num_samples} samples; share of samples -> expected share of draws)"]
-    groups = (("family", mix.families), ("turn", mix.turns), ("hard case", (mix.interaction, mix.overtake)))
+    hard = tuple(p for p in (mix.interaction, mix.overtake, mix.red_light) if p is not None)
+    groups = (("family", mix.families), ("turn", mix.turns), ("hard case", hard))
     for group, parts in groups:
         for part in parts:
             lines.append(f"  {group:<9} {part.name:<12} {part.samples:>7}  {part.samples / mix.num_samples:6.1%}"

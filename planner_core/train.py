@@ -459,6 +459,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="weight factor of interaction frames (a slow agent within 30 m in the ego's path)")
     p.add_argument("--overtake-weight", type=float, default=sampling.overtake_weight,
                    help="weight factor of overtake frames (the ego gets past slower traffic within 2 s)")
+    p.add_argument("--red-light-weight", type=float, default=sampling.red_light_weight,
+                   help="weight factor of red-light frames (a red or yellow light's stop line within 30 m "
+                        "in the ego's path)")
     jitter = defaults.goal_jitter
     p.add_argument("--goal-jitter", type=float, default=jitter.prob, metavar="SHARE",
                    help="share of the heatmap models' training goals moved off the log, paths re-timed (0: none)")
@@ -478,7 +481,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         step_stride=args.step_stride, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
         max_steps=args.max_steps, seed=args.seed, out=args.out,
         sampling=SamplingConfig(turn_cap=args.turn_cap, interaction_weight=args.interaction_weight,
-                                overtake_weight=args.overtake_weight),
+                                overtake_weight=args.overtake_weight, red_light_weight=args.red_light_weight),
         goal_jitter=GoalJitter(args.goal_jitter, args.goal_jitter_m) if args.goal_jitter != 0 else None,
         cache_dir=None if args.no_cache else args.cache_dir, workers=args.workers, progress=not args.no_progress,
     )

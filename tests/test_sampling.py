@@ -1,5 +1,5 @@
-"""The training mix (issue 17): interaction and overtake flags on hand-built scenes, the capped
-draw weights, the mix of a small seed range against counts made from the scenes themselves, and
+"""The training mix (issue 17): interaction, overtake and red-light flags on hand-built scenes
+(red lights also on procedural intersections), the capped draw weights, the mix of a small seed range against counts made from the scenes themselves, and
 the mix in the checkpoint's sidecar."""
 
 from __future__ import annotations
@@ -12,17 +12,19 @@ import torch
 
 from planner_core.checkpoint import CheckpointError, read_info, save_checkpoint, sidecar_path
 from planner_core.hard_cases import (CORRIDOR_HALF_WIDTH_M, box_distances, ego_path, interaction_agents,
-                                     is_interaction, is_overtake, overtaken_agents)
+                                     is_interaction, is_overtake, is_red_light, overtaken_agents, red_light_stops)
+from planner_core.metrics import heading_near
 from planner_core.models.zoo import build_network, default_model_config
 from planner_core.sampling import (EQUALISED_SAMPLING, HARD_CASE_SAMPLING, SampleMix, SamplingConfig, SamplingError,
                                    TurnWeighting, draw_weights, format_mix, mix_of, sample_families, sample_mix,
                                    turn_class_weights, weighted_median, weights_of)
 from planner_core.samples import SampleSpec, TurnClass, build_samples, scene_refs, turn_class
-from planner_core.scene import EgoTrack
+from planner_core.scene import EgoTrack, LightState, MapData, StopLine
 from planner_core.sources import load_scene
 from planner_core.sources.synthetic.families import Family
-from planner_core.train import TrainConfig, epoch_indices, main
-from tests.handmade import constant_velocity_tracks, straight_scene
+from planner_core.sources.synthetic.world import make_scene_from_id
+from planner_core.train import WEIGHTS_DIR, TrainConfig, build_parser, config_from_args, epoch_indices, main
+from tests.handmade import constant_velocity_tracks, straight_lane, straight_scene
 from tests.test_checkpoint import CHANNELS, make_info
 
 T = 10  # the step the flags are taken at; the ego of straight_scene (10 m/s from x = 0) is at x = 10 m
@@ -118,6 +120,69 @@ def test_overtake_is_getting_past_slower_traffic_within_two_seconds():
     assert flags.tolist() == [True, False]
 
 
+def test_a_red_or_yellow_light_whose_stop_line_is_on_the_path_is_a_red_light_frame():
+    # straight_scene(with_light=True): lane 1 eastwards, its stop line across it at x = 200 m under
+    # light 0, red throughout; the ego (4.8 m long, 10 m/s from x = 0) is at x = t m at step t,
+    # its path runs from its front bumper (t + 2.4 m) to 30 m beyond (t + 32.4 m)
+    scene = straight_scene(num_steps=241, with_light=True)
+    cases = {
+        "the line 30.6 m past the bumper, beyond the path": (167, False),
+        "the line 29.6 m past the bumper": (168, True),
+        "the bumper 0.6 m before the line": (197, True),
+        "the bumper 0.4 m past the line": (198, False),
+    }
+    for name, (t, expected) in cases.items():
+        assert is_red_light(scene, t) is expected, name
+    assert red_light_stops(scene, 180).tolist() == [True] and red_light_stops(scene, 230).tolist() == [False]
+    t = 190
+    lights = scene.light_states.copy()
+    for state, expected in ((LightState.RED, True), (LightState.YELLOW, True), (LightState.GREEN, False),
+                            (LightState.UNKNOWN, False)):
+        lights[t, 0] = state
+        assert is_red_light(scene.replace(light_states=lights), t) is expected, state.name
+    stop = scene.map.stop_lines[0]
+    sign = MapData(lanes=scene.map.lanes, drivable_areas=scene.map.drivable_areas,
+                   stop_lines=(StopLine(stop.points, stop.lane_id, light_id=None),))  # a stop sign
+    assert not is_red_light(scene.replace(map=sign), t)
+    # the same line across a westbound lane: the ego crosses it against the lane's direction
+    westbound = straight_lane(1, 0.0, x0=250.0, x1=-50.0, light_id=0)
+    oncoming = MapData(lanes=(westbound,) + scene.map.lanes[1:], drivable_areas=scene.map.drivable_areas,
+                       stop_lines=scene.map.stop_lines)
+    assert not is_red_light(scene.replace(map=oncoming), t)
+    assert not is_red_light(straight_scene(), t)  # no stop lines at all
+
+
+def test_red_light_frames_of_intersections_last_until_green_or_past_the_line():
+    """On procedural intersections, a stop line is flagged at steps where its light is red or
+    yellow and the ego's front bumper is before it (along its lane); once flagged, it stays so
+    until the light turns green or the bumper passes the line. The training seeds 1000-1009 hold
+    runs that end either way (a stop and go at a red light; a drive through on yellow)."""
+    runs, ends = 0, {"green": 0, "passed": 0}
+    for seed in range(1000, 1010):
+        scene = make_scene_from_id(f"intersection-{seed}")
+        ego, stops, lanes = scene.ego, scene.map.stop_lines, scene.map.lanes_by_id
+        last = scene.num_steps - 1
+        flags = np.stack([red_light_stops(scene, t) for t in range(last + 1)])  # (T, stop lines)
+        assert flags.shape == (last + 1, len(stops))
+        for j in np.flatnonzero(flags.any(0)):
+            stop = stops[j]
+            middle = stop.points.mean(0)
+            _, lane_heading = heading_near(lanes[stop.lane_id].centreline, middle)
+            along = np.array([np.cos(lane_heading), np.sin(lane_heading)])
+            bumper = np.stack([ego.x, ego.y], -1) + ego.length / 2 * np.stack([np.cos(ego.yaw), np.sin(ego.yaw)], -1)
+            ahead = (middle - bumper) @ along  # (T,) m from the bumper on to the line, along the lane
+            state = scene.light_states[:, stop.light_id]
+            on = np.flatnonzero(flags[:, j])
+            assert stop.light_id is not None and np.isin(state[on], [LightState.RED, LightState.YELLOW]).all()
+            assert (ahead[on] > 0).all() and (ahead[on] < 31.0).all()
+            for t in on[~np.isin(on + 1, on) & (on < last)]:  # the last step of each run
+                runs += 1
+                green, passed = state[t + 1] == LightState.GREEN, ahead[t + 1] <= 0
+                assert green or passed, (seed, int(j), int(t))
+                ends["green" if green else "passed"] += 1
+    assert runs >= 2 and ends["green"] >= 1 and ends["passed"] >= 1, ends
+
+
 # --- weights --------------------------------------------------------------------------------------
 
 
@@ -141,7 +206,8 @@ def test_no_turn_class_weighs_more_than_the_cap_times_straight():
         for _ in range(20):
             turn = rng.choice(3, size=int(rng.integers(20, 400)), p=rng.dirichlet([8.0, 1.0, 1.0])).astype(np.int8)
             hard = rng.random(len(turn)) < 0.1
-            weights = draw_weights(turn, hard, np.zeros(len(turn), bool), SamplingConfig(turn_cap=cap))
+            none = np.zeros(len(turn), bool)
+            weights = draw_weights(turn, hard, none, none, SamplingConfig(turn_cap=cap))
             straight = weights[(turn == S) & ~hard]
             assert np.all(straight == 1.0) and weights.max() <= max(cap, 3.0) * straight.max()
             assert np.all(weights[hard] >= 3.0)
@@ -156,22 +222,31 @@ def test_a_sample_takes_the_largest_of_its_turn_and_hard_case_weights():
     turn = np.array([S, S, S, S, L, S, S, S, S, S], np.int8)  # 9 straight, 1 left: the left is capped at 4
     interaction = np.array([0, 1, 0, 1, 1, 0, 0, 0, 0, 0], bool)
     overtake = np.array([0, 0, 1, 1, 0, 0, 0, 0, 0, 0], bool)
-    weights = draw_weights(turn, interaction, overtake, SamplingConfig(interaction_weight=2.0, overtake_weight=5.0))
-    np.testing.assert_allclose(weights, [1, 2, 5, 5, 4, 1, 1, 1, 1, 1])
-    np.testing.assert_allclose(draw_weights(turn, interaction, overtake, SamplingConfig(interaction_weight=6.0)),
-                               [1, 6, 3, 6, 6, 1, 1, 1, 1, 1])
-    np.testing.assert_allclose(draw_weights(turn, interaction, overtake, HARD_CASE_SAMPLING),
-                               [1, 3, 3, 3, 4, 1, 1, 1, 1, 1])
+    red_light = np.array([0, 0, 0, 1, 1, 1, 0, 0, 0, 0], bool)
+    config = SamplingConfig(interaction_weight=2.0, overtake_weight=5.0, red_light_weight=7.0)
+    np.testing.assert_allclose(draw_weights(turn, interaction, overtake, red_light, config),
+                               [1, 2, 5, 7, 7, 7, 1, 1, 1, 1])
+    config = SamplingConfig(interaction_weight=2.0, overtake_weight=5.0, red_light_weight=1.0)  # not up-weighted
+    np.testing.assert_allclose(draw_weights(turn, interaction, overtake, red_light, config),
+                               [1, 2, 5, 5, 4, 1, 1, 1, 1, 1])
+    np.testing.assert_allclose(draw_weights(turn, interaction, overtake, red_light,
+                                            SamplingConfig(interaction_weight=6.0)), [1, 6, 3, 6, 6, 3, 1, 1, 1, 1])
+    np.testing.assert_allclose(draw_weights(turn, interaction, overtake, red_light, HARD_CASE_SAMPLING),
+                               [1, 3, 3, 3, 4, 3, 1, 1, 1, 1])
     with pytest.raises(SamplingError, match="alike"):
-        draw_weights(turn, interaction[:3], overtake, HARD_CASE_SAMPLING)
+        draw_weights(turn, interaction[:3], overtake, red_light, HARD_CASE_SAMPLING)
+    with pytest.raises(SamplingError, match="alike"):
+        draw_weights(turn, interaction, overtake, red_light[:3], HARD_CASE_SAMPLING)
     with pytest.raises(SamplingError, match="not turn classes"):
-        draw_weights(np.array([0, 3]), np.zeros(2, bool), np.zeros(2, bool), HARD_CASE_SAMPLING)
+        draw_weights(np.array([0, 3]), np.zeros(2, bool), np.zeros(2, bool), np.zeros(2, bool), HARD_CASE_SAMPLING)
 
 
 @pytest.mark.parametrize("changes, message", [
     ({"turn_cap": 0.5}, "turn_cap must be a number in \\[1, 100\\], got 0.5"),
     ({"interaction_weight": float("nan")}, "interaction_weight must be a number"),
     ({"overtake_weight": True}, "overtake_weight must be a number"),
+    ({"red_light_weight": 0.5}, "red_light_weight must be a number in \\[1, 100\\], got 0.5"),
+    ({"red_light_weight": 101.0}, "red_light_weight must be a number"),
     ({"turns": "capped"}, "turns must be one of \\['none', 'capped', 'equalise'\\]"),
 ])
 def test_sampling_config_is_checked(changes, message):
@@ -196,23 +271,28 @@ def small_set():
 
 
 def test_sample_flags_are_those_of_the_logged_scenes(small_set):
-    expected = {"turn": [], "interaction": [], "overtake": [], "family": [], "speed": []}
+    expected = {"turn": [], "interaction": [], "overtake": [], "red_light": [], "family": [], "speed": []}
     for ref in small_set.refs:
         scene = load_scene(ref.id)
         for t in small_set.spec.steps(scene.num_steps):
             expected["turn"].append(turn_class(scene, int(t)))
             expected["interaction"].append(is_interaction(scene, int(t)))
             expected["overtake"].append(is_overtake(scene, int(t)))
+            expected["red_light"].append(is_red_light(scene, int(t)))
             expected["family"].append(list(Family).index(ref.family))
             expected["speed"].append(scene.ego.speed[int(t)])
     assert len(small_set) == len(expected["turn"]) == 80
     np.testing.assert_array_equal(small_set.turn, expected["turn"])
     np.testing.assert_array_equal(small_set.interaction, expected["interaction"])
     np.testing.assert_array_equal(small_set.overtake, expected["overtake"])
+    np.testing.assert_array_equal(small_set.red_light, expected["red_light"])
     np.testing.assert_array_equal(sample_families(small_set), expected["family"])
     np.testing.assert_allclose(small_set.speed, expected["speed"], rtol=1e-6)
     # the range holds every kind of frame, so that the mix below is tested on all of them
-    assert small_set.interaction.any() and small_set.overtake.any() and (small_set.turn != S).any()
+    assert small_set.interaction.any() and small_set.overtake.any() and small_set.red_light.any()
+    assert (small_set.turn != S).any()
+    # red-light frames come from the intersection scenes, the only family with traffic lights
+    assert (sample_families(small_set)[small_set.red_light] == list(Family).index(Family.INTERSECTION)).all()
 
 
 def test_mix_counts_and_shares_of_a_small_seed_range(small_set):
@@ -223,7 +303,8 @@ def test_mix_counts_and_shares_of_a_small_seed_range(small_set):
     by_hand = np.empty(n)  # the rule written out sample by sample
     for i in range(n):
         w = 1.0 if turn[i] == S else min(4.0, straight / int((turn == turn[i]).sum()))
-        by_hand[i] = max(w, 3.0 if small_set.interaction[i] or small_set.overtake[i] else 1.0)
+        hard = small_set.interaction[i] or small_set.overtake[i] or small_set.red_light[i]
+        by_hand[i] = max(w, 3.0 if hard else 1.0)
     np.testing.assert_allclose(weights, by_hand)
     total = by_hand.sum()
     family = sample_families(small_set)
@@ -234,7 +315,8 @@ def test_mix_counts_and_shares_of_a_small_seed_range(small_set):
     for c, part in enumerate(mix.turns):
         assert part.name == TurnClass.NAMES[c] and part.samples == int((turn == c).sum())
         assert part.share == pytest.approx(by_hand[turn == c].sum() / total, abs=1e-6)
-    for part, flags in ((mix.interaction, small_set.interaction), (mix.overtake, small_set.overtake)):
+    for part, flags in ((mix.interaction, small_set.interaction), (mix.overtake, small_set.overtake),
+                        (mix.red_light, small_set.red_light)):
         assert part.samples == int(flags.sum())
         assert part.share == pytest.approx(by_hand[flags].sum() / total, abs=1e-6)
         assert part.share > part.samples / n  # up-weighted
@@ -248,16 +330,19 @@ def test_mix_counts_and_shares_of_a_small_seed_range(small_set):
     for c, part in enumerate(mix.turns):
         assert np.mean(turn[drawn] == c) == pytest.approx(part.share, abs=0.01)
     table = format_mix(mix)
-    assert table.count("\n") == 1 + len(Family) + 3 + 2 and "interaction" in table and "median ego speed" in table
+    assert table.count("\n") == 1 + len(Family) + 3 + 3 and "interaction" in table and "median ego speed" in table
+    assert "red_light" in table
 
 
 def test_uniform_mix_is_the_share_of_samples(small_set):
     mix = mix_of(small_set, weights_of(small_set, None))
-    for part in mix.families + mix.turns + (mix.interaction, mix.overtake):
+    for part in mix.families + mix.turns + (mix.interaction, mix.overtake, mix.red_light):
         assert part.share == pytest.approx(part.samples / len(small_set), abs=1e-6)
     assert mix.median_speed_mps == pytest.approx(np.sort(small_set.speed)[len(small_set) // 2 - 1], abs=1e-3)
     with pytest.raises(SamplingError, match="not all 0"):
-        sample_mix(np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2), np.ones(2), np.zeros(2))
+        sample_mix(np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2), np.ones(2), np.zeros(2))
+    with pytest.raises(SamplingError, match="alike"):
+        sample_mix(np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(3), np.ones(2), np.ones(2))
 
 
 # --- the recipe, the command line and the sidecar -------------------------------------------------
@@ -268,13 +353,25 @@ def test_weighted_models_get_the_hard_case_sampling_the_ablation_none():
     assert {m: config.sampling_of(m) for m in ("M0", "M1", "M2d")} == dict.fromkeys(("M0", "M1", "M2d"),
                                                                                   HARD_CASE_SAMPLING)
     assert [config.sampling_of(m) for m in ("M2a", "M2b", "M2c")] == [None, None, None]
-    assert HARD_CASE_SAMPLING == SamplingConfig(TurnWeighting.CAPPED, 4.0, 3.0, 3.0)
+    assert HARD_CASE_SAMPLING == SamplingConfig(TurnWeighting.CAPPED, 4.0, 3.0, 3.0, 3.0)
+    assert (EQUALISED_SAMPLING.interaction_weight, EQUALISED_SAMPLING.overtake_weight,
+            EQUALISED_SAMPLING.red_light_weight) == (1.0, 1.0, 1.0)  # the rule before: no hard cases
 
 
 def test_cli_rejects_a_cap_below_one(capsys):
     assert main(["M2d", "--turn-cap", "0.5", "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert err == "heatviz train: error: turn_cap must be a number in [1, 100], got 0.5\n"
+    assert main(["M2d", "--red-light-weight", "0.5", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err == "heatviz train: error: red_light_weight must be a number in [1, 100], got 0.5\n"
+
+
+def test_cli_red_light_weight_reaches_the_sampling():
+    parser = build_parser()
+    assert config_from_args(parser.parse_args(["M2d"])).sampling == HARD_CASE_SAMPLING
+    sampling = config_from_args(parser.parse_args(["M2d", "--red-light-weight", "5"])).sampling
+    assert sampling == SamplingConfig(red_light_weight=5.0)
 
 
 def test_sidecar_keeps_the_mix_and_older_sidecars_load_without_it(tmp_path, small_set):
@@ -297,6 +394,18 @@ def test_sidecar_keeps_the_mix_and_older_sidecars_load_without_it(tmp_path, smal
     side.write_text(json.dumps(data))
     with pytest.raises(CheckpointError, match="unknown key 'extra'"):
         read_info(path)
+    del data["training"]["mix"]["families"][0]["extra"]
+    assert data["training"]["sampling"]["red_light_weight"] == 3.0 and data["training"]["mix"]["red_light"]
+    # a sidecar from before the red-light flag: its sampler did not up-weight red-light frames and
+    # its mix did not count them
+    del data["training"]["sampling"]["red_light_weight"], data["training"]["mix"]["red_light"]
+    side.write_text(json.dumps(data))
+    before_flag = read_info(path).training
+    assert before_flag.sampling == SamplingConfig(red_light_weight=1.0) and before_flag.mix.red_light is None
+    assert before_flag.mix == dataclasses.replace(mix, red_light=None)
+    assert "red_light" not in format_mix(before_flag.mix) and "overtake" in format_mix(before_flag.mix)
+    shipped = read_info(WEIGHTS_DIR / "M2d.safetensors").training  # trained before the red-light flag
+    assert shipped.sampling == SamplingConfig(red_light_weight=1.0) and shipped.mix.red_light is None
     del data["training"]["sampling"], data["training"]["mix"]  # a sidecar from before issue 17
     side.write_text(json.dumps(data))
     old = read_info(path).training
@@ -310,16 +419,21 @@ def test_benchmark_prints_the_mix_before_and_after(capsys):
     out = capsys.readouterr().out
     tables = out.split("\n\n")[1:4]
     assert [t.splitlines()[0].split(" (")[0] for t in tables] == [
-        "uniform", "before: turn classes equalised", "after: turns capped at 4x, interaction x3, overtake x3"]
+        "uniform", "before: turn classes equalised",
+        "after: turns capped at 4x, interaction x3, overtake x3, red light x3"]
 
     def share(table: str, name: str) -> str:
         rows = [line for line in table.splitlines()[1:] if name in line.split()]
         return rows[0].split("->")[1].strip()
 
-    # intersection-1002 turns left at step 130 only (1 of 20 samples), nudge-1003 has the parked car
-    # ahead at steps 10 and 50 (2 interaction frames), slowlead-1004 passes its leader between steps
-    # 65 and 80 (no overtake frame at this stride); after: weights 17 x 1, 2 x 3 and 4 for the left
-    assert [share(t, "left") for t in tables] == ["5.0%", "50.0%", f"{4 / 27:.1%}"]
-    assert [share(t, "straight") for t in tables] == ["95.0%", "50.0%", f"{23 / 27:.1%}"]
-    assert [share(t, "interaction") for t in tables] == ["10.0%", f"{2 / 38:.1%}", f"{6 / 27:.1%}"]
-    assert [share(t, "overtake") for t in tables] == ["0.0%"] * 3
+    # intersection-1002 turns left at step 130 only (1 of 20 samples) and brakes for a red light
+    # at steps 50 and 90 (2 red-light frames; green from step 105), nudge-1003 has the parked car
+    # ahead at steps 10 and 50 (2 interaction frames), slowlead-1004's expert pulls out late and
+    # passes its leader around step 90 (1 overtake frame); before: 19 straight x 1 and the left x 19
+    # (the hard cases not up-weighted); after: weights 14 x 1, 5 x 3 (2 interaction, 2 red-light,
+    # 1 overtake) and 4 for the left, 33 in all
+    assert [share(t, "left") for t in tables] == ["5.0%", "50.0%", f"{4 / 33:.1%}"]
+    assert [share(t, "straight") for t in tables] == ["95.0%", "50.0%", f"{29 / 33:.1%}"]
+    assert [share(t, "interaction") for t in tables] == ["10.0%", f"{2 / 38:.1%}", f"{6 / 33:.1%}"]
+    assert [share(t, "overtake") for t in tables] == ["5.0%", f"{1 / 38:.1%}", f"{3 / 33:.1%}"]
+    assert [share(t, "red_light") for t in tables] == ["10.0%", f"{2 / 38:.1%}", f"{6 / 33:.1%}"]

@@ -6,7 +6,8 @@ import pytest
 from planner_core.checkpoint import load_checkpoint, read_info
 from planner_core.evaluate_openloop import openloop_figures, peak_figures
 from planner_core.models.base import Observation
-from planner_core.models.registry import WEIGHTS_DIR, build_planner
+from planner_core.models.learned import raster_config_for
+from planner_core.models.registry import ARCHIVED_IDS, WEIGHTS_DIR, build_planner
 from planner_core.raster import RasterConfig, Rasterizer
 from planner_core.samples import SampleSpec, build_samples, scene_refs
 from planner_core.scene import EgoState
@@ -33,7 +34,7 @@ def test_shipped_planner_loads_and_gives_a_plan(model_id):
     scene = load_scene("intersection-0003")
     planner.reset(scene)
     ego = EgoState.from_log(scene.ego, 60, 10)
-    raster = Rasterizer(scene, RasterConfig()).rasterize(60, ego)
+    raster = Rasterizer(scene, raster_config_for(planner, RasterConfig())).rasterize(60, ego)
     plan = planner.plan(Observation(scene=scene, t=60, ego=ego, raster=raster))
     if model_id in HEATMAP_MODELS:
         assert plan.heatmap.shape == (128, 128) and plan.heatmap.min() >= 0.0 and plan.heatmap.max() <= 1.0
@@ -42,6 +43,29 @@ def test_shipped_planner_loads_and_gives_a_plan(model_id):
     if model_id == "M1":
         assert plan.extras["cost_map"].shape == (128, 128) and np.isfinite(plan.extras["cost_map"]).all()
     assert plan.waypoints.shape == (20, 3) and np.isfinite(plan.waypoints).all()
+
+
+def test_archived_checkpoints_load_under_their_own_name():
+    for archived, model_id in ARCHIVED_IDS.items():
+        planner = build_planner(archived)
+        assert planner.name == archived and planner.info.model_id == model_id
+
+
+def test_shipped_m2d_plans_faster_to_the_same_goal_from_a_faster_start():
+    """The second stage takes the ego's speed: one raster, one goal 20 m ahead, three speeds. The
+    raster's ego history still shows the logged speed (7.6 m/s), which the network reads too, so
+    the first step moves less than the speeds alone say (0.8 m between 4 and 12 m/s); the
+    checkpoint before the speed input gave the same plan at every speed."""
+    planner = build_planner("M2d")
+    scene = load_scene(f"follow-{HELD_OUT_FIRST_SEED:04d}")
+    planner.reset(scene)
+    ego = EgoState.from_log(scene.ego, 60, 10)
+    raster = Rasterizer(scene, raster_config_for(planner, RasterConfig())).rasterize(60, ego)
+    bev = planner.info.raster_config.bev
+    goal_px = np.array([bev.ego_row, bev.ego_col + 20.0 / bev.pixel_size_m])
+    first_step = [float(np.hypot(*planner.waypoints_for_goal(raster, goal_px, v)[0, :2])) for v in (4.0, 8.0, 12.0)]
+    assert first_step[0] < first_step[1] < first_step[2], first_step
+    assert first_step[2] - first_step[0] > 0.1
 
 
 def test_shipped_m2d_finds_the_goal_and_reaches_it_open_loop():

@@ -7,18 +7,22 @@ measurement in benchmarks can reuse them.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import numpy as np
 import pytest
 
-from planner_core.expert import LaneNetwork
+from planner_core.expert import ExpertConfig, LaneNetwork
 from planner_core.geometry import box_corners, boxes_overlap, points_in_polygon, project_to_polyline
 from planner_core.scene import AgentKind, Category, LightState, Scene
-from planner_core.sources.synthetic.families import Family
+from planner_core.hard_cases import is_interaction
+from planner_core.sources.synthetic.families import Family, build_layout
 from planner_core.sources.synthetic.layout import (EgoSpawn, Layout, LightPhase, LightProgram, PedestrianSpawn,
                                                    VehicleSpawn)
-from planner_core.sources.synthetic.world import make_scene, make_scene_from_id, simulate_layout
+from planner_core.sources.synthetic.suites import scene_id
+from planner_core.sources.synthetic.world import (TRAINING_OVERTAKE_LOOKAHEAD_M, expert_for_seed, make_scene,
+                                                  make_scene_from_id, simulate_layout)
 from tests.handmade import two_lane_map
 
 SCENES_PER_FAMILY = 20
@@ -294,6 +298,32 @@ def test_nudge_ego_passes_parked_car_with_lateral_shift():
 def test_slowlead_ego_overtakes_the_leader():
     for scene in family_scenes(Family.SLOWLEAD):
         assert _ahead_of(scene, _slow_leader(scene)), f"{scene.id}: the ego did not overtake"
+
+
+def test_evaluation_scenes_keep_the_default_expert_and_training_scenes_draw_its_overtake_distance():
+    assert all(expert_for_seed(seed) == ExpertConfig() for seed in (0, 7, 999))
+    drawn = [expert_for_seed(seed) for seed in range(FIRST_SEED, FIRST_SEED + 200)]
+    lookahead = np.array([c.overtake_lookahead_m for c in drawn])
+    low, high = TRAINING_OVERTAKE_LOOKAHEAD_M
+    assert ((lookahead >= low) & (lookahead <= high)).all()
+    assert lookahead.min() < low + 3.0 and lookahead.max() > high - 3.0  # the range is covered
+    assert all(dataclasses.replace(c, overtake_lookahead_m=ExpertConfig().overtake_lookahead_m) == ExpertConfig()
+               for c in drawn)  # nothing else about the expert changes
+    assert expert_for_seed(FIRST_SEED + 5) == expert_for_seed(FIRST_SEED + 5)
+
+
+def test_a_late_overtaking_expert_logs_the_slow_leader_close_ahead_in_its_lane():
+    """The point of the training experts: frames with the slow leader in the ego's path (the
+    interaction frames of planner_core.hard_cases) that the default expert never logs."""
+    seed = next(s for s in range(FIRST_SEED, FIRST_SEED + 50) if expert_for_seed(s).overtake_lookahead_m < 20.0)
+    layout = build_layout(Family.SLOWLEAD, seed)
+    late = simulate_layout(layout, scene_id(Family.SLOWLEAD, seed), expert_for_seed(seed))
+    prompt = simulate_layout(layout, scene_id(Family.SLOWLEAD, seed))
+    steps = range(10, late.num_steps - 20, 5)
+    assert sum(is_interaction(prompt, t) for t in steps) <= 1
+    assert sum(is_interaction(late, t) for t in steps) >= 3
+    assert _ahead_of(late, _slow_leader(late)), f"{late.id}: the late expert did not overtake"
+    np.testing.assert_array_equal(make_scene(Family.SLOWLEAD, seed).ego.x, late.ego.x)
 
 
 def test_intersection_ego_enters_or_waits_at_red():

@@ -122,7 +122,7 @@ def test_weighted_epochs_split_over_ranks():
     fake = Fake()
     none = np.zeros(1000, bool)
     for sampling, expected in ((EQUALISED_SAMPLING, [1 / 3] * 3), (HARD_CASE_SAMPLING, np.array([960, 80, 80]) / 1120)):
-        weights = draw_weights(fake.turn, none, none, sampling)
+        weights = draw_weights(fake.turn, none, none, none, sampling)
         drawn = np.concatenate([epoch_indices(fake, weights, seed=0, epoch=e, rank=0, world=1) for e in range(20)])
         share = np.bincount(fake.turn[drawn], minlength=3) / len(drawn)
         np.testing.assert_allclose(share, expected, atol=0.01)

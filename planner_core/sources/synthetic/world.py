@@ -4,11 +4,19 @@ Every 0.1 s the expert plans for the ego from what is there at that step (the sa
 closed-loop ExpertPlanner builds from the log), the ego moves to the plan's first pose, and the
 traffic and pedestrians step with the ego as one of the boxes they react to. All updates of a
 step read the state at that step (simultaneous update). Same layout -> identical arrays.
+
+The expert of an evaluation scene (seeds 0000-0999) is the default ExpertConfig, the same one
+the closed-loop `expert` planner drives with. A training scene's expert (seeds 1000-9999) draws
+how close it lets a slow leader come before it pulls out (`overtake_lookahead_m`, see
+`training_expert`): with the default 45 m the expert leaves its lane at once, so the logs never
+showed a learned planner what to do with a slow car close ahead in its lane, the state it gets
+into in closed loop when it pulls out late (issue 17, cause 3).
 """
 
 from __future__ import annotations
 
 import math
+import zlib
 
 import numpy as np
 
@@ -18,9 +26,10 @@ from planner_core.scene import AgentKind, EgoTrack, Route, Scene, Tracks
 from planner_core.sources.synthetic import traffic
 from planner_core.sources.synthetic.families import SCENE_DT_S, SCENE_STEPS, Family, build_layout
 from planner_core.sources.synthetic.layout import Layout
-from planner_core.sources.synthetic.suites import parse_scene_id, scene_id as format_scene_id
+from planner_core.sources.synthetic.suites import is_training_seed, parse_scene_id, scene_id as format_scene_id
 
 SOURCE = "synthetic"
+TRAINING_OVERTAKE_LOOKAHEAD_M = (12.0, ExpertConfig().overtake_lookahead_m)
 
 
 class WorldError(ValueError):
@@ -53,8 +62,22 @@ def route_polyline(network: LaneNetwork, lane_ids: tuple[int, ...], spacing_m: f
     return resample_polyline(points[keep], spacing_m)
 
 
-def simulate_layout(layout: Layout, scene_id: str) -> Scene:
-    """Run the layout for SCENE_STEPS steps of SCENE_DT_S; deterministic given the layout."""
+def training_expert(seed: int) -> ExpertConfig:
+    """The expert of the training scene with this seed: the default but for the distance at which
+    it starts to overtake a slow leader, uniform over TRAINING_OVERTAKE_LOOKAHEAD_M. Drawn from a
+    stream of its own, so the layout (the rest of the scene) is the same as with the default."""
+    rng = np.random.default_rng([zlib.crc32(b"training-expert"), int(seed)])
+    return ExpertConfig(overtake_lookahead_m=float(rng.uniform(*TRAINING_OVERTAKE_LOOKAHEAD_M)))
+
+
+def expert_for_seed(seed: int) -> ExpertConfig:
+    """The expert that drives the ego of the procedural scene with this seed (module docstring)."""
+    return training_expert(seed) if is_training_seed(seed) else ExpertConfig()
+
+
+def simulate_layout(layout: Layout, scene_id: str, expert_config: ExpertConfig = ExpertConfig()) -> Scene:
+    """Run the layout for SCENE_STEPS steps of SCENE_DT_S with the ego driven by an expert of
+    `expert_config`; deterministic given the layout and the config."""
     network = LaneNetwork(layout.map)
     num_steps, dt = SCENE_STEPS, SCENE_DT_S
     lights = layout.lights.states(num_steps, dt)
@@ -78,7 +101,7 @@ def simulate_layout(layout: Layout, scene_id: str) -> Scene:
     valid = np.zeros((num_steps, n), bool)
     ego_log = np.zeros((num_steps, 4))
 
-    expert = Expert(ExpertConfig())
+    expert = Expert(expert_config)
     params = traffic.TrafficParams()
     for t in range(num_steps):
         time_s = t * dt
@@ -129,7 +152,7 @@ def _put(rows, valid, t, col, x, y, yaw, vx, vy, length, width) -> None:
 
 def make_scene(family: Family, seed: int) -> Scene:
     """The procedural scene `<family>-<seed>`."""
-    return simulate_layout(build_layout(family, seed), format_scene_id(family, seed))
+    return simulate_layout(build_layout(family, seed), format_scene_id(family, seed), expert_for_seed(seed))
 
 
 def make_scene_from_id(scene_id: str) -> Scene:
