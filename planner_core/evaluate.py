@@ -548,12 +548,16 @@ def report(config: EvalConfig, rows: list[Row], wall_s: float) -> str:
     for m in models:
         ood = [r for r in rows if r.model == m and r.variant == Variant.OOD.value]
         ev = [r for r in ood if r.evaluated]
-        rate = f"{sum(r.passed for r in ev) / len(ev):.0%}" if ev else "not run"
+        paper = PAPER_TABLE_III.get(m)
+        paper_cell = '—' if paper is None else f'{paper:.0%}'
+        if not ood:  # --no-ood, or no scene with a perturbed start
+            lines.append(f"| {m} | not run | — | — | {paper_cell} |")
+            continue
+        rate = f"{sum(r.passed for r in ev) / len(ev):.0%}" if ev else "none evaluated"
         filtered = collections.Counter(r.filtered_reason for r in ood if not r.evaluated)
         why = ", ".join(f"{k} {v}" for k, v in sorted(filtered.items()))
-        paper = PAPER_TABLE_III.get(m)
         lines.append(f"| {m} | {rate} | {sum(r.passed for r in ev)}/{len(ev)} | {sum(filtered.values())}"
-                     + (f" ({why})" if why else "") + f" | {'—' if paper is None else f'{paper:.0%}'} |")
+                     + (f" ({why})" if why else "") + f" | {paper_cell} |")
 
     lines += real_logs_section(config, rows)
 

@@ -131,3 +131,31 @@ def test_missing_lyft_store_is_a_note_or_an_error_when_data_is_required(tmp_path
     monkeypatch.setenv("HEATVIZ_REQUIRE_DATA", "1")
     (tmp_path / "lyft" / "single_scene.zarr").mkdir(parents=True)
     assert lyft_scene_id() == f"lyft:{tmp_path.resolve() / 'lyft' / 'single_scene.zarr'}#0"
+
+
+def test_drive_profile_figures_are_the_steps_differences():
+    from benchmarks.drive_profiles import Drive
+
+    t = np.arange(5) * 0.1
+    goal = np.array([[10.0, 0.0], [10.5, 0.0], [np.nan, np.nan], [20.0, 0.0], [30.0, 0.0]])
+    d = Drive("x", t, np.array([5.0, 5.2, 5.2, 5.0, 5.0]), np.zeros((5, 2)),
+              np.array([0.0, 0.1, 0.1, 3.1, -3.1]), goal, True)
+    np.testing.assert_allclose(d.accel, [2.0, 0.0, -2.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(d.yaw_rate, [1.0, 0.0, 30.0, 2 * np.pi * 10 - 62.0], atol=1e-9)  # wrapped
+    assert d.goal_jumps == 1  # 10 -> 10.5 is no jump, the step across NaN is not counted, 20 -> 30 is
+
+
+def test_drive_profiles_prints_each_run_beside_the_log_and_draws_one_scene(tmp_path, capsys):
+    from benchmarks.drive_profiles import main as profiles_main
+
+    out = tmp_path / "drive.png"
+    assert profiles_main(["--scenes", "nudge-0001", "--runs", "M2d:tracker", "--plot", "nudge-0001",
+                          "--out", str(out)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "1 scenes"
+    assert lines[1].split()[0] == "log" and lines[2].split()[:2] == ["M2d", "(tracker)"]
+    assert "passed 1/1" in lines[1] and "median |accel|" in lines[2]
+    from matplotlib import pyplot as plt
+
+    image = plt.imread(out)
+    assert image.ndim == 3 and image.shape[0] > 300

@@ -180,6 +180,7 @@ def test_the_command_prints_the_tables_and_where_the_results_are(tmp_path, capsy
     printed = capsys.readouterr().out
     assert printed.index("## Table I") < printed.index("## Table II") < printed.index("## Table III")
     assert "| log | not run | not run | 0/1 |" in printed and "## Wall time" not in printed
+    assert "| log | not run | — | — | — |" in printed  # Table III under --no-ood: no 0/0 rate
     assert printed.strip().splitlines()[-1].startswith(f"results in {out} ")
 
 
