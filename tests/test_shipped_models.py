@@ -6,7 +6,9 @@ import pytest
 from planner_core.checkpoint import load_checkpoint, read_info
 from planner_core.evaluate_openloop import openloop_figures, peak_figures
 from planner_core.models.base import Observation
-from planner_core.models.learned import raster_config_for
+from planner_core import sim
+from planner_core.geometry import world_to_local
+from planner_core.models.learned import Rasterizers, raster_config_for
 from planner_core.models.registry import ARCHIVED_IDS, WEIGHTS_DIR, build_planner
 from planner_core.raster import RasterConfig, Rasterizer
 from planner_core.samples import SampleSpec, build_samples, scene_refs
@@ -87,3 +89,25 @@ def test_shipped_baselines_follow_the_log_open_loop(model_id):
     figures = openloop_figures(network, samples)
     assert figures.goal_error_median_m < 2.0 and figures.fde_m < 3.0
     assert figures.last_to_goal_median_m is None
+
+
+@pytest.mark.parametrize("scene_id", [f"nudge-{HELD_OUT_FIRST_SEED:04d}", f"slowlead-{HELD_OUT_FIRST_SEED:04d}",
+                                      f"intersection-{HELD_OUT_FIRST_SEED + 8:04d}"])
+def test_shipped_m2d_drives_held_out_scenes_of_the_hard_families(scene_id):
+    """Closed loop under the shared tracker, on scenes no suite holds and training never saw: past
+    a parked car, past a slow leader, and a red light
+    (intersection-9008's log stops at it)."""
+    planner = build_planner("M2d")
+    scene = load_scene(scene_id)
+    run = sim.run_scene(scene, planner, sim.SimConfig(), Rasterizers(scene).for_planner(planner))
+    assert run.result.passed, run.result.failures
+    r = run.rollout
+    if scene_id.startswith("slowlead"):
+        leader = 0  # the slow leader is the layout's first vehicle
+        t_end = int(r.t[-1])
+        ahead = world_to_local((r.x[-1], r.y[-1], r.yaw[-1]),
+                               np.array([[scene.agents.x[t_end, leader], scene.agents.y[t_end, leader]]]))[0, 0]
+        assert ahead < 0.0, "the ego ends behind the slow leader"
+    if scene_id.startswith("intersection"):
+        # the log stops at the red; M2d slows to a crawl there (0.56 m/s) and does not cross at red
+        assert scene.ego.speed.min() < 0.1 and r.speed.min() < 1.0
