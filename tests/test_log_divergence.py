@@ -115,9 +115,10 @@ def test_the_closed_loop_reports_per_step_what_the_verdict_judges_over_the_run()
     online = np.array([[rec.metrics.log_distance_m, rec.metrics.diverged_s] for rec in records])
     np.testing.assert_allclose(online[:, 0], np.hypot(r.x - scene.ego.x[r.t], r.y - scene.ego.y[r.t]), atol=1e-12)
     np.testing.assert_allclose(online[:, 1], M.diverged_time(scene, r).values, atol=1e-9)
-    # braking from 10 m/s at 8 m/s^2 the ego stops within 7 m while the log drives on at 1 m a step
+    # the tracker brakes from 10 m/s within its limits (jerk 10 m/s^3 up to 6 m/s^2): by hand, 10.3 m
+    # covered after 19 steps while the log drives on at 1 m a step, so the gap passes 8 m at step 19
     first_far = int(np.argmax(online[:, 0] > M.LOG_DIVERGENCE_M))
-    assert 8 <= first_far <= 16
+    assert 17 <= first_far <= 21
     events = [e for rec in records for e in rec.events if e.kind is M.EventKind.DIVERGED_FROM_LOG]
     assert [e.t for e in events] == [START + first_far + 20]
     assert [(f.reason, f.t) for f in judged.result.failures] == [(M.FailReason.DIVERGED_FROM_LOG, START + first_far + 20)]

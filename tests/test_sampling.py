@@ -404,8 +404,8 @@ def test_sidecar_keeps_the_mix_and_older_sidecars_load_without_it(tmp_path, smal
     assert before_flag.sampling == SamplingConfig(red_light_weight=1.0) and before_flag.mix.red_light is None
     assert before_flag.mix == dataclasses.replace(mix, red_light=None)
     assert "red_light" not in format_mix(before_flag.mix) and "overtake" in format_mix(before_flag.mix)
-    shipped = read_info(WEIGHTS_DIR / "M2d.safetensors").training  # trained before the red-light flag
-    assert shipped.sampling == SamplingConfig(red_light_weight=1.0) and shipped.mix.red_light is None
+    shipped = read_info(WEIGHTS_DIR / "M2d.safetensors").training  # trained with the red-light flag
+    assert shipped.sampling == SamplingConfig() and shipped.mix.red_light.samples > 0
     del data["training"]["sampling"], data["training"]["mix"]  # a sidecar from before issue 17
     side.write_text(json.dumps(data))
     old = read_info(path).training
