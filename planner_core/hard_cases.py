@@ -19,9 +19,10 @@ from, whatever pose perturbation it got.
 - An overtaken agent: a slow, moving agent heading the ego's way (within SAME_DIRECTION_RAD)
   whose centre is ahead of the ego's centre at t and behind it (in the ego's frame of that
   step) at some step of the horizon, less than PASS_LATERAL_M to the side: the ego's logged
-  drive gets past slower traffic within 2 s. In the slowlead family the expert leaves its lane
-  within the first second, before the first sampled step, so at sampled steps the leader is
-  beside the path, not in it: the frames that show the overtake are those of the pass.
+  drive gets past slower traffic within 2 s. The default expert leaves its lane within the
+  first second of a slowlead scene, so its frames show the leader beside the path; training
+  scenes are driven by experts that pull out later (planner_core.sources.synthetic.world), so
+  theirs also show the leader in the path (interaction frames) before the pass.
 - A red-light stop: a signalised stop line (scene.map.stop_lines, light_id not None) whose light
   is red or yellow at t and that the ego's path crosses in its lane's direction (the path's
   segment that crosses it within 90 degrees of the lane's heading near the line, the direction
