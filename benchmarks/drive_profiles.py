@@ -133,9 +133,9 @@ def main(argv: list[str] | None = None) -> int:
     runs = [tuple(r.split(":", 1)) if ":" in r else (r, "tracker") for r in args.runs]
     by_run: dict[str, list[Drive]] = {}
     logs = []
-    from tqdm import tqdm
+    from planner_core.progress import progress_bar
 
-    for sid in tqdm(ids, desc="drives", unit="scene"):
+    for sid in progress_bar(ids, desc="drives", unit="scene"):
         scene = load_scene(sid)
         for planner_id, ego_model in runs:
             d = drive(scene, planner_id, ego_model)

@@ -90,16 +90,20 @@ def build_parser() -> argparse.ArgumentParser:
     p_replay = sub.add_parser("replay", help="replay a scene in closed loop into a Rerun recording")
     p_replay.add_argument("scene_id", help="e.g. follow-0003, nudge-0007 (see `heatviz list`)")
     who = p_replay.add_mutually_exclusive_group()
-    who.add_argument("--planner", default="M2d",
-                     help="planner id: log, expert, M0, M1, M2a-M2d (default: M2d, the shipped heatmap planner)")
-    who.add_argument("--compare", nargs="+", metavar="PLANNER",
-                     help="several planners side by side in one recording, e.g. --compare M0 M2d")
+    who.add_argument("--models", nargs="+", default=["M2d"], metavar="PLANNER",
+                     help="planner ids: log, expert, M0, M1, M2a-M2d (default: M2d, the shipped heatmap planner); "
+                          "several side by side in one recording, e.g. --models M0 M2d (aliases: --planner ID, "
+                          "--compare ID ...)")
+    who.add_argument("--planner", nargs=1, dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+    who.add_argument("--compare", nargs="+", dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     _add_closed_loop_flags(p_replay, targets_help="ground-truth configuration logged under <planner>/gt each step")
     _add_agent_threshold(p_replay)
     p_replay.add_argument("--channels", choices=[m.value for m in ChannelMode], default=ChannelMode.ALL.value,
                           help="raster images to log each step (default: all)")
     save = p_replay.add_mutually_exclusive_group()
-    save.add_argument("--save", type=Path, metavar="PATH", help="write the recording here (.rrd)")
+    save.add_argument("--save", metavar="PATH",
+                      help="write the recording here (.rrd); a folder (an existing one, or PATH ending in /) "
+                           "gets it under the default name <scene>-<planners>-<time>.rrd")
     save.add_argument("--no-save", action="store_true", help="write no recording file")
     p_replay.add_argument("--viewer", choices=["auto", "native", "web", "none"], default="auto",
                           help="open a viewer when done: auto opens the native viewer when a display exists")
@@ -135,8 +139,12 @@ def build_parser() -> argparse.ArgumentParser:
     p_explore = sub.add_parser("explore", help="replay a scene in closed loop, then inspect it in a viser 3D scene "
                                "in the browser (scrub, play, what-if probes)")
     p_explore.add_argument("scene_id", help="e.g. intersection-0003, nudge-0007 (see `heatviz list`)")
-    p_explore.add_argument("--models", nargs="+", default=["M2d"], metavar="PLANNER",
-                           help="planners to run, switchable in the GUI (default: M2d); e.g. --models M2d M0")
+    who = p_explore.add_mutually_exclusive_group()
+    who.add_argument("--models", nargs="+", default=["M2d"], metavar="PLANNER",
+                     help="planners to run, switchable in the GUI (default: M2d); e.g. --models M2d M0 "
+                          "(aliases, as in replay: --planner ID, --compare ID ...)")
+    who.add_argument("--planner", nargs=1, dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+    who.add_argument("--compare", nargs="+", dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     _add_closed_loop_flags(p_explore, targets_help="ground-truth heatmap shown as the second surface")
     _add_agent_threshold(p_explore)
     p_explore.add_argument("--port", type=port_number, default=8080,
@@ -145,6 +153,35 @@ def build_parser() -> argparse.ArgumentParser:
                            help="address to serve on (default 127.0.0.1, this machine only); another address "
                                 "makes the scene reachable from other machines")
     p_explore.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+    p_export = sub.add_parser("export", help="render a replay's steps to a video clip (.mp4 or .gif): a planner's "
+                              "BEV, the world from above, or several planners' BEVs side by side")
+    p_export.add_argument("source", metavar="RECORDING_OR_SCENE",
+                          help="a scene id (e.g. nudge-0007; its closed loop runs now) or a recording saved by "
+                               "`heatviz replay --save` (.rrd)")
+    p_export.add_argument("--view", choices=["bev", "world", "compare"], default="bev",
+                          help="bev: one planner's raster, heatmap, goal and plan (default); world: top-down in the "
+                               "world frame, every planner's ego and plan; compare: the planners' BEVs side by side")
+    who = p_export.add_mutually_exclusive_group()
+    who.add_argument("--models", nargs="+", default=None, metavar="PLANNER",
+                     help="planner ids, as in replay (default: M2d for a scene, the recorded ones for a recording); "
+                          "--view compare takes two or more (aliases: --planner ID, --compare ID ...)")
+    who.add_argument("--planner", nargs=1, dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+    who.add_argument("--compare", nargs="+", dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+    p_export.add_argument("--from", dest="first", type=int, default=None, metavar="STEP",
+                          help="first log step of the clip, as replay's events name steps (default: the first, "
+                               "10 for built-in scenes)")
+    p_export.add_argument("--to", dest="last", type=int, default=None, metavar="STEP",
+                          help="last log step of the clip (default: the last, 160 for built-in scenes)")
+    p_export.add_argument("--out", type=Path, required=True, metavar="CLIP.mp4|CLIP.gif",
+                          help="the clip: .mp4 (H.264, plays in browsers) or .gif")
+    p_export.add_argument("--fps", type=float, default=None,
+                          help="frames per second (default: the scene's step rate, 10 for built-in scenes)")
+    p_export.add_argument("--agents", choices=["log", "reactive"], default="log",
+                          help="scene ids: other agents replay their logs (default) or follow IDM and react to the ego")
+    add_driving_flags(p_export)
+    _add_agent_threshold(p_export)
+    p_export.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return parser
 
 
@@ -155,12 +192,24 @@ def _scene_error(exc: Exception) -> CliError:
     return CliError(str(exc), EXIT_DATA if isinstance(exc, LogReadError) else EXIT_USAGE)
 
 
-def _load_scene(scene_id: str, agent_threshold: float):
+def _load_scene(scene_id: str, agent_threshold: float, command: str):
+    """The scene of `heatviz <command> SCENE_ID`; a suite or a planner id given for the scene
+    says what the command takes instead."""
     from planner_core.sources import SceneIdError, load_scene
+    from planner_core.sources.synthetic.suites import SuiteIdError, suite_ids
 
     try:
         return load_scene(scene_id, agent_threshold)
+    except SuiteIdError as exc:
+        raise CliError(f"{command} takes one scene id (e.g. {suite_ids(exc.suite)[0]}), not the suite "
+                       f"{exc.suite!r}; `heatviz eval --suite {exc.suite}` runs a suite "
+                       f"(`heatviz list --suite {exc.suite}` lists its scene ids)") from None
     except SceneIdError as exc:
+        from planner_core.models.registry import PLANNERS
+
+        if scene_id in PLANNERS:
+            raise CliError(f"{command} takes a scene id first, then the planners: {scene_id!r} is a planner id; "
+                           f"e.g. heatviz {command} follow-0000 --models {scene_id}") from None
         raise _scene_error(exc) from None
 
 
@@ -168,7 +217,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     from heatviz.inspect import InspectError, inspect_figure
     from planner_core.targets import TargetError
 
-    scene = _load_scene(args.scene_id, args.agent_threshold)
+    scene = _load_scene(args.scene_id, args.agent_threshold, args.command)
     try:
         out = inspect_figure(scene, args.frame, args.out.expanduser())
     except (InspectError, TargetError) as exc:
@@ -206,7 +255,7 @@ def cmd_list(args: argparse.Namespace) -> int:
         try:
             ids = suites.suite_ids(args.suite)
         except KeyError:
-            raise CliError(f"unknown suite {args.suite!r}; valid suites: {', '.join(suites.SUITES)}") from None
+            raise CliError(suites.unknown_suite_message(args.suite)) from None
         print("\n".join(ids))
         return 0
     print("Built-in scene families (ids <family>-<NNNN>; the number seeds the generator):")
@@ -222,20 +271,35 @@ def cmd_list(args: argparse.Namespace) -> int:
     return 0
 
 
+def save_path_of(text: str, scene_id: str, planners: list[str], now: float) -> Path:
+    """The file `--save TEXT` names: TEXT itself (ending in .rrd, in an existing folder), or,
+    when TEXT is an existing folder or ends in a slash, a file in that folder with the default
+    name (replay.default_recording_path). A CliError otherwise."""
+    from heatviz.replay import default_recording_path
+
+    path = Path(text).expanduser()
+    if text.endswith(("/", os.sep)) or path.is_dir():
+        if path.exists() and not path.is_dir():
+            raise CliError(f"cannot save into {text!r}: {str(path)!r} is a file, not a folder")
+        if not path.is_dir():
+            raise CliError(f"cannot save into {text!r}: folder {str(path)!r} does not exist; create it or give "
+                           "a file name ending in .rrd")
+        return default_recording_path(path, scene_id, planners, now)
+    if path.suffix != ".rrd":
+        raise CliError(f"--save path must end in .rrd, got {str(path)!r} (or give a folder, ending in /)")
+    if not path.parent.is_dir():
+        raise CliError(f"cannot save to {str(path)!r}: folder {str(path.parent)!r} does not exist")
+    return path
+
+
 def _resolve_save_path(args: argparse.Namespace, scene_id: str, planners: list[str]) -> Path | None:
     from heatviz.replay import default_recording_path
 
     if args.no_save:
         return None
     if args.save is not None:
-        path = args.save.expanduser()
-        if path.suffix != ".rrd":
-            raise CliError(f"--save path must end in .rrd, got {str(path)!r}")
-        if path.is_dir():
-            raise CliError(f"--save path {str(path)!r} is a folder; give a file name ending in .rrd")
+        path = save_path_of(args.save, scene_id, planners, time.time())
         folder = path.parent
-        if not folder.is_dir():
-            raise CliError(f"cannot save to {str(path)!r}: folder {str(folder)!r} does not exist")
     else:
         folder = Path.cwd() / "recordings"
         try:
@@ -382,7 +446,7 @@ def _build_planners(planner_ids: list[str], args: argparse.Namespace):
     from planner_core.models.registry import UnknownPlannerError, build_planner
 
     if len(set(planner_ids)) != len(planner_ids):
-        raise CliError(f"--compare names a planner twice: {' '.join(planner_ids)}")
+        raise CliError(f"--models names a planner twice: {' '.join(planner_ids)}")
     try:
         selection = goal_selection_of(args)
     except GoalSelectionError as exc:
@@ -429,15 +493,15 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from heatviz.rerun_sink import ChannelMode, SinkConfig, verdict_line
     from planner_core.targets import target_config
 
-    planners = _build_planners(args.compare or [args.planner], args)
+    planners = _build_planners(args.models, args)
     names = [p.name for p in planners]
-    scene = _load_scene(args.scene_id, args.agent_threshold)
+    scene = _load_scene(args.scene_id, args.agent_threshold, args.command)
     _check_planners_accept(scene, planners)
     sim_config = _closed_loop_config(scene, args.steps, args.agents, args.ego_model)
 
     if args.viewer == "web" and not _port_free(args.web_port):  # before the replay, not after it
         raise CliError(f"port {args.web_port} on 127.0.0.1 is in use; pass a free one with --web-port (1-65535)")
-    serve = _viser_serve_config(args.host, args.viser_port) if args.viser else None
+    serve = _viser_serve_config(args.host, args.viser_port, args.command) if args.viser else None
     sink_config = SinkConfig(channels=ChannelMode(args.channels))
     targets = None if args.targets == "none" else target_config(args.targets)
     path = _resolve_save_path(args, scene.id, names)
@@ -451,7 +515,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         for name in names:
             print(f"{name}: {verdict_line(verdicts[name])}")
         return _serve_viser(scene, planners, serve, sim_config, targets, progress) if serve else 0
-    flags = {"planner" if not args.compare else "compare": " ".join(names), "steps": str(args.steps or "all"),
+    flags = {"models": " ".join(names), "steps": str(args.steps or "all"),
              "agents": args.agents, "targets": args.targets, "channels": args.channels,
              "agent-threshold": f"{args.agent_threshold:g}"}
     with tempfile.TemporaryDirectory(prefix="heatviz-") as temp_dir:
@@ -461,7 +525,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
                                    target_config=targets, flags=flags)
         except ReplayInterrupted as exc:
             kept = f"kept the recording of those steps in {path}" if path else "nothing saved (--no-save)"
-            print(f"heatviz: interrupted after {exc.steps} steps; {kept}", file=sys.stderr)
+            print(f"heatviz replay: interrupted after {exc.steps} steps; {kept}", file=sys.stderr)
             return 130
         except RecordingWriteError as exc:
             raise CliError(f"{exc}; free some space or pass --save PATH elsewhere", EXIT_DATA) from None
@@ -501,7 +565,7 @@ def cmd_view(args: argparse.Namespace) -> int:
     return 0
 
 
-def _viser_serve_config(host: str | None, port: int):
+def _viser_serve_config(host: str | None, port: int, command: str):
     """Where viser serves: loopback unless --host says otherwise (with a warning); checked before
     any closed loop runs."""
     from heatviz.viser_app import ExploreError, ServeConfig, choose_port, is_loopback
@@ -512,8 +576,8 @@ def _viser_serve_config(host: str | None, port: int):
     except ExploreError as exc:
         raise CliError(str(exc)) from None
     if not is_loopback(serve.host):
-        print(f"heatviz: warning: serving on {serve.host}: anyone who can reach this machine can open the scene",
-              file=sys.stderr)
+        print(f"heatviz {command}: warning: serving on {serve.host}: anyone who can reach this machine can open "
+              "the scene", file=sys.stderr)
     return serve
 
 
@@ -539,18 +603,41 @@ def _serve_viser(scene, planners, serve, sim_config, targets, progress: bool) ->
 def cmd_explore(args: argparse.Namespace) -> int:
     from planner_core.targets import target_config
 
-    serve = _viser_serve_config(args.host, args.port)  # before the replay, not after it
-    if len(set(args.models)) != len(args.models):
-        raise CliError(f"--models names a planner twice: {' '.join(args.models)}")
+    serve = _viser_serve_config(args.host, args.port, args.command)  # before the replay, not after it
     planners = _build_planners(args.models, args)
-    scene = _load_scene(args.scene_id, args.agent_threshold)
+    scene = _load_scene(args.scene_id, args.agent_threshold, args.command)
     _check_planners_accept(scene, planners)
     sim_config = _closed_loop_config(scene, args.steps, args.agents, args.ego_model)
     targets = None if args.targets == "none" else target_config(args.targets)
     return _serve_viser(scene, planners, serve, sim_config, targets, progress=not args.no_progress)
 
 
-COMMANDS = {"list": cmd_list, "replay": cmd_replay, "inspect": cmd_inspect, "view": cmd_view, "explore": cmd_explore}
+def cmd_export(args: argparse.Namespace) -> int:
+    """A clip of a scene's closed loop (run now) or of a saved recording (.rrd); the output path,
+    steps and planners are checked before anything runs (heatviz.export)."""
+    from heatviz import export
+
+    view, out, progress = export.View(args.view), args.out.expanduser(), not args.no_progress
+    try:
+        export.check_output(out)
+        if args.source.lower().endswith(".rrd"):
+            clip = export.export_recording(Path(args.source).expanduser(), view, out, args.models, args.first,
+                                           args.last, args.fps, progress)
+        else:
+            planners = _build_planners(list(export.choose_planners(view, args.models)), args)
+            scene = _load_scene(args.source, args.agent_threshold, args.command)
+            _check_planners_accept(scene, planners)
+            sim_config = _closed_loop_config(scene, None, args.agents, args.ego_model)
+            clip = export.export_scene(scene, planners, sim_config, view, out, args.first, args.last, args.fps,
+                                       progress)
+    except export.ExportError as exc:
+        raise CliError(str(exc), EXIT_DATA if isinstance(exc, export.RecordingError) else EXIT_USAGE) from None
+    print(clip.line())
+    return 0
+
+
+COMMANDS = {"list": cmd_list, "replay": cmd_replay, "inspect": cmd_inspect, "view": cmd_view, "explore": cmd_explore,
+            "export": cmd_export}
 
 
 def _interrupt_on_sigterm() -> None:
@@ -575,10 +662,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return COMMANDS[args.command](args)
     except CliError as exc:
-        print(f"heatviz: error: {exc}", file=sys.stderr)
+        print(f"heatviz {args.command}: error: {exc}", file=sys.stderr)
         return exc.code
     except KeyboardInterrupt:
-        print("heatviz: interrupted", file=sys.stderr)
+        print(f"heatviz {args.command}: interrupted", file=sys.stderr)
         return 130
 
 

@@ -14,13 +14,13 @@ from datetime import timedelta
 from pathlib import Path
 
 import rerun as rr
-from tqdm import tqdm
 
 from heatviz.rerun_sink import RerunSink, SinkConfig
 from planner_core import sim
 from planner_core.metrics import SceneResult
 from planner_core.models.base import Planner
 from planner_core.models.learned import Rasterizers
+from planner_core.progress import progress_bar
 from planner_core.raster import RasterConfig
 from planner_core.scene import Scene
 from planner_core.targets import TargetConfig
@@ -123,7 +123,7 @@ def run_replay(
                 sink.log_text(planner.name, sim_config.start_step, 0.0,
                               f"replay of {scene.id} with planner {planner.name}: {num_steps} steps")
             judged = sim.JudgedRun(scene, planner, rasterizers.for_planner(planner), sim_config, target_config)
-            bar = tqdm(judged, total=num_steps, desc=f"{scene.id} · {planner.name}", unit="step",
+            bar = progress_bar(judged, total=num_steps, desc=f"{scene.id} · {planner.name}", unit="step",
                        disable=not progress, leave=False)
             last = None
             try:

@@ -57,6 +57,8 @@ LIGHT_COLOURS = {LightState.UNKNOWN: (120, 120, 120), LightState.RED: (230, 40, 
 PLAN_COLOUR = (255, 80, 200)
 LOG_FUTURE_COLOUR = (255, 255, 255)
 EGO_COLOURS = [(255, 80, 200), (255, 140, 0), (0, 220, 255), (170, 255, 60)]
+BEV_GOAL_COLOUR = (255, 255, 255)
+BEV_MODES_COLOUR = (255, 200, 0)
 
 
 class ChannelMode(enum.Enum):
@@ -137,59 +139,112 @@ def time_at(rec: rr.RecordingStream, frame: int, sim_time_s: float) -> None:
     rec.set_time("sim_time", duration=sim_time_s)
 
 
+MAP_LAYER_COLOURS = {"drivable_area": (90, 90, 90), "lane_boundaries": (200, 200, 200),
+                     "lane_centrelines": (110, 110, 160), "crosswalks": (230, 230, 230), "route": (60, 200, 255)}
+
+
+def map_lines(map_data: MapData, scene: Scene | None = None) -> dict[str, list[np.ndarray]]:
+    """The vector map as (P, 2) world polylines by layer (the entity names under world/map, keys
+    of MAP_LAYER_COLOURS; closed polygons repeat their first point), the route of `scene` too;
+    layers with nothing to draw are left out."""
+    layers: dict[str, list[np.ndarray]] = {}
+    if not map_data.is_empty:
+        if map_data.drivable_areas:
+            layers["drivable_area"] = [_closed(p) for p in map_data.drivable_areas]
+        if map_data.lanes:
+            layers["lane_boundaries"] = [b for lane in map_data.lanes for b in (lane.left_boundary, lane.right_boundary)]
+            layers["lane_centrelines"] = [lane.centreline for lane in map_data.lanes]
+        if map_data.crosswalks:
+            layers["crosswalks"] = [_closed(p) for p in map_data.crosswalks]
+    if scene is not None and scene.route is not None:
+        layers["route"] = [scene.route.polyline]
+    return layers
+
+
 def log_map(rec: rr.RecordingStream, map_data: MapData) -> None:
     """The vector map, static, under world/map."""
-    if map_data.is_empty:
-        return
-    if map_data.drivable_areas:
+    layers = map_lines(map_data)
+    colours = MAP_LAYER_COLOURS
+    if "drivable_area" in layers:
         rec.log("world/map/drivable_area", rr.LineStrips3D(
-            [_with_z(_closed(p), MAP_Z) for p in map_data.drivable_areas], colors=(90, 90, 90), radii=0.08),
+            [_with_z(p, MAP_Z) for p in layers["drivable_area"]], colors=colours["drivable_area"], radii=0.08),
             static=True)
-    if map_data.lanes:
+    if "lane_boundaries" in layers:
         rec.log("world/map/lane_boundaries", rr.LineStrips3D(
-            [_with_z(b, MAP_Z) for lane in map_data.lanes for b in (lane.left_boundary, lane.right_boundary)],
-            colors=(200, 200, 200), radii=0.05), static=True)
+            [_with_z(b, MAP_Z) for b in layers["lane_boundaries"]],
+            colors=colours["lane_boundaries"], radii=0.05), static=True)
         rec.log("world/map/lane_centrelines", rr.LineStrips3D(
-            [_with_z(lane.centreline, MAP_Z) for lane in map_data.lanes],
-            colors=(110, 110, 160), radii=0.03, labels=[str(lane.id) for lane in map_data.lanes],
+            [_with_z(c, MAP_Z) for c in layers["lane_centrelines"]],
+            colors=colours["lane_centrelines"], radii=0.03, labels=[str(lane.id) for lane in map_data.lanes],
             show_labels=False), static=True)
-    if map_data.crosswalks:
+    if "crosswalks" in layers:
         rec.log("world/map/crosswalks", rr.LineStrips3D(
-            [_with_z(_closed(p), MAP_Z) for p in map_data.crosswalks], colors=(230, 230, 230), radii=0.1),
+            [_with_z(p, MAP_Z) for p in layers["crosswalks"]], colors=colours["crosswalks"], radii=0.1),
             static=True)
 
 
 def log_route(rec: rr.RecordingStream, scene: Scene) -> None:
     if scene.route is not None:
         rec.log("world/map/route", rr.LineStrips3D([_with_z(scene.route.polyline, MAP_Z + 0.01)],
-                                                   colors=(60, 200, 255), radii=0.15), static=True)
+                                                   colors=MAP_LAYER_COLOURS["route"], radii=0.15), static=True)
+
+
+def light_lines(scene: Scene, t: int) -> tuple[list[np.ndarray], list[tuple[int, int, int]]]:
+    """The light-controlled stop lines as (P, 2) world polylines and the colour of their light's
+    state at step t."""
+    stops = [s for s in scene.map.stop_lines if s.light_id is not None]
+    states = scene.light_states[t] if stops else None
+    return [s.points for s in stops], [LIGHT_COLOURS[LightState(int(states[s.light_id]))] for s in stops]
 
 
 def log_lights(rec: rr.RecordingStream, scene: Scene, t: int) -> None:
     """Stop lines coloured by the state of their light at step t."""
-    stops = [s for s in scene.map.stop_lines if s.light_id is not None]
-    if not stops:
+    lines, colours = light_lines(scene, t)
+    if not lines:
         return
-    states = scene.light_states[t]
-    rec.log("world/lights", rr.LineStrips3D(
-        [_with_z(s.points, MAP_Z + 0.02) for s in stops],
-        colors=[LIGHT_COLOURS[LightState(int(states[s.light_id]))] for s in stops], radii=0.25))
+    rec.log("world/lights", rr.LineStrips3D([_with_z(p, MAP_Z + 0.02) for p in lines], colors=colours, radii=0.25))
+
+
+@dataclass(frozen=True)
+class AgentBoxes:
+    """The agents valid at one step, all (N, ...): centre (x, y) in the world, half length and
+    width, yaw, kind, track id."""
+
+    centres: np.ndarray  # (N, 2)
+    half_sizes: np.ndarray  # (N, 2)
+    yaw: np.ndarray  # (N,)
+    kinds: tuple[AgentKind, ...]
+    track_ids: np.ndarray  # (N,)
+
+    @property
+    def colours(self) -> list[tuple[int, int, int]]:
+        return [AGENT_COLOURS[k] for k in self.kinds]
+
+
+def agent_boxes(scene: Scene, t: int, rows=None) -> AgentBoxes:
+    """The agents valid at step t: the log's, or `rows` (sim.AgentRows, the simulated agents of a
+    reactive run)."""
+    a = scene.agents
+    x, y, yaw, valid = (a.x[t], a.y[t], a.yaw[t], a.valid[t]) if rows is None else (rows.x, rows.y, rows.yaw, rows.valid)
+    idx = np.flatnonzero(valid)
+    return AgentBoxes(centres=np.stack([x[idx], y[idx]], -1).reshape(-1, 2),
+                      half_sizes=np.stack([a.length[t, idx] / 2, a.width[t, idx] / 2], -1).reshape(-1, 2),
+                      yaw=np.asarray(yaw[idx]), kinds=tuple(AgentKind(int(k)) for k in a.kind[idx]),
+                      track_ids=a.track_ids[idx])
 
 
 def log_agents(rec: rr.RecordingStream, entity: str, scene: Scene, t: int, rows=None) -> None:
     """The agents valid at step t as 3D boxes, labelled by track id: the log's, or `rows`
     (sim.AgentRows, the simulated agents of a reactive run)."""
-    a = scene.agents
-    x, y, yaw, valid = (a.x[t], a.y[t], a.yaw[t], a.valid[t]) if rows is None else (rows.x, rows.y, rows.yaw, rows.valid)
-    idx = np.flatnonzero(valid)
-    kinds = [AgentKind(int(k)) for k in a.kind[idx]]
-    heights = np.array([AGENT_HEIGHTS_M[k] for k in kinds])
+    boxes = agent_boxes(scene, t, rows)
+    heights = np.array([AGENT_HEIGHTS_M[k] for k in boxes.kinds])
+    n = len(boxes.kinds)
     rec.log(entity, rr.Boxes3D(
-        centers=np.stack([x[idx], y[idx], heights / 2], -1) if len(idx) else np.zeros((0, 3)),
-        half_sizes=np.stack([a.length[t, idx] / 2, a.width[t, idx] / 2, heights / 2], -1) if len(idx) else np.zeros((0, 3)),
-        quaternions=_yaw_quaternions(yaw[idx]),
-        colors=[AGENT_COLOURS[k] for k in kinds],
-        labels=[str(i) for i in a.track_ids[idx]],
+        centers=np.concatenate([boxes.centres, heights[:, None] / 2], -1) if n else np.zeros((0, 3)),
+        half_sizes=np.concatenate([boxes.half_sizes, heights[:, None] / 2], -1) if n else np.zeros((0, 3)),
+        quaternions=_yaw_quaternions(boxes.yaw),
+        colors=boxes.colours,
+        labels=[str(i) for i in boxes.track_ids],
         show_labels=False,
         fill_mode=rr.components.FillMode.Solid,
     ))
@@ -206,14 +261,27 @@ def log_ego(rec: rr.RecordingStream, planner: str, scene: Scene, record: StepRec
         colors=[colour], labels=[planner], fill_mode=rr.components.FillMode.Solid))
 
 
+def plan_line(record: StepRecord) -> np.ndarray | None:
+    """(P + 1, 2) world polyline from the ego through the plan's waypoints; None for a faulty
+    plan (its event says so, nothing to draw)."""
+    if not np.isfinite(record.plan.waypoints).all():
+        return None
+    plan_world = local_to_world(record.ego.pose, record.plan.waypoints[:, :2])
+    return np.concatenate([[[record.ego.x, record.ego.y]], plan_world])
+
+
+def log_future_line(scene: Scene, t: int) -> np.ndarray:
+    """(P + 1, 2) world polyline of the logged ego from step t through its 2 s future."""
+    future_world, _ = log_future_world(scene, t)
+    return np.concatenate([[[scene.ego.x[t], scene.ego.y[t]]], future_world[:, :2]])
+
+
 def log_trajectories(rec: rr.RecordingStream, planner: str, scene: Scene, record: StepRecord) -> None:
     """The plan and the log's 2 s future, in the world (3D) and in raster pixels (2D)."""
-    if not np.isfinite(record.plan.waypoints).all():  # a faulty plan: its event says so, nothing to draw
+    plan_world = plan_line(record)
+    if plan_world is None:
         return
-    plan_world = local_to_world(record.ego.pose, record.plan.waypoints[:, :2])
-    plan_world = np.concatenate([[[record.ego.x, record.ego.y]], plan_world])
-    future_world, _ = log_future_world(scene, record.t)
-    future_world = np.concatenate([[[scene.ego.x[record.t], scene.ego.y[record.t]]], future_world[:, :2]])
+    future_world = log_future_line(scene, record.t)
     rec.log(f"world/{planner}/plan", rr.LineStrips3D([_with_z(plan_world, 0.1)], colors=PLAN_COLOUR, radii=0.12))
     rec.log(f"world/{planner}/log_future", rr.LineStrips3D([_with_z(future_world, 0.08)],
                                                            colors=LOG_FUTURE_COLOUR, radii=0.08))
@@ -238,6 +306,27 @@ def log_bev(rec: rr.RecordingStream, planner: str, record: StepRecord, mode: Cha
 HEATMAP_OPACITY = 0.8  # on top of the alpha ramp; change it in the viewer's selection panel
 
 
+def chosen_goal_px(plan) -> np.ndarray | None:
+    """The plan's goal (row, col) in raster pixels, None where it has none or a faulty one."""
+    if plan.goal_px is not None and np.shape(plan.goal_px) == (2,) and np.isfinite(plan.goal_px).all():
+        return np.asarray(plan.goal_px, np.float64)
+    return None
+
+
+def goal_label(heatmap: np.ndarray) -> str:
+    return f"goal {float(heatmap.max()):.2f}"
+
+
+def top_modes_px(plan) -> tuple[np.ndarray, np.ndarray]:
+    """The top-k alternative goals (K, 2) as (row, col) raster pixels and their scores (K,)
+    (NaN where the plan gives none); K = 0 where there are none or they are malformed."""
+    modes = np.asarray(plan.topk_goals_px if plan.topk_goals_px is not None else np.zeros((0, 2)), np.float64)
+    if not (modes.ndim == 2 and modes.shape[1] == 2 and len(modes) and np.isfinite(modes).all()):
+        return np.zeros((0, 2)), np.zeros(0)
+    scores = plan.topk_scores if plan.topk_scores is not None else np.full(len(modes), np.nan)
+    return modes, np.asarray(scores, np.float64)
+
+
 def log_heatmap(rec: rr.RecordingStream, planner: str, record: StepRecord) -> None:
     """The predicted heatmap as an overlay on the raster and as values, the chosen goal, the top-k
     alternatives with their scores; with a ground truth, the signed difference predicted minus
@@ -249,14 +338,14 @@ def log_heatmap(rec: rr.RecordingStream, planner: str, record: StepRecord) -> No
     base = f"{planner}/bev/heatmap"
     rec.log(base, rr.Image(_overlay(heatmap), opacity=HEATMAP_OPACITY, draw_order=5.0))
     rec.log(f"{planner}/pred/heatmap", _values_image(heatmap))
-    if plan.goal_px is not None and np.shape(plan.goal_px) == (2,) and np.isfinite(plan.goal_px).all():
-        row, col = plan.goal_px
-        rec.log(f"{base}/goal", rr.Points2D([[col, row]], colors=(255, 255, 255), radii=1.5, draw_order=22.0,
-                                            labels=[f"goal {float(heatmap.max()):.2f}"]))
-    modes = np.asarray(plan.topk_goals_px if plan.topk_goals_px is not None else np.zeros((0, 2)), np.float64)
-    if modes.ndim == 2 and modes.shape[1] == 2 and len(modes) and np.isfinite(modes).all():
-        scores = plan.topk_scores if plan.topk_scores is not None else np.full(len(modes), np.nan)
-        rec.log(f"{base}/modes", rr.Points2D(modes[:, ::-1], colors=(255, 200, 0),
+    goal = chosen_goal_px(plan)
+    if goal is not None:
+        row, col = goal
+        rec.log(f"{base}/goal", rr.Points2D([[col, row]], colors=BEV_GOAL_COLOUR, radii=1.5, draw_order=22.0,
+                                            labels=[goal_label(heatmap)]))
+    modes, scores = top_modes_px(plan)
+    if len(modes):
+        rec.log(f"{base}/modes", rr.Points2D(modes[:, ::-1], colors=BEV_MODES_COLOUR,
                                              radii=1.0, draw_order=21.5, labels=[f"{s:.2f}" for s in scores]))
     if record.target is not None and record.target.heatmap.shape == heatmap.shape:
         rec.log(f"{planner}/gt/difference", rr.Image(_diverging(heatmap - record.target.heatmap)))

@@ -24,6 +24,7 @@ import numpy as np
 import viser
 import viser.uplot
 
+from heatviz.formatting import format_goal, format_number
 from heatviz.viser_probes import (
     MAX_HEADING_RAD,
     MAX_LATERAL_M,
@@ -39,6 +40,7 @@ from heatviz.viser_probes import (
 )
 from heatviz.viser_scene import CameraPreset, Layer, SceneNodes, camera_pose, step_view
 from planner_core import sim
+from planner_core.geometry import world_to_local
 from planner_core.metrics import SceneResult
 from planner_core.models.base import Planner
 from planner_core.plan_diagnostics import PlanDiagnostics, diagnose
@@ -50,6 +52,15 @@ from planner_core.threads import inference_threads
 
 PLAYBACK_HZ = 10.0  # the log's rate: 1x plays in real time
 SETTLE_S = 0.4  # a step unchanged this long is sent once more (see _resend_when_settled)
+_UNIT_SUFFIXES = ("_m", "_s", "_ms", "_mps", "_mps2", "_mps3", "_rps", "_nats")
+
+
+def _decimals(field: str) -> int:
+    """Places shown for a metric: 2 for a measure in units (metres, seconds...), 3 for the
+    unitless heatmap values, shares and losses, which live in [0, 1]."""
+    return 2 if field.endswith(_UNIT_SUFFIXES) else 3
+
+
 PLOT_SCALARS = (  # (label, field of StepMetrics or PlanDiagnostics): the plot's few key series
     ("speed m/s", "speed_mps"), ("min agent distance m", "min_agent_distance_m"),
     ("goal error m", "goal_error_m"), ("heatmap max", "heatmap_max"),
@@ -98,7 +109,7 @@ def record_runs(scene: Scene, planners: Sequence[Planner], sim_config: sim.SimCo
                 progress: bool = False) -> Recording:
     """Roll every planner out on `scene` and keep what each step recorded (default settings:
     those of `heatviz replay`, without ground truth unless `target_config`)."""
-    from tqdm import tqdm
+    from planner_core.progress import progress_bar
 
     if not planners:
         raise ExploreError("explore needs at least one planner")
@@ -110,7 +121,7 @@ def record_runs(scene: Scene, planners: Sequence[Planner], sim_config: sim.SimCo
     with inference_threads():
         for planner in planners:
             judged = sim.JudgedRun(scene, planner, rasterizers.for_planner(planner), sim_config, target_config)
-            records = tuple(tqdm(judged, total=num_steps, desc=f"{scene.id} · {planner.name}", unit="step",
+            records = tuple(progress_bar(judged, total=num_steps, desc=f"{scene.id} · {planner.name}", unit="step",
                                  disable=not progress, leave=False))
             diagnostics = tuple(diagnose(r.plan, r.raster, r.target) for r in records)
             runs.append(ModelRun(planner.name, records, diagnostics, judged.result))
@@ -409,12 +420,12 @@ class ExploreApp:
         lines = [title, "", "| metric | value |", "| --- | --- |"]
         values = {**(dataclasses.asdict(record.metrics) if record.metrics is not None else {}),
                   **dataclasses.asdict(diag)}
-        lines += [f"| {name} | {value:.3g} |" for name, value in values.items()
+        lines += [f"| {name} | {format_number(value, _decimals(name))} |" for name, value in values.items()
                   if value is not None and np.isfinite(value)]
         lines += ["", "**events**"] + ([f"- {event}" for event in record.events] or ["- none this step"])
         verdict = run.verdict
         head = "PASS" if verdict.passed else "FAIL"
-        lines += ["", f"**verdict** {head}, score {verdict.score:.2f}"]
+        lines += ["", f"**verdict** {head}, score {format_number(verdict.score)}"]
         lines += [f"- {f.reason.value} at log step {f.t}: {f.message}" for f in verdict.failures]
         self.gui.metrics.content = "\n".join(lines)
 
@@ -422,7 +433,7 @@ class ExploreApp:
         colours = ("#4e9af1", "#f1a24e", "#e0507a", "#55c27a")
         series = [viser.uplot.Series(label="t s")]
         for (label, _), (_, lo, hi), colour in zip(PLOT_SCALARS, self._series[self.run.name], colours):
-            span = f"{lo:.3g} to {hi:.3g}" if np.isfinite(lo) else "none"
+            span = f"{format_number(lo)} to {format_number(hi)}" if np.isfinite(lo) else "none"
             series.append(viser.uplot.Series(label=f"{label} ({span})", stroke=colour, width=1.5, scale="y"))
         series.append(viser.uplot.Series(label="now", stroke="#222222", width=2, scale="y"))
         return tuple(series)
@@ -523,10 +534,11 @@ class ExploreApp:
             with self.server.atomic():
                 self.nodes.show_probe(probe.goal_world, probe.waypoints_world, np.array([record.ego.x, record.ego.y]))
                 last = probe.waypoints_world[-1]
+                goal_m = world_to_local(record.ego.pose, probe.goal_world)
                 self.gui.probe.content = (
-                    f"**goal** ({probe.goal_px[0]:.0f}, {probe.goal_px[1]:.0f}) px: heatmap value "
-                    f"**{probe.heatmap_value:.3f}** (max {float(record.plan.heatmap.max()):.3f}); the last waypoint "
-                    f"ends {float(np.hypot(*(last - probe.goal_world))):.2f} m from it")
+                    f"**goal** {format_goal(goal_m, probe.goal_px)}: heatmap value "
+                    f"**{format_number(probe.heatmap_value, 3)}** (max {format_number(record.plan.heatmap.max(), 3)}); "
+                    f"the last waypoint ends {format_number(np.hypot(*(last - probe.goal_world)))} m from it")
             self.last_probe = probe
             return probe
 
@@ -567,8 +579,9 @@ class ExploreApp:
         goal = answer.plan.goal_m
         base = self.record.plan.goal_m
         if goal is not None and base is not None:
-            self.gui.probe.content = (f"**what if** {self._what_if_label}: goal at ({goal[0]:.1f}, {goal[1]:.1f}) m "
-                                      f"ahead/left, recorded ({base[0]:.1f}, {base[1]:.1f}) m")
+            self.gui.probe.content = (f"**what if** {self._what_if_label}: goal at "
+                                      f"{format_goal(goal, answer.plan.goal_px)}; recorded "
+                                      f"{format_goal(base, self.record.plan.goal_px)}")
 
     def reset_what_if(self) -> None:
         gui = self.gui

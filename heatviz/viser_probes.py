@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from heatviz.formatting import format_number
 from planner_core.geometry import local_to_world, wrap_angle
 from planner_core.models.base import Observation, Planner, PlanOutput
 from planner_core.models.learned import LearnedPlanner
@@ -146,7 +147,8 @@ class WhatIf:
     def describe(self) -> str:
         parts = []
         if self.moves_ego:
-            parts.append(f"ego {self.lateral_m:+.1f} m, {math.degrees(self.heading_rad):+.0f} deg")
+            parts.append(f"ego {format_number(self.lateral_m, 1, sign=True)} m, "
+                         f"{format_number(math.degrees(self.heading_rad), 0, sign=True)} deg")
         if self.dropped:
             parts.append(f"without {', '.join(self.dropped)}")
         return "; ".join(parts) or "as recorded"

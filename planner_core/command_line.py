@@ -4,17 +4,46 @@ one line on stderr, exit status 2, naming the problem and where the valid choice
 from __future__ import annotations
 
 import argparse
+import difflib
+from collections.abc import Iterable
 from typing import NoReturn
 
 EXIT_DATA = 1  # a file or checkpoint that cannot be used
 EXIT_USAGE = 2  # an argument that cannot be used
 
 
+def close_match(word: str, choices: Iterable[str]) -> str | None:
+    """The one of `choices` closest to `word` (a typo's likely meaning; case ignored), or None
+    when none is close (difflib's ratio below 0.6)."""
+    by_lower: dict[str, str] = {}
+    for choice in choices:
+        by_lower.setdefault(str(choice).lower(), str(choice))
+    found = difflib.get_close_matches(str(word).lower(), list(by_lower), n=1)
+    return by_lower[found[0]] if found else None
+
+
+def did_you_mean(word: str, choices: Iterable[str]) -> str:
+    """"did you mean 'X'?" for the choice closest to `word`, or "" when none is close."""
+    match = close_match(word, choices)
+    return f"did you mean {match!r}?" if match is not None and match != word else ""
+
+
 class OneLineArgumentParser(argparse.ArgumentParser):
-    """argparse's parser, whose errors are one line (argparse prints the usage block first)."""
+    """argparse's parser, whose errors are one line (argparse prints the usage block first) and
+    whose invalid choices (a subcommand, a --channels mode...) add the closest valid one."""
 
     def error(self, message: str) -> NoReturn:
         self.exit(EXIT_USAGE, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
+
+    def _check_value(self, action: argparse.Action, value) -> None:
+        try:
+            super()._check_value(action, value)
+        except argparse.ArgumentError as exc:
+            choices = action.choices if isinstance(value, str) and action.choices else ()
+            hint = did_you_mean(value, choices)
+            if not hint:
+                raise
+            raise argparse.ArgumentError(action, f"{exc.message}; {hint}") from None
 
 
 def agent_threshold_arg(text: str) -> float:

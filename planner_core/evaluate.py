@@ -41,11 +41,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
-
 from planner_core import sim
 from planner_core.command_line import (AGENT_THRESHOLD_HELP, EXIT_DATA, EXIT_USAGE, OneLineArgumentParser,
-                                       agent_threshold_arg, add_driving_flags, goal_selection_of)
+                                       agent_threshold_arg, add_driving_flags, did_you_mean, goal_selection_of)
 from planner_core.eval_figures import FAILURES_PNG, WALL_TIMES_PNG, write_figures
 from planner_core.expert import ExpertError
 from planner_core.goal_selection import ARGMAX, GoalSelection
@@ -53,6 +51,7 @@ from planner_core.interrupts import EXIT_INTERRUPTED, ignore_stop_signals, sigte
 from planner_core.metrics import SceneResult
 from planner_core.models.registry import HEATMAP_IDS
 from planner_core.perturb import PerturbConfig, perturb
+from planner_core.progress import progress_bar
 from planner_core.scene import Category, LightState, Scene
 from planner_core.sources import LYFT_AGENT_THRESHOLD, check_agent_threshold
 from planner_core.threads import inference_threads
@@ -106,18 +105,20 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         from planner_core.models.registry import PLANNERS
-        from planner_core.sources.synthetic.suites import SUITES
+        from planner_core.sources.synthetic.suites import SUITES, unknown_suite_message
 
         if not self.models:
             raise EvalError(f"no models given; valid models: {', '.join(PLANNERS)}")
         unknown = [m for m in self.models if m not in PLANNERS]
         if unknown:
-            raise EvalError(f"unknown model {unknown[0]!r}; valid models: {', '.join(PLANNERS)}")
+            hint = did_you_mean(unknown[0], PLANNERS) if isinstance(unknown[0], str) else ""
+            raise EvalError(f"unknown model {unknown[0]!r}; valid models: {', '.join(PLANNERS)}"
+                            + (f"; {hint}" if hint else ""))
         if len(set(self.models)) != len(self.models):
             raise EvalError(f"models must be distinct, got {', '.join(self.models)}")
         bad = [s for s in self.suites if s not in SUITES]
         if bad:
-            raise EvalError(f"unknown suite {bad[0]!r}; valid suites: {', '.join(SUITES)}")
+            raise EvalError(unknown_suite_message(bad[0]))
         if self.workers < 1:
             raise EvalError(f"workers must be >= 1, got {self.workers}")
         if self.num_steps is not None and (isinstance(self.num_steps, bool) or self.num_steps < 1):
@@ -128,6 +129,10 @@ class EvalConfig:
             raise EvalError("ego_model must be an EgoModel and goal_selection a GoalSelection")
         if self.scene_ids is not None and not self.scene_ids:
             raise EvalError("scene_ids, when given, must name at least one scene")
+        suites = [s for s in self.scene_ids or () if s in SUITES]
+        if suites:
+            raise EvalError(f"{suites[0]!r} is a suite, not a scene id: run it with --suite {suites[0]} "
+                            f"(--scenes takes scene ids, e.g. follow-0000)")
         try:
             check_agent_threshold(self.agent_threshold)
         except ValueError as exc:
@@ -330,7 +335,7 @@ def _run_jobs(jobs: list[Job], config: EvalConfig, on_done: Callable[[Job, Items
     so that an interrupted run keeps what it did)."""
     if not jobs:
         return
-    bar = tqdm(total=len(jobs), desc="eval", unit="scene", disable=not config.progress)
+    bar = progress_bar(total=len(jobs), desc="eval", unit="scene", disable=not config.progress)
 
     def finished(index: int, items: Items) -> None:
         on_done(jobs[index], items)
@@ -731,8 +736,21 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
                       ego_model=sim.EgoModel(args.ego_model), goal_selection=goal_selection_of(args))
 
 
+def _positional_hint(word: str) -> str:
+    """What a bare word after `heatviz eval` (which takes flags only) was likely meant as."""
+    from planner_core.models.registry import PLANNERS
+    from planner_core.sources.synthetic.suites import SUITES
+
+    flag = "--suite" if word in SUITES else "--models" if word in PLANNERS else "--scenes"
+    return (f"eval takes flags, not {word!r}: pass it as {flag} {word} "
+            f"(e.g. heatviz eval --models M2d --suite paper-50; see heatviz eval --help)")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and not argv[0].startswith("-"):  # `heatviz eval paper-50`, `heatviz eval M2d`
+        print(f"heatviz eval: error: {_positional_hint(argv[0])}", file=sys.stderr)
+        return EXIT_USAGE
     args = build_parser().parse_args(argv)
     sigterm_raises_keyboard_interrupt()
     out_given = any(a == "--out" or a.startswith("--out=") for a in argv)

@@ -150,13 +150,12 @@ def openloop_table(model_ids: Sequence[str], scenes: int, step_stride: int, firs
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
-
+    from planner_core.command_line import OneLineArgumentParser
     from planner_core.models.registry import shipped_weights
     from planner_core.models.zoo import MODEL_IDS
 
-    parser = argparse.ArgumentParser(prog="python -m planner_core.evaluate_openloop",
-                                     description="open-loop figures of the shipped models on held-out scenes")
+    parser = OneLineArgumentParser(prog="python -m planner_core.evaluate_openloop",
+                                   description="open-loop figures of the shipped models on held-out scenes")
     parser.add_argument("--models", nargs="+", choices=MODEL_IDS, default=None,
                         help="default: every model with shipped weights")
     parser.add_argument("--scenes", type=int, default=30, help="held-out procedural scenes (default 30)")

@@ -278,9 +278,9 @@ class SampleSet:
 
 
 def _build_arrays(refs: tuple[SceneRef, ...], spec: SampleSpec, workers: int, progress: bool):
-    from tqdm import tqdm
+    from planner_core.progress import progress_bar
 
-    bar = tqdm(total=len(refs), desc="rendering samples", unit="scene", disable=not progress)
+    bar = progress_bar(total=len(refs), desc="rendering samples", unit="scene", disable=not progress)
     if workers <= 1 or len(refs) <= 1:
         for ref in refs:
             yield render_scene(ref, spec)

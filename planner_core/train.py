@@ -28,7 +28,7 @@ import torch.distributed as dist
 from torch import nn
 
 from planner_core.checkpoint import FORMAT, CheckpointInfo, TrainingRecord, code_version, save_checkpoint
-from planner_core.command_line import EXIT_USAGE, OneLineArgumentParser
+from planner_core.command_line import EXIT_USAGE, OneLineArgumentParser, did_you_mean
 from planner_core.interrupts import (
     EXIT_INTERRUPTED,
     sigterm_raises_keyboard_interrupt,
@@ -299,12 +299,13 @@ def _barrier(d: _Dist) -> None:
 
 def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
     """Train `model_id` (one of MODEL_IDS) and write its checkpoint; returns the weights path."""
-    from tqdm import tqdm
-
     from planner_core.evaluate_openloop import openloop_figures
+    from planner_core.progress import progress_bar
 
     if model_id not in MODEL_IDS:
-        raise TrainConfigError(f"unknown model {model_id!r}; valid models: {', '.join(MODEL_IDS)}")
+        hint = did_you_mean(model_id, MODEL_IDS) if isinstance(model_id, str) else ""
+        raise TrainConfigError(f"unknown model {model_id!r}; valid models: {', '.join(MODEL_IDS)}"
+                               + (f"; {hint}" if hint else ""))
     if not isinstance(config, TrainConfig):
         raise TrainConfigError(f"config must be a TrainConfig, got {type(config).__name__}")
     d, device = _init_distributed()
@@ -353,7 +354,7 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
     if config.max_steps is not None:
         total_steps = min(total_steps, config.max_steps)
     epochs = math.ceil(total_steps / steps_per_epoch)
-    bar = tqdm(total=total_steps, desc=f"training {model_id}", unit="step", disable=not show)
+    bar = progress_bar(total=total_steps, desc=f"training {model_id}", unit="step", disable=not show)
     step, epoch, start = 0, 0, time.perf_counter()
     stopped = False  # Ctrl-C or SIGTERM: keep the weights of the last finished step
     try:

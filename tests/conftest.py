@@ -1,10 +1,17 @@
 """Fixtures shared by the test modules."""
 
+import os
 import signal
 
 import pytest
 
+from planner_core.progress import INTERVAL_ENV
 from tests.processes import Sessions
+
+# Off a terminal a progress bar draws a line every few seconds; the tests that read a command's
+# bar to stop it at a known step (progress_bars.py) need every update, in this process and in
+# the commands it starts.
+os.environ.setdefault(INTERVAL_ENV, "0")
 
 
 @pytest.fixture

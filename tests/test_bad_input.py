@@ -73,7 +73,7 @@ USAGE_ROWS = {
     "unknown scene (eval)": (["eval", "--models", "log", "--scenes", "bogus-0001", "--workers", "1", "--out",
                               "{tmp}/ev", "--no-progress"], "bad scene id 'bogus-0001': unknown family 'bogus'"),
     "planner named twice": (["replay", "follow-0001", "--compare", "log", "log", *NO_OUTPUT],
-                            "--compare names a planner twice: log log"),
+                            "--models names a planner twice: log log"),
     "unknown planner (explore)": (["explore", "follow-0001", "--models", "M9", "--port", "{port}"],
                                   "unknown planner 'M9'; valid planners: log, expert, M0"),
     "model named twice (eval)": (["eval", "--models", "log", "log", "--out", "{tmp}/ev"],
@@ -189,7 +189,7 @@ def test_each_real_data_file_damaged_is_a_one_line_data_error_naming_it(log, nam
     scene_id = f"lyft:{copy}#0" if log == LYFT else f"av2:{copy}"
     code, err = run(["replay", scene_id, "--planner", "log", *NO_OUTPUT], capsys)
     assert code == 1 and len(err) == 1, err
-    assert err[0].startswith("heatviz: error: ") and ("expected" in err[0] or "cannot read" in err[0]), err
+    assert err[0].startswith("heatviz replay: error: ") and ("expected" in err[0] or "cannot read" in err[0]), err
     named = [str(target), str(target.parent)] if log == LYFT else [str(target)]
     assert any(n in err[0] for n in named), err
 
@@ -329,7 +329,7 @@ def test_a_disk_that_fills_during_the_replay_is_one_line_and_leaves_no_file(tmp_
                           check=False)
     err = proc.stderr.strip().splitlines()
     assert proc.returncode == 1 and len(err) == 1, proc.stderr
-    assert err[0].startswith(f"heatviz: error: cannot write the recording {out}: File too large; nothing was saved")
+    assert err[0].startswith(f"heatviz replay: error: cannot write the recording {out}: File too large; nothing was saved")
     assert list(tmp_path.iterdir()) == []  # neither the recording nor its .partial
 
 

@@ -68,13 +68,14 @@ def test_a_native_viewer_without_a_display_is_an_error_that_names_the_web_viewer
     proc = heatviz("view", str(log_recording), "--viewer", "native", cwd=tmp_path)  # no DISPLAY: it dies at once
     assert proc.returncode == 1 and "opened" not in proc.stdout, proc.stdout
     (line,) = proc.stderr.strip().splitlines()
-    assert line.startswith("heatviz: error: the Rerun viewer exited with code 1 (")
+    assert line.startswith("heatviz view: error: the Rerun viewer exited with code 1 (")
     assert line.endswith(f"open it in a browser: heatviz view {log_recording} --viewer web")
     proc = heatviz("replay", "follow-0001", "--planner", "log", "--steps", "3", "--no-save", "--viewer", "native",
                    "--channels", "none", "--no-progress", cwd=tmp_path)
     assert proc.returncode == 1
     (line,) = proc.stderr.strip().splitlines()
-    assert line.startswith("heatviz: error: the Rerun viewer exited with code 1 (") and "replay with --viewer web" in line
+    assert line.startswith("heatviz replay: error: the Rerun viewer exited with code 1 (")
+    assert "replay with --viewer web" in line
 
 
 def test_default_save_goes_to_recordings_folder(tmp_path):
@@ -133,7 +134,8 @@ def test_bad_scene_ids_exit_2_with_one_line(tmp_path, scene_id, expected):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and expected in lines[0]
     if ":" not in scene_id:
-        assert "heatviz list" in lines[0] and "follow" in lines[0] and "paper-50" in lines[0]
+        assert "heatviz list" in lines[0] and "follow" in lines[0]
+        assert "paper-50" not in lines[0]  # a suite is no valid scene id (test_messages.py)
     assert not (tmp_path / "recordings").exists() or not any((tmp_path / "recordings").iterdir())
 
 

@@ -44,7 +44,7 @@ def assert_recorded_or_refused_in_one_line(code: int, out: str, err: str, planne
                    for line in out.splitlines()), out
         assert rrd.is_file()
     else:
-        assert code in (1, 2) and len(lines) == 1 and lines[0].startswith("heatviz: error: "), (code, lines)
+        assert code in (1, 2) and len(lines) == 1 and lines[0].startswith("heatviz replay: error: "), (code, lines)
         assert not rrd.exists()
     assert not rrd.with_name(rrd.name + ".partial").exists()
 

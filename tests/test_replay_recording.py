@@ -208,7 +208,7 @@ def test_an_interrupted_replay_keeps_a_valid_recording_of_the_steps_done(tmp_pat
     verify = subprocess.run([RERUN, "rrd", "verify", str(path)], capture_output=True, text=True)
     assert verify.returncode == 0, verify.stderr
     message = err.strip().splitlines()[-1]
-    assert message.startswith("heatviz: interrupted after") and str(path) in message
+    assert message.startswith("heatviz replay: interrupted after") and str(path) in message
     steps = int(message.split("interrupted after ")[1].split()[0])
     assert 10 <= steps < 2 * 151
     logged = len(images_of(path, "/M2d/bev/raster")) + len(images_of(path, "/expert/bev/raster"))

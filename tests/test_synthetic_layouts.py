@@ -14,8 +14,9 @@ from planner_core.scene import EgoTrack, LightState, Route, Scene, Tracks
 from planner_core.sources.synthetic import roads
 from planner_core.sources.synthetic.families import (SCENE_DT_S, SCENE_STEPS, Family, LayoutError, build_layout)
 from planner_core.sources.synthetic.layout import Layout
-from planner_core.sources.synthetic.suites import (EVAL_SEEDS, SUITES, TRAIN_SEEDS, SceneIdError, SyntheticSceneId,
-                                                   example_ids, family_category, is_training_seed, parse_scene_id, suite_ids)
+from planner_core.sources.synthetic.suites import (EVAL_SEEDS, SUITES, TRAIN_SEEDS, SceneIdError, SuiteIdError,
+                                                   SyntheticSceneId, example_ids, family_category, is_training_seed,
+                                                   parse_scene_id, suite_ids)
 
 FAMILIES = tuple(Family)
 SEEDS = tuple(range(20))
@@ -417,8 +418,25 @@ def test_bad_scene_ids_say_what_is_valid(bad: str) -> None:
     message = str(info.value)
     assert "\n" not in message and repr(bad) in message
     assert all(f.value in message for f in Family)
-    assert all(name in message for name in SUITES)
+    rest = message.replace(repr(bad), "")  # a suite is no scene id: none is offered as one
+    assert not any(name in rest for name in SUITES)
     assert "heatviz list" in message
+
+
+@pytest.mark.parametrize("typo, meant", [("nudge-7", "nudge-0007"), ("nudges-0007", "nudge-0007"),
+                                         ("Nudge-0007", "nudge-0007"), ("nudge_0007", "nudge-0007"),
+                                         ("intersectoin-0012", "intersection-0012")])
+def test_a_mistyped_scene_id_names_the_id_it_most_likely_means(typo: str, meant: str) -> None:
+    with pytest.raises(SceneIdError, match=f"did you mean '{meant}'\\?"):
+        parse_scene_id(typo)
+
+
+def test_a_suite_given_as_a_scene_id_says_how_suites_run() -> None:
+    with pytest.raises(SuiteIdError) as info:
+        parse_scene_id("paper-50")
+    assert info.value.suite == "paper-50" and str(info.value) == (
+        "'paper-50' is a suite, not a scene id: give one of its scenes, e.g. follow-0000 (`heatviz list --suite "
+        "paper-50` lists them), or run the suite with `heatviz eval --suite paper-50`")
 
 
 def test_unknown_suite_is_refused() -> None:

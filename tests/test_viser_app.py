@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import math
+import re
 import shutil
 import signal
 import socket
@@ -114,6 +115,9 @@ def test_app_builds_the_expected_nodes_and_gui_handles(app, recording):
     nodes = app.nodes.handles
     assert nodes["/bev/heatmap"].visible and not nodes["/bev/ground_truth"].visible and not nodes["/what_if"].visible
     assert "M2d" in gui.metrics.content and "verdict" in gui.metrics.content
+    # numbers at fixed places (heatviz.formatting): no float noise such as 6.81e-16, no -0.00
+    assert not re.search(r"\de[-+]\d|-0\.0+\b", gui.metrics.content), gui.metrics.content
+    assert re.search(r"\| route_distance_m \| \d+\.\d\d \|", gui.metrics.content), gui.metrics.content
     assert len(gui.plot.data) == 2 + 4 and all(len(column) == STEPS + 1 for column in gui.plot.data)
 
 
@@ -190,6 +194,8 @@ def test_click_probe_reaches_the_clicked_goal_with_the_shipped_m2d(app):
         row, col = np.round(probe.goal_px).astype(int)
         assert probe.heatmap_value == pytest.approx(float(probe.plan.heatmap[row, col]))
         assert f"{probe.heatmap_value:.3f}" in app.gui.probe.content
+        # the goal in the ego frame's metres (x ahead, y left), beside its pixel
+        assert f"({ahead:.1f}, {left:.1f}) m ahead/left, pixel ({row}, {col})" in app.gui.probe.content
     assert app.nodes.handles["/probe"].visible
     np.testing.assert_array_equal(record.plan.waypoints, plan_before)
     app.gui.step.value = 11  # a new step clears the answer
@@ -223,6 +229,8 @@ def test_dropping_the_lights_at_a_red_light_moves_the_goal_and_keeps_the_raster(
     assert answer.plan.goal_m[0] > record.plan.goal_m[0] + 1.0  # without the red light it aims further on
     np.testing.assert_array_equal(record.raster.data, raster_before)  # the recorded raster is untouched
     assert "light_red" in app.gui.probe.content
+    goal_row, goal_col = np.round(answer.plan.goal_px).astype(int)
+    assert f"m ahead/left, pixel ({goal_row}, {goal_col}); recorded (" in app.gui.probe.content
     # an empty channel changes nothing; reset hides the panel again
     app.reset_what_if()
     assert app.last_what_if is None and not app.nodes.handles["/what_if"].visible
@@ -295,15 +303,16 @@ def test_cli_refuses_busy_ports_before_replaying(capsys, monkeypatch):
         for sock in sockets:
             sock.close()
     err = capsys.readouterr().err.strip().splitlines()
-    expected = f"heatviz: error: ports {port}-{port + 9} on 127.0.0.1 are all in use; pass a free one with --port (1-65535)"
+    expected = (f"heatviz explore: error: ports {port}-{port + 9} on 127.0.0.1 are all in use; "
+                "pass a free one with --port (1-65535)")
     assert err == [expected]
 
 
 def test_cli_warns_for_another_host(capsys):
     assert main(["explore", "nosuchfamily-0001", "--host", "0.0.0.0", "--port", str(free_port())]) == 2
     err = capsys.readouterr().err
-    assert "warning: serving on 0.0.0.0: anyone who can reach this machine can open the scene" in err
-    assert "heatviz: error:" in err  # then the bad scene id
+    assert "heatviz explore: warning: serving on 0.0.0.0: anyone who can reach this machine can open the scene" in err
+    assert "heatviz explore: error:" in err  # then the bad scene id
 
 
 def test_app_close_leaves_nothing_listening(recording, planners):

@@ -7,6 +7,7 @@ from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 
+from planner_core.command_line import did_you_mean
 from planner_core.models.base import Planner
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
@@ -81,8 +82,9 @@ def build_planner(planner_id: str, goal_selection=None) -> Planner:
     try:
         factory = PLANNERS[planner_id]
     except (KeyError, TypeError):
+        hint = did_you_mean(planner_id, PLANNERS) if isinstance(planner_id, str) else ""
         raise UnknownPlannerError(
-            f"unknown planner {planner_id!r}; valid planners: {', '.join(PLANNERS)}"
+            f"unknown planner {planner_id!r}; valid planners: {', '.join(PLANNERS)}" + (f"; {hint}" if hint else "")
         ) from None
     if goal_selection is not None and planner_id in HEATMAP_IDS:
         return factory(goal_selection=goal_selection)
