@@ -93,7 +93,7 @@ def measure_replay_memory(scene_id: str, planner_id: str = "M2d", num_steps: int
     """Peak RSS of `heatviz replay` without a sink and, when `logged`, logging to an .rrd at the
     default settings."""
     steps = [] if num_steps is None else ["--steps", str(num_steps)]
-    flags = [scene_id, "--planner", planner_id, "--viewer", "none", "--no-progress", *steps]
+    flags = [scene_id, "--models", planner_id, "--viewer", "none", "--no-progress", *steps]
     command = " ".join(["heatviz replay", *flags])
     settings = {"scene": scene_id, "planner": planner_id, "steps": num_steps or "all"}
     figures = [_figure("replay, no sink", f"{command} --no-save", run_child([*HEATVIZ, "replay", *flags, "--no-save"]),
