@@ -28,11 +28,22 @@ import enum
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from heatviz.palette import (
+    AGENT_COLOURS,
+    BEV_GOAL_COLOUR,
+    BEV_MODES_COLOUR,
+    EGO_COLOURS,
+    LIGHT_COLOURS,
+    LOG_FUTURE_COLOUR,
+    MAP_LAYER_COLOURS,
+    PLAN_COLOUR,
+    diverging_rgb,
+    heatmap_overlay,
+)
 from planner_core.geometry import local_to_world
 from planner_core.metrics import Event, EventLevel
 from planner_core.models.log import log_future_world
@@ -43,22 +54,8 @@ from planner_core.sim import StepRecord
 GROUND_Z = 0.0
 MAP_Z = 0.02
 
-AGENT_COLOURS = {
-    AgentKind.VEHICLE: (70, 140, 230),
-    AgentKind.PEDESTRIAN: (240, 170, 40),
-    AgentKind.CYCLIST: (60, 200, 160),
-    AgentKind.STATIC: (150, 150, 150),
-    AgentKind.UNKNOWN: (200, 80, 200),
-}
 AGENT_HEIGHTS_M = {AgentKind.VEHICLE: 1.6, AgentKind.PEDESTRIAN: 1.8, AgentKind.CYCLIST: 1.7,
                    AgentKind.STATIC: 1.0, AgentKind.UNKNOWN: 1.5}
-LIGHT_COLOURS = {LightState.UNKNOWN: (120, 120, 120), LightState.RED: (230, 40, 40),
-                 LightState.YELLOW: (240, 200, 30), LightState.GREEN: (40, 200, 70)}
-PLAN_COLOUR = (255, 80, 200)
-LOG_FUTURE_COLOUR = (255, 255, 255)
-EGO_COLOURS = [(255, 80, 200), (255, 140, 0), (0, 220, 255), (170, 255, 60)]
-BEV_GOAL_COLOUR = (255, 255, 255)
-BEV_MODES_COLOUR = (255, 200, 0)
 
 
 class ChannelMode(enum.Enum):
@@ -95,30 +92,6 @@ def decode_values(buffer: np.ndarray) -> np.ndarray:
     return np.asarray(buffer, dtype=np.float32) / VALUE_SCALE
 
 
-def _colour_mapped(values: np.ndarray, vmax: float = 1.0) -> np.ndarray:
-    """(H, W) values in [0, vmax] -> (H, W, 3) uint8 RGB, perceptual (viridis) colour map."""
-    scaled = np.clip(np.asarray(values, dtype=np.float32) / vmax, 0.0, 1.0)
-    bgr = cv2.applyColorMap(np.round(scaled * 255).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-
-
-def _overlay(values: np.ndarray) -> np.ndarray:
-    """(H, W) values in [0, 1] -> (H, W, 4) uint8 RGBA: viridis colour, alpha the squared value, so
-    the raster shows through where the heatmap is cold and the modes stand out."""
-    alpha = np.round(np.clip(values, 0.0, 1.0) ** 2 * 255).astype(np.uint8)
-    rgba = np.concatenate([_colour_mapped(values), alpha[..., None]], -1)
-    rgba[alpha == 0] = 0  # one value for every fully transparent pixel: compresses to nothing
-    return rgba
-
-
-def _diverging(values: np.ndarray) -> np.ndarray:
-    """(H, W) values in [-1, 1] -> (H, W, 3) uint8 RGB: blue below zero, white at zero, red above."""
-    v = np.clip(np.asarray(values, dtype=np.float32), -1.0, 1.0)[..., None]
-    white, red, blue = np.float32([255, 255, 255]), np.float32([200, 30, 40]), np.float32([40, 80, 200])
-    rgb = np.where(v >= 0, white + v * (red - white), white - v * (blue - white))
-    return np.round(rgb).astype(np.uint8)
-
-
 def _yaw_quaternions(yaw: np.ndarray) -> np.ndarray:
     """(N, 4) xyzw quaternions of rotations about +z."""
     half = np.asarray(yaw, dtype=np.float64) / 2.0
@@ -139,8 +112,6 @@ def time_at(rec: rr.RecordingStream, frame: int, sim_time_s: float) -> None:
     rec.set_time("sim_time", duration=sim_time_s)
 
 
-MAP_LAYER_COLOURS = {"drivable_area": (90, 90, 90), "lane_boundaries": (200, 200, 200),
-                     "lane_centrelines": (110, 110, 160), "crosswalks": (230, 230, 230), "route": (60, 200, 255)}
 
 
 def map_lines(map_data: MapData, scene: Scene | None = None) -> dict[str, list[np.ndarray]]:
@@ -336,7 +307,7 @@ def log_heatmap(rec: rr.RecordingStream, planner: str, record: StepRecord) -> No
     if heatmap is None:  # none, or a faulty one: the planner-fault event says what was wrong
         return
     base = f"{planner}/bev/heatmap"
-    rec.log(base, rr.Image(_overlay(heatmap), opacity=HEATMAP_OPACITY, draw_order=5.0))
+    rec.log(base, rr.Image(heatmap_overlay(heatmap), opacity=HEATMAP_OPACITY, draw_order=5.0))
     rec.log(f"{planner}/pred/heatmap", _values_image(heatmap))
     goal = chosen_goal_px(plan)
     if goal is not None:
@@ -348,7 +319,7 @@ def log_heatmap(rec: rr.RecordingStream, planner: str, record: StepRecord) -> No
         rec.log(f"{base}/modes", rr.Points2D(modes[:, ::-1], colors=BEV_MODES_COLOUR,
                                              radii=1.0, draw_order=21.5, labels=[f"{s:.2f}" for s in scores]))
     if record.target is not None and record.target.heatmap.shape == heatmap.shape:
-        rec.log(f"{planner}/gt/difference", rr.Image(_diverging(heatmap - record.target.heatmap)))
+        rec.log(f"{planner}/gt/difference", rr.Image(diverging_rgb(heatmap - record.target.heatmap)))
 
 
 COMPARE_DIFFERENCE = "compare/heatmap_difference"
@@ -357,7 +328,7 @@ COMPARE_DIFFERENCE = "compare/heatmap_difference"
 def log_heatmap_difference(rec: rr.RecordingStream, first: np.ndarray, second: np.ndarray) -> None:
     """The first heatmap planner's heatmap minus the second's at one frame (each in its own ego
     frame: the two drive their own closed loops)."""
-    rec.log(COMPARE_DIFFERENCE, rr.Image(_diverging(first - second)))
+    rec.log(COMPARE_DIFFERENCE, rr.Image(diverging_rgb(first - second)))
 
 
 def log_target(rec: rr.RecordingStream, planner: str, target) -> None:

@@ -43,8 +43,8 @@ from planner_core import sim
 from planner_core.geometry import world_to_local
 from planner_core.metrics import SceneResult
 from planner_core.models.base import Planner
-from planner_core.plan_diagnostics import PlanDiagnostics, diagnose
 from planner_core.models.learned import Rasterizers
+from planner_core.plan_diagnostics import PlanDiagnostics, diagnose
 from planner_core.raster import RasterConfig
 from planner_core.scene import Scene
 from planner_core.targets import TargetConfig

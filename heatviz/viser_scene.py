@@ -24,14 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 import viser
 
-from heatviz.rerun_sink import (
-    AGENT_COLOURS,
-    AGENT_HEIGHTS_M,
-    LIGHT_COLOURS,
-    LOG_FUTURE_COLOUR,
-    PLAN_COLOUR,
-    _colour_mapped,
-)
+from heatviz.palette import AGENT_COLOURS, LIGHT_COLOURS, LOG_FUTURE_COLOUR, PLAN_COLOUR, viridis_rgb
+from heatviz.rerun_sink import AGENT_HEIGHTS_M
 from planner_core.bev import BevConfig, BevFrame
 from planner_core.geometry import local_to_world
 from planner_core.models.log import log_future_world
@@ -143,7 +137,7 @@ def heat_rgba(values: np.ndarray, opacity: float = HEAT_OPACITY) -> np.ndarray:
     to 0.5 (the ground truth's "drivable, not preferred" level), so the raster and the agents
     show through everywhere but at the peaks."""
     v = np.asarray(values, np.float32)
-    srgb = _colour_mapped(v).astype(np.float64) / 255.0
+    srgb = viridis_rgb(v).astype(np.float64) / 255.0
     linear = np.where(srgb <= 0.04045, srgb / 12.92, ((srgb + 0.055) / 1.055) ** 2.4)
     alpha = np.where(v > 0.02, HEAT_FLOOR_OPACITY + (opacity - HEAT_FLOOR_OPACITY) * np.clip(2 * v - 1, 0, 1), 0.0)
     return np.round(np.concatenate([linear, alpha[..., None]], -1) * 65535).astype(np.uint16)

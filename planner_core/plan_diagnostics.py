@@ -1,6 +1,13 @@
 """What a plan says about the planner's mind at one step: heatmap shape and mass, agreement with
 the ground truth, and the consistency of goal and waypoints. Pure functions over arrays; a
-figure that does not apply (no heatmap, no ground truth, goal outside the raster) is None."""
+figure that does not apply (no heatmap, no ground truth, goal outside the raster) is None.
+
+The heatmap's figures are taken where it means something: its *goal region*, the road inside
+the box the argmax searches (`PlanOutput.search_box`). Outside that box the output is never
+supervised (the loss region is the box's centre patch), so a bright band there is noise the
+model was not trained to suppress, and counting it made `heatmap_modes` 198 and `mass_off_road`
+0.74 on a heatmap whose one peak sat on the lane. Maximum, entropy and modes are over the goal
+region; the mass off the road and on agents are shares of the box's mass."""
 
 from __future__ import annotations
 
@@ -25,8 +32,8 @@ class PlanDiagnostics:
     heatmap_at_logged_goal: float | None
     goal_error_m: float | None  # chosen goal to the logged goal
     target_loss: float | None  # relaxed hourglass (or L2) against the ground truth, in its loss region
-    mass_off_road: float | None  # share of the heatmap's mass off the drivable area
-    mass_on_agents: float | None  # share on cells occupied by agents now
+    mass_off_road: float | None  # share of the search box's heatmap mass off the drivable area
+    mass_on_agents: float | None  # share of the search box's mass on cells occupied by agents now
     last_waypoint_to_goal_m: float | None
     inference_ms: float
 
@@ -68,6 +75,32 @@ def drawable_heatmap(plan: PlanOutput, shape: tuple[int, int] | None = None) -> 
     return h
 
 
+def search_mask(plan: PlanOutput, shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) bool: the box the plan's argmax searched (the whole image when the plan names none)."""
+    mask = np.zeros(shape, bool)
+    if plan.search_box is None:
+        mask[:] = True
+        return mask
+    r0, c0, r1, c1 = plan.search_box
+    mask[max(r0, 0):min(r1, shape[0]), max(c0, 0):min(c1, shape[1])] = True
+    return mask
+
+
+def goal_region(plan: PlanOutput, raster=None, shape: tuple[int, int] | None = None) -> np.ndarray | None:
+    """(H, W) bool: where the heatmap is shown and measured, the searched box on the drivable
+    area of `raster` (the box alone without a raster, or where the box holds no road); None
+    when the plan has no drawable heatmap."""
+    shape = shape if shape is not None else (raster.frame.config.shape if raster is not None else None)
+    h = drawable_heatmap(plan, shape)
+    if h is None:
+        return None
+    box = search_mask(plan, h.shape)
+    if raster is None:
+        return box
+    on_road = box & (raster.channel("drivable_area") >= 128)
+    return on_road if on_road.any() else box
+
+
 def _inside(pixel: np.ndarray, shape: tuple[int, int]) -> tuple[int, int] | None:
     r, c = round(float(pixel[0])), round(float(pixel[1]))
     return (r, c) if 0 <= r < shape[0] and 0 <= c < shape[1] else None
@@ -94,17 +127,20 @@ def diagnose(plan: PlanOutput, raster=None, target=None) -> PlanDiagnostics:
         at_goal = float(h[pixel]) if pixel is not None else None
         region = target.patch_mask
         loss = float((target.loss_weight * (h - target.heatmap) ** 2)[region].mean())
+    region = goal_region(plan, raster, h.shape) if finite else None
+    in_region = np.where(region, h, 0.0).astype(np.float32) if finite else None
     if finite and raster is not None:
-        total = float(h.sum(dtype=np.float64))
+        box = search_mask(plan, h.shape)
+        total = float(h[box].sum(dtype=np.float64))
         if total > 0:
             road = raster.channel("drivable_area") >= 128
             occupied = raster.channel("agents_t0") >= OCCUPIED_COVERAGE
-            off_road = float(h[~road].sum(dtype=np.float64) / total) if road.any() else None
-            on_agents = float(h[occupied].sum(dtype=np.float64) / total)
+            off_road = float(h[box & ~road].sum(dtype=np.float64) / total) if road.any() else None
+            on_agents = float(h[box & occupied].sum(dtype=np.float64) / total)
     return PlanDiagnostics(
-        heatmap_max=float(h.max()) if finite else None,
-        heatmap_entropy_nats=heatmap_entropy(h) if finite else None,
-        heatmap_modes=count_modes(h) if finite else None,
+        heatmap_max=float(h[region].max()) if finite else None,
+        heatmap_entropy_nats=heatmap_entropy(h[region]) if finite else None,
+        heatmap_modes=count_modes(in_region) if finite else None,
         heatmap_at_logged_goal=at_goal,
         goal_error_m=goal_error,
         target_loss=loss,

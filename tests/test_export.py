@@ -18,8 +18,9 @@ from PIL import Image
 
 from heatviz import export as ex
 from heatviz.cli import main
+from heatviz.palette import BEV_GOAL_COLOUR, PLAN_COLOUR
 from heatviz.replay import record_to_file
-from heatviz.rerun_sink import BEV_GOAL_COLOUR, PLAN_COLOUR, ChannelMode, SinkConfig, map_lines
+from heatviz.rerun_sink import ChannelMode, SinkConfig, map_lines
 from planner_core.models.registry import build_planner
 from planner_core.sim import SimConfig
 from planner_core.sources import load_scene

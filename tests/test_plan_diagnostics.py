@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from planner_core.models.base import PlanOutput
-from planner_core.plan_diagnostics import count_modes, diagnose, heatmap_entropy
+from planner_core.plan_diagnostics import count_modes, diagnose, goal_region, heatmap_entropy, search_mask
 from planner_core.raster import RasterConfig, Rasterizer
 from planner_core.scene import EgoState
 from planner_core.targets import TARGET_CONFIGS, build_target_from_raster
@@ -78,3 +78,52 @@ def test_plans_without_heatmap_or_with_nan_give_none_not_errors(step):
     d = diagnose(PlanOutput(waypoints=np.full((20, 3), np.nan), heatmap=nan, goal_m=np.array([1.0, 0.0])),
                  raster, target)
     assert d.heatmap_max is None and d.mass_off_road is None and d.last_waypoint_to_goal_m is None
+
+
+def test_heatmap_figures_count_only_the_road_inside_the_searched_box(step):
+    """A bright band outside the search box (never supervised) and one peak on the lane inside it:
+    one mode, the peak's height as the maximum, and the box's mass alone in the shares."""
+    scene, raster, target = step
+    road = raster.channel("drivable_area") >= 128
+    rows, cols = np.nonzero(road)
+    peak_px = (int(np.median(rows)), int(np.median(cols)))
+    h = blob((128, 128), peak_px, peak=0.8)
+    band = np.zeros((128, 128), np.float32)
+    band[:, :8] = 1.0  # a checkerboard-like band along the left edge, outside the box
+    band[::2, :8] = 0.3
+    box = (peak_px[0] - 20, 16, peak_px[0] + 20, 112)
+    plan = PlanOutput(waypoints=np.zeros((20, 3)), heatmap=np.maximum(h, band), search_box=box)
+    d = diagnose(plan, raster, target)
+    assert d.heatmap_modes == 1
+    assert d.heatmap_max == pytest.approx(0.8, abs=1e-3)
+    mask = np.zeros((128, 128), bool)
+    mask[box[0]:box[2], box[1]:box[3]] = True
+    expect_off = float(h[mask & ~road].sum(dtype=np.float64) / h[mask].sum(dtype=np.float64))
+    assert d.mass_off_road == pytest.approx(expect_off)
+    whole = diagnose(PlanOutput(waypoints=np.zeros((20, 3)), heatmap=np.maximum(h, band)), raster, target)
+    assert whole.heatmap_modes > 1 and whole.heatmap_max == pytest.approx(1.0)  # no box: the whole image counts
+    region = goal_region(plan, raster)
+    assert region.sum() == (mask & road).sum() and not region[:, :8].any()
+
+
+def test_goal_region_is_the_box_alone_without_a_raster_and_none_without_a_heatmap():
+    plan = PlanOutput(waypoints=np.zeros((20, 3)), heatmap=np.ones((32, 32), np.float32), search_box=(4, 2, 10, 30))
+    region = goal_region(plan, shape=(32, 32))
+    assert region.sum() == 6 * 28 and region[4, 2] and not region[10, 2] and not region[4, 30]
+    assert goal_region(PlanOutput(waypoints=np.zeros((20, 3))), shape=(32, 32)) is None
+    assert search_mask(PlanOutput(waypoints=np.zeros((20, 3))), (4, 4)).all()
+
+
+def test_a_heatmap_planner_names_the_box_its_argmax_searched(step):
+    from planner_core.models.base import Observation
+    from planner_core.models.learned import raster_config_for
+    from planner_core.models.registry import build_planner
+
+    scene = step[0]
+    planner = build_planner("M2d")
+    ego = EgoState.from_log(scene.ego, 40, 10)
+    raster = Rasterizer(scene, raster_config_for(planner, RasterConfig())).rasterize(40, ego)
+    plan = planner.plan(Observation(scene, 40, ego, raster))
+    assert plan.search_box == tuple(planner.network.config.goal_search_box)
+    r0, c0, r1, c1 = plan.search_box
+    assert r0 <= plan.goal_px[0] < r1 and c0 <= plan.goal_px[1] < c1

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from heatviz.export.layers import BevLayers, ExportStep, View, WorldBoxes
-from heatviz.rerun_sink import BEV_GOAL_COLOUR, BEV_MODES_COLOUR, LOG_FUTURE_COLOUR, MAP_LAYER_COLOURS, PLAN_COLOUR
+from heatviz.palette import BEV_GOAL_COLOUR, BEV_MODES_COLOUR, LOG_FUTURE_COLOUR, MAP_LAYER_COLOURS, PLAN_COLOUR
 
 BEV_SCALE = 4  # screen pixels per raster pixel: 128 px rasters become 512 px tiles
 HEADER_PX = 28  # the label strip above each tile

@@ -12,10 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from heatviz.palette import EGO_COLOURS, heatmap_overlay
 from heatviz.rerun_sink import (
-    EGO_COLOURS,
     HEATMAP_OPACITY,
-    _overlay,
     agent_boxes,
     chosen_goal_px,
     goal_label,
@@ -44,7 +43,7 @@ class View(enum.Enum):
 class BevLayers:
     """One planner's BEV at one step, in its raster's pixels, as the Rerun sink logs it under
     <planner>/bev. composite (H, W, 3) uint8 or None (not recorded); heatmap_rgba (H, W, 4) uint8
-    overlay (rerun_sink._overlay) or None, drawn at heatmap_opacity; plan_uv and log_future_uv
+    overlay (palette.heatmap_overlay) or None, drawn at heatmap_opacity; plan_uv and log_future_uv
     (P, 2) as (col, row) or None; goal_uv (2,) or None with goal_text; modes_uv (K, 2)."""
 
     planner: str
@@ -127,7 +126,7 @@ def bev_layers(scene: Scene, planner: str, record: StepRecord) -> BevLayers:
         goal_uv = goal[::-1] if goal is not None else None
         modes_uv = top_modes_px(record.plan)[0][:, ::-1]
     return BevLayers(planner=planner, shape=shape, composite=raster.composite() if raster is not None else None,
-                     heatmap_rgba=_overlay(heatmap) if heatmap is not None else None,
+                     heatmap_rgba=heatmap_overlay(heatmap) if heatmap is not None else None,
                      heatmap_opacity=HEATMAP_OPACITY, plan_uv=plan_uv, log_future_uv=future_uv, goal_uv=goal_uv,
                      goal_text=goal_label(heatmap) if heatmap is not None else "", modes_uv=modes_uv)
 

@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from heatviz.export.layers import BevLayers, EgoLayers, ExportError, ExportStep, WorldBoxes, WorldLayers
-from heatviz.rerun_sink import EGO_COLOURS, HEATMAP_OPACITY, MAP_LAYER_COLOURS
+from heatviz.palette import EGO_COLOURS, MAP_LAYER_COLOURS
+from heatviz.rerun_sink import HEATMAP_OPACITY
 from planner_core.raster import RasterConfig
 
 

@@ -28,7 +28,8 @@ class Observation:
 class PlanOutput:
     """A plan. waypoints (20, 3) float64: (x, y, yaw) in the ego frame at t + 0.1 s ... t + 2 s.
     heatmap (H, W) float32 in [0, 1] or None; goals in pixels are (row, col), in metres the ego
-    frame; top-k goals (K, 2) with scores (K,). The simulator moves the ego to waypoints[0]."""
+    frame; top-k goals (K, 2) with scores (K,). The simulator drives the plan with its tracker
+    (planner_core.tracker); `log` and `expert` plans are followed exactly."""
 
     waypoints: np.ndarray
     speeds: np.ndarray | None = None  # (20,) m/s where the planner knows them
@@ -37,6 +38,7 @@ class PlanOutput:
     goal_m: np.ndarray | None = None
     topk_goals_px: np.ndarray | None = None
     topk_scores: np.ndarray | None = None
+    search_box: tuple[int, int, int, int] | None = None  # (row0, col0, row1, col1), half-open: where the argmax looks
     extras: dict[str, np.ndarray] = field(default_factory=dict)
     inference_s: float = 0.0
 

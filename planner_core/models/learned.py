@@ -130,6 +130,7 @@ class LearnedPlanner:
             goal_px=goal_px, goal_m=raster.frame.pixel_to_ego(goal_px),
             topk_goals_px=out.topk_px[0].numpy().astype(np.float64),
             topk_scores=out.topk_scores[0].numpy().astype(np.float64),
+            search_box=tuple(int(v) for v in self.network.config.goal_search_box),
             inference_s=time.perf_counter() - start,
         )
 
