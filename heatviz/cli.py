@@ -130,9 +130,13 @@ def build_parser() -> argparse.ArgumentParser:
                             "(Tables I-III); `heatviz eval --help` lists its flags")
     p_eval.add_argument("eval_args", nargs=argparse.REMAINDER)
 
-    p_inspect = sub.add_parser("inspect", help="one figure of a frame's raster and ground-truth heatmaps (M2a-M2d)")
+    p_inspect = sub.add_parser("inspect", help="one figure of a step: the raster, the ground-truth heatmaps "
+                               "(M2a-M2d) and, with --models, each planner's prediction there")
     p_inspect.add_argument("scene_id", help="e.g. intersection-0003 (see `heatviz list`)")
-    p_inspect.add_argument("--frame", type=int, required=True, help="log step index (0.1 s each)")
+    at = p_inspect.add_mutually_exclusive_group(required=True)
+    at.add_argument("--step", type=int, metavar="STEP",
+                    help="log step (0.1 s each: step 59 = 5.9 s), as replay's events name steps")
+    at.add_argument("--frame", type=int, dest="step", help=argparse.SUPPRESS)
     p_inspect.add_argument("--out", type=Path, required=True, metavar="FILE.png", help="where to write the PNG")
     _add_agent_threshold(p_inspect)
 
@@ -153,6 +157,18 @@ def build_parser() -> argparse.ArgumentParser:
                            help="address to serve on (default 127.0.0.1, this machine only); another address "
                                 "makes the scene reachable from other machines")
     p_explore.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    who = p_inspect.add_mutually_exclusive_group()
+    who.add_argument("--models", nargs="+", default=[], metavar="PLANNER",
+                     help="planners whose prediction at the step is shown beside the ground truth: the heatmap "
+                          "models' heatmap, goal, top-k and plan, M1's cost map and plan, the others' plan "
+                          "(alias: --planner)")
+    who.add_argument("--planner", nargs="+", dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+    p_inspect.add_argument("--open-loop", action="store_true",
+                           help="plan on the logged state at the step (default: each planner's closed loop drives "
+                                "from the scene's start to the step)")
+    p_inspect.add_argument("--agents", choices=["log", "reactive"], default="log",
+                           help="closed loop: other agents replay their logs (default) or follow IDM")
+    add_driving_flags(p_inspect)
 
     p_export = sub.add_parser("export", help="render a replay's steps to a video clip (.mp4 or .gif): a planner's "
                               "BEV, the world from above, or several planners' BEVs side by side")
@@ -214,15 +230,18 @@ def _load_scene(scene_id: str, agent_threshold: float, command: str):
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
-    from heatviz.inspect import InspectError, inspect_figure
-    from planner_core.targets import TargetError
+    from heatviz.inspect import InspectError, InspectView, LoopMode, check_step, inspect_figure
+    from planner_core.sim import AgentsMode, EgoModel, SimConfig
 
     scene = _load_scene(args.scene_id, args.agent_threshold, args.command)
     try:
-        out = inspect_figure(scene, args.frame, args.out.expanduser())
-    except (InspectError, TargetError) as exc:
+        check_step(scene, args.step, mode if planners else None, sim_config)  # before any closed loop runs
+        out = inspect_figure(scene, args.step, args.out.expanduser(), planners=planners, mode=mode,
+                             sim_config=sim_config)
+    except InspectError as exc:
         raise CliError(str(exc)) from None
-    print(f"wrote {out}")
+    shown = f" with {', '.join(p.name for p in planners)} ({InspectView(mode).describe()})" if planners else ""
+    print(f"wrote {out}: {scene.id} step {args.step}{shown}")
     return 0
 
 
@@ -236,7 +255,11 @@ def cmd_train(train_args: list[str]) -> int:
 def cmd_eval(eval_args: list[str]) -> int:
     """`heatviz eval ...` is planner_core.evaluate's own command line."""
     from planner_core.evaluate import main as eval_main
+    planners = _build_planners(args.models, args) if args.models else []
 
+    _check_planners_accept(scene, planners)
+    mode = LoopMode.OPEN if args.open_loop else LoopMode.CLOSED
+    sim_config = SimConfig(agents=AgentsMode(args.agents), ego_model=EgoModel(args.ego_model))
     return eval_main(eval_args)
 
 

@@ -1,84 +1,231 @@
-"""`heatviz inspect`: one picture of a frame's ground truth, for people who would rather look than read.
+"""`heatviz inspect`: one picture of a step's ground truth and of what planners predict there, for
+people who would rather look than read.
 
-`inspect_figure(scene, t, out_path)` writes a PNG of INSPECT_SIZE_PX: the top row holds the
+`inspect_figure(scene, t, out_path)` writes a PNG of `inspect_size_px()`: the top row holds the
 raster composite (the logged ego's goal 2 s ahead, the other agents' boxes 2 s ahead, who got a
 negative kernel and who was left out as a follower) and the target heatmap of every heatmap
 model, M2a to M2d; the bottom row takes M2d apart: positive kernel (with the core disc its
 adaptive sigma kept clear of the other agents' boxes), summed negative kernels (one over each
 agent's box), road mask, relaxed-hourglass weight map, and the target over the raster, with the
-centre patch outlined. Drawn with matplotlib's Agg canvas (no display, no pyplot state) and written through
+centre patch outlined. With planners (`predict_at`), one more row per planner shows its prediction
+at step t, after its own closed loop has driven from the scene's start to t (or, open loop, on the
+logged state at t): a heatmap planner's heatmap on the region its argmax searched and in full, its
+goal, top-k and plan, the M2d target in the same frame and the difference; M1's cost map and plan;
+M0's, the log's and the expert's plan. Colour maps are the viewers' (heatviz.palette), each with
+its colour bar. Drawn with matplotlib's Agg canvas (no display, no pyplot state) and written through
 a temporary file in the same folder, so a failure leaves no half-written file.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import enum
 import os
 import uuid
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import ListedColormap
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Polygon, Rectangle
 
+from heatviz.palette import HEATMAP_COLORMAP, diverging_rgb
+from planner_core import sim
+from planner_core.models.base import Observation, Planner, PlanOutput
+from planner_core.models.learned import Rasterizers
+from planner_core.models.zoo import ModelKind
+from planner_core.plan_diagnostics import drawable_heatmap, goal_region
 from planner_core.raster import Raster, RasterConfig, Rasterizer
 from planner_core.scene import EgoState, Scene
-from planner_core.targets import TARGET_CONFIGS, SigmaRule, Target, TargetBuilder, TargetConfig, road_mask_of
+from planner_core.targets import (TARGET_CONFIGS, SigmaRule, Target, TargetBuilder, TargetConfig,
+                                  build_target_from_raster, road_mask_of)
+from planner_core.threads import inference_threads
 
-INSPECT_SIZE_PX = (2000, 820)  # (width, height) of the written PNG
+INSPECT_SIZE_PX = (2000, 820)  # (width, height) of the ground-truth rows; each planner adds a row
+PLANNER_ROW_HEIGHT_PX = 410
 ZOOM_HALF_PX = 18  # the positive kernel's panel shows this many pixels around the goal on each side
 _DPI = 100
-_HEATMAP_CMAP = "magma"
+_TITLE_PX, _BOTTOM_PX = 110, 60
+_HEATMAP_CMAP = HEATMAP_COLORMAP  # the viewers' colour map, so a heatmap reads the same everywhere
+_DIVERGING_CMAP = ListedColormap(diverging_rgb(np.linspace(-1.0, 1.0, 256)[None])[0] / 255.0, name="heatviz_diverging")
 _GOAL_STYLE = dict(marker="o", s=170, facecolors="none", edgecolors="#39ff14", linewidths=1.8)
 _PATCH_COLOUR = "#00e5ff"
 _CORE_COLOUR = "#ff9f1c"
 _BOX_COLOUR = "#ff4d4d"
+_PLAN_COLOUR = "#ff50c8"  # palette.PLAN_COLOUR
+_LOG_FUTURE_COLOUR = "white"
+_MODES_COLOUR = "#ffc800"  # palette.BEV_MODES_COLOUR
+
+
+class LoopMode(enum.Enum):
+    CLOSED = "closed"  # each planner drives its own ego from the scene's start to the step
+    OPEN = "open"  # each planner plans once, on the logged state at the step
 
 
 class InspectError(ValueError):
     """An inspect request that cannot be drawn; the message says what would be valid."""
 
 
+@dataclass(frozen=True)
+class Prediction:
+    """One planner at the inspected step: what it saw (`raster`, from its `ego`), what it planned,
+    the M2d target in the same frame (None where the log has no 2 s future) and the region its
+    argmax searched on the road (None without a heatmap)."""
+
+    planner: str
+    kind: ModelKind | None  # None: a reference planner (log, expert)
+    plan: PlanOutput
+    raster: Raster
+    ego: EgoState
+    target: Target | None
+    region: np.ndarray | None  # (H, W) bool
+
+
+@dataclass(frozen=True)
+class InspectView:
+    """How the predictions were made: `mode` (None: ground truth only) and the closed loop's
+    first step."""
+
+    mode: LoopMode | None = None
+    start_step: int = sim.SimConfig().start_step
+
+    def describe(self) -> str:
+        if self.mode is LoopMode.CLOSED:
+            return f"closed loop from step {self.start_step}"
+        if self.mode is LoopMode.OPEN:
+            return "open loop on the log"
+        return "ground truth on the log"
+
+
+def inspect_size_px(planner_rows: int = 0) -> tuple[int, int]:
+    """(width, height) of the written PNG with `planner_rows` prediction rows."""
+    width, height = INSPECT_SIZE_PX
+    return width, height + PLANNER_ROW_HEIGHT_PX * planner_rows
+
+
+def valid_steps(scene: Scene, mode: LoopMode | None, sim_config: sim.SimConfig = sim.SimConfig()) -> range:
+    """The steps inspect can show: those with a 2 s future in the log, and in closed loop those
+    the loop reaches (from its start step)."""
+    last = scene.num_steps - 1 - TARGET_CONFIGS["M2d"].horizon_steps(scene.dt)
+    first = sim_config.start_step if mode is LoopMode.CLOSED else 0
+    return range(first, last + 1)
+
+
+def check_step(scene: Scene, t: int, mode: LoopMode | None, sim_config: sim.SimConfig = sim.SimConfig()) -> None:
+    """InspectError naming the valid steps unless step t can be shown."""
+    steps = valid_steps(scene, mode, sim_config)
+    if isinstance(t, (int, np.integer)) and not isinstance(t, bool) and t in steps:
+        return
+    valid = f"valid steps are {steps.start}..{steps.stop - 1}" if len(steps) else "no step can be shown"
+    why = f" (the closed loop starts at step {sim_config.start_step}; --open-loop takes 0..{steps.stop - 1})" \
+        if mode is LoopMode.CLOSED and len(steps) else ""
+    raise InspectError(f"step {t!r} is outside scene {scene.id} ({scene.num_steps} log steps, each needing a "
+                       f"2 s future): {valid}{why}")
+
+
 def inspect_targets(scene: Scene, t: int, raster_config: RasterConfig = RasterConfig()
                     ) -> tuple[Raster, dict[str, Target]]:
     """The raster of step t from the logged ego and the target of every TARGET_CONFIGS entry in
-    its frame. Raises TargetError naming the valid frames when t has no 2 s future."""
+    its frame. Raises InspectError naming the valid steps when t has no 2 s future."""
+    check_step(scene, t, None)
     builder = TargetBuilder(scene)
-    for config in TARGET_CONFIGS.values():
-        builder.check_frame(t, config)
     raster = Rasterizer(scene, raster_config).rasterize(t, EgoState.from_log(scene.ego, t, raster_config.history_steps))
     road = None if scene.map.is_empty else road_mask_of(raster)
     return raster, {name: builder.build(t, raster.frame, road, config) for name, config in TARGET_CONFIGS.items()}
 
 
-def inspect_figure(scene: Scene, t: int, out_path: Path, raster_config: RasterConfig = RasterConfig()) -> Path:
-    """Write the inspect picture of step t of `scene` to `out_path` (.png, in an existing folder)
-    and return the path. Raises InspectError for a bad path, TargetError for a bad frame."""
+def prediction_kind(planner: Planner, plan: PlanOutput) -> ModelKind | None:
+    """What a planner shows of its reasoning: a heatmap, a cost map, only regressed waypoints
+    (learned, M0), or nothing but its plan (the log, the expert: None)."""
+    if plan.heatmap is not None:
+        return ModelKind.HEATMAP
+    if "cost_map" in plan.extras:
+        return ModelKind.COST_MAP
+    return ModelKind.REGRESSION if getattr(planner, "info", None) is not None else None
+
+
+def predict_at(scene: Scene, t: int, planners: Sequence[Planner], mode: LoopMode,
+               sim_config: sim.SimConfig = sim.SimConfig(), raster_config: RasterConfig = RasterConfig()
+               ) -> list[Prediction]:
+    """Each planner's Prediction at step t: in closed loop after driving its own ego from
+    `sim_config.start_step` to t (other agents as `sim_config.agents` says), in open loop on the
+    logged ego at t. Raises InspectError naming the valid steps."""
+    check_step(scene, t, mode, sim_config)
+    rasterizers = Rasterizers(scene, raster_config)
+    with inference_threads():
+        return [_predict(scene, t, planner, rasterizers.for_planner(planner), mode, sim_config) for planner in planners]
+
+
+def _predict(scene: Scene, t: int, planner: Planner, rasterizer: Rasterizer, mode: LoopMode,
+             sim_config: sim.SimConfig) -> Prediction:
+    if mode is LoopMode.CLOSED:
+        config = dataclasses.replace(sim_config, num_steps=t - sim_config.start_step + 1, with_metrics=False)
+        *_, record = sim.run(scene, planner, rasterizer, config)
+        ego, raster, plan = record.ego, record.raster, record.plan
+    else:
+        planner.reset(scene)
+        ego = EgoState.from_log(scene.ego, t, rasterizer.config.history_steps, scene.dt)
+        raster = rasterizer.rasterize(t, ego)
+        plan = planner.plan(Observation(scene=scene, t=t, ego=ego, raster=raster))
+    target = build_target_from_raster(scene, t, raster, TARGET_CONFIGS["M2d"])
+    return Prediction(planner.name, prediction_kind(planner, plan), plan, raster, ego, target,
+                      goal_region(plan, raster))
+
+
+def inspect_figure(scene: Scene, t: int, out_path: Path, raster_config: RasterConfig = RasterConfig(),
+                   planners: Sequence[Planner] = (), mode: LoopMode = LoopMode.CLOSED,
+                   sim_config: sim.SimConfig = sim.SimConfig()) -> Path:
+    """Write the inspect picture of step t of `scene` to `out_path` (.png, in an existing folder),
+    with a row per planner in `planners` (predicted as `mode` says), and return the path. Raises
+    InspectError for a bad path or step."""
     out_path = Path(out_path)
     if out_path.suffix.lower() != ".png":
         raise InspectError(f"the inspect figure is a PNG: give a path ending in .png, got {str(out_path)!r}")
     if not out_path.parent.is_dir():
         raise InspectError(f"folder {str(out_path.parent)!r} does not exist; create it or choose another")
+    view = InspectView(mode if planners else None, sim_config.start_step)
+    check_step(scene, t, view.mode, sim_config)
     raster, targets = inspect_targets(scene, t, raster_config)
-    figure = draw_inspect(scene, t, raster, targets)
+    predictions = predict_at(scene, t, planners, mode, sim_config, raster_config) if planners else []
+    figure = draw_inspect(scene, t, raster, targets, predictions, view)
     _write_png_atomically(figure, out_path)
     return out_path
 
 
-def draw_inspect(scene: Scene, t: int, raster: Raster, targets: dict[str, Target]) -> Figure:
-    """The inspect figure (INSPECT_SIZE_PX at 100 dpi) of a raster and its targets by config name."""
-    width_px, height_px = INSPECT_SIZE_PX
+def inspect_title(scene: Scene, t: int, view: InspectView) -> str:
+    """"<scene> · step 59 · 5.9 s · <how the predictions were made>": the log step t and t x dt."""
+    return f"{scene.id} · step {t} · {t * scene.dt:.1f} s · {view.describe()}"
+
+
+def draw_inspect(scene: Scene, t: int, raster: Raster, targets: dict[str, Target],
+                 predictions: Sequence[Prediction] = (), view: InspectView = InspectView()) -> Figure:
+    """The inspect figure (inspect_size_px(len(predictions)) at 100 dpi) of a raster, its targets
+    by config name and a row per planner's prediction."""
+    width_px, height_px = inspect_size_px(len(predictions))
     fig = Figure(figsize=(width_px / _DPI, height_px / _DPI), dpi=_DPI, facecolor="white")
     FigureCanvasAgg(fig)
-    axes = fig.subplots(2, 5, gridspec_kw=dict(left=0.01, right=0.985, top=0.90, bottom=0.075, wspace=0.14,
-                                               hspace=0.2))
+    rows = 2 + len(predictions)
+    top = 1.0 - _TITLE_PX / height_px  # the title and the bottom margin keep their height in pixels
+    bottom = _BOTTOM_PX / height_px
+    axes = fig.subplots(rows, 5, squeeze=False, gridspec_kw=dict(left=0.01, right=0.985, top=top, bottom=bottom,
+                                                                 wspace=0.14, hspace=0.2 + 0.05 * len(predictions)))
     main = targets["M2d"]
     speed = float(scene.ego.speed[t])
-    fig.suptitle(f"{scene.id} · frame {t} (t = {t * scene.dt:.1f} s) · ego {speed:.1f} m/s · "
+    fig.suptitle(f"{inspect_title(scene, t, view)}\nlogged ego {speed:.1f} m/s · "
                  f"goal {main.goal_ego_m[0]:.1f} m ahead, {main.goal_ego_m[1]:+.1f} m left in 2 s · "
                  f"{raster.frame.config.pixel_size_m:g} m/px, ego heading right",
                  fontsize=13, fontweight="bold")
+    _draw_ground_truth(fig, axes[:2], raster, targets)
+    for row, prediction in zip(axes[2:], predictions):
+        _draw_prediction(fig, row, scene, t, prediction, view)
+    return fig
 
+
+def _draw_ground_truth(fig: Figure, axes, raster: Raster, targets: dict[str, Target]) -> None:
+    main = targets["M2d"]
     _draw_composite(axes[0, 0], raster, main)
     for ax, name in zip(axes[0, 1:], ("M2a", "M2b", "M2c", "M2d")):
         tg = targets[name]
@@ -91,26 +238,122 @@ def draw_inspect(scene: Scene, t: int, raster: Raster, targets: dict[str, Target
     n = len(main.followers)
     followers = f", {n} follower{'s' if n > 1 else ''} left out" if n else ""
     _show(fig, axes[1, 0], main.positive, f"M2d positive kernel at the goal (zoomed), cut at 3σ\n"
-          f"{_sigma_note(main)}", "viridis", 0.0, 1.0)
+          f"{_sigma_note(main)}", _HEATMAP_CMAP, 0.0, 1.0)
     _outline_boxes(axes[1, 0], main, main.footprint_agents)
     _ring_core(axes[1, 0], main)
     negative_sigma_m = main.config.negative_sigma_px * raster.frame.config.pixel_size_m
     _show(fig, axes[1, 1], main.negative, f"M2d negative kernels (sum): agents' boxes at t + 2 s\n1 on the box, "
           f"σ = {negative_sigma_m:g} m outside; {_boxes_in_view(main)} in view of {len(main.negative_agents)}"
-          f"{followers}", "viridis", 0.0, max(1.0, float(main.negative.max())))
+          f"{followers}", _HEATMAP_CMAP, 0.0, max(1.0, float(main.negative.max())))
     _outline_boxes(axes[1, 1], main, main.negative_agents)
     _show(fig, axes[1, 2], main.road_mask.astype(np.float32), "M2d road mask\n(drivable area, off-road = 0)",
-          "gray", 0.0, 1.0, ticks=(0.0, 1.0))
+          _HEATMAP_CMAP, 0.0, 1.0, ticks=(0.0, 1.0))
     weight = main.loss_weight.astype(np.float32)
     _show(fig, axes[1, 3], weight, f"M2d loss weight (relaxed hourglass)\n{main.config.relaxed_weight:g} where "
-          f"target = 0.5, else 1", "cividis", float(min(main.config.relaxed_weight, weight.min())), 1.0,
+          f"target = 0.5, else 1", _HEATMAP_CMAP, float(min(main.config.relaxed_weight, weight.min())), 1.0,
           ticks=(main.config.relaxed_weight, 1.0))
     _draw_overlay(fig, axes[1, 4], raster, main)
     for ax in axes[1]:
         _mark_goal(ax, main)
         _outline_patch(ax, main)
     _zoom_on_goal(axes[1, 0], main)
-    return fig
+
+
+def _draw_prediction(fig: Figure, axes, scene: Scene, t: int, p: Prediction, view: InspectView) -> None:
+    """One planner's row: its raster with plan, goal, top-k and the log's 2 s future, then what
+    its kind has (heatmap: on the goal region, in full, the M2d target in its frame, the
+    difference; cost map); the rest of the row stays empty."""
+    how = "open loop: logged ego" if view.mode is LoopMode.OPEN else "closed loop: its own ego"
+    _draw_plan(axes[0], scene, t, p, f"{p.planner} plan · {how}, {p.ego.speed:.1f} m/s\n"
+                                     "goal, top-k, log's 2 s future (dashed)")
+    used = 1
+    heatmap = drawable_heatmap(p.plan, p.raster.shape)
+    if p.kind is ModelKind.HEATMAP and heatmap is not None:
+        region = p.region
+        inside = heatmap[region]
+        _show(fig, axes[1], np.ma.masked_where(~region, heatmap),
+              f"{p.planner} heatmap on its goal region\n(searched box on the road): {inside.min():.2f}–"
+              f"{inside.max():.2f}", _HEATMAP_CMAP, 0.0, 1.0)
+        _draw_goals(axes[1], p)
+        _show(fig, axes[2], heatmap, f"{p.planner} heatmap, full image\n(outside the box: never searched)",
+              _HEATMAP_CMAP, 0.0, 1.0)
+        _outline_box(axes[2], p.plan.search_box)
+        used = 3
+        if p.target is not None:
+            _show(fig, axes[3], p.target.heatmap, f"M2d target in {p.planner}'s frame\n(its ego at step {t})",
+                  _HEATMAP_CMAP, 0.0, 1.0)
+            _mark_goal(axes[3], p.target)
+            difference = np.ma.masked_where(~region, heatmap - p.target.heatmap)
+            _show(fig, axes[4], difference, f"{p.planner} heatmap − M2d target on the goal region\n"
+                  "red above, blue below", _DIVERGING_CMAP, -1.0, 1.0)
+            used = 5
+    elif p.kind is ModelKind.COST_MAP:
+        cost = np.asarray(p.plan.extras["cost_map"], np.float32)
+        _show(fig, axes[1], cost, f"{p.planner} cost map (low = preferred), {cost.min():.2f}–{cost.max():.2f}\n"
+              "candidates (white), the chosen one (yellow), plan (pink)",
+              _HEATMAP_CMAP, float(cost.min()), float(max(cost.max(), cost.min() + 1e-6)))
+        _draw_candidates(axes[1], p)
+        _draw_waypoints(axes[1], p)
+        used = 2
+    for ax in axes[used:]:
+        ax.set_axis_off()
+
+
+def _draw_plan(ax, scene: Scene, t: int, p: Prediction, title: str) -> None:
+    ax.imshow(p.raster.composite(), interpolation="nearest")
+    future = np.stack([scene.ego.x[t + 1:t + 21], scene.ego.y[t + 1:t + 21]], -1)
+    rc = p.raster.frame.world_to_pixel(future)
+    ax.plot(rc[:, 1], rc[:, 0], color=_LOG_FUTURE_COLOUR, linewidth=1.2, linestyle="--")
+    _draw_waypoints(ax, p)
+    _draw_goals(ax, p)
+    _style(ax, title)
+    h, w = p.raster.shape
+    ax.set_xlim(-0.5, w - 0.5)
+    ax.set_ylim(h - 0.5, -0.5)
+
+
+def _draw_waypoints(ax, p: Prediction) -> None:
+    if np.isfinite(p.plan.waypoints[:, :2]).all():
+        rc = p.raster.frame.ego_to_pixel(p.plan.waypoints[:, :2])
+        ax.plot(rc[:, 1], rc[:, 0], color=_PLAN_COLOUR, linewidth=1.8, marker=".", markersize=3)
+
+
+def _draw_candidates(ax, p: Prediction) -> None:
+    """M1's candidate trajectories (extras candidates_px (K, 20, 2), row and col), the chosen one
+    bold with its cost."""
+    candidates = p.plan.extras.get("candidates_px")
+    if candidates is None:
+        return
+    costs = p.plan.extras.get("candidate_costs")
+    chosen = p.plan.extras.get("chosen_candidate")
+    for path in np.asarray(candidates):
+        ax.plot(path[:, 1], path[:, 0], color="white", linewidth=0.5, alpha=0.45)
+    if chosen is not None:
+        k = int(np.asarray(chosen).reshape(-1)[0])
+        path = np.asarray(candidates)[k]
+        ax.plot(path[:, 1], path[:, 0], color=_MODES_COLOUR, linewidth=2.0)
+        if costs is not None:
+            ax.annotate(f"cost {float(np.asarray(costs)[k]):.2f}", (path[-1, 1], path[-1, 0]), xytext=(4, 4),
+                        textcoords="offset points", fontsize=7, color=_MODES_COLOUR)
+
+
+def _draw_goals(ax, p: Prediction) -> None:
+    """The chosen goal (ring) and the top-k alternatives with their scores."""
+    plan = p.plan
+    if plan.topk_goals_px is not None and plan.topk_scores is not None:
+        for (row, col), score in zip(np.asarray(plan.topk_goals_px)[1:], np.asarray(plan.topk_scores)[1:]):
+            ax.scatter([col], [row], marker="x", s=40, color=_MODES_COLOUR, linewidths=1.4)
+            ax.annotate(f"{score:.2f}", (col, row), xytext=(4, -4), textcoords="offset points", fontsize=7,
+                        color=_MODES_COLOUR)
+    if plan.goal_px is not None and np.isfinite(plan.goal_px).all():
+        ax.scatter([plan.goal_px[1]], [plan.goal_px[0]], **_GOAL_STYLE)
+
+
+def _outline_box(ax, box: tuple[int, int, int, int] | None) -> None:
+    if box is not None:
+        row0, col0, row1, col1 = box
+        ax.add_patch(Rectangle((col0 - 0.5, row0 - 0.5), col1 - col0, row1 - row0, fill=False,
+                               edgecolor=_PATCH_COLOUR, linewidth=1.4, linestyle="--"))
 
 
 def _sigma_note(tg: Target) -> str:
@@ -148,8 +391,7 @@ def _show(fig: Figure, ax, image: np.ndarray, title: str, cmap: str, vmin: float
     im = ax.imshow(image, cmap=cmap, vmin=vmin, vmax=vmax, interpolation="nearest")
     bar = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
     bar.ax.tick_params(labelsize=8)
-    if ticks is not None:
-        bar.set_ticks(list(ticks))
+    bar.set_ticks(list(ticks) if ticks is not None else list(np.linspace(vmin, vmax, 5)))  # ends = the range
     _style(ax, title)
 
 
@@ -223,7 +465,7 @@ def _draw_overlay(fig: Figure, ax, raster: Raster, tg: Target) -> None:
     on the road: red towards 1 (the goal), blue towards 0 (other agents)."""
     ax.imshow(raster.composite(), interpolation="nearest")
     shown = np.ma.masked_where(~tg.road_mask | (np.abs(tg.heatmap - 0.5) < 0.02), tg.heatmap)
-    im = ax.imshow(shown, cmap="coolwarm", vmin=0.0, vmax=1.0, alpha=0.85, interpolation="nearest")
+    im = ax.imshow(shown, cmap=_DIVERGING_CMAP, vmin=0.0, vmax=1.0, alpha=0.85, interpolation="nearest")
     bar = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
     bar.ax.tick_params(labelsize=8)
     _style(ax, "M2d target over the raster (on-road, ≠ 0.5)\nred: goal, blue: agents; loss inside the patch")

@@ -10,8 +10,9 @@ import pytest
 from matplotlib.patches import Circle, Polygon
 
 from handmade import straight_scene
-from heatviz.inspect import INSPECT_SIZE_PX, InspectError, draw_inspect, inspect_figure, inspect_targets
-from planner_core.targets import TARGET_CONFIGS, TargetError
+from heatviz.inspect import (INSPECT_SIZE_PX, InspectError, InspectView, LoopMode, draw_inspect, inspect_figure,
+                             inspect_size_px, inspect_targets, predict_at)
+from planner_core.targets import TARGET_CONFIGS
 
 SCENE = straight_scene(ego_speed=10.0, agents=[(-10.0, 0.0, 0.0, 10.0), (15.0, 3.5, 0.0, 6.0)])
 
@@ -27,7 +28,7 @@ def test_inspect_writes_a_png_of_the_expected_size(tmp_path):
     out = inspect_figure(SCENE, 40, tmp_path / "frame.png")
     assert out == tmp_path / "frame.png"
     assert out.stat().st_size > 50_000  # ten panels of pixels, not an empty canvas
-    assert png_size(out) == INSPECT_SIZE_PX
+    assert png_size(out) == INSPECT_SIZE_PX == inspect_size_px(0)
     assert [p.name for p in tmp_path.iterdir()] == ["frame.png"]  # no temporary file left behind
 
 
@@ -87,10 +88,15 @@ def px_of(raster, x: float, y: float) -> tuple[int, int]:
     return int(row), int(col)
 
 
-def test_a_bad_frame_leaves_nothing_written(tmp_path):
-    with pytest.raises(TargetError, match=r"valid frames are 0\.\.160"):
+def test_a_bad_step_names_the_valid_steps_and_leaves_nothing_written(tmp_path):
+    with pytest.raises(InspectError, match=r"^step 170 is outside scene handmade-straight \(181 log steps, each needing a 2 s "
+                                           r"future\): valid steps are 0\.\.160$"):
         inspect_figure(SCENE, 170, tmp_path / "frame.png")
+    with pytest.raises(InspectError, match=r"valid steps are 10\.\.160 \(the closed loop starts at step 10; "
+                                           r"--open-loop takes 0\.\.160\)$"):
+        inspect_figure(SCENE, 5, tmp_path / "frame.png", planners=[Stop()], mode=LoopMode.CLOSED)
     assert list(tmp_path.iterdir()) == []
+    assert inspect_figure(SCENE, 5, tmp_path / "frame.png", planners=[Stop()], mode=LoopMode.OPEN).is_file()
 
 
 def test_bad_paths_raise_clear_errors(tmp_path):
@@ -114,3 +120,109 @@ def test_a_failure_while_writing_keeps_the_old_file_and_no_partial_one(tmp_path,
         inspect_figure(SCENE, 40, out)
     assert out.read_bytes() == b"the previous figure"
     assert [p.name for p in tmp_path.iterdir()] == ["frame.png"]
+
+
+class Stop:
+    """Brakes to a standstill where it is: in closed loop its ego falls behind the log's."""
+
+    name = "stop"
+
+    def reset(self, scene):
+        pass
+
+    def plan(self, obs):
+        from planner_core.models.base import NUM_WAYPOINTS, PlanOutput
+
+        return PlanOutput(waypoints=np.zeros((NUM_WAYPOINTS, 3)), speeds=np.zeros(NUM_WAYPOINTS))
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    from planner_core.models.registry import build_planner
+
+    return {name: build_planner(name) for name in ("M2d", "M1", "M0")}
+
+
+def panel(figure, title_start: str):
+    (ax,) = [ax for ax in figure.axes if ax.get_title().startswith(title_start)]
+    return ax
+
+
+def test_the_title_names_the_step_and_its_time_on_the_scenes_clock():
+    raster, targets = inspect_targets(SCENE, 59)
+    figure = draw_inspect(SCENE, 59, raster, targets)
+    assert figure._suptitle.get_text().splitlines()[0] == "handmade-straight · step 59 · 5.9 s · ground truth on the log"
+    assert InspectView(LoopMode.CLOSED, 10).describe() == "closed loop from step 10"
+    assert InspectView(LoopMode.OPEN).describe() == "open loop on the log"
+
+
+def test_every_colour_mapped_panel_is_viridis_with_a_colour_bar_spanning_its_range():
+    raster, targets = inspect_targets(SCENE, 40)
+    figure = draw_inspect(SCENE, 40, raster, targets)
+    mapped = [ax.images[-1] for ax in figure.axes if ax.images and ax.images[-1].get_array().ndim == 2]
+    assert len(mapped) == 9  # four targets, positive, negative, road mask, loss weight, the overlay
+    for image in mapped:
+        assert image.colorbar is not None
+        low, high = image.get_clim()
+        ticks = image.colorbar.get_ticks()
+        assert ticks[0] == pytest.approx(low) and ticks[-1] == pytest.approx(high)
+    names = [image.get_cmap().name for image in mapped]
+    assert names.count("viridis") == 8 and "magma" not in names
+    assert panel(figure, "M2d target over").images[-1].get_cmap().name == "heatviz_diverging"  # signed: blue-white-red
+
+
+def test_models_add_a_row_each_with_what_the_planner_has(shipped):
+    t = 40
+    predictions = predict_at(SCENE, t, [shipped["M2d"], shipped["M1"], shipped["M0"], Stop()], LoopMode.OPEN)
+    assert [(p.planner, p.kind and p.kind.value) for p in predictions] == [
+        ("M2d", "heatmap"), ("M1", "cost_map"), ("M0", "regression"), ("stop", None)]
+    raster, targets = inspect_targets(SCENE, t)
+    figure = draw_inspect(SCENE, t, raster, targets, predictions, InspectView(LoopMode.OPEN))
+    assert figure._suptitle.get_text().startswith("handmade-straight · step 40 · 4.0 s · open loop on the log\n")
+    m2d, m1 = predictions[0], predictions[1]
+    region = panel(figure, "M2d heatmap on its goal region").images[0].get_array()
+    np.testing.assert_array_equal(region.mask, ~m2d.region)
+    np.testing.assert_array_equal(region.data[m2d.region], m2d.plan.heatmap[m2d.region])
+    assert 0 < m2d.region.sum() < m2d.region.size  # the searched box on the road, not the whole image
+    np.testing.assert_array_equal(panel(figure, "M2d heatmap, full image").images[0].get_array(), m2d.plan.heatmap)
+    np.testing.assert_array_equal(panel(figure, "M2d target in M2d's frame").images[0].get_array(), m2d.target.heatmap)
+    cost = panel(figure, "M1 cost map").images[0]
+    np.testing.assert_array_equal(cost.get_array(), m1.plan.extras["cost_map"])
+    assert cost.get_clim() == pytest.approx((m1.plan.extras["cost_map"].min(), m1.plan.extras["cost_map"].max()))
+    for name in ("M2d", "M1", "M0", "stop"):
+        plan_panel = panel(figure, f"{name} plan · open loop")
+        np.testing.assert_array_equal(plan_panel.images[0].get_array(), raster.composite())  # open loop: the log's raster
+    rows = np.asarray(figure.axes[:25]).reshape(5, 5)  # the colour bars come after the 25 panels
+    visible = [[ax.axison for ax in row] for row in rows[2:]]
+    assert visible == [[True] * 5, [True, True, False, False, False], [True] + [False] * 4]
+
+
+def test_closed_loop_drives_each_planner_to_the_step_and_open_loop_starts_from_the_log():
+    t = 60
+    (closed,) = predict_at(SCENE, t, [Stop()], LoopMode.CLOSED)
+    (opened,) = predict_at(SCENE, t, [Stop()], LoopMode.OPEN)
+    assert (opened.ego.x, opened.ego.y, opened.ego.speed) == (SCENE.ego.x[t], SCENE.ego.y[t], SCENE.ego.speed[t])
+    assert closed.ego.speed == pytest.approx(0.0, abs=1e-6)  # it braked to a stop within 50 steps
+    assert SCENE.ego.x[t] - closed.ego.x > 20.0  # the log drove on at 10 m/s
+    assert not np.array_equal(closed.raster.composite(), opened.raster.composite())
+
+
+def test_the_command_shows_the_models_and_says_what_is_wrong_in_one_line(tmp_path, capsys):
+    from heatviz.cli import build_parser, main
+
+    parse = build_parser().parse_args
+    assert parse(["inspect", "follow-0001", "--frame", "59", "--out", "f.png"]).step == 59  # the older flag
+    assert parse(["inspect", "follow-0001", "--step", "59", "--planner", "M2d", "--out", "f.png"]).models == ["M2d"]
+    out = tmp_path / "f.png"
+    assert main(["inspect", "follow-0001", "--step", "20", "--models", "M0", "--out", str(out)]) == 0
+    assert capsys.readouterr().out.strip() == (f"wrote {out}: follow-0001 step 20 with M0 "
+                                               "(closed loop from step 10)")
+    assert png_size(out) == inspect_size_px(1)
+    assert main(["inspect", "follow-0001", "--step", "20", "--models", "M2x", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["heatviz inspect: error: unknown planner 'M2x'; valid planners: log, expert, M0, M1, M2a, M2b, "
+                   "M2c, M2d, M2d-prev; did you mean 'M2d'?"]
+    assert main(["inspect", "follow-0001", "--step", "161", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["heatviz inspect: error: step 161 is outside scene follow-0001 (181 log steps, each needing a 2 s "
+                   "future): valid steps are 0..160"]
