@@ -138,6 +138,18 @@ def build_parser() -> argparse.ArgumentParser:
                     help="log step (0.1 s each: step 59 = 5.9 s), as replay's events name steps")
     at.add_argument("--frame", type=int, dest="step", help=argparse.SUPPRESS)
     p_inspect.add_argument("--out", type=Path, required=True, metavar="FILE.png", help="where to write the PNG")
+    who = p_inspect.add_mutually_exclusive_group()
+    who.add_argument("--models", nargs="+", default=[], metavar="PLANNER",
+                     help="planners whose prediction at the step is shown beside the ground truth: the heatmap "
+                          "models' heatmap, goal, top-k and plan, M1's cost map and plan, the others' plan "
+                          "(alias: --planner)")
+    who.add_argument("--planner", nargs="+", dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+    p_inspect.add_argument("--open-loop", action="store_true",
+                           help="plan on the logged state at the step (default: each planner's closed loop drives "
+                                "from the scene's start to the step)")
+    p_inspect.add_argument("--agents", choices=["log", "reactive"], default="log",
+                           help="closed loop: other agents replay their logs (default) or follow IDM")
+    add_driving_flags(p_inspect)
     _add_agent_threshold(p_inspect)
 
     p_explore = sub.add_parser("explore", help="replay a scene in closed loop, then inspect it in a viser 3D scene "
@@ -157,18 +169,6 @@ def build_parser() -> argparse.ArgumentParser:
                            help="address to serve on (default 127.0.0.1, this machine only); another address "
                                 "makes the scene reachable from other machines")
     p_explore.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    who = p_inspect.add_mutually_exclusive_group()
-    who.add_argument("--models", nargs="+", default=[], metavar="PLANNER",
-                     help="planners whose prediction at the step is shown beside the ground truth: the heatmap "
-                          "models' heatmap, goal, top-k and plan, M1's cost map and plan, the others' plan "
-                          "(alias: --planner)")
-    who.add_argument("--planner", nargs="+", dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
-    p_inspect.add_argument("--open-loop", action="store_true",
-                           help="plan on the logged state at the step (default: each planner's closed loop drives "
-                                "from the scene's start to the step)")
-    p_inspect.add_argument("--agents", choices=["log", "reactive"], default="log",
-                           help="closed loop: other agents replay their logs (default) or follow IDM")
-    add_driving_flags(p_inspect)
 
     p_export = sub.add_parser("export", help="render a replay's steps to a video clip (.mp4 or .gif): a planner's "
                               "BEV, the world from above, or several planners' BEVs side by side")
@@ -198,6 +198,27 @@ def build_parser() -> argparse.ArgumentParser:
     add_driving_flags(p_export)
     _add_agent_threshold(p_export)
     p_export.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p_triage = sub.add_parser("triage", help="the failures of a `heatviz eval` run, sorted and filtered, each with "
+                              "the command that opens it at its step; --open N opens one")
+    p_triage.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the --out folder of a heatviz eval run")
+    p_triage.add_argument("--planner", "--models", nargs="+", dest="planners", default=[], metavar="PLANNER",
+                          help="only these planners' failures")
+    p_triage.add_argument("--reason", nargs="+", dest="reasons", default=[], metavar="REASON",
+                          help="only failures with one of these reasons (e.g. at_fault_collision off_road)")
+    p_triage.add_argument("--variant", nargs="+", dest="variants", choices=["nominal", "ood"], default=[],
+                          help="only these variants (nominal: from the logged start; ood: perturbed)")
+    p_triage.add_argument("--sort", choices=["step", "score", "scene"], default="step",
+                          help="earliest failure first (default), lowest score first, or by scene")
+    p_triage.add_argument("--record", choices=["failed", "all"], default=None,
+                          help="first write the recordings of the run's failed (or every) nominal runs, as "
+                               "`heatviz eval --record` does")
+    p_triage.add_argument("--open", type=positive_int, default=None, metavar="N",
+                          help="open row N of the table: its recording at its step (heatviz view FILE --at STEP), "
+                               "or its replay where none was recorded")
+    p_triage.add_argument("--viewer", choices=["auto", "native", "web", "none"], default=None,
+                          help="with --open: the viewer to open it in (as heatviz view --viewer)")
+    p_triage.add_argument("--print-only", action="store_true", help="with --open: print the command, do not run it")
+    p_triage.add_argument("--no-progress", action="store_true", help="hide the progress bar of --record")
     return parser
 
 
@@ -233,7 +254,11 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     from heatviz.inspect import InspectError, InspectView, LoopMode, check_step, inspect_figure
     from planner_core.sim import AgentsMode, EgoModel, SimConfig
 
+    planners = _build_planners(args.models, args) if args.models else []
     scene = _load_scene(args.scene_id, args.agent_threshold, args.command)
+    _check_planners_accept(scene, planners)
+    mode = LoopMode.OPEN if args.open_loop else LoopMode.CLOSED
+    sim_config = SimConfig(agents=AgentsMode(args.agents), ego_model=EgoModel(args.ego_model))
     try:
         check_step(scene, args.step, mode if planners else None, sim_config)  # before any closed loop runs
         out = inspect_figure(scene, args.step, args.out.expanduser(), planners=planners, mode=mode,
@@ -253,14 +278,36 @@ def cmd_train(train_args: list[str]) -> int:
 
 
 def cmd_eval(eval_args: list[str]) -> int:
-    """`heatviz eval ...` is planner_core.evaluate's own command line."""
+    """`heatviz eval ...` is planner_core.evaluate's own command line, with --record (recordings of
+    the failures, written here: planner_core knows no recordings)."""
+    from heatviz.triage import add_record_flag, record_after_eval
     from planner_core.evaluate import main as eval_main
-    planners = _build_planners(args.models, args) if args.models else []
 
-    _check_planners_accept(scene, planners)
-    mode = LoopMode.OPEN if args.open_loop else LoopMode.CLOSED
-    sim_config = SimConfig(agents=AgentsMode(args.agents), ego_model=EgoModel(args.ego_model))
-    return eval_main(eval_args)
+    return eval_main(eval_args, extend_parser=add_record_flag, after_run=record_after_eval)
+
+
+def cmd_triage(args: argparse.Namespace) -> int:
+    from heatviz import triage
+
+    selection = triage.TriageFilter(planners=tuple(args.planners), reasons=tuple(args.reasons),
+                                    variants=tuple(args.variants), sort=triage.SortKey(args.sort))
+    try:
+        triage.check_run_dir(args.run_dir)
+        if args.record:
+            triage.record_and_report(args.run_dir, triage.RecordMode(args.record), not args.no_progress, "triage")
+        rows = triage.triage_rows(args.run_dir, selection)
+        chosen = triage.row_numbered(rows, args.open) if args.open is not None else None
+    except triage.TriageError as exc:
+        raise CliError(str(exc)) from None
+    if chosen is None:
+        print("\n".join(triage.table_lines(rows)) if rows else "no failures pass the filters")
+        print(f"{len(rows)} failure{'s' if len(rows) != 1 else ''} in {args.run_dir}; "
+              "--open N opens row N at its step")
+        return 0
+    argv = triage.open_argv(chosen, args.viewer)
+    print(f"row {chosen.number}: {chosen.failure.scene_id} · {chosen.failure.model} · {chosen.failure.reason} at step "
+          f"{chosen.failure.step}: heatviz {shlex.join(argv)}", flush=True)
+    return 0 if args.print_only else main(argv)
 
 
 def cmd_list(args: argparse.Namespace) -> int:
@@ -660,7 +707,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"list": cmd_list, "replay": cmd_replay, "inspect": cmd_inspect, "view": cmd_view, "explore": cmd_explore,
-            "export": cmd_export}
+            "export": cmd_export, "triage": cmd_triage}
 
 
 def _interrupt_on_sigterm() -> None:

@@ -11,6 +11,8 @@ from a perturbed out-of-distribution start, in worker processes, and writes:
     <out>/report.md                    Tables I-III beside the paper's figures, the real logs'
                                        verdicts, wall times, the failures that dominate per model
     <out>/failures.png, wall_times.png the last two as pictures (report.md shows them)
+    <out>/recordings/<scene>-<model>.rrd   written by the heatviz layer (`heatviz eval --record`),
+                                       never here: report.md's failure table points at them
 
 Results are sorted and every random draw is seeded by scene id, so they do not depend on the
 number of workers (only the wall times do). Ctrl-C or SIGTERM stops a run with the scenes
@@ -501,6 +503,136 @@ def real_logs_section(config: EvalConfig, rows: list[Row]) -> list[str]:
     return lines
 
 
+RECORDINGS_DIR = "recordings"
+FAILED_SCENES_HEADING = "## Failed scenes"
+
+
+def recording_name(scene_id: str, model: str) -> str:
+    """The file `heatviz eval --record` writes one (scene, model)'s nominal run to, in RECORDINGS_DIR."""
+    return f"{scene_file_stem(scene_id)}-{model}.rrd"
+
+
+@dataclass(frozen=True)
+class Failure:
+    """One failed (scene, model, variant): the failure that came first, its log step, the score."""
+
+    scene_id: str
+    model: str
+    variant: str
+    reason: str
+    step: int
+    score: float
+    reasons: str  # every reason, ";"-joined, in the order they first happened
+
+
+def failures_of(rows: Sequence[Row]) -> list[Failure]:
+    """The failed rows (evaluated, not passed), in `rows`' order."""
+    return [Failure(r.scene_id, r.model, r.variant, r.fail_reasons.split(";")[0], r.first_fail_step, r.score,
+                    r.fail_reasons) for r in rows if r.evaluated and not r.passed]
+
+
+def replay_flags(config: EvalConfig, model: str) -> list[str]:
+    """The `heatviz replay` flags that drive `model` as the run did (those left at their default
+    are left out)."""
+    flags = ["--steps", str(config.num_steps)] if config.num_steps is not None else []
+    if config.agents is not sim.AgentsMode.LOG:
+        flags += ["--agents", config.agents.value]
+    if config.ego_model is not sim.EgoModel.TRACKER:
+        flags += ["--ego-model", config.ego_model.value]
+    selection = config.goal_selection
+    if model in HEATMAP_IDS:
+        flags += ["--goal-blur", f"{selection.blur_sigma_px:g}"] if selection.blur_sigma_px else []
+        flags += ["--goal-reachable"] if selection.reachable else []
+        flags += ["--goal-hysteresis", f"{selection.hysteresis:g}"] if selection.hysteresis else []
+    if config.agent_threshold != LYFT_AGENT_THRESHOLD:
+        flags += ["--agent-threshold", f"{config.agent_threshold:g}"]
+    return flags
+
+
+def recording_path(out_dir: Path, failure: Failure) -> Path | None:
+    """The recording of a failure's run in `out_dir`, where one was written (nominal runs only:
+    a replay starts from the logged state, not from a perturbed one)."""
+    path = Path(out_dir) / RECORDINGS_DIR / recording_name(failure.scene_id, failure.model)
+    return path if failure.variant == Variant.NOMINAL.value and path.is_file() else None
+
+
+def open_command(config: EvalConfig, failure: Failure) -> str:
+    """The one command that shows a failure at its step: its recording opened there, or, without
+    one, the replay of its run (as the run drove it; an OOD start is not replayed)."""
+    path = recording_path(config.out_dir, failure)
+    if path is not None:
+        return f"heatviz view {shlex.quote(str(path))} --at {failure.step}"
+    words = ["heatviz", "replay", failure.scene_id, "--models", failure.model, *replay_flags(config, failure.model)]
+    return shlex.join(words)
+
+
+def failure_section(config: EvalConfig, rows: Sequence[Row]) -> list[str]:
+    """The failure table of report.md: each failed (scene, model, variant) with its first failure,
+    step, score and the command that opens it there; no lines when nothing failed."""
+    failures = failures_of(rows)
+    if not failures:
+        return []
+    lines = ["", FAILED_SCENES_HEADING, "",
+             ("Each failure with the first reason it failed for, the log step it happened at and the closed-loop "
+              "score; the last column opens it there (a recording of the run where `heatviz eval --record` wrote "
+              "one, else the replay of the run; `heatviz triage` sorts and filters this table)."), "",
+             "| scene | planner | variant | first failure | step | score | open it |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines += [f"| {f.scene_id} | {f.model} | {f.variant} | {f.reason} | {f.step} | {f.score:.2f} | "
+              f"`{open_command(config, f)}` |" for f in failures]
+    return lines
+
+
+def refresh_failure_table(out_dir: Path) -> None:
+    """Rewrite report.md's failure table from the run's results, so that it points at the
+    recordings written since the report was (the rest of the report is kept as it is)."""
+    out_dir = Path(out_dir)
+    config, rows = load_config(out_dir), read_rows(out_dir)
+    text = (out_dir / "report.md").read_text()
+    head = text.split(f"\n{FAILED_SCENES_HEADING}\n")[0].rstrip("\n")
+    tmp = out_dir / "report.md.partial"
+    tmp.write_text("\n".join([head, *failure_section(config, rows)]) + "\n")
+    os.replace(tmp, out_dir / "report.md")
+
+
+class ResultsError(ValueError):
+    """A folder that holds no evaluation results (or unreadable ones)."""
+
+
+def load_config(out_dir: Path) -> EvalConfig:
+    """The EvalConfig a run folder's config.json holds (out_dir as the folder is now named)."""
+    path = Path(out_dir) / "config.json"
+    try:
+        data = json.loads(path.read_text())
+        return EvalConfig(
+            models=tuple(data["models"]), out_dir=Path(out_dir), suites=tuple(data["suites"]),
+            scene_ids=tuple(data["scene_ids"]) if data["scene_ids"] is not None else None, workers=data["workers"],
+            ood=data["ood"], ood_seed=data["ood_seed"], agents=sim.AgentsMode(data["agents"]),
+            num_steps=data["num_steps"], backend=Backend(data["backend"]), progress=data["progress"],
+            agent_threshold=data["agent_threshold"], ego_model=sim.EgoModel(data["ego_model"]),
+            goal_selection=GoalSelection(**data["goal_selection"]))
+    except FileNotFoundError:
+        raise ResultsError(f"{str(out_dir)!r} holds no evaluation (no config.json); run heatviz eval --out "
+                           f"{shlex.quote(str(out_dir))} first") from None
+    except (OSError, ValueError, TypeError, KeyError) as exc:
+        raise ResultsError(f"cannot read {str(path)!r}: {exc}") from None
+
+
+def read_rows(out_dir: Path) -> list[Row]:
+    """results.csv of a run folder as Rows (typed as the dataclass says)."""
+    path = Path(out_dir) / "results.csv"
+    parse = {"str": str, "int": int, "float": float, "bool": lambda text: text == "True"}
+    types = {f.name: parse[str(f.type)] for f in dataclasses.fields(Row)}
+    try:
+        with open(path, newline="") as f:
+            return [Row(**{k: types[k](v) for k, v in line.items()}) for line in csv.DictReader(f)]
+    except FileNotFoundError:
+        raise ResultsError(f"{str(out_dir)!r} holds no evaluation results (no results.csv); run heatviz eval --out "
+                           f"{shlex.quote(str(out_dir))} (or finish it with --resume) first") from None
+    except (OSError, ValueError, TypeError, KeyError) as exc:
+        raise ResultsError(f"cannot read {str(path)!r}: {exc}") from None
+
+
 def report(config: EvalConfig, rows: list[Row], wall_s: float) -> str:
     """The Markdown report: Tables I-III (ours beside the paper's), wall times, failures."""
     models = config.models
@@ -582,10 +714,7 @@ def report(config: EvalConfig, rows: list[Row], wall_s: float) -> str:
                                          for reason in r.fail_reasons.split(";") if reason)
             for reason, n in counts.most_common():
                 lines.append(f"| {m} | {variant.value} | {reason} | {n} |")
-    failed = [r for r in rows if r.evaluated and not r.passed]
-    if failed:
-        lines += ["", "## Failed scenes", "", "| model | variant | scene | reasons | first step |", "| --- | --- | --- | --- | --- |"]
-        lines += [f"| {r.model} | {r.variant} | {r.scene_id} | {r.fail_reasons} | {r.first_fail_step} |" for r in failed]
+    lines += failure_section(config, rows)
     return "\n".join(lines) + "\n"
 
 
@@ -746,12 +875,20 @@ def _positional_hint(word: str) -> str:
             f"(e.g. heatviz eval --models M2d --suite paper-50; see heatviz eval --help)")
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None,
+         extend_parser: Callable[[argparse.ArgumentParser], None] | None = None,
+         after_run: Callable[[Path, argparse.Namespace], None] | None = None) -> int:
+    """`heatviz eval`; a caller may add flags (`extend_parser`) and act on the finished results
+    folder before the tables are printed (`after_run`: heatviz writes recordings there; its
+    ValueErrors are one-line errors as the run's are)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and not argv[0].startswith("-"):  # `heatviz eval paper-50`, `heatviz eval M2d`
         print(f"heatviz eval: error: {_positional_hint(argv[0])}", file=sys.stderr)
         return EXIT_USAGE
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    if extend_parser is not None:
+        extend_parser(parser)
+    args = parser.parse_args(argv)
     sigterm_raises_keyboard_interrupt()
     out_given = any(a == "--out" or a.startswith("--out=") for a in argv)
     if args.resume and not out_given:
@@ -759,6 +896,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     try:
         out = run_evaluation(config_from_args(args))
+        if after_run is not None:
+            after_run(out, args)
     except ValueError as err:  # EvalError, SceneIdError, SimConfigError, CheckpointError: one line
         from planner_core.checkpoint import CheckpointError
         from planner_core.sources.real_log import LogReadError
