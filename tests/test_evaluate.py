@@ -203,3 +203,63 @@ def test_the_agent_threshold_reaches_each_scene_and_a_lyft_scenes_resume_setting
     assert E.config_from_args(E.build_parser().parse_args(["--models", "log"])).agent_threshold == 0.5
     with pytest.raises(E.EvalError, match=r"agent threshold must be a number in \[-1, 1\] .*got 2.0"):
         E.EvalConfig(models=("log",), out_dir=tmp_path, agent_threshold=2.0)
+
+
+def test_a_run_folders_results_and_settings_read_back_as_written(one_worker):
+    assert E.load_config(one_worker) == small_config(one_worker)
+    rows = E.read_rows(one_worker)
+    with open(one_worker / "results.csv") as f:
+        assert [{k: str(v) for k, v in dataclasses.asdict(r).items()} for r in rows] == list(csv.DictReader(f))
+    row = rows[0]
+    assert (type(row.passed), type(row.steps), type(row.score), row.steps) == (bool, int, float, 30)
+
+
+def test_a_folder_without_results_is_a_results_error(tmp_path):
+    with pytest.raises(E.ResultsError, match=r"holds no evaluation results \(no results.csv\); run heatviz eval --out "):
+        E.read_rows(tmp_path)
+    with pytest.raises(E.ResultsError, match=r"holds no evaluation \(no config.json\)"):
+        E.load_config(tmp_path)
+    (tmp_path / "config.json").write_text("{not json")
+    with pytest.raises(E.ResultsError, match="cannot read .*config.json"):
+        E.load_config(tmp_path)
+
+
+def test_the_replay_command_of_a_failure_drives_it_as_the_run_did(tmp_path):
+    from planner_core.goal_selection import GoalSelection
+
+    config = E.EvalConfig(models=("log", "M2d"), out_dir=tmp_path, scene_ids=("nudge-0007",), num_steps=40,
+                          agents=E.sim.AgentsMode.REACTIVE, ego_model=E.sim.EgoModel.IDEAL, agent_threshold=-1.0,
+                          goal_selection=GoalSelection(blur_sigma_px=1.5, hysteresis=0.2))
+    assert E.replay_flags(config, "log") == ["--steps", "40", "--agents", "reactive", "--ego-model", "ideal",
+                                             "--agent-threshold", "-1"]
+    assert E.replay_flags(config, "M2d") == ["--steps", "40", "--agents", "reactive", "--ego-model", "ideal",
+                                             "--goal-blur", "1.5", "--goal-hysteresis", "0.2", "--agent-threshold", "-1"]
+    assert E.replay_flags(E.EvalConfig(models=("M2d",), out_dir=tmp_path), "M2d") == []
+    failure = E.Failure("nudge-0007", "M2d", "nominal", "off_road", 59, 0.25, "off_road;stuck")
+    assert E.open_command(config, failure) == ("heatviz replay nudge-0007 --models M2d --steps 40 --agents reactive "
+                                               "--ego-model ideal --goal-blur 1.5 --goal-hysteresis 0.2 "
+                                               "--agent-threshold -1")
+    recording = tmp_path / E.RECORDINGS_DIR / "nudge-0007-M2d.rrd"
+    recording.parent.mkdir()
+    recording.write_bytes(b"")
+    assert E.open_command(config, failure) == f"heatviz view {recording} --at 59"
+    ood = dataclasses.replace(failure, variant="ood")  # a perturbed start: the recording is not its run
+    assert E.open_command(config, ood).startswith("heatviz replay nudge-0007 --models M2d ")
+    assert E.recording_name("lyft:/data/a.zarr#3", "M0") == "lyft_data_a.zarr#3-M0.rrd"
+
+
+def test_the_failure_table_lists_each_failure_once_with_its_first_reason(tmp_path):
+    def row(scene, model, passed, reasons="", step=-1, score=1.0, evaluated=True):
+        return E.Row(scene_id=scene, suites="", category="", model=model, variant="nominal", evaluated=evaluated,
+                     filtered_reason="", passed=passed, fail_reasons=reasons, first_fail_step=step, collisions=0,
+                     at_fault_collisions=0, rear_collisions=0, red_lights=0, planner_faults=0, progress_ratio=0.0,
+                     min_ttc_s=0.0, comfortable=True, score=score, steps=10, wall_s=0.1)
+
+    config = E.EvalConfig(models=("M0",), out_dir=tmp_path, scene_ids=("follow-0001", "nudge-0002"))
+    rows = [row("follow-0001", "M0", True), row("nudge-0002", "M0", False, "off_road;stuck", 33, 0.4567),
+            row("nudge-0003", "M0", False, evaluated=False)]
+    assert E.failures_of(rows) == [E.Failure("nudge-0002", "M0", "nominal", "off_road", 33, 0.4567, "off_road;stuck")]
+    lines = E.failure_section(config, rows)
+    assert lines[1] == E.FAILED_SCENES_HEADING
+    assert lines[-1] == "| nudge-0002 | M0 | nominal | off_road | 33 | 0.46 | `heatviz replay nudge-0002 --models M0` |"
+    assert E.failure_section(config, rows[:1]) == []  # nothing failed: no table
