@@ -9,8 +9,18 @@ Entity layout (one subtree per planner, so planners compare side by side in one 
   <planner>/bev/raster          composite colour image of what the planner saw
   <planner>/bev/channels/<name> every raster channel (with --channels all)
   <planner>/bev/plan, /log_future  2D lines in raster pixels
-  <planner>/bev/heatmap         the predicted heatmap as a colour overlay on the raster, /goal, /modes (top-k)
+  <planner>/bev/heatmap         the predicted heatmap as a colour overlay on its goal region (the road in
+                                the box the argmax searched; transparent elsewhere), /goal (value on
+                                hover), /goal/label (the label, set off the modes and agents), /modes
+                                (top-k, scores on hover)
+  <planner>/bev/heatmap_full    the same overlay on the whole raster (the blueprint hides it)
+  <planner>/bev/legend/<layer>  colour bar of a colour-mapped layer (heatmap, cost_map): segments, and
+                                /range, its ends labelled with the shown values (AnyValues low, high)
   <planner>/pred/heatmap        the predicted heatmap's values (16-bit, exact to 2e-5; hover shows them)
+  <planner>/bev/cost_map        M1's cost map as a colour overlay (viridis over its range)
+  <planner>/pred/cost_map       its values (int16, meter = the scale: hover shows the cost)
+  <planner>/bev/candidates      M1's candidate trajectories in raster pixels (cost on hover), /chosen the
+                                cheapest, the plan (AnyValues index, cost)
   <planner>/gt/difference       predicted minus ground-truth heatmap (blue below, red above)
   <planner>/gt/heatmap, /positive, /negative, /loss_weight  the ground truth and its parts, as
                                 16-bit values like pred/heatmap; /road_mask, /patch (loss region
@@ -18,7 +28,8 @@ Entity layout (one subtree per planner, so planners compare side by side in one 
   compare/heatmap_difference    with several heatmap planners: the first's heatmap minus the second's
   <planner>/metrics/<name>      scalars
   <planner>/events              text log
-Timelines: `frame` (log step index) and `sim_time` (seconds since the closed loop started).
+Timelines: `step` (sequence: the log step index t) and `time` (duration: t x dt, the scene's clock;
+step 59 = 5.9 s), one clock for every message, event and timeline.
 """
 
 from __future__ import annotations
@@ -43,11 +54,12 @@ from heatviz.palette import (
     PLAN_COLOUR,
     diverging_rgb,
     heatmap_overlay,
+    viridis_rgb,
 )
 from planner_core.geometry import local_to_world
 from planner_core.metrics import Event, EventLevel
 from planner_core.models.log import log_future_world
-from planner_core.plan_diagnostics import diagnose, drawable_heatmap
+from planner_core.plan_diagnostics import diagnose, drawable_heatmap, goal_region
 from planner_core.scene import AgentKind, LightState, MapData, Scene
 from planner_core.sim import StepRecord
 
@@ -107,9 +119,14 @@ def _closed(polygon: np.ndarray) -> np.ndarray:
     return np.concatenate([polygon, polygon[:1]])
 
 
-def time_at(rec: rr.RecordingStream, frame: int, sim_time_s: float) -> None:
-    rec.set_time("frame", sequence=frame)
-    rec.set_time("sim_time", duration=sim_time_s)
+STEP_TIMELINE = "step"  # sequence: the log step index t, the number every message and event names
+TIME_TIMELINE = "time"  # duration: t x dt on the scene's clock (step 59 = 5.9 s)
+
+
+def time_at(rec: rr.RecordingStream, step: int, dt: float) -> None:
+    """Both timelines at log step `step` of a scene whose steps last `dt` seconds."""
+    rec.set_time(STEP_TIMELINE, sequence=step)
+    rec.set_time(TIME_TIMELINE, duration=step * dt)
 
 
 
@@ -284,8 +301,10 @@ def chosen_goal_px(plan) -> np.ndarray | None:
     return None
 
 
-def goal_label(heatmap: np.ndarray) -> str:
-    return f"goal {float(heatmap.max()):.2f}"
+def goal_label(heatmap: np.ndarray, goal_px: np.ndarray) -> str:
+    """'goal 0.82': the heatmap's value at the chosen goal (row, col)."""
+    row, col = np.clip(np.round(goal_px).astype(int), 0, np.array(heatmap.shape) - 1)
+    return f"goal {float(heatmap[row, col]):.2f}"
 
 
 def top_modes_px(plan) -> tuple[np.ndarray, np.ndarray]:
@@ -298,28 +317,237 @@ def top_modes_px(plan) -> tuple[np.ndarray, np.ndarray]:
     return modes, np.asarray(scores, np.float64)
 
 
+def shown_heatmap(plan, raster, heatmap: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The overlay the BEV shows by default, (H, W, 4) RGBA: palette.heatmap_overlay on the goal
+    region (plan_diagnostics.goal_region: the road in the box the argmax searched), alpha 0
+    elsewhere, where the model was never trained; and that region (H, W) bool."""
+    region = goal_region(plan, raster, heatmap.shape)
+    overlay = heatmap_overlay(heatmap)
+    overlay[~region] = 0
+    return overlay, region
+
+
+COLOUR_LEVELS = 256
+
+
+def colour_map_classes(alpha: np.ndarray, labels: list[str] | None = None) -> rr.AnnotationContext:
+    """Class i of COLOUR_LEVELS = viridis at i / 255 with `alpha` (COLOUR_LEVELS,) uint8: the
+    colour map of a layer logged as a segmentation image of levels (levels_image)."""
+    rgb = viridis_rgb(np.linspace(0.0, 1.0, COLOUR_LEVELS)[None])[0]
+    return rr.AnnotationContext([rr.ClassDescription(info=rr.AnnotationInfo(
+        id=i, label=labels[i] if labels else None, color=(*map(int, rgb[i]), int(alpha[i]))))
+        for i in range(COLOUR_LEVELS)])
+
+
+# the heatmap's overlay as classes: alpha the squared value, as palette.heatmap_overlay; hover shows the value
+HEATMAP_CLASSES = colour_map_classes(np.round(np.linspace(0.0, 1.0, COLOUR_LEVELS) ** 2 * 255),
+                                     [f"{i / (COLOUR_LEVELS - 1):.2f}" for i in range(COLOUR_LEVELS)])
+COST_MAP_CLASSES = colour_map_classes(np.full(COLOUR_LEVELS, 255))
+
+
+def levels_image(values: np.ndarray, low: float, high: float) -> np.ndarray:
+    """(H, W) values -> uint8 levels 0..255 over [low, high]: a colour-mapped layer as a
+    segmentation image, a quarter of the bytes of its RGBA overlay and as compressible as the
+    values are smooth (the whole heatmap's unsupervised band and M1's cost map are not)."""
+    span = high - low if high > low else 1.0
+    return np.round(np.clip((np.asarray(values, np.float32) - low) / span, 0.0, 1.0) * 255).astype(np.uint8)
+
+
+LABEL_OFFSET_PX = 6.0
+AGENT_PIXEL = 128  # agents_t0 coverage from which a pixel holds an agent
+
+
+def label_anchor(point_uv: np.ndarray, avoid_uv: np.ndarray, shape: tuple[int, int],
+                 offset_px: float = LABEL_OFFSET_PX) -> np.ndarray:
+    """Where to put the label of the point (u, v): LABEL_OFFSET_PX away in the one of eight
+    directions, inside the image, farthest from the points `avoid_uv` (K, 2) (the other modes,
+    agents' pixels), so the text hides neither."""
+    angles = np.arange(8) * np.pi / 4 + np.pi / 8
+    candidates = point_uv + offset_px * np.stack([np.cos(angles), np.sin(angles)], -1)
+    height, width = shape
+    inside = (candidates[:, 0] >= 2) & (candidates[:, 0] <= width - 10) & (candidates[:, 1] >= 2) \
+        & (candidates[:, 1] <= height - 3)
+    if len(avoid_uv):
+        clearance = np.linalg.norm(candidates[:, None] - avoid_uv[None], axis=-1).min(1)
+    else:
+        clearance = np.zeros(len(candidates))
+    return candidates[int(np.argmax(np.where(inside, clearance, -np.inf)))]
+
+
+def _agent_pixels_uv(raster) -> np.ndarray:
+    if raster is None or "agents_t0" not in raster.channel_names:
+        return np.zeros((0, 2))
+    rows, cols = np.nonzero(raster.channel("agents_t0") >= AGENT_PIXEL)
+    return np.stack([cols, rows], -1).astype(np.float64)
+
+
+@dataclass(frozen=True)
+class ColourBar:
+    """A colour bar drawn into the BEV at its bottom-left corner (16 m behind the ego, where
+    nothing the planner weighs lies): a row of short line segments coloured from the colour
+    map's value at `low` to its value at `high` (the range of what the layer shows at this step;
+    `vmin`/`vmax` are the colour map's ends), its ends labelled with the values. Drawn as lines
+    and points in raster pixels rather than as a separate image, so it needs no transform, stays
+    crisp at any zoom, sits beside the data in the same view and costs a few hundred bytes."""
+
+    low: float
+    high: float
+    vmin: float = 0.0
+    vmax: float = 1.0
+
+    LENGTH_PX = 40.0
+    SEGMENTS = 20
+
+    def strips(self, shape: tuple[int, int], slot: int = 0) -> tuple[list[np.ndarray], np.ndarray]:
+        """The bar's segments [(2, 2) (u, v)] and their RGB colours (SEGMENTS, 3)."""
+        height, _ = shape
+        v = height - 4.0 - 6.0 * slot
+        edges = 3.0 + np.linspace(0.0, self.LENGTH_PX, self.SEGMENTS + 1)
+        segments = [np.array([[a, v], [b, v]]) for a, b in zip(edges[:-1], edges[1:])]
+        centres = np.linspace(self.low, self.high, self.SEGMENTS)
+        span = self.vmax - self.vmin if self.vmax > self.vmin else 1.0
+        colours = viridis_rgb(((centres - self.vmin) / span)[None])[0]
+        return segments, colours
+
+    def end_points(self, shape: tuple[int, int], slot: int = 0) -> np.ndarray:
+        """(2, 2) (u, v) of the labels of the low and the high end, just above the bar."""
+        height, _ = shape
+        v = height - 7.0 - 6.0 * slot
+        return np.array([[3.0, v], [3.0 + self.LENGTH_PX, v]])
+
+
+def log_colour_bar(rec: rr.RecordingStream, entity: str, bar: ColourBar, shape: tuple[int, int],
+                   slot: int = 0, digits: int = 2) -> None:
+    """`bar` at `entity` (the segments) and `entity`/range (the labelled ends; its exact range as
+    AnyValues low/high)."""
+    segments, colours = bar.strips(shape, slot)
+    rec.log(entity, rr.LineStrips2D(segments, colors=colours, radii=1.2, draw_order=30.0))
+    rec.log(f"{entity}/range", rr.Points2D(bar.end_points(shape, slot), colors=(255, 255, 255), radii=0.3,
+                                           labels=[f"{bar.low:.{digits}f}", f"{bar.high:.{digits}f}"],
+                                           show_labels=True, draw_order=30.5),
+            rr.AnyValues(low=bar.low, high=bar.high))
+
+
 def log_heatmap(rec: rr.RecordingStream, planner: str, record: StepRecord) -> None:
-    """The predicted heatmap as an overlay on the raster and as values, the chosen goal, the top-k
-    alternatives with their scores; with a ground truth, the signed difference predicted minus
-    ground truth."""
+    """The predicted heatmap as an overlay on the raster, on its goal region (bev/heatmap) and
+    whole (bev/heatmap_full, hidden by the blueprint; levels coloured by HEATMAP_CLASSES), its colour bar over the goal region's
+    values, the values themselves (pred/heatmap), the chosen goal with its label set off the
+    modes and agents, the top-k alternatives (scores on hover); with a ground truth, the signed
+    difference predicted minus ground truth."""
     plan = record.plan
-    heatmap = drawable_heatmap(plan, record.raster.frame.config.shape if record.raster is not None else None)
+    shape = record.raster.frame.config.shape if record.raster is not None else None
+    heatmap = drawable_heatmap(plan, shape)
     if heatmap is None:  # none, or a faulty one: the planner-fault event says what was wrong
         return
     base = f"{planner}/bev/heatmap"
-    rec.log(base, rr.Image(heatmap_overlay(heatmap), opacity=HEATMAP_OPACITY, draw_order=5.0))
+    overlay, region = shown_heatmap(plan, record.raster, heatmap)
+    rec.log(base, rr.Image(overlay, opacity=HEATMAP_OPACITY, draw_order=5.0))
+    rec.log(f"{planner}/bev/heatmap_full", rr.SegmentationImage(levels_image(heatmap, 0.0, 1.0),
+                                                                opacity=HEATMAP_OPACITY, draw_order=4.9))
+    shown = heatmap[region]
+    log_colour_bar(rec, f"{planner}/bev/legend/heatmap", ColourBar(float(shown.min()), float(shown.max())),
+                   heatmap.shape)
     rec.log(f"{planner}/pred/heatmap", _values_image(heatmap))
+    modes, scores = top_modes_px(plan)
     goal = chosen_goal_px(plan)
     if goal is not None:
         row, col = goal
+        label = goal_label(heatmap, goal)
         rec.log(f"{base}/goal", rr.Points2D([[col, row]], colors=BEV_GOAL_COLOUR, radii=1.5, draw_order=22.0,
-                                            labels=[goal_label(heatmap)]))
-    modes, scores = top_modes_px(plan)
+                                            labels=[label], show_labels=False))
+        avoid = np.concatenate([modes[:, ::-1], _agent_pixels_uv(record.raster)])
+        rec.log(f"{base}/goal/label", rr.Points2D([label_anchor(np.array([col, row]), avoid, heatmap.shape)],
+                                                  colors=BEV_GOAL_COLOUR, radii=0.01, labels=[label],
+                                                  show_labels=True, draw_order=22.5))
     if len(modes):
-        rec.log(f"{base}/modes", rr.Points2D(modes[:, ::-1], colors=BEV_MODES_COLOUR,
-                                             radii=1.0, draw_order=21.5, labels=[f"{s:.2f}" for s in scores]))
+        rec.log(f"{base}/modes", rr.Points2D(modes[:, ::-1], colors=BEV_MODES_COLOUR, radii=1.0, draw_order=21.5,
+                                             labels=[f"{s:.2f}" for s in scores], show_labels=False))
     if record.target is not None and record.target.heatmap.shape == heatmap.shape:
         rec.log(f"{planner}/gt/difference", rr.Image(diverging_rgb(heatmap - record.target.heatmap)))
+
+
+COST_MAP_OPACITY = 0.6
+CANDIDATE_COLOUR = (210, 210, 210, 110)  # RGBA: many thin lines that the chosen one stands out of
+CHOSEN_CANDIDATE_COLOUR = (255, 230, 0)
+COST_SCALE = 32767  # int16 full scale for the largest |cost| of the step
+
+
+@dataclass(frozen=True)
+class CostMapReasoning:
+    """What M1 weighed at one step (PlanOutput.extras): its cost map (H, W), every lattice
+    candidate's waypoints (K, 20, 2) as (row, col) pixels, their costs (K,) and the index of the
+    chosen (cheapest) one."""
+
+    cost_map: np.ndarray
+    candidates_px: np.ndarray
+    costs: np.ndarray
+    chosen: int
+
+
+def cost_map_reasoning(plan, shape: tuple[int, int] | None) -> CostMapReasoning | None:
+    """The plan's cost map and candidates where it has them, finite and of the raster's shape
+    (`shape`, where known); None otherwise (every planner but M1)."""
+    extras = plan.extras or {}
+    cost_map = extras.get("cost_map")
+    if cost_map is None or cost_map.ndim != 2 or (shape is not None and cost_map.shape != tuple(shape)) \
+            or not np.isfinite(cost_map).all():
+        return None
+    candidates = np.asarray(extras.get("candidates_px", np.zeros((0, 0, 2))), np.float64)
+    costs = np.asarray(extras.get("candidate_costs", np.zeros(0)), np.float64)
+    if candidates.ndim != 3 or len(candidates) != len(costs) or not np.isfinite(candidates).all():
+        candidates, costs = np.zeros((0, 0, 2)), np.zeros(0)
+    chosen = int(extras.get("chosen_candidate", np.argmin(costs) if len(costs) else -1))
+    return CostMapReasoning(np.asarray(cost_map, np.float32), candidates, costs, chosen)
+
+
+def _cost_values_image(cost_map: np.ndarray) -> rr.DepthImage:
+    """A signed cost map as int16 scaled so its largest |cost| is COST_SCALE (meter = that
+    scale: hover shows the cost itself, exact to max|cost| / 32767), viridis over its range."""
+    peak = float(np.abs(cost_map).max())
+    meter = COST_SCALE / peak if peak > 0 else 1.0
+    quantised = np.round(cost_map * meter).astype(np.int16)
+    return rr.DepthImage(quantised, meter=meter, colormap="viridis",
+                         depth_range=(float(quantised.min()), float(max(quantised.max(), quantised.min() + 1))))
+
+
+def decode_costs(buffer: np.ndarray, meter: float) -> np.ndarray:
+    """Inverse of _cost_values_image: int16 and its meter -> float32 costs."""
+    return np.asarray(buffer, dtype=np.float32) / meter
+
+
+def log_cost_map(rec: rr.RecordingStream, planner: str, record: StepRecord) -> None:
+    """M1's reasoning: its cost map as a colour overlay (bev/cost_map: levels over the map's range,
+    cheap dark, expensive yellow; COST_MAP_CLASSES) with a colour bar and as
+    values (pred/cost_map), every candidate trajectory it weighed (bev/candidates; each one's
+    cost on hover) and the chosen, cheapest one (bev/candidates/chosen, labelled); nothing for a
+    planner without a cost map."""
+    raster = record.raster
+    reasoning = cost_map_reasoning(record.plan, raster.frame.config.shape if raster is not None else None)
+    if reasoning is None:
+        return
+    cost_map = reasoning.cost_map
+    low, high = float(cost_map.min()), float(cost_map.max())
+    rec.log(f"{planner}/bev/cost_map", rr.SegmentationImage(levels_image(cost_map, low, high),
+                                                            opacity=COST_MAP_OPACITY, draw_order=5.0))
+    rec.log(f"{planner}/pred/cost_map", _cost_values_image(cost_map))
+    log_colour_bar(rec, f"{planner}/bev/legend/cost_map", ColourBar(low, high, low, high), cost_map.shape)
+    if not len(reasoning.costs):
+        return
+    start = raster.frame.world_to_uv(np.array([[record.ego.x, record.ego.y]])) if raster is not None else None
+    # 1/32 px is finer than the viewer draws and leaves the float's low bits zero, which compresses
+    uv = reasoning.candidates_px[..., ::-1]
+    if start is not None:
+        uv = np.concatenate([np.broadcast_to(start, (len(uv), 1, 2)), uv], 1)
+    lines = list(np.round(uv * 32) / 32)
+    rec.log(f"{planner}/bev/candidates", rr.LineStrips2D(
+        lines, colors=CANDIDATE_COLOUR, radii=0.15, draw_order=18.0,
+        labels=[f"cost {c:.2f}" for c in reasoning.costs], show_labels=False))
+    if 0 <= reasoning.chosen < len(lines):
+        cost = reasoning.costs[reasoning.chosen]
+        rec.log(f"{planner}/bev/candidates/chosen", rr.LineStrips2D(
+            [lines[reasoning.chosen]], colors=CHOSEN_CANDIDATE_COLOUR, radii=0.35, draw_order=20.5,
+            labels=[f"chosen, cost {cost:.2f}"], show_labels=False),
+            rr.AnyValues(index=reasoning.chosen, cost=float(cost)))
 
 
 COMPARE_DIFFERENCE = "compare/heatmap_difference"
@@ -457,6 +685,7 @@ class RerunSink:
         self.heatmap_pair: tuple[str, str] | None = (pair[0], pair[1]) if len(pair) == 2 else None
         self._first_heatmaps: dict[int, np.ndarray] = {}  # frame -> heatmap of heatmap_pair[0]
         self._logged_frames: set[int] = set()
+        self._colour_maps_logged: set[str] = set()
         self._blueprint_sent = False  # sent with the first step, which fixes the BEV size and start pose
         log_map(rec, scene.map)
         log_route(rec, scene)
@@ -469,7 +698,7 @@ class RerunSink:
             shape = record.raster.data.shape[1:] if record.raster is not None else (128, 128)
             rec.send_blueprint(blueprint(self.planners, shape, record.ego.pose, self.heatmap_pair))
             self._blueprint_sent = True
-        time_at(rec, record.t, record.sim_time_s)
+        time_at(rec, record.t, self.scene.dt)
         if record.agents is not None:  # reactive agents: each planner has its own
             log_agents(rec, f"world/{planner}/agents", self.scene, record.t, record.agents)
         if record.t not in self._logged_frames:  # the log-replayed world is shared by all planners
@@ -483,11 +712,23 @@ class RerunSink:
         log_bev(rec, planner, record, self.config.channels)
         if record.target is not None:
             log_target(rec, planner, record.target)
+        self._log_colour_maps(planner, record)
         log_heatmap(rec, planner, record)
+        log_cost_map(rec, planner, record)
         self._compare_heatmaps(planner, record)
         log_step_scalars(rec, planner, record)
         log_plan_diagnostics(rec, planner, record)
         log_step_events(rec, planner, record.events)
+
+    def _log_colour_maps(self, planner: str, record: StepRecord) -> None:
+        """The colour maps of the layers logged as levels, static, the first time a planner has them."""
+        shape = record.raster.frame.config.shape if record.raster is not None else None
+        layers = {f"{planner}/bev/heatmap_full": (HEATMAP_CLASSES, drawable_heatmap(record.plan, shape) is not None),
+                  f"{planner}/bev/cost_map": (COST_MAP_CLASSES, cost_map_reasoning(record.plan, shape) is not None)}
+        for entity, (classes, present) in layers.items():
+            if present and entity not in self._colour_maps_logged:
+                self.rec.log(entity, classes, static=True)
+                self._colour_maps_logged.add(entity)
 
     def _compare_heatmaps(self, planner: str, record: StepRecord) -> None:
         """Planners run one after the other: keep the first's heatmaps by frame, and log the
@@ -504,12 +745,12 @@ class RerunSink:
     def log_verdict(self, planner: str, frame: int, sim_time_s: float, result) -> None:
         """The scene's verdict (metrics.SceneResult) at the last step: a pass, or each failure
         with its reason and step, so a person can jump there; the closed-loop score as a scalar."""
-        time_at(self.rec, frame, sim_time_s)
+        time_at(self.rec, frame, self.scene.dt)
         log_event(self.rec, planner, verdict_line(result),
                   rr.TextLogLevel.INFO if result.passed else rr.TextLogLevel.ERROR)
         self.rec.log(f"{planner}/metrics/score", rr.Scalars(result.score))
 
     def log_text(self, planner: str, frame: int, sim_time_s: float, text: str,
                  level: str = rr.TextLogLevel.INFO) -> None:
-        time_at(self.rec, frame, sim_time_s)
+        time_at(self.rec, frame, self.scene.dt)
         log_event(self.rec, planner, text, level)

@@ -36,8 +36,8 @@ _CHANNELS = {None: 1, 1: 1, 2: 3, 3: 4, 4: 3, 5: 4}
 
 
 def rows_of(path: Path, entity: str, component: str) -> list[tuple[int, object]]:
-    """(frame, value) of every row of `entity` that holds `component` (e.g. "Scalars:scalars"),
-    sorted by frame; static rows have frame -1."""
+    """(step, value) of every row of `entity` that holds `component` (e.g. "Scalars:scalars"),
+    sorted by step (the `step` timeline: the log step index); static rows have step -1."""
     out = []
     for chunk in rrc.RrdReader(path).stream():
         if str(chunk.entity_path) != entity:
@@ -45,25 +45,48 @@ def rows_of(path: Path, entity: str, component: str) -> list[tuple[int, object]]
         batch = chunk.to_record_batch()
         if component not in batch.schema.names:
             continue
-        frames = batch.column("frame").to_pylist() if "frame" in batch.schema.names else [-1] * batch.num_rows
-        for frame, value in zip(frames, batch.column(component).to_pylist()):
+        steps = batch.column("step").to_pylist() if "step" in batch.schema.names else [-1] * batch.num_rows
+        for step, value in zip(steps, batch.column(component).to_pylist()):
             if value is not None:
-                out.append((frame, value))
+                out.append((step, value))
     return sorted(out, key=lambda row: row[0])
 
 
 def images_of(path: Path, entity: str, archetype: str = "Image") -> dict[int, np.ndarray]:
-    """frame -> decoded image array (H, W) or (H, W, C) of an Image or DepthImage entity."""
+    """step -> decoded image array (H, W) or (H, W, C) of an Image or DepthImage entity."""
     buffers = dict(rows_of(path, entity, f"{archetype}:buffer"))
     formats = dict(rows_of(path, entity, f"{archetype}:format"))
     images = {}
-    for frame, (buffer,) in buffers.items():
-        (fmt,) = formats[frame]
+    for step, (buffer,) in buffers.items():
+        (fmt,) = formats[step]
         dtype, channels = _DTYPES[fmt["channel_datatype"]], _CHANNELS[fmt["color_model"]]
         array = np.frombuffer(bytes(buffer), dtype=dtype).reshape(fmt["height"], fmt["width"], channels)
-        images[frame] = array[..., 0] if channels == 1 else array
+        images[step] = array[..., 0] if channels == 1 else array
     return images
 
 
 def scalars_of(path: Path, entity: str) -> dict[int, float]:
-    return {frame: value[0] for frame, value in rows_of(path, entity, "Scalars:scalars")}
+    return {step: value[0] for step, value in rows_of(path, entity, "Scalars:scalars")}
+
+
+def times_of(path: Path, entity: str) -> dict[int, float]:
+    """step -> seconds on the `time` timeline of every row of `entity`."""
+    out = {}
+    for chunk in rrc.RrdReader(path).stream():
+        if str(chunk.entity_path) != entity or chunk.is_static:
+            continue
+        batch = chunk.to_record_batch()
+        for step, time in zip(batch.column("step").to_pylist(), batch.column("time").to_pylist()):
+            out[step] = time.total_seconds()
+    return out
+
+
+def static_rows_of(path: Path, entity: str, component: str) -> list[object]:
+    """The values of `component` in the static rows of `entity`."""
+    out = []
+    for chunk in rrc.RrdReader(path).stream():
+        if str(chunk.entity_path) == entity and chunk.is_static:
+            batch = chunk.to_record_batch()
+            if component in batch.schema.names:
+                out += [v for v in batch.column(component).to_pylist() if v is not None]
+    return out

@@ -67,7 +67,7 @@ def _assert_distinct_pictures(pictures: list[np.ndarray]) -> None:
 
 def test_steps_are_log_steps_of_the_closed_loop(steps):
     assert [s.t for s in steps] == list(range(FIRST, LAST + 1))
-    assert [s.sim_time_s for s in steps] == pytest.approx([0.1 * (t - 10) for t in range(FIRST, LAST + 1)])
+    assert [s.time_s for s in steps] == pytest.approx([0.1 * t for t in range(FIRST, LAST + 1)])
     m2d, log = steps[0].bev
     assert (m2d.planner, log.planner) == ("M2d", "log")
     assert m2d.heatmap_rgba is not None and m2d.goal_uv is not None and len(m2d.modes_uv)

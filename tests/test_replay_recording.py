@@ -1,6 +1,7 @@
 """What a replay recording holds, read back from the .rrd: entities of every planner, scalars that
-agree with the logged arrays, the A - B heatmap view, properties, events, determinism, interrupts
-and `heatviz view`."""
+agree with the logged arrays, the `step` and `time` timelines, the heatmap on its goal region with
+its colour bar, M1's cost map and candidates, nothing heatmap-like for M0, the A - B heatmap view,
+properties, events, determinism, interrupts and `heatviz view`."""
 
 from __future__ import annotations
 
@@ -16,10 +17,12 @@ import pytest
 import torch
 from handmade import straight_scene
 from progress_bars import read_until_done
-from rrd_query import images_of, read_contents, rows_of, scalars_of
+from rrd_query import images_of, read_contents, rows_of, scalars_of, static_rows_of, times_of
 
+import rerun as rr
+from heatviz.palette import heatmap_overlay
 from heatviz.replay import ReplayInterrupted, record_to_file
-from heatviz.rerun_sink import COMPARE_DIFFERENCE, decode_values
+from heatviz.rerun_sink import COMPARE_DIFFERENCE, LABEL_OFFSET_PX, decode_costs, decode_values, label_anchor, time_at
 from planner_core.bev import BevConfig
 from planner_core.models.learned import LearnedPlanner
 from planner_core.models.registry import build_planner
@@ -59,8 +62,9 @@ def test_recording_verifies_with_rerun(compare_recording):
 @pytest.mark.parametrize("planner", ["M2d", "M2c"])
 def test_every_entity_of_a_heatmap_planner_is_there_on_both_timelines(compare_recording, planner):
     contents = read_contents(compare_recording)
-    assert {"frame", "sim_time"} <= contents.timelines
-    per_step = [f"/{planner}/bev/raster", f"/{planner}/bev/heatmap", f"/{planner}/bev/heatmap/goal",
+    assert {"step", "time"} <= contents.timelines and not {"frame", "sim_time"} & contents.timelines
+    per_step = [f"/{planner}/bev/raster", f"/{planner}/bev/heatmap", f"/{planner}/bev/heatmap_full",
+                f"/{planner}/bev/legend/heatmap", f"/{planner}/bev/legend/heatmap/range", f"/{planner}/bev/heatmap/goal",
                 f"/{planner}/bev/heatmap/modes", f"/{planner}/bev/plan", f"/{planner}/bev/log_future",
                 f"/{planner}/pred/heatmap", f"/{planner}/gt/heatmap", f"/{planner}/gt/positive",
                 f"/{planner}/gt/negative", f"/{planner}/gt/road_mask", f"/{planner}/gt/loss_weight",
@@ -152,6 +156,180 @@ def test_blueprint_and_properties_are_sent(compare_recording):
     assert checkpoints[1][0].startswith("M2d sha256:") and checkpoints[1][2] == "none"
     (flags,) = rows_of(compare_recording, "/__properties/heatviz", "flags")
     assert flags[1] == ["--compare M2d M2c expert"]
+
+
+def test_a_step_is_on_both_timelines_at_t_times_dt(tmp_path):
+    path = tmp_path / "clock.rrd"
+    rec = rr.RecordingStream("heatviz-clock-test")
+    rec.save(path)
+    time_at(rec, 59, 0.1)
+    rec.log("probe", rr.Scalars(1.0))
+    rec.flush()
+    rec.disconnect()
+    assert times_of(path, "/probe") == {59: pytest.approx(5.9)}
+
+
+def test_the_recordings_steps_are_log_steps_at_their_scene_time(compare_recording):
+    start = SimConfig().start_step
+    times = times_of(compare_recording, "/M2d/bev/raster")
+    assert sorted(times) == list(range(start, start + STEPS))
+    for step, seconds in times.items():
+        assert seconds == pytest.approx(step * load_scene(SCENE).dt)
+
+
+class KeepingPlanner:
+    """A planner that keeps what it saw and said at every step, to compare with the recording."""
+
+    def __init__(self, inner):
+        self.inner, self.name, self.seen = inner, inner.name, []
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def reset(self, scene):
+        self.seen = []
+        self.inner.reset(scene)
+
+    def plan(self, obs):
+        plan = self.inner.plan(obs)
+        self.seen.append((obs.raster, plan))
+        return plan
+
+
+@pytest.fixture(scope="module")
+def kinds_recording(tmp_path_factory):
+    """A heatmap planner (M2d), the cost-map planner (M1) and the regression planner (M0), the
+    first two keeping their observations and plans by step."""
+    path = tmp_path_factory.mktemp("kinds") / "kinds.rrd"
+    m2d, m1 = KeepingPlanner(build_planner("M2d")), KeepingPlanner(build_planner("M1"))
+    record_to_file(load_scene(SCENE), [m2d, m1, build_planner("M0")], path, SimConfig(num_steps=STEPS),
+                   progress=False, target_config=target_config("M2d"))
+    start = SimConfig().start_step
+    return path, {name: dict(zip(range(start, start + STEPS), p.seen)) for name, p in (("M2d", m2d), ("M1", m1))}
+
+
+def _goal_region(raster, box) -> np.ndarray:
+    r0, c0, r1, c1 = box
+    inside = np.zeros(raster.data.shape[1:], bool)
+    inside[r0:r1, c0:c1] = True
+    on_road = inside & (raster.channel("drivable_area") >= 128)
+    return on_road if on_road.any() else inside
+
+
+def test_the_heatmap_overlay_shows_only_the_goal_region(kinds_recording):
+    path, seen = kinds_recording
+    overlays = images_of(path, "/M2d/bev/heatmap")
+    assert set(overlays) == set(seen["M2d"])
+    for step, (raster, plan) in seen["M2d"].items():
+        region = _goal_region(raster, plan.search_box)
+        assert 0 < region.sum() < region.size
+        overlay = overlays[step]
+        assert overlay.shape == (*region.shape, 4)
+        assert not overlay[~region].any()  # alpha (and colour) 0 outside
+        np.testing.assert_array_equal(overlay[region], heatmap_overlay(plan.heatmap)[region])
+
+
+def test_the_full_heatmap_is_there_as_levels_with_its_colour_map(kinds_recording):
+    path, seen = kinds_recording
+    levels = images_of(path, "/M2d/bev/heatmap_full", "SegmentationImage")
+    assert set(levels) == set(seen["M2d"])
+    for step, (_, plan) in seen["M2d"].items():
+        np.testing.assert_array_equal(levels[step], np.round(np.clip(plan.heatmap, 0, 1) * 255).astype(np.uint8))
+    ((context,),) = static_rows_of(path, "/M2d/bev/heatmap_full", "AnnotationContext:context")
+    assert len(context) == 256
+    alpha = {c["class_id"]: c["class_description"]["info"]["color"] & 255 for c in context}
+    assert alpha[0] == 0 and alpha[255] == 255 and alpha[128] == round((128 / 255) ** 2 * 255)
+
+
+def test_the_heatmap_colour_bar_spans_the_shown_regions_values(kinds_recording):
+    path, seen = kinds_recording
+    entity = "/M2d/bev/legend/heatmap/range"
+    lows, highs = dict(rows_of(path, entity, "low")), dict(rows_of(path, entity, "high"))
+    labels = dict(rows_of(path, entity, "Points2D:labels"))
+    assert set(lows) == set(seen["M2d"])
+    for step, (raster, plan) in seen["M2d"].items():
+        shown = plan.heatmap[_goal_region(raster, plan.search_box)]
+        assert lows[step] == [pytest.approx(float(shown.min()))] and highs[step] == [pytest.approx(float(shown.max()))]
+        assert labels[step] == [f"{shown.min():.2f}", f"{shown.max():.2f}"]
+    segments = dict(rows_of(path, "/M2d/bev/legend/heatmap", "LineStrips2D:strips"))
+    assert all(len(strips) == 20 for strips in segments.values())
+
+
+def test_the_goal_label_is_set_off_the_goal_and_modes_show_scores_on_hover(kinds_recording):
+    path, seen = kinds_recording
+    goals = dict(rows_of(path, "/M2d/bev/heatmap/goal", "Points2D:positions"))
+    anchors = dict(rows_of(path, "/M2d/bev/heatmap/goal/label", "Points2D:positions"))
+    labels = dict(rows_of(path, "/M2d/bev/heatmap/goal/label", "Points2D:labels"))
+    assert set(anchors) == set(goals) == set(seen["M2d"])
+    for step, (_, plan) in seen["M2d"].items():
+        (goal,), (anchor,) = goals[step], anchors[step]
+        assert np.hypot(*np.subtract(anchor, goal)) == pytest.approx(LABEL_OFFSET_PX, abs=1e-4)
+        row, col = np.round(plan.goal_px).astype(int)
+        assert labels[step] == [f"goal {plan.heatmap[row, col]:.2f}"]
+    for entity in ("/M2d/bev/heatmap/goal", "/M2d/bev/heatmap/modes"):
+        assert {v[0] for _, v in rows_of(path, entity, "Points2D:show_labels")} == {False}
+
+
+def test_a_label_goes_where_nothing_else_is():
+    point = np.array([60.0, 60.0])
+    right = np.array([[64.0 + dy, 60.0 + dy] for dy in range(-3, 4)])  # modes right of the point
+    anchor = label_anchor(point, right, (128, 128))
+    assert anchor[0] < point[0] and np.hypot(*(anchor - point)) == pytest.approx(LABEL_OFFSET_PX)
+    corner = label_anchor(np.array([1.0, 1.0]), np.zeros((0, 2)), (128, 128))
+    assert corner[0] > 1 and corner[1] > 1  # inside the image
+
+
+def test_m1_logs_its_cost_map_as_values_and_overlay(kinds_recording):
+    path, seen = kinds_recording
+    values = images_of(path, "/M1/pred/cost_map", "DepthImage")
+    meters = dict(rows_of(path, "/M1/pred/cost_map", "DepthImage:meter"))
+    levels = images_of(path, "/M1/bev/cost_map", "SegmentationImage")
+    lows = dict(rows_of(path, "/M1/bev/legend/cost_map/range", "low"))
+    highs = dict(rows_of(path, "/M1/bev/legend/cost_map/range", "high"))
+    assert set(values) == set(levels) == set(seen["M1"])
+    for step, (_, plan) in seen["M1"].items():
+        cost_map = plan.extras["cost_map"]
+        assert values[step].dtype == np.int16
+        decoded = decode_costs(values[step], meters[step][0])
+        np.testing.assert_allclose(decoded, cost_map, atol=np.abs(cost_map).max() / 32767)
+        low, high = float(cost_map.min()), float(cost_map.max())
+        assert lows[step] == [pytest.approx(low)] and highs[step] == [pytest.approx(high)]
+        expected = np.round((cost_map - low) / (high - low) * 255)
+        assert np.abs(levels[step].astype(int) - expected).max() <= 1
+    assert static_rows_of(path, "/M1/bev/cost_map", "AnnotationContext:context")
+
+
+def test_m1_logs_every_candidate_with_its_cost_and_the_chosen_cheapest(kinds_recording):
+    path, seen = kinds_recording
+    strips = dict(rows_of(path, "/M1/bev/candidates", "LineStrips2D:strips"))
+    labels = dict(rows_of(path, "/M1/bev/candidates", "LineStrips2D:labels"))
+    chosen = dict(rows_of(path, "/M1/bev/candidates/chosen", "LineStrips2D:strips"))
+    chosen_cost = dict(rows_of(path, "/M1/bev/candidates/chosen", "cost"))
+    chosen_index = dict(rows_of(path, "/M1/bev/candidates/chosen", "index"))
+    assert set(strips) == set(chosen) == set(seen["M1"])
+    for step, (raster, plan) in seen["M1"].items():
+        costs, candidates = plan.extras["candidate_costs"], plan.extras["candidates_px"]
+        assert len(strips[step]) == len(costs) == build_planner("M1").network.config.lattice.num_candidates
+        assert labels[step] == [f"cost {c:.2f}" for c in costs]
+        for strip, waypoints in zip(strips[step], candidates):
+            line = np.asarray(strip)
+            assert line.shape == (21, 2)  # from the ego through the 20 waypoints
+            np.testing.assert_allclose(line[1:], waypoints[:, ::-1], atol=1 / 64)
+        assert chosen_index[step] == [int(np.argmin(costs))]
+        assert chosen_cost[step] == [pytest.approx(float(costs.min()))]
+        (line,) = chosen[step]
+        np.testing.assert_allclose(np.asarray(line)[-1], plan.goal_px[::-1], atol=1 / 64)  # the plan ends there
+
+
+def test_each_planner_logs_only_what_it_has(kinds_recording):
+    path, _ = kinds_recording
+    entities = read_contents(path).entities
+    def under(planner, *parts):
+        return {e for e in entities if any(e.startswith(f"/{planner}/{part}") for part in parts)}
+    assert not under("M0", "bev/heatmap", "bev/cost_map", "bev/candidates", "bev/legend", "pred", "gt/difference")
+    assert "/M0/bev/plan" in entities and "/M0/bev/raster" in entities
+    assert not under("M1", "bev/heatmap", "pred/heatmap", "bev/legend/heatmap", "gt/difference")
+    assert not under("M2d", "bev/cost_map", "pred/cost_map", "bev/candidates", "bev/legend/cost_map")
 
 
 def test_a_scene_built_to_collide_logs_the_collision_and_the_failing_verdict(tmp_path):

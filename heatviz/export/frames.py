@@ -74,7 +74,7 @@ def _header(width: int, text: str, chips: Sequence[tuple[str, tuple[int, int, in
 
 def _step_text(scene_id: str, step: ExportStep) -> str:
     # OpenCV's Hershey fonts draw ASCII only
-    return f"{scene_id}   step {step.t}   t = {step.sim_time_s:.1f} s"
+    return f"{scene_id}   step {step.t}   {step.time_s:.1f} s"
 
 
 def bev_picture(layers: BevLayers, scale: int = BEV_SCALE) -> np.ndarray:

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from heatviz.palette import EGO_COLOURS, heatmap_overlay
+from heatviz.palette import EGO_COLOURS
 from heatviz.rerun_sink import (
     HEATMAP_OPACITY,
     agent_boxes,
@@ -21,6 +21,7 @@ from heatviz.rerun_sink import (
     light_lines,
     log_future_line,
     plan_line,
+    shown_heatmap,
     top_modes_px,
 )
 from planner_core.plan_diagnostics import drawable_heatmap
@@ -43,7 +44,8 @@ class View(enum.Enum):
 class BevLayers:
     """One planner's BEV at one step, in its raster's pixels, as the Rerun sink logs it under
     <planner>/bev. composite (H, W, 3) uint8 or None (not recorded); heatmap_rgba (H, W, 4) uint8
-    overlay (palette.heatmap_overlay) or None, drawn at heatmap_opacity; plan_uv and log_future_uv
+    overlay on the goal region (rerun_sink.shown_heatmap, the BEV's default) or None, drawn at
+    heatmap_opacity; plan_uv and log_future_uv
     (P, 2) as (col, row) or None; goal_uv (2,) or None with goal_text; modes_uv (K, 2)."""
 
     planner: str
@@ -104,7 +106,7 @@ class ExportStep:
     --view world, the world layers."""
 
     t: int
-    sim_time_s: float
+    time_s: float  # t x dt on the scene's clock
     bev: tuple[BevLayers, ...]
     world: WorldLayers | None
 
@@ -126,9 +128,9 @@ def bev_layers(scene: Scene, planner: str, record: StepRecord) -> BevLayers:
         goal_uv = goal[::-1] if goal is not None else None
         modes_uv = top_modes_px(record.plan)[0][:, ::-1]
     return BevLayers(planner=planner, shape=shape, composite=raster.composite() if raster is not None else None,
-                     heatmap_rgba=heatmap_overlay(heatmap) if heatmap is not None else None,
+                     heatmap_rgba=shown_heatmap(record.plan, raster, heatmap)[0] if heatmap is not None else None,
                      heatmap_opacity=HEATMAP_OPACITY, plan_uv=plan_uv, log_future_uv=future_uv, goal_uv=goal_uv,
-                     goal_text=goal_label(heatmap) if heatmap is not None else "", modes_uv=modes_uv)
+                     goal_text=goal_label(heatmap, goal) if goal_uv is not None else "", modes_uv=modes_uv)
 
 
 def world_layers(scene: Scene, planners: Sequence[str], records: Sequence[StepRecord]) -> WorldLayers:
@@ -185,6 +187,6 @@ def steps_from_scene(scene: Scene, planners: Sequence, sim_config, first: int, l
             t = records[0].t
             if t < first:
                 continue
-            yield ExportStep(t=t, sim_time_s=records[0].sim_time_s,
+            yield ExportStep(t=t, time_s=t * scene.dt,
                              bev=tuple(bev_layers(scene, n, r) for n, r in zip(names, records)),
                              world=world_layers(scene, names, records) if with_world else None)

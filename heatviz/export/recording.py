@@ -1,6 +1,6 @@
 """A saved replay (.rrd) read back into ExportSteps through Rerun's chunk reader
 (rerun.chunk.RrdReader, as tests/rrd_query.py reads recordings): the entities the sink logged for
-the BEV and the world, per log step (the `frame` timeline), the static map, and the recording's
+the BEV and the world, per log step (the `step` timeline; `time` gives its seconds), the static map, and the recording's
 properties (scene id, planners). Rerun 0.41's dataframe query (ChunkStore.reader) needs the
 optional `datafusion` package; reading chunks needs nothing beyond rerun-sdk and pyarrow."""
 
@@ -15,7 +15,7 @@ import numpy as np
 
 from heatviz.export.layers import BevLayers, EgoLayers, ExportError, ExportStep, WorldBoxes, WorldLayers
 from heatviz.palette import EGO_COLOURS, MAP_LAYER_COLOURS
-from heatviz.rerun_sink import HEATMAP_OPACITY
+from heatviz.rerun_sink import HEATMAP_OPACITY, STEP_TIMELINE, TIME_TIMELINE
 from planner_core.raster import RasterConfig
 
 
@@ -42,12 +42,13 @@ def _rgb(packed: int) -> tuple[int, int, int]:
 
 
 class _Rows:
-    """Per entity, per frame: the values of the components read, as arrow scalars."""
+    """Per entity, per log step: the values of the components read, as arrow scalars; the
+    seconds of each step on the scene's clock (the `time` timeline)."""
 
     def __init__(self) -> None:
         self.by_entity: dict[str, dict[int, dict[str, object]]] = {}
         self.static: dict[str, dict[str, object]] = {}
-        self.sim_time_s: dict[int, float] = {}
+        self.time_s: dict[int, float] = {}
 
     def get(self, entity: str, frame: int, component: str):
         row = self.by_entity.get(entity, {}).get(frame)
@@ -77,16 +78,17 @@ def _read_rows(path: Path, wanted) -> tuple[_Rows, dict[str, object]]:
                 if value.is_valid:
                     target[name] = value
             continue
-        if "frame" not in batch.schema.names:
+        if STEP_TIMELINE not in batch.schema.names:
             continue
-        frames = batch.column("frame").to_pylist()
-        times = batch.column("sim_time").to_pylist() if "sim_time" in batch.schema.names else [None] * len(frames)
+        frames = batch.column(STEP_TIMELINE).to_pylist()
+        times = (batch.column(TIME_TIMELINE).to_pylist() if TIME_TIMELINE in batch.schema.names
+                 else [None] * len(frames))
         per_frame = rows.by_entity.setdefault(entity, {})
         for i, frame in enumerate(frames):
             if frame is None:
                 continue
             if times[i] is not None:
-                rows.sim_time_s[frame] = times[i].total_seconds()
+                rows.time_s[frame] = times[i].total_seconds()
             target = per_frame.setdefault(frame, {})
             for name in names:
                 value = batch.column(name)[i]
@@ -178,7 +180,7 @@ class Recording:
 
     def info(self, planners: Sequence[str] | None = None) -> RecordingInfo:
         """What the recording holds for `planners` (None: all it recorded): the steps every one
-        of them has, the step length (from the sim_time timeline), the static map."""
+        of them has, the step length (from the time timeline), the static map."""
         chosen = tuple(planners) if planners else self.planners
         missing = [p for p in chosen if p not in self.planners]
         if missing:
@@ -192,7 +194,7 @@ class Recording:
         steps = tuple(sorted(steps or ()))
         if not steps:
             raise RecordingError(f"{str(self.path)!r} holds no steps of {', '.join(chosen)}")
-        gaps = [(b - a, rows.sim_time_s.get(b, 0.0) - rows.sim_time_s.get(a, 0.0)) for a, b in itertools.pairwise(steps)]
+        gaps = [(b - a, rows.time_s.get(b, 0.0) - rows.time_s.get(a, 0.0)) for a, b in itertools.pairwise(steps)]
         dts = [seconds / frames for frames, seconds in gaps if frames > 0 and seconds > 0]
         world_map = {layer: _strips(rows.static.get(f"/world/map/{layer}", {}).get("LineStrips3D:strips"), 3)
                      for layer in MAP_LAYER_COLOURS}
@@ -205,7 +207,7 @@ class Recording:
         rows = self._rows
         bev = tuple(_recorded_bev(rows, p, t) for p in info.planners)
         world = _recorded_world(rows, info.planners, t, self._reactive, self.planners) if with_world else None
-        return ExportStep(t=t, sim_time_s=rows.sim_time_s.get(t, (t - info.steps[0]) * info.dt), bev=bev, world=world)
+        return ExportStep(t=t, time_s=rows.time_s.get(t, t * info.dt), bev=bev, world=world)
 
 
 def read_recording(path: Path, planners: Sequence[str] | None = None, with_world: bool = True

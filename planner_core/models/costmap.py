@@ -116,7 +116,9 @@ class CostMapPlannerConfig:
 class CostMapInference:
     """cost_map (B, H, W); costs (B, K); waypoints (B, 20, 3) and speeds (B, 20) of the cheapest
     candidate (raster metres); goal_px (B, 2) its end pixel; topk_px (B, k, 2) the end pixels of
-    the k cheapest candidates and topk_scores (B, k) minus their costs."""
+    the k cheapest candidates and topk_scores (B, k) minus their costs; candidates_px (B, K, 20, 2)
+    every candidate's waypoints as (row, col) raster pixels and chosen (B,) the index of the
+    cheapest (the plan), for a viewer to show what the cost was weighed against."""
 
     cost_map: torch.Tensor
     costs: torch.Tensor
@@ -125,6 +127,8 @@ class CostMapInference:
     goal_px: torch.Tensor
     topk_px: torch.Tensor
     topk_scores: torch.Tensor
+    candidates_px: torch.Tensor | None = None
+    chosen: torch.Tensor | None = None
 
 
 class CostMapPlanner(nn.Module):
@@ -179,4 +183,4 @@ class CostMapPlanner(nn.Module):
         best = order[:, 0]
         b = batch[:, 0]
         return CostMapInference(cost_map, costs, poses[b, best], speeds[b, best], ends[:, 0],
-                                ends, -costs[batch, order])
+                                ends, -costs[batch, order], self.grid.to_pixels(poses[..., :2]), best)

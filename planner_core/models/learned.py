@@ -4,8 +4,9 @@
 model was trained on, uint8 coverage scaled to [0, 1]), runs it on the CPU and returns a
 PlanOutput in the ego frame: waypoints, the heatmap and its argmax goal (pixels and metres, via
 the raster's BevFrame) and top-k goals for the heatmap models, the cheapest lattice candidate
-and the cost map (extras["cost_map"]) for M1, the regressed waypoints for M0. The heatmap
-models also answer "waypoints for this goal" (the second stage on a goal the caller picks).
+and the cost map (extras["cost_map"]) for M1 with every candidate it weighed
+(extras["candidates_px"] (K, 20, 2) (row, col), ["candidate_costs"] (K,), ["chosen_candidate"]
+the plan's index), the regressed waypoints for M0. The heatmap models also answer "waypoints for this goal" (the second stage on a goal the caller picks).
 """
 
 from __future__ import annotations
@@ -114,7 +115,10 @@ class LearnedPlanner:
                     goal_px=goal_px, goal_m=waypoints[-1, :2].copy(),
                     topk_goals_px=out.topk_px[0].numpy().astype(np.float64),
                     topk_scores=out.topk_scores[0].numpy().astype(np.float64),
-                    extras={"cost_map": out.cost_map[0].numpy().astype(np.float32)},
+                    extras={"cost_map": out.cost_map[0].numpy().astype(np.float32),
+                            "candidates_px": out.candidates_px[0].numpy().astype(np.float32),
+                            "candidate_costs": out.costs[0].numpy().astype(np.float32),
+                            "chosen_candidate": out.chosen[0].numpy().astype(np.int64)},
                     inference_s=time.perf_counter() - start,
                 )
             assert isinstance(net, RegressionPlanner)
