@@ -8,12 +8,15 @@ from the Markdown), filtered and sorted, each row with the one command that open
 (`heatviz view FILE --at STEP`, or the replay where nothing was recorded). Out-of-distribution
 runs start from a perturbed state a replay cannot start from: they keep the replay command of
 their scene.
+`write_triage_page(out_dir)` writes the same table as `<out>/triage.html` beside report.md, with a
+PNG of each recorded failure's BEV at its step (drawn by heatviz.export from the recording).
 """
 
 from __future__ import annotations
 
 import argparse
 import enum
+import html
 import shlex
 import sys
 from collections.abc import Sequence
@@ -132,6 +135,7 @@ def record_runs(out_dir: Path, mode: RecordMode, progress: bool = True,
                     row.passed or (verdict.failures[0].t, verdict.failures[0].reason.value)
                     == (row.first_fail_step, row.fail_reasons.split(";")[0]))
                 done.written.append(RecordedRun(scene_id, row.model, path, stats.steps, stats.size_bytes, agrees))
+        write_triage_page(Path(out_dir))
     finally:
         E.refresh_failure_table(Path(out_dir))
     return done
@@ -251,3 +255,68 @@ def open_argv(row: TriageRow, viewer: str | None = None) -> list[str]:
     """The heatviz arguments of a row's command (after `heatviz`), with --viewer where given."""
     argv = shlex.split(row.command)[1:]
     return argv + (["--viewer", viewer] if viewer else [])
+
+
+# --------------------------------------------------------------------------------------------
+# The static page
+# --------------------------------------------------------------------------------------------
+
+TRIAGE_PAGE = E.TRIAGE_PAGE
+TRIAGE_PICTURES_DIR = "triage"
+
+
+def failure_picture(recording: Path, step: int, out: Path) -> Path:
+    """The BEV of the recording's planner at `step` (or the last recorded step before it) as a
+    PNG, drawn as `heatviz export --view bev` draws a frame."""
+    import cv2
+
+    from heatviz.export.frames import render_bev
+    from heatviz.export.recording import Recording
+
+    read = Recording(recording, with_world=False)
+    info = read.info()
+    shown = max([t for t in info.steps if t <= step] or [info.steps[0]])
+    at = read.step(info, shown, with_world=False)
+    picture = render_bev(at.bev[0], info.scene_id, at)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    partial = out.with_name(out.stem + ".partial.png")
+    if not cv2.imwrite(str(partial), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR)):
+        raise OSError(f"cannot write {partial}")
+    partial.replace(out)
+    return out
+
+
+def write_triage_page(out_dir: Path) -> Path:
+    """triage.html beside report.md: the failure table (earliest failure first), each recorded
+    failure with the picture of its BEV at its step, each row with the command that opens it."""
+    rows = triage_rows(out_dir)
+    cells = []
+    for row in rows:
+        f = row.failure
+        picture = ""
+        if row.recording is not None:
+            name = f"{row.recording.stem}-step{f.step}.png"
+            failure_picture(row.recording, f.step, Path(out_dir) / TRIAGE_PICTURES_DIR / name)
+            picture = f'<img src="{TRIAGE_PICTURES_DIR}/{html.escape(name)}" alt="BEV at step {f.step}" width="384">'
+        cells.append("<tr>" + "".join(f"<td>{html.escape(str(v))}</td>" for v in (
+            row.number, f.scene_id, f.model, f.variant, f.reason, f.step, f"{f.score:.2f}"))
+            + f"<td><code>{html.escape(row.command)}</code></td><td>{picture}</td></tr>")
+    header = "".join(f"<th>{html.escape(h)}</th>" for h in (*TABLE_HEADER, "BEV at the step"))
+    page = f"""<!doctype html>
+<html><head><meta charset="utf-8"><title>heatviz triage: {html.escape(str(out_dir))}</title>
+<style>body{{font-family:sans-serif;margin:1.5em}} table{{border-collapse:collapse}}
+td,th{{border:1px solid #ccc;padding:4px 8px;vertical-align:top;text-align:left}} code{{font-size:90%}}</style>
+</head><body>
+<h1>Failures of {html.escape(str(out_dir))}</h1>
+<p>{len(rows)} failure{"s" if len(rows) != 1 else ""}, earliest first; step = log step (0.1 s each). Each command opens
+the failure at its step (see report.md; <code>heatviz triage {html.escape(shlex.quote(str(out_dir)))}</code> sorts and
+filters this table).</p>
+<table><tr>{header}</tr>
+{chr(10).join(cells)}
+</table></body></html>
+"""
+    path = Path(out_dir) / TRIAGE_PAGE
+    partial = path.with_name(path.name + ".partial")
+    partial.write_text(page)
+    partial.replace(path)
+    return path

@@ -504,6 +504,7 @@ def real_logs_section(config: EvalConfig, rows: list[Row]) -> list[str]:
 
 
 RECORDINGS_DIR = "recordings"
+TRIAGE_PAGE = "triage.html"  # written by heatviz (heatviz.triage) with the recordings
 FAILED_SCENES_HEADING = "## Failed scenes"
 
 
@@ -575,7 +576,9 @@ def failure_section(config: EvalConfig, rows: Sequence[Row]) -> list[str]:
     lines = ["", FAILED_SCENES_HEADING, "",
              ("Each failure with the first reason it failed for, the log step it happened at and the closed-loop "
               "score; the last column opens it there (a recording of the run where `heatviz eval --record` wrote "
-              "one, else the replay of the run; `heatviz triage` sorts and filters this table)."), "",
+              "one, else the replay of the run; `heatviz triage` sorts and filters this table)."
+              + (f" [{TRIAGE_PAGE}]({TRIAGE_PAGE}) shows it with each recorded failure's BEV at its step."
+                 if (Path(config.out_dir) / TRIAGE_PAGE).is_file() else "")), "",
              "| scene | planner | variant | first failure | step | score | open it |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
     lines += [f"| {f.scene_id} | {f.model} | {f.variant} | {f.reason} | {f.step} | {f.score:.2f} | "

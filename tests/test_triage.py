@@ -9,8 +9,10 @@ passes the 50 m scene and fails the 30 m one for insufficient progress at its la
 
 from __future__ import annotations
 
+import re
 import shutil
 
+import numpy as np
 import pytest
 
 from handmade import straight_scene
@@ -51,7 +53,7 @@ def recorded(blocked_scenes, tmp_path_factory):
 def unrecorded(blocked_scenes, recorded, tmp_path_factory):
     """The same run without recordings (a copy of its results, the recordings left out)."""
     out = tmp_path_factory.mktemp("triage") / "plain"
-    shutil.copytree(recorded, out, ignore=shutil.ignore_patterns(E.RECORDINGS_DIR))
+    shutil.copytree(recorded, out, ignore=shutil.ignore_patterns(E.RECORDINGS_DIR, T.TRIAGE_PAGE, T.TRIAGE_PICTURES_DIR))
     E.refresh_failure_table(out)
     return out
 
@@ -189,3 +191,22 @@ def test_eval_help_names_the_record_flag(capsys):
         main(["eval", "--help"])
     assert stop.value.code == 0
     assert "--record {none,failed,all}" in capsys.readouterr().out
+
+
+def test_the_triage_page_shows_each_recorded_failure_at_its_step(recorded):
+    import cv2
+
+    page = (recorded / T.TRIAGE_PAGE).read_text()
+    pictures = re.findall(r'<img src="([^"]+)"', page)
+    assert pictures == [f"{T.TRIAGE_PICTURES_DIR}/handmade-block30-log-step26.png",
+                        f"{T.TRIAGE_PICTURES_DIR}/handmade-block50-log-step46.png",
+                        f"{T.TRIAGE_PICTURES_DIR}/handmade-block30-expert-step49.png"]  # earliest failure first
+    assert page.count("<tr>") == 4 and f"heatviz view {recorded / E.RECORDINGS_DIR / 'handmade-block30-log.rrd'} " \
+                                      "--at 26" in page
+    for name in pictures:
+        image = cv2.imread(str(recorded / name))
+        assert image is not None and image.shape[0] > 256 and image.shape[1] >= 256
+        assert image.std() > 10  # a drawn BEV, not a blank tile
+    first, second = (cv2.imread(str(recorded / name)) for name in pictures[:2])
+    assert not np.array_equal(first, second)
+    assert f"[{T.TRIAGE_PAGE}]({T.TRIAGE_PAGE})" in (recorded / "report.md").read_text()
