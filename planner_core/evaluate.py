@@ -916,7 +916,8 @@ def main(argv: Sequence[str] | None = None,
         return EXIT_INTERRUPTED
     tables = (out / "report.md").read_text().split("\n## Wall time per scene")[0]
     print(tables.rstrip() + "\n")
-    print(f"results in {out} (report.md with wall times and failures, results.csv, scenes/, {FAILURES_PNG})")
+    recorded = f", {RECORDINGS_DIR}/ and {TRIAGE_PAGE}" if (out / TRIAGE_PAGE).is_file() else ""
+    print(f"results in {out} (report.md with wall times and failures, results.csv, scenes/, {FAILURES_PNG}{recorded})")
     return 0
 
 

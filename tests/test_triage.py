@@ -9,6 +9,8 @@ passes the 50 m scene and fails the 30 m one for insufficient progress at its la
 
 from __future__ import annotations
 
+import contextlib
+import io
 import re
 import shutil
 
@@ -41,11 +43,17 @@ def blocked_scenes():
         yield
 
 
+PRINTED: dict[str, str] = {}  # what `heatviz eval --record failed` printed: stdout, stderr
+
+
 @pytest.fixture(scope="module")
 def recorded(blocked_scenes, tmp_path_factory):
     """`heatviz eval ... --record failed`."""
     out = tmp_path_factory.mktemp("triage") / "run"
-    assert main(["eval", *EVAL_ARGS, "--out", str(out), "--record", "failed"]) == 0
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        assert main(["eval", *EVAL_ARGS, "--out", str(out), "--record", "failed"]) == 0
+    PRINTED.update(stdout=stdout.getvalue(), stderr=stderr.getvalue())
     return out
 
 
@@ -68,6 +76,20 @@ def test_record_failed_writes_exactly_the_failed_runs_as_readable_recordings(rec
         contents = read_contents(path)
         assert f"/{planner}/bev/raster" in contents.entities and "step" in contents.timelines
         assert f"/{'expert' if planner == 'log' else 'log'}/bev/raster" not in contents.entities
+
+
+def test_eval_says_what_it_recorded_and_where(recorded):
+    folder = recorded / E.RECORDINGS_DIR
+    lines = PRINTED["stderr"].splitlines()
+    written = [line for line in lines if line.startswith("recorded handmade")]
+    assert [line.split(", ")[0] for line in written] == [
+        "recorded handmade-block30 · expert: 40 steps", "recorded handmade-block30 · log: 40 steps",
+        "recorded handmade-block50 · log: 40 steps"]  # scene by scene, each scene loaded once
+    assert written[1].endswith(f" MB, {folder / 'handmade-block30-log.rrd'}")
+    assert lines[-1] == f"recorded 3 failed runs (nominal) into {folder}; `heatviz triage {recorded}` lists them"
+    assert PRINTED["stdout"].strip().splitlines()[-1] == (
+        f"results in {recorded} (report.md with wall times and failures, results.csv, scenes/, failures.png, "
+        f"{E.RECORDINGS_DIR}/ and {T.TRIAGE_PAGE})")
 
 
 def test_the_report_has_a_failure_table_that_opens_each_recording_at_its_step(recorded):
