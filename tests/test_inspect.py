@@ -226,3 +226,27 @@ def test_the_command_shows_the_models_and_says_what_is_wrong_in_one_line(tmp_pat
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["heatviz inspect: error: step 161 is outside scene follow-0001 (181 log steps, each needing a 2 s "
                    "future): valid steps are 0..160"]
+
+
+def test_the_cost_map_row_draws_every_candidate_and_the_chosen_one_with_its_cost():
+    from heatviz.inspect import Prediction
+    from planner_core.models.base import NUM_WAYPOINTS, PlanOutput
+    from planner_core.models.zoo import ModelKind
+    from planner_core.scene import EgoState
+
+    scene = SCENE
+    raster, targets = inspect_targets(scene, 40)
+    rows = np.linspace(60.0, 68.0, 3)[:, None] * np.ones(NUM_WAYPOINTS)  # three straight candidates (K, 20)
+    cols = np.broadcast_to(np.linspace(33.0, 60.0, NUM_WAYPOINTS), (3, NUM_WAYPOINTS))
+    plan = PlanOutput(waypoints=np.zeros((NUM_WAYPOINTS, 3)), extras={
+        "cost_map": np.arange(128 * 128, dtype=np.float32).reshape(128, 128) / 1000.0,
+        "candidates_px": np.stack([rows, cols], -1), "candidate_costs": np.array([3.0, 1.25, 2.0]),
+        "chosen_candidate": np.array(1)})
+    prediction = Prediction("M1", ModelKind.COST_MAP, plan, raster, EgoState.from_log(scene.ego, 40, 10), None, None)
+    figure = draw_inspect(scene, 40, raster, targets, [prediction], InspectView(LoopMode.OPEN))
+    (ax,) = [ax for ax in figure.axes if ax.get_title().startswith("M1 cost map")]
+    assert ax.get_title().startswith("M1 cost map (low = preferred), 0.00–16.38\n")
+    lines = [(line.get_color(), line.get_linewidth()) for line in ax.lines]
+    assert lines[:3] == [("white", 0.5)] * 3 and lines[3] == ("#ffc800", 2.0)  # every candidate, then the chosen
+    np.testing.assert_array_equal(ax.lines[3].get_ydata(), rows[1])
+    assert [t.get_text() for t in ax.texts] == ["cost 1.25"]

@@ -232,3 +232,35 @@ def test_the_triage_page_shows_each_recorded_failure_at_its_step(recorded):
     first, second = (cv2.imread(str(recorded / name)) for name in pictures[:2])
     assert not np.array_equal(first, second)
     assert f"[{T.TRIAGE_PAGE}]({T.TRIAGE_PAGE})" in (recorded / "report.md").read_text()
+
+
+def test_an_interrupted_recording_is_removed_and_the_rest_can_be_recorded_later(unrecorded, tmp_path, monkeypatch,
+                                                                                 capsys):
+    import heatviz.replay as replay
+
+    out = tmp_path / "cut"
+    shutil.copytree(unrecorded, out, ignore=shutil.ignore_patterns(E.RECORDINGS_DIR, T.TRIAGE_PAGE,
+                                                                  T.TRIAGE_PICTURES_DIR))
+    real = replay.record_to_file
+    calls = []
+
+    def interrupted_on_the_second(scene, planners, path, *args, **kwargs):
+        calls.append(path.name)
+        if len(calls) == 2:  # Ctrl-C half way: record_to_file keeps a valid but shortened file
+            path.write_bytes(b"the steps done")
+            raise replay.ReplayInterrupted(12)
+        return real(scene, planners, path, *args, **kwargs)
+
+    monkeypatch.setattr(replay, "record_to_file", interrupted_on_the_second)
+    with pytest.raises(SystemExit) as stop:
+        T.record_and_report(out, T.RecordMode.FAILED, progress=False, command="eval")
+    assert stop.value.code == 130
+    assert calls == ["handmade-block30-expert.rrd", "handmade-block30-log.rrd"]
+    assert sorted(p.name for p in (out / E.RECORDINGS_DIR).iterdir()) == ["handmade-block30-expert.rrd"]
+    assert capsys.readouterr().err.splitlines()[-1] == (
+        f"heatviz eval: interrupted while recording: 1 of 3 recordings written to {out / E.RECORDINGS_DIR}; record "
+        f"them all with: heatviz triage {out} --record failed")
+    commands = {(r.failure.scene_id, r.failure.model): r.command for r in T.triage_rows(out)}
+    assert commands[("handmade-block30", "expert")].startswith("heatviz view ")  # the table points at what exists
+    assert commands[("handmade-block30", "log")] == "heatviz replay handmade-block30 --models log --steps 40"
+
