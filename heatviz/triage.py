@@ -108,7 +108,7 @@ def record_runs(out_dir: Path, mode: RecordMode, progress: bool = True,
     from planner_core.sources import load_scene
     from planner_core.targets import target_config
 
-    config, rows = E.load_config(out_dir), E.read_rows(out_dir)
+    config, rows = read_run(out_dir)
     todo = rows_to_record(rows, mode)
     done = done if done is not None else RecordProgress()
     done.planned = len(todo)
@@ -191,14 +191,19 @@ def check_run_dir(out_dir: Path) -> None:
         raise TriageError(f"{str(out_dir)!r} is not a folder; give the --out folder of a heatviz eval run")
 
 
+def read_run(out_dir: Path) -> tuple[E.EvalConfig, list[E.Row]]:
+    """A finished run's settings and results; TriageError naming what is missing."""
+    check_run_dir(out_dir)
+    try:
+        return E.load_config(out_dir), E.read_rows(out_dir)
+    except E.ResultsError as exc:
+        raise TriageError(str(exc)) from None
+
+
 def triage_rows(out_dir: Path, selection: TriageFilter = TriageFilter()) -> list[TriageRow]:
     """The run's failures that `selection` keeps, in its order, numbered from 1. TriageError for
     a missing folder or a filter naming nothing in the run (with what it holds)."""
-    check_run_dir(out_dir)
-    try:
-        config, rows = E.load_config(out_dir), E.read_rows(out_dir)
-    except E.ResultsError as exc:
-        raise TriageError(str(exc)) from None
+    config, rows = read_run(out_dir)
     failures = E.failures_of(rows)
     _check_names("planner", selection.planners, config.models)
     _check_names("reason", selection.reasons, sorted({r for f in failures for r in f.reasons.split(";")}),

@@ -617,7 +617,10 @@ def load_config(out_dir: Path) -> EvalConfig:
     except FileNotFoundError:
         raise ResultsError(f"{str(out_dir)!r} holds no evaluation (no config.json); run heatviz eval --out "
                            f"{shlex.quote(str(out_dir))} first") from None
-    except (OSError, ValueError, TypeError, KeyError) as exc:
+    except KeyError as exc:
+        raise ResultsError(f"cannot read {str(path)!r}: it has no {exc.args[0]!r} setting (not written by "
+                           "heatviz eval?)") from None
+    except (OSError, ValueError, TypeError) as exc:
         raise ResultsError(f"cannot read {str(path)!r}: {exc}") from None
 
 

@@ -264,3 +264,11 @@ def test_an_interrupted_recording_is_removed_and_the_rest_can_be_recorded_later(
     assert commands[("handmade-block30", "expert")].startswith("heatviz view ")  # the table points at what exists
     assert commands[("handmade-block30", "log")] == "heatviz replay handmade-block30 --models log --steps 40"
 
+
+
+def test_recording_a_folder_without_results_is_a_one_line_error(tmp_path, capsys):
+    (tmp_path / "config.json").write_text("{}")
+    assert main(["triage", str(tmp_path), "--record", "failed"]) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        f"heatviz triage: error: cannot read {str(tmp_path / 'config.json')!r}: it has no 'models' setting (not "
+        "written by heatviz eval?)"]
