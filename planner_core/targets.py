@@ -507,13 +507,13 @@ class TargetBuilder:
         return self._lanes
 
     def check_frame(self, t: int, config: TargetConfig) -> int:
-        """The horizon in steps; raises TargetError naming the valid frames when t has no future."""
+        """The horizon in steps; raises TargetError naming the valid steps when t has no future."""
         scene = self.scene
         horizon = config.horizon_steps(scene.dt)
         last = scene.num_steps - 1 - horizon
         if isinstance(t, bool) or not isinstance(t, (int, np.integer)) or not 0 <= t <= last:
-            valid = f"valid frames are 0..{last}" if last >= 0 else "no frame has one"
-            raise TargetError(f"frame {t!r} of scene {scene.id} ({scene.num_steps} steps) has no "
+            valid = f"valid steps are 0..{last}" if last >= 0 else "no step has one"
+            raise TargetError(f"step {t!r} of scene {scene.id} ({scene.num_steps} steps) has no "
                               f"{config.horizon_s:g} s future in the log; {valid}")
         return horizon
 

@@ -88,8 +88,9 @@ USAGE_ROWS = {
                                     "argument --web-port: expected a port number 1-65535, got 70000"),
     "explore port not a number": (["explore", "follow-0001", "--port", "http"],
                                   "argument --port: expected a port number 1-65535, got 'http'"),
-    "inspect frame below 0": (["inspect", "follow-0001", "--frame", "-1", "--out", "{tmp}/f.png"],
-                              "frame -1 of scene follow-0001 (181 steps) has no 2 s future in the log"),
+    "inspect step below 0": (["inspect", "follow-0001", "--step", "-1", "--out", "{tmp}/f.png"],
+                             "step -1 is outside scene follow-0001 (181 log steps, each needing a 2 s future): "
+                             "valid steps are 0..160"),
     "train width 0": (["train", "M2d", "--width", "0"], "width must be an integer >= 1, got 0"),
     "train epochs 0": (["train", "M2d", "--epochs", "0"], "epochs must be an integer >= 1, got 0"),
     "train batch size 0": (["train", "M2d", "--batch-size", "0"], "batch_size must be an integer >= 1, got 0"),

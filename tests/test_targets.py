@@ -370,14 +370,14 @@ def test_hourglass_weight_is_0_6_exactly_where_the_target_is_0_5():
 @pytest.mark.parametrize("t", [-1, 161, 181, 1000])
 def test_frames_without_a_2_s_future_name_the_valid_frames(t):
     scene = straight_scene(num_steps=181)
-    with pytest.raises(TargetError, match=r"valid frames are 0\.\.160"):
+    with pytest.raises(TargetError, match=r"valid steps are 0\.\.160"):
         build_target(scene, t, BEV.frame(scene.ego.pose(0)), None, TARGET_CONFIGS["M2d"])
     assert target(straight_scene(num_steps=181), 160, TARGET_CONFIGS["M2d"]).t == 160
 
 
 def test_a_scene_too_short_for_any_target_says_so():
     scene = straight_scene(num_steps=15)
-    with pytest.raises(TargetError, match="no frame has one"):
+    with pytest.raises(TargetError, match="no step has one"):
         build_target(scene, 0, BEV.frame(scene.ego.pose(0)), None, TARGET_CONFIGS["M2a"])
 
 
