@@ -353,25 +353,40 @@ def levels_image(values: np.ndarray, low: float, high: float) -> np.ndarray:
     return np.round(np.clip((np.asarray(values, np.float32) - low) / span, 0.0, 1.0) * 255).astype(np.uint8)
 
 
-LABEL_OFFSET_PX = 6.0
+LABEL_GAP_PX = 2.0  # between a point and its label's box
+LABEL_CHAR_PX = (3.0, 8.0)  # a label character's width and height in raster pixels at a BEV panel's zoom
 AGENT_PIXEL = 128  # agents_t0 coverage from which a pixel holds an agent
 
 
-def label_anchor(point_uv: np.ndarray, avoid_uv: np.ndarray, shape: tuple[int, int],
-                 offset_px: float = LABEL_OFFSET_PX) -> np.ndarray:
-    """Where to put the label of the point (u, v): LABEL_OFFSET_PX away in the one of eight
-    directions, inside the image, farthest from the points `avoid_uv` (K, 2) (the other modes,
-    agents' pixels), so the text hides neither."""
-    angles = np.arange(8) * np.pi / 4 + np.pi / 8
-    candidates = point_uv + offset_px * np.stack([np.cos(angles), np.sin(angles)], -1)
+def label_box(anchor_uv: np.ndarray, text: str) -> tuple[float, float, float, float]:
+    """(u0, v0, u1, v1): where the viewer draws the label of a point at `anchor_uv`, centred
+    under it (estimated in raster pixels)."""
+    width, height = LABEL_CHAR_PX[0] * (len(text) + 1), LABEL_CHAR_PX[1]
+    u, v = anchor_uv
+    return u - width / 2, v, u + width / 2, v + height
+
+
+def label_anchor(point_uv: np.ndarray, text: str, avoid_uv: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Where to anchor the label `text` of the point (u, v) so that its box (label_box) sits
+    beside the point, above, below, left or right of it (or at a corner), inside the image, and
+    covers as few of the points `avoid_uv` (K, 2) (the other modes, the agents' pixels) as
+    possible; among equals, the first of above, below, right, left, then the corners."""
+    _, _, half_w, h = label_box(np.zeros(2), text)
+    gap = LABEL_GAP_PX
+    offsets = np.array([[0, -gap - h], [0, gap], [gap + half_w, -h / 2], [-gap - half_w, -h / 2],
+                        [gap + half_w, -gap - h], [-gap - half_w, -gap - h], [gap + half_w, gap],
+                        [-gap - half_w, gap]])
     height, width = shape
-    inside = (candidates[:, 0] >= 2) & (candidates[:, 0] <= width - 10) & (candidates[:, 1] >= 2) \
-        & (candidates[:, 1] <= height - 3)
-    if len(avoid_uv):
-        clearance = np.linalg.norm(candidates[:, None] - avoid_uv[None], axis=-1).min(1)
-    else:
-        clearance = np.zeros(len(candidates))
-    return candidates[int(np.argmax(np.where(inside, clearance, -np.inf)))]
+    best, best_cost = point_uv + offsets[0], np.inf
+    for anchor in point_uv + offsets:
+        bu0, bv0, bu1, bv1 = label_box(anchor, text)
+        if bu0 < 0 or bv0 < 0 or bu1 > width or bv1 > height:
+            continue
+        covered = ((avoid_uv[:, 0] >= bu0 - 1) & (avoid_uv[:, 0] <= bu1 + 1) & (avoid_uv[:, 1] >= bv0 - 1)
+                   & (avoid_uv[:, 1] <= bv1 + 1)).sum() if len(avoid_uv) else 0
+        if covered < best_cost:
+            best, best_cost = anchor, covered
+    return best
 
 
 def _agent_pixels_uv(raster) -> np.ndarray:
@@ -383,12 +398,14 @@ def _agent_pixels_uv(raster) -> np.ndarray:
 
 @dataclass(frozen=True)
 class ColourBar:
-    """A colour bar drawn into the BEV at its bottom-left corner (16 m behind the ego, where
-    nothing the planner weighs lies): a row of short line segments coloured from the colour
+    """A colour bar drawn into the BEV at its top-left corner (behind the ego and off to its side,
+    where nothing the planner weighs lies): a row of short line segments coloured from the colour
     map's value at `low` to its value at `high` (the range of what the layer shows at this step;
     `vmin`/`vmax` are the colour map's ends), its ends labelled with the values. Drawn as lines
     and points in raster pixels rather than as a separate image, so it needs no transform, stays
-    crisp at any zoom, sits beside the data in the same view and costs a few hundred bytes."""
+    crisp at any zoom, sits beside the data in the same view and costs a few hundred bytes. The
+    viewer draws a point's label under the point, so the labels hang under the bar's ends, inside
+    the image."""
 
     low: float
     high: float
@@ -397,43 +414,42 @@ class ColourBar:
 
     LENGTH_PX = 40.0
     SEGMENTS = 20
+    LEFT_PX = 8.0  # room for half the low end's label
+    TOP_PX = 3.0
 
-    def strips(self, shape: tuple[int, int], slot: int = 0) -> tuple[list[np.ndarray], np.ndarray]:
+    def strips(self) -> tuple[list[np.ndarray], np.ndarray]:
         """The bar's segments [(2, 2) (u, v)] and their RGB colours (SEGMENTS, 3)."""
-        height, _ = shape
-        v = height - 4.0 - 6.0 * slot
-        edges = 3.0 + np.linspace(0.0, self.LENGTH_PX, self.SEGMENTS + 1)
+        v = self.TOP_PX
+        edges = self.LEFT_PX + np.linspace(0.0, self.LENGTH_PX, self.SEGMENTS + 1)
         segments = [np.array([[a, v], [b, v]]) for a, b in zip(edges[:-1], edges[1:])]
         centres = np.linspace(self.low, self.high, self.SEGMENTS)
         span = self.vmax - self.vmin if self.vmax > self.vmin else 1.0
         colours = viridis_rgb(((centres - self.vmin) / span)[None])[0]
         return segments, colours
 
-    def end_points(self, shape: tuple[int, int], slot: int = 0) -> np.ndarray:
-        """(2, 2) (u, v) of the labels of the low and the high end, just above the bar."""
-        height, _ = shape
-        v = height - 7.0 - 6.0 * slot
-        return np.array([[3.0, v], [3.0 + self.LENGTH_PX, v]])
+    def end_points(self) -> np.ndarray:
+        """(2, 2) (u, v) of the labels of the low and the high end, just under the bar."""
+        v = self.TOP_PX + 1.5
+        return np.array([[self.LEFT_PX, v], [self.LEFT_PX + self.LENGTH_PX, v]])
 
 
-def log_colour_bar(rec: rr.RecordingStream, entity: str, bar: ColourBar, shape: tuple[int, int],
-                   slot: int = 0, digits: int = 2) -> None:
+def log_colour_bar(rec: rr.RecordingStream, entity: str, bar: ColourBar) -> None:
     """`bar` at `entity` (the segments) and `entity`/range (the labelled ends; its exact range as
     AnyValues low/high)."""
-    segments, colours = bar.strips(shape, slot)
+    segments, colours = bar.strips()
     rec.log(entity, rr.LineStrips2D(segments, colors=colours, radii=1.2, draw_order=30.0))
-    rec.log(f"{entity}/range", rr.Points2D(bar.end_points(shape, slot), colors=(255, 255, 255), radii=0.3,
-                                           labels=[f"{bar.low:.{digits}f}", f"{bar.high:.{digits}f}"],
+    rec.log(f"{entity}/range", rr.Points2D(bar.end_points(), colors=(255, 255, 255), radii=0.3,
+                                           labels=[f"{bar.low:.2f}", f"{bar.high:.2f}"],
                                            show_labels=True, draw_order=30.5),
             rr.AnyValues(low=bar.low, high=bar.high))
 
 
 def log_heatmap(rec: rr.RecordingStream, planner: str, record: StepRecord) -> None:
     """The predicted heatmap as an overlay on the raster, on its goal region (bev/heatmap) and
-    whole (bev/heatmap_full, hidden by the blueprint; levels coloured by HEATMAP_CLASSES), its colour bar over the goal region's
-    values, the values themselves (pred/heatmap), the chosen goal with its label set off the
-    modes and agents, the top-k alternatives (scores on hover); with a ground truth, the signed
-    difference predicted minus ground truth."""
+    whole (bev/heatmap_full, hidden by the blueprint; levels coloured by HEATMAP_CLASSES), its
+    colour bar over the goal region's values, the values themselves (pred/heatmap), the chosen
+    goal with its label set off the modes and agents, the top-k alternatives (scores on hover);
+    with a ground truth, the signed difference predicted minus ground truth."""
     plan = record.plan
     shape = record.raster.frame.config.shape if record.raster is not None else None
     heatmap = drawable_heatmap(plan, shape)
@@ -445,8 +461,7 @@ def log_heatmap(rec: rr.RecordingStream, planner: str, record: StepRecord) -> No
     rec.log(f"{planner}/bev/heatmap_full", rr.SegmentationImage(levels_image(heatmap, 0.0, 1.0),
                                                                 opacity=HEATMAP_OPACITY, draw_order=4.9))
     shown = heatmap[region]
-    log_colour_bar(rec, f"{planner}/bev/legend/heatmap", ColourBar(float(shown.min()), float(shown.max())),
-                   heatmap.shape)
+    log_colour_bar(rec, f"{planner}/bev/legend/heatmap", ColourBar(float(shown.min()), float(shown.max())))
     rec.log(f"{planner}/pred/heatmap", _values_image(heatmap))
     modes, scores = top_modes_px(plan)
     goal = chosen_goal_px(plan)
@@ -456,7 +471,7 @@ def log_heatmap(rec: rr.RecordingStream, planner: str, record: StepRecord) -> No
         rec.log(f"{base}/goal", rr.Points2D([[col, row]], colors=BEV_GOAL_COLOUR, radii=1.5, draw_order=22.0,
                                             labels=[label], show_labels=False))
         avoid = np.concatenate([modes[:, ::-1], _agent_pixels_uv(record.raster)])
-        rec.log(f"{base}/goal/label", rr.Points2D([label_anchor(np.array([col, row]), avoid, heatmap.shape)],
+        rec.log(f"{base}/goal/label", rr.Points2D([label_anchor(np.array([col, row]), label, avoid, heatmap.shape)],
                                                   colors=BEV_GOAL_COLOUR, radii=0.01, labels=[label],
                                                   show_labels=True, draw_order=22.5))
     if len(modes):
@@ -530,7 +545,7 @@ def log_cost_map(rec: rr.RecordingStream, planner: str, record: StepRecord) -> N
     rec.log(f"{planner}/bev/cost_map", rr.SegmentationImage(levels_image(cost_map, low, high),
                                                             opacity=COST_MAP_OPACITY, draw_order=5.0))
     rec.log(f"{planner}/pred/cost_map", _cost_values_image(cost_map))
-    log_colour_bar(rec, f"{planner}/bev/legend/cost_map", ColourBar(low, high, low, high), cost_map.shape)
+    log_colour_bar(rec, f"{planner}/bev/legend/cost_map", ColourBar(low, high, low, high))
     if not len(reasoning.costs):
         return
     start = raster.frame.world_to_uv(np.array([[record.ego.x, record.ego.y]])) if raster is not None else None

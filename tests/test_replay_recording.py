@@ -22,7 +22,14 @@ from rrd_query import images_of, read_contents, rows_of, scalars_of, static_rows
 import rerun as rr
 from heatviz.palette import heatmap_overlay
 from heatviz.replay import ReplayInterrupted, record_to_file
-from heatviz.rerun_sink import COMPARE_DIFFERENCE, LABEL_OFFSET_PX, decode_costs, decode_values, label_anchor, time_at
+from heatviz.rerun_sink import (
+    COMPARE_DIFFERENCE,
+    decode_costs,
+    decode_values,
+    label_anchor,
+    label_box,
+    time_at,
+)
 from planner_core.bev import BevConfig
 from planner_core.models.learned import LearnedPlanner
 from planner_core.models.registry import build_planner
@@ -64,8 +71,9 @@ def test_every_entity_of_a_heatmap_planner_is_there_on_both_timelines(compare_re
     contents = read_contents(compare_recording)
     assert {"step", "time"} <= contents.timelines and not {"frame", "sim_time"} & contents.timelines
     per_step = [f"/{planner}/bev/raster", f"/{planner}/bev/heatmap", f"/{planner}/bev/heatmap_full",
-                f"/{planner}/bev/legend/heatmap", f"/{planner}/bev/legend/heatmap/range", f"/{planner}/bev/heatmap/goal",
-                f"/{planner}/bev/heatmap/modes", f"/{planner}/bev/plan", f"/{planner}/bev/log_future",
+                f"/{planner}/bev/legend/heatmap", f"/{planner}/bev/legend/heatmap/range",
+                f"/{planner}/bev/heatmap/goal", f"/{planner}/bev/heatmap/goal/label", f"/{planner}/bev/heatmap/modes",
+                f"/{planner}/bev/plan", f"/{planner}/bev/log_future",
                 f"/{planner}/pred/heatmap", f"/{planner}/gt/heatmap", f"/{planner}/gt/positive",
                 f"/{planner}/gt/negative", f"/{planner}/gt/road_mask", f"/{planner}/gt/loss_weight",
                 f"/{planner}/gt/patch", f"/{planner}/gt/goal", f"/{planner}/gt/difference",
@@ -255,28 +263,39 @@ def test_the_heatmap_colour_bar_spans_the_shown_regions_values(kinds_recording):
     assert all(len(strips) == 20 for strips in segments.values())
 
 
-def test_the_goal_label_is_set_off_the_goal_and_modes_show_scores_on_hover(kinds_recording):
+def _covers(box, point_uv) -> bool:
+    u0, v0, u1, v1 = box
+    return u0 <= point_uv[0] <= u1 and v0 <= point_uv[1] <= v1
+
+
+def test_the_goal_label_is_set_off_the_goal_and_its_modes_and_modes_show_scores_on_hover(kinds_recording):
     path, seen = kinds_recording
     goals = dict(rows_of(path, "/M2d/bev/heatmap/goal", "Points2D:positions"))
     anchors = dict(rows_of(path, "/M2d/bev/heatmap/goal/label", "Points2D:positions"))
     labels = dict(rows_of(path, "/M2d/bev/heatmap/goal/label", "Points2D:labels"))
+    modes = dict(rows_of(path, "/M2d/bev/heatmap/modes", "Points2D:positions"))
     assert set(anchors) == set(goals) == set(seen["M2d"])
     for step, (_, plan) in seen["M2d"].items():
-        (goal,), (anchor,) = goals[step], anchors[step]
-        assert np.hypot(*np.subtract(anchor, goal)) == pytest.approx(LABEL_OFFSET_PX, abs=1e-4)
+        (goal,), (anchor,), (label,) = goals[step], anchors[step], labels[step]
         row, col = np.round(plan.goal_px).astype(int)
-        assert labels[step] == [f"goal {plan.heatmap[row, col]:.2f}"]
+        assert label == f"goal {plan.heatmap[row, col]:.2f}"
+        box = label_box(np.asarray(anchor), label)
+        assert not _covers(box, goal)
+        assert not any(_covers(box, mode) for mode in modes[step] if np.hypot(*np.subtract(mode, goal)) > 1)
     for entity in ("/M2d/bev/heatmap/goal", "/M2d/bev/heatmap/modes"):
         assert {v[0] for _, v in rows_of(path, entity, "Points2D:show_labels")} == {False}
 
 
 def test_a_label_goes_where_nothing_else_is():
-    point = np.array([60.0, 60.0])
-    right = np.array([[64.0 + dy, 60.0 + dy] for dy in range(-3, 4)])  # modes right of the point
-    anchor = label_anchor(point, right, (128, 128))
-    assert anchor[0] < point[0] and np.hypot(*(anchor - point)) == pytest.approx(LABEL_OFFSET_PX)
-    corner = label_anchor(np.array([1.0, 1.0]), np.zeros((0, 2)), (128, 128))
-    assert corner[0] > 1 and corner[1] > 1  # inside the image
+    point, text = np.array([60.0, 60.0]), "goal 0.82"
+    above = np.array([[60.0 + du, 50.0] for du in range(-20, 21)])  # a car's pixels just above the point
+    anchor = label_anchor(point, text, above, (128, 128))
+    box = label_box(anchor, text)
+    assert box[1] > point[1] and not any(_covers(box, p) for p in above)  # below the point, clear of the car
+    free = label_box(label_anchor(point, text, np.zeros((0, 2)), (128, 128)), text)
+    assert free[3] < point[1]  # with nothing around: above the point
+    corner = label_box(label_anchor(np.array([1.0, 1.0]), text, np.zeros((0, 2)), (128, 128)), text)
+    assert corner[0] >= 0 and corner[1] >= 0 and not _covers(corner, (1.0, 1.0))  # inside the image
 
 
 def test_m1_logs_its_cost_map_as_values_and_overlay(kinds_recording):

@@ -6,7 +6,8 @@ PlanOutput in the ego frame: waypoints, the heatmap and its argmax goal (pixels 
 the raster's BevFrame) and top-k goals for the heatmap models, the cheapest lattice candidate
 and the cost map (extras["cost_map"]) for M1 with every candidate it weighed
 (extras["candidates_px"] (K, 20, 2) (row, col), ["candidate_costs"] (K,), ["chosen_candidate"]
-the plan's index), the regressed waypoints for M0. The heatmap models also answer "waypoints for this goal" (the second stage on a goal the caller picks).
+the plan's index), the regressed waypoints for M0. The heatmap models also answer "waypoints
+for this goal" (the second stage on a goal the caller picks).
 """
 
 from __future__ import annotations
