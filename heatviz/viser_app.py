@@ -6,6 +6,10 @@ keeps their StepRecords. `ExploreApp(recording, planners, ServeConfig(...)).buil
 without blocking (tests query it, then `close()`); `serve_forever()` blocks until Ctrl-C. Every
 step change is one `server.atomic()` batch over nodes built once (heatviz.viser_scene); the
 probes call the planner again on the recorded step (heatviz.viser_probes).
+
+One clock, as everywhere in heatviz: a step is the log step index t (the slider's value), its
+time t x dt on the scene's clock ("step 59 · 5.9 s"). The position in the records (`step_index`)
+is internal and never shown.
 """
 
 from __future__ import annotations
@@ -38,7 +42,7 @@ from heatviz.viser_probes import (
     probe_goal,
     what_if_plan,
 )
-from heatviz.viser_scene import CameraPreset, Layer, SceneNodes, camera_pose, step_view
+from heatviz.viser_scene import CameraPreset, Layer, SceneNodes, camera_pose, colour_bar, step_view
 from planner_core import sim
 from planner_core.geometry import world_to_local
 from planner_core.metrics import SceneResult
@@ -71,6 +75,11 @@ class ExploreError(ValueError):
     """Settings or requests the explorer cannot serve."""
 
 
+def step_text(t: int, dt: float) -> str:
+    """How a step reads everywhere in the app: "step 59 · 5.9 s" (log step t, time t x dt)."""
+    return f"step {t} · {t * dt:.1f} s"
+
+
 # --- the recorded runs ------------------------------------------------------------------------
 
 
@@ -94,6 +103,29 @@ class ModelRun:
 
 
 @dataclass(frozen=True)
+class EventMark:
+    """Something to jump to: log step `t` and what happened there, one line."""
+
+    t: int
+    text: str
+
+
+def event_marks(run: ModelRun) -> tuple[EventMark, ...]:
+    """The run's events (collisions, off-road, faults, warnings...) and its verdict's failures,
+    at the steps it recorded, in step order (a failure after the events of its step)."""
+    steps = {r.t for r in run.records}
+    marks = [EventMark(e.t, str(e)) for r in run.records for e in r.events]
+    marks += [EventMark(f.t, f"[{f.reason.value}] step {f.t}: {f.message} (verdict)") for f in run.verdict.failures]
+    return tuple(sorted((m for m in marks if m.t in steps), key=lambda m: m.t))
+
+
+def adjacent_event(marks: Sequence[EventMark], t: int, forward: bool) -> int | None:
+    """The first step with a mark after `t` (forward) or the last before it; None: there is none."""
+    later = [m.t for m in marks if (m.t > t if forward else m.t < t)]
+    return (min(later) if forward else max(later)) if later else None
+
+
+@dataclass(frozen=True)
 class Recording:
     scene: Scene
     runs: tuple[ModelRun, ...]
@@ -102,6 +134,11 @@ class Recording:
     @property
     def num_steps(self) -> int:
         return len(self.runs[0].records)
+
+    @property
+    def steps(self) -> tuple[int, ...]:
+        """The log steps t recorded, in order (the first run's; every run drives the same steps)."""
+        return tuple(r.t for r in self.runs[0].records)
 
 
 def record_runs(scene: Scene, planners: Sequence[Planner], sim_config: sim.SimConfig | None = None,
@@ -195,13 +232,19 @@ def choose_port(host: str, port: int, tries: int) -> int:
 class GuiHandles:
     """The GUI, grouped as its folders are."""
 
-    step: viser.GuiSliderHandle
+    step: viser.GuiSliderHandle  # its value is the log step t
     play: viser.GuiButtonHandle
     speed: viser.GuiSliderHandle
     previous: viser.GuiButtonHandle
     next: viser.GuiButtonHandle
+    previous_event: viser.GuiButtonHandle
+    next_event: viser.GuiButtonHandle
+    event: viser.GuiMarkdownHandle  # which event the last jump reached
     model: viser.GuiDropdownHandle | None
     camera: viser.GuiDropdownHandle
+    full_heatmap: viser.GuiCheckboxHandle
+    legend_bar: viser.GuiImageHandle
+    legend: viser.GuiMarkdownHandle
     layers: dict[Layer, viser.GuiCheckboxHandle]
     heat_height: viser.GuiSliderHandle
     metrics: viser.GuiMarkdownHandle
@@ -219,7 +262,8 @@ NO_CHANNEL = "(none)"
 
 class ExploreApp:
     """The viser server, scene and GUI over a Recording. `build()` starts serving (not
-    blocking); `show(index)` moves to a step; `probe_click` and `what_if` are the probes;
+    blocking); `show_step(t)` moves to log step t (`show(index)` to a position in the records);
+    `jump_to_event` to the previous or next event; `probe_click` and `what_if` are the probes;
     `close()` stops the server and the playback thread."""
 
     def __init__(self, recording: Recording, planners: Sequence[Planner], serve: ServeConfig = ServeConfig(),
@@ -247,6 +291,8 @@ class ExploreApp:
         self._player: threading.Thread | None = None
         self._shown_at: float | None = None  # when the step last changed, until it is sent again settled
         self._series = {run.name: [scaled_series(run.series(key)) for _, key in PLOT_SCALARS] for run in recording.runs}
+        self._marks = {run.name: event_marks(run) for run in recording.runs}
+        self._index_of_step = {t: k for k, t in enumerate(recording.steps)}
 
     # lifecycle ------------------------------------------------------------------------------
 
@@ -270,7 +316,8 @@ class ExploreApp:
             self.server.scene.configure_environment_map(None)
             with self.server.atomic():
                 self.nodes = SceneNodes(self.server.scene, self.scene, self.origin,
-                                        self.recording.raster_config.bev, self.heat_height_m)
+                                        self.recording.raster_config.bev, self.heat_height_m,
+                                        tuple(r.name for r in self.recording.runs))
                 self.gui = self._build_gui()
             self.server.scene.on_click()(self._on_scene_click)
             self.server.on_client_connect(lambda client: self._move_camera([client]))
@@ -320,11 +367,29 @@ class ExploreApp:
     def planner(self) -> Planner:
         return self.planners[self.model_index]
 
+    @property
+    def step(self) -> int:
+        """The log step t shown."""
+        return self.record.t
+
+    @property
+    def events(self) -> tuple[EventMark, ...]:
+        """The current model's events and failures, in step order."""
+        return self._marks[self.run.name]
+
+    def show_step(self, t: int, model: str | None = None) -> None:
+        """Show log step `t` of `model` (default: the current one)."""
+        if t not in self._index_of_step:
+            steps = self.recording.steps
+            raise ExploreError(f"step must be {steps[0]}-{steps[-1]} (the recorded log steps), got {t}")
+        self.show(self._index_of_step[t], model)
+
     def show(self, index: int, model: str | None = None, move_slider: bool = True) -> None:
-        """Show step `index` (0-based, into the records) of `model` (default: the current one);
-        `move_slider` False when the slider itself asked (it already shows the step)."""
+        """Show the record at position `index` (0-based, into the records) of `model` (default:
+        the current one); `move_slider` False when the slider itself asked (it already shows the
+        step)."""
         if not 0 <= index < self.recording.num_steps:
-            raise ExploreError(f"step must be 0-{self.recording.num_steps - 1}, got {index}")
+            raise ExploreError(f"record index must be 0-{self.recording.num_steps - 1}, got {index}")
         with self._lock:
             if model is not None:
                 names = [r.name for r in self.recording.runs]
@@ -336,31 +401,75 @@ class ExploreApp:
             view = step_view(self.scene, self.record, self.origin, self.recording.raster_config.bev)
             with self.server.atomic():
                 self.nodes.show(view)
+                self.nodes.show_egos(self.model_index, self._ego_poses(index))
                 self.nodes.show_probe(None, None, None)
                 self.last_probe = None
                 self._show_panel()
+                self._show_legend()
                 self._show_plot(model_changed=model is not None)
                 self._move_camera(self.server.get_clients().values())
                 self.gui.probe.content = self._probe_help()
-            if move_slider and self.gui.step.value != index:
-                self.gui.step.value = index  # its callback finds the step shown and returns
+                if model is not None:
+                    self.gui.event.content = self._event_summary()
+            if move_slider and self.gui.step.value != self.record.t:
+                self.gui.step.value = self.record.t  # its callback finds the step shown and returns
         if not self.current_what_if().is_identity:
             self.what_if()
 
+    def _ego_poses(self, index: int) -> list[tuple[float, float, float] | None]:
+        """Every run's ego at record `index`, display coordinates; None past a run's end."""
+        poses = []
+        for run in self.recording.runs:
+            ego = run.records[index].ego if index < len(run.records) else None
+            poses.append(None if ego is None else (ego.x - self.origin[0], ego.y - self.origin[1], ego.yaw))
+        return poses
+
     def _on_step(self, _event) -> None:
         with self._lock:  # a fast drag queues many updates: each shows the slider's latest value
-            index = int(self.gui.step.value)
-            if index != self.step_index:
+            index = self._index_of_step.get(int(self.gui.step.value))
+            if index is not None and index != self.step_index:
                 self.show(index, move_slider=False)
+
+    def jump_to_event(self, forward: bool) -> EventMark | None:
+        """Move to the next (forward) or previous step with an event of the current model; the
+        event label says what happened there. Returns the first mark at that step, or None (the
+        label then says there is none that way, and the step stays)."""
+        with self._lock:
+            t = adjacent_event(self.events, self.step, forward)
+            if t is None:
+                way = "after" if forward else "before"
+                self.gui.event.content = f"no event of {self.run.name} {way} {step_text(self.step, self.scene.dt)}"
+                return None
+            self.show_step(t)
+            here = [m for m in self.events if m.t == t]
+            self.gui.event.content = (f"**{step_text(t, self.scene.dt)}** ({self._event_position(t)})\n\n"
+                                      + "\n".join(f"- {m.text}" for m in here))
+            return here[0]
+
+    def _event_position(self, t: int) -> str:
+        steps = sorted({m.t for m in self.events})
+        return f"event step {steps.index(t) + 1} of {len(steps)}"
+
+    def _event_summary(self) -> str:
+        steps = sorted({m.t for m in self.events})
+        if not steps:
+            return f"{self.run.name} has no events in this run"
+        shown = ", ".join(str(t) for t in steps[:12]) + (", ..." if len(steps) > 12 else "")
+        return f"{self.run.name}: events at step {shown}"
 
     # GUI ------------------------------------------------------------------------------------
 
     def _build_gui(self) -> GuiHandles:
         gui, n = self.server.gui, self.recording.num_steps
+        steps, dt = self.recording.steps, self.scene.dt
         with gui.add_folder("Playback"):
-            step = gui.add_slider("step", 0, n - 1, 1, 0, hint="closed-loop step (0.1 s each)")
+            step = gui.add_slider("step", steps[0], steps[-1], 1, steps[0],
+                                  hint=f"log step t; its time is t x {dt:g} s on the scene's clock")
             play = gui.add_button("play", icon=viser.Icon.PLAYER_PLAY)
             previous, following = gui.add_button("< step"), gui.add_button("step >")
+            previous_event = gui.add_button("previous event", icon=viser.Icon.PLAYER_TRACK_PREV)
+            next_event = gui.add_button("next event", icon=viser.Icon.PLAYER_TRACK_NEXT)
+            event = gui.add_markdown(self._event_summary())
             speed = gui.add_slider("speed x", 0.25, 4.0, 0.25, 1.0)
             names = [r.name for r in self.recording.runs]
             model = gui.add_dropdown("model", names, initial_value=names[0]) if len(names) > 1 else None
@@ -371,6 +480,11 @@ class ExploreApp:
                                  title="key scalars, each over its range (line: this step)",
                                  scales={"x": {"time": False}, "y": {"auto": False, "range": (0.0, 1.0)}},
                                  aspect=1.6)
+        with gui.add_folder("Heatmap"):
+            full_heatmap = gui.add_checkbox("full heatmap", False,
+                                            hint="also outside its goal region, where it was never supervised")
+            legend_bar = gui.add_image(colour_bar(), label="heatmap value (viridis)", format="png")
+            legend = gui.add_markdown("")
         with gui.add_folder("Step"):
             metrics = gui.add_markdown("")
         with gui.add_folder("Layers", expand_by_default=False):
@@ -386,12 +500,19 @@ class ExploreApp:
             degrees = math.degrees(MAX_HEADING_RAD)
             heading = gui.add_slider("ego heading deg", -degrees, degrees, 1.0, 0.0)
             reset = gui.add_button("reset what-if")
-        handles = GuiHandles(step, play, speed, previous, following, model, camera, layers, heat_height, metrics,
-                             plot, probe, drop_groups, drop_channel, lateral, heading, reset)
+        handles = GuiHandles(
+            step=step, play=play, speed=speed, previous=previous, next=following, previous_event=previous_event,
+            next_event=next_event, event=event, model=model, camera=camera, full_heatmap=full_heatmap,
+            legend_bar=legend_bar, legend=legend, layers=layers, heat_height=heat_height, metrics=metrics, plot=plot,
+            probe=probe, drop_groups=drop_groups, drop_channel=drop_channel, lateral=lateral, heading=heading,
+            reset=reset)
         step.on_update(self._on_step)
         play.on_click(lambda _: self.set_playing(not self._playing.is_set()))
         previous.on_click(lambda _: self.show(max(self.step_index - 1, 0)))
         following.on_click(lambda _: self.show(min(self.step_index + 1, n - 1)))
+        previous_event.on_click(lambda _: self.jump_to_event(forward=False))
+        next_event.on_click(lambda _: self.jump_to_event(forward=True))
+        full_heatmap.on_update(lambda _: self._set_full_heatmap(full_heatmap.value))
         if model is not None:
             model.on_update(lambda _: self.show(self.step_index, model.value))
         camera.on_update(lambda _: self._move_camera(self.server.get_clients().values()))
@@ -407,6 +528,30 @@ class ExploreApp:
         with self._lock, self.server.atomic():
             self.nodes.toggle(layer, visible)
 
+    def _set_full_heatmap(self, full: bool) -> None:
+        with self._lock, self.server.atomic():
+            self.nodes.set_full_heatmap(full)
+            self._show_legend()
+
+    def _show_legend(self) -> None:
+        """The value range of each colour-mapped layer at this step, under the colour bar."""
+        view = self.nodes.view
+        lines = []
+        if view is not None and view.heatmap is not None:
+            shown = self.gui.full_heatmap.value or view.goal_region is None
+            values = view.heatmap if shown else view.heatmap[view.goal_region]
+            where = ("everywhere (full heatmap)" if shown
+                     else "on its goal region (the road in the box the argmax searched)")
+            lines.append(f"**predicted** {where}: {format_number(float(values.min()), 3)} to "
+                         f"{format_number(float(values.max()), 3)}")
+        else:
+            lines.append(f"**predicted**: {self.run.name} has no heatmap")
+        if view is not None and view.truth is not None:
+            lines.append(f"**ground truth** (layer, hidden at start): {format_number(float(view.truth.min()), 3)} to "
+                         f"{format_number(float(view.truth.max()), 3)}")
+        lines.append("colour 0 to 1, clear below 0.02, faint up to 0.5; height the value x heat height")
+        self.gui.legend.content = "\n\n".join(lines)
+
     def _set_heat_height(self, height_m: float) -> None:
         with self._lock, self.server.atomic():
             self.nodes.set_heat_height(height_m)
@@ -415,8 +560,7 @@ class ExploreApp:
 
     def _show_panel(self) -> None:
         record, diag, run = self.record, self.run.diagnostics[self.step_index], self.run
-        title = (f"**{run.name}** · step {self.step_index + 1} of {self.recording.num_steps} · "
-                 f"log step {record.t} · t = {record.sim_time_s:.1f} s")
+        title = f"**{run.name}** · {step_text(record.t, self.scene.dt)}"
         lines = [title, "", "| metric | value |", "| --- | --- |"]
         values = {**(dataclasses.asdict(record.metrics) if record.metrics is not None else {}),
                   **dataclasses.asdict(diag)}
@@ -426,12 +570,12 @@ class ExploreApp:
         verdict = run.verdict
         head = "PASS" if verdict.passed else "FAIL"
         lines += ["", f"**verdict** {head}, score {format_number(verdict.score)}"]
-        lines += [f"- {f.reason.value} at log step {f.t}: {f.message}" for f in verdict.failures]
+        lines += [f"- {f.reason.value} at step {f.t}: {f.message}" for f in verdict.failures]
         self.gui.metrics.content = "\n".join(lines)
 
     def _plot_series(self) -> tuple[viser.uplot.Series, ...]:
         colours = ("#4e9af1", "#f1a24e", "#e0507a", "#55c27a")
-        series = [viser.uplot.Series(label="t s")]
+        series = [viser.uplot.Series(label="time s")]
         for (label, _), (_, lo, hi), colour in zip(PLOT_SCALARS, self._series[self.run.name], colours):
             span = f"{format_number(lo)} to {format_number(hi)}" if np.isfinite(lo) else "none"
             series.append(viser.uplot.Series(label=f"{label} ({span})", stroke=colour, width=1.5, scale="y"))
@@ -439,10 +583,11 @@ class ExploreApp:
         return tuple(series)
 
     def _plot_data(self) -> tuple[np.ndarray, ...]:
-        """The scaled series over time with the current step's time repeated once: the repeated
-        pair carries the `now` series from 0 to 1, a vertical line; NaN elsewhere draws nothing."""
+        """The scaled series over time (t x dt, the scene's clock) with the current step's time
+        repeated once: the repeated pair carries the `now` series from 0 to 1, a vertical line;
+        NaN elsewhere draws nothing."""
         k = self.step_index
-        times = np.array([r.sim_time_s for r in self.run.records])
+        times = np.array([r.t * self.scene.dt for r in self.run.records])
         index = np.insert(np.arange(len(times)), k + 1, k)
         now = np.full(len(index), np.nan)
         now[k], now[k + 1] = 0.0, 1.0

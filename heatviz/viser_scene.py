@@ -7,9 +7,14 @@ at local ((col - ego_col) * px, (ego_row - row) * px): +x forward, +y left, as i
 
 Node tree:
   /map/{drivable_area,lane_boundaries,lane_centrelines,crosswalks,route,stop_lines}
-  /agents (one batched box mesh, an instance per track), /ego (box)
+  /agents (one batched box mesh, an instance per track), /ego (box, the shown model's) /ego/label
+  /compared/<k> (the other compared models' egos, translucent) /compared/<k>/label
   /bev (frame) /raster (composite texture), /heatmap, /ground_truth (height fields)
-  /plan, /log_future (lines), /goals/topk (points), /goals/chosen (sphere)
+  /plan, /log_future (lines), /goals/topk (points), /goals/chosen (sphere) /goals/chosen/label
+
+The predicted heatmaps are drawn on their goal region (the road in the box the argmax searched,
+planner_core.plan_diagnostics.goal_region) unless `full_heatmap`: outside it the output was never
+supervised, and its bright band hid the one peak that mattered. Masked pixels are clear and flat.
   /what_if (frame beside the BEV) /raster, /heatmap, /plan, /goal, /label
   /probe/plan, /probe/goal (the clicked goal's waypoints)
 """
@@ -24,12 +29,13 @@ from dataclasses import dataclass
 import numpy as np
 import viser
 
-from heatviz.palette import AGENT_COLOURS, LIGHT_COLOURS, LOG_FUTURE_COLOUR, PLAN_COLOUR, viridis_rgb
+from heatviz.formatting import format_number
+from heatviz.palette import AGENT_COLOURS, EGO_COLOURS, LIGHT_COLOURS, LOG_FUTURE_COLOUR, PLAN_COLOUR, viridis_rgb
 from heatviz.rerun_sink import AGENT_HEIGHTS_M
 from planner_core.bev import BevConfig, BevFrame
 from planner_core.geometry import local_to_world
 from planner_core.models.log import log_future_world
-from planner_core.plan_diagnostics import drawable_heatmap
+from planner_core.plan_diagnostics import drawable_heatmap, goal_region
 from planner_core.scene import AgentKind, LightState, Scene
 from planner_core.sim import AgentRows, StepRecord
 
@@ -45,6 +51,14 @@ TOPK_COLOUR = (255, 200, 0)
 HEAT_OPACITY = 0.9  # at value 1
 HEAT_FLOOR_OPACITY = 0.2  # at values up to 0.5
 WHAT_IF_GAP_M = 4.0  # between the BEV and the what-if panel beside it
+HEAT_CLEAR_BELOW = 0.02  # values up to this are not drawn at all
+COMPARED_OPACITY = 0.45
+# The egos of compared models often share a pose (all start on the log): each model's label sits
+# its own step behind and above its ego, so the labels stack instead of covering one another
+# whichever way the camera looks (behind: apart from above; above: apart in the chase view).
+EGO_LABEL_STEP_BACK_M = 4.0
+EGO_LABEL_STEP_UP_M = 1.5
+GOAL_LABEL_Z = max(AGENT_HEIGHTS_M.values()) + 1.0  # above the tallest agent box, off a parked car's roof
 
 
 class Layer(enum.Enum):
@@ -64,7 +78,7 @@ class Layer(enum.Enum):
 LAYER_NODES = {
     Layer.RASTER: ("/bev/raster",),
     Layer.MAP: ("/map",),
-    Layer.AGENTS: ("/agents", "/ego"),
+    Layer.AGENTS: ("/agents", "/ego", "/compared"),
     Layer.HEATMAP: ("/bev/heatmap",),
     Layer.GROUND_TRUTH: ("/bev/ground_truth",),
     Layer.PLAN: ("/plan",),
@@ -132,15 +146,55 @@ def height_field_faces(height: int, width: int) -> np.ndarray:
                            np.stack([i + 1, i + width, i + width + 1], -1)]).astype(np.uint32)
 
 
+def heat_alpha(values: np.ndarray, opacity: float = HEAT_OPACITY) -> np.ndarray:
+    """Opacity of heatmap values in [0, 1]: clear at ~0 and faint up to 0.5 (the ground truth's
+    "drivable, not preferred" level), so the raster and the agents show through but at the peaks."""
+    v = np.asarray(values, np.float32)
+    return np.where(v > HEAT_CLEAR_BELOW,
+                    HEAT_FLOOR_OPACITY + (opacity - HEAT_FLOOR_OPACITY) * np.clip(2 * v - 1, 0, 1), 0.0)
+
+
 def heat_rgba(values: np.ndarray, opacity: float = HEAT_OPACITY) -> np.ndarray:
-    """(H, W) values in [0, 1] -> (H, W, 4) uint16 linear RGBA: viridis; clear at ~0 and faint up
-    to 0.5 (the ground truth's "drivable, not preferred" level), so the raster and the agents
-    show through everywhere but at the peaks."""
+    """(H, W) values in [0, 1] -> (H, W, 4) uint16 linear RGBA: viridis (heatviz.palette, as the
+    Rerun viewer draws it), with heat_alpha's opacity."""
     v = np.asarray(values, np.float32)
     srgb = viridis_rgb(v).astype(np.float64) / 255.0
     linear = np.where(srgb <= 0.04045, srgb / 12.92, ((srgb + 0.055) / 1.055) ** 2.4)
-    alpha = np.where(v > 0.02, HEAT_FLOOR_OPACITY + (opacity - HEAT_FLOOR_OPACITY) * np.clip(2 * v - 1, 0, 1), 0.0)
+    alpha = heat_alpha(v, opacity)
     return np.round(np.concatenate([linear, alpha[..., None]], -1) * 65535).astype(np.uint16)
+
+
+def masked_heatmap(heatmap: np.ndarray, region: np.ndarray | None) -> np.ndarray:
+    """The heatmap (H, W) with 0 outside `region` (H, W) bool: clear and flat there when drawn."""
+    return heatmap if region is None else np.where(region, heatmap, 0.0).astype(np.float32)
+
+
+ROAD_GREY = (90, 90, 90)  # the raster's drivable area, what the heatmap is mostly seen over
+
+
+def colour_bar(width: int = 300, height: int = 18) -> np.ndarray:
+    """(height + 16, width, 3) uint8: the heatmap colour map from 0 (left) to 1 (right), blended
+    over the road's grey as the height field is, with ticks at 0, 0.5 and 1 below it."""
+    import cv2
+
+    values = np.linspace(0.0, 1.0, width, dtype=np.float32)[None]
+    alpha = heat_alpha(values)[..., None]
+    bar = np.round(alpha * viridis_rgb(values) + (1 - alpha) * np.array(ROAD_GREY)).astype(np.uint8)
+    image = np.full((height + 16, width, 3), 255, np.uint8)
+    image[:height] = np.repeat(bar, height, 0)
+    for value, text in ((0.0, "0"), (0.5, "0.5"), (1.0, "1")):
+        x = round(value * (width - 1))
+        image[height:height + 4, max(x - 1, 0):x + 1] = 0
+        (w, _), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.35, 1)
+        cv2.putText(image, text, (min(max(x - w // 2, 0), width - w), height + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
+                    (0, 0, 0), 1, cv2.LINE_AA)
+    return image
+
+
+def ego_label_position(model_index: int, ego_length_m: float) -> np.ndarray:
+    """(3,) where model `model_index`'s label sits in its ego's frame: stacked behind and above."""
+    return np.array([-(ego_length_m / 2 + EGO_LABEL_STEP_BACK_M * model_index), 0.0,
+                     EGO_HEIGHT_M + 0.5 + EGO_LABEL_STEP_UP_M * model_index])
 
 
 def height_field_glb(local_xy: np.ndarray, heights: np.ndarray, rgba: np.ndarray, faces: np.ndarray) -> bytes:
@@ -212,19 +266,23 @@ class StepView:
     """What one recorded step shows, in display coordinates (world minus origin).
 
     ego (3,) x, y, yaw; bev_frame the raster's BevFrame (world); composite (H, W, 3) uint8;
-    heatmap and truth (H, W) or None; plan and log_future (21, 3) polylines from the ego;
-    goal (3,) or None; topk (K, 3); stop_colours (S, 2, 3) uint8 per stop-line segment end.
+    heatmap and truth (H, W) or None; goal_region (H, W) bool where the heatmap is shown by
+    default (None: no heatmap); plan and log_future (21, 3) polylines from the ego; goal (3,) or
+    None and goal_value its heatmap value; topk (K, 3); stop_colours (S, 2, 3) uint8 per
+    stop-line segment end.
     """
 
     ego: tuple[float, float, float]
     bev_frame: BevFrame
     composite: np.ndarray | None
     heatmap: np.ndarray | None
+    goal_region: np.ndarray | None
     truth: np.ndarray | None
     agents: AgentInstances
     plan: np.ndarray | None
     log_future: np.ndarray
     goal: np.ndarray | None
+    goal_value: float | None
     topk: np.ndarray
     stop_colours: np.ndarray
 
@@ -250,13 +308,19 @@ def step_view(scene: Scene, record: StepRecord, origin: np.ndarray, bev: BevConf
     if plan.topk_goals_px is not None and len(plan.topk_goals_px):
         topk = _lift(frame.pixel_to_world(np.asarray(plan.topk_goals_px, float)), origin, LINE_Z)
     heatmap = drawable_heatmap(plan, bev.shape)  # None for a faulty one (the step's event says so)
+    region = goal_region(plan, raster, bev.shape) if heatmap is not None else None
+    goal_value = None
+    if heatmap is not None and goal is not None:
+        row, col = np.round(plan.goal_px).astype(int)
+        if 0 <= row < bev.height_px and 0 <= col < bev.width_px:
+            goal_value = float(heatmap[row, col])
     rows = record.agents if record.agents is not None else AgentRows.of_log(scene.agents, record.t)
     return StepView(
         ego=(e.x - origin[0], e.y - origin[1], e.yaw), bev_frame=frame,
-        composite=raster.composite() if raster is not None else None, heatmap=heatmap,
+        composite=raster.composite() if raster is not None else None, heatmap=heatmap, goal_region=region,
         truth=record.target.heatmap if record.target is not None else None,
         agents=agent_instances(scene, record.t, rows, origin), plan=plan_line, log_future=future, goal=goal,
-        topk=topk, stop_colours=stop_line_colours(scene, record.t),
+        goal_value=goal_value, topk=topk, stop_colours=stop_line_colours(scene, record.t),
     )
 
 
@@ -281,12 +345,17 @@ def _unit_box() -> tuple[np.ndarray, np.ndarray]:
 
 class SceneNodes:
     """Every node of the scene, built once for `scene`; `show` moves and refills them for a step,
-    `show_what_if` and `show_probe` draw the probes' answers. Call inside server.atomic()."""
+    `show_egos` places the compared models' egos, `show_what_if` and `show_probe` draw the
+    probes' answers. `models` names the compared models (one ego each). Call inside
+    server.atomic()."""
 
     def __init__(self, api: viser.SceneApi, scene: Scene, origin: np.ndarray, bev: BevConfig,
-                 heat_height_m: float = 4.0) -> None:
+                 heat_height_m: float = 4.0, models: tuple[str, ...] = ("ego",)) -> None:
         self.api, self.scene, self.origin, self.bev = api, scene, np.asarray(origin, float), bev
         self.heat_height_m = heat_height_m
+        self.models = tuple(models)
+        self.full_heatmap = False  # True: the unmasked heatmap, unsupervised band and all
+        self._what_if_plan = None  # (raster, plan) of the what-if answer shown, redrawn on a toggle
         self._local_xy = bev_local_xy(bev)
         self._faces = height_field_faces(*bev.shape)
         self.handles: dict[str, viser.SceneNodeHandle] = {}
@@ -336,7 +405,17 @@ class SceneNodes:
                 flat_shading=True))
         e = self.scene.ego
         self._add(api.add_box("/ego", EGO_COLOUR, (e.length, e.width, EGO_HEIGHT_M)))
-        self._add(api.add_label("/ego/label", "ego", position=(0.0, 0.0, EGO_HEIGHT_M + 0.5)))
+        self._add(api.add_label("/ego/label", self.models[0], position=ego_label_position(0, e.length),
+                                anchor="bottom-center"))
+        compared = self.models if len(self.models) > 1 else ()
+        if compared:
+            self._add(api.add_frame("/compared", show_axes=False))
+        for k, name in enumerate(compared):
+            colour = EGO_COLOURS[k % len(EGO_COLOURS)]
+            self._add(api.add_box(f"/compared/{k}", colour, (e.length, e.width, EGO_HEIGHT_M), opacity=COMPARED_OPACITY,
+                                  cast_shadow=False, receive_shadow=False, visible=False))
+            self._add(api.add_label(f"/compared/{k}/label", name, position=ego_label_position(k, e.length),
+                                    anchor="bottom-center"))
         blank = np.zeros(bev.shape + (3,), np.uint8)
         size = (bev.width_px * bev.pixel_size_m, bev.height_px * bev.pixel_size_m)
         for root in ("/bev", "/what_if"):
@@ -350,6 +429,8 @@ class SceneNodes:
         self._add(api.add_point_cloud("/goals/topk", np.zeros((1, 3), np.float32), TOPK_COLOUR, point_size=0.9,
                                       point_shape="circle", precision="float32"))
         self._add(api.add_icosphere("/goals/chosen", 0.6, GOAL_COLOUR))
+        self._add(api.add_label("/goals/chosen/label", "goal", position=(0.0, 0.0, GOAL_LABEL_Z - LINE_Z),
+                                anchor="bottom-left", font_screen_scale=0.8))
         line = np.zeros((20, 2, 3), np.float32)
         self._add(api.add_line_segments("/plan", line, PLAN_COLOUR, thickness=0.35))
         self._add(api.add_line_segments("/log_future", line, LOG_FUTURE_COLOUR, thickness=0.2))
@@ -363,8 +444,11 @@ class SceneNodes:
                                              thickness=0.35))
         self._add(self.api.add_icosphere("/probe/goal", 0.7, PROBE_COLOUR))
 
-    def _glb(self, values: np.ndarray, height_m: float) -> bytes:
+    def _glb(self, values: np.ndarray, height_m: float, region: np.ndarray | None = None) -> bytes:
+        """The height field of `values` (H, W), masked to `region` unless full_heatmap."""
         values = np.clip(np.asarray(values, np.float32), 0.0, 1.0)
+        if not self.full_heatmap:
+            values = masked_heatmap(values, region)
         return height_field_glb(self._local_xy, HEAT_Z + height_m * values, heat_rgba(values), self._faces)
 
     # per step -------------------------------------------------------------------------------
@@ -394,7 +478,7 @@ class SceneNodes:
         h["/bev/raster"].image = np.ascontiguousarray(  # viser draws image row 0 at -y
             view.composite[::-1] if view.composite is not None else np.zeros(self.bev.shape + (3,), np.uint8))
         if view.heatmap is not None:
-            h["/bev/heatmap"].glb_data = self._glb(view.heatmap, self.heat_height_m)
+            h["/bev/heatmap"].glb_data = self._glb(view.heatmap, self.heat_height_m, view.goal_region)
         if view.truth is not None:
             h["/bev/ground_truth"].glb_data = self._glb(view.truth, self.heat_height_m)
         if "/agents" in h:
@@ -408,6 +492,8 @@ class SceneNodes:
         h["/log_future"].points = _polyline_points(view.log_future)
         if view.goal is not None:
             h["/goals/chosen"].position = view.goal
+            h["/goals/chosen/label"].text = ("goal" if view.goal_value is None
+                                             else f"goal {format_number(view.goal_value)}")
         h["/goals/chosen"].visible = view.goal is not None
         if len(view.topk):
             h["/goals/topk"].points = view.topk.astype(np.float32)
@@ -425,6 +511,29 @@ class SceneNodes:
         if self.view is not None:
             self.show(self.view)
 
+    def set_full_heatmap(self, full: bool) -> None:
+        """Draw the predicted heatmaps whole (True) or on their goal region only (False)."""
+        self.full_heatmap = full
+        if self.view is not None:
+            self.show(self.view)
+        if self._what_if_plan is not None:
+            raster, plan = self._what_if_plan
+            self.handles["/what_if/heatmap"].glb_data = self._glb(plan.heatmap, self.heat_height_m,
+                                                                  goal_region(plan, raster, self.bev.shape))
+
+    def show_egos(self, shown: int, poses: list[tuple[float, float, float] | None]) -> None:
+        """The compared models' egos at this step: `poses[k]` model k's display (x, y, yaw), None
+        where it has no record; model `shown` is the solid /ego, the others translucent."""
+        h = self.handles
+        h["/ego/label"].text = self.models[shown]
+        h["/ego/label"].position = ego_label_position(shown, self.scene.ego.length)
+        for k, pose in enumerate(poses if len(self.models) > 1 else ()):
+            box = h[f"/compared/{k}"]
+            box.visible = k != shown and pose is not None
+            if box.visible:
+                x, y, yaw = pose
+                box.position, box.wxyz = (x, y, EGO_HEIGHT_M / 2), yaw_wxyz(yaw)
+
     def show_what_if(self, raster, plan, label: str) -> None:
         """The what-if answer beside the BEV: its raster (planner_core.raster.Raster), the plan's
         heatmap, waypoints and goal, in the raster's own pixels (a moved ego shows as the world
@@ -433,13 +542,16 @@ class SceneNodes:
         self._empty = self._empty - {Layer.WHAT_IF} if raster is not None else self._empty | {Layer.WHAT_IF}
         self._apply_visibility()
         if raster is None or self.view is None:
+            self._what_if_plan = None
             return
         offset = self.bev.height_px * self.bev.pixel_size_m + WHAT_IF_GAP_M
         h["/what_if"].position, h["/what_if"].wxyz = self._frame_pose(self.view.bev_frame, offset)
         h["/what_if/raster"].image = np.ascontiguousarray(raster.composite()[::-1])
         h["/what_if/heatmap"].visible = plan.heatmap is not None
+        self._what_if_plan = (raster, plan) if plan.heatmap is not None else None
         if plan.heatmap is not None:
-            h["/what_if/heatmap"].glb_data = self._glb(plan.heatmap, self.heat_height_m)
+            h["/what_if/heatmap"].glb_data = self._glb(plan.heatmap, self.heat_height_m,
+                                                       goal_region(plan, raster, self.bev.shape))
         to_raster = _rotation(-raster.frame.rotation_offset_rad)  # ego frame -> raster frame
         line = np.concatenate([np.zeros((1, 2)), plan.waypoints[:, :2] @ to_raster.T])
         line = np.concatenate([line, np.full((len(line), 1), LINE_Z)], -1)

@@ -1,14 +1,19 @@
-"""The viser explorer: its scene and GUI built headless, scrubbing, the what-if probes with the
-shipped M2d, serving and stopping (nothing left listening), and a real headless browser."""
+"""The viser explorer: its scene and GUI built headless, scrubbing on the log-step clock, the
+masked heatmap and its legend, jumping between events, the compared egos' labels, the what-if
+probes with the shipped M2d, serving and stopping (nothing left listening), and a real headless
+browser."""
 
 from __future__ import annotations
 
+import dataclasses
 import io
+import json
 import math
 import re
 import shutil
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -22,20 +27,38 @@ import trimesh
 
 import heatviz.cli
 from heatviz.cli import main
-from heatviz.viser_app import ExploreApp, ExploreError, ServeConfig, choose_port, record_runs
+from heatviz.viser_app import (
+    EventMark,
+    ExploreApp,
+    ExploreError,
+    Recording,
+    ServeConfig,
+    adjacent_event,
+    choose_port,
+    event_marks,
+    record_runs,
+    step_text,
+)
 from heatviz.viser_probes import ChannelGroup, ProbeError, WhatIf, ground_point, perturbed_ego
+from heatviz.palette import viridis_rgb
+from heatviz.rerun_sink import AGENT_HEIGHTS_M
 from heatviz.viser_scene import (
     HEAT_OPACITY,
+    HEAT_Z,
+    ROAD_GREY,
     CameraPreset,
     Layer,
     bev_local_xy,
     camera_pose,
+    colour_bar,
     heat_rgba,
     height_field_faces,
     height_field_glb,
 )
 from planner_core import sim
 from planner_core.geometry import wrap_angle
+from planner_core.metrics import Event, EventKind, EventLevel, Failure, FailReason
+from planner_core.plan_diagnostics import goal_region
 from planner_core.models.registry import build_planner
 from planner_core.scene import EgoState
 from planner_core.sources import load_scene
@@ -91,6 +114,11 @@ def app(recording, planners):
         yield explorer
 
 
+def slide(app: ExploreApp, index: int) -> None:
+    """Move the step slider as a browser does, to the `index`-th recorded step (its log step t)."""
+    app.gui.step.value = app.recording.steps[index]
+
+
 def ahead_of(ego, ahead_m: float, left_m: float = 0.0) -> np.ndarray:
     c, s = math.cos(ego.yaw), math.sin(ego.yaw)
     return np.array([ego.x + ahead_m * c - left_m * s, ego.y + ahead_m * s + left_m * c])
@@ -106,7 +134,9 @@ def test_app_builds_the_expected_nodes_and_gui_handles(app, recording):
     for name in expected:
         assert app.server.scene.get_handle_by_name(name) is not None, name
     gui = app.gui
-    assert (gui.step.min, gui.step.max, gui.step.value) == (0, STEPS - 1, 0)
+    steps = tuple(r.t for r in recording.runs[0].records)
+    assert steps == tuple(range(steps[0], steps[0] + STEPS)) and steps[0] > 0  # log steps: the loop starts at t > 0
+    assert (gui.step.min, gui.step.max, gui.step.value) == (steps[0], steps[-1], steps[0])  # the slider is t
     assert gui.model is not None and list(gui.model.options) == ["M2d", "log"]  # two runs: a selector
     assert set(gui.layers) == set(Layer) and set(gui.drop_groups) == set(ChannelGroup)
     assert gui.camera.value == CameraPreset.TOP.value
@@ -124,24 +154,32 @@ def test_app_builds_the_expected_nodes_and_gui_handles(app, recording):
 def test_moving_the_slider_changes_the_shown_step(app, recording):
     records = recording.runs[0].records
     ego_at_start = app.nodes.handles["/ego"].position.copy()
-    app.gui.step.value = 7
+    slide(app, 7)
     assert app.step_index == 7 and app.record is records[7]
     shown = app.nodes.handles["/ego"].position
     expected = np.array([records[7].ego.x, records[7].ego.y]) - app.origin
     np.testing.assert_allclose(shown[:2], expected, atol=1e-6)
     assert np.hypot(*(shown[:2] - ego_at_start[:2])) > 1.0  # the ego drove on
-    assert "step 8 of 20" in app.gui.metrics.content
+    t = records[7].t
+    assert app.step == t and app.gui.step.value == t
+    assert app.gui.metrics.content.splitlines()[0] == f"**M2d** · step {t} · {t / 10:.1f} s"  # t x dt, dt = 0.1 s
+    assert " of 20" not in app.gui.metrics.content and "log step" not in app.gui.metrics.content
     times, now = app.gui.plot.data[0], app.gui.plot.data[-1]
     line = np.flatnonzero(np.isfinite(now))
-    np.testing.assert_allclose(times[line], records[7].sim_time_s)  # the plot's cursor sits at this step
+    np.testing.assert_allclose(times[line], t * 0.1)  # the plot's cursor sits at this step's time
+    app.show_step(t + 2)
+    assert app.step_index == 9 and app.gui.step.value == t + 2
+    with pytest.raises(ExploreError, match=rf"step must be {records[0].t}-{records[-1].t} \(the recorded log steps\), "
+                                           r"got 0"):
+        app.show_step(0)
     # a layer toggle hides its node and survives the next step
     app.gui.layers[Layer.AGENTS].value = False
-    app.gui.step.value = 8
+    slide(app, 8)
     assert not app.nodes.handles["/agents"].visible and not app.nodes.handles["/ego"].visible
 
 
 def test_model_selector_shows_the_other_run(app, recording):
-    app.gui.step.value = 5
+    slide(app, 5)
     app.gui.model.value = "log"
     assert app.run.name == "log" and app.step_index == 5
     assert app.record is recording.runs[1].records[5]
@@ -179,11 +217,164 @@ def test_height_field_glb_holds_the_heights_and_colours():
     assert alpha[0] == 0 and 0 < alpha[1] == alpha[2] < alpha[3] == pytest.approx(HEAT_OPACITY, abs=1e-4)
 
 
+def glb_vertices(glb: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """The (N, 3) positions and (N, 4) RGBA in [0, 1] of a height field's glTF (its first two
+    accessors, as height_field_glb writes them), read back from the bytes themselves."""
+    (json_length,) = struct.unpack_from("<I", glb, 12)
+    doc = json.loads(glb[20:20 + json_length])
+    binary = glb[20 + json_length + 8:]
+    views = doc["bufferViews"]
+    positions = np.frombuffer(binary, np.float32, offset=views[0]["byteOffset"], count=views[0]["byteLength"] // 4)
+    colours = np.frombuffer(binary, np.uint16, offset=views[1]["byteOffset"], count=views[1]["byteLength"] // 2)
+    return positions.reshape(-1, 3), colours.reshape(-1, 4) / 65535
+
+
+def test_heatmap_is_shown_on_its_goal_region_unless_full_is_ticked(app):
+    slide(app, 5)
+    record, shape = app.record, app.record.raster.shape
+    region = goal_region(record.plan, record.raster, shape)
+    np.testing.assert_array_equal(app.nodes.view.goal_region, region)
+    assert 0 < region.sum() < 0.5 * region.size and (~region & (record.plan.heatmap > 0.1)).any()  # a band it hides
+    heat = np.clip(record.plan.heatmap, 0, 1).ravel()
+    positions, colours = glb_vertices(app.nodes.handles["/bev/heatmap"].glb_data)
+    inside, outside = region.ravel(), ~region.ravel()
+    assert (colours[outside, 3] == 0).all()  # clear ...
+    np.testing.assert_allclose(positions[outside, 2], HEAT_Z, atol=1e-6)  # ... and flat outside the goal region
+    np.testing.assert_allclose(positions[inside, 2], HEAT_Z + app.heat_height_m * heat[inside], atol=1e-5)
+    np.testing.assert_allclose(colours[inside], heat_rgba(heat[inside][None])[0] / 65535, atol=1e-6)
+    assert app.gui.legend.content.startswith(f"**predicted** on its goal region (the road in the box the argmax "
+                                             f"searched): {heat[inside].min():.3f} to {heat[inside].max():.3f}")
+    app.gui.full_heatmap.value = True  # what the checkbox "full heatmap" does in a browser
+    positions, colours = glb_vertices(app.nodes.handles["/bev/heatmap"].glb_data)
+    np.testing.assert_allclose(positions[:, 2], HEAT_Z + app.heat_height_m * heat, atol=1e-5)
+    np.testing.assert_allclose(colours, heat_rgba(heat[None])[0] / 65535, atol=1e-6)
+    assert (colours[outside, 3] > 0).any()
+    assert app.gui.legend.content.startswith(f"**predicted** everywhere (full heatmap): {heat.min():.3f} to "
+                                             f"{heat.max():.3f}")
+    slide(app, 6)  # the choice stays with the next step
+    positions, _ = glb_vertices(app.nodes.handles["/bev/heatmap"].glb_data)
+    heat = np.clip(app.record.plan.heatmap, 0, 1).ravel()
+    np.testing.assert_allclose(positions[:, 2], HEAT_Z + app.heat_height_m * heat, atol=1e-5)
+
+
+def test_colour_bar_is_the_viewers_viridis_over_the_road():
+    bar = colour_bar(width=300, height=18)
+    assert bar.shape == (34, 300, 3)
+    np.testing.assert_array_equal(bar[0, 0], ROAD_GREY)  # value 0 is clear: the road shows
+    top = viridis_rgb(np.ones((1, 1)))[0, 0]
+    np.testing.assert_allclose(bar[9, -1], HEAT_OPACITY * top + (1 - HEAT_OPACITY) * np.array(ROAD_GREY), atol=1)
+    quarter = viridis_rgb(np.full((1, 1), 0.25))[0, 0]  # faint (HEAT_FLOOR_OPACITY) below 0.5
+    np.testing.assert_allclose(bar[9, round(0.25 * 299)], 0.2 * quarter + 0.8 * np.array(ROAD_GREY), atol=2)
+    assert (bar[18:] < 128).any() and (bar[18:] == 255).mean() > 0.7  # black ticks and numbers on white below
+
+
+def test_step_text_is_the_log_step_and_its_time():
+    assert step_text(59, 0.1) == "step 59 · 5.9 s"
+    assert step_text(10, 0.1) == "step 10 · 1.0 s" and step_text(7, 0.5) == "step 7 · 3.5 s"
+
+
+def events_at(recording: Recording, events: dict[int, list[str]], failure_at: int) -> Recording:
+    """`recording` with its first run's records carrying made-up events at record indices
+    `events` (each a list of messages) and its verdict one failure at record index `failure_at`."""
+    first = recording.runs[0]
+    records = list(first.records)
+    for index, messages in events.items():
+        t = records[index].t
+        records[index] = dataclasses.replace(records[index], events=tuple(
+            Event(EventKind.COLLISION if k == 0 else EventKind.OFF_ROAD, t, EventLevel.ERROR, message)
+            for k, message in enumerate(messages)))
+    t_fail = records[failure_at].t
+    verdict = dataclasses.replace(first.verdict, passed=False, failures=(
+        Failure(FailReason.RED_LIGHT, t_fail, "ran the red light"),))
+    runs = (dataclasses.replace(first, records=tuple(records), verdict=verdict), *recording.runs[1:])
+    return dataclasses.replace(recording, runs=runs)
+
+
+@pytest.fixture
+def event_app(recording, planners):
+    with ExploreApp(events_at(recording, {3: ["hit agent 4"], 12: ["hit agent 7", "left the road"]}, 15),
+                    planners, ServeConfig(port=free_port())) as explorer:
+        yield explorer
+
+
+def test_event_marks_and_adjacent_steps(recording):
+    run = events_at(recording, {3: ["hit agent 4"], 12: ["hit agent 7", "left the road"]}, 15).runs[0]
+    t0 = run.records[0].t
+    marks = event_marks(run)
+    assert [m.t for m in marks] == [t0 + 3, t0 + 12, t0 + 12, t0 + 15]
+    assert marks[0].text == f"[collision] step {t0 + 3}: hit agent 4"
+    assert marks[-1].text == f"[red_light] step {t0 + 15}: ran the red light (verdict)"
+    assert adjacent_event(marks, t0, forward=True) == t0 + 3 and adjacent_event(marks, t0 + 3, forward=True) == t0 + 12
+    assert adjacent_event(marks, t0 + 12, forward=False) == t0 + 3
+    assert adjacent_event(marks, t0 + 3, forward=False) is None
+    assert adjacent_event(marks, t0 + 15, forward=True) is None
+    assert adjacent_event((EventMark(4, "x"),), 9, forward=False) == 4
+
+
+def test_next_and_previous_event_move_the_slider_to_the_event_steps(event_app):
+    app = event_app
+    steps = app.recording.steps
+    assert app.gui.event.content == f"M2d: events at step {steps[3]}, {steps[12]}, {steps[15]}"
+    visited = []
+    for _ in range(3):
+        mark = app.jump_to_event(forward=True)
+        visited.append((app.gui.step.value, app.step, mark.t))
+    assert visited == [(t, t, t) for t in (steps[3], steps[12], steps[15])]
+    assert app.gui.event.content.startswith(f"**step {steps[15]} · {steps[15] / 10:.1f} s** (event step 3 of 3)")
+    assert "ran the red light (verdict)" in app.gui.event.content
+    assert app.jump_to_event(forward=True) is None and app.step == steps[15]  # none later: it stays
+    assert app.gui.event.content == f"no event of M2d after step {steps[15]} · {steps[15] / 10:.1f} s"
+    app.jump_to_event(forward=False)
+    assert app.gui.step.value == steps[12]
+    assert f"[collision] step {steps[12]}: hit agent 7" in app.gui.event.content
+    assert f"[off_road] step {steps[12]}: left the road" in app.gui.event.content  # both events of that step
+    slide(app, 8)  # from anywhere: the nearest event that way
+    app.jump_to_event(forward=False)
+    assert app.step == steps[3] and "(event step 1 of 3)" in app.gui.event.content
+    app.gui.model.value = "log"  # the log's run has none
+    assert app.gui.event.content == "log has no events in this run"
+    assert app.jump_to_event(forward=True) is None and app.step == steps[3]
+
+
+def label_world_position(app: ExploreApp, name: str) -> np.ndarray:
+    """Where the label node `name` (a child of an ego box) sits in display coordinates."""
+    label = app.nodes.handles[name]
+    parent = app.nodes.handles[name.rsplit("/", 1)[0]]
+    w, _, _, z = parent.wxyz
+    yaw = 2 * math.atan2(z, w)
+    c, s = math.cos(yaw), math.sin(yaw)
+    x, y, up = label.position
+    return np.asarray(parent.position) + np.array([c * x - s * y, s * x + c * y, up])
+
+
+def test_compared_egos_labels_do_not_coincide_and_the_goal_label_floats_above_the_cars(app):
+    handles = app.nodes.handles
+    np.testing.assert_allclose(handles["/ego"].position, handles["/compared/1"].position, atol=1e-9)  # same start
+    assert handles["/ego/label"].text == "M2d" and handles["/compared/1/label"].text == "log"
+    assert handles["/compared/1"].visible and not handles["/compared/0"].visible  # the shown model is the solid /ego
+    apart = label_world_position(app, "/ego/label") - label_world_position(app, "/compared/1/label")
+    assert np.hypot(*apart[:2]) >= 3.0 and abs(apart[2]) >= 1.0  # apart seen from above and from behind
+    slide(app, 12)
+    app.gui.model.value = "log"
+    assert handles["/ego/label"].text == "log" and handles["/compared/0"].visible and not handles["/compared/1"].visible
+    np.testing.assert_allclose(handles["/compared/0"].position[:2],
+                               np.array([app.recording.runs[0].records[12].ego.x,
+                                         app.recording.runs[0].records[12].ego.y]) - app.origin, atol=1e-6)
+    assert np.linalg.norm(label_world_position(app, "/ego/label")
+                          - label_world_position(app, "/compared/0/label")) >= 3.0
+    app.gui.model.value = "M2d"
+    record = app.record
+    row, col = np.round(record.plan.goal_px).astype(int)
+    assert handles["/goals/chosen/label"].text == f"goal {record.plan.heatmap[row, col]:.2f}"
+    label_z = handles["/goals/chosen"].position[2] + handles["/goals/chosen/label"].position[2]
+    assert label_z > max(AGENT_HEIGHTS_M.values()) + 0.5  # above every agent's roof
+
+
 # --- probes ------------------------------------------------------------------------------
 
 
 def test_click_probe_reaches_the_clicked_goal_with_the_shipped_m2d(app):
-    app.gui.step.value = 10
+    slide(app, 10)
     record = app.record
     plan_before = record.plan.waypoints.copy()
     for ahead, left in ((12.0, 0.0), (15.0, 1.5), (9.0, -2.0)):
@@ -198,12 +389,12 @@ def test_click_probe_reaches_the_clicked_goal_with_the_shipped_m2d(app):
         assert f"({ahead:.1f}, {left:.1f}) m ahead/left, pixel ({row}, {col})" in app.gui.probe.content
     assert app.nodes.handles["/probe"].visible
     np.testing.assert_array_equal(record.plan.waypoints, plan_before)
-    app.gui.step.value = 11  # a new step clears the answer
+    slide(app, 11)  # a new step clears the answer
     assert not app.nodes.handles["/probe"].visible and app.last_probe is None
 
 
 def test_click_outside_the_raster_is_a_message_not_a_crash(app):
-    app.gui.step.value = 3
+    slide(app, 3)
     assert app.probe_click(ahead_of(app.record.ego, 500.0)) is None
     assert "outside the raster" in app.gui.probe.content and app.step_index == 3
 
@@ -216,7 +407,7 @@ def test_click_outside_the_raster_is_a_message_not_a_crash(app):
 
 
 def test_dropping_the_lights_at_a_red_light_moves_the_goal_and_keeps_the_raster(app):
-    app.gui.step.value = 10
+    slide(app, 10)
     record = app.record
     raster_before = record.raster.data.copy()
     assert record.raster.channel("light_red").any() and not record.raster.channel("light_yellow").any()
@@ -225,6 +416,10 @@ def test_dropping_the_lights_at_a_red_light_moves_the_goal_and_keeps_the_raster(
     assert answer is not None and app.nodes.handles["/what_if"].visible
     for name in ("light_red", "light_yellow", "light_green"):
         assert not answer.raster.channel(name).any()
+    outside = ~goal_region(answer.plan, answer.raster, answer.raster.shape).ravel()  # the what-if's own region
+    positions, colours = glb_vertices(app.nodes.handles["/what_if/heatmap"].glb_data)
+    assert outside.any() and (colours[outside, 3] == 0).all()
+    np.testing.assert_allclose(positions[outside, 2], HEAT_Z, atol=1e-6)
     assert np.abs(answer.plan.heatmap - record.plan.heatmap).max() > 0.05
     assert answer.plan.goal_m[0] > record.plan.goal_m[0] + 1.0  # without the red light it aims further on
     np.testing.assert_array_equal(record.raster.data, raster_before)  # the recorded raster is untouched
@@ -239,7 +434,7 @@ def test_dropping_the_lights_at_a_red_light_moves_the_goal_and_keeps_the_raster(
 
 
 def test_moving_the_ego_rerasterizes_from_the_moved_pose(app):
-    app.gui.step.value = 4
+    slide(app, 4)
     record = app.record
     app.gui.lateral.value = 2.0  # 4 px to the left at 0.5 m/px
     answer = app.last_what_if
@@ -355,7 +550,21 @@ def test_cli_explore_serves_until_interrupted_then_stops_listening(command, sess
 # --- a real browser -------------------------------------------------------------------------
 
 
-def test_headless_chromium_loads_the_page_scrubs_and_renders(app, tmp_path):
+def screenshot(browser, path: Path, tries: int = 3) -> None:
+    """Save a screenshot; a software renderer on a busy machine may miss chromedriver's 10 s
+    deadline for one frame, so a timed-out capture is tried again."""
+    from selenium.common.exceptions import TimeoutException
+
+    for attempt in range(tries):
+        try:
+            browser.save_screenshot(str(path))
+            return
+        except TimeoutException:
+            if attempt == tries - 1:
+                raise
+
+
+def test_headless_chromium_loads_the_page_scrubs_jumps_to_an_event_and_renders(event_app, tmp_path):
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
     from selenium.webdriver.common.action_chains import ActionChains
@@ -369,6 +578,7 @@ def test_headless_chromium_loads_the_page_scrubs_and_renders(app, tmp_path):
                  "--use-angle=swiftshader", "--enable-unsafe-swiftshader"):
         options.add_argument(flag)
     browser = webdriver.Chrome(service=Service(driver_path), options=options)
+    app = event_app
     try:
         browser.get(app.url)
         deadline = time.monotonic() + 30
@@ -381,16 +591,40 @@ def test_headless_chromium_loads_the_page_scrubs_and_renders(app, tmp_path):
         ActionChains(browser).click_and_hold(slider).move_by_offset(40, 0).release().perform()  # drag it right
         deadline = time.monotonic() + 15
         while time.monotonic() < deadline and (app.step_index == 0
-                                               or slider.get_attribute("aria-valuenow") != str(app.step_index)):
+                                               or slider.get_attribute("aria-valuenow") != str(app.step)):
             time.sleep(0.1)
         assert app.step_index > 0, "dragging the slider in the browser did not change the shown step"
-        assert slider.get_attribute("aria-valuenow") == str(app.step_index)
+        assert slider.get_attribute("aria-valuenow") == str(app.step)  # the slider reads the log step t
+        expected = adjacent_event(app.events, app.step, forward=True)
+        assert expected is not None, f"the drag went past the last event (step {app.step})"
+        browser.find_element(By.XPATH, "//button[contains(., 'next event')]").click()
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline and slider.get_attribute("aria-valuenow") != str(expected):
+            time.sleep(0.1)
+        assert app.step == expected and slider.get_attribute("aria-valuenow") == str(expected)
+        assert f"step {expected} · {expected / 10:.1f} s" in browser.page_source  # the event label says where
         shot = tmp_path / "viser_explore.png"
-        browser.save_screenshot(str(shot))  # the first capture waits for the software renderer to catch up
+        screenshot(browser, shot)  # the first capture waits for the software renderer to catch up
         time.sleep(2.5)  # textures and meshes decode asynchronously in the page
-        browser.save_screenshot(str(shot))
+        screenshot(browser, shot)
+        legend = browser.find_element(By.XPATH, "//*[contains(text(), 'on its goal region')]")
+        browser.execute_script("arguments[0].scrollIntoView({block: 'center'});", legend)
+        time.sleep(0.5)
+        legend_shot = tmp_path / "viser_masked_heatmap_legend.png"
+        screenshot(browser, legend_shot)
+        label = browser.find_element(By.XPATH, "//label[normalize-space()='full heatmap']")
+        browser.execute_script("arguments[0].click();", browser.find_element(By.ID, label.get_attribute("for")))
+        assert wait_for(lambda: app.nodes.full_heatmap, 15.0), "ticking 'full heatmap' in the browser did nothing"
+        assert wait_for(lambda: "everywhere (full heatmap)" in browser.page_source, 15.0)
+        time.sleep(2.5)
+        full_shot = tmp_path / "viser_full_heatmap.png"
+        screenshot(browser, full_shot)
     finally:
         browser.quit()
+    panel = cv2.imread(str(legend_shot))[:, :, ::-1]  # RGB
+    panel = panel[:, panel.shape[1] * 2 // 3:]  # the GUI panel, right of the 3D view
+    hot_end = np.round(HEAT_OPACITY * viridis_rgb(np.ones((1, 1)))[0, 0] + (1 - HEAT_OPACITY) * np.array(ROAD_GREY))
+    assert (np.abs(panel.astype(int) - hot_end).sum(-1) <= 12).sum() > 20, "no colour bar's yellow end in the panel"
     image = cv2.imread(str(shot))
     assert image is not None and image.shape[0] > 400
     scene_part = image[:, : image.shape[1] * 2 // 3]  # left of the GUI panel
@@ -398,6 +632,8 @@ def test_headless_chromium_loads_the_page_scrubs_and_renders(app, tmp_path):
     assert len(colours) > 200 and counts.max() / counts.sum() < 0.8, "the 3D view looks blank"
     ARTIFACTS.mkdir(exist_ok=True)
     shutil.copy(shot, ARTIFACTS / shot.name)
+    shutil.copy(legend_shot, ARTIFACTS / legend_shot.name)
+    shutil.copy(full_shot, ARTIFACTS / full_shot.name)
 
 
 # --- real driving logs ----------------------------------------------------------------------
