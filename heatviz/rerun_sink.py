@@ -21,7 +21,8 @@ Entity layout (one subtree per planner, so planners compare side by side in one 
   <planner>/pred/cost_map       its values (int16, meter = the scale: hover shows the cost)
   <planner>/bev/candidates      M1's candidate trajectories in raster pixels (cost on hover), /chosen the
                                 cheapest, the plan (AnyValues index, cost)
-  <planner>/gt/difference       predicted minus ground-truth heatmap (blue below, red above)
+  <planner>/gt/difference       predicted minus ground-truth heatmap (blue below, red above), levels
+                                over [-1, 1] (DIFFERENCE_CLASSES; hover shows the difference)
   <planner>/gt/heatmap, /positive, /negative, /loss_weight  the ground truth and its parts, as
                                 16-bit values like pred/heatmap; /road_mask, /patch (loss region
                                 box), /goal, /sigma_px
@@ -328,29 +329,39 @@ def shown_heatmap(plan, raster, heatmap: np.ndarray) -> tuple[np.ndarray, np.nda
 
 
 COLOUR_LEVELS = 256
+# The whole heatmap, hidden by default, is mostly the unsupervised band's noise: 64 steps of
+# viridis read as well there and compress a third smaller (the <= 100 KB/step/model budget).
+FULL_HEATMAP_LEVELS = 64
 
 
-def colour_map_classes(alpha: np.ndarray, labels: list[str] | None = None) -> rr.AnnotationContext:
-    """Class i of COLOUR_LEVELS = viridis at i / 255 with `alpha` (COLOUR_LEVELS,) uint8: the
-    colour map of a layer logged as a segmentation image of levels (levels_image)."""
-    rgb = viridis_rgb(np.linspace(0.0, 1.0, COLOUR_LEVELS)[None])[0]
+def colour_map_classes(alpha: np.ndarray, labels: list[str] | None = None,
+                       rgb: np.ndarray | None = None) -> rr.AnnotationContext:
+    """Class i of len(alpha) levels = `rgb`[i] (default viridis at i / (levels - 1)) with
+    `alpha`[i] (uint8): the colour map of a layer logged as a segmentation image of levels
+    (levels_image)."""
+    levels = len(alpha)
+    rgb = viridis_rgb(np.linspace(0.0, 1.0, levels)[None])[0] if rgb is None else rgb
     return rr.AnnotationContext([rr.ClassDescription(info=rr.AnnotationInfo(
         id=i, label=labels[i] if labels else None, color=(*map(int, rgb[i]), int(alpha[i]))))
-        for i in range(COLOUR_LEVELS)])
+        for i in range(levels)])
 
 
+_FULL = np.linspace(0.0, 1.0, FULL_HEATMAP_LEVELS)
 # the heatmap's overlay as classes: alpha the squared value, as palette.heatmap_overlay; hover shows the value
-HEATMAP_CLASSES = colour_map_classes(np.round(np.linspace(0.0, 1.0, COLOUR_LEVELS) ** 2 * 255),
-                                     [f"{i / (COLOUR_LEVELS - 1):.2f}" for i in range(COLOUR_LEVELS)])
+HEATMAP_CLASSES = colour_map_classes(np.round(_FULL ** 2 * 255), [f"{v:.2f}" for v in _FULL])
 COST_MAP_CLASSES = colour_map_classes(np.full(COLOUR_LEVELS, 255))
+_SIGNED = np.linspace(-1.0, 1.0, COLOUR_LEVELS)
+DIFFERENCE_CLASSES = colour_map_classes(np.full(COLOUR_LEVELS, 255), [f"{v:+.2f}" for v in _SIGNED],
+                                        diverging_rgb(_SIGNED[None])[0])
 
 
-def levels_image(values: np.ndarray, low: float, high: float) -> np.ndarray:
-    """(H, W) values -> uint8 levels 0..255 over [low, high]: a colour-mapped layer as a
+def levels_image(values: np.ndarray, low: float, high: float, levels: int = COLOUR_LEVELS) -> np.ndarray:
+    """(H, W) values -> uint8 levels 0..levels - 1 over [low, high]: a colour-mapped layer as a
     segmentation image, a quarter of the bytes of its RGBA overlay and as compressible as the
     values are smooth (the whole heatmap's unsupervised band and M1's cost map are not)."""
     span = high - low if high > low else 1.0
-    return np.round(np.clip((np.asarray(values, np.float32) - low) / span, 0.0, 1.0) * 255).astype(np.uint8)
+    scaled = np.clip((np.asarray(values, np.float32) - low) / span, 0.0, 1.0)
+    return np.round(scaled * (levels - 1)).astype(np.uint8)
 
 
 LABEL_GAP_PX = 2.0  # between a point and its label's box
@@ -458,7 +469,7 @@ def log_heatmap(rec: rr.RecordingStream, planner: str, record: StepRecord) -> No
     base = f"{planner}/bev/heatmap"
     overlay, region = shown_heatmap(plan, record.raster, heatmap)
     rec.log(base, rr.Image(overlay, opacity=HEATMAP_OPACITY, draw_order=5.0))
-    rec.log(f"{planner}/bev/heatmap_full", rr.SegmentationImage(levels_image(heatmap, 0.0, 1.0),
+    rec.log(f"{planner}/bev/heatmap_full", rr.SegmentationImage(levels_image(heatmap, 0.0, 1.0, FULL_HEATMAP_LEVELS),
                                                                 opacity=HEATMAP_OPACITY, draw_order=4.9))
     shown = heatmap[region]
     log_colour_bar(rec, f"{planner}/bev/legend/heatmap", ColourBar(float(shown.min()), float(shown.max())))
@@ -477,8 +488,9 @@ def log_heatmap(rec: rr.RecordingStream, planner: str, record: StepRecord) -> No
     if len(modes):
         rec.log(f"{base}/modes", rr.Points2D(modes[:, ::-1], colors=BEV_MODES_COLOUR, radii=1.0, draw_order=21.5,
                                              labels=[f"{s:.2f}" for s in scores], show_labels=False))
-    if record.target is not None and record.target.heatmap.shape == heatmap.shape:
-        rec.log(f"{planner}/gt/difference", rr.Image(diverging_rgb(heatmap - record.target.heatmap)))
+    if record.target is not None and record.target.heatmap.shape == heatmap.shape:  # DIFFERENCE_CLASSES colours it
+        rec.log(f"{planner}/gt/difference", rr.SegmentationImage(levels_image(heatmap - record.target.heatmap,
+                                                                              -1.0, 1.0)))
 
 
 COST_MAP_OPACITY = 0.6
@@ -738,7 +750,9 @@ class RerunSink:
     def _log_colour_maps(self, planner: str, record: StepRecord) -> None:
         """The colour maps of the layers logged as levels, static, the first time a planner has them."""
         shape = record.raster.frame.config.shape if record.raster is not None else None
-        layers = {f"{planner}/bev/heatmap_full": (HEATMAP_CLASSES, drawable_heatmap(record.plan, shape) is not None),
+        heatmap = drawable_heatmap(record.plan, shape)
+        layers = {f"{planner}/bev/heatmap_full": (HEATMAP_CLASSES, heatmap is not None),
+                  f"{planner}/gt/difference": (DIFFERENCE_CLASSES, heatmap is not None and record.target is not None),
                   f"{planner}/bev/cost_map": (COST_MAP_CLASSES, cost_map_reasoning(record.plan, shape) is not None)}
         for entity, (classes, present) in layers.items():
             if present and entity not in self._colour_maps_logged:

@@ -242,11 +242,27 @@ def test_the_full_heatmap_is_there_as_levels_with_its_colour_map(kinds_recording
     levels = images_of(path, "/M2d/bev/heatmap_full", "SegmentationImage")
     assert set(levels) == set(seen["M2d"])
     for step, (_, plan) in seen["M2d"].items():
-        np.testing.assert_array_equal(levels[step], np.round(np.clip(plan.heatmap, 0, 1) * 255).astype(np.uint8))
+        np.testing.assert_array_equal(levels[step], np.round(np.clip(plan.heatmap, 0, 1) * 63).astype(np.uint8))
     ((context,),) = static_rows_of(path, "/M2d/bev/heatmap_full", "AnnotationContext:context")
-    assert len(context) == 256
+    assert len(context) == 64
     alpha = {c["class_id"]: c["class_description"]["info"]["color"] & 255 for c in context}
-    assert alpha[0] == 0 and alpha[255] == 255 and alpha[128] == round((128 / 255) ** 2 * 255)
+    labels = {c["class_id"]: c["class_description"]["info"]["label"] for c in context}
+    assert alpha[0] == 0 and alpha[63] == 255 and alpha[32] == round((32 / 63) ** 2 * 255)  # as heatmap_overlay
+    assert labels[0] == "0.00" and labels[63] == "1.00"  # hover shows the value
+
+
+def test_the_difference_to_the_truth_is_there_as_signed_levels(compare_recording):
+    differences = images_of(compare_recording, "/M2d/gt/difference", "SegmentationImage")
+    predicted = images_of(compare_recording, "/M2d/pred/heatmap", "DepthImage")
+    truth = images_of(compare_recording, "/M2d/gt/heatmap", "DepthImage")
+    assert set(differences) == set(predicted) and len(differences) == STEPS
+    for step, levels in differences.items():
+        delta = decode_values(predicted[step]) - decode_values(truth[step])
+        np.testing.assert_allclose(levels / 255 * 2 - 1, delta, atol=1 / 255 + 1e-4)
+    ((context,),) = static_rows_of(compare_recording, "/M2d/gt/difference", "AnnotationContext:context")
+    colours = {c["class_id"]: c["class_description"]["info"]["color"] for c in context}
+    red, blue = colours[255] >> 24, (colours[0] >> 8) & 255
+    assert red > 150 and blue > 150 and colours[255] & 255 == 255  # red above, blue below, opaque
 
 
 def test_the_heatmap_colour_bar_spans_the_shown_regions_values(kinds_recording):
