@@ -14,8 +14,9 @@ Entity layout (one subtree per planner, so planners compare side by side in one 
                                 hover), /goal/label (the label, set off the modes and agents), /modes
                                 (top-k, scores on hover)
   <planner>/bev/heatmap_full    the same overlay on the whole raster (the blueprint hides it)
-  <planner>/bev/legend/<layer>  colour bar of a colour-mapped layer (heatmap, cost_map): segments, and
-                                /range, its ends labelled with the shown values (AnyValues low, high)
+  <planner>/<view>/legend/<layer>  colour bar of a colour-mapped layer (bev: heatmap, cost_map; pred:
+                                heatmap, cost_map; gt: heatmap, difference): segments, and /range, its
+                                ends labelled with the shown values (AnyValues low, high)
   <planner>/pred/heatmap        the predicted heatmap's values (16-bit, exact to 2e-5; hover shows them)
   <planner>/bev/cost_map        M1's cost map as a colour overlay (viridis over its range)
   <planner>/pred/cost_map       its values (int16, meter = the scale: hover shows the cost)
@@ -422,6 +423,7 @@ class ColourBar:
     high: float
     vmin: float = 0.0
     vmax: float = 1.0
+    diverging: bool = False  # palette.diverging_rgb over [vmin, vmax] instead of viridis
 
     LENGTH_PX = 40.0
     SEGMENTS = 20
@@ -435,7 +437,8 @@ class ColourBar:
         segments = [np.array([[a, v], [b, v]]) for a, b in zip(edges[:-1], edges[1:])]
         centres = np.linspace(self.low, self.high, self.SEGMENTS)
         span = self.vmax - self.vmin if self.vmax > self.vmin else 1.0
-        colours = viridis_rgb(((centres - self.vmin) / span)[None])[0]
+        unit = ((centres - self.vmin) / span)[None]
+        colours = diverging_rgb(unit * 2 - 1)[0] if self.diverging else viridis_rgb(unit)[0]
         return segments, colours
 
     def end_points(self) -> np.ndarray:
@@ -474,6 +477,7 @@ def log_heatmap(rec: rr.RecordingStream, planner: str, record: StepRecord) -> No
     shown = heatmap[region]
     log_colour_bar(rec, f"{planner}/bev/legend/heatmap", ColourBar(float(shown.min()), float(shown.max())))
     rec.log(f"{planner}/pred/heatmap", _values_image(heatmap))
+    log_colour_bar(rec, f"{planner}/pred/legend/heatmap", ColourBar(float(heatmap.min()), float(heatmap.max())))
     modes, scores = top_modes_px(plan)
     goal = chosen_goal_px(plan)
     if goal is not None:
@@ -489,8 +493,10 @@ def log_heatmap(rec: rr.RecordingStream, planner: str, record: StepRecord) -> No
         rec.log(f"{base}/modes", rr.Points2D(modes[:, ::-1], colors=BEV_MODES_COLOUR, radii=1.0, draw_order=21.5,
                                              labels=[f"{s:.2f}" for s in scores], show_labels=False))
     if record.target is not None and record.target.heatmap.shape == heatmap.shape:  # DIFFERENCE_CLASSES colours it
-        rec.log(f"{planner}/gt/difference", rr.SegmentationImage(levels_image(heatmap - record.target.heatmap,
-                                                                              -1.0, 1.0)))
+        difference = heatmap - record.target.heatmap
+        rec.log(f"{planner}/gt/difference", rr.SegmentationImage(levels_image(difference, -1.0, 1.0)))
+        log_colour_bar(rec, f"{planner}/gt/legend/difference",
+                       ColourBar(float(difference.min()), float(difference.max()), -1.0, 1.0, diverging=True))
 
 
 COST_MAP_OPACITY = 0.6
@@ -557,7 +563,9 @@ def log_cost_map(rec: rr.RecordingStream, planner: str, record: StepRecord) -> N
     rec.log(f"{planner}/bev/cost_map", rr.SegmentationImage(levels_image(cost_map, low, high),
                                                             opacity=COST_MAP_OPACITY, draw_order=5.0))
     rec.log(f"{planner}/pred/cost_map", _cost_values_image(cost_map))
-    log_colour_bar(rec, f"{planner}/bev/legend/cost_map", ColourBar(low, high, low, high))
+    bar = ColourBar(low, high, low, high)
+    log_colour_bar(rec, f"{planner}/bev/legend/cost_map", bar)
+    log_colour_bar(rec, f"{planner}/pred/legend/cost_map", bar)
     if not len(reasoning.costs):
         return
     start = raster.frame.world_to_uv(np.array([[record.ego.x, record.ego.y]])) if raster is not None else None
@@ -590,6 +598,7 @@ def log_target(rec: rr.RecordingStream, planner: str, target) -> None:
     """The ground-truth heatmap and its parts (planner_core.targets.Target) in raster pixels."""
     base = f"{planner}/gt"
     rec.log(f"{base}/heatmap", _values_image(target.heatmap))
+    log_colour_bar(rec, f"{base}/legend/heatmap", ColourBar(float(target.heatmap.min()), float(target.heatmap.max())))
     rec.log(f"{base}/positive", _values_image(target.positive))
     rec.log(f"{base}/negative", _values_image(target.negative))
     rec.log(f"{base}/road_mask", _image(target.road_mask.astype(np.uint8) * 255))

@@ -284,6 +284,36 @@ def _covers(box, point_uv) -> bool:
     return u0 <= point_uv[0] <= u1 and v0 <= point_uv[1] <= v1
 
 
+def _bar_range(path, entity) -> dict[int, tuple[float, float]]:
+    lows, highs = dict(rows_of(path, f"{entity}/range", "low")), dict(rows_of(path, f"{entity}/range", "high"))
+    return {step: (lows[step][0], highs[step][0]) for step in lows}
+
+
+def test_every_values_view_has_a_colour_bar_of_its_range(compare_recording):
+    predicted = images_of(compare_recording, "/M2d/pred/heatmap", "DepthImage")
+    truth = images_of(compare_recording, "/M2d/gt/heatmap", "DepthImage")
+    differences = images_of(compare_recording, "/M2d/gt/difference", "SegmentationImage")
+    bars = {name: _bar_range(compare_recording, f"/M2d/{name}")
+            for name in ("pred/legend/heatmap", "gt/legend/heatmap", "gt/legend/difference")}
+    assert all(set(bar) == set(predicted) for bar in bars.values())
+    for step in predicted:
+        for name, image in (("pred/legend/heatmap", predicted[step]), ("gt/legend/heatmap", truth[step])):
+            values = decode_values(image)
+            assert bars[name][step] == pytest.approx((values.min(), values.max()), abs=1e-4)
+        low, high = bars["gt/legend/difference"][step]
+        assert low < 0 < high and (low, high) == pytest.approx(
+            (differences[step].min() / 127.5 - 1, differences[step].max() / 127.5 - 1), abs=1 / 255 + 1e-4)
+    colours = dict(rows_of(compare_recording, "/M2d/gt/legend/difference", "LineStrips2D:colors"))
+    first, last = colours[min(colours)][0], colours[min(colours)][-1]
+    assert (first >> 8) & 255 > first >> 24 and last >> 24 > (last >> 8) & 255  # blue at the low end, red at the high
+
+
+def test_m1_cost_map_views_share_one_colour_bar(kinds_recording):
+    path, seen = kinds_recording
+    assert _bar_range(path, "/M1/pred/legend/cost_map") == _bar_range(path, "/M1/bev/legend/cost_map")
+    assert len(_bar_range(path, "/M1/pred/legend/cost_map")) == len(seen["M1"])
+
+
 def test_the_goal_label_is_set_off_the_goal_and_its_modes_and_modes_show_scores_on_hover(kinds_recording):
     path, seen = kinds_recording
     goals = dict(rows_of(path, "/M2d/bev/heatmap/goal", "Points2D:positions"))
