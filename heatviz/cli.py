@@ -17,6 +17,7 @@ import threading
 import time
 import urllib.parse
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 from planner_core.command_line import EXIT_DATA, EXIT_USAGE, add_driving_flags, goal_selection_of
@@ -74,6 +75,17 @@ def _add_agent_threshold(parser: argparse.ArgumentParser) -> None:
                         metavar="P", help=AGENT_THRESHOLD_HELP)
 
 
+DEFAULT_WEB_PORT, DEFAULT_GRPC_PORT = 9090, 9876  # fixed, so one ssh tunnel line keeps working
+
+
+def _add_web_viewer_flags(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--web-port", type=port_number, default=DEFAULT_WEB_PORT,
+                        help=f"HTTP port of the web viewer page (--viewer web; default {DEFAULT_WEB_PORT})")
+    parser.add_argument("--grpc-port", type=port_number, default=DEFAULT_GRPC_PORT,
+                        help=f"port the web viewer streams the recording from (--viewer web; default "
+                             f"{DEFAULT_GRPC_PORT})")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from heatviz.rerun_sink import ChannelMode
     from planner_core.command_line import OneLineArgumentParser
@@ -107,21 +119,28 @@ def build_parser() -> argparse.ArgumentParser:
     save.add_argument("--no-save", action="store_true", help="write no recording file")
     p_replay.add_argument("--viewer", choices=["auto", "native", "web", "none"], default="auto",
                           help="open a viewer when done: auto opens the native viewer when a display exists")
-    p_replay.add_argument("--web-port", type=port_number, default=9090, help="port of the web viewer (--viewer web)")
+    _add_web_viewer_flags(p_replay)
     p_replay.add_argument("--viser", action="store_true",
                           help="after the recording, serve the same closed loop as a viser 3D scene "
                                "(as `heatviz explore`; --viser-port, --host)")
     p_replay.add_argument("--viser-port", type=port_number, default=8080,
                           help="port of the viser scene (default 8080; the next free one when taken)")
     p_replay.add_argument("--host", default=None,
-                          help="address the viser scene serves on (default 127.0.0.1, this machine only)")
+                          help="address the web viewer (--viewer web) and the viser scene serve on (default "
+                               "127.0.0.1, this machine only; for another machine, tunnel with the printed ssh line)")
     p_replay.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
     p_view = sub.add_parser("view", help="open a saved recording (.rrd) in the Rerun viewer")
     p_view.add_argument("path", type=Path, metavar="FILE.rrd", help="a recording written by `heatviz replay`")
     p_view.add_argument("--viewer", choices=["auto", "native", "web", "none"], default="auto",
                         help="auto opens the native viewer when a display exists, else says how to open the file")
-    p_view.add_argument("--web-port", type=port_number, default=9090, help="port of the web viewer (--viewer web)")
+    p_view.add_argument("--at", type=int, default=None, metavar="STEP",
+                        help="select this log step in the time panel (as replay's verdict and events name steps; "
+                             "default: the recording's first failure); a click there moves the cursor to it")
+    _add_web_viewer_flags(p_view)
+    p_view.add_argument("--host", default=None,
+                        help="address the web viewer serves on (default 127.0.0.1, this machine only; for another "
+                             "machine, tunnel with the printed ssh line)")
 
     p_train = sub.add_parser("train", add_help=False, help="train a planner (M0 M1 M2a M2b M2c M2d); "
                              "`heatviz train --help` lists its flags")
@@ -444,11 +463,11 @@ def _run_until_interrupted(command: list[str]) -> tuple[int, str] | None:
         return code, _viewer_reason(log)
 
 
-def _start_viewer(path: Path) -> None:
-    """The native viewer on `path`, left running on its own; a CliError when it exits with an
-    error within VIEWER_START_S (no display, most often)."""
+def _start_viewer(path: Path, blueprint_file: Path | None = None) -> None:
+    """The native viewer on `path` (and a blueprint file, loaded after it), left running on its
+    own; a CliError when it exits with an error within VIEWER_START_S (no display, most often)."""
     with tempfile.TemporaryFile() as log:  # the viewer keeps writing its log here once we are gone
-        viewer = subprocess.Popen([_rerun_executable(), str(path)], start_new_session=True,
+        viewer = subprocess.Popen([_rerun_executable(), *_viewer_files(path, blueprint_file)], start_new_session=True,
                                   stdout=subprocess.DEVNULL, stderr=log)
         try:
             code = viewer.wait(timeout=VIEWER_START_S)
@@ -460,45 +479,104 @@ def _start_viewer(path: Path) -> None:
     print("opened the Rerun viewer")
 
 
-def _web_view_command(path: Path) -> str:
-    return f"heatviz view {shlex.quote(str(path))} --viewer web"
+def _web_view_command(path: Path, at_step: int | None = None) -> str:
+    at = f" --at {at_step}" if at_step is not None else ""
+    return f"heatviz view {shlex.quote(str(path))}{at} --viewer web"
+
+
+def _viewer_files(path: Path, blueprint_file: Path | None) -> list[str]:
+    return [str(path)] + ([str(blueprint_file)] if blueprint_file is not None else [])
+
+
+@dataclass(frozen=True)
+class WebServe:
+    """Where `--viewer web` serves: the page on web_port, the recording's gRPC stream on
+    grpc_port, both on host."""
+
+    host: str = "127.0.0.1"
+    web_port: int = DEFAULT_WEB_PORT
+    grpc_port: int = DEFAULT_GRPC_PORT
+
+    @property
+    def url_host(self) -> str:
+        """The host a browser names: this machine's name when serving on every interface."""
+        return socket.gethostname() if self.host in ("0.0.0.0", "::", "") else self.host
+
+    @property
+    def url(self) -> str:
+        """The viewer page streaming the recording."""
+        data = f"rerun+http://{self.url_host}:{self.grpc_port}/proxy"
+        return f"http://{self.url_host}:{self.web_port}/?url={urllib.parse.quote(data, safe='')}"
+
+    def tunnel_line(self) -> str:
+        """The one ssh command that forwards both ports from a laptop to this machine."""
+        w, g = self.web_port, self.grpc_port
+        return (f"from another machine: ssh -L {w}:127.0.0.1:{w} -L {g}:127.0.0.1:{g} {_ssh_host()}, "
+                f"then open the address above with 127.0.0.1 as its host")
+
+
+def _ssh_host() -> str:
+    user = os.environ.get("USER") or os.environ.get("LOGNAME")
+    return f"{user}@{socket.gethostname()}" if user else socket.gethostname()
+
+
+def _web_serve_config(args: argparse.Namespace) -> WebServe:
+    """--host, --web-port and --grpc-port of --viewer web, checked before anything runs: both
+    ports free on the host, a warning when the host is not a loopback address."""
+    from heatviz.viser_app import is_loopback
+
+    serve = WebServe(host=args.host or "127.0.0.1", web_port=args.web_port, grpc_port=args.grpc_port)
+    if serve.web_port == serve.grpc_port:
+        raise CliError(f"--web-port and --grpc-port are both {serve.web_port}; give two different ports")
+    for flag, port in (("--web-port", serve.web_port), ("--grpc-port", serve.grpc_port)):
+        if not _port_free(port, serve.host):
+            raise CliError(f"port {port} on {serve.host} is in use; pass a free one with {flag} (1-65535)")
+    if not is_loopback(serve.host):
+        print(f"heatviz {args.command}: warning: serving on {serve.host}: anyone who can reach this machine can open "
+              "the recording", file=sys.stderr)
+    return serve
 
 
 def _has_display() -> bool:
     return sys.platform in ("darwin", "win32") or bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
-def _open_viewer(mode: str, path: Path, web_port: int, keep_file: bool) -> None:
+def _open_viewer(mode: str, path: Path, web: WebServe | None, keep_file: bool, at_step: int | None = None,
+                 blueprint_file: Path | None = None) -> None:
+    """Open `path` in the viewer `mode` names; `blueprint_file` (an .rbl, e.g. one at a step)
+    replaces its layout. `at_step` only words the hint of --viewer none."""
     if mode == "auto":
         mode = "native" if _has_display() else "none"
     if mode == "none":
-        print(f"open it with: rerun {shlex.quote(str(path))} (needs a display)\n"
-              f"or in a browser: {_web_view_command(path)}")
+        quoted = shlex.quote(str(path))
+        native = f"rerun {quoted}" if at_step is None else f"heatviz view {quoted} --at {at_step}"
+        print(f"open it with: {native} (needs a display)\n"
+              f"or in a browser: {_web_view_command(path, at_step)}")
         return
     if mode == "native" and keep_file:
-        _start_viewer(path)
+        _start_viewer(path, blueprint_file)
         return
     if mode == "native":  # the file is temporary: keep this process alive while the viewer reads it
         print("opening the Rerun viewer (close it to finish)", flush=True)
-        ended = _run_until_interrupted([_rerun_executable(), str(path)])
+        ended = _run_until_interrupted([_rerun_executable(), *_viewer_files(path, blueprint_file)])
         if ended is not None and ended[0] != 0:
             raise _viewer_failed("the Rerun viewer", *ended, "the recording was temporary (--no-save): replay with "
                                  "--viewer web, or with --save PATH and open it with heatviz view PATH --viewer web")
         return
-    grpc_port = _free_port()
-    url = (f"http://127.0.0.1:{web_port}/?url="
-           f"{urllib.parse.quote(f'rerun+http://127.0.0.1:{grpc_port}/proxy', safe='')}")
-    print(f"serving the Rerun web viewer at {url} (Ctrl-C to stop)", flush=True)
-    ended = _run_until_interrupted([_rerun_executable(), "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
-                                    "--web-viewer-port", str(web_port), str(path)])
+    web = web or WebServe()
+    print(f"serving the Rerun web viewer at {web.url} (Ctrl-C to stop)\n{web.tunnel_line()}", flush=True)
+    ended = _run_until_interrupted([_rerun_executable(), "--serve-web", "--bind", web.host,
+                                    "--port", str(web.grpc_port), "--web-viewer-port", str(web.web_port),
+                                    *_viewer_files(path, blueprint_file)])
     if ended is not None and ended[0] != 0:
         raise _viewer_failed("the Rerun web viewer", *ended, "nothing is served")
 
 
-def _port_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+def _port_free(port: int, host: str = "127.0.0.1") -> bool:
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as sock:
         try:
-            sock.bind(("127.0.0.1", port))
+            sock.bind((host, port))
         except OSError:
             return False
     return True
@@ -560,7 +638,7 @@ def _closed_loop_config(scene, steps: int | None, agents: str, ego_model: str = 
 
 def cmd_replay(args: argparse.Namespace) -> int:
     from heatviz.replay import RecordingWriteError, ReplayInterrupted, record_to_file, run_replay
-    from heatviz.rerun_sink import ChannelMode, SinkConfig, verdict_line
+    from heatviz.rerun_sink import ChannelMode, SinkConfig, open_at_commands, verdict_line
     from planner_core.targets import target_config
 
     planners = _build_planners(args.models, args)
@@ -569,8 +647,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     _check_planners_accept(scene, planners)
     sim_config = _closed_loop_config(scene, args.steps, args.agents, args.ego_model)
 
-    if args.viewer == "web" and not _port_free(args.web_port):  # before the replay, not after it
-        raise CliError(f"port {args.web_port} on 127.0.0.1 is in use; pass a free one with --web-port (1-65535)")
+    web = _web_serve_config(args) if args.viewer == "web" else None  # before the replay, not after it
     serve = _viser_serve_config(args.host, args.viser_port, args.command) if args.viser else None
     sink_config = SinkConfig(channels=ChannelMode(args.channels))
     targets = None if args.targets == "none" else target_config(args.targets)
@@ -604,7 +681,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
               f"saved {stats.size_bytes / 1e6:.2f} MB to {where}")
         for name in names:
             print(f"{name}: {verdict_line(stats.verdicts[name])}")
-        _open_viewer(args.viewer, target, args.web_port, keep_file=path is not None)
+            for line in open_at_commands(stats.verdicts[name], path) if path else ():
+                print(f"  {line}")
+        failures = [f.t for v in stats.verdicts.values() for f in v.failures]
+        _open_viewer(args.viewer, target, web, keep_file=path is not None, at_step=min(failures, default=None))
     return _serve_viser(scene, planners, serve, sim_config, targets, progress) if serve else 0
 
 
@@ -626,12 +706,33 @@ def check_recording(path: Path) -> None:
         raise CliError(f"{str(path)!r} is not a readable Rerun recording (.rrd): {reason}", EXIT_DATA) from None
 
 
+def at_step_blueprint(path: Path, at_step: int):
+    """The recording's layout with its time panel at `at_step`; a CliError naming the valid
+    range when the recording has no such step."""
+    from heatviz.blueprint import blueprint, read_layout
+
+    recorded = read_layout(path)
+    if recorded.steps is None:
+        raise CliError(f"{str(path)!r} has no `step` timeline (recorded by an older heatviz); --at needs one: "
+                       "replay the scene again", EXIT_DATA)
+    first, last = recorded.steps
+    if not first <= at_step <= last:
+        raise CliError(f"--at {at_step} is outside the recording's steps {first}-{last}")
+    return blueprint(recorded.layout, at_step)
+
+
 def cmd_view(args: argparse.Namespace) -> int:
     path = args.path.expanduser()
     check_recording(path)
-    if args.viewer == "web" and not _port_free(args.web_port):
-        raise CliError(f"port {args.web_port} on 127.0.0.1 is in use; pass a free one with --web-port (1-65535)")
-    _open_viewer(args.viewer, path, args.web_port, keep_file=True)
+    at = at_step_blueprint(path, args.at) if args.at is not None else None
+    web = _web_serve_config(args) if args.viewer == "web" else None
+    with tempfile.TemporaryDirectory(prefix="heatviz-") as temp_dir:
+        blueprint_file = None
+        if at is not None:
+            blueprint_file = Path(temp_dir) / f"at-step-{args.at}.rbl"
+            at.save("heatviz", blueprint_file)
+        # without --at, the recording's own blueprint holds the cursor at its first failure
+        _open_viewer(args.viewer, path, web, keep_file=True, at_step=args.at, blueprint_file=blueprint_file)
     return 0
 
 

@@ -113,7 +113,8 @@ def run_replay(
     names = [p.name for p in planners]
     num_steps = sim.resolve_num_steps(scene, sim_config)
     heatmap_planners = [p.name for p in planners if getattr(p, "has_heatmap", False)]
-    sink = RerunSink(rec, scene, names, sink_config, heatmap_planners) if rec is not None else None
+    sink = (RerunSink(rec, scene, names, sink_config, heatmap_planners, cost_map_planners(planners))
+            if rec is not None else None)
     rasterizers = Rasterizers(scene, raster_config)  # each checkpoint sees the raster it was trained on
     verdicts: dict[str, SceneResult] = {}
     done = 0
@@ -136,11 +137,22 @@ def run_replay(
                 if sink is not None and last is not None:
                     sink.log_text(planner.name, last.t, last.sim_time_s,
                                   f"interrupted after step {last.t}: the recording ends here", rr.TextLogLevel.WARN)
+                if sink is not None:
+                    sink.finish()
                 raise ReplayInterrupted(done) from None
             verdicts[planner.name] = judged.result
             if sink is not None and last is not None:
                 sink.log_verdict(planner.name, last.t, last.sim_time_s, judged.result)
+    if sink is not None:
+        sink.finish()
     return num_steps, verdicts
+
+
+def cost_map_planners(planners: Sequence[Planner]) -> list[str]:
+    """The names of the planners that choose among candidates on a learned cost map (M1)."""
+    from planner_core.models.costmap import CostMapPlanner
+
+    return [p.name for p in planners if isinstance(getattr(p, "network", None), CostMapPlanner)]
 
 
 def _encoded(rec: rr.RecordingStream, stream: rr.BinaryStream) -> bytes:

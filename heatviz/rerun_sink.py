@@ -1,4 +1,4 @@
-"""Rerun entities, timelines and blueprint for closed-loop replays.
+"""Rerun entities and timelines for closed-loop replays (the layout: heatviz.blueprint).
 
 Entity layout (one subtree per planner, so planners compare side by side in one recording):
   world/map/...                 static vector map, logged once
@@ -30,6 +30,8 @@ Entity layout (one subtree per planner, so planners compare side by side in one 
   compare/heatmap_difference    with several heatmap planners: the first's heatmap minus the second's
   <planner>/metrics/<name>      scalars
   <planner>/events              text log
+  <planner>/events/failures     each failure of the verdict at its step: ERROR text, a red marker
+                                plotted at 0 (heatviz.blueprint puts it in every metric plot)
 Timelines: `step` (sequence: the log step index t) and `time` (duration: t x dt, the scene's clock;
 step 59 = 5.9 s), one clock for every message, event and timeline.
 """
@@ -38,13 +40,23 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import shlex
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import rerun as rr
-import rerun.blueprint as rrb
 
+from heatviz.blueprint import (
+    FAILURES,
+    LAYOUT_PROPERTY,
+    Layout,
+    PlannerKind,
+    blueprint,
+    layout_at_first_step,
+    with_failures,
+)
 from heatviz.palette import (
     AGENT_COLOURS,
     BEV_GOAL_COLOUR,
@@ -652,77 +664,50 @@ def verdict_line(result) -> str:
     return f"{head}: {reasons}"
 
 
-# The scalars the shared plot shows by default (every metric is in the recording; add others in
-# the viewer): one plot of mixed units stays readable only with a few.
-KEY_SCALARS = ("metrics/speed_mps", "metrics/min_agent_distance_m", "metrics/goal_error_m", "metrics/heatmap_max",
-               "metrics/score", "gt/sigma_px")
+def open_at_commands(result, recording: Path) -> list[str]:
+    """For each failure of `result`, the one command that opens `recording` at its step."""
+    return [f"{f.reason.value} at step {f.t}: open it: heatviz view {shlex.quote(str(recording))} --at {f.t}"
+            for f in result.failures]
 
 
-def _bev_bounds(bev_shape: tuple[int, int]) -> rrb.VisualBounds2D:
-    height, width = bev_shape
-    return rrb.VisualBounds2D(x_range=[-0.5, width - 0.5], y_range=[-0.5, height - 0.5])
+FAILURE_MARKER = rr.SeriesPoints(colors=[(230, 30, 30)], markers=["cross"], marker_sizes=[8.0], names=["failure"])
 
 
-def _planner_column(planner: str, bev_shape: tuple[int, int]) -> rrb.Vertical:
-    """BEV with the heatmap overlay, plan and goals; below it the ground truth, the predicted
-    values and their difference as tabs; then the events."""
-    bounds = _bev_bounds(bev_shape)
-    return rrb.Vertical(
-        rrb.Spatial2DView(origin=f"{planner}/bev", name=f"{planner} BEV", visual_bounds=bounds,
-                          contents=["+ $origin/**", "- $origin/channels/**"]),
-        rrb.Tabs(
-            rrb.Spatial2DView(origin=f"{planner}/gt", name=f"{planner} ground truth", visual_bounds=bounds,
-                              contents=["$origin/heatmap", "$origin/patch", "$origin/goal"]),
-            rrb.Spatial2DView(origin=f"{planner}/pred", name=f"{planner} predicted", visual_bounds=bounds,
-                              contents=["$origin/heatmap", f"{planner}/bev/heatmap/goal", f"{planner}/bev/heatmap/modes",
-                                        f"{planner}/gt/goal"]),
-            rrb.Spatial2DView(origin=f"{planner}/gt", name=f"{planner} predicted − truth", visual_bounds=bounds,
-                              contents=["$origin/difference", "$origin/goal", f"{planner}/bev/heatmap/goal"]),
-        ),
-        rrb.TextLogView(origin=f"{planner}/events", name=f"{planner} events"),
-        row_shares=[3, 3, 1],
-    )
-
-
-def blueprint(planners: Sequence[str], bev_shape: tuple[int, int], start_pose: tuple[float, float, float],
-              heatmap_pair: tuple[str, str] | None = None) -> rrb.Blueprint:
-    """One column per planner (its BEV over its ground truth over its events); the 3D world, whose
-    camera rides behind the first planner's ego, over the shared time series; with `heatmap_pair`
-    (A, B), an A − B heatmap view."""
-    x, y, yaw = start_pose
-    behind = np.array([x - 25.0 * np.cos(yaw), y - 25.0 * np.sin(yaw), 18.0])
-    ahead = np.array([x + 15.0 * np.cos(yaw), y + 15.0 * np.sin(yaw), 0.0])
-    eye = rrb.EyeControls3D(position=behind, look_target=ahead, eye_up=[0, 0, 1],
-                            tracking_entity=f"world/{planners[0]}/ego")
-    right = [rrb.Spatial3DView(origin="world", name="world", eye_controls=eye),
-             rrb.TimeSeriesView(origin="/", name="metrics",
-                                contents=[f"{p}/{name}" for p in planners for name in KEY_SCALARS])]
-    shares = [3, 2]
-    if heatmap_pair is not None:
-        a, b = heatmap_pair
-        right.append(rrb.Spatial2DView(origin="compare", name=f"heatmap {a} − {b}", visual_bounds=_bev_bounds(bev_shape),
-                                       contents=["$origin/heatmap_difference"]))
-        shares = [3, 2, 2]
-    return rrb.Blueprint(
-        rrb.Horizontal(*[_planner_column(p, bev_shape) for p in planners], rrb.Vertical(*right, row_shares=shares)),
-        collapse_panels=True,
-    )
+def log_failures(rec: rr.RecordingStream, planner: str, dt: float, failures) -> None:
+    """Each failure (metrics.Failure) at its own step under <planner>/events/failures: an ERROR
+    text the events table lists, and a red cross at 0 that every metric plot shows (the time
+    panel marks the entity's steps too)."""
+    if not failures:
+        return
+    entity = f"{planner}/{FAILURES}"
+    rec.log(entity, FAILURE_MARKER, static=True)
+    for failure in failures:
+        time_at(rec, failure.t, dt)
+        rec.log(entity, rr.TextLog(f"{failure.reason.value} at step {failure.t} ({failure.t * dt:.1f} s): "
+                                   f"{failure.message}", level=rr.TextLogLevel.ERROR), rr.Scalars(0.0))
 
 
 class RerunSink:
     """Feeds StepRecords of one or more planners on one scene into a Rerun recording stream."""
 
     def __init__(self, rec: rr.RecordingStream, scene: Scene, planners: Sequence[str],
-                 config: SinkConfig = SinkConfig(), heatmap_planners: Sequence[str] = ()) -> None:
+                 config: SinkConfig = SinkConfig(), heatmap_planners: Sequence[str] = (),
+                 cost_map_planners: Sequence[str] = ()) -> None:
         """`heatmap_planners`: those of `planners` that predict heatmaps; with two or more, the
-        first two are compared (compare/heatmap_difference)."""
+        first two are compared (compare/heatmap_difference). `cost_map_planners`: those that
+        predict a cost map (M1). Their kinds choose the tabs of their columns in the blueprint."""
         self.rec, self.scene, self.planners, self.config = rec, scene, tuple(planners), config
         pair = [p for p in self.planners if p in set(heatmap_planners)][:2]
         self.heatmap_pair: tuple[str, str] | None = (pair[0], pair[1]) if len(pair) == 2 else None
+        kinds = {p: PlannerKind.COST_MAP for p in cost_map_planners}
+        kinds |= {p: PlannerKind.HEATMAP for p in heatmap_planners}
+        self.layout = Layout(self.planners, {p: kinds.get(p, PlannerKind.PLAN) for p in self.planners},
+                             heatmap_pair=self.heatmap_pair)
+        self._failure_steps: dict[str, tuple[int, ...]] = {}
         self._first_heatmaps: dict[int, np.ndarray] = {}  # frame -> heatmap of heatmap_pair[0]
         self._logged_frames: set[int] = set()
         self._colour_maps_logged: set[str] = set()
-        self._blueprint_sent = False  # sent with the first step, which fixes the BEV size and start pose
+        self._first_step_seen = False  # the first step fixes the BEV size, channels and start pose
         log_map(rec, scene.map)
         log_route(rec, scene)
         for note in scene.notes:
@@ -730,10 +715,9 @@ class RerunSink:
 
     def log_step(self, planner: str, record: StepRecord) -> None:
         rec = self.rec
-        if not self._blueprint_sent:
-            shape = record.raster.data.shape[1:] if record.raster is not None else (128, 128)
-            rec.send_blueprint(blueprint(self.planners, shape, record.ego.pose, self.heatmap_pair))
-            self._blueprint_sent = True
+        if not self._first_step_seen:
+            self.layout = layout_at_first_step(self.layout, record)
+            self._first_step_seen = True
         time_at(rec, record.t, self.scene.dt)
         if record.agents is not None:  # reactive agents: each planner has its own
             log_agents(rec, f"world/{planner}/agents", self.scene, record.t, record.agents)
@@ -787,6 +771,16 @@ class RerunSink:
         log_event(self.rec, planner, verdict_line(result),
                   rr.TextLogLevel.INFO if result.passed else rr.TextLogLevel.ERROR)
         self.rec.log(f"{planner}/metrics/score", rr.Scalars(result.score))
+        log_failures(self.rec, planner, self.scene.dt, result.failures)
+        self._failure_steps[planner] = tuple(f.t for f in result.failures)
+
+    def finish(self) -> None:
+        """The blueprint, sent once at the end, when the first failure is known (the recording
+        opens there), and the layout it was built from as the recording property `layout`, so
+        that `heatviz view --at` can rebuild it."""
+        layout = with_failures(self.layout, self._failure_steps)
+        self.rec.send_property(LAYOUT_PROPERTY, layout.as_property())
+        self.rec.send_blueprint(blueprint(layout))
 
     def log_text(self, planner: str, frame: int, sim_time_s: float, text: str,
                  level: str = rr.TextLogLevel.INFO) -> None:

@@ -49,7 +49,7 @@ def test_replay_recording_entities_and_timelines(log_recording):
     from planner_core.raster import RasterConfig, channel_names
 
     contents = read_contents(log_recording)
-    assert {"frame", "sim_time"} <= contents.timelines
+    assert {"step", "time"} <= contents.timelines
     for name in channel_names(RasterConfig()):
         assert f"/log/bev/channels/{name}" in contents.entities
     for entity in ("/log/bev/raster", "/log/bev/log_future", "/world/agents", "/world/log/ego",
@@ -108,7 +108,7 @@ def test_inspect_writes_png_and_rejects_frames_without_future(tmp_path):
     image = cv2.imread(str(out))
     assert image is not None and image.shape[0] > 500 and image.shape[1] > 1500
     bad = heatviz("inspect", "intersection-0003", "--frame", "175", "--out", str(tmp_path / "bad.png"), cwd=tmp_path)
-    assert bad.returncode == 2 and "valid frames are 0..160" in bad.stderr
+    assert bad.returncode == 2 and "valid steps are 0..160" in bad.stderr
     assert not (tmp_path / "bad.png").exists()
 
 
@@ -325,3 +325,161 @@ def test_compare_puts_each_planner_in_its_own_subtree(tmp_path):
     assert contents.rows_per_entity["/world/agents"] == 8  # the log-replayed world is logged once per frame
     twice = heatviz("replay", "nudge-0003", "--compare", "log", "log", "--no-save", cwd=tmp_path)
     assert twice.returncode == 2 and "names a planner twice" in twice.stderr
+
+
+# --- issue 20: failures one command away (view --at), remote web viewing (--grpc-port, --host) ---
+
+@pytest.fixture(scope="module")
+def crash_recording(tmp_path_factory) -> Path:
+    """A log replay into a stopped car: one at-fault collision, at step 46 (steps 10-54)."""
+    from heatviz.replay import record_to_file
+    from planner_core.models.registry import build_planner
+    from planner_core.sim import SimConfig
+    from tests.handmade import straight_scene
+
+    path = tmp_path_factory.mktemp("crash") / "crash.rrd"
+    stats = record_to_file(straight_scene(agents=[(50.0, 0.0, 0.0, 0.0)]), [build_planner("log")], path,
+                           SimConfig(num_steps=45), progress=False)
+    assert [f.t for f in stats.verdicts["log"].failures] == [46]
+    return path
+
+
+def run_main(capsys, *argv: str) -> tuple[int, str, str]:
+    from heatviz.cli import main
+
+    code = main([*argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def busy_port():
+    import socket
+
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    sock.listen()
+    return sock
+
+
+@pytest.fixture
+def served(monkeypatch):
+    """Stands in for the Rerun web viewer process: records its command line and the blueprint
+    file it was given (read while it exists), and returns as after Ctrl-C."""
+    import heatviz.cli as cli
+
+    seen: dict = {}
+
+    def fake_run(command):
+        seen["command"] = command
+        blueprints = [Path(a) for a in command if a.endswith(".rbl")]
+        seen["blueprint"] = blueprint_time_panel(blueprints[0]) if blueprints else None
+        return None
+
+    monkeypatch.setattr(cli, "_run_until_interrupted", fake_run)
+    return seen
+
+
+def blueprint_time_panel(path: Path) -> dict:
+    """The time panel components of the (last) blueprint in an .rbl or .rrd file."""
+    import rerun.chunk as rrc
+
+    reader = rrc.RrdReader(path)
+    panel = {}
+    for chunk in reader.stream(store=reader.blueprints()[-1]):
+        if str(chunk.entity_path) == "/time_panel":
+            batch = chunk.to_record_batch()
+            panel |= {n.split(":")[1]: batch.column(n).to_pylist()[-1][0] for n in batch.schema.names
+                      if n.startswith("TimePanelBlueprint:")}
+    return panel
+
+
+def test_replay_prints_the_command_that_opens_each_failure_at_its_step(tmp_path, monkeypatch, capsys):
+    import heatviz.cli as cli
+    from tests.handmade import straight_scene
+
+    monkeypatch.setattr(cli, "_load_scene", lambda *args: straight_scene(agents=[(50.0, 0.0, 0.0, 0.0)]))
+    out_path = tmp_path / "crash.rrd"
+    code, out, err = run_main(capsys, "replay", "handmade-straight", "--models", "log", "--steps", "45", "--save",
+                              str(out_path), "--viewer", "none", "--no-progress")
+    assert code == 0, err
+    assert f"  at_fault_collision at step 46: open it: heatviz view {out_path} --at 46\n" in out
+    # and the recording itself opens there: its time panel selects step 46 on the step timeline
+    panel = blueprint_time_panel(out_path)
+    assert panel["timeline"] == "step" and panel["time_selection"] == {"min": 46, "max": 47}
+    assert f"heatviz view {out_path} --at 46 --viewer web" in out
+
+
+def test_the_failure_marker_is_logged_at_the_failure_step(crash_recording):
+    from tests.rrd_query import rows_of
+
+    entity = "/log/events/failures"
+    assert rows_of(crash_recording, entity, "Scalars:scalars") == [(46, [0.0])]
+    assert rows_of(crash_recording, entity, "TextLog:level") == [(46, ["ERROR"])]
+    ((step, (text,)),) = rows_of(crash_recording, entity, "TextLog:text")
+    assert step == 46 and text.startswith("at_fault_collision at step 46 (4.6 s): ")
+    ((static, colours),) = rows_of(crash_recording, entity, "SeriesPoints:colors")
+    assert static == -1 and colours[0] >> 24 == 230  # red, 0xRRGGBBAA
+
+
+def test_view_at_a_step_sends_a_blueprint_there_and_the_cursor_with_it(crash_recording, served, capsys):
+    code, out, err = run_main(capsys, "view", str(crash_recording), "--at", "30", "--viewer", "web",
+                              "--web-port", "9391", "--grpc-port", "9392")
+    assert code == 0, err
+    command = served["command"]
+    assert command[command.index("--port") + 1] == "9392" and command[command.index("--web-viewer-port") + 1] == "9391"
+    assert command[-2] == str(crash_recording) and command[-1].endswith(".rbl")
+    assert served["blueprint"]["timeline"] == "step"
+    assert served["blueprint"]["time_selection"] == {"min": 30, "max": 31}
+    assert "http://127.0.0.1:9391/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9392%2Fproxy (Ctrl-C to stop)" in out
+    assert "ssh -L 9391:127.0.0.1:9391 -L 9392:127.0.0.1:9392 " in out
+    assert not Path(command[-1]).exists()  # the blueprint file was temporary
+
+
+def test_view_without_at_opens_a_failing_recording_with_its_own_blueprint(crash_recording, served, capsys):
+    code, out, err = run_main(capsys, "view", str(crash_recording), "--viewer", "web", "--web-port", "9393",
+                              "--grpc-port", "9394")
+    assert code == 0, err
+    assert served["command"][-1] == str(crash_recording)  # no second blueprint: its own holds step 46
+    assert blueprint_time_panel(crash_recording)["time_selection"] == {"min": 46, "max": 47}
+
+
+@pytest.mark.parametrize("step", ["5", "55", "999"])
+def test_view_at_a_step_outside_the_recording_is_one_line_naming_the_range(crash_recording, capsys, step):
+    code, out, err = run_main(capsys, "view", str(crash_recording), "--at", step, "--viewer", "none")
+    assert code == 2 and out == ""
+    assert err == f"heatviz view: error: --at {step} is outside the recording's steps 10-54\n"
+
+
+def test_a_busy_grpc_port_is_one_line_before_anything_runs(crash_recording, tmp_path, capsys):
+    with busy_port() as sock:
+        port = sock.getsockname()[1]
+        code, out, err = run_main(capsys, "view", str(crash_recording), "--viewer", "web", "--grpc-port", str(port),
+                                  "--web-port", "9395")
+        assert code == 2
+        assert err == (f"heatviz view: error: port {port} on 127.0.0.1 is in use; pass a free one with --grpc-port "
+                       "(1-65535)\n")
+        code, out, err = run_main(capsys, "replay", "follow-0002", "--steps", "3", "--viewer", "web", "--grpc-port",
+                                  str(port), "--no-progress", "--save", str(tmp_path / "w.rrd"))
+        assert code == 2 and "--grpc-port" in err and err.count("\n") == 1
+        assert not (tmp_path / "w.rrd").exists()  # refused before replaying
+    code, out, err = run_main(capsys, "view", str(crash_recording), "--viewer", "web", "--grpc-port", "9396",
+                              "--web-port", "9396")
+    assert code == 2 and "give two different ports" in err
+
+
+def test_web_viewer_off_loopback_warns_and_binds_there(crash_recording, served, capsys):
+    code, out, err = run_main(capsys, "view", str(crash_recording), "--viewer", "web", "--host", "0.0.0.0",
+                              "--web-port", "9397", "--grpc-port", "9398")
+    assert code == 0
+    assert err == ("heatviz view: warning: serving on 0.0.0.0: anyone who can reach this machine can open the "
+                   "recording\n")
+    command = served["command"]
+    assert command[command.index("--bind") + 1] == "0.0.0.0"
+
+
+def test_the_tunnel_line_forwards_both_ports():
+    from heatviz.cli import WebServe
+
+    line = WebServe(web_port=9090, grpc_port=9876).tunnel_line()
+    assert "ssh -L 9090:127.0.0.1:9090 -L 9876:127.0.0.1:9876 " in line
+    assert WebServe().grpc_port == 9876  # a fixed default, so the same tunnel keeps working

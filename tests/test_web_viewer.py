@@ -1,7 +1,8 @@
 """Rerun's web viewer, served by `heatviz view --viewer web` on 127.0.0.1, opened in Debian's
-headless Chromium: each panel of a compare recording shows its data (the BEV panels the
-planners' rasters, pixel for pixel up to the viewer's zoom; the ground-truth panels the target
-heatmaps; the world and the metrics something coloured, not an empty panel). The screenshot is
+headless Chromium: each panel of a compare recording of a failing replay shows its data (the BEV
+panels the planners' rasters, pixel for pixel up to the viewer's zoom, with the heatmap on its
+goal region; the heatmap planner's ground-truth tab its target heatmap; the world something
+coloured; the metrics as one plot per unit, with the failure's red marker). The screenshot is
 kept under tests/artifacts/."""
 
 from __future__ import annotations
@@ -18,8 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from heatviz.blueprint import METRIC_GROUPS
 from heatviz.replay import record_to_file
-from heatviz.rerun_sink import HEATMAP_OPACITY
+from heatviz.rerun_sink import HEATMAP_OPACITY, shown_heatmap
 from planner_core.models.registry import build_planner
 from planner_core.sim import SimConfig
 from planner_core.sources import load_scene
@@ -35,7 +37,7 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
-def chromium_driver(width: int = 1280, height: int = 720):
+def chromium_driver(width: int = 1600, height: int = 1000):
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
@@ -74,22 +76,25 @@ class ExpectedPanels:
     themselves (not read back from the recording, which a logging bug would spoil alike)."""
 
     bev: dict[str, np.ndarray]  # planner -> (H, W, 3) uint8: its raster composite, a heatmap over it
-    ground_truth: dict[str, np.ndarray]  # planner -> the target heatmap in viridis
+    ground_truth: dict[str, np.ndarray]  # heatmap planner -> the target heatmap in viridis
 
 
-def expected_panels(scene, planner_ids, config: SimConfig) -> ExpectedPanels:
+def expected_panels(scene, planner_ids, config: SimConfig, step: int) -> ExpectedPanels:
+    """The panels at log step `step` (where the time cursor stands)."""
     from planner_core import sim
     from planner_core.raster import Rasterizer
 
     bev, ground_truth = {}, {}
     for planner_id in planner_ids:
-        *_, last = sim.run(scene, build_planner(planner_id), Rasterizer(scene), config, target_config("M2d"))
+        (last,) = [r for r in sim.run(scene, build_planner(planner_id), Rasterizer(scene), config, target_config("M2d"))
+                   if r.t == step]
         image = last.raster.composite().astype(np.float64)
-        if last.plan.heatmap is not None:  # viridis over the raster, opacity the squared value
-            alpha = np.clip(last.plan.heatmap, 0.0, 1.0)[..., None] ** 2 * HEATMAP_OPACITY
-            image = image * (1.0 - alpha) + viridis(last.plan.heatmap) * alpha
+        if last.plan.heatmap is not None:  # viridis on the goal region over the raster, opacity the squared value
+            overlay, _ = shown_heatmap(last.plan, last.raster, last.plan.heatmap)
+            alpha = overlay[..., 3:].astype(np.float64) / 255 * HEATMAP_OPACITY
+            image = image * (1.0 - alpha) + overlay[..., :3] * alpha
+            ground_truth[planner_id] = viridis(last.target.heatmap)
         bev[planner_id] = np.round(image).astype(np.uint8)
-        ground_truth[planner_id] = viridis(last.target.heatmap)
     return ExpectedPanels(bev, ground_truth)
 
 
@@ -119,41 +124,69 @@ def saturated_pixels(region: np.ndarray) -> int:
     return int(((hsv[..., 1] > 100) & (hsv[..., 2] > 60)).sum())
 
 
+def red_marker_pixels(region: np.ndarray) -> int:
+    """Pixels of the failure marker's red (heatviz.rerun_sink.FAILURE_MARKER, 230, 30, 30)."""
+    r, g, b = (region[..., i].astype(int) for i in range(3))
+    return int(((r > 180) & (g < 80) & (b < 80)).sum())
+
+
+def plot_panes(region: np.ndarray, rows: int = 3, columns: int = 2) -> int:
+    """Cells of the metrics grid (rows x columns over `region`) that show coloured lines and the
+    failure's red marker."""
+    height, width = region.shape[:2]
+    cells = [region[r * height // rows:(r + 1) * height // rows, c * width // columns:(c + 1) * width // columns]
+             for r in range(rows) for c in range(columns)]
+    return sum(saturated_pixels(cell) >= 100 and red_marker_pixels(cell) >= 5 for cell in cells)
+
+
 def panel_problems(image: np.ndarray, expected: ExpectedPanels, planner_ids) -> list[str]:
     """What the screenshot fails to show, one line per panel; empty when every panel shows its data.
 
-    The blueprint (heatviz.rerun_sink.blueprint) lays the page out in equal columns, one per
-    planner and the last for the 3D world over the metrics; a planner's column holds its BEV
-    over its ground-truth tabs (rows 3:3) over its events."""
+    The blueprint (heatviz.blueprint.blueprint) lays the page out in equal columns, one per
+    planner and the last for the 3D world (top 2/5) over the metrics (3/5); a planner's column
+    holds its BEV over its kind's tabs over its events (rows 3:3:2); the time panel, expanded
+    since the replay failed, sits below."""
     height, width = image.shape[:2]
     columns = len(planner_ids) + 1
 
     def column(i: int, top: float, bottom: float) -> np.ndarray:
         return image[int(top * height):int(bottom * height), i * width // columns:(i + 1) * width // columns]
 
-    bev_thresholds = {"expert": 0.9, "M2d": 0.7}  # M2d's BEV carries labelled goals over the heatmap
-    scale = display_scale(column(planner_ids.index("expert"), 0.0, 0.5), expected.bev["expert"])
+    bev_thresholds = {"M0": 0.9, "M2d": 0.7}  # M2d's BEV carries labelled goals and a colour bar over the heatmap
+    scale = display_scale(column(planner_ids.index("M0"), 0.0, 0.45), expected.bev["M0"])
     problems = []
     for i, planner_id in enumerate(planner_ids):
-        score = match(column(i, 0.0, 0.5), expected.bev[planner_id], scale)
+        score = match(column(i, 0.0, 0.45), expected.bev[planner_id], scale)
         if score < bev_thresholds[planner_id]:
             problems.append(f"{planner_id} BEV: correlation {score:.2f} with its raster < {bev_thresholds[planner_id]}")
-        score = match(column(i, 1 / 3, 5 / 6), expected.ground_truth[planner_id], scale)
-        if score < 0.7:
-            problems.append(f"{planner_id} ground truth: correlation {score:.2f} with its target heatmap < 0.7")
-    for name, top, bottom in (("world", 0.15, 0.5), ("metrics", 0.68, 0.88)):
+        if planner_id in expected.ground_truth:
+            score = match(column(i, 0.25, 0.75), expected.ground_truth[planner_id], scale)
+            if score < 0.7:
+                problems.append(f"{planner_id} ground truth: correlation {score:.2f} with its target heatmap < 0.7")
+    for name, top, bottom in (("world", 0.05, 0.3), ("metrics", 0.35, 0.8)):
         coloured = saturated_pixels(column(columns - 1, top, bottom))
         if coloured < 200:
             problems.append(f"{name}: {coloured} coloured pixels, an empty panel")
+    red = red_marker_pixels(column(columns - 1, 0.35, 0.8))
+    if red < 10:
+        problems.append(f"metrics: {red} red pixels, no failure marker")
+    plots = plot_panes(column(columns - 1, 0.35, 0.82))
+    if plots < sum(g.main for g in METRIC_GROUPS):
+        problems.append(f"metrics: {plots} plots with data, not one per unit")
     return problems
 
 
-def test_web_viewer_shows_a_compare_recording_in_its_panels_in_headless_chromium(tmp_path, sessions):
-    scene, planner_ids, config = load_scene("nudge-0003"), ["M2d", "expert"], SimConfig(num_steps=15)
+FAILING_SCENE = "slowlead-0001"  # M0 does not get past the slow leader in 40 steps (fails at step 49)
+
+
+def test_web_viewer_shows_a_failing_compare_recording_in_its_panels_in_headless_chromium(tmp_path, sessions):
+    scene, planner_ids, config = load_scene(FAILING_SCENE), ["M2d", "M0"], SimConfig(num_steps=40)
     recording = tmp_path / "compare.rrd"
-    record_to_file(scene, [build_planner(p) for p in planner_ids], recording, config, progress=False,
-                   target_config=target_config("M2d"))
-    expected = expected_panels(scene, planner_ids, config)
+    stats = record_to_file(scene, [build_planner(p) for p in planner_ids], recording, config, progress=False,
+                           target_config=target_config("M2d"))
+    assert not stats.verdicts["M0"].passed, "the scene no longer fails: pick another failing one"
+    last_step = config.start_step + config.num_steps - 1
+    expected = expected_panels(scene, planner_ids, config, last_step)  # the viewer opens at the end
     port = free_port()
     server = sessions.popen([HEATVIZ, "view", str(recording), "--viewer", "web", "--web-port", str(port)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
