@@ -55,6 +55,7 @@ from planner_core.targets import TargetConfig
 from planner_core.threads import inference_threads
 
 PLAYBACK_HZ = 10.0  # the log's rate: 1x plays in real time
+EVENT_DOT_Y = 0.96  # where the plot's event dots sit on its 0-1 axis: along the top
 SETTLE_S = 0.4  # a step unchanged this long is sent once more (see _resend_when_settled)
 _UNIT_SUFFIXES = ("_m", "_s", "_ms", "_mps", "_mps2", "_mps3", "_rps", "_nats")
 
@@ -448,7 +449,7 @@ class ExploreApp:
 
     def _event_position(self, t: int) -> str:
         steps = sorted({m.t for m in self.events})
-        return f"event step {steps.index(t) + 1} of {len(steps)}"
+        return f"{steps.index(t) + 1} of {len(steps)} steps with events"
 
     def _event_summary(self) -> str:
         steps = sorted({m.t for m in self.events})
@@ -477,7 +478,7 @@ class ExploreApp:
                                       initial_value=CameraPreset.TOP.value)
         with gui.add_folder("Over time"):
             plot = gui.add_uplot(self._plot_data(), self._plot_series(),
-                                 title="key scalars, each over its range (line: this step)",
+                                 title="key scalars over their ranges; line: now, dots: events",
                                  scales={"x": {"time": False}, "y": {"auto": False, "range": (0.0, 1.0)}},
                                  aspect=1.6)
         with gui.add_folder("Heatmap"):
@@ -547,7 +548,7 @@ class ExploreApp:
         else:
             lines.append(f"**predicted**: {self.run.name} has no heatmap")
         if view is not None and view.truth is not None:
-            lines.append(f"**ground truth** (layer, hidden at start): {format_number(float(view.truth.min()), 3)} to "
+            lines.append(f"**ground truth** (its layer): {format_number(float(view.truth.min()), 3)} to "
                          f"{format_number(float(view.truth.max()), 3)}")
         lines.append("colour 0 to 1, clear below 0.02, faint up to 0.5; height the value x heat height")
         self.gui.legend.content = "\n\n".join(lines)
@@ -580,18 +581,23 @@ class ExploreApp:
             span = f"{format_number(lo)} to {format_number(hi)}" if np.isfinite(lo) else "none"
             series.append(viser.uplot.Series(label=f"{label} ({span})", stroke=colour, width=1.5, scale="y"))
         series.append(viser.uplot.Series(label="now", stroke="#222222", width=2, scale="y"))
+        series.append(viser.uplot.Series(label="events", stroke="#d62728", width=0, scale="y",
+                                         points={"show": True, "size": 8, "fill": "#d62728"}))
         return tuple(series)
 
     def _plot_data(self) -> tuple[np.ndarray, ...]:
         """The scaled series over time (t x dt, the scene's clock) with the current step's time
         repeated once: the repeated pair carries the `now` series from 0 to 1, a vertical line;
-        NaN elsewhere draws nothing."""
+        the `events` series is a dot at the top at each step with an event; NaN draws nothing."""
         k = self.step_index
-        times = np.array([r.t * self.scene.dt for r in self.run.records])
-        index = np.insert(np.arange(len(times)), k + 1, k)
+        steps = np.array([r.t for r in self.run.records])
+        index = np.insert(np.arange(len(steps)), k + 1, k)
         now = np.full(len(index), np.nan)
         now[k], now[k + 1] = 0.0, 1.0
-        return (times[index], *(values[index] for values, _, _ in self._series[self.run.name]), now)
+        events = np.where(np.isin(steps[index], [m.t for m in self.events]), EVENT_DOT_Y, np.nan)
+        events[k + 1] = np.nan  # the repeated step's dot once
+        return (steps[index] * self.scene.dt, *(values[index] for values, _, _ in self._series[self.run.name]), now,
+                events)
 
     def _show_plot(self, model_changed: bool = False) -> None:
         if model_changed:

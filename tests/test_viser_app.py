@@ -148,7 +148,8 @@ def test_app_builds_the_expected_nodes_and_gui_handles(app, recording):
     # numbers at fixed places (heatviz.formatting): no float noise such as 6.81e-16, no -0.00
     assert not re.search(r"\de[-+]\d|-0\.0+\b", gui.metrics.content), gui.metrics.content
     assert re.search(r"\| route_distance_m \| \d+\.\d\d \|", gui.metrics.content), gui.metrics.content
-    assert len(gui.plot.data) == 2 + 4 and all(len(column) == STEPS + 1 for column in gui.plot.data)
+    assert len(gui.plot.data) == 3 + 4 and all(len(column) == STEPS + 1 for column in gui.plot.data)
+    assert np.isnan(gui.plot.data[-1]).all()  # the event dots: this run has none
 
 
 def test_moving_the_slider_changes_the_shown_step(app, recording):
@@ -164,7 +165,7 @@ def test_moving_the_slider_changes_the_shown_step(app, recording):
     assert app.step == t and app.gui.step.value == t
     assert app.gui.metrics.content.splitlines()[0] == f"**M2d** · step {t} · {t / 10:.1f} s"  # t x dt, dt = 0.1 s
     assert " of 20" not in app.gui.metrics.content and "log step" not in app.gui.metrics.content
-    times, now = app.gui.plot.data[0], app.gui.plot.data[-1]
+    times, now = app.gui.plot.data[0], app.gui.plot.data[-2]
     line = np.flatnonzero(np.isfinite(now))
     np.testing.assert_allclose(times[line], t * 0.1)  # the plot's cursor sits at this step's time
     app.show_step(t + 2)
@@ -315,12 +316,14 @@ def test_next_and_previous_event_move_the_slider_to_the_event_steps(event_app):
     app = event_app
     steps = app.recording.steps
     assert app.gui.event.content == f"M2d: events at step {steps[3]}, {steps[12]}, {steps[15]}"
+    times, dots = app.gui.plot.data[0], app.gui.plot.data[-1]  # the plot marks them with dots
+    np.testing.assert_allclose(times[np.isfinite(dots)], [steps[3] / 10, steps[12] / 10, steps[15] / 10])
     visited = []
     for _ in range(3):
         mark = app.jump_to_event(forward=True)
         visited.append((app.gui.step.value, app.step, mark.t))
     assert visited == [(t, t, t) for t in (steps[3], steps[12], steps[15])]
-    assert app.gui.event.content.startswith(f"**step {steps[15]} · {steps[15] / 10:.1f} s** (event step 3 of 3)")
+    assert app.gui.event.content.startswith(f"**step {steps[15]} · {steps[15] / 10:.1f} s** (3 of 3 steps with events)")
     assert "ran the red light (verdict)" in app.gui.event.content
     assert app.jump_to_event(forward=True) is None and app.step == steps[15]  # none later: it stays
     assert app.gui.event.content == f"no event of M2d after step {steps[15]} · {steps[15] / 10:.1f} s"
@@ -330,7 +333,7 @@ def test_next_and_previous_event_move_the_slider_to_the_event_steps(event_app):
     assert f"[off_road] step {steps[12]}: left the road" in app.gui.event.content  # both events of that step
     slide(app, 8)  # from anywhere: the nearest event that way
     app.jump_to_event(forward=False)
-    assert app.step == steps[3] and "(event step 1 of 3)" in app.gui.event.content
+    assert app.step == steps[3] and "(1 of 3 steps with events)" in app.gui.event.content
     app.gui.model.value = "log"  # the log's run has none
     assert app.gui.event.content == "log has no events in this run"
     assert app.jump_to_event(forward=True) is None and app.step == steps[3]
@@ -612,6 +615,11 @@ def test_headless_chromium_loads_the_page_scrubs_jumps_to_an_event_and_renders(e
         time.sleep(0.5)
         legend_shot = tmp_path / "viser_masked_heatmap_legend.png"
         screenshot(browser, legend_shot)
+        plot_title = browser.find_element(By.XPATH, "//*[contains(text(), 'dots: events')]")
+        browser.execute_script("arguments[0].scrollIntoView({block: 'start'});", plot_title)
+        time.sleep(0.5)
+        plot_shot = tmp_path / "viser_plot_events.png"
+        screenshot(browser, plot_shot)
         label = browser.find_element(By.XPATH, "//label[normalize-space()='full heatmap']")
         browser.execute_script("arguments[0].click();", browser.find_element(By.ID, label.get_attribute("for")))
         assert wait_for(lambda: app.nodes.full_heatmap, 15.0), "ticking 'full heatmap' in the browser did nothing"
@@ -634,6 +642,10 @@ def test_headless_chromium_loads_the_page_scrubs_jumps_to_an_event_and_renders(e
     shutil.copy(shot, ARTIFACTS / shot.name)
     shutil.copy(legend_shot, ARTIFACTS / legend_shot.name)
     shutil.copy(full_shot, ARTIFACTS / full_shot.name)
+    plot = cv2.imread(str(plot_shot))[:, :, ::-1]
+    plot = plot[:, plot.shape[1] * 2 // 3:]
+    assert (np.abs(plot.astype(int) - (214, 39, 40)).sum(-1) <= 30).sum() > 30, "no event dots on the plot"
+    shutil.copy(plot_shot, ARTIFACTS / plot_shot.name)
 
 
 # --- real driving logs ----------------------------------------------------------------------
