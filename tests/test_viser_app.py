@@ -323,7 +323,8 @@ def test_next_and_previous_event_move_the_slider_to_the_event_steps(event_app):
         mark = app.jump_to_event(forward=True)
         visited.append((app.gui.step.value, app.step, mark.t))
     assert visited == [(t, t, t) for t in (steps[3], steps[12], steps[15])]
-    assert app.gui.event.content.startswith(f"**step {steps[15]} · {steps[15] / 10:.1f} s** (3 of 3 steps with events)")
+    last = f"**step {steps[15]} · {steps[15] / 10:.1f} s**"
+    assert app.gui.event.content.startswith(f"{last} (3 of 3 steps with events)")
     assert "ran the red light (verdict)" in app.gui.event.content
     assert app.jump_to_event(forward=True) is None and app.step == steps[15]  # none later: it stays
     assert app.gui.event.content == f"no event of M2d after step {steps[15]} · {steps[15] / 10:.1f} s"
