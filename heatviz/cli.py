@@ -582,12 +582,6 @@ def _port_free(port: int, host: str = "127.0.0.1") -> bool:
     return True
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 def _build_planners(planner_ids: list[str], args: argparse.Namespace):
     from planner_core.checkpoint import CheckpointError
     from planner_core.goal_selection import GoalSelectionError
@@ -726,13 +720,16 @@ def cmd_view(args: argparse.Namespace) -> int:
     check_recording(path)
     at = at_step_blueprint(path, args.at) if args.at is not None else None
     web = _web_serve_config(args) if args.viewer == "web" else None
-    with tempfile.TemporaryDirectory(prefix="heatviz-") as temp_dir:
-        blueprint_file = None
-        if at is not None:
-            blueprint_file = Path(temp_dir) / f"at-step-{args.at}.rbl"
-            at.save("heatviz", blueprint_file)
-        # without --at, the recording's own blueprint holds the cursor at its first failure
+    folder = Path(tempfile.mkdtemp(prefix="heatviz-")) if at is not None else None
+    blueprint_file = folder / f"at-step-{args.at}.rbl" if folder is not None else None
+    if at is not None:  # without --at, the recording's own blueprint selects its first failure
+        at.save("heatviz", blueprint_file)
+    try:
         _open_viewer(args.viewer, path, web, keep_file=True, at_step=args.at, blueprint_file=blueprint_file)
+    finally:
+        detached = args.viewer == "native" or (args.viewer == "auto" and _has_display())
+        if folder is not None and not detached:  # a detached native viewer reads the file after we exit
+            shutil.rmtree(folder, ignore_errors=True)
     return 0
 
 
