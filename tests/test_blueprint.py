@@ -164,3 +164,15 @@ def small_recording(tmp_path_factory):
     record_to_file(load_scene("nudge-0003"), [build_planner("M1"), build_planner("M2d")], path,
                    SimConfig(num_steps=8), progress=False)
     return path
+
+
+def test_a_recording_without_the_layout_property_gets_its_layout_from_its_entities():
+    from heatviz.blueprint import _layout_from_entities
+
+    entities = {"/M2d/pred/heatmap", "/M1/pred/cost_map", "/M0/bev/plan", "/M2d/bev/channels/route",
+                "/M2d/bev/channels/agents_t0", "/M1/bev/channels/route"}
+    layout = _layout_from_entities(["M2d", "M1", "M0"], entities)
+    assert layout.planners == ("M2d", "M1", "M0")
+    assert [layout.kind(p) for p in layout.planners] == [PlannerKind.HEATMAP, PlannerKind.COST_MAP, PlannerKind.PLAN]
+    assert layout.channels == ("agents_t0", "route")
+    assert _layout_from_entities([], entities).planners == ()

@@ -483,3 +483,11 @@ def test_the_tunnel_line_forwards_both_ports():
     line = WebServe(web_port=9090, grpc_port=9876).tunnel_line()
     assert "ssh -L 9090:127.0.0.1:9090 -L 9876:127.0.0.1:9876 " in line
     assert WebServe().grpc_port == 9876  # a fixed default, so the same tunnel keeps working
+
+
+def test_the_recording_keeps_its_failures_in_its_layout(crash_recording):
+    from heatviz.blueprint import PlannerKind, read_layout
+
+    recorded = read_layout(crash_recording)
+    assert recorded.layout.failure_steps == {"log": (46,)} and recorded.layout.first_failure == 46
+    assert recorded.layout.kinds == {"log": PlannerKind.PLAN} and recorded.steps == (10, 54)
