@@ -36,7 +36,7 @@ def _scrub_ms(app: ExploreApp, repeats: int) -> list[float]:
     for _ in range(repeats):
         for index in (*range(1, app.recording.num_steps), 0):
             started = time.perf_counter()
-            app.gui.step.value = index  # what a browser's slider does: the callback redraws the step
+            app.gui.step.value = app.recording.steps[index]  # the slider's value is the log step; its callback redraws it
             times.append(1e3 * (time.perf_counter() - started))
     return times
 
