@@ -98,13 +98,38 @@ def test_the_bev_frame_draws_the_sinks_layers(steps, frames):
     col, row = np.round((layers.goal_uv + 0.5) * s - 0.5).astype(int)
     assert tuple(picture[row, col]) == BEV_GOAL_COLOUR
     bare = ex.bev_picture(dataclasses.replace(layers, heatmap_rgba=None, plan_uv=None, log_future_uv=None,
-                                                  goal_uv=None, modes_uv=np.zeros((0, 2))))
+                                                  goal_uv=None, modes_uv=np.zeros((0, 2)), heatmap_range=None))
     assert np.array_equal(bare, np.kron(layers.composite, np.ones((s, s, 1), np.uint8)))
     hot = layers.heatmap_rgba[..., 3] > 200
     with_heat = ex.bev_picture(dataclasses.replace(layers, plan_uv=None, log_future_uv=None, goal_uv=None,
                                                        modes_uv=np.zeros((0, 2))))
     changed = np.abs(with_heat.astype(int) - bare.astype(int)).sum(-1)[::s, ::s] > 0
     assert changed[hot].mean() > 0.9
+
+
+def test_the_bev_frame_has_the_heatmaps_colour_bar_over_the_range_it_shows(scene, steps, frames):
+    """The bar spans the values of the goal region the overlay shows, in the overlay's viridis:
+    its left end is the colour of the region's minimum, its right end that of its maximum."""
+    from heatviz.export.frames import COLOUR_BAR_ORIGIN, COLOUR_BAR_PX, colour_bar
+    from heatviz.palette import viridis_rgb
+
+    sim_steps = ex.steps_from_scene(scene, [build_planner("M2d")], SimConfig(), FIRST, FIRST, with_world=False)
+    record_layers = next(iter(sim_steps)).bev[0]
+    layers = steps[0].bev[0]
+    low, high = layers.heatmap_range
+    assert (low, high) == pytest.approx(record_layers.heatmap_range)
+    assert 0.0 <= low < high <= 1.0
+    shown = layers.heatmap_rgba[..., 3] > 0  # the overlay is clear outside the region
+    assert shown.any() and not shown.all()
+    bar = colour_bar(low, high)
+    assert bar.shape == (COLOUR_BAR_PX[1], COLOUR_BAR_PX[0], 3)
+    assert tuple(bar[0, 0]) == tuple(viridis_rgb(np.array([[low]]))[0, 0])
+    assert tuple(bar[0, -1]) == tuple(viridis_rgb(np.array([[high]]))[0, 0])
+    x, y = COLOUR_BAR_ORIGIN
+    picture = frames[ex.View.BEV][0][ex.HEADER_PX:]
+    assert np.array_equal(picture[y:y + COLOUR_BAR_PX[1], x:x + COLOUR_BAR_PX[0]], bar)
+    no_bar = ex.bev_picture(dataclasses.replace(layers, heatmap_range=None))
+    assert not np.array_equal(no_bar[y:y + COLOUR_BAR_PX[1], x:x + COLOUR_BAR_PX[0]], bar)
 
 
 def test_mp4_decodes_to_the_frames_asked_for(frames, tmp_path):
@@ -171,6 +196,9 @@ def test_a_recording_exports_the_same_pictures_as_its_closed_loop(scene, steps, 
     info, recorded = ex.read_recording(path)
     assert (info.scene_id, info.planners, info.steps, info.dt) == (SCENE, ("M2d", "log"), tuple(range(10, LAST + 1)),
                                                                    pytest.approx(0.1))
+    for step in steps:  # the colour bar's range travels in the recording (legend/heatmap/range)
+        assert recorded[step.t].bev[0].heatmap_range == pytest.approx(step.bev[0].heatmap_range)
+        assert recorded[step.t].bev[1].heatmap_range is None
     for view in ex.View:
         for step, expected in zip(steps, frames[view]):
             picture = ex.render_frame(view, recorded[step.t], info.scene_id, info.map)

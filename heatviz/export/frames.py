@@ -15,7 +15,14 @@ import cv2
 import numpy as np
 
 from heatviz.export.layers import BevLayers, ExportStep, View, WorldBoxes
-from heatviz.palette import BEV_GOAL_COLOUR, BEV_MODES_COLOUR, LOG_FUTURE_COLOUR, MAP_LAYER_COLOURS, PLAN_COLOUR
+from heatviz.palette import (
+    BEV_GOAL_COLOUR,
+    BEV_MODES_COLOUR,
+    LOG_FUTURE_COLOUR,
+    MAP_LAYER_COLOURS,
+    PLAN_COLOUR,
+    viridis_rgb,
+)
 
 BEV_SCALE = 4  # screen pixels per raster pixel: 128 px rasters become 512 px tiles
 HEADER_PX = 28  # the label strip above each tile
@@ -77,10 +84,36 @@ def _step_text(scene_id: str, step: ExportStep) -> str:
     return f"{scene_id}   step {step.t}   {step.time_s:.1f} s"
 
 
+COLOUR_BAR_PX = (160, 8)  # (width, height) of the heatmap's colour bar in screen pixels
+COLOUR_BAR_ORIGIN = (8, 22)  # its top-left corner, below the labels of its ends
+
+
+def colour_bar(low: float, high: float, width: int = COLOUR_BAR_PX[0], height: int = COLOUR_BAR_PX[1]) -> np.ndarray:
+    """(height, width, 3) uint8: viridis from the colour of `low` to that of `high` (values on
+    the heatmap's 0-1 scale), as the Rerun sink's colour bar shows the range the overlay holds."""
+    values = np.clip(np.linspace(low, high, width), 0.0, 1.0)
+    return np.repeat(viridis_rgb(values[None]), height, axis=0)
+
+
+def _draw_colour_bar(image: np.ndarray, value_range: tuple[float, float]) -> None:
+    """The heatmap's colour bar at COLOUR_BAR_ORIGIN with its ends labelled above it."""
+    low, high = value_range
+    x, y = COLOUR_BAR_ORIGIN
+    width, height = COLOUR_BAR_PX
+    if image.shape[1] < x + width + 8 or image.shape[0] < y + height:
+        return
+    image[y:y + height, x:x + width] = colour_bar(low, high, width, height)
+    cv2.rectangle(image, (x - 1, y - 1), (x + width, y + height), TEXT_COLOUR, 1)
+    _label(image, f"{low:.2f}", (x, y - 4), 0.38)
+    text = f"{high:.2f}"
+    _label(image, text, (x + width - cv2.getTextSize(text, _FONT, 0.38, 1)[0][0], y - 4), 0.38)
+
+
 def bev_picture(layers: BevLayers, scale: int = BEV_SCALE) -> np.ndarray:
     """(H * scale, W * scale, 3) uint8 RGB: the raster composite with the heatmap overlay blended
     in (its alpha times heatmap_opacity, as the viewer draws it), then the log future, the plan,
-    the top-k modes and the goal with its label, at the sink's line widths and colours."""
+    the top-k modes and the goal with its label, at the sink's line widths and colours, and the
+    heatmap's colour bar over the range its overlay shows."""
     h, w = layers.shape
     base = layers.composite.astype(np.float32) if layers.composite is not None else np.full((h, w, 3), BACKGROUND,
                                                                                              np.float32)
@@ -100,6 +133,8 @@ def bev_picture(layers: BevLayers, scale: int = BEV_SCALE) -> np.ndarray:
         _disc(image, goal, 1.5 * scale, BEV_GOAL_COLOUR, (0, 0, 0))
         if layers.goal_text and np.isfinite(goal).all():
             _label(image, layers.goal_text, (int(goal[0] + 2.5 * scale), int(goal[1] - 2.5 * scale)))
+    if layers.heatmap_range is not None:
+        _draw_colour_bar(image, layers.heatmap_range)
     return image
 
 

@@ -1,7 +1,7 @@
 """What one step of a clip shows, as plain arrays: per planner the BEV layers the Rerun sink logs
 under <planner>/bev and the world-frame layers it logs under world/, built from a closed loop's
 StepRecords through rerun_sink's own helpers (so a clip and a recording draw the same things).
-Steps are log steps, as the replay's events and Rerun's `frame` timeline name them."""
+Steps are log steps, as the replay's events and Rerun's `step` timeline name them."""
 
 from __future__ import annotations
 
@@ -46,7 +46,8 @@ class BevLayers:
     <planner>/bev. composite (H, W, 3) uint8 or None (not recorded); heatmap_rgba (H, W, 4) uint8
     overlay on the goal region (rerun_sink.shown_heatmap, the BEV's default) or None, drawn at
     heatmap_opacity; plan_uv and log_future_uv
-    (P, 2) as (col, row) or None; goal_uv (2,) or None with goal_text; modes_uv (K, 2)."""
+    (P, 2) as (col, row) or None; goal_uv (2,) or None with goal_text; modes_uv (K, 2);
+    heatmap_range (low, high) of the values the overlay shows (its colour bar), or None."""
 
     planner: str
     shape: tuple[int, int]
@@ -58,6 +59,7 @@ class BevLayers:
     goal_uv: np.ndarray | None
     goal_text: str
     modes_uv: np.ndarray
+    heatmap_range: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -127,10 +129,15 @@ def bev_layers(scene: Scene, planner: str, record: StepRecord) -> BevLayers:
         goal = chosen_goal_px(record.plan)
         goal_uv = goal[::-1] if goal is not None else None
         modes_uv = top_modes_px(record.plan)[0][:, ::-1]
+    overlay = heatmap_range = None
+    if heatmap is not None:
+        overlay, region = shown_heatmap(record.plan, raster, heatmap)
+        shown = heatmap[region]
+        heatmap_range = (float(shown.min()), float(shown.max())) if shown.size else None
     return BevLayers(planner=planner, shape=shape, composite=raster.composite() if raster is not None else None,
-                     heatmap_rgba=shown_heatmap(record.plan, raster, heatmap)[0] if heatmap is not None else None,
-                     heatmap_opacity=HEATMAP_OPACITY, plan_uv=plan_uv, log_future_uv=future_uv, goal_uv=goal_uv,
-                     goal_text=goal_label(heatmap, goal) if goal_uv is not None else "", modes_uv=modes_uv)
+                     heatmap_rgba=overlay, heatmap_opacity=HEATMAP_OPACITY, plan_uv=plan_uv, log_future_uv=future_uv,
+                     goal_uv=goal_uv, goal_text=goal_label(heatmap, goal) if goal_uv is not None else "",
+                     modes_uv=modes_uv, heatmap_range=heatmap_range)
 
 
 def world_layers(scene: Scene, planners: Sequence[str], records: Sequence[StepRecord]) -> WorldLayers:

@@ -41,6 +41,16 @@ def _rgb(packed: int) -> tuple[int, int, int]:
     return (packed >> 24) & 255, (packed >> 16) & 255, (packed >> 8) & 255
 
 
+RANGE_VALUES = ("low", "high")  # the AnyValues of a colour bar's /range: the values its layer shows
+
+
+def _range(rows: _Rows, entity: str, t: int) -> tuple[float, float] | None:
+    low, high = (rows.get(entity, t, name) for name in RANGE_VALUES)
+    if low is None or high is None or not low.as_py() or not high.as_py():
+        return None
+    return float(low.as_py()[0]), float(high.as_py()[0])
+
+
 class _Rows:
     """Per entity, per log step: the values of the components read, as arrow scalars; the
     seconds of each step on the scene's clock (the `time` timeline)."""
@@ -70,7 +80,7 @@ def _read_rows(path: Path, wanted) -> tuple[_Rows, dict[str, object]]:
         if not wanted(entity):
             continue
         batch = chunk.to_record_batch()
-        names = [n for n in batch.schema.names if ":" in n]
+        names = [n for n in batch.schema.names if ":" in n or n in RANGE_VALUES]
         if chunk.is_static:
             target = rows.static.setdefault(entity, {})
             for name in names:
@@ -243,7 +253,8 @@ def _recorded_bev(rows: _Rows, planner: str, t: int) -> BevLayers:
         log_future_uv=_first_strip(rows.get(f"{base}/log_future", t, "LineStrips2D:strips"), 2),
         goal_uv=goal[0] if len(goal) else None,
         goal_text=(labels.as_py() or [""])[0] if labels is not None else "",
-        modes_uv=_points(rows.get(f"{base}/heatmap/modes", t, "Points2D:positions")))
+        modes_uv=_points(rows.get(f"{base}/heatmap/modes", t, "Points2D:positions")),
+        heatmap_range=_range(rows, f"{base}/legend/heatmap/range", t))
 
 
 def _recorded_world(rows: _Rows, planners: Sequence[str], t: int, reactive: bool,
