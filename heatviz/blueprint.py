@@ -166,7 +166,8 @@ LEGEND_MAX_SERIES = 4  # beyond this a legend covers the lines; hover names each
 
 
 def _legend(series: int) -> rrb.PlotLegend:
-    return rrb.PlotLegend(corner=rrb.components.Corner2D.LeftTop, visible=series <= LEGEND_MAX_SERIES)
+    # bottom left: speeds, distances and heatmap figures mostly sit above their axis's start
+    return rrb.PlotLegend(corner=rrb.components.Corner2D.LeftBottom, visible=series <= LEGEND_MAX_SERIES)
 
 
 def _plotted(group: MetricGroup, layout: Layout) -> list[str]:
@@ -175,11 +176,18 @@ def _plotted(group: MetricGroup, layout: Layout) -> list[str]:
     return [f"{p}/{path}" for p in planners for path in group.paths]
 
 
+def series_name(path: str) -> str:
+    """'M2d speed_mps' for M2d/metrics/speed_mps: legends and hovers name a line by its planner
+    and metric, short enough that a legend stays in its corner."""
+    return f"{path.split('/', 1)[0]} {path.rsplit('/', 1)[-1]}"
+
+
 def _metric_view(group: MetricGroup, layout: Layout) -> rrb.TimeSeriesView:
     """One plot per unit; every plot also shows the failure markers (at 0) of the planners."""
     series = _plotted(group, layout)
     markers = [f"{p}/{FAILURES}" for p in layout.planners]
     return rrb.TimeSeriesView(origin="/", name=group.name, contents=series + markers,
+                              overrides={path: rr.SeriesLines(names=[series_name(path)]) for path in series},
                               plot_legend=_legend(len(series)))
 
 

@@ -94,6 +94,11 @@ def test_metric_plots_by_unit_with_the_failure_markers_and_legends_off_crowded_p
         return bool(view.properties["PlotLegend"].visible.as_arrow_array().to_pylist()[0])
 
     assert legend_visible(speed) and not legend_visible(distances)  # 2 series vs 14
+    # legends and hovers name each line by planner and metric, not by its entity path
+    names = {path: override.as_component_batches() for path, override in speed.visualizer_overrides.items()}
+    assert set(names) == {"M2d/metrics/speed_mps", "M0/metrics/speed_mps"}
+    assert [b.as_arrow_array().to_pylist() for b in names["M0/metrics/speed_mps"] if "name" in str(b.component_descriptor())] \
+        == [["M0 speed_mps"]]
 
 
 def test_no_heatmap_plot_without_a_heatmap_planner():
