@@ -51,3 +51,18 @@ def straight_scene(num_steps: int = 181, ego_speed: float = 10.0, agents=None, w
     route = Route(lane_ids=(1,), polyline=map_data.lanes[0].centreline)
     return Scene(id="handmade-straight", source="test", category=Category.LANE_FOLLOWING, dt=dt, map=map_data,
                  agents=tracks, ego=ego, route=route, light_states=lights)
+
+
+class StopPlanner:
+    """Brakes to a standstill where it is (a planner that will not drive): in closed loop its ego
+    falls behind the log's."""
+
+    name = "stop"
+
+    def reset(self, scene):
+        pass
+
+    def plan(self, obs):
+        from planner_core.models.base import NUM_WAYPOINTS, PlanOutput
+
+        return PlanOutput(waypoints=np.zeros((NUM_WAYPOINTS, 3)), speeds=np.zeros(NUM_WAYPOINTS))

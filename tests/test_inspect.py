@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from matplotlib.patches import Circle, Polygon
 
-from handmade import straight_scene
+from handmade import StopPlanner, straight_scene
 from heatviz.inspect import (INSPECT_SIZE_PX, InspectError, InspectView, LoopMode, draw_inspect, inspect_figure,
                              inspect_size_px, inspect_targets, predict_at)
 from planner_core.targets import TARGET_CONFIGS
@@ -94,9 +94,9 @@ def test_a_bad_step_names_the_valid_steps_and_leaves_nothing_written(tmp_path):
         inspect_figure(SCENE, 170, tmp_path / "frame.png")
     with pytest.raises(InspectError, match=r"valid steps are 10\.\.160 \(the closed loop starts at step 10; "
                                            r"--open-loop takes 0\.\.160\)$"):
-        inspect_figure(SCENE, 5, tmp_path / "frame.png", planners=[Stop()], mode=LoopMode.CLOSED)
+        inspect_figure(SCENE, 5, tmp_path / "frame.png", planners=[StopPlanner()], mode=LoopMode.CLOSED)
     assert list(tmp_path.iterdir()) == []
-    assert inspect_figure(SCENE, 5, tmp_path / "frame.png", planners=[Stop()], mode=LoopMode.OPEN).is_file()
+    assert inspect_figure(SCENE, 5, tmp_path / "frame.png", planners=[StopPlanner()], mode=LoopMode.OPEN).is_file()
 
 
 def test_bad_paths_raise_clear_errors(tmp_path):
@@ -120,20 +120,6 @@ def test_a_failure_while_writing_keeps_the_old_file_and_no_partial_one(tmp_path,
         inspect_figure(SCENE, 40, out)
     assert out.read_bytes() == b"the previous figure"
     assert [p.name for p in tmp_path.iterdir()] == ["frame.png"]
-
-
-class Stop:
-    """Brakes to a standstill where it is: in closed loop its ego falls behind the log's."""
-
-    name = "stop"
-
-    def reset(self, scene):
-        pass
-
-    def plan(self, obs):
-        from planner_core.models.base import NUM_WAYPOINTS, PlanOutput
-
-        return PlanOutput(waypoints=np.zeros((NUM_WAYPOINTS, 3)), speeds=np.zeros(NUM_WAYPOINTS))
 
 
 @pytest.fixture(scope="module")
@@ -173,7 +159,7 @@ def test_every_colour_mapped_panel_is_viridis_with_a_colour_bar_spanning_its_ran
 
 def test_models_add_a_row_each_with_what_the_planner_has(shipped):
     t = 40
-    predictions = predict_at(SCENE, t, [shipped["M2d"], shipped["M1"], shipped["M0"], Stop()], LoopMode.OPEN)
+    predictions = predict_at(SCENE, t, [shipped["M2d"], shipped["M1"], shipped["M0"], StopPlanner()], LoopMode.OPEN)
     assert [(p.planner, p.kind and p.kind.value) for p in predictions] == [
         ("M2d", "heatmap"), ("M1", "cost_map"), ("M0", "regression"), ("stop", None)]
     raster, targets = inspect_targets(SCENE, t)
@@ -199,8 +185,8 @@ def test_models_add_a_row_each_with_what_the_planner_has(shipped):
 
 def test_closed_loop_drives_each_planner_to_the_step_and_open_loop_starts_from_the_log():
     t = 60
-    (closed,) = predict_at(SCENE, t, [Stop()], LoopMode.CLOSED)
-    (opened,) = predict_at(SCENE, t, [Stop()], LoopMode.OPEN)
+    (closed,) = predict_at(SCENE, t, [StopPlanner()], LoopMode.CLOSED)
+    (opened,) = predict_at(SCENE, t, [StopPlanner()], LoopMode.OPEN)
     assert (opened.ego.x, opened.ego.y, opened.ego.speed) == (SCENE.ego.x[t], SCENE.ego.y[t], SCENE.ego.speed[t])
     assert closed.ego.speed == pytest.approx(0.0, abs=1e-6)  # it braked to a stop within 50 steps
     assert SCENE.ego.x[t] - closed.ego.x > 20.0  # the log drove on at 10 m/s

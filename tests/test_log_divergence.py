@@ -8,9 +8,8 @@ import pytest
 
 from planner_core import metrics as M
 from planner_core import sim
-from planner_core.models.base import NUM_WAYPOINTS, PlanOutput
 from planner_core.scene import MapData
-from tests.handmade import straight_scene
+from tests.handmade import StopPlanner, straight_scene
 from tests.rrd_query import rows_of, scalars_of
 
 START, END = 10, 160  # the closed loop's log steps on a 181-step scene; the log ego is at x = t m
@@ -95,21 +94,9 @@ def test_two_seconds_beyond_is_not_diverged_21_steps_are_and_each_stretch_is_one
     assert divergences(scene, exactly) == [] and M.evaluate_rollout(scene, exactly).passed
 
 
-class Stop:
-    """Brakes to a standstill where it is (a planner that will not drive)."""
-
-    name = "stop"
-
-    def reset(self, scene):
-        pass
-
-    def plan(self, obs):
-        return PlanOutput(waypoints=np.zeros((NUM_WAYPOINTS, 3)), speeds=np.zeros(NUM_WAYPOINTS))
-
-
 def test_the_closed_loop_reports_per_step_what_the_verdict_judges_over_the_run():
     scene = mapless(straight_scene())
-    judged = sim.JudgedRun(scene, Stop(), config=sim.SimConfig(num_steps=60))
+    judged = sim.JudgedRun(scene, StopPlanner(), config=sim.SimConfig(num_steps=60))
     records = list(judged)
     r = judged.rollout
     online = np.array([[rec.metrics.log_distance_m, rec.metrics.diverged_s] for rec in records])
@@ -129,7 +116,7 @@ def test_the_recording_holds_the_distance_and_the_event(tmp_path):
 
     scene = mapless(straight_scene())
     path = tmp_path / "stop.rrd"
-    stats = record_to_file(scene, [Stop()], path, sim.SimConfig(num_steps=40), progress=False)
+    stats = record_to_file(scene, [StopPlanner()], path, sim.SimConfig(num_steps=40), progress=False)
     distance = scalars_of(path, "/stop/metrics/log_distance_m")
     assert sorted(distance) == list(range(START, START + 40))
     assert distance[START] == pytest.approx(0.0) and distance[START + 39] > 25.0
