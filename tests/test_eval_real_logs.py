@@ -86,7 +86,8 @@ def test_the_real_logs_table_gives_each_logs_verdict_failures_score_and_missing_
                                    "--no-ood", "--workers", "1", "--no-progress", "--out", str(out)], capsys)
     assert code == 0, err
     report = (out / "report.md").read_text()
-    table = [line for line in report.splitlines() if line.startswith("| lyft:") or line.startswith("| av2:")]
+    section = report.split("## Real logs", 1)[1].split("\n## ", 1)[0]  # not the failed-scenes table below
+    table = [line for line in section.splitlines() if line.startswith("| lyft:") or line.startswith("| av2:")]
     assert "## Real logs" in printed and all(line in printed.splitlines() for line in table)
     assert printed.index("## Table III") < printed.index("## Real logs") < printed.index("results in ")
     with open(out / "results.csv") as f:
