@@ -442,11 +442,11 @@ class ColourBar:
     LEFT_PX = 8.0  # room for half the low end's label
     TOP_PX = 3.0
 
-    def strips(self) -> tuple[list[np.ndarray], np.ndarray]:
-        """The bar's segments [(2, 2) (u, v)] and their RGB colours (SEGMENTS, 3)."""
-        v = self.TOP_PX
+    def strips(self) -> tuple[np.ndarray, np.ndarray]:
+        """The bar's segments (SEGMENTS, 2, 2) as (u, v) ends and their RGB colours (SEGMENTS, 3)."""
         edges = self.LEFT_PX + np.linspace(0.0, self.LENGTH_PX, self.SEGMENTS + 1)
-        segments = [np.array([[a, v], [b, v]]) for a, b in zip(edges[:-1], edges[1:])]
+        ends = np.stack([edges[:-1], edges[1:]], -1)  # (SEGMENTS, 2): each segment's left and right u
+        segments = np.stack([ends, np.full_like(ends, self.TOP_PX)], -1)
         centres = np.linspace(self.low, self.high, self.SEGMENTS)
         span = self.vmax - self.vmin if self.vmax > self.vmin else 1.0
         unit = ((centres - self.vmin) / span)[None]
@@ -585,7 +585,7 @@ def log_cost_map(rec: rr.RecordingStream, planner: str, record: StepRecord) -> N
     uv = reasoning.candidates_px[..., ::-1]
     if start is not None:
         uv = np.concatenate([np.broadcast_to(start, (len(uv), 1, 2)), uv], 1)
-    lines = list(np.round(uv * 32) / 32)
+    lines = np.round(uv * 32) / 32  # one (K, P, 2) array: Rerun converts it at once, not strip by strip
     rec.log(f"{planner}/bev/candidates", rr.LineStrips2D(
         lines, colors=CANDIDATE_COLOUR, radii=0.15, draw_order=18.0,
         labels=[f"cost {c:.2f}" for c in reasoning.costs], show_labels=False))
