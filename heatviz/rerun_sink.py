@@ -70,6 +70,7 @@ from heatviz.palette import (
     heatmap_overlay,
     viridis_rgb,
 )
+from heatviz.rerun_columns import ColumnBuffer, RowLog
 from planner_core.geometry import local_to_world
 from planner_core.metrics import Event, EventLevel
 from planner_core.models.log import log_future_world
@@ -137,7 +138,7 @@ STEP_TIMELINE = "step"  # sequence: the log step index t, the number every messa
 TIME_TIMELINE = "time"  # duration: t x dt on the scene's clock (step 59 = 5.9 s)
 
 
-def time_at(rec: rr.RecordingStream, step: int, dt: float) -> None:
+def time_at(rec: RowLog, step: int, dt: float) -> None:
     """Both timelines at log step `step` of a scene whose steps last `dt` seconds."""
     rec.set_time(STEP_TIMELINE, sequence=step)
     rec.set_time(TIME_TIMELINE, duration=step * dt)
@@ -163,7 +164,7 @@ def map_lines(map_data: MapData, scene: Scene | None = None) -> dict[str, list[n
     return layers
 
 
-def log_map(rec: rr.RecordingStream, map_data: MapData) -> None:
+def log_map(rec: RowLog, map_data: MapData) -> None:
     """The vector map, static, under world/map."""
     layers = map_lines(map_data)
     colours = MAP_LAYER_COLOURS
@@ -185,7 +186,7 @@ def log_map(rec: rr.RecordingStream, map_data: MapData) -> None:
             static=True)
 
 
-def log_route(rec: rr.RecordingStream, scene: Scene) -> None:
+def log_route(rec: RowLog, scene: Scene) -> None:
     if scene.route is not None:
         rec.log("world/map/route", rr.LineStrips3D([_with_z(scene.route.polyline, MAP_Z + 0.01)],
                                                    colors=MAP_LAYER_COLOURS["route"], radii=0.15), static=True)
@@ -199,7 +200,7 @@ def light_lines(scene: Scene, t: int) -> tuple[list[np.ndarray], list[tuple[int,
     return [s.points for s in stops], [LIGHT_COLOURS[LightState(int(states[s.light_id]))] for s in stops]
 
 
-def log_lights(rec: rr.RecordingStream, scene: Scene, t: int) -> None:
+def log_lights(rec: RowLog, scene: Scene, t: int) -> None:
     """Stop lines coloured by the state of their light at step t."""
     lines, colours = light_lines(scene, t)
     if not lines:
@@ -235,7 +236,7 @@ def agent_boxes(scene: Scene, t: int, rows=None) -> AgentBoxes:
                       track_ids=a.track_ids[idx])
 
 
-def log_agents(rec: rr.RecordingStream, entity: str, scene: Scene, t: int, rows=None) -> None:
+def log_agents(rec: RowLog, entity: str, scene: Scene, t: int, rows=None) -> None:
     """The agents valid at step t as 3D boxes, labelled by track id: the log's, or `rows`
     (sim.AgentRows, the simulated agents of a reactive run)."""
     boxes = agent_boxes(scene, t, rows)
@@ -252,7 +253,7 @@ def log_agents(rec: rr.RecordingStream, entity: str, scene: Scene, t: int, rows=
     ))
 
 
-def log_ego(rec: rr.RecordingStream, planner: str, scene: Scene, record: StepRecord, colour) -> None:
+def log_ego(rec: RowLog, planner: str, scene: Scene, record: StepRecord, colour) -> None:
     """The ego as a transform (so a 3D camera can track it) carrying its box."""
     e = record.ego
     height = 1.6
@@ -278,7 +279,7 @@ def log_future_line(scene: Scene, t: int) -> np.ndarray:
     return np.concatenate([[[scene.ego.x[t], scene.ego.y[t]]], future_world[:, :2]])
 
 
-def log_trajectories(rec: rr.RecordingStream, planner: str, scene: Scene, record: StepRecord) -> None:
+def log_trajectories(rec: RowLog, planner: str, scene: Scene, record: StepRecord) -> None:
     """The plan and the log's 2 s future, in the world (3D) and in raster pixels (2D)."""
     plan_world = plan_line(record)
     if plan_world is None:
@@ -295,7 +296,7 @@ def log_trajectories(rec: rr.RecordingStream, planner: str, scene: Scene, record
                                                              colors=LOG_FUTURE_COLOUR, radii=0.4, draw_order=19.0))
 
 
-def log_bev(rec: rr.RecordingStream, planner: str, record: StepRecord, mode: ChannelMode) -> None:
+def log_bev(rec: RowLog, planner: str, record: StepRecord, mode: ChannelMode) -> None:
     raster = record.raster
     if raster is None or mode is ChannelMode.NONE:
         return
@@ -459,7 +460,7 @@ class ColourBar:
         return np.array([[self.LEFT_PX, v], [self.LEFT_PX + self.LENGTH_PX, v]])
 
 
-def log_colour_bar(rec: rr.RecordingStream, entity: str, bar: ColourBar) -> None:
+def log_colour_bar(rec: RowLog, entity: str, bar: ColourBar) -> None:
     """`bar` at `entity` (the segments) and `entity`/range (the labelled ends; its exact range as
     AnyValues low/high)."""
     segments, colours = bar.strips()
@@ -470,7 +471,7 @@ def log_colour_bar(rec: rr.RecordingStream, entity: str, bar: ColourBar) -> None
             rr.AnyValues(low=bar.low, high=bar.high))
 
 
-def log_heatmap(rec: rr.RecordingStream, planner: str, record: StepRecord) -> None:
+def log_heatmap(rec: RowLog, planner: str, record: StepRecord) -> None:
     """The predicted heatmap as an overlay on the raster, on its goal region (bev/heatmap) and
     whole (bev/heatmap_full, hidden by the blueprint; levels coloured by HEATMAP_CLASSES), its
     colour bar over the goal region's values, the values themselves (pred/heatmap), the chosen
@@ -560,7 +561,7 @@ def decode_costs(buffer: np.ndarray, meter: float) -> np.ndarray:
     return np.asarray(buffer, dtype=np.float32) / meter
 
 
-def log_cost_map(rec: rr.RecordingStream, planner: str, record: StepRecord) -> None:
+def log_cost_map(rec: RowLog, planner: str, record: StepRecord) -> None:
     """M1's reasoning: its cost map as a colour overlay (bev/cost_map: levels over the map's range,
     cheap dark, expensive yellow; COST_MAP_CLASSES) with a colour bar and as
     values (pred/cost_map), every candidate trajectory it weighed (bev/candidates; each one's
@@ -600,13 +601,13 @@ def log_cost_map(rec: rr.RecordingStream, planner: str, record: StepRecord) -> N
 COMPARE_DIFFERENCE = "compare/heatmap_difference"
 
 
-def log_heatmap_difference(rec: rr.RecordingStream, first: np.ndarray, second: np.ndarray) -> None:
+def log_heatmap_difference(rec: RowLog, first: np.ndarray, second: np.ndarray) -> None:
     """The first heatmap planner's heatmap minus the second's at one frame (each in its own ego
     frame: the two drive their own closed loops)."""
     rec.log(COMPARE_DIFFERENCE, rr.Image(diverging_rgb(first - second)))
 
 
-def log_target(rec: rr.RecordingStream, planner: str, target) -> None:
+def log_target(rec: RowLog, planner: str, target) -> None:
     """The ground-truth heatmap and its parts (planner_core.targets.Target) in raster pixels."""
     base = f"{planner}/gt"
     rec.log(f"{base}/heatmap", _values_image(target.heatmap))
@@ -628,7 +629,7 @@ TEXT_LOG_LEVELS = {EventLevel.INFO: rr.TextLogLevel.INFO, EventLevel.WARN: rr.Te
                    EventLevel.ERROR: rr.TextLogLevel.ERROR}
 
 
-def log_step_scalars(rec: rr.RecordingStream, planner: str, record: StepRecord) -> None:
+def log_step_scalars(rec: RowLog, planner: str, record: StepRecord) -> None:
     """Every finite per-step metric as a scalar under <planner>/metrics/<name>."""
     if record.metrics is None:
         rec.log(f"{planner}/metrics/speed_mps", rr.Scalars(record.ego.speed))
@@ -638,7 +639,7 @@ def log_step_scalars(rec: rr.RecordingStream, planner: str, record: StepRecord) 
             rec.log(f"{planner}/metrics/{name}", rr.Scalars(float(value)))
 
 
-def log_plan_diagnostics(rec: rr.RecordingStream, planner: str, record: StepRecord) -> None:
+def log_plan_diagnostics(rec: RowLog, planner: str, record: StepRecord) -> None:
     """The plan's diagnostics (heatmap max, entropy, modes, value at the logged goal, goal error,
     loss against the ground truth, mass off road and on agents, ...) where they apply."""
     for name, value in dataclasses.asdict(diagnose(record.plan, record.raster, record.target)).items():
@@ -646,12 +647,12 @@ def log_plan_diagnostics(rec: rr.RecordingStream, planner: str, record: StepReco
             rec.log(f"{planner}/metrics/{name}", rr.Scalars(float(value)))
 
 
-def log_step_events(rec: rr.RecordingStream, planner: str, events: Sequence[Event]) -> None:
+def log_step_events(rec: RowLog, planner: str, events: Sequence[Event]) -> None:
     for event in events:
         log_event(rec, planner, str(event), TEXT_LOG_LEVELS[event.level])
 
 
-def log_event(rec: rr.RecordingStream, planner: str, text: str, level: str = rr.TextLogLevel.INFO) -> None:
+def log_event(rec: RowLog, planner: str, text: str, level: str = rr.TextLogLevel.INFO) -> None:
     rec.log(f"{planner}/events", rr.TextLog(text, level=level))
 
 
@@ -673,7 +674,7 @@ def open_at_commands(result, recording: Path) -> list[str]:
 FAILURE_MARKER = rr.SeriesPoints(colors=[(230, 30, 30)], markers=["cross"], marker_sizes=[8.0], names=["failure"])
 
 
-def log_failures(rec: rr.RecordingStream, planner: str, dt: float, failures) -> None:
+def log_failures(rec: RowLog, planner: str, dt: float, failures) -> None:
     """Each failure (metrics.Failure) at its own step under <planner>/events/failures: an ERROR
     text the events table lists, and a red cross at 0 that every metric plot shows (the time
     panel marks the entity's steps too)."""
@@ -708,13 +709,14 @@ class RerunSink:
         self._logged_frames: set[int] = set()
         self._colour_maps_logged: set[str] = set()
         self._first_step_seen = False  # the first step fixes the BEV size, channels and start pose
+        self.rows = ColumnBuffer(rec, step_timeline=STEP_TIMELINE)  # the per-step rows, sent as columns
         log_map(rec, scene.map)
         log_route(rec, scene)
         for note in scene.notes:
             rec.log("scene/notes", rr.TextLog(note, level=rr.TextLogLevel.WARN), static=True)
 
     def log_step(self, planner: str, record: StepRecord) -> None:
-        rec = self.rec
+        rec = self.rows
         if not self._first_step_seen:
             self.layout = layout_at_first_step(self.layout, record)
             self._first_step_seen = True
@@ -739,6 +741,7 @@ class RerunSink:
         log_step_scalars(rec, planner, record)
         log_plan_diagnostics(rec, planner, record)
         log_step_events(rec, planner, record.events)
+        rec.maybe_flush()
 
     def _log_colour_maps(self, planner: str, record: StepRecord) -> None:
         """The colour maps of the layers logged as levels, static, the first time a planner has them."""
@@ -762,11 +765,12 @@ class RerunSink:
         if planner == first:
             self._first_heatmaps[record.t] = heatmap.astype(np.float32, copy=True)
         elif planner == second and record.t in self._first_heatmaps:
-            log_heatmap_difference(self.rec, self._first_heatmaps.pop(record.t), heatmap)
+            log_heatmap_difference(self.rows, self._first_heatmaps.pop(record.t), heatmap)
 
     def log_verdict(self, planner: str, frame: int, sim_time_s: float, result) -> None:
         """The scene's verdict (metrics.SceneResult) at the last step: a pass, or each failure
         with its reason and step, so a person can jump there; the closed-loop score as a scalar."""
+        self.rows.flush()
         time_at(self.rec, frame, self.scene.dt)
         log_event(self.rec, planner, verdict_line(result),
                   rr.TextLogLevel.INFO if result.passed else rr.TextLogLevel.ERROR)
@@ -778,6 +782,7 @@ class RerunSink:
         """The blueprint, sent once at the end, when the first failure is known (the recording
         opens there), and the layout it was built from as the recording property `layout`, so
         that `heatviz view --at` can rebuild it."""
+        self.rows.flush()
         layout = with_failures(self.layout, self._failure_steps)
         self.rec.send_property(LAYOUT_PROPERTY, layout.as_property())
         self.rec.send_blueprint(blueprint(layout))
