@@ -83,6 +83,10 @@ class AugmentConfig:
 
 
 NO_AUGMENTATION = AugmentConfig()
+# Perturbing half the samples by up to 1.5 m (`heatviz train M2d --perturb 0.5 --perturb-lateral-m
+# 1.5`) was measured and not kept: M2d steered back a little more often (benchmarks/recovery.py:
+# 41% -> 45% of shifted starts) and passed more perturbed starts (74% -> 79%), but drifted out of
+# the overtaking lane in slowlead scenes (paper-50 FLEX 16 -> 14/18, 60 fresh scenes 51 -> 49).
 METHOD_AUGMENTATION = AugmentConfig(turn_balance=True, rotation_max_rad=float(np.pi / 6), perturb_prob=0.1)
 
 

@@ -468,6 +468,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="share of the heatmap models' training goals moved off the log, paths re-timed (0: none)")
     p.add_argument("--goal-jitter-m", type=float, default=jitter.max_offset_m, metavar="METRES",
                    help="how far a jittered goal moves, at most, on each axis")
+    p.add_argument("--perturb", type=float, default=None, metavar="SHARE",
+                   help="share of samples whose ego pose is shifted and turned, the future re-fitted back to the "
+                        "log (default: the model's recipe, 0.1 for M0, M1, M2d and 0 for M2a-M2c)")
+    p.add_argument("--perturb-lateral-m", type=float, default=None, metavar="METRES",
+                   help="largest sideways shift of a perturbed pose")
+    p.add_argument("--perturb-heading", type=float, default=None, metavar="RAD",
+                   help="largest heading change of a perturbed pose")
     p.add_argument("--out", default=None, help="weights path (default planner_core/weights/<MODEL_ID>.safetensors)")
     p.add_argument("--cache-dir", default=defaults.cache_dir, help="sample cache folder")
     p.add_argument("--no-cache", action="store_true", help="render samples into memory, write no cache")
@@ -476,8 +483,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def augmentation_from_args(args: argparse.Namespace) -> AugmentConfig | None:
+    """The model's recipe with the perturbation flags that were given; None when none was."""
+    given = {"perturb_prob": args.perturb, "perturb_lateral_m": args.perturb_lateral_m,
+             "perturb_heading_rad": args.perturb_heading}
+    given = {k: v for k, v in given.items() if v is not None}
+    return dataclasses.replace(DEFAULT_AUGMENTATION[args.model_id], **given) if given else None
+
+
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    return TrainConfig(
+    return TrainConfig(augment=augmentation_from_args(args),
         width=args.width, train_scenes=args.train_scenes, val_scenes=args.val_scenes, first_seed=args.first_seed,
         step_stride=args.step_stride, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
         max_steps=args.max_steps, seed=args.seed, out=args.out,

@@ -374,6 +374,22 @@ def test_cli_red_light_weight_reaches_the_sampling():
     assert sampling == SamplingConfig(red_light_weight=5.0)
 
 
+def test_cli_perturbation_flags_change_only_the_perturbation_of_the_models_recipe(capsys):
+    from planner_core.samples import METHOD_AUGMENTATION, NO_AUGMENTATION, AugmentConfig
+
+    parser = build_parser()
+    assert config_from_args(parser.parse_args(["M2d"])).augmentation("M2d") == METHOD_AUGMENTATION
+    assert METHOD_AUGMENTATION.perturb_prob == 0.1 and METHOD_AUGMENTATION.perturb_lateral_m == 1.0
+    changed = config_from_args(parser.parse_args(["M1", "--perturb", "0.2", "--perturb-lateral-m", "0.5"]))
+    assert changed.augmentation("M1") == AugmentConfig(
+        turn_balance=True, rotation_max_rad=METHOD_AUGMENTATION.rotation_max_rad, perturb_prob=0.2,
+        perturb_lateral_m=0.5, perturb_heading_rad=METHOD_AUGMENTATION.perturb_heading_rad)
+    ablation = config_from_args(parser.parse_args(["M2a", "--perturb-heading", "0.1"])).augmentation("M2a")
+    assert ablation == AugmentConfig(perturb_heading_rad=0.1) and ablation.perturb_prob == NO_AUGMENTATION.perturb_prob
+    assert main(["M2d", "--perturb", "1.5", "--no-progress"]) == 2
+    assert capsys.readouterr().err == "heatviz train: error: perturb_prob must lie in [0, 1], got 1.5\n"
+
+
 def test_sidecar_keeps_the_mix_and_older_sidecars_load_without_it(tmp_path, small_set):
     import dataclasses
 
