@@ -1,15 +1,19 @@
 """Row logging, sent as columns.
 
-A replay logs some seventy entities per planner and step (raster channels, ground-truth parts,
-scalars). Each `RecordingStream.log` call costs about 0.2 ms in Rerun's native layer, whatever
-its size, which made logging slower than the simulation it records. `ColumnBuffer` takes the
-same calls, `set_time(timeline, sequence=... | duration=...)` and `log(entity, *archetypes)`,
-keeps each row's Arrow arrays, and sends all the rows an entity collected with one
-`rr.send_columns` per flush, every `flush_every_steps` steps. The recording holds the same rows
-at the same times, cut into the same chunks on every run (flushing on wall time would not be);
-a live viewer receives them in bursts of that many steps.
+A replay logs some seventy entities per planner and step: thirty raster channels, the ground
+truth's parts, the heatmap layers, forty scalars. Building one Rerun archetype per entity and
+step (about 0.1 ms of Python each) and logging it made the logging slower than the simulation
+it records. `ColumnBuffer` takes the rows the way a RecordingStream does, `set_time(timeline,
+sequence=... | duration=...)` and `log(entity, *archetypes)`, and two cheaper ways for the bulk:
 
-Static data goes straight to the stream: it has no time and shadows every row anyway.
+- `image(entity, rr.Image | rr.DepthImage | rr.SegmentationImage, pixels, **fields)` keeps only
+  the pixels; the archetype is built once per flush and its buffers filled from the stacked rows;
+- `scalar(entity, value)` keeps the number.
+
+Every `flush_every_steps` steps (or on `flush()`) each entity's pending rows go out with one
+`rr.send_columns`. The recording holds the same rows at the same times, cut into the same chunks
+on every run (flushing on wall time would not be); a live viewer receives them in bursts of that
+many steps. Static data goes straight to the stream: it has no time and shadows every row anyway.
 """
 
 from __future__ import annotations
@@ -17,8 +21,11 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
+import numpy as np
 import pyarrow as pa
 import rerun as rr
+
+Timelines = tuple[tuple[str, str], ...]  # (name, "sequence" | "duration") of each timeline set
 
 
 @dataclass(frozen=True)
@@ -33,19 +40,20 @@ class _Arrow:
 
 @dataclass
 class _Rows:
-    """The pending rows of one entity with one set of components and timelines."""
+    """The pending rows of one group (an entity with one set of components and timelines): the
+    times of each row on each timeline, and each row's payload."""
 
-    descriptors: tuple
     times: dict[str, list[float | int]] = field(default_factory=dict)
-    arrays: list[list[pa.Array]] = field(default_factory=list)  # per descriptor, one array per row
+    payloads: list = field(default_factory=list)
 
-    def add(self, now: dict[str, tuple[str, float | int]], arrays: list[pa.Array]) -> None:
+    def add(self, now: dict[str, tuple[str, float | int]], payload) -> None:
         for timeline, (_, value) in now.items():
             self.times.setdefault(timeline, []).append(value)
-        if not self.arrays:
-            self.arrays = [[] for _ in self.descriptors]
-        for column, array in zip(self.arrays, arrays):
-            column.append(array)
+        self.payloads.append(payload)
+
+    def indexes(self, timelines: Timelines) -> list[rr.TimeColumn]:
+        return [rr.TimeColumn(name, sequence=self.times[name]) if kind == "sequence"
+                else rr.TimeColumn(name, duration=self.times[name]) for name, kind in timelines]
 
 
 def _component_batches(archetypes: Iterable) -> list:
@@ -57,10 +65,72 @@ def _component_batches(archetypes: Iterable) -> list:
     return batches
 
 
+@dataclass(frozen=True)
+class _Described:
+    """A component array with its descriptor, as `rr.log` and ColumnBuffer.log take them."""
+
+    descriptor: object  # rr.ComponentDescriptor
+    array: pa.Array
+
+    def component_descriptor(self):
+        return self.descriptor
+
+    def as_arrow_array(self) -> pa.Array:
+        return self.array
+
+
+class RowTemplate:
+    """The components of some archetypes, built once; `row(changed)` is one row of them with the
+    arrays of the components named in `changed` (e.g. "LineStrips2D:colors") swapped in. For rows
+    whose shape stays and whose values change, it skips the archetypes' construction, which
+    costs more than logging them."""
+
+    def __init__(self, *archetypes) -> None:
+        self.components = {b.component_descriptor().component: _Described(b.component_descriptor(),
+                                                                           b.as_arrow_array())
+                           for b in _component_batches(archetypes)}
+
+    def row(self, changed: dict[str, pa.Array]) -> list[_Described]:
+        unknown = set(changed) - set(self.components)
+        if unknown:
+            raise KeyError(f"the template has no component {sorted(unknown)}; it has {sorted(self.components)}")
+        return [_Described(c.descriptor, changed[name]) if name in changed else c
+                for name, c in self.components.items()]
+
+
+def packed_colours(rgb: np.ndarray) -> pa.Array:
+    """(N, 3) uint8 RGB -> Rerun's packed 0xRRGGBBAA colours, opaque."""
+    rgb = np.asarray(rgb, np.uint32)
+    return pa.array((rgb[:, 0] << 24) | (rgb[:, 1] << 16) | (rgb[:, 2] << 8) | 255, pa.uint32())
+
+
+def _repeated(array: pa.Array, n: int) -> pa.Array:
+    """A one-instance component array repeated for n rows."""
+    return array.take(pa.array(np.zeros(n, np.int64)))
+
+
+def image_columns(archetype: type, pixels: list[np.ndarray], fields: dict) -> list[rr.ComponentColumn]:
+    """The columns of len(pixels) rows of `archetype(pixels[k], **fields)`: built once from the first
+    row, its buffer replaced by every row's bytes, its other components repeated."""
+    template = archetype(pixels[0], **fields)
+    n = len(pixels)
+    rows = np.stack(pixels).reshape(n, -1).view(np.uint8)  # each row's raw bytes, as Rerun keeps them
+    columns = []
+    for batch in template.as_component_batches():
+        descriptor, array = batch.component_descriptor(), batch.as_arrow_array()
+        if descriptor.component.endswith(":buffer"):
+            offsets = pa.array(np.arange(n + 1, dtype=np.int32) * rows.shape[1])
+            array = pa.ListArray.from_arrays(offsets, pa.array(rows.ravel()), type=array.type)
+        else:
+            array = _repeated(array, n)
+        columns.append(rr.ComponentColumn(descriptor, _Arrow(array)))
+    return columns
+
+
 class ColumnBuffer:
-    """A RecordingStream's `set_time` and `log`, batched per entity into `send_columns`.
-    `flush()` sends everything pending; `maybe_flush()` does once rows of `flush_every_steps`
-    distinct values of `step_timeline` are pending."""
+    """A RecordingStream's `set_time` and `log`, and `image` and `scalar` rows, batched per entity
+    into `send_columns`. `flush()` sends everything pending; `maybe_flush()` does once rows of
+    `flush_every_steps` distinct values of `step_timeline` are pending."""
 
     def __init__(self, rec: rr.RecordingStream, flush_every_steps: int = 32, step_timeline: str = "step") -> None:
         if flush_every_steps < 1:
@@ -68,6 +138,7 @@ class ColumnBuffer:
         self.rec = rec
         self.flush_every_steps, self.step_timeline = flush_every_steps, step_timeline
         self._now: dict[str, tuple[str, float | int]] = {}
+        self._timelines: Timelines = ()
         self._pending: dict[tuple, _Rows] = {}
         self._steps: set = set()
 
@@ -75,6 +146,15 @@ class ColumnBuffer:
         if (sequence is None) == (duration is None):
             raise ValueError(f"set_time({timeline!r}) needs exactly one of sequence= or duration=")
         self._now[timeline] = ("sequence", int(sequence)) if sequence is not None else ("duration", float(duration))
+        self._now = dict(sorted(self._now.items()))
+        self._timelines: Timelines = tuple((name, kind) for name, (kind, _) in self._now.items())
+
+    def _add(self, key: tuple, payload) -> None:
+        rows = self._pending.get(key + (self._timelines,))
+        if rows is None:
+            rows = self._pending[key + (self._timelines,)] = _Rows()
+        rows.add(self._now, payload)
+        self._steps.add(self._now.get(self.step_timeline))
 
     def log(self, entity: str, *archetypes, static: bool = False) -> None:
         if static:
@@ -86,13 +166,19 @@ class ColumnBuffer:
             if array is not None:
                 descriptors.append(batch.component_descriptor())
                 arrays.append(array)
-        timelines = tuple((name, kind) for name, (kind, _) in sorted(self._now.items()))
-        key = (entity, tuple(descriptors), timelines)
-        rows = self._pending.get(key)
-        if rows is None:
-            rows = self._pending[key] = _Rows(tuple(descriptors))
-        rows.add(dict(sorted(self._now.items())), arrays)
-        self._steps.add(self._now.get(self.step_timeline))
+        if descriptors:
+            self._add(("rows", entity, tuple(descriptors)), arrays)
+
+    def image(self, entity: str, archetype: type, pixels: np.ndarray, **fields) -> None:
+        """One row of `archetype(pixels, **fields)` (rr.Image, rr.DepthImage or
+        rr.SegmentationImage); `fields` (opacity, draw_order, meter, colormap, depth_range) must be
+        hashable, and rows whose shape, dtype or fields differ go out as separate groups."""
+        pixels = np.array(pixels, copy=True, order="C")  # the caller may reuse its array before the flush
+        self._add(("image", entity, archetype, pixels.shape, pixels.dtype.str, tuple(sorted(fields.items()))), pixels)
+
+    def scalar(self, entity: str, value: float) -> None:
+        """One row of rr.Scalars(value)."""
+        self._add(("scalar", entity), float(value))
 
     def maybe_flush(self) -> None:
         if len(self._steps) >= self.flush_every_steps:
@@ -100,15 +186,32 @@ class ColumnBuffer:
 
     def flush(self) -> None:
         pending, self._pending, self._steps = self._pending, {}, set()
-        for (entity, descriptors, timelines), rows in pending.items():
-            if not descriptors:
-                continue
-            indexes = [rr.TimeColumn(name, sequence=rows.times[name]) if kind == "sequence"
-                       else rr.TimeColumn(name, duration=rows.times[name]) for name, kind in timelines]
-            columns = [rr.ComponentColumn(descriptor, _Arrow(pa.concat_arrays(column)),
-                                          lengths=[len(a) for a in column])
-                       for descriptor, column in zip(rows.descriptors, rows.arrays)]
-            rr.send_columns(entity, indexes=indexes, columns=columns, recording=self.rec)
+        for key, rows in pending.items():
+            kind, entity, timelines = key[0], key[1], key[-1]
+            if kind == "scalar":
+                columns = rr.Scalars.columns(scalars=np.array(rows.payloads))
+            elif kind == "image":
+                columns = image_columns(key[2], rows.payloads, dict(key[5]))
+            else:
+                columns = [rr.ComponentColumn(descriptor, _Arrow(pa.concat_arrays(column)),
+                                              lengths=[len(a) for a in column])
+                           for descriptor, column in zip(key[2], zip(*rows.payloads))]
+            rr.send_columns(entity, indexes=rows.indexes(timelines), columns=columns, recording=self.rec)
 
 
 RowLog = rr.RecordingStream | ColumnBuffer  # what the logging functions write to
+
+
+def log_pixels(rec: RowLog, entity: str, archetype: type, pixels: np.ndarray, **fields) -> None:
+    """`archetype(pixels, **fields)` at `entity`: a ColumnBuffer's cheap image row, or a plain log."""
+    if isinstance(rec, ColumnBuffer):
+        rec.image(entity, archetype, pixels, **fields)
+    else:
+        rec.log(entity, archetype(pixels, **fields))
+
+
+def log_scalar(rec: RowLog, entity: str, value: float) -> None:
+    if isinstance(rec, ColumnBuffer):
+        rec.scalar(entity, value)
+    else:
+        rec.log(entity, rr.Scalars(float(value)))

@@ -40,12 +40,14 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 import shlex
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import rerun as rr
 
 from heatviz.blueprint import (
@@ -70,7 +72,7 @@ from heatviz.palette import (
     heatmap_overlay,
     viridis_rgb,
 )
-from heatviz.rerun_columns import ColumnBuffer, RowLog
+from heatviz.rerun_columns import ColumnBuffer, RowLog, RowTemplate, log_pixels, log_scalar, packed_colours
 from planner_core.geometry import local_to_world
 from planner_core.metrics import Event, EventLevel
 from planner_core.models.log import log_future_world
@@ -98,24 +100,25 @@ class SinkConfig:
     channels: ChannelMode = ChannelMode.ALL
 
 
-def _image(image: np.ndarray) -> rr.Image:
+def log_image(rec: RowLog, entity: str, image: np.ndarray) -> None:
     """A raw image: the recording's chunk compression packs these mostly flat rasters as small
     as PNG would, at a fraction of the encoding time."""
-    return rr.Image(image)
+    log_pixels(rec, entity, rr.Image, image)
 
 
 VALUE_SCALE = 65535  # [0, 1] values as uint16: exact to 1 / 131070, half the bytes of float32
 
 
-def _values_image(values: np.ndarray) -> rr.DepthImage:
+def log_values(rec: RowLog, entity: str, values: np.ndarray) -> None:
     """(H, W) values in [0, 1] as a 16-bit image the viewer colour-maps (viridis) and whose hover
     shows the value itself (meter = VALUE_SCALE), so scalars can be recomputed from the recording."""
     quantised = np.round(np.clip(values, 0.0, 1.0) * VALUE_SCALE).astype(np.uint16)
-    return rr.DepthImage(quantised, meter=VALUE_SCALE, colormap="viridis", depth_range=(0.0, VALUE_SCALE))  # raw units
+    log_pixels(rec, entity, rr.DepthImage, quantised, meter=VALUE_SCALE, colormap="viridis",
+               depth_range=(0.0, float(VALUE_SCALE)))  # raw units
 
 
 def decode_values(buffer: np.ndarray) -> np.ndarray:
-    """Inverse of _values_image's quantisation: uint16 -> float32 in [0, 1]."""
+    """Inverse of log_values's quantisation: uint16 -> float32 in [0, 1]."""
     return np.asarray(buffer, dtype=np.float32) / VALUE_SCALE
 
 
@@ -300,10 +303,10 @@ def log_bev(rec: RowLog, planner: str, record: StepRecord, mode: ChannelMode) ->
     raster = record.raster
     if raster is None or mode is ChannelMode.NONE:
         return
-    rec.log(f"{planner}/bev/raster", _image(raster.composite()))
+    log_image(rec, f"{planner}/bev/raster", raster.composite())
     if mode is ChannelMode.ALL:
         for name, channel in zip(raster.channel_names, raster.data):
-            rec.log(f"{planner}/bev/channels/{name}", _image(channel))
+            log_image(rec, f"{planner}/bev/channels/{name}", channel)
 
 
 HEATMAP_OPACITY = 0.8  # on top of the alpha ramp; change it in the viewer's selection panel
@@ -448,11 +451,16 @@ class ColourBar:
         edges = self.LEFT_PX + np.linspace(0.0, self.LENGTH_PX, self.SEGMENTS + 1)
         ends = np.stack([edges[:-1], edges[1:]], -1)  # (SEGMENTS, 2): each segment's left and right u
         segments = np.stack([ends, np.full_like(ends, self.TOP_PX)], -1)
+        return segments, self.colours()
+
+    def colours(self) -> np.ndarray:
+        """(SEGMENTS, 3) uint8 RGB: the colour map from `low` to `high`."""
         centres = np.linspace(self.low, self.high, self.SEGMENTS)
         span = self.vmax - self.vmin if self.vmax > self.vmin else 1.0
-        unit = ((centres - self.vmin) / span)[None]
-        colours = diverging_rgb(unit * 2 - 1)[0] if self.diverging else viridis_rgb(unit)[0]
-        return segments, colours
+        unit = np.clip((centres - self.vmin) / span, 0.0, 1.0)
+        if self.diverging:
+            return diverging_rgb(unit[None] * 2 - 1)[0]
+        return _VIRIDIS_LUT[np.round(unit * 255).astype(np.intp)]  # viridis_rgb's levels, without a cv2 call
 
     def end_points(self) -> np.ndarray:
         """(2, 2) (u, v) of the labels of the low and the high end, just under the bar."""
@@ -460,15 +468,29 @@ class ColourBar:
         return np.array([[self.LEFT_PX, v], [self.LEFT_PX + self.LENGTH_PX, v]])
 
 
+_VIRIDIS_LUT = viridis_rgb(np.linspace(0.0, 1.0, 256)[None])[0]  # (256, 3)
+
+
+@functools.cache
+def _colour_bar_templates() -> tuple[RowTemplate, RowTemplate]:
+    """The colour bar's segments and its labelled ends, built once: only colours, labels and the
+    range change from row to row."""
+    bar = ColourBar(0.0, 1.0)
+    segments, colours = bar.strips()
+    strips = RowTemplate(rr.LineStrips2D(segments, colors=colours, radii=1.2, draw_order=30.0))
+    ends = RowTemplate(rr.Points2D(bar.end_points(), colors=(255, 255, 255), radii=0.3, labels=["0", "1"],
+                                   show_labels=True, draw_order=30.5), rr.AnyValues(low=0.0, high=1.0))
+    return strips, ends
+
+
 def log_colour_bar(rec: RowLog, entity: str, bar: ColourBar) -> None:
     """`bar` at `entity` (the segments) and `entity`/range (the labelled ends; its exact range as
     AnyValues low/high)."""
-    segments, colours = bar.strips()
-    rec.log(entity, rr.LineStrips2D(segments, colors=colours, radii=1.2, draw_order=30.0))
-    rec.log(f"{entity}/range", rr.Points2D(bar.end_points(), colors=(255, 255, 255), radii=0.3,
-                                           labels=[f"{bar.low:.2f}", f"{bar.high:.2f}"],
-                                           show_labels=True, draw_order=30.5),
-            rr.AnyValues(low=bar.low, high=bar.high))
+    strips, ends = _colour_bar_templates()
+    rec.log(entity, strips.row({"LineStrips2D:colors": packed_colours(bar.colours())}))
+    rec.log(f"{entity}/range", ends.row({"Points2D:labels": pa.array([f"{bar.low:.2f}", f"{bar.high:.2f}"]),
+                                         "low": pa.array([bar.low], pa.float64()),
+                                         "high": pa.array([bar.high], pa.float64())}))
 
 
 def log_heatmap(rec: RowLog, planner: str, record: StepRecord) -> None:
@@ -484,12 +506,12 @@ def log_heatmap(rec: RowLog, planner: str, record: StepRecord) -> None:
         return
     base = f"{planner}/bev/heatmap"
     overlay, region = shown_heatmap(plan, record.raster, heatmap)
-    rec.log(base, rr.Image(overlay, opacity=HEATMAP_OPACITY, draw_order=5.0))
-    rec.log(f"{planner}/bev/heatmap_full", rr.SegmentationImage(levels_image(heatmap, 0.0, 1.0, FULL_HEATMAP_LEVELS),
-                                                                opacity=HEATMAP_OPACITY, draw_order=4.9))
+    log_pixels(rec, base, rr.Image, overlay, opacity=HEATMAP_OPACITY, draw_order=5.0)
+    log_pixels(rec, f"{planner}/bev/heatmap_full", rr.SegmentationImage,
+               levels_image(heatmap, 0.0, 1.0, FULL_HEATMAP_LEVELS), opacity=HEATMAP_OPACITY, draw_order=4.9)
     shown = heatmap[region]
     log_colour_bar(rec, f"{planner}/bev/legend/heatmap", ColourBar(float(shown.min()), float(shown.max())))
-    rec.log(f"{planner}/pred/heatmap", _values_image(heatmap))
+    log_values(rec, f"{planner}/pred/heatmap", heatmap)
     log_colour_bar(rec, f"{planner}/pred/legend/heatmap", ColourBar(float(heatmap.min()), float(heatmap.max())))
     modes, scores = top_modes_px(plan)
     goal = chosen_goal_px(plan)
@@ -507,7 +529,7 @@ def log_heatmap(rec: RowLog, planner: str, record: StepRecord) -> None:
                                              labels=[f"{s:.2f}" for s in scores], show_labels=False))
     if record.target is not None and record.target.heatmap.shape == heatmap.shape:  # DIFFERENCE_CLASSES colours it
         difference = heatmap - record.target.heatmap
-        rec.log(f"{planner}/gt/difference", rr.SegmentationImage(levels_image(difference, -1.0, 1.0)))
+        log_pixels(rec, f"{planner}/gt/difference", rr.SegmentationImage, levels_image(difference, -1.0, 1.0))
         log_colour_bar(rec, f"{planner}/gt/legend/difference",
                        ColourBar(float(difference.min()), float(difference.max()), -1.0, 1.0, diverging=True))
 
@@ -573,8 +595,8 @@ def log_cost_map(rec: RowLog, planner: str, record: StepRecord) -> None:
         return
     cost_map = reasoning.cost_map
     low, high = float(cost_map.min()), float(cost_map.max())
-    rec.log(f"{planner}/bev/cost_map", rr.SegmentationImage(levels_image(cost_map, low, high),
-                                                            opacity=COST_MAP_OPACITY, draw_order=5.0))
+    log_pixels(rec, f"{planner}/bev/cost_map", rr.SegmentationImage, levels_image(cost_map, low, high),
+               opacity=COST_MAP_OPACITY, draw_order=5.0)
     rec.log(f"{planner}/pred/cost_map", _cost_values_image(cost_map))
     bar = ColourBar(low, high, low, high)
     log_colour_bar(rec, f"{planner}/bev/legend/cost_map", bar)
@@ -610,19 +632,19 @@ def log_heatmap_difference(rec: RowLog, first: np.ndarray, second: np.ndarray) -
 def log_target(rec: RowLog, planner: str, target) -> None:
     """The ground-truth heatmap and its parts (planner_core.targets.Target) in raster pixels."""
     base = f"{planner}/gt"
-    rec.log(f"{base}/heatmap", _values_image(target.heatmap))
+    log_values(rec, f"{base}/heatmap", target.heatmap)
     log_colour_bar(rec, f"{base}/legend/heatmap", ColourBar(float(target.heatmap.min()), float(target.heatmap.max())))
-    rec.log(f"{base}/positive", _values_image(target.positive))
-    rec.log(f"{base}/negative", _values_image(target.negative))
-    rec.log(f"{base}/road_mask", _image(target.road_mask.astype(np.uint8) * 255))
-    rec.log(f"{base}/loss_weight", _values_image(target.loss_weight))
+    log_values(rec, f"{base}/positive", target.positive)
+    log_values(rec, f"{base}/negative", target.negative)
+    log_image(rec, f"{base}/road_mask", target.road_mask.astype(np.uint8) * 255)
+    log_values(rec, f"{base}/loss_weight", target.loss_weight)
     row0, col0, row1, col1 = target.patch
     rec.log(f"{base}/patch", rr.Boxes2D(mins=[[col0 - 0.5, row0 - 0.5]], sizes=[[col1 - col0, row1 - row0]],
                                         colors=(255, 255, 255), radii=0.3, draw_order=15.0))
     row, col = target.goal_px
     rec.log(f"{base}/goal", rr.Points2D([[col, row]], colors=(255, 60, 60), radii=1.2, draw_order=21.0,
                                         labels=[f"goal, sigma {target.sigma_px:g} px"], show_labels=False))
-    rec.log(f"{base}/sigma_px", rr.Scalars(target.sigma_px))
+    log_scalar(rec, f"{base}/sigma_px", target.sigma_px)
 
 
 TEXT_LOG_LEVELS = {EventLevel.INFO: rr.TextLogLevel.INFO, EventLevel.WARN: rr.TextLogLevel.WARN,
@@ -632,11 +654,11 @@ TEXT_LOG_LEVELS = {EventLevel.INFO: rr.TextLogLevel.INFO, EventLevel.WARN: rr.Te
 def log_step_scalars(rec: RowLog, planner: str, record: StepRecord) -> None:
     """Every finite per-step metric as a scalar under <planner>/metrics/<name>."""
     if record.metrics is None:
-        rec.log(f"{planner}/metrics/speed_mps", rr.Scalars(record.ego.speed))
+        log_scalar(rec, f"{planner}/metrics/speed_mps", record.ego.speed)
         return
     for name, value in dataclasses.asdict(record.metrics).items():
         if value is not None and np.isfinite(value):
-            rec.log(f"{planner}/metrics/{name}", rr.Scalars(float(value)))
+            log_scalar(rec, f"{planner}/metrics/{name}", value)
 
 
 def log_plan_diagnostics(rec: RowLog, planner: str, record: StepRecord) -> None:
@@ -644,7 +666,7 @@ def log_plan_diagnostics(rec: RowLog, planner: str, record: StepRecord) -> None:
     loss against the ground truth, mass off road and on agents, ...) where they apply."""
     for name, value in dataclasses.asdict(diagnose(record.plan, record.raster, record.target)).items():
         if value is not None and np.isfinite(value):
-            rec.log(f"{planner}/metrics/{name}", rr.Scalars(float(value)))
+            log_scalar(rec, f"{planner}/metrics/{name}", value)
 
 
 def log_step_events(rec: RowLog, planner: str, events: Sequence[Event]) -> None:

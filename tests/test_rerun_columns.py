@@ -3,22 +3,34 @@
 from __future__ import annotations
 
 import numpy as np
+import pyarrow as pa
 import pytest
 import rerun as rr
 
-from heatviz.rerun_columns import ColumnBuffer
+from heatviz.rerun_columns import ColumnBuffer, RowTemplate, log_pixels, log_scalar, packed_colours
 from heatviz.rerun_sink import time_at
 from tests.rrd_query import images_of, read_contents, rows_of
 
 
+BAR = RowTemplate(rr.LineStrips2D([[[0, 0], [1, 0]], [[1, 0], [2, 0]]], colors=[(0, 0, 0)] * 2, radii=1.0),
+                  rr.AnyValues(low=0.0))
+
+
 def _log_steps(target, steps: range) -> None:
-    """Images, scalars, points with and without labels, and a text row per step."""
+    """Images of three archetypes, scalars, points with and without labels, template rows and a
+    text row per step, through the plain calls and the ColumnBuffer's cheap ones alike."""
     for step in steps:
         time_at(target, step, 0.1)
         target.log("a/image", rr.Image(np.full((4, 5), step, np.uint8)))
-        target.log("a/speed", rr.Scalars(float(step) / 2))
+        log_pixels(target, "a/rgba", rr.Image, np.full((4, 5, 4), step, np.uint8), opacity=0.5, draw_order=3.0)
+        log_pixels(target, "a/values", rr.DepthImage, np.full((3, 2), 1000 * step, np.uint16), meter=100.0,
+                   colormap="viridis", depth_range=(0.0, 65535.0))
+        log_pixels(target, "a/levels", rr.SegmentationImage, np.arange(6, dtype=np.uint8).reshape(2, 3) + step)
+        log_scalar(target, "a/speed", step / 2)
         labels = [f"p{step}"] if step % 2 else None  # two component sets on one entity
         target.log("a/points", rr.Points2D([[step, 1.0]], labels=labels), rr.AnyValues(k=step))
+        target.log("a/bar", BAR.row({"LineStrips2D:colors": packed_colours(np.full((2, 3), step)),
+                                     "low": pa.array([step / 10], pa.float64())}))
         target.log("a/events", rr.TextLog(f"step {step}"))
 
 
@@ -45,8 +57,18 @@ def test_buffered_rows_read_back_like_rows_logged_one_by_one(tmp_path):
         assert rows_of(buffered, entity, component) == rows_of(direct, entity, component), (entity, component)
     assert [s for s, _ in rows_of(buffered, "/a/speed", "Scalars:scalars")] == list(range(10, 20))
     assert rows_of(buffered, "/a/points", "Points2D:labels") == [(s, [f"p{s}"]) for s in range(11, 20, 2)]
-    images = images_of(buffered, "/a/image")
-    assert sorted(images) == list(range(10, 20)) and all((images[s] == s).all() for s in images)
+    for entity, component in [("/a/bar", "LineStrips2D:colors"), ("/a/bar", "LineStrips2D:strips"), ("/a/bar", "low"),
+                              ("/a/rgba", "Image:opacity"), ("/a/rgba", "Image:draw_order"),
+                              ("/a/values", "DepthImage:meter"), ("/a/values", "DepthImage:depth_range")]:
+        assert rows_of(buffered, entity, component) == rows_of(direct, entity, component), (entity, component)
+    for entity, archetype in [("/a/image", "Image"), ("/a/rgba", "Image"), ("/a/values", "DepthImage"),
+                              ("/a/levels", "SegmentationImage")]:
+        images, expected = images_of(buffered, entity, archetype), images_of(direct, entity, archetype)
+        assert sorted(images) == list(range(10, 20)) == sorted(expected), entity
+        assert all(images[s].shape == expected[s].shape and (images[s] == expected[s]).all() for s in images), entity
+    assert (images_of(buffered, "/a/values", "DepthImage")[12] == 12000).all()
+    assert images_of(buffered, "/a/rgba")[13].shape == (4, 5, 4)
+    assert rows_of(buffered, "/a/bar", "low") == [(s, [pytest.approx(s / 10)]) for s in range(10, 20)]
     assert read_contents(buffered).timelines >= {"step", "time"}
 
 
@@ -66,6 +88,11 @@ def test_rows_wait_for_a_flush_every_n_steps_and_static_data_goes_straight_throu
     assert [s for s, _ in rows_of(path, "/a/speed", "Scalars:scalars")] == list(range(6))
     assert read_contents(path).rows_per_entity["/a/speed"] == 6
     assert "/a/colours" in read_contents(path).static_entities
+
+
+def test_a_template_row_names_only_components_it_has():
+    with pytest.raises(KeyError, match="no component \\['Points2D:labels'\\]"):
+        BAR.row({"Points2D:labels": pa.array(["x"])})
 
 
 def test_set_time_needs_exactly_one_kind_of_value():
