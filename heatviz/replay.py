@@ -140,6 +140,10 @@ def run_replay(
                 if sink is not None:
                     sink.finish()
                 raise ReplayInterrupted(done) from None
+            except BaseException:
+                if sink is not None:
+                    sink.discard()
+                raise
             verdicts[planner.name] = judged.result
             if sink is not None and last is not None:
                 sink.log_verdict(planner.name, last.t, last.sim_time_s, judged.result)

@@ -132,7 +132,9 @@ class ColumnBuffer:
     into `send_columns`. `flush()` sends everything pending; `maybe_flush()` does once rows of
     `flush_every_steps` distinct values of `step_timeline` are pending."""
 
-    def __init__(self, rec: rr.RecordingStream, flush_every_steps: int = 32, step_timeline: str = "step") -> None:
+    def __init__(self, rec, flush_every_steps: int = 32, step_timeline: str = "step") -> None:
+        """`rec`: a RecordingStream, or anything with its `log(entity, *archetypes, static=True)`
+        and a `send_columns(entity, indexes, columns)` (heatviz.log_worker's pipe)."""
         if flush_every_steps < 1:
             raise ValueError(f"flush_every_steps must be a positive integer, got {flush_every_steps!r}")
         self.rec = rec
@@ -196,7 +198,10 @@ class ColumnBuffer:
                 columns = [rr.ComponentColumn(descriptor, _Arrow(pa.concat_arrays(column)),
                                               lengths=[len(a) for a in column])
                            for descriptor, column in zip(key[2], zip(*rows.payloads))]
-            rr.send_columns(entity, indexes=rows.indexes(timelines), columns=columns, recording=self.rec)
+            if isinstance(self.rec, rr.RecordingStream):
+                rr.send_columns(entity, indexes=rows.indexes(timelines), columns=columns, recording=self.rec)
+            else:
+                self.rec.send_columns(entity, rows.indexes(timelines), columns)
 
 
 RowLog = rr.RecordingStream | ColumnBuffer  # what the logging functions write to

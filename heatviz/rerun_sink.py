@@ -41,6 +41,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import functools
+import multiprocessing
 import shlex
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -97,7 +98,11 @@ class ChannelMode(enum.Enum):
 
 @dataclass(frozen=True)
 class SinkConfig:
+    """channels: which raster images each step logs; process: build the steps' rows in a logging
+    process of its own (heatviz.log_worker; where the system can fork), off the replay's core."""
+
     channels: ChannelMode = ChannelMode.ALL
+    process: bool = True
 
 
 def log_image(rec: RowLog, entity: str, image: np.ndarray) -> None:
@@ -710,38 +715,21 @@ def log_failures(rec: RowLog, planner: str, dt: float, failures) -> None:
                                    f"{failure.message}", level=rr.TextLogLevel.ERROR), rr.Scalars(0.0))
 
 
-class RerunSink:
-    """Feeds StepRecords of one or more planners on one scene into a Rerun recording stream."""
+class StepLogger:
+    """Every step's rows of one or more planners on one scene, into a ColumnBuffer: the world, the
+    egos, the BEV and its layers, the ground truth, the scalars and events. It runs in the
+    replay's process or in a logging process of its own (heatviz.log_worker)."""
 
-    def __init__(self, rec: rr.RecordingStream, scene: Scene, planners: Sequence[str],
-                 config: SinkConfig = SinkConfig(), heatmap_planners: Sequence[str] = (),
-                 cost_map_planners: Sequence[str] = ()) -> None:
-        """`heatmap_planners`: those of `planners` that predict heatmaps; with two or more, the
-        first two are compared (compare/heatmap_difference). `cost_map_planners`: those that
-        predict a cost map (M1). Their kinds choose the tabs of their columns in the blueprint."""
-        self.rec, self.scene, self.planners, self.config = rec, scene, tuple(planners), config
-        pair = [p for p in self.planners if p in set(heatmap_planners)][:2]
-        self.heatmap_pair: tuple[str, str] | None = (pair[0], pair[1]) if len(pair) == 2 else None
-        kinds = {p: PlannerKind.COST_MAP for p in cost_map_planners}
-        kinds |= {p: PlannerKind.HEATMAP for p in heatmap_planners}
-        self.layout = Layout(self.planners, {p: kinds.get(p, PlannerKind.PLAN) for p in self.planners},
-                             heatmap_pair=self.heatmap_pair)
-        self._failure_steps: dict[str, tuple[int, ...]] = {}
+    def __init__(self, rows: ColumnBuffer, scene: Scene, planners: Sequence[str], config: SinkConfig,
+                 heatmap_pair: tuple[str, str] | None) -> None:
+        self.rows, self.scene, self.planners, self.config, self.heatmap_pair = \
+            rows, scene, tuple(planners), config, heatmap_pair
         self._first_heatmaps: dict[int, np.ndarray] = {}  # frame -> heatmap of heatmap_pair[0]
         self._logged_frames: set[int] = set()
         self._colour_maps_logged: set[str] = set()
-        self._first_step_seen = False  # the first step fixes the BEV size, channels and start pose
-        self.rows = ColumnBuffer(rec, step_timeline=STEP_TIMELINE)  # the per-step rows, sent as columns
-        log_map(rec, scene.map)
-        log_route(rec, scene)
-        for note in scene.notes:
-            rec.log("scene/notes", rr.TextLog(note, level=rr.TextLogLevel.WARN), static=True)
 
     def log_step(self, planner: str, record: StepRecord) -> None:
         rec = self.rows
-        if not self._first_step_seen:
-            self.layout = layout_at_first_step(self.layout, record)
-            self._first_step_seen = True
         time_at(rec, record.t, self.scene.dt)
         if record.agents is not None:  # reactive agents: each planner has its own
             log_agents(rec, f"world/{planner}/agents", self.scene, record.t, record.agents)
@@ -774,7 +762,7 @@ class RerunSink:
                   f"{planner}/bev/cost_map": (COST_MAP_CLASSES, cost_map_reasoning(record.plan, shape) is not None)}
         for entity, (classes, present) in layers.items():
             if present and entity not in self._colour_maps_logged:
-                self.rec.log(entity, classes, static=True)
+                self.rows.log(entity, classes, static=True)
                 self._colour_maps_logged.add(entity)
 
     def _compare_heatmaps(self, planner: str, record: StepRecord) -> None:
@@ -789,10 +777,67 @@ class RerunSink:
         elif planner == second and record.t in self._first_heatmaps:
             log_heatmap_difference(self.rows, self._first_heatmaps.pop(record.t), heatmap)
 
+
+class _InProcess:
+    """A StepLogger in this process, with the LoggingProcess's `log_step` and `close`."""
+
+    def __init__(self, rec: rr.RecordingStream, make_logger) -> None:
+        self.rows = ColumnBuffer(rec, step_timeline=STEP_TIMELINE)
+        self.logger = make_logger(self.rows)
+
+    def log_step(self, planner: str, record: StepRecord) -> None:
+        self.logger.log_step(planner, record)
+
+    def close(self) -> None:
+        self.rows.flush()
+
+    def discard(self) -> None:
+        pass
+
+
+class RerunSink:
+    """Feeds StepRecords of one or more planners on one scene into a Rerun recording stream. The
+    steps' rows are built by a StepLogger in a logging process of its own where the system can
+    fork (SinkConfig.process), else in this one; the map, events, verdicts and the blueprint are
+    logged here."""
+
+    def __init__(self, rec: rr.RecordingStream, scene: Scene, planners: Sequence[str],
+                 config: SinkConfig = SinkConfig(), heatmap_planners: Sequence[str] = (),
+                 cost_map_planners: Sequence[str] = ()) -> None:
+        """`heatmap_planners`: those of `planners` that predict heatmaps; with two or more, the
+        first two are compared (compare/heatmap_difference). `cost_map_planners`: those that
+        predict a cost map (M1). Their kinds choose the tabs of their columns in the blueprint."""
+        self.rec, self.scene, self.planners, self.config = rec, scene, tuple(planners), config
+        pair = [p for p in self.planners if p in set(heatmap_planners)][:2]
+        self.heatmap_pair: tuple[str, str] | None = (pair[0], pair[1]) if len(pair) == 2 else None
+        kinds = {p: PlannerKind.COST_MAP for p in cost_map_planners}
+        kinds |= {p: PlannerKind.HEATMAP for p in heatmap_planners}
+        self.layout = Layout(self.planners, {p: kinds.get(p, PlannerKind.PLAN) for p in self.planners},
+                             heatmap_pair=self.heatmap_pair)
+        self._failure_steps: dict[str, tuple[int, ...]] = {}
+        self._first_step_seen = False  # the first step fixes the BEV size, channels and start pose
+        log_map(rec, scene.map)
+        log_route(rec, scene)
+        for note in scene.notes:
+            rec.log("scene/notes", rr.TextLog(note, level=rr.TextLogLevel.WARN), static=True)
+        make_logger = functools.partial(StepLogger, scene=scene, planners=self.planners, config=config,
+                                        heatmap_pair=self.heatmap_pair)
+        if config.process and "fork" in multiprocessing.get_all_start_methods():
+            from heatviz.log_worker import LoggingProcess
+
+            self.steps = LoggingProcess(rec, make_logger)
+        else:
+            self.steps = _InProcess(rec, make_logger)
+
+    def log_step(self, planner: str, record: StepRecord) -> None:
+        if not self._first_step_seen:
+            self.layout = layout_at_first_step(self.layout, record)
+            self._first_step_seen = True
+        self.steps.log_step(planner, record)
+
     def log_verdict(self, planner: str, frame: int, sim_time_s: float, result) -> None:
         """The scene's verdict (metrics.SceneResult) at the last step: a pass, or each failure
         with its reason and step, so a person can jump there; the closed-loop score as a scalar."""
-        self.rows.flush()
         time_at(self.rec, frame, self.scene.dt)
         log_event(self.rec, planner, verdict_line(result),
                   rr.TextLogLevel.INFO if result.passed else rr.TextLogLevel.ERROR)
@@ -800,11 +845,15 @@ class RerunSink:
         log_failures(self.rec, planner, self.scene.dt, result.failures)
         self._failure_steps[planner] = tuple(f.t for f in result.failures)
 
+    def discard(self) -> None:
+        """Drop the steps' rows not yet logged and stop the logging process (the replay failed)."""
+        self.steps.discard()
+
     def finish(self) -> None:
         """The blueprint, sent once at the end, when the first failure is known (the recording
         opens there), and the layout it was built from as the recording property `layout`, so
-        that `heatviz view --at` can rebuild it."""
-        self.rows.flush()
+        that `heatviz view --at` can rebuild it. Waits for every step's rows to be logged."""
+        self.steps.close()
         layout = with_failures(self.layout, self._failure_steps)
         self.rec.send_property(LAYOUT_PROPERTY, layout.as_property())
         self.rec.send_blueprint(blueprint(layout))

@@ -67,7 +67,7 @@ AGENT_THRESHOLD_HELP = ("Lyft logs: keep an agent where its label probabilities 
 
 def add_driving_flags(parser: argparse.ArgumentParser) -> None:
     """--ego-model and the heatmap models' goal selection (--goal-blur, --goal-reachable,
-    --goal-hysteresis), shared by the commands that drive planners in closed loop."""
+    --goal-hysteresis, --goal-subpixel), shared by the commands that drive planners in closed loop."""
     parser.add_argument("--ego-model", choices=["tracker", "waypoint", "ideal"], default="tracker",
                         help="how a learned planner's plan moves the ego: the shared tracker (default; pure pursuit "
                              "and a speed profile within limits), landing on the first waypoint where a kinematic "
@@ -79,10 +79,13 @@ def add_driving_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--goal-hysteresis", type=float, default=0.0, metavar="F",
                         help="heatmap models: keep last step's goal while its score is within this fraction of the "
                              "best (default 0)")
+    parser.add_argument("--goal-subpixel", action="store_true",
+                        help="heatmap models: refine the chosen pixel to the heatmap's sub-pixel peak")
 
 
 def goal_selection_of(args: argparse.Namespace):
     """The GoalSelection of the parsed --goal-* flags; raises GoalSelectionError (a ValueError)."""
     from planner_core.goal_selection import GoalSelection
 
-    return GoalSelection(blur_sigma_px=args.goal_blur, reachable=args.goal_reachable, hysteresis=args.goal_hysteresis)
+    return GoalSelection(blur_sigma_px=args.goal_blur, reachable=args.goal_reachable, hysteresis=args.goal_hysteresis,
+                         subpixel=args.goal_subpixel)

@@ -545,6 +545,7 @@ def replay_flags(config: EvalConfig, model: str) -> list[str]:
         flags += ["--goal-blur", f"{selection.blur_sigma_px:g}"] if selection.blur_sigma_px else []
         flags += ["--goal-reachable"] if selection.reachable else []
         flags += ["--goal-hysteresis", f"{selection.hysteresis:g}"] if selection.hysteresis else []
+        flags += ["--goal-subpixel"] if selection.subpixel else []
     if config.agent_threshold != LYFT_AGENT_THRESHOLD:
         flags += ["--agent-threshold", f"{config.agent_threshold:g}"]
     return flags

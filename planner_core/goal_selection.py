@@ -9,7 +9,10 @@ options change it, each from the heatmap and the ego's own state only (no agents
   acceleration and braking limits (planner_core.tracker), give or take `reach_margin_m`;
 - hysteresis: last step's goal (carried in the world frame by the planner) is kept while its
   score stays within `hysteresis` (a fraction) of the best one, so that two near-equal peaks do
-  not make the goal jump back and forth between steps.
+  not make the goal jump back and forth between steps;
+- subpixel: the chosen pixel is refined to the peak of a parabola through it and its neighbours
+  along each axis (at most half a pixel off), so that the goal is not snapped to the 0.5 m grid:
+  at walking pace a goal one pixel to the side of the log's is a heading 45 degrees off it.
 """
 
 from __future__ import annotations
@@ -38,12 +41,14 @@ class GoalSelection:
     reachable: bool = False
     hysteresis: float = 0.0
     reach_margin_m: float = 3.0
+    subpixel: bool = False
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.blur_sigma_px) and 0.0 <= self.blur_sigma_px <= 10.0):
             raise GoalSelectionError(f"goal blur must be between 0 and 10 pixels, got {self.blur_sigma_px!r}")
-        if not isinstance(self.reachable, bool):
-            raise GoalSelectionError(f"reachable must be true or false, got {self.reachable!r}")
+        for name in ("reachable", "subpixel"):
+            if not isinstance(getattr(self, name), bool):
+                raise GoalSelectionError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if not (math.isfinite(self.hysteresis) and 0.0 <= self.hysteresis < 1.0):
             raise GoalSelectionError(f"goal hysteresis must be in [0, 1), got {self.hysteresis!r}")
         if not (math.isfinite(self.reach_margin_m) and self.reach_margin_m >= 0.0):
@@ -51,7 +56,7 @@ class GoalSelection:
 
     @property
     def is_argmax(self) -> bool:
-        return self.blur_sigma_px == 0.0 and not self.reachable and self.hysteresis == 0.0
+        return self.blur_sigma_px == 0.0 and not self.reachable and self.hysteresis == 0.0 and not self.subpixel
 
     def describe(self) -> str:
         if self.is_argmax:
@@ -59,7 +64,8 @@ class GoalSelection:
         parts = ([f"blur {self.blur_sigma_px:g} px"] if self.blur_sigma_px else []) \
             + (["reachable"] if self.reachable else []) \
             + ([f"hysteresis {self.hysteresis:g}"] if self.hysteresis else [])
-        return "argmax after " + ", ".join(parts)
+        refined = ", refined to a sub-pixel peak" if self.subpixel else ""
+        return ("argmax after " + ", ".join(parts) if parts else "argmax") + refined
 
 
 ARGMAX = GoalSelection()
@@ -114,4 +120,23 @@ def keep_previous(scores: torch.Tensor, best_px: torch.Tensor, previous_px: torc
         best = scores[b, int(best_px[b, 0]), int(best_px[b, 1])]
         if torch.isfinite(scores[b, r, c]) and scores[b, r, c] >= (1.0 - hysteresis) * best:
             out[b] = torch.tensor([r, c], dtype=out.dtype)
+    return out
+
+
+def subpixel_peak(heatmap: torch.Tensor, goal_px: torch.Tensor) -> torch.Tensor:
+    """goal_px (B, 2) pixels (row, col) of local maxima of heatmap (B, H, W), each moved to the
+    vertex of the parabola through its value and its two neighbours along each axis, by at most
+    half a pixel; an axis at the image's edge or without a concave neighbourhood is kept."""
+    out = goal_px.to(heatmap.dtype).clone()
+    h, w = heatmap.shape[1:]
+    for b in range(len(out)):
+        r, c = int(round(float(goal_px[b, 0]))), int(round(float(goal_px[b, 1])))
+        for axis, (size, at) in enumerate(((h, r), (w, c))):
+            if not 0 < at < size - 1:
+                continue
+            line = heatmap[b, at - 1:at + 2, c] if axis == 0 else heatmap[b, r, at - 1:at + 2]
+            before, peak, after = (float(v) for v in line)
+            curvature = before - 2.0 * peak + after
+            if curvature < 0.0:
+                out[b, axis] = at + max(-0.5, min(0.5, 0.5 * (before - after) / curvature))
     return out

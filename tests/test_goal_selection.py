@@ -15,7 +15,9 @@ from planner_core.goal_selection import (
     gaussian_blur,
     keep_previous,
     reach_band_m,
+    subpixel_peak,
 )
+from planner_core.models.heatmap import PixelGrid
 from planner_core.models.learned import LearnedPlanner, PlannerInputError
 from planner_core.models.zoo import build_network, default_model_config
 from planner_core.raster import RasterConfig, channel_names
@@ -83,6 +85,40 @@ def test_hysteresis_keeps_last_goal_while_it_is_nearly_as_good():
     out = keep_previous(scores, best, previous, 0.1)
     assert out.tolist() == [[5, 5], [2, 2], [2, 2]]
     assert torch.equal(keep_previous(scores, best, previous, 0.0), best)
+
+
+def test_subpixel_peak_is_the_vertex_of_the_parabola_through_the_argmax_and_its_neighbours():
+    heatmap = torch.zeros(3, 7, 7)
+    rows, cols = torch.meshgrid(torch.arange(7.0), torch.arange(7.0), indexing="ij")
+    heatmap[0] = 1.0 - 0.1 * ((rows - 3.3) ** 2 + (cols - 2.8) ** 2)  # a paraboloid peaked at (3.3, 2.8)
+    heatmap[1, 3, 3] = 1.0  # a lone spike: the neighbours are equal, the peak stays on the pixel
+    heatmap[2, 0, 4], heatmap[2, 0, 5] = 1.0, 0.9  # on the top edge: the row is kept, the column refined
+    goals = torch.tensor([[3, 3], [3, 3], [0, 4]])
+    out = subpixel_peak(heatmap, goals)
+    assert out[0].tolist() == pytest.approx([3.3, 2.8], abs=1e-5)
+    assert out[1].tolist() == [3.0, 3.0]
+    assert out[2, 0] == 0.0 and 4.0 < out[2, 1] <= 4.5
+    kept = torch.zeros(1, 5, 5)  # a goal hysteresis kept beside a higher pixel: moved half a pixel at most
+    kept[0, 2, 2], kept[0, 2, 3] = 0.5, 0.9
+    assert subpixel_peak(kept, torch.tensor([[2, 2]]))[0].tolist() == [2.0, 2.5]
+
+
+def test_a_planner_with_subpixel_goals_plans_to_the_refined_goal():
+    from planner_core.models.base import Observation
+    from planner_core.raster import Rasterizer
+    from planner_core.scene import EgoState
+    from planner_core.sources import load_scene
+
+    scene = load_scene("follow-1003")
+    ego = EgoState.from_log(scene.ego, 20, 10)
+    raster = Rasterizer(scene).rasterize(20, ego)
+    plain = LearnedPlanner(_net(), "M2d", CHANNELS).plan(Observation(scene, 20, ego, raster))
+    selection = GoalSelection(subpixel=True)
+    assert not selection.is_argmax and selection.describe() == "argmax, refined to a sub-pixel peak"
+    refined = LearnedPlanner(_net(), "M2d", CHANNELS, goal_selection=selection).plan(Observation(scene, 20, ego, raster))
+    assert np.abs(refined.goal_px - plain.goal_px).max() <= 0.5
+    grid = PixelGrid.of(RasterConfig().bev)  # the second stage planned to the refined goal, in metres
+    assert refined.goal_m == pytest.approx(grid.to_metres(torch.tensor(refined.goal_px)).numpy(), abs=1e-5)
 
 
 def test_a_planner_with_hysteresis_carries_its_goal_in_the_world_and_forgets_it_on_reset():

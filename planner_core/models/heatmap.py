@@ -22,7 +22,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from planner_core.bev import BevConfig
-from planner_core.goal_selection import ARGMAX, GoalSelection, gaussian_blur, keep_previous, reachable_mask
+from planner_core.goal_selection import (
+    ARGMAX,
+    GoalSelection,
+    gaussian_blur,
+    keep_previous,
+    reachable_mask,
+    subpixel_peak,
+)
 from planner_core.models.base import NUM_WAYPOINTS
 from planner_core.models.resnet import EncoderConfig, ModelConfigError, ResNet18Encoder, pooled_embedding
 from planner_core.models.unet import UNetDecoder
@@ -215,6 +222,8 @@ class HeatmapPlanner(nn.Module):
         topk_px, topk_scores = nms_topk(scores, self.config.top_k, self.config.nms_radius_px)
         if goal_px is None:
             goal_px = keep_previous(scores, topk_px[:, 0], previous_goal_px, selection.hysteresis)
+            if selection.subpixel:
+                goal_px = subpixel_peak(gaussian_blur(heatmap, selection.blur_sigma_px), goal_px)
         goal_px = goal_px.to(heatmap.dtype)
         goal_m = self.grid.to_metres(goal_px)
         return HeatmapInference(heatmap, goal_px, goal_m, self.waypoints_for_goal(embedding, goal_m, speed),
