@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import pyarrow as pa
 import rerun as rr
 
-from heatviz.rerun_columns import ColumnBuffer, _component_batches, _Described
+from heatviz.rerun_columns import ColumnBuffer, DescribedArray, component_batches
 
 QUEUED_STEPS = 64  # records in flight before the replay's loop waits for the child
 
@@ -77,7 +77,7 @@ class _QueueOut:
         if not static:
             raise ValueError("the logging process sends temporal rows as columns only")
         self.results.put(("static", entity, [(_spec(b.component_descriptor()), b.as_arrow_array())
-                                             for b in _component_batches(archetypes)]))
+                                             for b in component_batches(archetypes)]))
 
 
 def send_message(rec: rr.RecordingStream, message: tuple) -> None:
@@ -86,10 +86,10 @@ def send_message(rec: rr.RecordingStream, message: tuple) -> None:
     if kind == "columns":
         indexes, columns = payload
         rr.send_columns(entity, indexes=[_TimeArrow(name, array) for name, array in indexes],
-                        columns=[_Described(_descriptor(spec), array) for spec, array in columns], recording=rec)
+                        columns=[DescribedArray(_descriptor(spec), array) for spec, array in columns], recording=rec)
     elif kind == "static":
         (batches,) = payload
-        rec.log(entity, [_Described(_descriptor(spec), array) for spec, array in batches], static=True)
+        rec.log(entity, [DescribedArray(_descriptor(spec), array) for spec, array in batches], static=True)
     else:
         raise LoggingProcessError(f"unknown message {kind!r} from the logging process")
 

@@ -56,7 +56,7 @@ class _Rows:
                 else rr.TimeColumn(name, duration=self.times[name]) for name, kind in timelines]
 
 
-def _component_batches(archetypes: Iterable) -> list:
+def component_batches(archetypes: Iterable) -> list:
     """What `rr.log` would send for these archetypes (or component batches), in order."""
     batches = []
     for item in archetypes:
@@ -66,7 +66,7 @@ def _component_batches(archetypes: Iterable) -> list:
 
 
 @dataclass(frozen=True)
-class _Described:
+class DescribedArray:
     """A component array with its descriptor, as `rr.log` and ColumnBuffer.log take them."""
 
     descriptor: object  # rr.ComponentDescriptor
@@ -86,15 +86,15 @@ class RowTemplate:
     costs more than logging them."""
 
     def __init__(self, *archetypes) -> None:
-        self.components = {b.component_descriptor().component: _Described(b.component_descriptor(),
+        self.components = {b.component_descriptor().component: DescribedArray(b.component_descriptor(),
                                                                            b.as_arrow_array())
-                           for b in _component_batches(archetypes)}
+                           for b in component_batches(archetypes)}
 
-    def row(self, changed: dict[str, pa.Array]) -> list[_Described]:
+    def row(self, changed: dict[str, pa.Array]) -> list[DescribedArray]:
         unknown = set(changed) - set(self.components)
         if unknown:
             raise KeyError(f"the template has no component {sorted(unknown)}; it has {sorted(self.components)}")
-        return [_Described(c.descriptor, changed[name]) if name in changed else c
+        return [DescribedArray(c.descriptor, changed[name]) if name in changed else c
                 for name, c in self.components.items()]
 
 
@@ -163,7 +163,7 @@ class ColumnBuffer:
             self.rec.log(entity, *archetypes, static=True)
             return
         descriptors, arrays = [], []
-        for batch in _component_batches(archetypes):
+        for batch in component_batches(archetypes):
             array = batch.as_arrow_array()
             if array is not None:
                 descriptors.append(batch.component_descriptor())

@@ -115,7 +115,8 @@ def test_a_planner_with_subpixel_goals_plans_to_the_refined_goal():
     plain = LearnedPlanner(_net(), "M2d", CHANNELS).plan(Observation(scene, 20, ego, raster))
     selection = GoalSelection(subpixel=True)
     assert not selection.is_argmax and selection.describe() == "argmax, refined to a sub-pixel peak"
-    refined = LearnedPlanner(_net(), "M2d", CHANNELS, goal_selection=selection).plan(Observation(scene, 20, ego, raster))
+    refined = LearnedPlanner(_net(), "M2d", CHANNELS, goal_selection=selection).plan(
+        Observation(scene, 20, ego, raster))
     assert np.abs(refined.goal_px - plain.goal_px).max() <= 0.5
     grid = PixelGrid.of(RasterConfig().bev)  # the second stage planned to the refined goal, in metres
     assert refined.goal_m == pytest.approx(grid.to_metres(torch.tensor(refined.goal_px)).numpy(), abs=1e-5)
