@@ -11,6 +11,8 @@ the same rows at the same times, cut into the same chunks.
 
 The child ignores Ctrl-C: an interrupted replay closes it like a finished one, so what was
 recorded is flushed. An error in the child is raised here, with its traceback, at the next call.
+A fork copies only the forking thread, so the child must not resize the thread pools this
+process had started: `pyarrow.set_cpu_count` there waits for ever on threads it does not have.
 """
 
 from __future__ import annotations
@@ -107,21 +109,10 @@ def _ctrl_c_ignored():
         signal.signal(signal.SIGINT, previous)
 
 
-def _one_thread() -> None:
-    """The child's libraries on one thread each: their pools span every core and would take the
-    replay's core, which is the one that must not wait."""
-    import cv2
-
-    cv2.setNumThreads(1)
-    pa.set_cpu_count(1)
-    pa.set_io_thread_count(1)
-
-
 def _child_main(make_logger: Callable[[ColumnBuffer], object], steps, results, flush_every_steps: int) -> None:
     """The child: build the step logger on a ColumnBuffer that writes to `results`, feed it every
     queued (planner, record), flush at the end (None) and say done, or say what went wrong."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop, and closes us
-    _one_thread()
     try:
         rows = ColumnBuffer(_QueueOut(results), flush_every_steps=flush_every_steps)
         logger = make_logger(rows)
