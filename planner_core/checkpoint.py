@@ -80,6 +80,7 @@ class TrainingRecord:
     sampling: SamplingConfig | None = None
     mix: SampleMix | None = None  # the expected mix of an epoch's draws; None before issue 17
     goal_jitter: GoalJitter | None = None  # the second stage's off-log goals (heatmap models); None: logged goals only
+    lr_schedule: str = "constant"  # planner_core.train.LR_SCHEDULES; lr is the peak of a cosine
 
     def __post_init__(self) -> None:
         counts = {name: getattr(self, name) for name in ("num_train_samples", "num_val_samples", "steps", "epochs")}

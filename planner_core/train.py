@@ -3,7 +3,8 @@
 
 Samples come from procedural scenes with training seeds only (planner_core.samples, cached on
 disk); a held-out validation split of other training-seed scenes, unaugmented, gives the
-validation loss per epoch and the open-loop figures stored in the checkpoint. Adam, lr 1e-4.
+validation loss per epoch and the open-loop figures stored in the checkpoint. Adam, lr 1e-4,
+constant or (`--lr-schedule cosine`) decayed along a half cosine to LR_FLOOR of it.
 
 Runs unchanged under `torchrun --nproc_per_node N -m planner_core.train MODEL_ID ...`: each
 process trains a DistributedDataParallel replica (gloo on CPUs, NCCL on GPUs) on its shard of
@@ -62,6 +63,8 @@ from planner_core.targets import TARGET_CONFIGS, TargetConfig, TargetLoss, loss_
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 DEFAULT_CACHE_DIR = Path("~/.cache/heatviz/samples")
+LR_SCHEDULES = ("constant", "cosine")
+LR_FLOOR = 0.05  # the cosine schedule ends at this share of the peak lr rather than at 0
 COST_MAP_REGULARISER = 1e-3  # weight of mean(cost^2): the max-margin loss ignores the cost map's offset
 
 # Augmentation per model (DESIGN.md, Table I): M2d has all of the method's contributions, M2a-M2c
@@ -113,6 +116,7 @@ class TrainConfig:
     epochs: int = 10
     batch_size: int = 32
     lr: float = 1e-4
+    lr_schedule: str = "constant"
     max_steps: int | None = None
     seed: int = 0
     augment: AugmentConfig | None = None
@@ -139,6 +143,8 @@ class TrainConfig:
             raise TrainConfigError(f"max_steps must be a positive integer or None, got {self.max_steps!r}")
         if not (math.isfinite(self.lr) and self.lr > 0):
             raise TrainConfigError(f"lr must be a positive number, got {self.lr!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise TrainConfigError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
         if not (math.isfinite(self.waypoint_loss_weight) and self.waypoint_loss_weight >= 0):
             raise TrainConfigError(f"waypoint_loss_weight must be >= 0, got {self.waypoint_loss_weight!r}")
         if self.augment is not None and not isinstance(self.augment, AugmentConfig):
@@ -370,6 +376,8 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
                     if goal_jitter is not None:
                         batch = with_jittered_goals(batch, goal_jitter, np.random.default_rng([config.seed, d.rank, step]))
                     loss, parts = objective.loss(model, batch)
+                    for group in optimiser.param_groups:
+                        group["lr"] = learning_rate(config.lr, config.lr_schedule, step, total_steps)
                     optimiser.zero_grad(set_to_none=True)
                     loss.backward()
                     optimiser.step()
@@ -402,7 +410,8 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
                 train_seeds=tuple(r.seed for r in train_refs), val_seeds=tuple(r.seed for r in val_refs),
                 num_train_samples=len(train_set), num_val_samples=0 if val_set is None else len(val_set),
                 step_stride=config.step_stride, steps=step, epochs=epoch + 1 if step else 0,
-                batch_size=config.batch_size, lr=config.lr, world_size=d.world, wall_time_s=round(wall, 2),
+                batch_size=config.batch_size, lr=config.lr, lr_schedule=config.lr_schedule, world_size=d.world,
+                wall_time_s=round(wall, 2),
                 samples_per_s=round(step * config.batch_size * d.world / max(wall, 1e-9), 2), augmentation=augment,
                 interrupted=stopped, sampling=sampling, mix=mix, goal_jitter=goal_jitter,
             ),
@@ -414,6 +423,15 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
         raise TrainInterrupted(step, total_steps, path if d.is_main else None)
     _barrier(d)
     return path
+
+
+def learning_rate(lr: float, schedule: str, step: int, total_steps: int) -> float:
+    """The lr of optimiser step `step` (0-based) of `total_steps`: `lr` throughout, or a half
+    cosine from `lr` at step 0 to LR_FLOOR * lr at the last step."""
+    if schedule == "constant" or total_steps <= 1:
+        return lr
+    progress = min(step / (total_steps - 1), 1.0)
+    return lr * (LR_FLOOR + (1.0 - LR_FLOOR) * 0.5 * (1.0 + math.cos(math.pi * progress)))
 
 
 def interrupted_path(path: Path) -> Path:
@@ -450,7 +468,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--step-stride", type=int, default=defaults.step_stride, help="one sample every N scene steps")
     p.add_argument("--epochs", type=int, default=defaults.epochs)
     p.add_argument("--batch-size", type=int, default=defaults.batch_size, help="per process")
-    p.add_argument("--lr", type=float, default=defaults.lr)
+    p.add_argument("--lr", type=float, default=defaults.lr, help="Adam's (peak) learning rate")
+    p.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=defaults.lr_schedule,
+                   help=f"constant, or a half cosine down to {LR_FLOOR:g} of --lr at the last step")
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps")
     p.add_argument("--seed", type=int, default=defaults.seed)
     sampling = defaults.sampling
@@ -495,6 +515,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig(augment=augmentation_from_args(args),
         width=args.width, train_scenes=args.train_scenes, val_scenes=args.val_scenes, first_seed=args.first_seed,
         step_stride=args.step_stride, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+        lr_schedule=args.lr_schedule,
         max_steps=args.max_steps, seed=args.seed, out=args.out,
         sampling=SamplingConfig(turn_cap=args.turn_cap, interaction_weight=args.interaction_weight,
                                 overtake_weight=args.overtake_weight, red_light_weight=args.red_light_weight),

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from planner_core import samples as samples_module
 from planner_core.checkpoint import load_checkpoint, read_info
@@ -19,7 +20,7 @@ from planner_core.samples import METHOD_AUGMENTATION, SampleError, SampleSpec, S
     perturb_pose, render_scene, scene_refs
 from planner_core.sources.synthetic.families import Family
 from planner_core.targets import TARGET_CONFIGS
-from planner_core.train import TrainConfig, TrainConfigError, epoch_indices, main, train
+from planner_core.train import LR_FLOOR, TrainConfig, TrainConfigError, epoch_indices, learning_rate, main, train
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -178,3 +179,27 @@ def test_cli_rejects_bad_settings(capsys):
     assert err.startswith("heatviz train: error: train_scenes must be an integer >= 1") and err.count("\n") == 1
     with pytest.raises(SystemExit):
         main(["M9"])
+
+
+def test_cosine_schedule_runs_from_the_peak_to_its_floor():
+    lrs = [learning_rate(2e-4, "cosine", step, 101) for step in range(101)]
+    assert lrs[0] == pytest.approx(2e-4) and lrs[-1] == pytest.approx(LR_FLOOR * 2e-4)
+    assert lrs[50] == pytest.approx(2e-4 * (LR_FLOOR + (1 - LR_FLOOR) / 2))  # half way down at the middle
+    assert all(a > b for a, b in zip(lrs, lrs[1:]))
+    assert {learning_rate(2e-4, "constant", step, 101) for step in (0, 50, 100)} == {2e-4}
+
+
+def test_the_schedule_reaches_the_optimiser_and_the_sidecar(tmp_path, monkeypatch):
+    seen = []
+    step = torch.optim.Adam.step
+
+    def recording_step(self, *args, **kwargs):
+        seen.append(self.param_groups[0]["lr"])
+        return step(self, *args, **kwargs)
+
+    monkeypatch.setattr(torch.optim.Adam, "step", recording_step)
+    path = train("M2d", tiny_config(tmp_path, lr=3e-4, lr_schedule="cosine"))
+    assert seen == pytest.approx([3e-4, LR_FLOOR * 3e-4])  # two steps: the peak, then the floor
+    assert read_info(path).training.lr_schedule == "cosine" and read_info(path).training.lr == 3e-4
+    with pytest.raises(TrainConfigError, match="lr_schedule must be one of constant, cosine, got 'step'"):
+        tiny_config(tmp_path, lr_schedule="step")
