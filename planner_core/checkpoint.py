@@ -12,13 +12,10 @@ freshly built network. Every failure is one line naming the file.
 from __future__ import annotations
 
 import dataclasses
-import enum
 import hashlib
 import json
-import math
 import os
 import subprocess
-import types
 import typing
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,16 +33,13 @@ from planner_core.models.zoo import (
 from planner_core.raster import RasterConfig
 from planner_core.samples import AugmentConfig
 from planner_core.goal_jitter import GoalJitter
+from planner_core.json_values import SchemaError, from_json_value, to_json_value
 from planner_core.sampling import SampleMix, SamplingConfig
 
 FORMAT = "heatviz-checkpoint/1"
 WEIGHTS_SUFFIX = ".safetensors"
 SIDECAR_SUFFIX = ".json"
 MAX_SIDECAR_BYTES = 1 << 20  # a sidecar is a few kB; anything far larger is not one (and is not parsed)
-# dataclass field metadata: the value a field takes when a sidecar leaves it out, where that is not
-# its default (e.g. SamplingConfig.red_light_weight: 3.0 for new runs, 1.0 for the checkpoints
-# trained before the red-light flag, which did not up-weight those frames)
-JSON_ABSENT = "json_absent"
 
 
 class CheckpointError(ValueError):
@@ -135,107 +129,6 @@ class CheckpointInfo:
                                   f"{len(self.raster_channels)} raster channels are listed")
 
 
-# --- dataclasses <-> JSON -------------------------------------------------------------------------
-
-
-def to_json_value(value):
-    """Frozen dataclasses, enums, tuples and scalars -> plain JSON values."""
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: to_json_value(getattr(value, f.name)) for f in dataclasses.fields(value)}
-    if isinstance(value, enum.Enum):
-        return value.value
-    if isinstance(value, (tuple, list)):
-        return [to_json_value(v) for v in value]
-    if isinstance(value, Path):
-        return str(value)
-    if value is None or isinstance(value, (bool, int, float, str)):
-        return value
-    if hasattr(value, "item"):  # numpy scalars
-        return value.item()
-    raise TypeError(f"cannot write {type(value).__name__} to JSON")
-
-
-class _SchemaError(Exception):
-    pass
-
-
-def from_json_value(hint, value, where: str):
-    """A JSON value checked against the type `hint` and converted (dataclasses, enums, tuples,
-    unions); raises _SchemaError naming the place `where` on any mismatch."""
-    origin = typing.get_origin(hint)
-    if origin in (typing.Union, types.UnionType):
-        errors = []
-        options = [o for o in typing.get_args(hint) if value is None or o is not type(None)]
-        for option in options:
-            try:
-                return from_json_value(option, value, where)
-            except _SchemaError as e:
-                errors.append(str(e))
-        raise _SchemaError(errors[0] if len(errors) == 1 else f"{where}: {str(value)[:80]} fits none of {hint}")
-    if hint is type(None):
-        if value is not None:
-            raise _SchemaError(f"{where}: expected null")
-        return None
-    if dataclasses.is_dataclass(hint):
-        if not isinstance(value, dict):
-            raise _SchemaError(f"{where}: expected an object for {hint.__name__}")
-        fields = {f.name: f for f in dataclasses.fields(hint)}
-        hints = typing.get_type_hints(hint)
-        unknown = sorted(set(value) - set(fields))
-        missing = sorted(set(fields) - set(value) - {name for name, f in fields.items() if _has_default(f)})
-        if unknown:
-            raise _SchemaError(f"{where}: unknown key {unknown[0]!r}")
-        if missing:
-            raise _SchemaError(f"{where}: missing key {missing[0]!r}")
-        kwargs = {name: from_json_value(hints[name], value[name], f"{where}.{name}") for name in fields
-                  if name in value}
-        # a field whose default is for new runs can say what its absence in an older sidecar means
-        kwargs.update({name: f.metadata[JSON_ABSENT] for name, f in fields.items()
-                       if name not in value and JSON_ABSENT in f.metadata})
-        try:
-            return hint(**kwargs)
-        except (ValueError, TypeError) as e:
-            raise _SchemaError(f"{where}: {e}") from None
-    if isinstance(hint, type) and issubclass(hint, enum.Enum):
-        try:
-            return hint(value)
-        except ValueError:
-            raise _SchemaError(f"{where}: {value!r} is not one of {[m.value for m in hint]}") from None
-    if origin is tuple:
-        args = typing.get_args(hint)
-        if not isinstance(value, list):
-            raise _SchemaError(f"{where}: expected a list")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(from_json_value(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
-        if len(args) != len(value):
-            raise _SchemaError(f"{where}: expected {len(args)} items, got {len(value)}")
-        return tuple(from_json_value(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise _SchemaError(f"{where}: expected true or false")
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise _SchemaError(f"{where}: expected an integer")
-        return value
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise _SchemaError(f"{where}: expected a number")
-        if not math.isfinite(value):  # Python's json reads NaN and Infinity; no field may hold them
-            raise _SchemaError(f"{where}: expected a finite number, got {value!r}")
-        return float(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise _SchemaError(f"{where}: expected a string")
-        return value
-    raise _SchemaError(f"{where}: unsupported type {hint}")
-
-
-def _has_default(f: dataclasses.Field) -> bool:
-    """A field added after the format's first checkpoints: older sidecars may leave it out."""
-    return f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
-
-
 def info_to_json(info: CheckpointInfo) -> dict:
     return to_json_value(info)
 
@@ -243,7 +136,7 @@ def info_to_json(info: CheckpointInfo) -> dict:
 def info_from_json(data) -> CheckpointInfo:
     """Validate and convert a parsed sidecar. The architecture's type follows model_kind."""
     if not isinstance(data, dict):
-        raise _SchemaError("sidecar: expected an object")
+        raise SchemaError("sidecar: expected an object")
     kind = from_json_value(ModelKind, data.get("model_kind"), "sidecar.model_kind")
     hints = dict(typing.get_type_hints(CheckpointInfo))
     hints["architecture"] = CONFIG_TYPES[kind]
@@ -251,9 +144,9 @@ def info_from_json(data) -> CheckpointInfo:
     unknown = sorted(set(data) - set(fields))
     missing = sorted(set(fields) - set(data))
     if unknown:
-        raise _SchemaError(f"sidecar: unknown key {unknown[0]!r}")
+        raise SchemaError(f"sidecar: unknown key {unknown[0]!r}")
     if missing:
-        raise _SchemaError(f"sidecar: missing key {missing[0]!r}")
+        raise SchemaError(f"sidecar: missing key {missing[0]!r}")
     kwargs = {name: from_json_value(hints[name], data[name], f"sidecar.{name}") for name in fields}
     return CheckpointInfo(**kwargs)
 
@@ -342,7 +235,7 @@ def read_info(weights_path: str | os.PathLike) -> CheckpointInfo:
                               f"{_one_line(e)}") from None
     try:
         info = info_from_json(data)
-    except (_SchemaError, CheckpointError, ValueError) as e:
+    except (SchemaError, CheckpointError, ValueError) as e:
         raise CheckpointError(f"checkpoint {side}: sidecar does not match the schema: {_one_line(e)}") from None
     size = path.stat().st_size
     if size != info.weights_bytes:

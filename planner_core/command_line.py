@@ -48,7 +48,7 @@ class OneLineArgumentParser(argparse.ArgumentParser):
 
 def agent_threshold_arg(text: str) -> float:
     """`--agent-threshold`: a number in [-1, 1] (argparse type; see sources.check_agent_threshold)."""
-    from planner_core.sources import AGENT_THRESHOLD_RANGE
+    from planner_core.sources.scene_ids import AGENT_THRESHOLD_RANGE
 
     low, high = AGENT_THRESHOLD_RANGE
     try:

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from planner_core.batches import make_batch
 from planner_core.checkpoint import OpenLoopFigures
 from planner_core.models.costmap import CostMapPlanner
 from planner_core.models.heatmap import HeatmapPlanner, PixelGrid
@@ -39,7 +40,6 @@ def predict(network: Network, raster: torch.Tensor, speed: torch.Tensor,
 def openloop_figures(network: Network, samples: SampleSet, batch_size: int = 32,
                      device: torch.device | str = "cpu") -> OpenLoopFigures:
     """The figures over every sample of `samples` (the network is left in eval mode)."""
-    from planner_core.train import make_batch
 
     network.eval()
     grid = PixelGrid.of(samples.spec.raster.bev)
@@ -77,7 +77,6 @@ class PeakFigures:
 
 @torch.no_grad()
 def peak_figures(network: HeatmapPlanner, samples: SampleSet, batch_size: int = 32) -> PeakFigures:
-    from planner_core.train import make_batch
 
     network.eval()
     at_goal, maximum, on_road = [], [], []
@@ -106,7 +105,6 @@ HELD_OUT_FIRST_SEED = 9000  # training draws from 1000 on (500 scenes + 30 valid
 def inference_ms(network: Network, samples: SampleSet, repeats: int = 30) -> float:
     """Median batch-1 CPU time of one inference, after a warm-up, on all cores but one (as
     `heatviz replay` runs them: a pool over every core stalls against any other busy thread)."""
-    from planner_core.train import make_batch
 
     batch = make_batch(samples, np.array([0]), torch.device("cpu"))
     times = []

@@ -33,6 +33,7 @@ import numpy as np
 
 from planner_core.geometry import wrap_angle
 from planner_core.hard_cases import is_interaction, is_overtake, is_red_light
+from planner_core.json_values import to_json_value
 from planner_core.models.base import NUM_WAYPOINTS
 from planner_core.models.log import log_future_world, world_poses_to_ego
 from planner_core.raster import Rasterizer, RasterConfig, channel_names
@@ -234,8 +235,6 @@ FIELDS = ("raster", "heatmap", "waypoints", "goal_px", "speed", "rotation", "tur
 
 
 def _spec_json(spec: SampleSpec, refs: tuple[SceneRef, ...]) -> str:
-    from planner_core.checkpoint import to_json_value
-
     return json.dumps({"version": CACHE_VERSION, "spec": to_json_value(spec),
                        "scenes": [r.id for r in refs]}, sort_keys=True)
 

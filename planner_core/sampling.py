@@ -55,7 +55,7 @@ class SamplingConfig:
     `python -m benchmarks.training_mix` prints the figures, red-light frames included.
 
     A sidecar written before the red-light flag has no red_light_weight: it reads as 1.0 (the
-    "json_absent" metadata, planner_core.checkpoint.from_json_value), as those checkpoints did
+    "json_absent" metadata, planner_core.json_values.from_json_value), as those checkpoints did
     not up-weight red-light frames; the default 3.0 is for new training runs."""
 
     turns: TurnWeighting = TurnWeighting.CAPPED

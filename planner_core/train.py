@@ -28,6 +28,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from planner_core.batches import Batch, make_batch, with_jittered_goals
 from planner_core.checkpoint import FORMAT, CheckpointInfo, TrainingRecord, code_version, save_checkpoint
 from planner_core.command_line import EXIT_USAGE, OneLineArgumentParser, did_you_mean
 from planner_core.interrupts import (
@@ -36,7 +37,7 @@ from planner_core.interrupts import (
     stop_signals_deferred,
     stop_signals_ignored,
 )
-from planner_core.goal_jitter import GoalJitter, jitter_goals
+from planner_core.goal_jitter import GoalJitter
 from planner_core.losses import heatmap_l2_loss, max_margin_loss, relaxed_hourglass_loss, waypoint_l2_loss
 from planner_core.models.zoo import (
     DEFAULT_WIDTH,
@@ -169,46 +170,7 @@ class TrainConfig:
         return Path(self.out) if self.out is not None else WEIGHTS_DIR / f"{model_id}.safetensors"
 
 
-# --- batches and losses ----------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Batch:
-    """raster (B, C, H, W) float32 in [0, 1] (channels-last memory); heatmap (B, H, W) or None;
-    waypoints (B, 20, 3); goal_m (B, 2) raster metres; speed, rotation (B,)."""
-
-    raster: torch.Tensor
-    heatmap: torch.Tensor | None
-    waypoints: torch.Tensor
-    goal_m: torch.Tensor
-    speed: torch.Tensor
-    rotation: torch.Tensor
-
-
-def with_jittered_goals(batch: Batch, jitter: GoalJitter, rng: np.random.Generator) -> Batch:
-    """The batch with a share of its goals moved and their waypoints re-timed (planner_core.goal_jitter)."""
-    goals, waypoints = jitter_goals(batch.waypoints.cpu().numpy(), jitter, rng)
-    device = batch.waypoints.device
-    return dataclasses.replace(batch, goal_m=torch.from_numpy(goals).to(device),
-                               waypoints=torch.from_numpy(waypoints).to(device))
-
-
-def make_batch(samples: SampleSet, indices: np.ndarray, device: torch.device) -> Batch:
-    idx = np.sort(indices)  # sorted reads from the memory map
-    raster = torch.from_numpy(np.ascontiguousarray(samples.raster[idx])).to(device).float().div_(255.0)
-    bev = samples.spec.raster.bev
-    goal = samples.goal_px[idx]
-    goal_m = np.stack([(goal[:, 1] - bev.ego_col), (bev.ego_row - goal[:, 0])], -1) * bev.pixel_size_m
-
-    def tensor(a):
-        return torch.from_numpy(np.ascontiguousarray(a)).to(device).float()
-
-    return Batch(
-        raster=raster.contiguous(memory_format=torch.channels_last),
-        heatmap=None if samples.heatmap is None else tensor(samples.heatmap[idx]),
-        waypoints=tensor(samples.waypoints[idx]), goal_m=tensor(goal_m), speed=tensor(samples.speed[idx]),
-        rotation=tensor(samples.rotation[idx]),
-    )
+# --- losses ----------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,8 @@ from planner_core.samples import SampleSpec, render_scene, scene_refs
 from planner_core.sim import SimConfig, run
 from planner_core.sources import load_scene
 from planner_core.targets import TARGET_CONFIGS
-from planner_core.train import Objective, make_batch
+from planner_core.batches import make_batch
+from planner_core.train import Objective
 
 WIDTH = 8
 CHANNELS = len(channel_names(RasterConfig()))

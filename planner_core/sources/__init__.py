@@ -13,31 +13,19 @@ files raise its subclass real_log.LogReadError, which names the file.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 from planner_core.scene import Scene
+from planner_core.sources.scene_ids import (  # re-exported: the package's public names
+    AGENT_THRESHOLD_RANGE,
+    LYFT_AGENT_THRESHOLD,
+    REAL_DATA_PREFIXES,
+    SceneIdError,
+    check_agent_threshold,
+)
 
-
-class SceneIdError(ValueError):
-    """A scene id that names no scene; the message says what would be valid."""
-
-
-REAL_DATA_PREFIXES = ("lyft", "av2")
-# L5Kit's default filter_agents_threshold: a Lyft agent row is kept where its label probabilities
-# over the known classes sum above it (sources/lyft.py, agent_label_filter)
-LYFT_AGENT_THRESHOLD = 0.5
-AGENT_THRESHOLD_RANGE = (-1.0, 1.0)  # probabilities sum to 1: -1 keeps every agent row
-
-
-def check_agent_threshold(threshold: float) -> float:
-    """`threshold` if it is a number in AGENT_THRESHOLD_RANGE, else a ValueError saying so."""
-    low, high = AGENT_THRESHOLD_RANGE
-    if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or math.isnan(threshold) \
-            or not low <= threshold <= high:
-        raise ValueError(f"agent threshold must be a number in [{low:g}, {high:g}] (-1 keeps every agent), "
-                         f"got {threshold!r}")
-    return float(threshold)
+__all__ = ["AGENT_THRESHOLD_RANGE", "LYFT_AGENT_THRESHOLD", "REAL_DATA_PREFIXES", "SceneIdError", "check_agent_threshold",
+           "describe_source", "load_scene"]
 
 
 def _split(scene_id: str) -> tuple[str, str]:

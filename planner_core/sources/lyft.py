@@ -33,7 +33,7 @@ import numpy as np
 
 from planner_core.metrics import LOG_DIVERGENCE_M, LOG_DIVERGENCE_S
 from planner_core.scene import AgentFilter, AgentKind, EgoTrack, LightState, MapData, Scene
-from planner_core.sources import LYFT_AGENT_THRESHOLD, SceneIdError, check_agent_threshold
+from planner_core.sources.scene_ids import LYFT_AGENT_THRESHOLD, SceneIdError, check_agent_threshold
 from planner_core.sources.real_log import (
     LOG_DT_S,
     AgentRows,

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 from planner_core.command_line import close_match, did_you_mean
 from planner_core.scene import Category
-from planner_core.sources import SceneIdError  # one error type for every kind of scene id
+from planner_core.sources.scene_ids import SceneIdError  # one error type for every kind of scene id
 from planner_core.sources.synthetic.families import Family
 
 EVAL_SEEDS = range(0, 1000)
