@@ -18,9 +18,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from heatviz.formatting import format_number
-from planner_core.geometry import local_to_world, wrap_angle
+from planner_core.geometry import local_to_world
 from planner_core.models.base import Observation, Planner, PlanOutput
 from planner_core.models.learned import LearnedPlanner
+from planner_core.perturb import shift_ego
 from planner_core.raster import Raster, Rasterizer
 from planner_core.scene import EgoState, Scene
 from planner_core.sim import StepRecord
@@ -72,15 +73,14 @@ def ablate(raster: Raster, channels: Iterable[str]) -> Raster:
 
 def perturbed_ego(ego: EgoState, lateral_m: float, heading_rad: float) -> EgoState:
     """`ego` shifted by `lateral_m` to its left (negative: right) and turned by `heading_rad`
-    (counter-clockwise); speed and the history of past poses stay as recorded."""
+    (counter-clockwise), its past moved with it: the evaluation's out-of-distribution start
+    (planner_core.perturb.shift_ego), within the what-if's ranges."""
     if not (math.isfinite(lateral_m) and abs(lateral_m) <= MAX_LATERAL_M):
         raise ProbeError(f"lateral offset must lie in [-{MAX_LATERAL_M:g}, {MAX_LATERAL_M:g}] m, got {lateral_m}")
     if not (math.isfinite(heading_rad) and abs(heading_rad) <= MAX_HEADING_RAD):
         raise ProbeError(f"heading offset must lie in [-{math.degrees(MAX_HEADING_RAD):g}, "
                          f"{math.degrees(MAX_HEADING_RAD):g}] degrees, got {math.degrees(heading_rad):g}")
-    x = ego.x - lateral_m * math.sin(ego.yaw)
-    y = ego.y + lateral_m * math.cos(ego.yaw)
-    return EgoState(x, y, float(wrap_angle(ego.yaw + heading_rad)), ego.speed, ego.history, ego.history_valid)
+    return shift_ego(ego, lateral_m, heading_rad)
 
 
 def ground_point(ray_origin: np.ndarray, ray_direction: np.ndarray, ground_z: float = 0.0) -> np.ndarray | None:

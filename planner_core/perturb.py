@@ -8,6 +8,7 @@ the same scene and seed give the same perturbation, whichever worker draws it.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import zlib
 from dataclasses import dataclass
@@ -76,18 +77,41 @@ def _signed(rng: np.random.Generator, lo_hi: tuple[float, float]) -> float:
     return float(rng.uniform(*lo_hi) * rng.choice([-1.0, 1.0]))
 
 
-def perturb_start(state: EgoState, lateral_m: float, heading_rad: float) -> EgoState:
-    """The ego moved `lateral_m` to its left (negative: right) and turned by `heading_rad`; its
-    history moves rigidly with it, so the raster shows a consistent past."""
-    c, s = np.cos(state.yaw), np.sin(state.yaw)
-    dx, dy = -s * lateral_m, c * lateral_m
-    history = state.history.copy()
-    if len(history):
-        history[:, 0] += dx
-        history[:, 1] += dy
-        history[:, 2] = wrap_angle(history[:, 2] + heading_rad)
-    return EgoState(state.x + dx, state.y + dy, float(wrap_angle(state.yaw + heading_rad)), state.speed, history,
-                    state.history_valid.copy())
+class HistoryRule(enum.Enum):
+    """What shifting the ego does to its past poses (the raster's history channels)."""
+
+    RIGID = "rigid"  # every past pose moves with the current one: the ego has been driving there
+    FADE = "fade"  # the shift fades linearly to 0 over FADE_STEPS past poses: it has just drifted off its log
+
+
+FADE_STEPS = 10
+
+
+def shifted_history(history: np.ndarray, offset: np.ndarray, rule: HistoryRule,
+                    fade_steps: int = FADE_STEPS) -> np.ndarray:
+    """Past poses (H, 3), row k = k + 1 steps ago, moved by `offset` (dx, dy, dyaw) the current
+    pose moved by: in full (RIGID), or by 1 - (k + 1) / fade_steps of it, 0 from fade_steps
+    steps ago on (FADE)."""
+    if rule is HistoryRule.RIGID:
+        weight = np.ones(len(history))
+    else:
+        weight = np.clip(1.0 - np.arange(1, len(history) + 1) / fade_steps, 0.0, None)
+    moved = history + weight[:, None] * offset
+    moved[:, 2] = wrap_angle(moved[:, 2])
+    return moved
+
+
+def shift_ego(state: EgoState, lateral_m: float, heading_rad: float,
+              history: HistoryRule = HistoryRule.RIGID) -> EgoState:
+    """The one ego perturbation: `state` moved `lateral_m` to its left (negative: right) and
+    turned by `heading_rad` (counter-clockwise), its past poses moved by `history`. The
+    out-of-distribution starts and the viewer's what-if use RIGID, so that the raster shows a
+    consistent past; the training augmentation uses FADE (planner_core.samples.perturb_pose)."""
+    offset = np.array([-np.sin(state.yaw) * lateral_m, np.cos(state.yaw) * lateral_m, heading_rad])
+    past = shifted_history(state.history, offset, history) if len(state.history) else state.history.copy()
+    return dataclasses.replace(state, x=state.x + offset[0], y=state.y + offset[1],
+                               yaw=float(wrap_angle(state.yaw + heading_rad)), history=past,
+                               history_valid=state.history_valid.copy())
 
 
 def perturb_agents(tracks: Tracks, rng: np.random.Generator, config: PerturbConfig, dt: float) -> Tracks:
@@ -176,11 +200,12 @@ def perturb(scene: Scene, start_step: int, history_steps: int, config: PerturbCo
     lateral = _signed(rng, config.ego_lateral_m)
     heading = _signed(rng, config.ego_heading_rad)
     perturbed = scene.replace(agents=perturb_agents(scene.agents, rng, config, scene.dt))
-    logged = EgoState.from_log(scene.ego, start_step, history_steps)
-    start = perturb_start(logged, lateral, heading)
+    # a perturbed start is a new initial state: it begins at the logged speed, not accelerating
+    logged = dataclasses.replace(EgoState.from_log(scene.ego, start_step, history_steps), accel=0.0)
+    start = shift_ego(logged, lateral, heading)
     rejected = _rejection(perturbed, start, start_step, config)
     if rejected in (Unrealistic.START_OFF_ROAD, Unrealistic.UNAVOIDABLE_OFF_ROAD):
-        other = perturb_start(logged, -lateral, -heading)
+        other = shift_ego(logged, -lateral, -heading)
         other_rejected = _rejection(perturbed, other, start_step, config)
         if other_rejected is None:
             return Perturbation(perturbed, other, -lateral, -heading, None)

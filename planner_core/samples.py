@@ -36,6 +36,7 @@ from planner_core.hard_cases import is_interaction, is_overtake, is_red_light
 from planner_core.json_values import to_json_value
 from planner_core.models.base import NUM_WAYPOINTS
 from planner_core.models.log import log_future_world, world_poses_to_ego
+from planner_core.perturb import HistoryRule, shift_ego
 from planner_core.raster import Rasterizer, RasterConfig, channel_names
 from planner_core.scene import EgoState, Scene
 from planner_core.sources.synthetic.families import Family
@@ -142,22 +143,22 @@ def turn_class(scene: Scene, t: int) -> int:
 
 
 def perturb_pose(current: np.ndarray, future: np.ndarray, history: np.ndarray, lateral_m: float,
-                 heading_rad: float, blend_steps: int = 10) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+                 heading_rad: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """ChauffeurNet-style perturbation. current (3,), future (20, 3) and history (H, 3) world
     poses (history row k = k + 1 steps ago). The current pose moves `lateral_m` to its left and
-    turns by `heading_rad`; the future becomes a cubic Hermite curve from there to the fixed
+    turns by `heading_rad`, its past by the FADE rule (planner_core.perturb.shift_ego: the ego has
+    just drifted off its log); the future becomes a cubic Hermite curve from there to the fixed
     last logged pose (tangents along both headings, scaled by the chord), sampled at the log's
     own fractions of travelled distance (so the speed profile is kept), headings along the
-    curve; the past is shifted by the same offset fading linearly to 0 over `blend_steps`.
-    Returns (current, future, history) perturbed, or None when the ego travels less than
+    curve. Returns (current, future, history) perturbed, or None when the ego travels less than
     MIN_PERTURB_TRAVEL_M in the 2 s."""
     path = np.concatenate([current[None, :2], future[:, :2]])
     travelled = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
     if travelled[-1] < MIN_PERTURB_TRAVEL_M:
         return None
-    yaw0 = current[2]
-    start = current[:2] + lateral_m * np.array([-np.sin(yaw0), np.cos(yaw0)])
-    start_yaw = float(wrap_angle(yaw0 + heading_rad))
+    moved = shift_ego(EgoState(float(current[0]), float(current[1]), float(current[2]), 0.0, np.asarray(history),
+                               np.ones(len(history), bool)), lateral_m, heading_rad, HistoryRule.FADE)
+    start, start_yaw = np.array([moved.x, moved.y]), moved.yaw
     end, end_yaw = future[-1, :2], future[-1, 2]
     chord = float(np.hypot(*(end - start)))
     m0 = chord * np.array([np.cos(start_yaw), np.sin(start_yaw)])
@@ -168,11 +169,7 @@ def perturb_pose(current: np.ndarray, future: np.ndarray, history: np.ndarray, l
     d = (6 * u**2 - 6 * u) * start + (3 * u**2 - 4 * u + 1) * m0 + (-6 * u**2 + 6 * u) * end + (3 * u**2 - 2 * u) * m1
     new_future = np.concatenate([xy, np.arctan2(d[:, 1], d[:, 0])[:, None]], -1)
     new_future[-1] = future[-1]
-    offset = np.array([start[0] - current[0], start[1] - current[1], heading_rad])
-    fade = np.clip(1.0 - np.arange(1, len(history) + 1) / blend_steps, 0.0, None)[:, None]
-    new_history = history + fade * offset
-    new_history[:, 2] = wrap_angle(new_history[:, 2])
-    return np.array([start[0], start[1], start_yaw]), new_future, new_history
+    return np.array([moved.x, moved.y, moved.yaw]), new_future, moved.history
 
 
 # --- rendering --------------------------------------------------------------------------------------

@@ -125,11 +125,26 @@ def test_perturbation_is_within_the_ranges_deterministic_and_filters_unrealistic
     # an ego started on top of an agent is filtered out
     a0 = scene.agents
     j = int(np.flatnonzero(a0.valid[10])[0])
-    onto = P.perturb_start(a.start, 0.0, 0.0)
+    onto = P.shift_ego(a.start, 0.0, 0.0)
     onto = dataclasses.replace(onto, x=float(a0.x[10, j]), y=float(a0.y[10, j]))
     assert P._rejection(scene, onto, 10, P.PerturbConfig()) in (P.Unrealistic.START_OVERLAP, P.Unrealistic.START_OFF_ROAD)
     with pytest.raises(P.PerturbError, match="ego_lateral_m must be a range"):
         P.PerturbConfig(ego_lateral_m=(3.0, 1.0))
+
+
+def test_one_ego_shift_moves_the_past_rigidly_or_fades_it_into_the_log():
+    from planner_core.scene import EgoState
+
+    past = np.stack([-np.arange(1.0, 13.0), np.zeros(12), np.zeros(12)], -1)  # driving along +x, 12 poses back
+    ego = EgoState(0.0, 0.0, 0.0, 8.0, past, np.ones(12, bool), accel=-1.5)
+    rigid = P.shift_ego(ego, 2.0, 0.1)
+    assert (rigid.x, rigid.y, rigid.yaw, rigid.speed, rigid.accel) == pytest.approx((0.0, 2.0, 0.1, 8.0, -1.5))
+    np.testing.assert_allclose(rigid.history[:, 1:], np.tile([2.0, 0.1], (12, 1)))  # the ego has been driving there
+    faded = P.shift_ego(ego, 2.0, 0.1, P.HistoryRule.FADE)
+    weight = np.clip(1.0 - np.arange(1, 13) / P.FADE_STEPS, 0.0, None)  # 0.9, 0.8, ..., 0 from 10 steps ago
+    np.testing.assert_allclose(faded.history[:, 1], 2.0 * weight)
+    np.testing.assert_allclose(faded.history[P.FADE_STEPS - 1:], past[P.FADE_STEPS - 1:])  # it joins the log
+    np.testing.assert_array_equal(ego.history, past)  # the state itself is left as it was
 
 
 def test_a_scene_result_with_collisions_and_events_is_plain_json():

@@ -463,7 +463,10 @@ def test_perturbed_ego_shifts_left_and_turns_counter_clockwise_across_the_pi_sea
     assert (moved.x, moved.y) == pytest.approx((10.0 - math.sin(3.0), 5.0 + math.cos(3.0)))
     assert moved.yaw == pytest.approx(3.25 - 2.0 * math.pi)  # wrapped to (-pi, pi]
     assert perturbed_ego(ego, -1.0, -0.25).yaw == pytest.approx(2.75)  # right, clockwise
-    assert moved.speed == 7.0 and moved.history is ego.history
+    assert moved.speed == 7.0 and moved.accel == ego.accel
+    # the past moves with the ego, as at the evaluation's out-of-distribution starts
+    np.testing.assert_allclose(moved.history[:, :2], ego.history[:, :2] + [moved.x - ego.x, moved.y - ego.y])
+    np.testing.assert_allclose(moved.history[:, 2], 0.25)
 
 
 # --- serving --------------------------------------------------------------------------------
