@@ -1,9 +1,12 @@
 """Does a planner steer back when the ego is off its log? An open-loop probe: at logged steps of
 fresh procedural scenes (seeds 9000-9999, in no suite and no training set) the ego is shifted
-sideways by -1.5 ... +1.5 m, the raster rendered from there, and the plan's end point compared
-with the log's pose 2 s ahead seen from the shifted ego.
+sideways by -1.5 ... +1.5 m by planner_core.perturb.shift_ego, its past moved by `--history`
+(rigid: as at the evaluation's out-of-distribution starts, the ego has been driving there;
+fade: as in the training augmentation, it has just drifted off its log), the raster rendered
+from there, and the plan's end point compared with the log's pose 2 s ahead seen from the
+shifted ego.
 
-    python -m benchmarks.recovery --models M2d-prev M2d M0 --seeds 9000 9004
+    python -m benchmarks.recovery --models M2d-prev M2d M0 --seeds 9000 9004 --history fade
 
 A planner that has learned to recover aims back at the log: its end point's lateral offset
 follows the log's (about -shift). One that has not keeps aiming straight ahead (lateral ~0 at
@@ -39,18 +42,11 @@ class Probe:
         return self.shift_m != 0.0 and -np.sign(self.shift_m) * self.plan_lateral_m >= 0.5 * abs(self.shift_m)
 
 
-def shifted_ego(ego, lateral_m: float):
-    """The ego moved `lateral_m` to its left, heading and past unchanged."""
-    from planner_core.scene import EgoState
-
-    return EgoState(ego.x - lateral_m * np.sin(ego.yaw), ego.y + lateral_m * np.cos(ego.yaw), ego.yaw, ego.speed,
-                    ego.history, ego.history_valid)
-
-
-def probe_model(model_id: str, seeds: range) -> list[Probe]:
+def probe_model(model_id: str, seeds: range, history: str = "rigid") -> list[Probe]:
     from planner_core.models.base import Observation
     from planner_core.models.learned import Rasterizers
     from planner_core.models.registry import build_planner
+    from planner_core.perturb import HistoryRule, shift_ego
     from planner_core.samples import log_future_world, world_poses_to_ego
     from planner_core.scene import EgoState
     from planner_core.sources import load_scene
@@ -69,7 +65,7 @@ def probe_model(model_id: str, seeds: range) -> list[Probe]:
                     continue
                 future, _ = log_future_world(scene, t)
                 for shift in SHIFTS_M:
-                    ego = shifted_ego(logged, shift)
+                    ego = shift_ego(logged, shift, 0.0, HistoryRule(history))
                     plan = planner.plan(Observation(scene, t, ego, rasterizer.rasterize(t, ego, 0.0)))
                     log_end = world_poses_to_ego((ego.x, ego.y, ego.yaw), future)[-1]
                     probes.append(Probe(shift, float(plan.waypoints[-1, 1]), float(log_end[1])))
@@ -94,6 +90,8 @@ def summary_lines(model_id: str, probes: list[Probe]) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.recovery", description=__doc__.split("\n\n")[0])
     p.add_argument("--models", nargs="+", default=["M2d"])
+    p.add_argument("--history", choices=["rigid", "fade"], default="rigid",
+                   help="how the ego's past moves with it (planner_core.perturb.HistoryRule; default rigid)")
     p.add_argument("--seeds", nargs=2, type=int, default=[9000, 9004], metavar=("FIRST", "STOP"),
                    help="fresh seeds FIRST..STOP-1, within 9000-9999")
     args = p.parse_args(argv)
@@ -101,7 +99,8 @@ def main(argv: list[str] | None = None) -> int:
     if not 9000 <= first < stop <= 10000:
         p.error(f"--seeds must be fresh seeds within 9000-9999 with FIRST < STOP, got {first} {stop}")
     for model_id in args.models:
-        print("\n".join(summary_lines(model_id, probe_model(model_id, range(first, stop)))))
+        print("\n".join(summary_lines(f"{model_id} (past: {args.history})",
+                                       probe_model(model_id, range(first, stop), args.history))))
     return 0
 
 

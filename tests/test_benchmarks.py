@@ -161,13 +161,9 @@ def test_drive_profiles_prints_each_run_beside_the_log_and_draws_one_scene(tmp_p
     assert image.ndim == 3 and image.shape[0] > 300
 
 
-def test_recovery_probe_shifts_the_ego_to_its_left_and_scores_steering_back():
-    from benchmarks.recovery import Probe, shifted_ego, summary_lines
-    from planner_core.scene import EgoState
+def test_recovery_probe_scores_steering_back():
+    from benchmarks.recovery import Probe, summary_lines
 
-    ego = EgoState(10.0, 5.0, np.pi / 2, 8.0, np.zeros((10, 3)), np.ones(10, bool))
-    moved = shifted_ego(ego, 1.5)  # heading +y: its left is -x
-    assert (moved.x, moved.y, moved.yaw, moved.speed) == pytest.approx((8.5, 5.0, np.pi / 2, 8.0))
     assert Probe(1.0, -0.6, -1.0).recovers and not Probe(1.0, -0.4, -1.0).recovers  # half the shift back
     assert Probe(-1.0, 0.5, 1.0).recovers and not Probe(0.0, 0.0, 0.0).recovers
     probes = [Probe(s, -s, -s) for s in (-1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 1.5)]
