@@ -42,7 +42,7 @@ class Probe:
         return self.shift_m != 0.0 and -np.sign(self.shift_m) * self.plan_lateral_m >= 0.5 * abs(self.shift_m)
 
 
-def probe_model(model_id: str, seeds: range, history: str = "rigid") -> list[Probe]:
+def probe_model(model_id: str, seeds: range, history_rule: str = "rigid") -> list[Probe]:
     from planner_core.models.base import Observation
     from planner_core.models.learned import Rasterizers
     from planner_core.models.registry import build_planner
@@ -65,7 +65,7 @@ def probe_model(model_id: str, seeds: range, history: str = "rigid") -> list[Pro
                     continue
                 future, _ = log_future_world(scene, t)
                 for shift in SHIFTS_M:
-                    ego = shift_ego(logged, shift, 0.0, HistoryRule(history))
+                    ego = shift_ego(logged, shift, 0.0, HistoryRule(history_rule))
                     plan = planner.plan(Observation(scene, t, ego, rasterizer.rasterize(t, ego, 0.0)))
                     log_end = world_poses_to_ego((ego.x, ego.y, ego.yaw), future)[-1]
                     probes.append(Probe(shift, float(plan.waypoints[-1, 1]), float(log_end[1])))
