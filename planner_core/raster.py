@@ -32,6 +32,7 @@ import numpy as np
 
 from planner_core.bev import BevConfig, BevFrame
 from planner_core.geometry import box_corners, boxes_overlap
+from planner_core.json_values import JSON_ABSENT
 from planner_core.scene import EgoState, LightState, MapData, Scene, Tracks
 
 MAP_CHANNELS = (
@@ -78,6 +79,11 @@ class RasterConfig:
         beside the route's lanes: the lanes the ego may legitimately pass or overtake in, which
         a logged drive uses (so input and label agree), while the route itself (full value)
         still says which lane to be in at the end. False: the route's lanes only.
+    junction_lights: a light's state colours only the lanes it controls inside the junction, so
+        that the colour begins at the stop line (as nuPlan gives its lane connectors their light's
+        status). False: also the approach lane before the stop line, some 75 m of it on the
+        procedural roads, which leaves the stop line unmarked (every checkpoint trained before
+        this flag; their sidecars leave it out).
     """
 
     bev: BevConfig = field(default_factory=BevConfig)
@@ -85,6 +91,7 @@ class RasterConfig:
     map_pixel_size_m: float = 0.25
     map_tile_px: int = 256
     route_neighbours: bool = True
+    junction_lights: bool = field(default=True, metadata={JSON_ABSENT: False})
 
     def __post_init__(self) -> None:
         if not isinstance(self.bev, BevConfig):
@@ -102,6 +109,8 @@ class RasterConfig:
             raise RasterError(f"map_tile_px must be an integer in [16, 4096], got {self.map_tile_px!r}")
         if not isinstance(self.route_neighbours, (bool, np.bool_)):
             raise RasterError(f"route_neighbours must be true or false, got {self.route_neighbours!r}")
+        if not isinstance(self.junction_lights, (bool, np.bool_)):
+            raise RasterError(f"junction_lights must be true or false, got {self.junction_lights!r}")
 
     @property
     def view_reach_m(self) -> float:
@@ -210,7 +219,7 @@ class MapGeometry:
     (K, 4) = (xmin, ymin, xmax, ymax), prepared once so frames can cull cheaply.
 
     lane_areas[i] is the polygon between lane i's boundaries (left forward, right backward);
-    lane_light_ids[i] is the light controlling it or -1; lane_ids[i] its id.
+    lane_light_ids[i] is the light whose state colours it, or -1; lane_ids[i] its id.
     """
 
     lane_ids: np.ndarray
@@ -227,14 +236,16 @@ class MapGeometry:
     drivable_boxes: np.ndarray
 
     @classmethod
-    def from_map(cls, map_data: MapData) -> "MapGeometry":
+    def from_map(cls, map_data: MapData, junction_lights: bool = False) -> "MapGeometry":
+        """junction_lights: only lanes inside a junction take their light's colour (RasterConfig)."""
         lanes = map_data.lanes
         areas = tuple(np.concatenate([ln.left_boundary, ln.right_boundary[::-1]]) for ln in lanes)
         boundaries = tuple(b for ln in lanes for b in (ln.left_boundary, ln.right_boundary))
         centrelines = tuple(ln.centreline for ln in lanes)
         return cls(
             lane_ids=np.array([ln.id for ln in lanes], np.int64),
-            lane_light_ids=np.array([-1 if ln.light_id is None else ln.light_id for ln in lanes], np.int64),
+            lane_light_ids=np.array([-1 if ln.light_id is None or (junction_lights and not ln.is_intersection)
+                                     else ln.light_id for ln in lanes], np.int64),
             lane_areas=areas,
             lane_area_boxes=_bounding_boxes(areas),
             boundaries=boundaries,
@@ -583,7 +594,7 @@ class Rasterizer:
         self.scene = scene
         self.config = config
         self.channel_names = channel_names(config)
-        self.geometry = MapGeometry.from_map(scene.map)
+        self.geometry = MapGeometry.from_map(scene.map, config.junction_lights)
         self.agent_boxes = AgentBoxes.of(scene.agents)
         self._route_lanes = self.geometry.lane_indices(route_lane_ids(scene))
         self._route_neighbours = self.geometry.lane_indices(route_neighbour_lane_ids(scene) if config.route_neighbours
