@@ -120,19 +120,27 @@ def inference_ms(network: Network, samples: SampleSet, repeats: int = 30) -> flo
 def openloop_table(model_ids: Sequence[str], scenes: int, step_stride: int, first_seed: int = HELD_OUT_FIRST_SEED,
                    progress: bool = True) -> str:
     """A Markdown table of every model's parameters, batch-1 inference time and open-loop figures on
-    the same held-out samples (procedural scenes from `first_seed`, one sample every `step_stride`)."""
+    the same held-out samples (procedural scenes from `first_seed`, one sample every `step_stride`),
+    each rendered in the raster its checkpoint was trained on."""
     from planner_core.checkpoint import load_checkpoint
     from planner_core.models.registry import shipped_weights
     from planner_core.samples import SampleSpec, build_samples, scene_refs
     from planner_core.targets import TARGET_CONFIGS
 
-    samples = build_samples(scene_refs(first_seed, scenes), SampleSpec(target=TARGET_CONFIGS["M2d"],
-                                                                       step_stride=step_stride), progress=progress)
+    sample_sets: dict = {}  # raster config -> the samples drawn in it
+
+    def samples_for(raster):
+        if raster not in sample_sets:
+            spec = SampleSpec(raster=raster, target=TARGET_CONFIGS["M2d"], step_stride=step_stride)
+            sample_sets[raster] = build_samples(scene_refs(first_seed, scenes), spec, progress=progress)
+        return sample_sets[raster]
+
     rows = [("| model | parameters | inference ms (batch 1) | goal error median / mean m | ADE m | FDE m "
              "| last waypoint to goal m | heatmap at goal / max / on road |"),
             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for model_id in model_ids:
-        network, _ = load_checkpoint(shipped_weights(model_id), model_id)
+        network, info = load_checkpoint(shipped_weights(model_id), model_id)
+        samples = samples_for(info.raster_config)
         figures = openloop_figures(network, samples)
         last = "—" if figures.last_to_goal_median_m is None else f"{figures.last_to_goal_median_m:.2f}"
         params = sum(p.numel() for p in network.parameters())

@@ -71,9 +71,9 @@ def test_shipped_m2d_plans_faster_to_the_same_goal_from_a_faster_start():
 
 
 def test_shipped_m2d_finds_the_goal_and_reaches_it_open_loop():
-    network, _ = load_checkpoint(WEIGHTS_DIR / "M2d.safetensors", "M2d")
-    samples = build_samples(scene_refs(HELD_OUT_FIRST_SEED, 5), SampleSpec(target=TARGET_CONFIGS["M2d"],
-                                                                           step_stride=10))
+    network, info = load_checkpoint(WEIGHTS_DIR / "M2d.safetensors", "M2d")
+    spec = SampleSpec(raster=info.raster_config, target=TARGET_CONFIGS["M2d"], step_stride=10)  # in its own raster
+    samples = build_samples(scene_refs(HELD_OUT_FIRST_SEED, 5), spec)
     figures = openloop_figures(network, samples)
     assert figures.num_samples >= 60
     assert figures.goal_error_median_m < 2.0
@@ -84,8 +84,9 @@ def test_shipped_m2d_finds_the_goal_and_reaches_it_open_loop():
 
 @pytest.mark.parametrize("model_id", [m for m in SHIPPED if m not in HEATMAP_MODELS])
 def test_shipped_baselines_follow_the_log_open_loop(model_id):
-    network, _ = load_checkpoint(WEIGHTS_DIR / f"{model_id}.safetensors", model_id)
-    samples = build_samples(scene_refs(HELD_OUT_FIRST_SEED, 5), SampleSpec(target=None, step_stride=10))
+    network, info = load_checkpoint(WEIGHTS_DIR / f"{model_id}.safetensors", model_id)  # in its own raster
+    samples = build_samples(scene_refs(HELD_OUT_FIRST_SEED, 5), SampleSpec(raster=info.raster_config, target=None,
+                                                                           step_stride=10))
     figures = openloop_figures(network, samples)
     assert figures.goal_error_median_m < 2.0 and figures.fde_m < 3.0
     assert figures.last_to_goal_median_m is None
