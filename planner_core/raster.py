@@ -32,7 +32,6 @@ import numpy as np
 
 from planner_core.bev import BevConfig, BevFrame
 from planner_core.geometry import box_corners, boxes_overlap
-from planner_core.json_values import JSON_ABSENT
 from planner_core.scene import EgoState, LightState, MapData, Scene, Tracks
 
 MAP_CHANNELS = (
@@ -81,9 +80,9 @@ class RasterConfig:
         still says which lane to be in at the end. False: the route's lanes only.
     junction_lights: a light's state colours only the lanes it controls inside the junction, so
         that the colour begins at the stop line (as nuPlan gives its lane connectors their light's
-        status). False: also the approach lane before the stop line, some 75 m of it on the
-        procedural roads, which leaves the stop line unmarked (every checkpoint trained before
-        this flag; their sidecars leave it out).
+        status). False (the default, every shipped checkpoint's): also the approach lane before
+        the stop line, some 75 m of it on the procedural roads. An M2d trained with it ran as
+        many red lights (README, "What else was measured").
     """
 
     bev: BevConfig = field(default_factory=BevConfig)
@@ -91,7 +90,7 @@ class RasterConfig:
     map_pixel_size_m: float = 0.25
     map_tile_px: int = 256
     route_neighbours: bool = True
-    junction_lights: bool = field(default=True, metadata={JSON_ABSENT: False})
+    junction_lights: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.bev, BevConfig):

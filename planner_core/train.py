@@ -76,19 +76,6 @@ DEFAULT_AUGMENTATION: dict[str, AugmentConfig] = {
 }
 
 
-# Where a model's shipped recipe differs from TrainConfig's defaults. M2d trains on twice the
-# scenes (seeds 1000-1999) with a cosine lr from 2e-4: 9,680 steps in 34 minutes on the idle
-# machine; its open-loop goal error fell from 0.85 to 0.65 m and its closed-loop figures rose a
-# little (README, "What else was measured"). M1 would need 61 minutes for as many steps.
-MODEL_RECIPES: dict[str, dict[str, object]] = {"M2d": {"train_scenes": 1000, "lr": 2e-4, "lr_schedule": "cosine"}}
-
-
-def recipe_config(model_id: str, **changes) -> TrainConfig:
-    """The shipped recipe of `model_id` (TrainConfig's defaults with MODEL_RECIPES' changes),
-    with `changes` on top: what `heatviz train MODEL_ID [flags]` runs."""
-    return TrainConfig(**{**MODEL_RECIPES.get(model_id, {}), **changes})
-
-
 class TrainConfigError(ValueError):
     """Training settings that cannot be run."""
 
@@ -117,10 +104,9 @@ class TrainConfig:
     only); out: the weights path (default
     planner_core/weights/<model>.safetensors); cache_dir: None renders samples into memory.
 
-    The defaults are the shipped recipe of M0, M1 and M2a-M2c, sized for 45 minutes on a 2-core
-    CPU: 500 scenes x 31 samples (15.5k, a ~8.5 GB cache), 10 epochs of batch 32 (~4.8k steps;
-    ~86-128 samples/s at width 16, rendering ~2.5-4 scenes/s). M2d's recipe (MODEL_RECIPES,
-    recipe_config) changes the scenes and the lr. The paper-size model is `--width 64` with more
+    The defaults are the shipped recipe, sized for 45 minutes on a 2-core CPU: 500 scenes x 31
+    samples (15.5k, a ~8.5 GB cache), 10 epochs of batch 32 (~4.8k steps; ~86-128 samples/s at
+    width 16, rendering ~2.5-4 scenes/s). The paper-size model is `--width 64` with more
     scenes (e.g. --train-scenes 5000) under torchrun on GPUs."""
 
     width: int = DEFAULT_WIDTH
@@ -438,18 +424,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = OneLineArgumentParser(prog="heatviz train", description="Train a learned planner and write its checkpoint.")
     p.add_argument("model_id", choices=MODEL_IDS, help="the model to train")
     p.add_argument("--width", type=int, default=defaults.width, help="ResNet18 width (64 = the paper's)")
-    p.add_argument("--train-scenes", type=int, default=None,
-                   help=f"procedural training scenes (default: the model's recipe, {defaults.train_scenes}; M2d 1000)")
+    p.add_argument("--train-scenes", type=int, default=defaults.train_scenes, help="procedural training scenes")
     p.add_argument("--val-scenes", type=int, default=defaults.val_scenes, help="held-out validation scenes")
     p.add_argument("--first-seed", type=int, default=defaults.first_seed, help="seed of the first scene (>= 1000)")
     p.add_argument("--step-stride", type=int, default=defaults.step_stride, help="one sample every N scene steps")
     p.add_argument("--epochs", type=int, default=defaults.epochs)
     p.add_argument("--batch-size", type=int, default=defaults.batch_size, help="per process")
-    p.add_argument("--lr", type=float, default=None,
-                   help=f"Adam's (peak) learning rate (default: the model's recipe, {defaults.lr:g}; M2d 2e-4)")
-    p.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=None,
-                   help=f"constant, or a half cosine down to {LR_FLOOR:g} of --lr at the last step (default: the "
-                        f"model's recipe, {defaults.lr_schedule}; M2d cosine)")
+    p.add_argument("--lr", type=float, default=defaults.lr, help="Adam's (peak) learning rate")
+    p.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=defaults.lr_schedule,
+                   help=f"constant (default), or a half cosine down to {LR_FLOOR:g} of --lr at the last step")
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps")
     p.add_argument("--seed", type=int, default=defaults.seed)
     sampling = defaults.sampling
@@ -474,6 +457,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="largest sideways shift of a perturbed pose")
     p.add_argument("--perturb-heading", type=float, default=None, metavar="RAD",
                    help="largest heading change of a perturbed pose")
+    p.add_argument("--junction-lights", action=argparse.BooleanOptionalAction, default=None,
+                   help="raster: a light colours only its junction lanes, so the colour begins at the stop line "
+                        "(RasterConfig.junction_lights; default off)")
     p.add_argument("--out", default=None, help="weights path (default planner_core/weights/<MODEL_ID>.safetensors)")
     p.add_argument("--cache-dir", default=defaults.cache_dir, help="sample cache folder")
     p.add_argument("--no-cache", action="store_true", help="render samples into memory, write no cache")
@@ -491,11 +477,10 @@ def augmentation_from_args(args: argparse.Namespace) -> AugmentConfig | None:
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    """The model's recipe (recipe_config) with the flags given; flags left out keep the recipe's value."""
-    given = {name: getattr(args, name) for name in ("train_scenes", "lr", "lr_schedule")
-             if getattr(args, name) is not None}
-    return recipe_config(args.model_id, **given, augment=augmentation_from_args(args),
-        width=args.width, val_scenes=args.val_scenes, first_seed=args.first_seed,
+    """The shipped recipe (TrainConfig's defaults) with the flags given."""
+    raster = RasterConfig() if args.junction_lights is None else RasterConfig(junction_lights=args.junction_lights)
+    return TrainConfig(augment=augmentation_from_args(args), raster=raster, train_scenes=args.train_scenes, lr=args.lr,
+        lr_schedule=args.lr_schedule, width=args.width, val_scenes=args.val_scenes, first_seed=args.first_seed,
         step_stride=args.step_stride, epochs=args.epochs, batch_size=args.batch_size,
         max_steps=args.max_steps, seed=args.seed, out=args.out,
         sampling=SamplingConfig(turn_cap=args.turn_cap, interaction_weight=args.interaction_weight,

@@ -278,9 +278,7 @@ def test_lights_colour_the_lanes_they_control_by_state():
     states = np.array([[LightState.RED, LightState.GREEN],
                        [LightState.YELLOW, LightState.RED],
                        [LightState.GREEN, LightState.UNKNOWN]], np.int8)
-    # the lanes are no junction's: coloured under the rule of the checkpoints before junction_lights
-    rasterizer = Rasterizer(_scene(num_steps=3, map_data=_three_lane_map(), light_states=states),
-                            RasterConfig(junction_lights=False))
+    rasterizer = Rasterizer(_scene(num_steps=3, map_data=_three_lane_map(), light_states=states))
     # lanes are 3.5 m = 7 px wide: lane 1 rows 60.5..67.5, lane 2 rows 53.5..60.5, lane 3 rows 67.5..74.5
     lane_rows = {0: slice(61, 68), 1: slice(68, 75)}  # light -> fully covered rows
     names = {LightState.RED: "light_red", LightState.YELLOW: "light_yellow", LightState.GREEN: "light_green"}
@@ -300,18 +298,18 @@ def test_lights_colour_the_lanes_they_control_by_state():
     assert all(raster.channel(n)[54:60].max() == 0 for n in names.values())  # lane 2 has no light
 
 
-def test_by_default_a_light_colours_only_its_junction_lanes_so_the_colour_starts_at_the_stop_line():
+def test_junction_lights_colour_only_the_junction_lanes_so_the_colour_starts_at_the_stop_line():
     approach = straight_lane(1, 50.0, x0=0.0, x1=110.0, light_id=0, successors=(2,))  # ends at the stop line x=110
     junction = straight_lane(2, 50.0, x0=110.0, x1=300.0, light_id=0, is_intersection=True)
     scene = _scene(num_steps=1, map_data=MapData(lanes=(approach, junction)),
                    light_states=np.array([[LightState.RED]], np.int8))
     ego = _still_ego()  # at x=100, facing +x: the stop line 10 m = 20 px ahead
-    red = Rasterizer(scene).rasterize(0, ego).channel("light_red")
-    before = Rasterizer(scene, RasterConfig(junction_lights=False)).rasterize(0, ego).channel("light_red")
+    red = Rasterizer(scene, RasterConfig(junction_lights=True)).rasterize(0, ego).channel("light_red")
+    default = Rasterizer(scene).rasterize(0, ego).channel("light_red")
     lit = np.flatnonzero(red[61:68].min(0) >= FULL)
     assert lit.min() == pytest.approx(32 + 20, abs=1) and red[:, :32 + 19].max() == 0
-    assert np.flatnonzero(before[61:68].min(0) >= FULL).min() == 0  # the approach lane too, up to the raster's edge
-    assert RasterConfig().junction_lights and not from_json_value(RasterConfig, {}, "raster").junction_lights
+    assert np.flatnonzero(default[61:68].min(0) >= FULL).min() == 0  # the approach lane too, up to the raster's edge
+    assert not RasterConfig().junction_lights and not from_json_value(RasterConfig, {}, "raster").junction_lights
 
 
 def test_route_channel_covers_route_lanes_only():
@@ -480,7 +478,7 @@ def test_composite_is_an_rgb_image_with_distinct_ego_and_agents():
     states = np.array([[LightState.RED, LightState.GREEN]] * 3, np.int8)
     route = Route(lane_ids=(1,), polyline=map_data.lane(1).centreline)
     scene = _scene(num_steps=3, map_data=map_data, tracks=_tracks(poses), light_states=states, route=route)
-    rgb = Rasterizer(scene, RasterConfig(junction_lights=False)).rasterize(2, _still_ego()).composite()
+    rgb = Rasterizer(scene).rasterize(2, _still_ego()).composite()
     assert rgb.shape == (128, 128, 3) and rgb.dtype == np.uint8
     r, g, b = (rgb[..., i].astype(int) for i in range(3))
     assert r[64, 32] > b[64, 32] + 60  # ego: orange

@@ -390,15 +390,15 @@ def test_cli_perturbation_flags_change_only_the_perturbation_of_the_models_recip
     assert capsys.readouterr().err == "heatviz train: error: perturb_prob must lie in [0, 1], got 1.5\n"
 
 
-def test_each_model_trains_by_its_recipe_and_flags_override_it():
+def test_the_schedule_and_raster_flags_reach_the_config():
     parser = build_parser()
-    m2d, m1 = (config_from_args(parser.parse_args([m])) for m in ("M2d", "M1"))
-    assert (m2d.train_scenes, m2d.lr, m2d.lr_schedule) == (1000, 2e-4, "cosine")  # MODEL_RECIPES["M2d"]
-    assert (m1.train_scenes, m1.lr, m1.lr_schedule) == (500, 1e-4, "constant")  # TrainConfig's defaults
-    assert m2d.epochs == m1.epochs == 10 and m2d.val_scenes == m1.val_scenes == 30
-    given = config_from_args(parser.parse_args(["M2d", "--train-scenes", "500", "--lr-schedule", "constant"]))
-    assert (given.train_scenes, given.lr, given.lr_schedule) == (500, 2e-4, "constant")
-    assert config_from_args(parser.parse_args(["M0", "--lr", "3e-4"])).lr == 3e-4
+    default = config_from_args(parser.parse_args(["M2d"]))
+    assert (default.train_scenes, default.lr, default.lr_schedule) == (500, 1e-4, "constant")
+    assert not default.raster.junction_lights
+    given = config_from_args(parser.parse_args(["M2d", "--train-scenes", "1000", "--lr", "2e-4", "--lr-schedule",
+                                                "cosine", "--junction-lights"]))
+    assert (given.train_scenes, given.lr, given.lr_schedule) == (1000, 2e-4, "cosine") and given.raster.junction_lights
+    assert not config_from_args(parser.parse_args(["M0", "--no-junction-lights"])).raster.junction_lights
 
 
 def test_sidecar_keeps_the_mix_and_older_sidecars_load_without_it(tmp_path, small_set):
