@@ -81,8 +81,8 @@ class RasterConfig:
     junction_lights: a light's state colours only the lanes it controls inside the junction, so
         that the colour begins at the stop line (as nuPlan gives its lane connectors their light's
         status). False (the default, every shipped checkpoint's): also the approach lane before
-        the stop line, some 75 m of it on the procedural roads. An M2d trained with it ran as
-        many red lights (README, "What else was measured").
+        the stop line, some 75 m of it on the procedural roads. An M2d trained with it still ran
+        red lights, three on paper-50 (README, "What else was measured").
     """
 
     bev: BevConfig = field(default_factory=BevConfig)
