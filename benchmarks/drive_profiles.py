@@ -49,9 +49,9 @@ class Drive:
 
 
 def drive(scene, planner_id: str, ego_model: str) -> Drive:
-    from planner_core import sim
     from planner_core.models.learned import Rasterizers
     from planner_core.models.registry import build_planner
+    from planner_core.simulation import loop as sim
 
     planner = build_planner(planner_id)
     config = sim.SimConfig(ego_model=sim.EgoModel(ego_model))
@@ -125,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--plot", default=None, help="scene id to draw (it need not be in --scenes)")
     p.add_argument("--out", type=Path, default=Path("drive.png"), help="the picture's path")
     args = p.parse_args(argv)
-    from planner_core.scene import Category
+    from planner_core.world.scene import Category
 
     ids = args.scenes
     if ids is None:
@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     runs = [tuple(r.split(":", 1)) if ":" in r else (r, "tracker") for r in args.runs]
     by_run: dict[str, list[Drive]] = {}
     logs = []
-    from planner_core.progress import progress_bar
+    from planner_core.runtime.progress import progress_bar
 
     for sid in progress_bar(ids, desc="drives", unit="scene"):
         scene = load_scene(sid)

@@ -20,9 +20,9 @@ import time
 from pathlib import Path
 
 from heatviz import export as ex
-from planner_core import sim
 from planner_core.models.registry import build_planner
-from planner_core.scene import Scene
+from planner_core.simulation import loop as sim
+from planner_core.world.scene import Scene
 
 
 def _timed(work) -> tuple[float, object]:

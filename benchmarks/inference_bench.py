@@ -4,7 +4,7 @@
 steps [start, start + frames) once (not timed), then times `planner.plan(observation)` on each:
 the raster's conversion to a tensor, the network and the plan's decoding (goal, top-k,
 waypoints), i.e. what one closed-loop step pays for the model. It does so twice: with the thread
-count replay uses (`planner_core.threads.inference_threads()`, all cores but one) and with torch's
+count replay uses (`planner_core.runtime.threads.inference_threads()`, all cores but one) and with torch's
 default (one thread per core). Importing this module runs nothing.
 """
 
@@ -15,11 +15,11 @@ import time
 import numpy as np
 import torch
 
+from planner_core.bev.raster import Rasterizer
 from planner_core.models.base import Observation
 from planner_core.models.registry import TRAINED_IDS, build_planner, shipped_weights
-from planner_core.raster import Rasterizer
-from planner_core.scene import EgoState, Scene
-from planner_core.threads import inference_threads
+from planner_core.runtime.threads import inference_threads
+from planner_core.world.scene import EgoState, Scene
 
 
 def shipped_models() -> tuple[str, ...]:

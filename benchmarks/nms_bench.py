@@ -14,11 +14,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from planner_core.bev import BevConfig
+from planner_core.bev.frame import BevConfig
+from planner_core.bev.raster import RasterConfig, channel_names
 from planner_core.models.heatmap import HeatmapPlannerConfig, nms_topk
 from planner_core.models.zoo import default_model_config
-from planner_core.raster import RasterConfig, channel_names
-from planner_core.threads import inference_threads, spare_core_threads
+from planner_core.runtime.threads import inference_threads, spare_core_threads
 
 
 def max_pool_nms_topk(heatmap: torch.Tensor, k: int, radius_px: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -14,22 +14,22 @@ import time
 
 import numpy as np
 
-from planner_core.geometry import offset_polyline
-from planner_core.raster import (
+from planner_core.bev.raster import (
+    LIGHT_CHANNELS,
+    AgentBoxes,
     MapGeometry,
     Raster,
     RasterConfig,
     Rasterizer,
     channel_names,
-    AgentBoxes,
     draw_ego_history,
     draw_polylines,
     fill_polygons,
     light_lane_indices,
     route_lane_ids,
-    LIGHT_CHANNELS,
 )
-from planner_core.scene import (
+from planner_core.world.geometry import offset_polyline
+from planner_core.world.scene import (
     AgentKind,
     Category,
     EgoState,

@@ -1,6 +1,6 @@
 """Does a planner steer back when the ego is off its log? An open-loop probe: at logged steps of
 fresh procedural scenes (seeds 9000-9999, in no suite and no training set) the ego is shifted
-sideways by -1.5 ... +1.5 m by planner_core.perturb.shift_ego, its past moved by `--history`
+sideways by -1.5 ... +1.5 m by planner_core.simulation.perturb.shift_ego, its past moved by `--history`
 (rigid: as at the evaluation's out-of-distribution starts, the ego has been driving there;
 fade: as in the training augmentation, it has just drifted off its log), the raster rendered
 from there, and the plan's end point compared with the log's pose 2 s ahead seen from the
@@ -46,10 +46,10 @@ def probe_model(model_id: str, seeds: range, history_rule: str = "rigid") -> lis
     from planner_core.models.base import Observation
     from planner_core.models.learned import Rasterizers
     from planner_core.models.registry import build_planner
-    from planner_core.perturb import HistoryRule, shift_ego
-    from planner_core.samples import log_future_world, world_poses_to_ego
-    from planner_core.scene import EgoState
+    from planner_core.simulation.perturb import HistoryRule, shift_ego
     from planner_core.sources import load_scene
+    from planner_core.training.samples import log_future_world, world_poses_to_ego
+    from planner_core.world.scene import EgoState
 
     planner = build_planner(model_id)
     probes = []
@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.recovery", description=__doc__.split("\n\n")[0])
     p.add_argument("--models", nargs="+", default=["M2d"])
     p.add_argument("--history", choices=["rigid", "fade"], default="rigid",
-                   help="how the ego's past moves with it (planner_core.perturb.HistoryRule; default rigid)")
+                   help="how the ego's past moves with it (planner_core.simulation.perturb.HistoryRule; default rigid)")
     p.add_argument("--seeds", nargs=2, type=int, default=[9000, 9004], metavar=("FIRST", "STOP"),
                    help="fresh seeds FIRST..STOP-1, within 9000-9999")
     args = p.parse_args(argv)

@@ -13,9 +13,9 @@ import time
 
 import numpy as np
 
-from planner_core.raster import RasterConfig, Rasterizer
-from planner_core.scene import EgoState, Scene
-from planner_core.targets import TARGET_CONFIGS, TargetBuilder, TargetConfig, road_mask_of
+from planner_core.bev.raster import RasterConfig, Rasterizer
+from planner_core.bev.targets import TARGET_CONFIGS, TargetBuilder, TargetConfig, road_mask_of
+from planner_core.world.scene import EgoState, Scene
 
 
 def measure_targets(scene: Scene, start: int = 10, steps: int = 151, repeats: int = 5,

@@ -23,12 +23,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from planner_core.bev import BevConfig, BevFrame
-from planner_core.geometry import box_corners
+from planner_core.bev.frame import BevConfig, BevFrame
+from planner_core.bev.targets import (
+    TARGET_CONFIGS,
+    TargetBuilder,
+    TargetConfig,
+    box_kernels,
+    footprint_window,
+    goal_pixel_of,
+    kernel_radius_px,
+    splat_kernels,
+)
 from planner_core.sources import load_scene
 from planner_core.sources.synthetic.families import Family
-from planner_core.targets import (TARGET_CONFIGS, TargetBuilder, TargetConfig, box_kernels, footprint_window,
-                                  goal_pixel_of, kernel_radius_px, splat_kernels)
+from planner_core.world.geometry import box_corners
 
 FIRST_TRAIN_SEED = 1000
 OLD_NEGATIVE_SIGMA_PX = 3.0  # TargetConfig.negative_sigma_px before issue 17

@@ -15,8 +15,8 @@ import tempfile
 from pathlib import Path
 
 from benchmarks.memory_bench import HEATVIZ, run_child
-from planner_core.checkpoint import read_info
 from planner_core.models.registry import shipped_weights
+from planner_core.training.checkpoint import read_info
 
 
 def shipped_width(model_id: str) -> int:

@@ -3,8 +3,8 @@ sampler's mix of draws on the default recipe's training scenes, before and after
 
 For every sample the recipe would render (scenes S..S+N-1, families cycling; one sample every K
 steps) it takes the turn class, the interaction, overtake and red-light flags and the ego's
-speed from the logged scene, exactly as planner_core.samples.render_scene does, without rendering a raster,
-and prints the mix (planner_core.sampling.format_mix) under
+speed from the logged scene, exactly as planner_core.training.samples.render_scene does, without rendering a raster,
+and prints the mix (planner_core.training.sampling.format_mix) under
 - uniform draws (every sample once an epoch: M2a-M2c),
 - the rule before issue 17 (turn classes equalised, EQUALISED_SAMPLING),
 - the rule now (turns capped, hard cases up-weighted, HARD_CASE_SAMPLING),
@@ -19,13 +19,20 @@ import argparse
 
 import numpy as np
 
-from planner_core.hard_cases import is_interaction, is_overtake, is_red_light
-from planner_core.sampling import (EQUALISED_SAMPLING, HARD_CASE_SAMPLING, SampleMix, SamplingConfig, draw_weights,
-                                   format_mix, sample_mix)
-from planner_core.samples import SampleSpec, SceneRef, scene_refs, turn_class
 from planner_core.sources import load_scene
 from planner_core.sources.synthetic.families import Family
-from planner_core.train import TrainConfig
+from planner_core.training.hard_cases import is_interaction, is_overtake, is_red_light
+from planner_core.training.samples import SampleSpec, SceneRef, scene_refs, turn_class
+from planner_core.training.sampling import (
+    EQUALISED_SAMPLING,
+    HARD_CASE_SAMPLING,
+    SampleMix,
+    SamplingConfig,
+    draw_weights,
+    format_mix,
+    sample_mix,
+)
+from planner_core.training.train import TrainConfig
 
 
 def frames_of(ref: SceneRef, spec: SampleSpec) -> dict[str, np.ndarray]:

@@ -20,7 +20,7 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
-from planner_core.command_line import EXIT_DATA, EXIT_USAGE, add_driving_flags, goal_selection_of
+from planner_core.runtime.command_line import EXIT_DATA, EXIT_USAGE, add_driving_flags, goal_selection_of
 
 PROBE_BYTES = 4096  # written and synced in the recordings folder before a replay starts
 # Rerun logs its own lines about failed sinks; heatviz reports a failed write as its one line
@@ -68,7 +68,7 @@ def _add_closed_loop_flags(parser: argparse.ArgumentParser, targets_help: str) -
 
 
 def _add_agent_threshold(parser: argparse.ArgumentParser) -> None:
-    from planner_core.command_line import AGENT_THRESHOLD_HELP, agent_threshold_arg
+    from planner_core.runtime.command_line import AGENT_THRESHOLD_HELP, agent_threshold_arg
     from planner_core.sources import LYFT_AGENT_THRESHOLD
 
     parser.add_argument("--agent-threshold", type=agent_threshold_arg, default=LYFT_AGENT_THRESHOLD,
@@ -88,7 +88,7 @@ def _add_web_viewer_flags(parser: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from heatviz.rerun_sink import ChannelMode
-    from planner_core.command_line import OneLineArgumentParser
+    from planner_core.runtime.command_line import OneLineArgumentParser
 
     parser = OneLineArgumentParser(
         prog="heatviz", description="Visual debugger for target-conditioned neural planners.")
@@ -271,7 +271,7 @@ def _load_scene(scene_id: str, agent_threshold: float, command: str):
 
 def cmd_inspect(args: argparse.Namespace) -> int:
     from heatviz.inspect import InspectError, InspectView, LoopMode, check_step, inspect_figure
-    from planner_core.sim import AgentsMode, EgoModel, SimConfig
+    from planner_core.simulation.loop import AgentsMode, EgoModel, SimConfig
 
     planners = _build_planners(args.models, args) if args.models else []
     scene = _load_scene(args.scene_id, args.agent_threshold, args.command)
@@ -290,17 +290,17 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 
 
 def cmd_train(train_args: list[str]) -> int:
-    """`heatviz train ...` is planner_core.train's own command line, flags and help included."""
-    from planner_core.train import main as train_main
+    """`heatviz train ...` is planner_core.training.train's own command line, flags and help included."""
+    from planner_core.training.train import main as train_main
 
     return train_main(train_args)
 
 
 def cmd_eval(eval_args: list[str]) -> int:
-    """`heatviz eval ...` is planner_core.evaluate's own command line, with --record (recordings of
+    """`heatviz eval ...` is planner_core.evaluation.evaluate's own command line, with --record (recordings of
     the failures, written here: planner_core knows no recordings)."""
     from heatviz.triage import add_record_flag, record_after_eval
-    from planner_core.evaluate import main as eval_main
+    from planner_core.evaluation.evaluate import main as eval_main
 
     return eval_main(eval_args, extend_parser=add_record_flag, after_run=record_after_eval)
 
@@ -583,9 +583,9 @@ def _port_free(port: int, host: str = "127.0.0.1") -> bool:
 
 
 def _build_planners(planner_ids: list[str], args: argparse.Namespace):
-    from planner_core.checkpoint import CheckpointError
-    from planner_core.goal_selection import GoalSelectionError
+    from planner_core.models.goal_selection import GoalSelectionError
     from planner_core.models.registry import UnknownPlannerError, build_planner
+    from planner_core.training.checkpoint import CheckpointError
 
     if len(set(planner_ids)) != len(planner_ids):
         raise CliError(f"--models names a planner twice: {' '.join(planner_ids)}")
@@ -604,8 +604,8 @@ def _build_planners(planner_ids: list[str], args: argparse.Namespace):
 def _check_planners_accept(scene, planners) -> None:
     """Each planner takes the scene before any step runs (the expert needs a lane map and a
     route), so a refusal is one line with nothing recorded."""
-    from planner_core.expert import ExpertError
     from planner_core.models.registry import PLANNERS
+    from planner_core.simulation.expert import ExpertError
 
     for planner in planners:
         try:
@@ -618,7 +618,7 @@ def _check_planners_accept(scene, planners) -> None:
 def _closed_loop_config(scene, steps: int | None, agents: str, ego_model: str = "tracker"):
     """The simulator settings of --steps, --agents and --ego-model, checked against the scene;
     prints the scene's notes (e.g. what a real log lacks)."""
-    from planner_core.sim import AgentsMode, EgoModel, SimConfig, SimConfigError, resolve_num_steps
+    from planner_core.simulation.loop import AgentsMode, EgoModel, SimConfig, SimConfigError, resolve_num_steps
 
     try:
         sim_config = SimConfig(num_steps=steps, agents=AgentsMode(agents), ego_model=EgoModel(ego_model))
@@ -633,7 +633,7 @@ def _closed_loop_config(scene, steps: int | None, agents: str, ego_model: str = 
 def cmd_replay(args: argparse.Namespace) -> int:
     from heatviz.replay import RecordingWriteError, ReplayInterrupted, record_to_file, run_replay
     from heatviz.rerun_sink import ChannelMode, SinkConfig, open_at_commands, verdict_line
-    from planner_core.targets import target_config
+    from planner_core.bev.targets import target_config
 
     planners = _build_planners(args.models, args)
     names = [p.name for p in planners]
@@ -769,7 +769,7 @@ def _serve_viser(scene, planners, serve, sim_config, targets, progress: bool) ->
 
 
 def cmd_explore(args: argparse.Namespace) -> int:
-    from planner_core.targets import target_config
+    from planner_core.bev.targets import target_config
 
     serve = _viser_serve_config(args.host, args.port, args.command)  # before the replay, not after it
     planners = _build_planners(args.models, args)

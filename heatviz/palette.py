@@ -7,7 +7,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from planner_core.scene import AgentKind, LightState
+from planner_core.world.scene import AgentKind, LightState
 
 HEATMAP_COLORMAP = "viridis"  # the name matplotlib and Rerun know it by
 

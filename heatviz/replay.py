@@ -16,15 +16,15 @@ from pathlib import Path
 import rerun as rr
 
 from heatviz.rerun_sink import RerunSink, SinkConfig
-from planner_core import sim
+from planner_core.bev.raster import RasterConfig
+from planner_core.bev.targets import TargetConfig
 from planner_core.metrics import SceneResult
 from planner_core.models.base import Planner
 from planner_core.models.learned import Rasterizers
-from planner_core.progress import progress_bar
-from planner_core.raster import RasterConfig
-from planner_core.scene import Scene
-from planner_core.targets import TargetConfig
-from planner_core.threads import inference_threads
+from planner_core.runtime.progress import progress_bar
+from planner_core.runtime.threads import inference_threads
+from planner_core.simulation import loop as sim
+from planner_core.world.scene import Scene
 
 
 @dataclass(frozen=True)
@@ -79,7 +79,7 @@ def new_recording(scene: Scene, planners: Sequence[Planner], flags: Mapping[str,
                   batching: rr.ChunkBatcherConfig | None = None) -> rr.RecordingStream:
     """A recording stream for one replay, carrying what produced it as recording properties:
     scene, planners, their checkpoints, the replay's flags and the code version."""
-    from planner_core.checkpoint import code_version
+    from planner_core.training.checkpoint import code_version
 
     names = [p.name for p in planners]
     rec = rr.RecordingStream("heatviz", recording_id=recording_id(scene, names), send_properties=False,

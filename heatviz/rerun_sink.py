@@ -74,12 +74,12 @@ from heatviz.palette import (
     viridis_rgb,
 )
 from heatviz.rerun_columns import ColumnBuffer, RowLog, RowTemplate, log_pixels, log_scalar, packed_colours
-from planner_core.geometry import local_to_world
 from planner_core.metrics import Event, EventLevel
 from planner_core.models.log import log_future_world
-from planner_core.plan_diagnostics import diagnose, drawable_heatmap, goal_region
-from planner_core.scene import AgentKind, LightState, MapData, Scene
-from planner_core.sim import StepRecord
+from planner_core.models.plan_diagnostics import diagnose, drawable_heatmap, goal_region
+from planner_core.simulation.loop import StepRecord
+from planner_core.world.geometry import local_to_world
+from planner_core.world.scene import AgentKind, LightState, MapData, Scene
 
 GROUND_Z = 0.0
 MAP_Z = 0.02
@@ -635,7 +635,7 @@ def log_heatmap_difference(rec: RowLog, first: np.ndarray, second: np.ndarray) -
 
 
 def log_target(rec: RowLog, planner: str, target) -> None:
-    """The ground-truth heatmap and its parts (planner_core.targets.Target) in raster pixels."""
+    """The ground-truth heatmap and its parts (planner_core.bev.targets.Target) in raster pixels."""
     base = f"{planner}/gt"
     log_values(rec, f"{base}/heatmap", target.heatmap)
     log_colour_bar(rec, f"{base}/legend/heatmap", ColourBar(float(target.heatmap.min()), float(target.heatmap.max())))

@@ -23,8 +23,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from planner_core import evaluate as E
-from planner_core.command_line import did_you_mean
+from planner_core.evaluation import evaluate as E
+from planner_core.runtime.command_line import did_you_mean
 
 
 class TriageError(ValueError):
@@ -103,10 +103,10 @@ def record_runs(out_dir: Path, mode: RecordMode, progress: bool = True,
     the replay command for it) and the KeyboardInterrupt goes on; `done` then holds what was
     written."""
     from heatviz.replay import ReplayInterrupted, record_to_file
+    from planner_core.bev.targets import target_config
     from planner_core.models.registry import HEATMAP_IDS, build_planner
-    from planner_core.sim import SimConfig
+    from planner_core.simulation.loop import SimConfig
     from planner_core.sources import load_scene
-    from planner_core.targets import target_config
 
     config, rows = read_run(out_dir)
     todo = rows_to_record(rows, mode)
@@ -159,7 +159,7 @@ def record_after_eval(out_dir: Path, args: argparse.Namespace) -> None:
 def record_and_report(out_dir: Path, mode: RecordMode, progress: bool, command: str) -> RecordProgress:
     """record_runs with a line per recording and a summary; on Ctrl-C, what was written and how
     to record the rest, then exit 130."""
-    from planner_core.interrupts import EXIT_INTERRUPTED
+    from planner_core.runtime.interrupts import EXIT_INTERRUPTED
 
     done = RecordProgress()
     try:

@@ -1,7 +1,7 @@
 """`heatviz explore`: the recorded closed loop of one or more planners as a viser 3D scene with a
 GUI to scrub, play and ask the planner "what if".
 
-`record_runs` rolls the planners out (planner_core.sim, the same loop `heatviz replay` logs) and
+`record_runs` rolls the planners out (planner_core.simulation.loop, the same loop `heatviz replay` logs) and
 keeps their StepRecords. `ExploreApp(recording, planners, ServeConfig(...)).build()` serves them
 without blocking (tests query it, then `close()`); `serve_forever()` blocks until Ctrl-C. Every
 step change is one `server.atomic()` batch over nodes built once (heatviz.viser_scene); the
@@ -43,16 +43,16 @@ from heatviz.viser_probes import (
     what_if_plan,
 )
 from heatviz.viser_scene import CameraPreset, Layer, SceneNodes, camera_pose, colour_bar, step_view
-from planner_core import sim
-from planner_core.geometry import world_to_local
+from planner_core.bev.raster import RasterConfig
+from planner_core.bev.targets import TargetConfig
 from planner_core.metrics import SceneResult
 from planner_core.models.base import Planner
 from planner_core.models.learned import Rasterizers
-from planner_core.plan_diagnostics import PlanDiagnostics, diagnose
-from planner_core.raster import RasterConfig
-from planner_core.scene import Scene
-from planner_core.targets import TargetConfig
-from planner_core.threads import inference_threads
+from planner_core.models.plan_diagnostics import PlanDiagnostics, diagnose
+from planner_core.runtime.threads import inference_threads
+from planner_core.simulation import loop as sim
+from planner_core.world.geometry import world_to_local
+from planner_core.world.scene import Scene
 
 PLAYBACK_HZ = 10.0  # the log's rate: 1x plays in real time
 EVENT_DOT_Y = 0.96  # where the plot's event dots sit on its 0-1 axis: along the top
@@ -147,7 +147,7 @@ def record_runs(scene: Scene, planners: Sequence[Planner], sim_config: sim.SimCo
                 progress: bool = False) -> Recording:
     """Roll every planner out on `scene` and keep what each step recorded (default settings:
     those of `heatviz replay`, without ground truth unless `target_config`)."""
-    from planner_core.progress import progress_bar
+    from planner_core.runtime.progress import progress_bar
 
     if not planners:
         raise ExploreError("explore needs at least one planner")

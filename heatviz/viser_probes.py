@@ -18,13 +18,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from heatviz.formatting import format_number
-from planner_core.geometry import local_to_world
+from planner_core.bev.raster import Raster, Rasterizer
 from planner_core.models.base import Observation, Planner, PlanOutput
 from planner_core.models.learned import LearnedPlanner
-from planner_core.perturb import shift_ego
-from planner_core.raster import Raster, Rasterizer
-from planner_core.scene import EgoState, Scene
-from planner_core.sim import StepRecord
+from planner_core.simulation.loop import StepRecord
+from planner_core.simulation.perturb import shift_ego
+from planner_core.world.geometry import local_to_world
+from planner_core.world.scene import EgoState, Scene
 
 MAX_LATERAL_M = 5.0
 MAX_HEADING_RAD = math.radians(45.0)
@@ -74,7 +74,7 @@ def ablate(raster: Raster, channels: Iterable[str]) -> Raster:
 def perturbed_ego(ego: EgoState, lateral_m: float, heading_rad: float) -> EgoState:
     """`ego` shifted by `lateral_m` to its left (negative: right) and turned by `heading_rad`
     (counter-clockwise), its past moved with it: the evaluation's out-of-distribution start
-    (planner_core.perturb.shift_ego), within the what-if's ranges."""
+    (planner_core.simulation.perturb.shift_ego), within the what-if's ranges."""
     if not (math.isfinite(lateral_m) and abs(lateral_m) <= MAX_LATERAL_M):
         raise ProbeError(f"lateral offset must lie in [-{MAX_LATERAL_M:g}, {MAX_LATERAL_M:g}] m, got {lateral_m}")
     if not (math.isfinite(heading_rad) and abs(heading_rad) <= MAX_HEADING_RAD):

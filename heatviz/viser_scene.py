@@ -13,7 +13,7 @@ Node tree:
   /plan, /log_future (lines), /goals/topk (points), /goals/chosen (sphere) /goals/chosen/label
 
 The predicted heatmaps are drawn on their goal region (the road in the box the argmax searched,
-planner_core.plan_diagnostics.goal_region) unless `full_heatmap`: outside it the output was never
+planner_core.models.plan_diagnostics.goal_region) unless `full_heatmap`: outside it the output was never
 supervised, and its bright band hid the one peak that mattered. Masked pixels are clear and flat.
   /what_if (frame beside the BEV) /raster, /heatmap, /plan, /goal, /label
   /probe/plan, /probe/goal (the clicked goal's waypoints)
@@ -32,12 +32,12 @@ import viser
 from heatviz.formatting import format_number
 from heatviz.palette import AGENT_COLOURS, EGO_COLOURS, LIGHT_COLOURS, LOG_FUTURE_COLOUR, PLAN_COLOUR, viridis_rgb
 from heatviz.rerun_sink import AGENT_HEIGHTS_M
-from planner_core.bev import BevConfig, BevFrame
-from planner_core.geometry import local_to_world
+from planner_core.bev.frame import BevConfig, BevFrame
 from planner_core.models.log import log_future_world
-from planner_core.plan_diagnostics import drawable_heatmap, goal_region
-from planner_core.scene import AgentKind, LightState, Scene
-from planner_core.sim import AgentRows, StepRecord
+from planner_core.models.plan_diagnostics import drawable_heatmap, goal_region
+from planner_core.simulation.loop import AgentRows, StepRecord
+from planner_core.world.geometry import local_to_world
+from planner_core.world.scene import AgentKind, LightState, Scene
 
 MAP_Z = 0.03
 LINE_Z = 0.25
@@ -535,7 +535,7 @@ class SceneNodes:
                 box.position, box.wxyz = (x, y, EGO_HEIGHT_M / 2), yaw_wxyz(yaw)
 
     def show_what_if(self, raster, plan, label: str) -> None:
-        """The what-if answer beside the BEV: its raster (planner_core.raster.Raster), the plan's
+        """The what-if answer beside the BEV: its raster (planner_core.bev.raster.Raster), the plan's
         heatmap, waypoints and goal, in the raster's own pixels (a moved ego shows as the world
         shifting under it). raster None hides the panel."""
         h = self.handles

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner_core.geometry import box_corners, boxes_overlap, points_in_polygon, project_to_polyline, wrap_angle
-from planner_core.scene import Category, LightState, Scene
+from planner_core.world.geometry import box_corners, boxes_overlap, points_in_polygon, project_to_polyline, wrap_angle
+from planner_core.world.scene import Category, LightState, Scene
 
 OFF_ROAD_TOLERANCE_M = 0.3
 OFF_ROUTE_DISTANCE_M = 4.0
@@ -977,7 +977,7 @@ def _category_failures(scene: Scene, r: Rollout, log: Rollout, ratio: float, las
         out.append(Failure(FailReason.INSUFFICIENT_PROGRESS, last_t,
                            f"progress {ratio:.0%} of the log's, needs {LANE_FOLLOWING_PROGRESS:.0%}"))
     if cat in (Category.LANE_CHANGING, Category.INTERSECTION) and scene.map.lanes:
-        from planner_core.expert import LaneNetwork  # lane lookup, shared with the expert
+        from planner_core.simulation.expert import LaneNetwork  # lane lookup, shared with the expert
 
         network = LaneNetwork(scene.map)
         need = _target_lane_index(scene) if cat is Category.LANE_CHANGING else _exit_index(scene)

@@ -5,7 +5,7 @@ import signal
 
 import pytest
 
-from planner_core.progress import INTERVAL_ENV
+from planner_core.runtime.progress import INTERVAL_ENV
 from tests.processes import Sessions
 
 # Off a terminal a progress bar draws a line every few seconds; the tests that read a command's

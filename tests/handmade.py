@@ -4,9 +4,19 @@ from __future__ import annotations
 
 import numpy as np
 
-from planner_core.geometry import offset_polyline
-from planner_core.scene import (AgentKind, Category, EgoTrack, Lane, LightState, MapData, Route, Scene,
-                                StopLine, Tracks)
+from planner_core.world.geometry import offset_polyline
+from planner_core.world.scene import (
+    AgentKind,
+    Category,
+    EgoTrack,
+    Lane,
+    LightState,
+    MapData,
+    Route,
+    Scene,
+    StopLine,
+    Tracks,
+)
 
 
 def straight_lane(lane_id: int, y: float, x0: float = -50.0, x1: float = 250.0, width: float = 3.5,

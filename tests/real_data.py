@@ -88,8 +88,8 @@ def isolated_vehicle(scene, steps=range(10, 200), window_m: float = 4.0) -> tupl
     agent's box within `window_m` of its own, so its pixels are its alone."""
     import numpy as np
 
-    from planner_core.bev import BevConfig
-    from planner_core.scene import AgentKind
+    from planner_core.bev.frame import BevConfig
+    from planner_core.world.scene import AgentKind
 
     a = scene.agents
     radius = np.hypot(a.length, a.width) / 2
@@ -114,8 +114,8 @@ def assert_box_drawn(scene, t: int, j: int) -> None:
     import numpy as np
     import pytest
 
-    from planner_core.raster import Rasterizer
-    from planner_core.scene import EgoState
+    from planner_core.bev.raster import Rasterizer
+    from planner_core.world.scene import EgoState
 
     a = scene.agents
     raster = Rasterizer(scene).rasterize(t, EgoState.from_log(scene.ego, t, 10))

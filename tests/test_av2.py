@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 
 from planner_core import metrics as M
-from planner_core import sim
-from planner_core.geometry import project_to_polyline, wrap_angle
+from planner_core.bev.raster import LIGHT_CHANNELS, Rasterizer
 from planner_core.models.log import LogPlanner
-from planner_core.raster import LIGHT_CHANNELS, Rasterizer
-from planner_core.scene import AgentKind, EgoState
+from planner_core.simulation import loop as sim
 from planner_core.sources import SceneIdError, describe_source, load_scene
 from planner_core.sources.av2 import Layout, find_files, load_av2_scene, quaternion_matrices
 from planner_core.sources.real_log import LogReadError
+from planner_core.world.geometry import project_to_polyline, wrap_angle
+from planner_core.world.scene import AgentKind, EgoState
 from tests.real_data import assert_box_drawn, corrupt_copy, isolated_vehicle, real_data, rerun_executable
 
 SENSOR = "av2/sensor/adcf7d18-0510-35b0-a2fa-b4cea13a6d76"

@@ -22,10 +22,10 @@ from real_data import real_data
 from test_checkpoint import CHANNELS, make_info
 
 from heatviz import cli
-from planner_core.checkpoint import save_checkpoint
+from planner_core.bev.raster import RasterConfig, channel_names
 from planner_core.models import registry
 from planner_core.models.zoo import build_network, default_model_config
-from planner_core.raster import RasterConfig, channel_names
+from planner_core.training.checkpoint import save_checkpoint
 
 HEATVIZ = Path(sys.executable).parent / "heatviz"
 LYFT = "lyft/single_scene.zarr"

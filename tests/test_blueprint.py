@@ -20,7 +20,7 @@ from heatviz.blueprint import (
     read_layout,
 )
 from planner_core.metrics import StepMetrics
-from planner_core.plan_diagnostics import PlanDiagnostics
+from planner_core.models.plan_diagnostics import PlanDiagnostics
 
 CHANNELS = ("agents_t0", "ego_t0", "drivable_area")
 KINDS = {"M2d": PlannerKind.HEATMAP, "M1": PlannerKind.COST_MAP, "M0": PlannerKind.PLAN, "expert": PlannerKind.PLAN}
@@ -162,7 +162,7 @@ def test_the_layout_round_trips_through_a_recording(small_recording):
 def small_recording(tmp_path_factory):
     from heatviz.replay import record_to_file
     from planner_core.models.registry import build_planner
-    from planner_core.sim import SimConfig
+    from planner_core.simulation.loop import SimConfig
     from planner_core.sources import load_scene
 
     path = tmp_path_factory.mktemp("blueprint") / "m1-m2d.rrd"

@@ -9,15 +9,25 @@ import numpy as np
 import pytest
 import torch
 
-from planner_core.checkpoint import FORMAT, CheckpointError, CheckpointInfo, OpenLoopFigures, RasterChannelError, \
-    TrainingRecord, load_checkpoint, read_info, save_checkpoint, sidecar_path
+from planner_core.bev.raster import RasterConfig, Rasterizer, channel_names
 from planner_core.models import registry
 from planner_core.models.learned import LearnedPlanner
 from planner_core.models.zoo import ModelKind, build_network, default_model_config
-from planner_core.raster import Rasterizer, RasterConfig, channel_names
-from planner_core.samples import METHOD_AUGMENTATION
-from planner_core.scene import EgoState
 from planner_core.sources import load_scene
+from planner_core.training.checkpoint import (
+    FORMAT,
+    CheckpointError,
+    CheckpointInfo,
+    OpenLoopFigures,
+    RasterChannelError,
+    TrainingRecord,
+    load_checkpoint,
+    read_info,
+    save_checkpoint,
+    sidecar_path,
+)
+from planner_core.training.samples import METHOD_AUGMENTATION
+from planner_core.world.scene import EgoState
 
 CHANNELS = channel_names(RasterConfig())
 

@@ -46,7 +46,7 @@ def test_replay_recording_verifies(log_recording):
 
 
 def test_replay_recording_entities_and_timelines(log_recording):
-    from planner_core.raster import RasterConfig, channel_names
+    from planner_core.bev.raster import RasterConfig, channel_names
 
     contents = read_contents(log_recording)
     assert {"step", "time"} <= contents.timelines
@@ -225,9 +225,9 @@ def test_sink_tolerates_a_faulty_plan_and_logs_its_event(tmp_path):
 
     from heatviz.replay import record_to_file
     from heatviz.rerun_sink import verdict_line
-    from planner_core import sim
     from planner_core.models.base import PlanOutput
     from planner_core.models.log import LogPlanner
+    from planner_core.simulation import loop as sim
     from planner_core.sources import load_scene
 
     class NanFromStep15(LogPlanner):
@@ -283,11 +283,11 @@ def test_heatmap_planner_diagnostics_are_logged(tmp_path):
     import numpy as np
 
     from heatviz.replay import record_to_file
-    from planner_core import sim
+    from planner_core.bev.targets import target_config
     from planner_core.models.base import PlanOutput
     from planner_core.models.log import LogPlanner
+    from planner_core.simulation import loop as sim
     from planner_core.sources import load_scene
-    from planner_core.targets import target_config
 
     class BlobPlanner(LogPlanner):
         name = "blob"
@@ -337,7 +337,7 @@ def crash_recording(tmp_path_factory) -> Path:
     """A log replay into a stopped car: one at-fault collision, at step 46 (steps 10-54)."""
     from heatviz.replay import record_to_file
     from planner_core.models.registry import build_planner
-    from planner_core.sim import SimConfig
+    from planner_core.simulation.loop import SimConfig
     from tests.handmade import straight_scene
 
     path = tmp_path_factory.mktemp("crash") / "crash.rrd"

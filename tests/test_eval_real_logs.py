@@ -10,8 +10,8 @@ import os
 import pytest
 from real_data import real_data
 
-from planner_core import evaluate as E
-from planner_core import sim
+from planner_core.evaluation import evaluate as E
+from planner_core.simulation import loop as sim
 from planner_core.sources import load_scene
 from planner_core.sources.discover import real_log_ids
 

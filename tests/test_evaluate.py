@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from matplotlib import pyplot as plt
 
-from planner_core import evaluate as E
-from planner_core import perturb as P
-from planner_core.eval_figures import first_failure_counts
+from planner_core.evaluation import evaluate as E
+from planner_core.evaluation.figures import first_failure_counts
+from planner_core.simulation import perturb as P
 from planner_core.sources import load_scene
 
 SCENES = ("follow-0001", "nudge-0002")
@@ -133,7 +133,7 @@ def test_perturbation_is_within_the_ranges_deterministic_and_filters_unrealistic
 
 
 def test_one_ego_shift_moves_the_past_rigidly_or_fades_it_into_the_log():
-    from planner_core.scene import EgoState
+    from planner_core.world.scene import EgoState
 
     past = np.stack([-np.arange(1.0, 13.0), np.zeros(12), np.zeros(12)], -1)  # driving along +x, 12 poses back
     ego = EgoState(0.0, 0.0, 0.0, 8.0, past, np.ones(12, bool), accel=-1.5)
@@ -148,8 +148,8 @@ def test_one_ego_shift_moves_the_past_rigidly_or_fades_it_into_the_log():
 
 
 def test_a_scene_result_with_collisions_and_events_is_plain_json():
-    from planner_core import sim
     from planner_core.models.log import LogPlanner
+    from planner_core.simulation import loop as sim
     from tests.handmade import straight_scene
 
     run = sim.run_scene(straight_scene(agents=[(50.0, 0.0, 0.0, 0.0)]), LogPlanner())
@@ -240,7 +240,7 @@ def test_a_folder_without_results_is_a_results_error(tmp_path):
 
 
 def test_the_replay_command_of_a_failure_drives_it_as_the_run_did(tmp_path):
-    from planner_core.goal_selection import GoalSelection
+    from planner_core.models.goal_selection import GoalSelection
 
     config = E.EvalConfig(models=("log", "M2d"), out_dir=tmp_path, scene_ids=("nudge-0007",), num_steps=40,
                           agents=E.sim.AgentsMode.REACTIVE, ego_model=E.sim.EgoModel.IDEAL, agent_threshold=-1.0,

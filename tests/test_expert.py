@@ -10,14 +10,22 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planner_core.expert import (AgentsNow, Expert, ExpertError, LaneNetwork, LateralParams, Manoeuvre, WorldView,
-                                  lateral_step)
-from planner_core.geometry import box_corners, boxes_overlap, local_to_world, wrap_angle
 from planner_core.models.base import NUM_WAYPOINTS, Observation
 from planner_core.models.expert import ExpertPlanner
-from planner_core.scene import AgentKind, EgoState, LightState, MapData, Route, StopLine
+from planner_core.simulation.expert import (
+    AgentsNow,
+    Expert,
+    ExpertError,
+    LaneNetwork,
+    LateralParams,
+    Manoeuvre,
+    WorldView,
+    lateral_step,
+)
 from planner_core.sources.synthetic.families import Family
 from planner_core.sources.synthetic.world import make_scene
+from planner_core.world.geometry import box_corners, boxes_overlap, local_to_world, wrap_angle
+from planner_core.world.scene import AgentKind, EgoState, LightState, MapData, Route, StopLine
 from tests.handmade import straight_lane
 
 DT = 0.1

@@ -27,7 +27,9 @@ from hypothesis import strategies as st
 from real_data import real_data
 from test_checkpoint import CHANNELS, make_info
 
-from planner_core.checkpoint import (
+from planner_core.models.zoo import build_network, default_model_config
+from planner_core.sources import SceneIdError, load_scene
+from planner_core.training.checkpoint import (
     CheckpointError,
     CheckpointInfo,
     load_checkpoint,
@@ -35,9 +37,7 @@ from planner_core.checkpoint import (
     save_checkpoint,
     sidecar_path,
 )
-from planner_core.models.zoo import build_network, default_model_config
-from planner_core.scene import Scene
-from planner_core.sources import SceneIdError, load_scene
+from planner_core.world.scene import Scene
 
 FUZZ_EXAMPLES = int(os.environ.get("HEATVIZ_FUZZ_EXAMPLES", "12"))
 FUZZ = settings(max_examples=FUZZ_EXAMPLES, derandomize=True, deadline=None, database=None, print_blob=True,

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from planner_core import geometry as g
+from planner_core.world import geometry as g
 
 
 def test_wrap_angle_range_and_values():

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from planner_core.goal_jitter import GoalJitter, GoalJitterError, jitter_goals, retime_to_goal
+from planner_core.training.goal_jitter import GoalJitter, GoalJitterError, jitter_goals, retime_to_goal
 
 DT = 0.1
 

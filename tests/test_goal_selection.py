@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from planner_core.goal_selection import (
+from planner_core.bev.raster import RasterConfig, channel_names
+from planner_core.models.goal_selection import (
     ARGMAX,
     GoalSelection,
     GoalSelectionError,
@@ -20,7 +21,6 @@ from planner_core.goal_selection import (
 from planner_core.models.heatmap import PixelGrid
 from planner_core.models.learned import LearnedPlanner, PlannerInputError
 from planner_core.models.zoo import build_network, default_model_config
-from planner_core.raster import RasterConfig, channel_names
 
 CHANNELS = channel_names(RasterConfig())
 
@@ -104,10 +104,10 @@ def test_subpixel_peak_is_the_vertex_of_the_parabola_through_the_argmax_and_its_
 
 
 def test_a_planner_with_subpixel_goals_plans_to_the_refined_goal():
+    from planner_core.bev.raster import Rasterizer
     from planner_core.models.base import Observation
-    from planner_core.raster import Rasterizer
-    from planner_core.scene import EgoState
     from planner_core.sources import load_scene
+    from planner_core.world.scene import EgoState
 
     scene = load_scene("follow-1003")
     ego = EgoState.from_log(scene.ego, 20, 10)
@@ -123,10 +123,10 @@ def test_a_planner_with_subpixel_goals_plans_to_the_refined_goal():
 
 
 def test_a_planner_with_hysteresis_carries_its_goal_in_the_world_and_forgets_it_on_reset():
+    from planner_core.bev.raster import Rasterizer
     from planner_core.models.base import Observation
-    from planner_core.raster import Rasterizer
-    from planner_core.scene import EgoState
     from planner_core.sources import load_scene
+    from planner_core.world.scene import EgoState
 
     scene = load_scene("follow-1003")
     planner = LearnedPlanner(_net(), "M2d", CHANNELS, goal_selection=GoalSelection(hysteresis=0.5))
@@ -153,7 +153,7 @@ def test_options_are_refused_where_there_is_no_heatmap_and_bad_values_are_named(
 
 
 def test_the_command_line_names_a_bad_goal_option_in_one_line():
-    out = subprocess.run([sys.executable, "-m", "planner_core.evaluate", "--models", "M2d", "--scenes", "follow-0000",
+    out = subprocess.run([sys.executable, "-m", "planner_core.evaluation.evaluate", "--models", "M2d", "--scenes", "follow-0000",
                           "--goal-hysteresis", "1.5", "--out", "/nonexistent/never-written"],
                          capture_output=True, text=True)
     assert out.returncode == 2

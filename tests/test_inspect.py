@@ -7,12 +7,21 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from handmade import StopPlanner, straight_scene
 from matplotlib.patches import Circle, Polygon
 
-from handmade import StopPlanner, straight_scene
-from heatviz.inspect import (INSPECT_SIZE_PX, InspectError, InspectView, LoopMode, draw_inspect, inspect_figure,
-                             inspect_size_px, inspect_targets, predict_at)
-from planner_core.targets import TARGET_CONFIGS
+from heatviz.inspect import (
+    INSPECT_SIZE_PX,
+    InspectError,
+    InspectView,
+    LoopMode,
+    draw_inspect,
+    inspect_figure,
+    inspect_size_px,
+    inspect_targets,
+    predict_at,
+)
+from planner_core.bev.targets import TARGET_CONFIGS
 
 SCENE = straight_scene(ego_speed=10.0, agents=[(-10.0, 0.0, 0.0, 10.0), (15.0, 3.5, 0.0, 6.0)])
 
@@ -218,7 +227,7 @@ def test_the_cost_map_row_draws_every_candidate_and_the_chosen_one_with_its_cost
     from heatviz.inspect import Prediction
     from planner_core.models.base import NUM_WAYPOINTS, PlanOutput
     from planner_core.models.zoo import ModelKind
-    from planner_core.scene import EgoState
+    from planner_core.world.scene import EgoState
 
     scene = SCENE
     raster, targets = inspect_targets(scene, 40)

@@ -19,8 +19,8 @@ from pathlib import Path
 import pytest
 from progress_bars import read_until_done
 
-from planner_core import evaluate as E
-from planner_core.checkpoint import load_checkpoint, read_info
+from planner_core.evaluation import evaluate as E
+from planner_core.training.checkpoint import load_checkpoint, read_info
 
 HEATVIZ = Path(sys.executable).parent / "heatviz"
 SCENES = ("follow-0001", "nudge-0002", "lanechange-0003", "intersection-0004", "slowlead-0005")
@@ -170,7 +170,7 @@ def test_an_interrupted_training_writes_a_loadable_checkpoint_marked_interrupted
 
 SIGTERM_PROBE = """
 import os, signal, sys, time
-from planner_core.interrupts import EXIT_INTERRUPTED, sigterm_raises_keyboard_interrupt, stop_signals_deferred, \
+from planner_core.runtime.interrupts import EXIT_INTERRUPTED, sigterm_raises_keyboard_interrupt, stop_signals_deferred, \
     stop_signals_ignored
 sigterm_raises_keyboard_interrupt()
 try:

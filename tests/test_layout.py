@@ -79,5 +79,5 @@ def test_the_planner_core_imports_no_viewer():
 
 def test_no_module_imports_itself_in_a_circle():
     graph = import_graph()
-    assert len(graph) > 50 and {"planner_core.samples", "planner_core.checkpoint"} <= graph["planner_core.train"]
+    assert len(graph) > 50 and {"planner_core.training.samples", "planner_core.training.checkpoint"} <= graph["planner_core.training.train"]
     assert cycles(graph) == []

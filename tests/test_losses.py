@@ -7,19 +7,19 @@ import math
 import numpy as np
 import pytest
 import torch
+from handmade import straight_scene
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from handmade import straight_scene
-from planner_core.bev import BevConfig
-from planner_core.losses import (
+from planner_core.bev.frame import BevConfig
+from planner_core.bev.targets import TARGET_CONFIGS, build_target
+from planner_core.training.losses import (
     LossShapeError,
     heatmap_l2_loss,
     max_margin_loss,
     relaxed_hourglass_loss,
     waypoint_l2_loss,
 )
-from planner_core.targets import TARGET_CONFIGS, build_target
 
 PRED = torch.tensor([[[0.5, 1.0], [0.0, 0.2]]], dtype=torch.float64)
 TARGET = torch.tensor([[[0.5, 0.5], [1.0, 0.0]]], dtype=torch.float64)

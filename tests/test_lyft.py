@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 
 from planner_core import metrics as M
-from planner_core import sim
+from planner_core.bev.raster import MAP_CHANNELS, Rasterizer
 from planner_core.models.log import LogPlanner
-from planner_core.raster import MAP_CHANNELS, Rasterizer
-from planner_core.scene import AgentKind, EgoState, LightState
+from planner_core.simulation import loop as sim
 from planner_core.sources import SceneIdError, describe_source, load_scene
 from planner_core.sources.lyft import EGO_LENGTH_M, LABEL_KINDS, LABELS, load_lyft_scene, read_traffic_light_faces
 from planner_core.sources.real_log import LogReadError
+from planner_core.world.scene import AgentKind, EgoState, LightState
 from tests.real_data import assert_box_drawn, corrupt_copy, isolated_vehicle, real_data, rerun_executable
 from tests.rrd_query import rows_of
 

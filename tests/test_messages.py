@@ -15,7 +15,7 @@ import pytest
 
 from heatviz import cli
 from heatviz.formatting import format_goal, format_number, format_point
-from planner_core.progress import INTERVAL_ENV, NON_TTY_INTERVAL_S, LineWriter, progress_bar
+from planner_core.runtime.progress import INTERVAL_ENV, NON_TTY_INTERVAL_S, LineWriter, progress_bar
 
 NO_OUTPUT = ["--no-save", "--viewer", "none", "--no-progress"]
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from planner_core import metrics as M
-from planner_core import sim
 from planner_core.models.log import LogPlanner
-from planner_core.scene import LightState
+from planner_core.simulation import loop as sim
+from planner_core.world.scene import LightState
 from tests.handmade import straight_scene
 
 START, END = 10, 160  # the closed loop's log steps on a 181-step scene
@@ -147,7 +147,7 @@ def test_time_to_collision_at_constant_velocity():
 
 def brute_force_ttc(r):
     """time_to_collision's definition, every pair of boxes at every look-ahead step tested."""
-    from planner_core.geometry import box_corners, boxes_overlap
+    from planner_core.world.geometry import box_corners, boxes_overlap
 
     taus = np.arange(1, round(M.TTC_HORIZON_S / r.dt) + 1) * r.dt
     out = np.full(r.num_steps, M.TTC_HORIZON_S)

@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from planner_core.bev import BevConfig
+from planner_core.bev.frame import BevConfig
+from planner_core.bev.raster import RasterConfig, Rasterizer, channel_names
+from planner_core.bev.targets import TARGET_CONFIGS
 from planner_core.models.base import NUM_WAYPOINTS, PlanOutput
 from planner_core.models.costmap import LatticeConfig, lattice, rotate_poses
 from planner_core.models.heatmap import PixelGrid, _window_max, nms_topk
@@ -23,13 +25,11 @@ from planner_core.models.zoo import (
     model_kind,
     parameter_count,
 )
-from planner_core.raster import RasterConfig, Rasterizer, channel_names
-from planner_core.samples import SampleSpec, render_scene, scene_refs
-from planner_core.sim import SimConfig, run
+from planner_core.simulation.loop import SimConfig, run
 from planner_core.sources import load_scene
-from planner_core.targets import TARGET_CONFIGS
-from planner_core.batches import make_batch
-from planner_core.train import Objective
+from planner_core.training.batches import make_batch
+from planner_core.training.samples import SampleSpec, render_scene, scene_refs
+from planner_core.training.train import Objective
 
 WIDTH = 8
 CHANNELS = len(channel_names(RasterConfig()))
@@ -51,7 +51,7 @@ def batch8():
     """8 real samples of one training scene with the M2d target."""
     ref = scene_refs(1000, 1)[0]
     samples = render_scene(ref, SampleSpec(target=TARGET_CONFIGS["M2d"], step_stride=19))
-    from planner_core.samples import _sample_set
+    from planner_core.training.samples import _sample_set
 
     s = _sample_set(SampleSpec(target=TARGET_CONFIGS["M2d"], step_stride=19), (ref,), samples)
     assert len(s) == 8
@@ -221,7 +221,7 @@ def test_learned_planner_drives_closed_loop(model_id, scene):
 def test_waypoints_for_goal_and_rotated_rasters(scene):
     planner = LearnedPlanner(network("M2d"), "M2d", channel_names(RasterConfig()))
     rasterizer = Rasterizer(scene)
-    from planner_core.scene import EgoState
+    from planner_core.world.scene import EgoState
 
     ego = EgoState.from_log(scene.ego, 40, 10)
     raster = rasterizer.rasterize(40, ego)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from planner_core import metrics as M
-from planner_core.geometry import wrap_angle
+from planner_core.world.geometry import wrap_angle
 from tests.handmade import straight_scene
 
 SCENE = straight_scene(agents=[])

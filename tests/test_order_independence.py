@@ -15,13 +15,13 @@ import json
 import numpy as np
 import pytest
 
-from planner_core import evaluate as E
-from planner_core import sim
-from planner_core.geometry import offset_polyline
+from planner_core.evaluation import evaluate as E
 from planner_core.models.base import NUM_WAYPOINTS, Observation, PlanOutput
 from planner_core.models.registry import build_planner
-from planner_core.scene import EgoTrack, Lane, MapData, Route
+from planner_core.simulation import loop as sim
 from planner_core.sources import load_scene
+from planner_core.world.geometry import offset_polyline
+from planner_core.world.scene import EgoTrack, Lane, MapData, Route
 
 SCENES = ("follow-0003", "nudge-0004")
 STEPS = 25

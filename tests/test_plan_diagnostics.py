@@ -1,12 +1,11 @@
 import numpy as np
 import pytest
 
+from planner_core.bev.raster import RasterConfig, Rasterizer
+from planner_core.bev.targets import TARGET_CONFIGS, build_target_from_raster
 from planner_core.models.base import PlanOutput
-from planner_core.plan_diagnostics import count_modes, diagnose, goal_region, heatmap_entropy, search_mask
-from planner_core.raster import RasterConfig, Rasterizer
-from planner_core.scene import EgoState
-from planner_core.targets import TARGET_CONFIGS, build_target_from_raster
-
+from planner_core.models.plan_diagnostics import count_modes, diagnose, goal_region, heatmap_entropy, search_mask
+from planner_core.world.scene import EgoState
 from tests.handmade import straight_scene
 
 

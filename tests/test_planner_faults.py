@@ -15,14 +15,14 @@ from rrd_query import read_contents, rows_of
 
 from heatviz.replay import record_to_file
 from heatviz.rerun_sink import ChannelMode, SinkConfig
-from planner_core import sim
-from planner_core.bev import BevConfig
+from planner_core.bev.frame import BevConfig
+from planner_core.bev.raster import Rasterizer
+from planner_core.bev.targets import target_config
 from planner_core.models.base import PlanOutput
 from planner_core.models.log import LogPlanner
-from planner_core.plan_diagnostics import diagnose, drawable_heatmap
-from planner_core.raster import Rasterizer
+from planner_core.models.plan_diagnostics import diagnose, drawable_heatmap
+from planner_core.simulation import loop as sim
 from planner_core.sources import load_scene
-from planner_core.targets import target_config
 
 SHAPE = BevConfig().shape
 T_BAD = 13  # the closed loop starts at step 10

@@ -12,12 +12,10 @@ import warnings
 import cv2
 import numpy as np
 import pytest
-
 from handmade import straight_lane
-from planner_core.json_values import from_json_value
-from planner_core.bev import BevConfig
-from planner_core.geometry import offset_polyline
-from planner_core.raster import (
+
+from planner_core.bev.frame import BevConfig
+from planner_core.bev.raster import (
     MAP_CHANNELS,
     Raster,
     RasterConfig,
@@ -26,7 +24,9 @@ from planner_core.raster import (
     channel_names,
     render_map_channels,
 )
-from planner_core.scene import (
+from planner_core.world.geometry import offset_polyline
+from planner_core.world.json_values import from_json_value
+from planner_core.world.scene import (
     AgentKind,
     EgoState,
     EgoTrack,
@@ -488,7 +488,7 @@ def test_composite_is_an_rgb_image_with_distinct_ego_and_agents():
 
 
 def test_the_route_channel_holds_the_overtaking_lane_the_log_drives_in():
-    from planner_core.raster import route_neighbour_lane_ids
+    from planner_core.bev.raster import route_neighbour_lane_ids
     from planner_core.sources import load_scene
 
     scene = load_scene("slowlead-9001")  # a fresh seed: the ego's lane has a slow leader, a free lane to its left

@@ -14,12 +14,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import rerun as rr
 import torch
 from handmade import straight_scene
 from progress_bars import read_until_done
 from rrd_query import images_of, read_contents, rows_of, scalars_of, static_rows_of, times_of
 
-import rerun as rr
 from heatviz.palette import heatmap_overlay
 from heatviz.replay import ReplayInterrupted, record_to_file
 from heatviz.rerun_sink import (
@@ -30,14 +30,14 @@ from heatviz.rerun_sink import (
     label_box,
     time_at,
 )
-from planner_core.bev import BevConfig
+from planner_core.bev.frame import BevConfig
+from planner_core.bev.raster import RasterConfig, channel_names
+from planner_core.bev.targets import target_config
 from planner_core.models.learned import LearnedPlanner
 from planner_core.models.registry import build_planner
 from planner_core.models.zoo import build_network, default_model_config
-from planner_core.raster import RasterConfig, channel_names
-from planner_core.sim import SimConfig
+from planner_core.simulation.loop import SimConfig
 from planner_core.sources import load_scene
-from planner_core.targets import target_config
 
 SCENE = "follow-0001"
 STEPS = 12

@@ -11,7 +11,6 @@ from heatviz.rerun_columns import ColumnBuffer, RowTemplate, log_pixels, log_sca
 from heatviz.rerun_sink import time_at
 from tests.rrd_query import images_of, read_contents, rows_of
 
-
 BAR = RowTemplate(rr.LineStrips2D([[[0, 0], [1, 0]], [[1, 0], [2, 0]]], colors=[(0, 0, 0)] * 2, radii=1.0),
                   rr.AnyValues(low=0.0))
 

@@ -10,20 +10,42 @@ import numpy as np
 import pytest
 import torch
 
-from planner_core.checkpoint import CheckpointError, read_info, save_checkpoint, sidecar_path
-from planner_core.hard_cases import (CORRIDOR_HALF_WIDTH_M, box_distances, ego_path, interaction_agents,
-                                     is_interaction, is_overtake, is_red_light, overtaken_agents, red_light_stops)
 from planner_core.metrics import heading_near
 from planner_core.models.zoo import build_network, default_model_config
-from planner_core.sampling import (EQUALISED_SAMPLING, HARD_CASE_SAMPLING, SampleMix, SamplingConfig, SamplingError,
-                                   TurnWeighting, draw_weights, format_mix, mix_of, sample_families, sample_mix,
-                                   turn_class_weights, weighted_median, weights_of)
-from planner_core.samples import SampleSpec, TurnClass, build_samples, scene_refs, turn_class
-from planner_core.scene import EgoTrack, LightState, MapData, StopLine
 from planner_core.sources import load_scene
 from planner_core.sources.synthetic.families import Family
 from planner_core.sources.synthetic.world import make_scene_from_id
-from planner_core.train import WEIGHTS_DIR, TrainConfig, build_parser, config_from_args, epoch_indices, main
+from planner_core.training.checkpoint import CheckpointError, read_info, save_checkpoint, sidecar_path
+from planner_core.training.hard_cases import (
+    CORRIDOR_HALF_WIDTH_M,
+    box_distances,
+    ego_path,
+    interaction_agents,
+    is_interaction,
+    is_overtake,
+    is_red_light,
+    overtaken_agents,
+    red_light_stops,
+)
+from planner_core.training.samples import SampleSpec, TurnClass, build_samples, scene_refs, turn_class
+from planner_core.training.sampling import (
+    EQUALISED_SAMPLING,
+    HARD_CASE_SAMPLING,
+    SampleMix,
+    SamplingConfig,
+    SamplingError,
+    TurnWeighting,
+    draw_weights,
+    format_mix,
+    mix_of,
+    sample_families,
+    sample_mix,
+    turn_class_weights,
+    weighted_median,
+    weights_of,
+)
+from planner_core.training.train import WEIGHTS_DIR, TrainConfig, build_parser, config_from_args, epoch_indices, main
+from planner_core.world.scene import EgoTrack, LightState, MapData, StopLine
 from tests.handmade import constant_velocity_tracks, straight_lane, straight_scene
 from tests.test_checkpoint import CHANNELS, make_info
 
@@ -375,7 +397,7 @@ def test_cli_red_light_weight_reaches_the_sampling():
 
 
 def test_cli_perturbation_flags_change_only_the_perturbation_of_the_models_recipe(capsys):
-    from planner_core.samples import METHOD_AUGMENTATION, NO_AUGMENTATION, AugmentConfig
+    from planner_core.training.samples import METHOD_AUGMENTATION, NO_AUGMENTATION, AugmentConfig
 
     parser = build_parser()
     assert config_from_args(parser.parse_args(["M2d"])).augmentation("M2d") == METHOD_AUGMENTATION

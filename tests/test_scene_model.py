@@ -3,9 +3,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from planner_core.bev import BevConfig
-from planner_core.scene import EgoState, MapData, SceneError, Tracks
-
+from planner_core.bev.frame import BevConfig
+from planner_core.world.scene import EgoState, MapData, SceneError, Tracks
 from tests.handmade import straight_lane, straight_scene
 
 

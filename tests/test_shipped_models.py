@@ -3,18 +3,18 @@
 import numpy as np
 import pytest
 
-from planner_core.checkpoint import load_checkpoint, read_info
-from planner_core.evaluate_openloop import openloop_figures, peak_figures
+from planner_core.bev.raster import RasterConfig, Rasterizer
+from planner_core.bev.targets import TARGET_CONFIGS
 from planner_core.models.base import Observation
-from planner_core import sim
-from planner_core.geometry import world_to_local
 from planner_core.models.learned import Rasterizers, raster_config_for
 from planner_core.models.registry import ARCHIVED_IDS, WEIGHTS_DIR, build_planner
-from planner_core.raster import RasterConfig, Rasterizer
-from planner_core.samples import SampleSpec, build_samples, scene_refs
-from planner_core.scene import EgoState
+from planner_core.simulation import loop as sim
 from planner_core.sources import load_scene
-from planner_core.targets import TARGET_CONFIGS
+from planner_core.training.checkpoint import load_checkpoint, read_info
+from planner_core.training.openloop import openloop_figures, peak_figures
+from planner_core.training.samples import SampleSpec, build_samples, scene_refs
+from planner_core.world.geometry import world_to_local
+from planner_core.world.scene import EgoState
 
 SHIPPED = ("M0", "M1", "M2a", "M2b", "M2c", "M2d")
 HEATMAP_MODELS = ("M2a", "M2b", "M2c", "M2d")

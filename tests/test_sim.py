@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from planner_core import sim
 from planner_core.models.base import PlanOutput
 from planner_core.models.log import LogPlanner
 from planner_core.models.registry import UnknownPlannerError, build_planner
+from planner_core.simulation import loop as sim
 from tests.handmade import straight_scene
 
 
@@ -176,7 +176,7 @@ def test_reactive_follower_brakes_for_the_ego_instead_of_rear_ending_it():
 
 
 def test_reactive_raster_and_observation_show_the_simulated_agents():
-    from planner_core.raster import RasterConfig, Rasterizer
+    from planner_core.bev.raster import RasterConfig, Rasterizer
 
     scene = straight_scene(agents=[(-20.0, 0.0, 0.0, 15.0)])  # in the log it drives into the ego
     rasterizer = Rasterizer(scene, RasterConfig())

@@ -8,15 +8,32 @@ import functools
 import numpy as np
 import pytest
 
-from planner_core.geometry import (box_corners, boxes_overlap, interpolate_polyline, points_in_polygon,
-                                   polyline_arclength, project_to_polyline, wrap_angle)
-from planner_core.scene import EgoTrack, LightState, Route, Scene, Tracks
 from planner_core.sources.synthetic import roads
-from planner_core.sources.synthetic.families import (SCENE_DT_S, SCENE_STEPS, Family, LayoutError, build_layout)
+from planner_core.sources.synthetic.families import SCENE_DT_S, SCENE_STEPS, Family, LayoutError, build_layout
 from planner_core.sources.synthetic.layout import Layout
-from planner_core.sources.synthetic.suites import (EVAL_SEEDS, SUITES, TRAIN_SEEDS, SceneIdError, SuiteIdError,
-                                                   SyntheticSceneId, example_ids, family_category, is_training_seed,
-                                                   parse_scene_id, suite_ids)
+from planner_core.sources.synthetic.suites import (
+    EVAL_SEEDS,
+    SUITES,
+    TRAIN_SEEDS,
+    SceneIdError,
+    SuiteIdError,
+    SyntheticSceneId,
+    example_ids,
+    family_category,
+    is_training_seed,
+    parse_scene_id,
+    suite_ids,
+)
+from planner_core.world.geometry import (
+    box_corners,
+    boxes_overlap,
+    interpolate_polyline,
+    points_in_polygon,
+    polyline_arclength,
+    project_to_polyline,
+    wrap_angle,
+)
+from planner_core.world.scene import EgoTrack, LightState, Route, Scene, Tracks
 
 FAMILIES = tuple(Family)
 SEEDS = tuple(range(20))

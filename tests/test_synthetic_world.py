@@ -13,16 +13,27 @@ import functools
 import numpy as np
 import pytest
 
-from planner_core.expert import ExpertConfig, LaneNetwork
-from planner_core.geometry import box_corners, boxes_overlap, points_in_polygon, project_to_polyline
-from planner_core.scene import AgentKind, Category, LightState, Scene
-from planner_core.hard_cases import is_interaction
+from planner_core.simulation.expert import ExpertConfig, LaneNetwork
 from planner_core.sources.synthetic.families import Family, build_layout
-from planner_core.sources.synthetic.layout import (EgoSpawn, Layout, LightPhase, LightProgram, PedestrianSpawn,
-                                                   VehicleSpawn)
+from planner_core.sources.synthetic.layout import (
+    EgoSpawn,
+    Layout,
+    LightPhase,
+    LightProgram,
+    PedestrianSpawn,
+    VehicleSpawn,
+)
 from planner_core.sources.synthetic.suites import scene_id
-from planner_core.sources.synthetic.world import (TRAINING_OVERTAKE_LOOKAHEAD_M, expert_for_seed, make_scene,
-                                                  make_scene_from_id, simulate_layout)
+from planner_core.sources.synthetic.world import (
+    TRAINING_OVERTAKE_LOOKAHEAD_M,
+    expert_for_seed,
+    make_scene,
+    make_scene_from_id,
+    simulate_layout,
+)
+from planner_core.training.hard_cases import is_interaction
+from planner_core.world.geometry import box_corners, boxes_overlap, points_in_polygon, project_to_polyline
+from planner_core.world.scene import AgentKind, Category, LightState, Scene
 from tests.handmade import two_lane_map
 
 SCENES_PER_FAMILY = 20
@@ -314,7 +325,7 @@ def test_evaluation_scenes_keep_the_default_expert_and_training_scenes_draw_its_
 
 def test_a_late_overtaking_expert_logs_the_slow_leader_close_ahead_in_its_lane():
     """The point of the training experts: frames with the slow leader in the ego's path (the
-    interaction frames of planner_core.hard_cases) that the default expert never logs."""
+    interaction frames of planner_core.training.hard_cases) that the default expert never logs."""
     seed = next(s for s in range(FIRST_SEED, FIRST_SEED + 50) if expert_for_seed(s).overtake_lookahead_m < 20.0)
     layout = build_layout(Family.SLOWLEAD, seed)
     late = simulate_layout(layout, scene_id(Family.SLOWLEAD, seed), expert_for_seed(seed))

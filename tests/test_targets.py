@@ -13,15 +13,13 @@ import dataclasses
 
 import numpy as np
 import pytest
+from handmade import straight_lane, straight_scene
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from handmade import straight_lane, straight_scene
-from planner_core.bev import BevConfig
-from planner_core.geometry import box_corners, points_in_polygon
-from planner_core.raster import Rasterizer
-from planner_core.scene import EgoState, MapData, Route
-from planner_core.targets import (
+from planner_core.bev.frame import BevConfig
+from planner_core.bev.raster import Rasterizer
+from planner_core.bev.targets import (
     TARGET_CONFIGS,
     Composition,
     LossRegion,
@@ -40,6 +38,8 @@ from planner_core.targets import (
     splat_kernels,
     target_config,
 )
+from planner_core.world.geometry import box_corners, points_in_polygon
+from planner_core.world.scene import EgoState, MapData, Route
 
 BEV = BevConfig()
 ROAD_ROWS = (54, 68)  # rows whose pixels lie wholly on the hand-made road: y from 5.0 down to -1.5 m

@@ -1,16 +1,16 @@
-"""The shared controller (planner_core.tracker) and how the simulator uses it."""
+"""The shared controller (planner_core.simulation.tracker) and how the simulator uses it."""
 
 import math
 
 import numpy as np
 import pytest
 
-from planner_core import sim
 from planner_core.models.base import PlanOutput
 from planner_core.models.expert import ExpertPlanner
 from planner_core.models.log import LogPlanner
-from planner_core.scene import EgoState
-from planner_core.tracker import TrackerConfigError, TrackerLimits, plan_progress, pursuit_curvature, track
+from planner_core.simulation import loop as sim
+from planner_core.simulation.tracker import TrackerConfigError, TrackerLimits, plan_progress, pursuit_curvature, track
+from planner_core.world.scene import EgoState
 from tests.handmade import straight_scene
 
 DT = 0.1

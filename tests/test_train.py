@@ -12,15 +12,32 @@ import numpy as np
 import pytest
 import torch
 
-from planner_core import samples as samples_module
-from planner_core.checkpoint import load_checkpoint, read_info
-from planner_core.geometry import wrap_angle
-from planner_core.sampling import EQUALISED_SAMPLING, HARD_CASE_SAMPLING, draw_weights
-from planner_core.samples import METHOD_AUGMENTATION, SampleError, SampleSpec, SceneRef, TurnClass, build_samples, \
-    perturb_pose, render_scene, scene_refs
+from planner_core.bev.targets import TARGET_CONFIGS
 from planner_core.sources.synthetic.families import Family
-from planner_core.targets import TARGET_CONFIGS
-from planner_core.train import LR_FLOOR, TrainConfig, TrainConfigError, epoch_indices, learning_rate, main, train
+from planner_core.training import samples as samples_module
+from planner_core.training.checkpoint import load_checkpoint, read_info
+from planner_core.training.samples import (
+    METHOD_AUGMENTATION,
+    SampleError,
+    SampleSpec,
+    SceneRef,
+    TurnClass,
+    build_samples,
+    perturb_pose,
+    render_scene,
+    scene_refs,
+)
+from planner_core.training.sampling import EQUALISED_SAMPLING, HARD_CASE_SAMPLING, draw_weights
+from planner_core.training.train import (
+    LR_FLOOR,
+    TrainConfig,
+    TrainConfigError,
+    epoch_indices,
+    learning_rate,
+    main,
+    train,
+)
+from planner_core.world.geometry import wrap_angle
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -163,7 +180,7 @@ def test_train_writes_a_loadable_checkpoint(tmp_path, capsys):
 def test_torchrun_two_processes(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           "-m", "planner_core.train", "M0", "--width", "8", "--train-scenes", "2", "--val-scenes", "1",
+           "-m", "planner_core.training.train", "M0", "--width", "8", "--train-scenes", "2", "--val-scenes", "1",
            "--step-stride", "40", "--batch-size", "2", "--max-steps", "3", "--workers", "1", "--no-progress",
            "--out", str(tmp_path / "M0.safetensors"), "--cache-dir", str(tmp_path / "cache")]
     done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)

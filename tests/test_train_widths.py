@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from planner_core.checkpoint import load_checkpoint
+from planner_core.training.checkpoint import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 WIDTHS = (4, 8, 16)
@@ -23,7 +23,7 @@ STEPS = 3
 
 TRAIN_PROBE = """
 import json, sys, torch
-from planner_core.train import TrainConfig, train
+from planner_core.training.train import TrainConfig, train
 folder, cache, widths, steps = sys.argv[1], sys.argv[2], json.loads(sys.argv[3]), int(sys.argv[4])
 for width in widths:
     train("M2d", TrainConfig(width=width, train_scenes=2, val_scenes=0, step_stride=40, batch_size=8,

@@ -15,10 +15,16 @@ import torch
 from real_data import real_data
 from test_checkpoint import CHANNELS, make_info
 
-from planner_core.checkpoint import MAX_SIDECAR_BYTES, CheckpointError, read_info, save_checkpoint, sidecar_path
 from planner_core.models.zoo import build_network, default_model_config
 from planner_core.sources import load_scene
 from planner_core.sources.real_log import LogReadError
+from planner_core.training.checkpoint import (
+    MAX_SIDECAR_BYTES,
+    CheckpointError,
+    read_info,
+    save_checkpoint,
+    sidecar_path,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("planner_core", "heatviz", "benchmarks")

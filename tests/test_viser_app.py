@@ -27,6 +27,8 @@ import trimesh
 
 import heatviz.cli
 from heatviz.cli import main
+from heatviz.palette import viridis_rgb
+from heatviz.rerun_sink import AGENT_HEIGHTS_M
 from heatviz.viser_app import (
     EventMark,
     ExploreApp,
@@ -40,8 +42,6 @@ from heatviz.viser_app import (
     step_text,
 )
 from heatviz.viser_probes import ChannelGroup, ProbeError, WhatIf, ground_point, perturbed_ego
-from heatviz.palette import viridis_rgb
-from heatviz.rerun_sink import AGENT_HEIGHTS_M
 from heatviz.viser_scene import (
     HEAT_OPACITY,
     HEAT_Z,
@@ -55,14 +55,14 @@ from heatviz.viser_scene import (
     height_field_faces,
     height_field_glb,
 )
-from planner_core import sim
-from planner_core.geometry import wrap_angle
-from planner_core.metrics import Event, EventKind, EventLevel, Failure, FailReason
-from planner_core.plan_diagnostics import goal_region
+from planner_core.bev.targets import target_config
+from planner_core.metrics import Event, EventKind, EventLevel, FailReason, Failure
+from planner_core.models.plan_diagnostics import goal_region
 from planner_core.models.registry import build_planner
-from planner_core.scene import EgoState
+from planner_core.simulation import loop as sim
 from planner_core.sources import load_scene
-from planner_core.targets import target_config
+from planner_core.world.geometry import wrap_angle
+from planner_core.world.scene import EgoState
 
 REPO = Path(__file__).resolve().parents[1]
 ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
@@ -199,7 +199,7 @@ def test_camera_presets_follow_the_ego():
 
 
 def test_height_field_glb_holds_the_heights_and_colours():
-    from planner_core.bev import BevConfig
+    from planner_core.bev.frame import BevConfig
 
     bev = BevConfig(height_px=8, width_px=12)
     values = np.random.default_rng(0).random(bev.shape).astype(np.float32)

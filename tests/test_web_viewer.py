@@ -22,10 +22,10 @@ import pytest
 from heatviz.blueprint import METRIC_GROUPS
 from heatviz.replay import record_to_file
 from heatviz.rerun_sink import HEATMAP_OPACITY, shown_heatmap
+from planner_core.bev.targets import target_config
 from planner_core.models.registry import build_planner
-from planner_core.sim import SimConfig
+from planner_core.simulation.loop import SimConfig
 from planner_core.sources import load_scene
-from planner_core.targets import target_config
 
 ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
 HEATVIZ = shutil.which("heatviz", path=str(Path(sys.executable).parent)) or "heatviz"
@@ -81,8 +81,8 @@ class ExpectedPanels:
 
 def expected_panels(scene, planner_ids, config: SimConfig, step: int) -> ExpectedPanels:
     """The panels at log step `step` (where the time cursor stands)."""
-    from planner_core import sim
-    from planner_core.raster import Rasterizer
+    from planner_core.bev.raster import Rasterizer
+    from planner_core.simulation import loop as sim
 
     bev, ground_truth = {}, {}
     for planner_id in planner_ids:

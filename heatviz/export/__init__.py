@@ -56,8 +56,8 @@ from heatviz.export.layers import (
 )
 from heatviz.export.recording import Recording, RecordingError, RecordingInfo, read_recording
 from heatviz.rerun_sink import map_lines
-from planner_core.progress import progress_bar
-from planner_core.scene import Scene
+from planner_core.runtime.progress import progress_bar
+from planner_core.world.scene import Scene
 
 __all__ = [
     "BEV_SCALE", "FORMATS", "GAP_PX", "HEADER_PX", "WORLD_SIZE_PX", "WORLD_SPAN_M", "BevLayers", "ClipInfo",

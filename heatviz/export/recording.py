@@ -16,7 +16,7 @@ import numpy as np
 from heatviz.export.layers import BevLayers, EgoLayers, ExportError, ExportStep, WorldBoxes, WorldLayers
 from heatviz.palette import EGO_COLOURS, MAP_LAYER_COLOURS
 from heatviz.rerun_sink import HEATMAP_OPACITY, STEP_TIMELINE, TIME_TIMELINE
-from planner_core.raster import RasterConfig
+from planner_core.bev.raster import RasterConfig
 
 
 @dataclass(frozen=True)

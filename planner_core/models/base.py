@@ -7,7 +7,7 @@ from typing import Protocol
 
 import numpy as np
 
-from planner_core.scene import EgoState, Scene
+from planner_core.world.scene import EgoState, Scene
 
 NUM_WAYPOINTS = 20  # 2 s at 10 Hz
 HORIZON_S = 2.0
@@ -21,7 +21,7 @@ class Observation:
     scene: Scene
     t: int
     ego: EgoState
-    raster: "object | None" = None  # planner_core.raster.Raster
+    raster: "object | None" = None  # planner_core.bev.raster.Raster
 
 
 @dataclass(frozen=True)
@@ -29,7 +29,7 @@ class PlanOutput:
     """A plan. waypoints (20, 3) float64: (x, y, yaw) in the ego frame at t + 0.1 s ... t + 2 s.
     heatmap (H, W) float32 in [0, 1] or None; goals in pixels are (row, col), in metres the ego
     frame; top-k goals (K, 2) with scores (K,). The simulator drives the plan with its tracker
-    (planner_core.tracker); `log` and `expert` plans are followed exactly."""
+    (planner_core.simulation.tracker); `log` and `expert` plans are followed exactly."""
 
     waypoints: np.ndarray
     speeds: np.ndarray | None = None  # (20,) m/s where the planner knows them

@@ -3,7 +3,7 @@ BEV pixel; a lattice of candidate trajectories is sampled from the current speed
 of constant acceleration x path shapes: circular arcs of fixed curvature and smooth lateral
 shifts); a trajectory's cost is the cost map summed at its 20 waypoints; training pushes the
 logged trajectory's cost below every candidate's by a margin, that candidate's distance to the
-log (max-margin, planner_core.losses.max_margin_loss); at inference the cheapest candidate is the
+log (max-margin, planner_core.training.losses.max_margin_loss); at inference the cheapest candidate is the
 plan. Waypoints are in raster metres (see planner_core.models.heatmap)."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from planner_core.bev import BevConfig
+from planner_core.bev.frame import BevConfig
 from planner_core.models.base import NUM_WAYPOINTS
 from planner_core.models.heatmap import PixelGrid
 from planner_core.models.resnet import EncoderConfig, ModelConfigError, ResNet18Encoder

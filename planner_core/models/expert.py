@@ -1,4 +1,4 @@
-"""The expert as a Planner: the rule-based driver of planner_core/expert.py in closed-loop replay.
+"""The expert as a Planner: the rule-based driver of planner_core/simulation/expert.py in closed-loop replay.
 
 It sees the logged agents and lights at the current step and the simulated ego, and plans as the
 world simulator's ego driver does; on a procedural scene it reproduces the log where the ego
@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from planner_core.expert import Expert, ExpertConfig, ExpertError, LaneNetwork, WorldView, agents_at
 from planner_core.models.base import Observation, PlanOutput
 from planner_core.models.log import world_poses_to_ego
-from planner_core.scene import Scene
+from planner_core.simulation.expert import Expert, ExpertConfig, ExpertError, LaneNetwork, WorldView, agents_at
+from planner_core.world.scene import Scene
 
 MIN_DESIRED_SPEED_MPS = 8.0
 

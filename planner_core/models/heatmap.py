@@ -1,10 +1,10 @@
 """M2, the heatmap planner: a ResNet18 encoder and a UNet decoder regress a goal heatmap over
 the BEV (sigmoid, one value in [0, 1] per pixel); a two-layer MLP takes the pooled encoder
 embedding and a goal and regresses the 20 waypoints that reach it. Trained with the logged goal
-(teacher forcing) or one jittered around it with a re-timed path (planner_core.goal_jitter), run
+(teacher forcing) or one jittered around it with a re-timed path (planner_core.training.goal_jitter), run
 with the heatmap's argmax. With `speed_input` the MLP also takes the ego's current speed, so that
 it can reach a goal at a speed the ego can get to from where it is. M2a-M2d share this network; they differ in
-their targets, loss and augmentation (planner_core.targets, planner_core.train).
+their targets, loss and augmentation (planner_core.bev.targets, planner_core.training.train).
 
 Frames: goals and waypoints are in *raster metres*, the frame of the raster's axes with the ego
 at the origin (x along +col, y along -row). It is the ego frame when the rendering frame is not
@@ -21,8 +21,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from planner_core.bev import BevConfig
-from planner_core.goal_selection import (
+from planner_core.bev.frame import BevConfig
+from planner_core.models.base import NUM_WAYPOINTS
+from planner_core.models.goal_selection import (
     ARGMAX,
     GoalSelection,
     gaussian_blur,
@@ -30,7 +31,6 @@ from planner_core.goal_selection import (
     reachable_mask,
     subpixel_peak,
 )
-from planner_core.models.base import NUM_WAYPOINTS
 from planner_core.models.resnet import EncoderConfig, ModelConfigError, ResNet18Encoder, pooled_embedding
 from planner_core.models.unet import UNetDecoder
 

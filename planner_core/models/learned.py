@@ -18,15 +18,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from planner_core.checkpoint import CheckpointInfo, check_channels, load_checkpoint
-from planner_core.goal_selection import ARGMAX, GoalSelection
+from planner_core.bev.raster import Raster, RasterConfig, Rasterizer
 from planner_core.models.base import Observation, PlanOutput
 from planner_core.models.costmap import CostMapPlanner
+from planner_core.models.goal_selection import ARGMAX, GoalSelection
 from planner_core.models.heatmap import HeatmapPlanner
 from planner_core.models.regression import RegressionPlanner
 from planner_core.models.zoo import Network
-from planner_core.raster import Raster, RasterConfig, Rasterizer
-from planner_core.scene import Scene
+from planner_core.training.checkpoint import CheckpointInfo, check_channels, load_checkpoint
+from planner_core.world.scene import Scene
 
 
 class PlannerInputError(ValueError):
@@ -182,6 +182,6 @@ class Rasterizers:
 
 
 def check_channels_plain(model_id: str, expected: tuple[str, ...], got: tuple[str, ...]) -> None:
-    from planner_core.checkpoint import RasterChannelError
+    from planner_core.training.checkpoint import RasterChannelError
 
     raise RasterChannelError(f"{model_id} expects raster channels [{', '.join(expected)}], got [{', '.join(got)}]")

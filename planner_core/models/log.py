@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from planner_core.geometry import wrap_angle, world_to_local
 from planner_core.models.base import NUM_WAYPOINTS, Observation, PlanOutput
-from planner_core.scene import Scene
+from planner_core.world.geometry import world_to_local, wrap_angle
+from planner_core.world.scene import Scene
 
 
 def log_future_world(scene: Scene, t: int, num: int = NUM_WAYPOINTS) -> tuple[np.ndarray, np.ndarray]:

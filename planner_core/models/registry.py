@@ -7,8 +7,8 @@ from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 
-from planner_core.command_line import did_you_mean
 from planner_core.models.base import Planner
+from planner_core.runtime.command_line import did_you_mean
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 TRAINED_IDS = ("M0", "M1", "M2a", "M2b", "M2c", "M2d")  # what `heatviz train` makes
@@ -44,11 +44,10 @@ def _learned(model_id: str, goal_selection=None) -> Planner:
     """The shipped checkpoint of `model_id`; a missing one is a CheckpointError naming the file
     and the command that trains it. `goal_selection` (goal_selection.GoalSelection) replaces the
     argmax of the heatmap models."""
-    from planner_core.checkpoint import CheckpointError
+    from planner_core.bev.raster import RasterConfig, channel_names
+    from planner_core.models.goal_selection import ARGMAX
     from planner_core.models.learned import LearnedPlanner
-    from planner_core.raster import RasterConfig, channel_names
-
-    from planner_core.goal_selection import ARGMAX
+    from planner_core.training.checkpoint import CheckpointError
 
     path = shipped_weights(model_id)
     if not path.is_file():

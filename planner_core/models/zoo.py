@@ -7,12 +7,12 @@ import enum
 
 from torch import nn
 
-from planner_core.bev import BevConfig
+from planner_core.bev.frame import BevConfig
+from planner_core.bev.targets import loss_region_of, target_config
 from planner_core.models.costmap import CostMapPlanner, CostMapPlannerConfig
 from planner_core.models.heatmap import HeatmapPlanner, HeatmapPlannerConfig
 from planner_core.models.regression import RegressionPlanner, RegressionPlannerConfig
 from planner_core.models.resnet import EncoderConfig, ModelConfigError
-from planner_core.targets import loss_region_of, target_config
 
 ModelConfig = RegressionPlannerConfig | CostMapPlannerConfig | HeatmapPlannerConfig
 Network = RegressionPlanner | CostMapPlanner | HeatmapPlanner

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from planner_core.scene import Scene
 from planner_core.sources.scene_ids import (  # re-exported: the package's public names
     AGENT_THRESHOLD_RANGE,
     LYFT_AGENT_THRESHOLD,
@@ -23,6 +22,7 @@ from planner_core.sources.scene_ids import (  # re-exported: the package's publi
     SceneIdError,
     check_agent_threshold,
 )
+from planner_core.world.scene import Scene
 
 __all__ = ["AGENT_THRESHOLD_RANGE", "LYFT_AGENT_THRESHOLD", "REAL_DATA_PREFIXES", "SceneIdError", "check_agent_threshold",
            "describe_source", "load_scene"]

@@ -27,9 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from planner_core.expert import LaneNetwork
-from planner_core.geometry import polyline_headings, wrap_angle
-from planner_core.scene import AgentKind, EgoTrack, Lane, MapData, Route, Scene, Tracks
+from planner_core.simulation.expert import LaneNetwork
 from planner_core.sources.real_log import (
     LOG_DT_S,
     AgentRows,
@@ -46,6 +44,8 @@ from planner_core.sources.real_log import (
     speed_along,
     track_velocities,
 )
+from planner_core.world.geometry import polyline_headings, wrap_angle
+from planner_core.world.scene import AgentKind, EgoTrack, Lane, MapData, Route, Scene, Tracks
 
 SOURCE = "av2"
 EGO_LENGTH_M = 4.87  # the AV2 fleet's Ford Fusion Hybrid

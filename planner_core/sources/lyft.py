@@ -32,8 +32,6 @@ from pathlib import Path
 import numpy as np
 
 from planner_core.metrics import LOG_DIVERGENCE_M, LOG_DIVERGENCE_S
-from planner_core.scene import AgentFilter, AgentKind, EgoTrack, LightState, MapData, Scene
-from planner_core.sources.scene_ids import LYFT_AGENT_THRESHOLD, SceneIdError, check_agent_threshold
 from planner_core.sources.real_log import (
     LOG_DT_S,
     AgentRows,
@@ -47,6 +45,8 @@ from planner_core.sources.real_log import (
     speed_along,
     track_velocities,
 )
+from planner_core.sources.scene_ids import LYFT_AGENT_THRESHOLD, SceneIdError, check_agent_threshold
+from planner_core.world.scene import AgentFilter, AgentKind, EgoTrack, LightState, MapData, Scene
 
 SOURCE = "lyft"
 EGO_LENGTH_M = 4.869  # L5Kit's EGO_EXTENT_LENGTH

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from planner_core.geometry import wrap_angle
-from planner_core.scene import AgentKind, SceneError, Tracks
 from planner_core.sources.scene_ids import SceneIdError
+from planner_core.world.geometry import wrap_angle
+from planner_core.world.scene import AgentKind, SceneError, Tracks
 
 LOG_DT_S = 0.1  # every real log here is 10 Hz
 STEP_TOLERANCE = 0.25  # a step may differ from LOG_DT_S by this fraction (sensor jitter is ~1%)

@@ -16,10 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner_core.geometry import boxes_overlap, polyline_arclength, wrap_angle
-from planner_core.scene import Category, LightState, MapData
 from planner_core.sources.synthetic import roads
 from planner_core.sources.synthetic.layout import EgoSpawn, Layout, ParkedVehicle, PedestrianSpawn, VehicleSpawn
+from planner_core.world.geometry import boxes_overlap, polyline_arclength, wrap_angle
+from planner_core.world.scene import Category, LightState, MapData
 
 SCENE_DT_S = 0.1
 SCENE_STEPS = 181  # 1 s history + 15 s closed loop + 2 s future

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner_core.scene import Category, LightState, MapData
+from planner_core.world.scene import Category, LightState, MapData
 
 
 @dataclass(frozen=True)

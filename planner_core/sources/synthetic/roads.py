@@ -18,9 +18,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from planner_core.geometry import polyline_arclength, wrap_angle
-from planner_core.scene import Lane, LightState, MapData, StopLine
 from planner_core.sources.synthetic.layout import LightPhase, LightProgram
+from planner_core.world.geometry import polyline_arclength, wrap_angle
+from planner_core.world.scene import Lane, LightState, MapData, StopLine
 
 SAMPLE_SPACING_M = 0.75  # centreline points at most this far apart
 EDGE_MARGIN_M = 0.3  # drivable area reaches this far beyond the outermost lane boundary

@@ -9,10 +9,10 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from planner_core.command_line import close_match, did_you_mean
-from planner_core.scene import Category
+from planner_core.runtime.command_line import close_match, did_you_mean
 from planner_core.sources.scene_ids import SceneIdError  # one error type for every kind of scene id
 from planner_core.sources.synthetic.families import Family
+from planner_core.world.scene import Category
 
 EVAL_SEEDS = range(0, 1000)
 TRAIN_SEEDS = range(1000, 10000)

@@ -13,7 +13,7 @@ Pedestrians walk their crosswalk path from their start time and pause while a ve
 the next few metres of it.
 
 The geometry (lane chains, footprints), IDM and the lateral controller are the expert's
-(planner_core/expert.py): traffic and the ego obey the same rules of motion.
+(planner_core/simulation/expert.py): traffic and the ego obey the same rules of motion.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from planner_core.expert import (
+from planner_core.simulation.expert import (
     CHAIN_SPACING_M,
     STOP_SHORT_M,
     WINDOW_STRIDE,
@@ -40,9 +40,9 @@ from planner_core.expert import (
     must_stop,
     obstacle_corners,
 )
-from planner_core.geometry import box_corners, boxes_overlap, polyline_arclength, wrap_angle
-from planner_core.scene import AgentKind
 from planner_core.sources.synthetic.layout import PedestrianSpawn, VehicleSpawn
+from planner_core.world.geometry import box_corners, boxes_overlap, polyline_arclength, wrap_angle
+from planner_core.world.scene import AgentKind
 
 PEDESTRIAN_SIZE_M = 0.6
 
@@ -191,7 +191,7 @@ def pedestrian_present(p: PedestrianState, time_s: float) -> bool:
 @dataclass(frozen=True)
 class Occupancy:
     """All boxes at one step: corners (M, 4, 2) (pedestrians' stretched over where they walk in
-    the next seconds, see planner_core.expert.obstacle_corners), velocities (M, 2), kinds (M,)
+    the next seconds, see planner_core.simulation.expert.obstacle_corners), velocities (M, 2), kinds (M,)
     int8, which vehicle (index into the vehicle list, -1 for others) each box is, and the
     vehicles' poses (V, 3) (NaN for inactive ones)."""
 

@@ -20,13 +20,14 @@ import zlib
 
 import numpy as np
 
-from planner_core.expert import AgentsNow, Expert, ExpertConfig, LaneNetwork, WorldView
-from planner_core.geometry import polyline_arclength, resample_polyline
-from planner_core.scene import AgentKind, EgoTrack, Route, Scene, Tracks
+from planner_core.simulation.expert import AgentsNow, Expert, ExpertConfig, LaneNetwork, WorldView
 from planner_core.sources.synthetic import traffic
 from planner_core.sources.synthetic.families import SCENE_DT_S, SCENE_STEPS, Family, build_layout
 from planner_core.sources.synthetic.layout import Layout
-from planner_core.sources.synthetic.suites import is_training_seed, parse_scene_id, scene_id as format_scene_id
+from planner_core.sources.synthetic.suites import is_training_seed, parse_scene_id
+from planner_core.sources.synthetic.suites import scene_id as format_scene_id
+from planner_core.world.geometry import polyline_arclength, resample_polyline
+from planner_core.world.scene import AgentKind, EgoTrack, Route, Scene, Tracks
 
 SOURCE = "synthetic"
 TRAINING_OVERTAKE_LOOKAHEAD_M = (12.0, ExpertConfig().overtake_lookahead_m)

@@ -39,10 +39,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from planner_core.geometry import interpolate_polyline, world_to_local, wrap_angle
 from planner_core.metrics import heading_near, segments_cross
 from planner_core.models.base import NUM_WAYPOINTS
-from planner_core.scene import LightState, Scene
+from planner_core.world.geometry import interpolate_polyline, world_to_local, wrap_angle
+from planner_core.world.scene import LightState, Scene
 
 PATH_AHEAD_M = 30.0
 PATH_SPACING_M = 0.5  # path points this far apart: a box (>= 0.5 m long) cannot slip between two

@@ -33,10 +33,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from planner_core.bev import BevConfig, BevFrame
-from planner_core.geometry import box_corners, local_to_world, world_to_local, wrap_angle
-from planner_core.raster import Raster
-from planner_core.scene import Scene
+from planner_core.bev.frame import BevConfig, BevFrame
+from planner_core.bev.raster import Raster
+from planner_core.world.geometry import box_corners, local_to_world, world_to_local, wrap_angle
+from planner_core.world.scene import Scene
 
 PixelBox = tuple[int, int, int, int]  # (row0, col0, row1, col1), half-open like a slice
 BASE_VALUE = 0.5  # the heatmap of a drivable pixel that is neither goal nor agent
@@ -648,7 +648,7 @@ def build_target(scene: Scene, t: int, frame: BevFrame, road_mask: np.ndarray | 
 
 
 def build_target_from_raster(scene: Scene, t: int, raster: Raster, config: TargetConfig) -> Target:
-    """The target of step t in the frame of `raster` (a planner_core.raster.Raster of this scene
+    """The target of step t in the frame of `raster` (a planner_core.bev.raster.Raster of this scene
     at step t), with the road mask from its drivable_area channel (every pixel road when the
     scene has no map)."""
     road = None if scene.map.is_empty else road_mask_of(raster)

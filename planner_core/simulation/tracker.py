@@ -22,10 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner_core.geometry import wrap_angle
 from planner_core.models.base import PlanOutput
-from planner_core.scene import EgoState
-
+from planner_core.world.geometry import wrap_angle
+from planner_core.world.scene import EgoState
 
 STOP_SPEED_MPS = 0.1
 

@@ -14,7 +14,7 @@ WALL_TIMES_PNG = "wall_times.png"
 VARIANT_TITLES = {"nominal": "from the logged start", "ood": "out of distribution (perturbed start)"}
 
 
-class ResultRow(Protocol):  # planner_core.evaluate.Row
+class ResultRow(Protocol):  # planner_core.evaluation.evaluate.Row
     model: str
     variant: str
     evaluated: bool

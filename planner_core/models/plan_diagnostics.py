@@ -107,8 +107,8 @@ def _inside(pixel: np.ndarray, shape: tuple[int, int]) -> tuple[int, int] | None
 
 
 def diagnose(plan: PlanOutput, raster=None, target=None) -> PlanDiagnostics:
-    """Diagnostics of `plan` at one step; `raster` (planner_core.raster.Raster) gives the road
-    and the agents, `target` (planner_core.targets.Target) the ground truth."""
+    """Diagnostics of `plan` at one step; `raster` (planner_core.bev.raster.Raster) gives the road
+    and the agents, `target` (planner_core.bev.targets.Target) the ground truth."""
     shape = raster.frame.config.shape if raster is not None else None
     if shape is None and target is not None:
         shape = target.heatmap.shape

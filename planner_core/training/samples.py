@@ -4,12 +4,12 @@ A sample is one step t of a scene: the raster seen from the (possibly perturbed)
 in a frame turned by a rotation noise, the logged 2 s future as 20 waypoints in that raster's
 frame ("raster metres", see planner_core.models.heatmap), the logged goal's pixel, the ego's
 speed, its turn class, whether it is an interaction, an overtake or a red-light frame
-(planner_core.hard_cases, of the logged scene at t), and for the heatmap models the ground-truth heatmap of their
+(planner_core.training.hard_cases, of the logged scene at t), and for the heatmap models the ground-truth heatmap of their
 TargetConfig. Augmentation follows the method (DESIGN.md): rotation noise uniform in
 (-max, max) via the Rasterizer's rotation_offset_rad; with probability p a ChauffeurNet-style
 pose perturbation (the current pose shifted sideways and turned, the future re-interpolated to
 the fixed logged end point 2 s ahead, the past blended back into the log); and turn classes
-(heading change over 2 s beyond 0.4 rad) that the training sampler weights (planner_core.sampling).
+(heading change over 2 s beyond 0.4 rad) that the training sampler weights (planner_core.training.sampling).
 
 Augmentation is drawn once per sample when the cache is built (seeded, so the same spec gives
 the same cache): epochs after the first read the cache and never re-simulate or re-render.
@@ -31,17 +31,17 @@ from pathlib import Path
 
 import numpy as np
 
-from planner_core.geometry import wrap_angle
-from planner_core.hard_cases import is_interaction, is_overtake, is_red_light
-from planner_core.json_values import to_json_value
+from planner_core.bev.raster import RasterConfig, Rasterizer, channel_names
+from planner_core.bev.targets import TargetBuilder, TargetConfig, road_mask_of
 from planner_core.models.base import NUM_WAYPOINTS
 from planner_core.models.log import log_future_world, world_poses_to_ego
-from planner_core.perturb import HistoryRule, shift_ego
-from planner_core.raster import Rasterizer, RasterConfig, channel_names
-from planner_core.scene import EgoState, Scene
+from planner_core.simulation.perturb import HistoryRule, shift_ego
 from planner_core.sources.synthetic.families import Family
 from planner_core.sources.synthetic.suites import TRAIN_SEEDS, scene_id
-from planner_core.targets import TargetBuilder, TargetConfig, road_mask_of
+from planner_core.training.hard_cases import is_interaction, is_overtake, is_red_light
+from planner_core.world.geometry import wrap_angle
+from planner_core.world.json_values import to_json_value
+from planner_core.world.scene import EgoState, Scene
 
 TURN_THRESHOLD_RAD = 0.4
 FIRST_STEP = 10  # a full second of raster history
@@ -61,7 +61,7 @@ class TurnClass:
 @dataclass(frozen=True)
 class AugmentConfig:
     """turn_balance: the training sampler weights its draws (turn classes against going straight,
-    capped, and hard cases up; TrainConfig.sampling, planner_core.sampling), else it draws every
+    capped, and hard cases up; TrainConfig.sampling, planner_core.training.sampling), else it draws every
     sample once an epoch; rotation_max_rad: rotation noise U(-max, max) of the rendering frame;
     perturb_prob: chance of a pose perturbation, shifting the ego sideways by
     U(-perturb_lateral_m, perturb_lateral_m) and turning it by
@@ -146,7 +146,7 @@ def perturb_pose(current: np.ndarray, future: np.ndarray, history: np.ndarray, l
                  heading_rad: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """ChauffeurNet-style perturbation. current (3,), future (20, 3) and history (H, 3) world
     poses (history row k = k + 1 steps ago). The current pose moves `lateral_m` to its left and
-    turns by `heading_rad`, its past by the FADE rule (planner_core.perturb.shift_ego: the ego has
+    turns by `heading_rad`, its past by the FADE rule (planner_core.simulation.perturb.shift_ego: the ego has
     just drifted off its log); the future becomes a cubic Hermite curve from there to the fixed
     last logged pose (tangents along both headings, scaled by the chord), sampled at the log's
     own fractions of travelled distance (so the speed profile is kept), headings along the
@@ -246,7 +246,7 @@ class SampleSet:
     raster (N, C, H, W) uint8; heatmap (N, H, W) float32 or None; waypoints (N, 20, 3) float32
     in raster metres; goal_px (N, 2) float32 (row, col) of the logged goal; speed (N,),
     rotation (N,) float32; turn (N,) int8 (TurnClass); interaction, overtake, red_light (N,) bool
-    (the logged frame's hard cases, planner_core.hard_cases); perturbed (N,) bool; t (N,) int16 the
+    (the logged frame's hard cases, planner_core.training.hard_cases); perturbed (N,) bool; t (N,) int16 the
     scene step; scene (N,) int32 the scene seed."""
 
     spec: SampleSpec
@@ -278,7 +278,7 @@ class SampleSet:
 
 
 def _build_arrays(refs: tuple[SceneRef, ...], spec: SampleSpec, workers: int, progress: bool):
-    from planner_core.progress import progress_bar
+    from planner_core.runtime.progress import progress_bar
 
     bar = progress_bar(total=len(refs), desc="rendering samples", unit="scene", disable=not progress)
     if workers <= 1 or len(refs) <= 1:

@@ -43,20 +43,29 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from planner_core import sim
-from planner_core.command_line import (AGENT_THRESHOLD_HELP, EXIT_DATA, EXIT_USAGE, OneLineArgumentParser,
-                                       agent_threshold_arg, add_driving_flags, did_you_mean, goal_selection_of)
-from planner_core.eval_figures import FAILURES_PNG, WALL_TIMES_PNG, write_figures
-from planner_core.expert import ExpertError
-from planner_core.goal_selection import ARGMAX, GoalSelection
-from planner_core.interrupts import EXIT_INTERRUPTED, ignore_stop_signals, sigterm_raises_keyboard_interrupt
+
+from planner_core.evaluation.figures import FAILURES_PNG, WALL_TIMES_PNG, write_figures
 from planner_core.metrics import SceneResult
+from planner_core.models.goal_selection import ARGMAX, GoalSelection
 from planner_core.models.registry import HEATMAP_IDS
-from planner_core.perturb import PerturbConfig, perturb
-from planner_core.progress import progress_bar
-from planner_core.scene import Category, LightState, Scene
+from planner_core.runtime.command_line import (
+    AGENT_THRESHOLD_HELP,
+    EXIT_DATA,
+    EXIT_USAGE,
+    OneLineArgumentParser,
+    add_driving_flags,
+    agent_threshold_arg,
+    did_you_mean,
+    goal_selection_of,
+)
+from planner_core.runtime.interrupts import EXIT_INTERRUPTED, ignore_stop_signals, sigterm_raises_keyboard_interrupt
+from planner_core.runtime.progress import progress_bar
+from planner_core.runtime.threads import inference_threads
+from planner_core.simulation import loop as sim
+from planner_core.simulation.expert import ExpertError
+from planner_core.simulation.perturb import PerturbConfig, perturb
 from planner_core.sources import LYFT_AGENT_THRESHOLD, check_agent_threshold
-from planner_core.threads import inference_threads
+from planner_core.world.scene import Category, LightState, Scene
 
 REFERENCE_PLANNERS = ("log", "expert")  # read the scene, need no raster
 
@@ -779,8 +788,8 @@ def read_job(out_dir: Path, job: Job, model: str, settings: dict) -> Items | Non
 
 
 def _checkpoint_digests(models: Sequence[str]) -> dict[str, str]:
-    from planner_core.checkpoint import read_info
     from planner_core.models.registry import LEARNED_IDS, shipped_weights
+    from planner_core.training.checkpoint import read_info
 
     return {m: read_info(shipped_weights(m)).weights_sha256 for m in models if m in LEARNED_IDS}
 
@@ -906,8 +915,8 @@ def main(argv: Sequence[str] | None = None,
         if after_run is not None:
             after_run(out, args)
     except ValueError as err:  # EvalError, SceneIdError, SimConfigError, CheckpointError: one line
-        from planner_core.checkpoint import CheckpointError
         from planner_core.sources.real_log import LogReadError
+        from planner_core.training.checkpoint import CheckpointError
 
         print(f"heatviz eval: error: {err}", file=sys.stderr)
         return EXIT_DATA if isinstance(err, (CheckpointError, LogReadError)) else EXIT_USAGE

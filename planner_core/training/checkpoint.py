@@ -20,6 +20,7 @@ import typing
 from dataclasses import dataclass
 from pathlib import Path
 
+from planner_core.bev.raster import RasterConfig
 from planner_core.models.zoo import (
     CONFIG_TYPES,
     MODEL_IDS,
@@ -30,11 +31,10 @@ from planner_core.models.zoo import (
     kind_of_config,
     model_kind,
 )
-from planner_core.raster import RasterConfig
-from planner_core.samples import AugmentConfig
-from planner_core.goal_jitter import GoalJitter
-from planner_core.json_values import SchemaError, from_json_value, to_json_value
-from planner_core.sampling import SampleMix, SamplingConfig
+from planner_core.training.goal_jitter import GoalJitter
+from planner_core.training.samples import AugmentConfig
+from planner_core.training.sampling import SampleMix, SamplingConfig
+from planner_core.world.json_values import SchemaError, from_json_value, to_json_value
 
 FORMAT = "heatviz-checkpoint/1"
 WEIGHTS_SUFFIX = ".safetensors"
@@ -69,12 +69,12 @@ class TrainingRecord:
     samples_per_s: float
     augmentation: AugmentConfig
     interrupted: bool = False  # stopped by Ctrl-C / SIGTERM after `steps` steps, before the planned end
-    # the sampler's draw weights (planner_core.sampling); None: every sample drawn once an epoch, or
+    # the sampler's draw weights (planner_core.training.sampling); None: every sample drawn once an epoch, or
     # a checkpoint from before issue 17, whose turn_balance equalised the turn classes uncapped
     sampling: SamplingConfig | None = None
     mix: SampleMix | None = None  # the expected mix of an epoch's draws; None before issue 17
     goal_jitter: GoalJitter | None = None  # the second stage's off-log goals (heatmap models); None: logged goals only
-    lr_schedule: str = "constant"  # planner_core.train.LR_SCHEDULES; lr is the peak of a cosine
+    lr_schedule: str = "constant"  # planner_core.training.train.LR_SCHEDULES; lr is the peak of a cosine
 
     def __post_init__(self) -> None:
         counts = {name: getattr(self, name) for name in ("num_train_samples", "num_val_samples", "steps", "epochs")}
@@ -174,7 +174,7 @@ def code_version() -> str:
         text = f"heatviz {version('heatviz')}"
     except Exception:  # noqa: BLE001 - any failure to find the version means "not installed"
         text = "heatviz (not installed)"
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     try:
         sha = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], check=False,
                              capture_output=True,

@@ -6,7 +6,7 @@ options change it, each from the heatmap and the ego's own state only (no agents
 - blur: the heatmap is smoothed by a Gaussian of `blur_sigma_px` before the argmax, so a broad
   hill of probability beats a lone spike beside it;
 - reachable: only goals the ego can reach in 2 s from its current speed within the tracker's
-  acceleration and braking limits (planner_core.tracker), give or take `reach_margin_m`;
+  acceleration and braking limits (planner_core.simulation.tracker), give or take `reach_margin_m`;
 - hysteresis: last step's goal (carried in the world frame by the planner) is kept while its
   score stays within `hysteresis` (a fraction) of the best one, so that two near-equal peaks do
   not make the goal jump back and forth between steps;
@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from planner_core.models.base import HORIZON_S
-from planner_core.tracker import TrackerLimits
+from planner_core.simulation.tracker import TrackerLimits
 
 
 class GoalSelectionError(ValueError):

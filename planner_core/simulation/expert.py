@@ -24,8 +24,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from planner_core.geometry import box_corners, polyline_arclength, resample_polyline, wrap_angle
-from planner_core.scene import AgentKind, LightState, MapData, Route, StopLine, Tracks
+from planner_core.world.geometry import box_corners, polyline_arclength, resample_polyline, wrap_angle
+from planner_core.world.scene import AgentKind, LightState, MapData, Route, StopLine, Tracks
 
 CHAIN_SPACING_M = 0.5
 

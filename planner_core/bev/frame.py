@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner_core.geometry import local_to_world, world_to_local, wrap_angle
+from planner_core.world.geometry import local_to_world, world_to_local, wrap_angle
 
 
 @dataclass(frozen=True)

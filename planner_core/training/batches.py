@@ -9,8 +9,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from planner_core.goal_jitter import GoalJitter, jitter_goals
-from planner_core.samples import SampleSet
+from planner_core.training.goal_jitter import GoalJitter, jitter_goals
+from planner_core.training.samples import SampleSet
 
 
 @dataclass(frozen=True)
@@ -27,7 +27,7 @@ class Batch:
 
 
 def with_jittered_goals(batch: Batch, jitter: GoalJitter, rng: np.random.Generator) -> Batch:
-    """The batch with a share of its goals moved and their waypoints re-timed (planner_core.goal_jitter)."""
+    """The batch with a share of its goals moved and their waypoints re-timed (planner_core.training.goal_jitter)."""
     goals, waypoints = jitter_goals(batch.waypoints.cpu().numpy(), jitter, rng)
     device = batch.waypoints.device
     return dataclasses.replace(batch, goal_m=torch.from_numpy(goals).to(device),

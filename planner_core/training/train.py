@@ -1,12 +1,12 @@
 """Training the learned planners: `train(model_id, TrainConfig()) -> checkpoint path`, or
-`heatviz train MODEL_ID` / `python -m planner_core.train MODEL_ID` (see `main`).
+`heatviz train MODEL_ID` / `python -m planner_core.training.train MODEL_ID` (see `main`).
 
-Samples come from procedural scenes with training seeds only (planner_core.samples, cached on
+Samples come from procedural scenes with training seeds only (planner_core.training.samples, cached on
 disk); a held-out validation split of other training-seed scenes, unaugmented, gives the
 validation loss per epoch and the open-loop figures stored in the checkpoint. Adam, lr 1e-4,
 constant or (`--lr-schedule cosine`) decayed along a half cosine to LR_FLOOR of it.
 
-Runs unchanged under `torchrun --nproc_per_node N -m planner_core.train MODEL_ID ...`: each
+Runs unchanged under `torchrun --nproc_per_node N -m planner_core.training.train MODEL_ID ...`: each
 process trains a DistributedDataParallel replica (gloo on CPUs, NCCL on GPUs) on its shard of
 each epoch's draw; rank 0 builds the sample cache (the others wait for it), shows the progress
 bar, validates and writes the checkpoint.
@@ -28,17 +28,8 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from planner_core.batches import Batch, make_batch, with_jittered_goals
-from planner_core.checkpoint import FORMAT, CheckpointInfo, TrainingRecord, code_version, save_checkpoint
-from planner_core.command_line import EXIT_USAGE, OneLineArgumentParser, did_you_mean
-from planner_core.interrupts import (
-    EXIT_INTERRUPTED,
-    sigterm_raises_keyboard_interrupt,
-    stop_signals_deferred,
-    stop_signals_ignored,
-)
-from planner_core.goal_jitter import GoalJitter
-from planner_core.losses import heatmap_l2_loss, max_margin_loss, relaxed_hourglass_loss, waypoint_l2_loss
+from planner_core.bev.raster import RasterConfig, channel_names
+from planner_core.bev.targets import TARGET_CONFIGS, TargetConfig, TargetLoss, loss_region_of
 from planner_core.models.zoo import (
     DEFAULT_WIDTH,
     MODEL_IDS,
@@ -48,9 +39,19 @@ from planner_core.models.zoo import (
     default_model_config,
     model_kind,
 )
-from planner_core.raster import RasterConfig, channel_names
-from planner_core.sampling import HARD_CASE_SAMPLING, SamplingConfig, format_mix, mix_of, weights_of
-from planner_core.samples import (
+from planner_core.runtime.command_line import EXIT_USAGE, OneLineArgumentParser, did_you_mean
+from planner_core.runtime.interrupts import (
+    EXIT_INTERRUPTED,
+    sigterm_raises_keyboard_interrupt,
+    stop_signals_deferred,
+    stop_signals_ignored,
+)
+from planner_core.sources.synthetic.suites import TRAIN_SEEDS
+from planner_core.training.batches import Batch, make_batch, with_jittered_goals
+from planner_core.training.checkpoint import FORMAT, CheckpointInfo, TrainingRecord, code_version, save_checkpoint
+from planner_core.training.goal_jitter import GoalJitter
+from planner_core.training.losses import heatmap_l2_loss, max_margin_loss, relaxed_hourglass_loss, waypoint_l2_loss
+from planner_core.training.samples import (
     METHOD_AUGMENTATION,
     NO_AUGMENTATION,
     AugmentConfig,
@@ -59,10 +60,9 @@ from planner_core.samples import (
     build_samples,
     scene_refs,
 )
-from planner_core.sources.synthetic.suites import TRAIN_SEEDS
-from planner_core.targets import TARGET_CONFIGS, TargetConfig, TargetLoss, loss_region_of
+from planner_core.training.sampling import HARD_CASE_SAMPLING, SamplingConfig, format_mix, mix_of, weights_of
 
-WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 DEFAULT_CACHE_DIR = Path("~/.cache/heatviz/samples")
 LR_SCHEDULES = ("constant", "cosine")
 LR_FLOOR = 0.05  # the cosine schedule ends at this share of the peak lr rather than at 0
@@ -100,7 +100,7 @@ class TrainConfig:
     max_steps: stop after this many optimiser steps (None: run every epoch); augment: None for
     the model's default (DEFAULT_AUGMENTATION); waypoint_loss_weight: the heatmap models'
     second-stage L2 against their heatmap loss; goal_jitter: the heatmap models' second stage
-    also learns goals moved around the logged one (planner_core.goal_jitter; None: logged goals
+    also learns goals moved around the logged one (planner_core.training.goal_jitter; None: logged goals
     only); out: the weights path (default
     planner_core/weights/<model>.safetensors); cache_dir: None renders samples into memory.
 
@@ -214,7 +214,7 @@ class Objective:
 def epoch_indices(samples: SampleSet, weights: np.ndarray | None, seed: int, epoch: int, rank: int,
                   world: int) -> np.ndarray:
     """This rank's sample indices for one epoch: len(samples) draws, with replacement and
-    probability proportional to `weights` (N,) (planner_core.sampling.draw_weights), or a
+    probability proportional to `weights` (N,) (planner_core.training.sampling.draw_weights), or a
     permutation when None; split evenly over the ranks (every rank gets the same count, so the
     ranks step together)."""
     rng = np.random.default_rng([seed, epoch])
@@ -267,8 +267,8 @@ def _barrier(d: _Dist) -> None:
 
 def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
     """Train `model_id` (one of MODEL_IDS) and write its checkpoint; returns the weights path."""
-    from planner_core.evaluate_openloop import openloop_figures
-    from planner_core.progress import progress_bar
+    from planner_core.runtime.progress import progress_bar
+    from planner_core.training.openloop import openloop_figures
 
     if model_id not in MODEL_IDS:
         hint = did_you_mean(model_id, MODEL_IDS) if isinstance(model_id, str) else ""
@@ -515,7 +515,7 @@ def main(argv: list[str] | None = None) -> int:
             dist.destroy_process_group()
         return EXIT_INTERRUPTED
     if int(os.environ.get("RANK", "0")) == 0:
-        from planner_core.checkpoint import read_info
+        from planner_core.training.checkpoint import read_info
 
         info = read_info(path)
         print(f"wrote {path} ({info.weights_bytes / 1e6:.2f} MB, {info.training.steps} steps, "

@@ -2,12 +2,12 @@
 
 `draw_weights` turns a sample set's arrays into one weight per sample: the larger of its turn
 class's weight and its hard-case factor (never their product, so that no sample weighs more than
-the largest single factor). Turn classes (planner_core.samples.turn_class) are weighted
+the largest single factor). Turn classes (planner_core.training.samples.turn_class) are weighted
 against going straight, as the method says, but capped: full equalisation (the rule before,
 TurnWeighting.EQUALISE) sent 72% of the draws to the few turning samples of intersection
 scenes, each drawn 15-25 times an epoch, and starved every other family; no weighting at all
 lost intersections in a fine-tune. Interaction, overtake and red-light frames
-(planner_core.hard_cases) are up-weighted by a factor.
+(planner_core.training.hard_cases) are up-weighted by a factor.
 
 `SampleMix` is what an epoch's draws hold, in expectation: the share of draws per family, per
 turn class, of interaction, overtake and red-light frames, and the draws' median ego speed.
@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from planner_core.samples import SampleSet, TurnClass
 from planner_core.sources.synthetic.families import Family
+from planner_core.training.samples import SampleSet, TurnClass
 
 
 class SamplingError(ValueError):
@@ -55,7 +55,7 @@ class SamplingConfig:
     `python -m benchmarks.training_mix` prints the figures, red-light frames included.
 
     A sidecar written before the red-light flag has no red_light_weight: it reads as 1.0 (the
-    "json_absent" metadata, planner_core.json_values.from_json_value), as those checkpoints did
+    "json_absent" metadata, planner_core.world.json_values.from_json_value), as those checkpoints did
     not up-weight red-light frames; the default 3.0 is for new training runs."""
 
     turns: TurnWeighting = TurnWeighting.CAPPED

@@ -85,7 +85,7 @@ def add_driving_flags(parser: argparse.ArgumentParser) -> None:
 
 def goal_selection_of(args: argparse.Namespace):
     """The GoalSelection of the parsed --goal-* flags; raises GoalSelectionError (a ValueError)."""
-    from planner_core.goal_selection import GoalSelection
+    from planner_core.models.goal_selection import GoalSelection
 
     return GoalSelection(blur_sigma_px=args.goal_blur, reachable=args.goal_reachable, hysteresis=args.goal_hysteresis,
                          subpixel=args.goal_subpixel)

@@ -12,14 +12,14 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from planner_core.batches import make_batch
-from planner_core.checkpoint import OpenLoopFigures
+from planner_core.bev.targets import ROAD_COVERAGE_THRESHOLD
 from planner_core.models.costmap import CostMapPlanner
 from planner_core.models.heatmap import HeatmapPlanner, PixelGrid
 from planner_core.models.zoo import Network
-from planner_core.samples import SampleSet
-from planner_core.targets import ROAD_COVERAGE_THRESHOLD
-from planner_core.threads import inference_threads, spare_core_threads
+from planner_core.runtime.threads import inference_threads, spare_core_threads
+from planner_core.training.batches import make_batch
+from planner_core.training.checkpoint import OpenLoopFigures
+from planner_core.training.samples import SampleSet
 
 
 @torch.no_grad()
@@ -96,7 +96,7 @@ def peak_figures(network: HeatmapPlanner, samples: SampleSet, batch_size: int = 
                        float(np.nanmedian(on_road)))
 
 
-# --- the open-loop table of the shipped models: python -m planner_core.evaluate_openloop ----------
+# --- the open-loop table of the shipped models: python -m planner_core.training.openloop ----------
 
 HELD_OUT_FIRST_SEED = 9000  # training draws from 1000 on (500 scenes + 30 validation by default)
 
@@ -122,10 +122,10 @@ def openloop_table(model_ids: Sequence[str], scenes: int, step_stride: int, firs
     """A Markdown table of every model's parameters, batch-1 inference time and open-loop figures on
     the same held-out samples (procedural scenes from `first_seed`, one sample every `step_stride`),
     each rendered in the raster its checkpoint was trained on."""
-    from planner_core.checkpoint import load_checkpoint
+    from planner_core.bev.targets import TARGET_CONFIGS
     from planner_core.models.registry import shipped_weights
-    from planner_core.samples import SampleSpec, build_samples, scene_refs
-    from planner_core.targets import TARGET_CONFIGS
+    from planner_core.training.checkpoint import load_checkpoint
+    from planner_core.training.samples import SampleSpec, build_samples, scene_refs
 
     sample_sets: dict = {}  # raster config -> the samples drawn in it
 
@@ -156,11 +156,11 @@ def openloop_table(model_ids: Sequence[str], scenes: int, step_stride: int, firs
 
 
 def main(argv: list[str] | None = None) -> int:
-    from planner_core.command_line import OneLineArgumentParser
     from planner_core.models.registry import shipped_weights
     from planner_core.models.zoo import MODEL_IDS
+    from planner_core.runtime.command_line import OneLineArgumentParser
 
-    parser = OneLineArgumentParser(prog="python -m planner_core.evaluate_openloop",
+    parser = OneLineArgumentParser(prog="python -m planner_core.training.openloop",
                                    description="open-loop figures of the shipped models on held-out scenes")
     parser.add_argument("--models", nargs="+", choices=MODEL_IDS, default=None,
                         help="default: every model with shipped weights")

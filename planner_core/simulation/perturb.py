@@ -15,9 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner_core.geometry import box_corners, boxes_overlap, wrap_angle
 from planner_core.metrics import OFF_ROAD_TOLERANCE_M, distance_outside_polygons
-from planner_core.scene import AgentKind, EgoState, Scene, Tracks
+from planner_core.world.geometry import box_corners, boxes_overlap, wrap_angle
+from planner_core.world.scene import AgentKind, EgoState, Scene, Tracks
 
 
 class PerturbError(ValueError):
@@ -106,7 +106,7 @@ def shift_ego(state: EgoState, lateral_m: float, heading_rad: float,
     """The one ego perturbation: `state` moved `lateral_m` to its left (negative: right) and
     turned by `heading_rad` (counter-clockwise), its past poses moved by `history`. The
     out-of-distribution starts and the viewer's what-if use RIGID, so that the raster shows a
-    consistent past; the training augmentation uses FADE (planner_core.samples.perturb_pose)."""
+    consistent past; the training augmentation uses FADE (planner_core.training.samples.perturb_pose)."""
     offset = np.array([-np.sin(state.yaw) * lateral_m, np.cos(state.yaw) * lateral_m, heading_rad])
     past = shifted_history(state.history, offset, history) if len(state.history) else state.history.copy()
     return dataclasses.replace(state, x=state.x + offset[0], y=state.y + offset[1],

@@ -3,7 +3,7 @@ in the reactive mode, follow IDM along their logged paths and react to the simul
 
 `run` yields one StepRecord per 0.1 s step, with the step's metrics and events. The scene is
 never modified; the ego's state evolves by pure functions. A learned planner's plan is driven
-by the shared controller (planner_core.tracker: pure pursuit and a speed profile within
+by the shared controller (planner_core.simulation.tracker: pure pursuit and a speed profile within
 acceleration, jerk and curvature limits); the reference planners (log, expert), whose plans are
 feasible by construction, are landed on exactly by `step`, which moves the ego to the plan's
 pose at t + 0.1 s when a kinematic bicycle can get there within its limits. `run_scene` rolls a
@@ -21,12 +21,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from planner_core import metrics as M
-from planner_core.geometry import local_to_world, polyline_arclength, project_to_polyline, wrap_angle
+from planner_core.bev.targets import TargetBuilder, TargetConfig, road_mask_of
 from planner_core.metrics import Event, EventKind, EventLevel, Rollout, SceneResult, StepMetrics  # noqa: F401
 from planner_core.models.base import NUM_WAYPOINTS, Observation, Planner, PlanOutput
-from planner_core.scene import AgentKind, EgoState, Scene, Tracks
-from planner_core.targets import TargetBuilder, TargetConfig, road_mask_of
-from planner_core.tracker import TrackerLimits, integrate_arc, track
+from planner_core.simulation.tracker import TrackerLimits, integrate_arc, track
+from planner_core.world.geometry import local_to_world, polyline_arclength, project_to_polyline, wrap_angle
+from planner_core.world.scene import AgentKind, EgoState, Scene, Tracks
 
 
 class SimConfigError(ValueError):
@@ -131,9 +131,9 @@ class StepRecord:
     t: int
     sim_time_s: float
     ego: EgoState
-    raster: object | None  # planner_core.raster.Raster
+    raster: object | None  # planner_core.bev.raster.Raster
     plan: PlanOutput
-    target: object | None = None  # planner_core.targets.Target, where the log reaches 2 s ahead
+    target: object | None = None  # planner_core.bev.targets.Target, where the log reaches 2 s ahead
     metrics: StepMetrics | None = None
     events: tuple[Event, ...] = ()
     agents: AgentRows | None = None
@@ -294,7 +294,7 @@ class ReactiveAgents:
     their path ahead. Other kinds replay the log. Built once per scene; `step` is pure."""
 
     def __init__(self, scene: Scene) -> None:
-        from planner_core.expert import IdmParams
+        from planner_core.simulation.expert import IdmParams
 
         self.scene = scene
         self.idm = IdmParams()
@@ -338,7 +338,7 @@ class ReactiveAgents:
 
     def step(self, state: ReactiveState, t: int, ego: EgoState) -> ReactiveState:
         """The vehicles at t + 1, given the ego at t."""
-        from planner_core.expert import idm_accel
+        from planner_core.simulation.expert import idm_accel
 
         a, dt = self.scene.agents, self.scene.dt
         s, v = state.s.copy(), state.v.copy()
@@ -450,7 +450,7 @@ def run(
     fault_messages: dict[int, str] | None = None,
 ) -> Iterator[StepRecord]:
     """Roll `planner` out on `scene`; yields a StepRecord per step. `rasterizer` (a
-    planner_core.raster.Rasterizer for this scene) renders what the planner sees; with a
+    planner_core.bev.raster.Rasterizer for this scene) renders what the planner sees; with a
     `target_config` each step also carries the ground truth in that raster's frame. `start`
     replaces the logged ego state at the start step (out-of-distribution starts). In the
     reactive mode both the raster and the planner's Observation.scene show the simulated agents

@@ -30,9 +30,9 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from planner_core.bev import BevConfig, BevFrame
-from planner_core.geometry import box_corners, boxes_overlap
-from planner_core.scene import EgoState, LightState, MapData, Scene, Tracks
+from planner_core.bev.frame import BevConfig, BevFrame
+from planner_core.world.geometry import box_corners, boxes_overlap
+from planner_core.world.scene import EgoState, LightState, MapData, Scene, Tracks
 
 MAP_CHANNELS = (
     "drivable_area",

@@ -1,0 +1,2 @@
+"""What long-running commands share: progress bars, interrupt handling, thread caps and the
+command-line value parsers."""
