@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 import torch
 
-from planner_core.metrics import heading_near
 from planner_core.models.zoo import build_network, default_model_config
 from planner_core.sources import load_scene
 from planner_core.sources.synthetic.families import Family
@@ -45,6 +44,7 @@ from planner_core.training.sampling import (
     weights_of,
 )
 from planner_core.training.train import WEIGHTS_DIR, TrainConfig, build_parser, config_from_args, epoch_indices, main
+from planner_core.world.geometry import heading_near
 from planner_core.world.scene import EgoTrack, LightState, MapData, StopLine
 from tests.handmade import constant_velocity_tracks, straight_lane, straight_scene
 from tests.test_checkpoint import CHANNELS, make_info

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner_core.metrics import OFF_ROAD_TOLERANCE_M, distance_outside_polygons
-from planner_core.world.geometry import box_corners, boxes_overlap, wrap_angle
+from planner_core.metrics import OFF_ROAD_TOLERANCE_M
+from planner_core.world.geometry import box_corners, boxes_overlap, distance_outside_polygons, wrap_angle
 from planner_core.world.scene import AgentKind, EgoState, Scene, Tracks
 
 

@@ -39,9 +39,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from planner_core.metrics import heading_near, segments_cross
 from planner_core.models.base import NUM_WAYPOINTS
-from planner_core.world.geometry import interpolate_polyline, world_to_local, wrap_angle
+from planner_core.world.geometry import heading_near, interpolate_polyline, segments_cross, world_to_local, wrap_angle
 from planner_core.world.scene import LightState, Scene
 
 PATH_AHEAD_M = 30.0

@@ -7,6 +7,8 @@ front-left corner: front-left, rear-left, rear-right, front-right.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 FloatArray = np.ndarray
@@ -192,3 +194,41 @@ def offset_polyline(polyline: FloatArray, offset_m: float | FloatArray) -> Float
     d /= np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
     normal = np.stack([-d[:, 1], d[:, 0]], -1)
     return polyline + np.asarray(offset_m, dtype=np.float64)[..., None] * normal
+
+
+def distance_outside_polygons(points: np.ndarray, polygons: tuple[np.ndarray, ...]) -> np.ndarray:
+    """How far points (M, 2) lie outside the union of polygons (0 inside any of them). (M,)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    inside = np.zeros(len(points), bool)
+    dist = np.full(len(points), np.inf)
+    for poly in polygons:
+        inside |= points_in_polygon(points, poly)
+    outside = np.flatnonzero(~inside)
+    for poly in polygons if len(outside) else ():
+        a, b = poly, np.roll(poly, -1, axis=0)
+        ab = b - a  # (V, 2)
+        ap = points[outside, None, :] - a[None]  # (M', V, 2)
+        u = np.clip((ap * ab).sum(-1) / np.maximum((ab ** 2).sum(-1), 1e-12), 0.0, 1.0)
+        d = np.linalg.norm(ap - u[..., None] * ab, axis=-1).min(-1)
+        dist[outside] = np.minimum(dist[outside], d)
+    return np.where(inside, 0.0, dist)
+
+
+def segments_cross(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
+    """Whether segments p0-p1 (K, 2) cross the segment q0-q1 (2,), touching included. (K,)."""
+
+    def orient(a, b, c):
+        return (b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (c[..., 0] - a[..., 0])
+
+    d1, d2 = orient(q0, q1, p0), orient(q0, q1, p1)
+    d3, d4 = orient(p0, p1, q0), orient(p0, p1, q1)
+    return (d1 * d2 <= 0) & (d3 * d4 <= 0) & ~((d1 == 0) & (d2 == 0))
+
+
+def heading_near(polyline: np.ndarray, point: np.ndarray) -> tuple[int, float]:
+    """(j, heading): the segment j of `polyline` (V, 2) that starts at (or, at the end, just
+    before) its vertex nearest `point`, and that segment's heading (rad)."""
+    i = int(np.argmin(np.linalg.norm(polyline - point, axis=-1)))
+    j = min(i, len(polyline) - 2)
+    d = polyline[j + 1] - polyline[j]
+    return j, float(math.atan2(d[1], d[0]))
