@@ -10,18 +10,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from planner_core.map.lanes import LaneNetwork
 from planner_core.models.base import NUM_WAYPOINTS, Observation
 from planner_core.models.expert import ExpertPlanner
-from planner_core.simulation.expert import (
-    AgentsNow,
-    Expert,
-    ExpertError,
-    LaneNetwork,
-    LateralParams,
-    Manoeuvre,
-    WorldView,
-    lateral_step,
-)
+from planner_core.simulation.controls import LateralParams, lateral_step
+from planner_core.simulation.expert import AgentsNow, Expert, ExpertError, Manoeuvre, WorldView
 from planner_core.sources.synthetic.families import Family
 from planner_core.sources.synthetic.world import make_scene
 from planner_core.world.geometry import box_corners, boxes_overlap, local_to_world, wrap_angle

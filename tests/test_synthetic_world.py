@@ -13,7 +13,8 @@ import functools
 import numpy as np
 import pytest
 
-from planner_core.simulation.expert import ExpertConfig, LaneNetwork
+from planner_core.map.lanes import LaneNetwork
+from planner_core.simulation.expert import ExpertConfig
 from planner_core.sources.synthetic.families import Family, build_layout
 from planner_core.sources.synthetic.layout import (
     EgoSpawn,

@@ -35,6 +35,7 @@ import numpy as np
 
 from planner_core.bev.frame import BevConfig, BevFrame
 from planner_core.bev.raster import Raster
+from planner_core.map.lanes import LaneNetwork
 from planner_core.world.geometry import box_corners, local_to_world, world_to_local, wrap_angle
 from planner_core.world.scene import Scene
 
@@ -110,8 +111,8 @@ class FollowerRule:
     predecessors up to `predecessor_depth` lanes back (a follower may not have crossed the lane
     joint the ego just passed). A point's lane is the lane whose centreline passes within the
     lane's half width (from its boundaries) of it, along a stretch heading within
-    `max_heading_diff_rad` of the point's; the closest such lane if several (LaneIndex.lanes_at). Without lanes in the
-    map, or when the ego or the agent is on none: |ego-frame y| < `lane_half_width_m` and
+    `max_heading_diff_rad` of the point's; the closest such lane if several (planner_core.map.lanes.LaneNetwork.lanes_at).
+    Without lanes in the map, or when the ego or the agent is on none: |ego-frame y| < `lane_half_width_m` and
     heading within `max_heading_diff_rad` of the ego's.
     """
 
@@ -406,104 +407,23 @@ def footprint_window(frame: BevFrame, goal_pixel: np.ndarray, radius_px: int, co
     return hits
 
 
-# --- lanes ---------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class LaneIndex:
-    """A map's lanes as one table of centreline segments, for "which lane is this point on".
-
-    Segment arrays (S, ...): start points `a` (S, 2), directions `ab` (S, 2), headings (S,), the
-    lane (index into `ids`) each belongs to (S,); per lane: half widths (L,) from the lane's
-    boundaries; predecessors by lane id. `cells` buckets the segments by the square cell of side
-    `cell_m` holding their start, with `cell_m` at least the farthest a point on a lane can lie
-    from its segment's start, so a point's segments are in the 3 x 3 cells around it."""
-
-    ids: tuple[int, ...]
-    a: np.ndarray
-    ab: np.ndarray
-    heading: np.ndarray
-    lane: np.ndarray
-    half_widths: np.ndarray
-    predecessors: dict[int, tuple[int, ...]]
-    cell_m: float
-    cells: dict[tuple[int, int], np.ndarray]
-
-    @classmethod
-    def of(cls, scene: Scene) -> "LaneIndex":
-        lanes = scene.map.lanes
-        half_widths = np.array([_half_width(ln.centreline, ln.left_boundary, ln.right_boundary) for ln in lanes])
-        a = np.concatenate([ln.centreline[:-1] for ln in lanes]) if lanes else np.zeros((0, 2))
-        ab = np.concatenate([np.diff(ln.centreline, axis=0) for ln in lanes]) if lanes else np.zeros((0, 2))
-        lane = np.repeat(np.arange(len(lanes)), [len(ln.centreline) - 1 for ln in lanes]).astype(np.int64)
-        preds: dict[int, list[int]] = {ln.id: [] for ln in lanes}
-        for ln in lanes:
-            for succ in ln.successors:
-                preds[succ].append(ln.id)
-        reach = (half_widths.max() + np.sqrt((ab**2).sum(-1)).max()) if len(a) else 1.0
-        cell_m = float(max(reach, 4.0))
-        keys = np.floor(a / cell_m).astype(np.int64)
-        order = np.lexsort((keys[:, 1], keys[:, 0]))
-        unique, starts = np.unique(keys[order], axis=0, return_index=True)
-        cells = {(int(i), int(j)): seg for (i, j), seg in zip(unique, np.split(order, starts[1:]))}
-        return cls(tuple(ln.id for ln in lanes), a, ab, np.arctan2(ab[:, 1], ab[:, 0]), lane, half_widths,
-                   {k: tuple(v) for k, v in preds.items()}, cell_m, cells)
-
-    def lanes_at(self, points: np.ndarray, yaws: np.ndarray, max_heading_diff_rad: float) -> list[int | None]:
-        """For each point (P, 2) with heading yaws (P,): the id of the lane whose centreline
-        passes within the lane's half width of it along a segment heading within
-        `max_heading_diff_rad` of the point's, the closest such lane if several; else None."""
-        points = np.asarray(points, np.float64).reshape(-1, 2)
-        cells = {(i + di, j + dj) for i, j in np.floor(points / self.cell_m).astype(np.int64).tolist()
-                 for di in (-1, 0, 1) for dj in (-1, 0, 1)}
-        near = [self.cells[c] for c in cells if c in self.cells]
-        if not near:
-            return [None] * len(points)
-        seg = np.concatenate(near)  # every segment within reach of some point
-        a, ab, lane = self.a[seg], self.ab[seg], self.lane[seg]
-        ap = points[:, None] - a[None]  # (P, S, 2)
-        along = np.clip((ap * ab).sum(-1) / np.maximum((ab**2).sum(-1), 1e-12), 0.0, 1.0)
-        dist2 = ((ap - along[..., None] * ab) ** 2).sum(-1)  # (P, S)
-        turn = np.abs(wrap_angle(np.asarray(yaws, np.float64).reshape(-1, 1) - self.heading[seg]))
-        dist2 = np.where((turn <= max_heading_diff_rad) & (dist2 <= self.half_widths[lane] ** 2), dist2, np.inf)
-        best = dist2.argmin(1)
-        found = np.isfinite(dist2[np.arange(len(points)), best])
-        return [self.ids[lane[k]] if ok else None for k, ok in zip(best.tolist(), found.tolist())]
-
-    def own_lane_ids(self, lane_id: int, depth: int) -> set[int]:
-        """`lane_id` and its predecessors up to `depth` lanes back."""
-        found, frontier = {lane_id}, {lane_id}
-        for _ in range(depth):
-            frontier = {p for lane in frontier for p in self.predecessors.get(lane, ())} - found
-            found |= frontier
-        return found
-
-
-def _half_width(centre: np.ndarray, left: np.ndarray, right: np.ndarray, samples: int = 16) -> float:
-    """Median over up to `samples` centreline points of half the distance from the nearest left
-    to the nearest right boundary vertex."""
-    pts = centre[np.linspace(0, len(centre) - 1, min(samples, len(centre))).astype(int)]
-    dl = np.sqrt(((pts[:, None] - left[None]) ** 2).sum(-1).min(1))
-    dr = np.sqrt(((pts[:, None] - right[None]) ** 2).sum(-1).min(1))
-    return float(np.median(0.5 * (dl + dr)))
-
-
 # --- the builder ---------------------------------------------------------------------------------
 
 
 class TargetBuilder:
-    """Builds the targets of one scene; the lane index is prepared on first use and kept."""
+    """Builds the targets of one scene; the lane network is prepared on first use and kept."""
 
     def __init__(self, scene: Scene) -> None:
         self.scene = scene
-        self._lanes: LaneIndex | None = None
+        self._lanes: LaneNetwork | None = None
         tracks = scene.agents
         self._corners = box_corners(tracks.x, tracks.y, tracks.yaw, tracks.length, tracks.width)  # (T, N, 4, 2)
 
     @property
-    def lanes(self) -> LaneIndex:
+    def lanes(self) -> LaneNetwork:
+        """The scene's lane network (its map has lanes)."""
         if self._lanes is None:
-            self._lanes = LaneIndex.of(self.scene)
+            self._lanes = LaneNetwork(self.scene.map)
         return self._lanes
 
     def check_frame(self, t: int, config: TargetConfig) -> int:

@@ -296,7 +296,7 @@ def _category_failures(scene: Scene, r: Rollout, log: Rollout, ratio: float, las
         out.append(Failure(FailReason.INSUFFICIENT_PROGRESS, last_t,
                            f"progress {ratio:.0%} of the log's, needs {LANE_FOLLOWING_PROGRESS:.0%}"))
     if cat in (Category.LANE_CHANGING, Category.INTERSECTION) and scene.map.lanes:
-        from planner_core.simulation.expert import LaneNetwork  # lane lookup, shared with the expert
+        from planner_core.map.lanes import LaneNetwork  # lane lookup, shared with the expert
 
         network = LaneNetwork(scene.map)
         need = _target_lane_index(scene) if cat is Category.LANE_CHANGING else _exit_index(scene)

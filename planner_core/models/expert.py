@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from planner_core.map.lanes import LaneNetwork
 from planner_core.models.base import Observation, PlanOutput
 from planner_core.models.log import world_poses_to_ego
-from planner_core.simulation.expert import Expert, ExpertConfig, ExpertError, LaneNetwork, WorldView, agents_at
+from planner_core.simulation.expert import Expert, ExpertConfig, ExpertError, WorldView, agents_at
 from planner_core.world.scene import Scene
 
 MIN_DESIRED_SPEED_MPS = 8.0

@@ -294,7 +294,7 @@ class ReactiveAgents:
     their path ahead. Other kinds replay the log. Built once per scene; `step` is pure."""
 
     def __init__(self, scene: Scene) -> None:
-        from planner_core.simulation.expert import IdmParams
+        from planner_core.simulation.controls import IdmParams
 
         self.scene = scene
         self.idm = IdmParams()
@@ -338,7 +338,7 @@ class ReactiveAgents:
 
     def step(self, state: ReactiveState, t: int, ego: EgoState) -> ReactiveState:
         """The vehicles at t + 1, given the ego at t."""
-        from planner_core.simulation.expert import idm_accel
+        from planner_core.simulation.controls import idm_accel
 
         a, dt = self.scene.agents, self.scene.dt
         s, v = state.s.copy(), state.v.copy()

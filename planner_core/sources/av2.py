@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from planner_core.simulation.expert import LaneNetwork
+from planner_core.map.lanes import LaneNetwork
 from planner_core.sources.real_log import (
     LOG_DT_S,
     AgentRows,

@@ -24,15 +24,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from planner_core.simulation.expert import (
-    CHAIN_SPACING_M,
+from planner_core.map.chains import CHAIN_SPACING_M, WINDOW_STRIDE, chain_windows, footprints
+from planner_core.map.lanes import LaneNetwork
+from planner_core.simulation.controls import (
     STOP_SHORT_M,
-    WINDOW_STRIDE,
     IdmParams,
-    LaneNetwork,
     LateralParams,
-    chain_windows,
-    footprints,
     idm_accel,
     idm_free_accel,
     idm_interaction,

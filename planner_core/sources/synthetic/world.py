@@ -20,7 +20,8 @@ import zlib
 
 import numpy as np
 
-from planner_core.simulation.expert import AgentsNow, Expert, ExpertConfig, LaneNetwork, WorldView
+from planner_core.map.lanes import LaneNetwork
+from planner_core.simulation.expert import AgentsNow, Expert, ExpertConfig, WorldView
 from planner_core.sources.synthetic import traffic
 from planner_core.sources.synthetic.families import SCENE_DT_S, SCENE_STEPS, Family, build_layout
 from planner_core.sources.synthetic.layout import Layout
