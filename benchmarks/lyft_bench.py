@@ -1,4 +1,4 @@
-"""The real Lyft scene for the raster benchmark (DESIGN.md, "Real data").
+"""The real Lyft scene for the raster benchmark (docs/design.md, "Real data").
 
 The data folder is `$HEATVIZ_SHARED_DATA`, default `../shared/data` beside the repository, as
 for the tests. `lyft_scene_id()` is the scene's id, or None when the folder lacks the store; with

@@ -123,7 +123,7 @@ def eval_worker(scene_ids: list[str], model_id: str, num_steps: int | None, ood:
     """What a `heatviz eval` pool worker does with these scenes (its initializer sets one thread)."""
     import torch
 
-    from planner_core.evaluation.evaluate import EvalConfig, evaluate_job, jobs_of
+    from planner_core.evaluation.jobs import EvalConfig, evaluate_job, jobs_of
 
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:

@@ -23,7 +23,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from planner_core.evaluation import evaluate as E
+from planner_core import evaluation as E
 from planner_core.runtime.command_line import did_you_mean
 
 

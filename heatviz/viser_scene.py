@@ -126,15 +126,13 @@ def yaw_wxyz(yaw: np.ndarray | float) -> np.ndarray:
 def bev_local_xy(config: BevConfig) -> np.ndarray:
     """(H, W, 2) local metres of the pixel centres in the BEV frame node (see module doc)."""
     rows, cols = np.mgrid[0:config.height_px, 0:config.width_px].astype(np.float64)
-    px = config.pixel_size_m
-    return np.stack([(cols - config.ego_col) * px, (config.ego_row - rows) * px], -1)
+    return config.pixel_to_raster_m(np.stack([rows, cols], -1))
 
 
 def bev_image_centre(config: BevConfig) -> np.ndarray:
     """(3,) local position of the image's centre in the BEV frame node."""
-    px = config.pixel_size_m
-    return np.array([((config.width_px - 1) / 2 - config.ego_col) * px,
-                     (config.ego_row - (config.height_px - 1) / 2) * px, 0.0])
+    centre = config.pixel_to_raster_m(np.array([(config.height_px - 1) / 2, (config.width_px - 1) / 2]))
+    return np.append(centre, 0.0)
 
 
 def height_field_faces(height: int, width: int) -> np.ndarray:

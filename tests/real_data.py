@@ -1,4 +1,4 @@
-"""Where the real driving logs are (DESIGN.md, "Real data"): `$HEATVIZ_SHARED_DATA`, default
+"""Where the real driving logs are (docs/design.md, "Real data"): `$HEATVIZ_SHARED_DATA`, default
 `../shared/data` beside the repository. Without them a test is skipped, unless
 HEATVIZ_REQUIRE_DATA is set to 1, true, yes or on (any case; CI sets 1), where their absence
 fails it. 0, false, no, off or empty skip; any other value fails the test, never a silent skip."""

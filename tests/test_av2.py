@@ -1,4 +1,4 @@
-"""The Argoverse 2 adapter on the real sensor log and scenario in ../shared/data/av2 (DESIGN.md, "Real data")."""
+"""The Argoverse 2 adapter on the real sensor log and scenario in ../shared/data/av2 (docs/design.md, "Real data")."""
 
 from __future__ import annotations
 

@@ -10,7 +10,7 @@ import os
 import pytest
 from real_data import real_data
 
-from planner_core.evaluation import evaluate as E
+from planner_core import evaluation as E
 from planner_core.simulation import loop as sim
 from planner_core.sources import load_scene
 from planner_core.sources.discover import real_log_ids
@@ -121,9 +121,9 @@ def test_a_run_without_real_logs_has_no_real_logs_table(tmp_path):
 
 
 def test_failures_are_grouped_by_reason_with_their_steps():
-    assert E._failures_cell("at_fault_collision@12;off_road@20;at_fault_collision@30") == \
+    assert E.failures_cell("at_fault_collision@12;off_road@20;at_fault_collision@30") == \
         "at_fault_collision (steps 12, 30), off_road (step 20)"
-    assert E._failures_cell("") == "—"
+    assert E.failures_cell("") == "—"
 
 
 def test_unavailable_checks_follow_what_the_scene_holds():

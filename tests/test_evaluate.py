@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 from matplotlib import pyplot as plt
 
-from planner_core.evaluation import evaluate as E
+from planner_core import evaluation as E
 from planner_core.evaluation.figures import first_failure_counts
+from planner_core.simulation import loop as sim
 from planner_core.simulation import perturb as P
 from planner_core.sources import load_scene
 
@@ -149,7 +150,6 @@ def test_one_ego_shift_moves_the_past_rigidly_or_fades_it_into_the_log():
 
 def test_a_scene_result_with_collisions_and_events_is_plain_json():
     from planner_core.models.log import LogPlanner
-    from planner_core.simulation import loop as sim
     from tests.handmade import straight_scene
 
     run = sim.run_scene(straight_scene(agents=[(50.0, 0.0, 0.0, 0.0)]), LogPlanner())
@@ -168,12 +168,12 @@ def test_a_job_runs_the_other_agents_it_names(monkeypatch):
     scene = straight_scene(agents=[(-20.0, 0.0, 0.0, 15.0)])
     monkeypatch.setattr("planner_core.sources.load_scene", lambda *args, **kwargs: scene)
     rear = {}
-    for agents in E.sim.AgentsMode:
+    for agents in sim.AgentsMode:
         job = E.Job(scene_id=scene.id, suites=("handmade",), models=("log",), ood=False, ood_seed=0, agents=agents,
                     num_steps=40)
         ((row, _),) = E.evaluate_job(job)
         rear[agents] = (row.collisions, row.rear_collisions)
-    assert rear == {E.sim.AgentsMode.LOG: (1, 1), E.sim.AgentsMode.REACTIVE: (0, 0)}
+    assert rear == {sim.AgentsMode.LOG: (1, 1), sim.AgentsMode.REACTIVE: (0, 0)}
 
 
 def test_a_planner_that_cannot_drive_a_scene_fails_it_and_the_run_goes_on(tmp_path):
@@ -243,7 +243,7 @@ def test_the_replay_command_of_a_failure_drives_it_as_the_run_did(tmp_path):
     from planner_core.models.goal_selection import GoalSelection
 
     config = E.EvalConfig(models=("log", "M2d"), out_dir=tmp_path, scene_ids=("nudge-0007",), num_steps=40,
-                          agents=E.sim.AgentsMode.REACTIVE, ego_model=E.sim.EgoModel.IDEAL, agent_threshold=-1.0,
+                          agents=sim.AgentsMode.REACTIVE, ego_model=sim.EgoModel.IDEAL, agent_threshold=-1.0,
                           goal_selection=GoalSelection(blur_sigma_px=1.5, hysteresis=0.2))
     assert E.replay_flags(config, "log") == ["--steps", "40", "--agents", "reactive", "--ego-model", "ideal",
                                              "--agent-threshold", "-1"]

@@ -12,7 +12,7 @@ import torch
 
 from heatviz.inspect import inspect_figure
 from heatviz.replay import record_to_file
-from planner_core.evaluation import evaluate as E
+from planner_core import evaluation as E
 from planner_core.models.log import LogPlanner
 from planner_core.models.zoo import build_network, default_model_config
 from planner_core.simulation.loop import SimConfig

@@ -153,7 +153,7 @@ def test_options_are_refused_where_there_is_no_heatmap_and_bad_values_are_named(
 
 
 def test_the_command_line_names_a_bad_goal_option_in_one_line():
-    out = subprocess.run([sys.executable, "-m", "planner_core.evaluation.evaluate", "--models", "M2d", "--scenes", "follow-0000",
+    out = subprocess.run([sys.executable, "-m", "planner_core.evaluation", "--models", "M2d", "--scenes", "follow-0000",
                           "--goal-hysteresis", "1.5", "--out", "/nonexistent/never-written"],
                          capture_output=True, text=True)
     assert out.returncode == 2

@@ -19,7 +19,8 @@ from pathlib import Path
 import pytest
 from progress_bars import read_until_done
 
-from planner_core.evaluation import evaluate as E
+from planner_core import evaluation as E
+from planner_core.evaluation import backends
 from planner_core.training.checkpoint import load_checkpoint, read_info
 
 HEATVIZ = Path(sys.executable).parent / "heatviz"
@@ -130,7 +131,7 @@ def test_resume_with_an_added_model_runs_only_that_model(tmp_path, monkeypatch):
         ran.append((job.scene_id, job.models))
         return real_evaluate_job(job)
 
-    monkeypatch.setattr(E, "evaluate_job", recording)
+    monkeypatch.setattr(backends, "evaluate_job", recording)
     E.run_evaluation(dataclasses.replace(config, models=("log", "expert"), resume=True))
     assert ran == [(SCENES[0], ("expert",)), (SCENES[1], ("expert",))]
     assert {p.name: p.stat().st_mtime_ns for p in (out / E.JOBS_DIR / "log").glob("*.json")} == kept
@@ -210,7 +211,7 @@ def test_results_serve_a_later_run_over_more_suites(tmp_path, monkeypatch):
     E.run_evaluation(config)
     assert {r["suites"] for r in results_without_times(out)} == {"collision-1000"}
     ran = []
-    monkeypatch.setattr(E, "evaluate_job", lambda job: ran.append(job) or [])
+    monkeypatch.setattr(backends, "evaluate_job", lambda job: ran.append(job) or [])
     E.run_evaluation(dataclasses.replace(config, suites=("paper-50", "collision-1000"), resume=True))
     assert ran == []
     assert {r["suites"] for r in results_without_times(out)} == {"paper-50+collision-1000"}

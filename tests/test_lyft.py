@@ -1,4 +1,4 @@
-"""The Lyft Level 5 adapter on the real L5Kit scene in ../shared/data/lyft (DESIGN.md, "Real data")."""
+"""The Lyft Level 5 adapter on the real L5Kit scene in ../shared/data/lyft (docs/design.md, "Real data")."""
 
 from __future__ import annotations
 

@@ -15,7 +15,7 @@ import json
 import numpy as np
 import pytest
 
-from planner_core.evaluation import evaluate as E
+from planner_core import evaluation as E
 from planner_core.models.base import NUM_WAYPOINTS, Observation, PlanOutput
 from planner_core.models.registry import build_planner
 from planner_core.simulation import loop as sim

@@ -21,7 +21,7 @@ from rrd_query import read_contents
 
 from heatviz import triage as T
 from heatviz.cli import check_recording, main
-from planner_core.evaluation import evaluate as E
+from planner_core import evaluation as E
 
 SCENES = {"handmade-block30": 30.0, "handmade-block50": 50.0}
 FAILURES = {("handmade-block30", "log"): ("at_fault_collision", 26), ("handmade-block50", "log"): ("at_fault_collision", 46),

@@ -46,6 +46,19 @@ class BevConfig:
     def ego_row(self) -> float:
         return self.ego_fraction_row * self.height_px
 
+    def pixel_to_raster_m(self, pixels, stack=np.stack):
+        """Pixels (..., 2) (row, col) -> metres (..., 2) in the raster's own axes, from the ego:
+        x = (col - ego_col) px along +col, y = (ego_row - row) px towards row 0 (the ego frame
+        when the rendering frame is not rotated). The one pixel <-> metre formula: `BevFrame`
+        adds the ego's world pose to it, the networks call it on tensors (`stack=torch.stack`)."""
+        px = self.pixel_size_m
+        return stack([(pixels[..., 1] - self.ego_col) * px, (self.ego_row - pixels[..., 0]) * px], -1)
+
+    def raster_m_to_pixel(self, xy, stack=np.stack):
+        """The inverse of `pixel_to_raster_m`: metres (..., 2) -> float pixels (..., 2) (row, col)."""
+        px = self.pixel_size_m
+        return stack([self.ego_row - xy[..., 1] / px, self.ego_col + xy[..., 0] / px], -1)
+
     def frame(self, ego_pose: tuple[float, float, float], rotation_offset_rad: float = 0.0) -> "BevFrame":
         return BevFrame(self, tuple(float(v) for v in ego_pose), float(rotation_offset_rad))
 
@@ -66,7 +79,8 @@ class BevFrame:
 
     @property
     def uv_from_world(self) -> np.ndarray:
-        """(3, 3) affine matrix: world (x, y, 1) -> pixel (u, v, 1) = (col, row, 1)."""
+        """(3, 3) affine matrix: world (x, y, 1) -> pixel (u, v, 1) = (col, row, 1): the world
+        point in the frame's axes, then BevConfig.raster_m_to_pixel."""
         x0, y0, _ = self.ego_pose
         c, s = np.cos(self.frame_yaw), np.sin(self.frame_yaw)
         k = 1.0 / self.config.pixel_size_m

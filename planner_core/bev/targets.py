@@ -1,7 +1,7 @@
 """Ground-truth goal heatmaps of the heatmap planners (M2a-M2d): kernels, masks, adaptive sigma,
 centre patch and loss weights, built from a scene's log in the raster's own `BevFrame`.
 
-The method (DESIGN.md, "The method, in short"): the target for step t is a BEV heatmap whose
+The method (docs/design.md, "The method, as implemented"): the target for step t is a BEV heatmap whose
 pixels say how good each position is as the ego's goal 2 s ahead. For M2c/M2d
 
     heatmap = clip(0.5 + 0.5 * positive - 0.5 * sum(negatives), 0, 1) * road_mask
@@ -109,11 +109,12 @@ class FollowerRule:
     Behind: the agent's centre now (step t) lies behind the ego's centre, ego-frame x < 0.
     Own lane, with a map that has lanes: the agent's lane now is the ego's lane or one of its
     predecessors up to `predecessor_depth` lanes back (a follower may not have crossed the lane
-    joint the ego just passed). A point's lane is the lane whose centreline passes within the
-    lane's half width (from its boundaries) of it, along a stretch heading within
-    `max_heading_diff_rad` of the point's; the closest such lane if several (planner_core.map.lanes.LaneNetwork.lanes_at).
-    Without lanes in the map, or when the ego or the agent is on none: |ego-frame y| < `lane_half_width_m` and
-    heading within `max_heading_diff_rad` of the ego's.
+    joint the ego just passed). A point's lane is the lane whose centreline passes within half
+    the lane's width (the median distance between its boundaries) of it, along a stretch heading
+    within `max_heading_diff_rad` of the point's; the closest such lane if several
+    (planner_core.map.lanes.LaneNetwork.lanes_at, the lane index the expert and the verdict
+    use). Without lanes in the map, or when the ego or the agent is on none: |ego-frame y| <
+    `lane_half_width_m` and heading within `max_heading_diff_rad` of the ego's.
     """
 
     lane_half_width_m: float = 1.75

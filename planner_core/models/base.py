@@ -7,6 +7,7 @@ from typing import Protocol
 
 import numpy as np
 
+from planner_core.bev.raster import Raster
 from planner_core.world.scene import EgoState, Scene
 
 NUM_WAYPOINTS = 20  # 2 s at 10 Hz
@@ -21,7 +22,7 @@ class Observation:
     scene: Scene
     t: int
     ego: EgoState
-    raster: "object | None" = None  # planner_core.bev.raster.Raster
+    raster: Raster | None = None
 
 
 @dataclass(frozen=True)

@@ -41,25 +41,22 @@ RESIDUAL_SCALE_M = 5.0  # the MLP's xy residuals are multiplied by this
 
 @dataclass(frozen=True)
 class PixelGrid:
-    """Raster pixels (row, col) <-> raster metres (x, y): x = (col - ego_col) * px,
-    y = (ego_row - row) * px (BevFrame's convention with the frame's own axes)."""
+    """Raster pixels (row, col) <-> raster metres (x, y) on tensors: BevConfig.pixel_to_raster_m
+    and its inverse, the one formula, with torch.stack."""
 
-    pixel_size_m: float
-    ego_row: float
-    ego_col: float
+    bev: BevConfig
 
     @classmethod
     def of(cls, bev: BevConfig) -> "PixelGrid":
-        return cls(bev.pixel_size_m, bev.ego_row, bev.ego_col)
+        return cls(bev)
 
     def to_metres(self, px: torch.Tensor) -> torch.Tensor:
         """(..., 2) (row, col) -> (..., 2) (x, y) metres."""
-        return torch.stack([(px[..., 1] - self.ego_col), (self.ego_row - px[..., 0])], -1) * self.pixel_size_m
+        return self.bev.pixel_to_raster_m(px, stack=torch.stack)
 
     def to_pixels(self, xy: torch.Tensor) -> torch.Tensor:
         """(..., 2) (x, y) metres -> (..., 2) (row, col) float pixels."""
-        return torch.stack([self.ego_row - xy[..., 1] / self.pixel_size_m,
-                            self.ego_col + xy[..., 0] / self.pixel_size_m], -1)
+        return self.bev.raster_m_to_pixel(xy, stack=torch.stack)
 
 
 @dataclass(frozen=True)

@@ -40,14 +40,17 @@ def raster_tensor(raster: Raster) -> torch.Tensor:
 
 
 def raster_to_ego(poses: np.ndarray, rotation_rad: float) -> np.ndarray:
-    """Poses (..., 3) in raster metres -> the ego frame: the raster frame is the ego frame
-    turned by rotation_rad, so p_ego = R(rotation) p_raster, yaw_ego = yaw_raster + rotation."""
+    """Poses (..., 3) or points (..., 2) in raster metres -> the ego frame: the raster frame is
+    the ego frame turned by rotation_rad, so p_ego = R(rotation) p_raster, yaw_ego = yaw_raster +
+    rotation."""
     if rotation_rad == 0.0:
         return poses.astype(np.float64)
     c, s = np.cos(rotation_rad), np.sin(rotation_rad)
     x, y = poses[..., 0], poses[..., 1]
-    yaw = np.arctan2(np.sin(poses[..., 2] + rotation_rad), np.cos(poses[..., 2] + rotation_rad))
-    return np.stack([c * x - s * y, s * x + c * y, yaw], -1).astype(np.float64)
+    xy = [c * x - s * y, s * x + c * y]
+    if poses.shape[-1] == 3:
+        xy.append(np.arctan2(np.sin(poses[..., 2] + rotation_rad), np.cos(poses[..., 2] + rotation_rad)))
+    return np.stack(xy, -1).astype(np.float64)
 
 
 class LearnedPlanner:
@@ -128,11 +131,12 @@ class LearnedPlanner:
                           goal_m=waypoints[-1, :2].copy(), inference_s=time.perf_counter() - start)
 
     def _heatmap_plan(self, raster: Raster, out, start: float) -> PlanOutput:
+        rotation = float(raster.frame.rotation_offset_rad)
         goal_px = out.goal_px[0].numpy().astype(np.float64)
         return PlanOutput(
-            waypoints=raster_to_ego(out.waypoints[0].numpy(), float(raster.frame.rotation_offset_rad)),
+            waypoints=raster_to_ego(out.waypoints[0].numpy(), rotation),
             heatmap=out.heatmap[0].numpy().astype(np.float32),
-            goal_px=goal_px, goal_m=raster.frame.pixel_to_ego(goal_px),
+            goal_px=goal_px, goal_m=raster_to_ego(raster.frame.config.pixel_to_raster_m(goal_px), rotation),
             topk_goals_px=out.topk_px[0].numpy().astype(np.float64),
             topk_scores=out.topk_scores[0].numpy().astype(np.float64),
             search_box=tuple(int(v) for v in self.network.config.goal_search_box),

@@ -1,4 +1,4 @@
-"""The learned models by id (DESIGN.md's Table I): which network each id is, its default
+"""The learned models by id (the paper's Table I, docs/design.md): which network each id is, its default
 configuration for a raster, and building a network from a configuration."""
 
 from __future__ import annotations

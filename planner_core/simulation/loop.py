@@ -21,7 +21,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from planner_core import metrics as M
-from planner_core.bev.targets import TargetBuilder, TargetConfig, road_mask_of
+from planner_core.bev.raster import Raster, Rasterizer
+from planner_core.bev.targets import Target, TargetBuilder, TargetConfig, road_mask_of
 from planner_core.metrics import Event, EventKind, EventLevel, Rollout, SceneResult, StepMetrics  # noqa: F401
 from planner_core.models.base import NUM_WAYPOINTS, Observation, Planner, PlanOutput
 from planner_core.simulation.tracker import TrackerLimits, integrate_arc, track
@@ -131,9 +132,9 @@ class StepRecord:
     t: int
     sim_time_s: float
     ego: EgoState
-    raster: object | None  # planner_core.bev.raster.Raster
+    raster: Raster | None
     plan: PlanOutput
-    target: object | None = None  # planner_core.bev.targets.Target, where the log reaches 2 s ahead
+    target: Target | None = None  # where the log reaches 2 s ahead
     metrics: StepMetrics | None = None
     events: tuple[Event, ...] = ()
     agents: AgentRows | None = None
@@ -439,24 +440,60 @@ def initial_state(scene: Scene, config: SimConfig) -> EgoState:
     return EgoState.from_log(scene.ego, config.start_step, config.history_steps, scene.dt)
 
 
+def observe(scene: Scene, t: int, ego: EgoState, seen_agents: Tracks | None, rasterizer: Rasterizer | None,
+            targets: TargetBuilder | None, target_config: TargetConfig | None) -> tuple[Observation, Target | None]:
+    """What the planner sees at step t: the raster of the ego's state (None without a rasterizer)
+    and the scene with `seen_agents` (the simulated ones, in the reactive mode; None: the log's);
+    and, with `targets`, the ground truth in that raster's frame."""
+    raster = rasterizer.rasterize(t, ego, agents=seen_agents) if rasterizer is not None else None
+    target = None
+    if targets is not None and raster is not None:
+        road = None if scene.map.is_empty else road_mask_of(raster)
+        target = targets.build(t, raster.frame, road, target_config)
+    seen = scene.replace(agents=seen_agents) if seen_agents is not None else scene
+    return Observation(scene=seen, t=t, ego=ego, raster=raster), target
+
+
+def plan_step(planner: Planner, observation: Observation, config: SimConfig) -> tuple[PlanOutput, str | None]:
+    """The planner's plan, and why the ego cannot follow it (None if it can: see `plan_fault`).
+    A planner that raises gets a braking plan and the error as its fault, unless
+    `config.catch_planner_errors` is off."""
+    raster = observation.raster
+    try:
+        plan = planner.plan(observation)
+    except Exception as err:
+        if not config.catch_planner_errors:
+            raise
+        fault = f"planner raised {type(err).__name__}: {' '.join(str(err).split())}; the ego brakes"
+        return braking_plan(observation.ego, observation.scene.dt, config.limits.fault_brake_mps2), fault
+    return plan, plan_fault(plan, raster.frame.config.shape if raster is not None else None)
+
+
+def advance(ego: EgoState, plan: PlanOutput, fault: str | None, dt: float, config: SimConfig, exact: bool) -> EgoState:
+    """The ego one step later: braking on a faulty plan, else following the plan (`ego_step`)."""
+    if fault is not None:
+        limits = None if config.ego_model is EgoModel.IDEAL else config.limits
+        return brake(ego, dt, config.limits.fault_brake_mps2, limits)
+    return ego_step(ego, plan, dt, config, exact)
+
+
 def run(
     scene: Scene,
     planner: Planner,
-    rasterizer: object | None = None,
+    rasterizer: Rasterizer | None = None,
     config: SimConfig = SimConfig(),
     target_config: TargetConfig | None = None,
     start: EgoState | None = None,
     trace: _Trace | None = None,
     fault_messages: dict[int, str] | None = None,
 ) -> Iterator[StepRecord]:
-    """Roll `planner` out on `scene`; yields a StepRecord per step. `rasterizer` (a
-    planner_core.bev.raster.Rasterizer for this scene) renders what the planner sees; with a
-    `target_config` each step also carries the ground truth in that raster's frame. `start`
-    replaces the logged ego state at the start step (out-of-distribution starts). In the
-    reactive mode both the raster and the planner's Observation.scene show the simulated agents
-    (current step and history); the ground truth stays the log's."""
+    """Roll `planner` out on `scene`; yields a StepRecord per step: observe, plan, monitor, then
+    step the ego (and, in the reactive mode, the agents). `rasterizer` (for this scene) renders
+    what the planner sees; with a `target_config` each step also carries the ground truth in that
+    raster's frame. `start` replaces the logged ego state at the start step (out-of-distribution
+    starts). In the reactive mode both the raster and the planner's Observation.scene show the
+    simulated agents (current step and history); the ground truth stays the log's."""
     num_steps = resolve_num_steps(scene, config)
-    limits = None if config.ego_model is EgoModel.IDEAL else config.limits
     exact = follows_plan_exactly(planner)
     planner.reset(scene)
     targets = TargetBuilder(scene) if target_config is not None and rasterizer is not None else None
@@ -470,36 +507,19 @@ def run(
         t = config.start_step + k
         rows = reactive.rows(agent_state, t) if reactive is not None else AgentRows.of_log(scene.agents, t)
         seen_agents = simulated.record(t, rows) if simulated is not None else None
-        raster = rasterizer.rasterize(t, ego, agents=seen_agents) if rasterizer is not None else None
-        target = None
-        if targets is not None:
-            road = None if scene.map.is_empty else road_mask_of(raster)
-            target = targets.build(t, raster.frame, road, target_config)
-        seen = scene.replace(agents=seen_agents) if seen_agents is not None else scene
-        fault = None
-        try:
-            plan = planner.plan(Observation(scene=seen, t=t, ego=ego, raster=raster))
-            fault = plan_fault(plan, raster.frame.config.shape if raster is not None else None)
-        except Exception as err:
-            if not config.catch_planner_errors:
-                raise
-            fault = f"planner raised {type(err).__name__}: {' '.join(str(err).split())}; the ego brakes"
-            plan = braking_plan(ego, scene.dt, config.limits.fault_brake_mps2)
+        observation, target = observe(scene, t, ego, seen_agents, rasterizer, targets, target_config)
+        plan, fault = plan_step(planner, observation, config)
         trace.add(t, ego, rows, plan, fault is not None)
         if fault is not None and fault_messages is not None:
             fault_messages[t] = fault
         step_metrics, events = None, ()
         if config.with_metrics:
             step_metrics, events, monitor = M.monitor_step(scene, trace.rollout(M.WINDOW_STEPS), monitor, fault)
-        yield StepRecord(t=t, sim_time_s=k * scene.dt, ego=ego, raster=raster, plan=plan, target=target,
+        yield StepRecord(t=t, sim_time_s=k * scene.dt, ego=ego, raster=observation.raster, plan=plan, target=target,
                          metrics=step_metrics, events=events, agents=rows if reactive is not None else None)
-        if fault is not None:
-            nxt = brake(ego, scene.dt, config.limits.fault_brake_mps2, limits)
-        else:
-            nxt = ego_step(ego, plan, scene.dt, config, exact)
         if reactive is not None:
             agent_state = reactive.step(agent_state, t, ego)
-        ego = nxt
+        ego = advance(ego, plan, fault, scene.dt, config, exact)
 
 
 @dataclass(frozen=True)
@@ -517,7 +537,7 @@ class JudgedRun:
     """The records of one run, followed by its verdict: iterate it like `run`; once the
     iteration is done, `rollout` and `result` (metrics.SceneResult) hold the judged run."""
 
-    def __init__(self, scene: Scene, planner: Planner, rasterizer: object | None = None,
+    def __init__(self, scene: Scene, planner: Planner, rasterizer: Rasterizer | None = None,
                  config: SimConfig = SimConfig(), target_config: TargetConfig | None = None,
                  start: EgoState | None = None) -> None:
         self.scene, self.planner, self.rasterizer = scene, planner, rasterizer
@@ -534,7 +554,7 @@ class JudgedRun:
         self.result = M.evaluate_rollout(self.scene, self.rollout, faults)
 
 
-def run_scene(scene: Scene, planner: Planner, config: SimConfig = SimConfig(), rasterizer: object | None = None,
+def run_scene(scene: Scene, planner: Planner, config: SimConfig = SimConfig(), rasterizer: Rasterizer | None = None,
               start: EgoState | None = None) -> SceneRun:
     """Roll out and judge: `run` without keeping rasters, then metrics.evaluate_rollout."""
     started = time.perf_counter()

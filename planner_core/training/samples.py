@@ -5,7 +5,7 @@ in a frame turned by a rotation noise, the logged 2 s future as 20 waypoints in 
 frame ("raster metres", see planner_core.models.heatmap), the logged goal's pixel, the ego's
 speed, its turn class, whether it is an interaction, an overtake or a red-light frame
 (planner_core.training.hard_cases, of the logged scene at t), and for the heatmap models the ground-truth heatmap of their
-TargetConfig. Augmentation follows the method (DESIGN.md): rotation noise uniform in
+TargetConfig. Augmentation follows the method (docs/design.md): rotation noise uniform in
 (-max, max) via the Rasterizer's rotation_offset_rad; with probability p a ChauffeurNet-style
 pose perturbation (the current pose shifted sideways and turned, the future re-interpolated to
 the fixed logged end point 2 s ahead, the past blended back into the log); and turn classes

@@ -68,7 +68,7 @@ LR_SCHEDULES = ("constant", "cosine")
 LR_FLOOR = 0.05  # the cosine schedule ends at this share of the peak lr rather than at 0
 COST_MAP_REGULARISER = 1e-3  # weight of mean(cost^2): the max-margin loss ignores the cost map's offset
 
-# Augmentation per model (DESIGN.md, Table I): M2d has all of the method's contributions, M2a-M2c
+# Augmentation per model (docs/design.md, the models table): M2d has all of the method's contributions, M2a-M2c
 # none; the baselines M0 (as in ChauffeurNet) and M1 train with the same augmentation as M2d.
 DEFAULT_AUGMENTATION: dict[str, AugmentConfig] = {
     "M0": METHOD_AUGMENTATION, "M1": METHOD_AUGMENTATION, "M2a": NO_AUGMENTATION, "M2b": NO_AUGMENTATION,
