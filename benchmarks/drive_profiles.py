@@ -49,9 +49,9 @@ class Drive:
 
 
 def drive(scene, planner_id: str, ego_model: str) -> Drive:
+    from planner_core import simulation as sim
     from planner_core.models.learned import Rasterizers
     from planner_core.models.registry import build_planner
-    from planner_core.simulation import loop as sim
 
     planner = build_planner(planner_id)
     config = sim.SimConfig(ego_model=sim.EgoModel(ego_model))

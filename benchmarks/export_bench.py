@@ -20,8 +20,8 @@ import time
 from pathlib import Path
 
 from heatviz import export as ex
+from planner_core import simulation as sim
 from planner_core.models.registry import build_planner
-from planner_core.simulation import loop as sim
 from planner_core.world.scene import Scene
 
 

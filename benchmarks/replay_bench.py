@@ -9,9 +9,9 @@ from pathlib import Path
 
 from heatviz.replay import record_to_file, run_replay
 from heatviz.rerun_sink import ChannelMode, SinkConfig
+from planner_core import simulation as sim
 from planner_core.bev.targets import target_config
 from planner_core.models.registry import build_planner
-from planner_core.simulation import loop as sim
 from planner_core.world.scene import Scene
 
 TARGETS = target_config("M2d")  # what `heatviz replay` logs by default

@@ -10,9 +10,9 @@ import time
 import numpy as np
 
 from heatviz.viser_app import ExploreApp, ServeConfig, record_runs
+from planner_core import simulation as sim
 from planner_core.bev.targets import target_config
 from planner_core.models.registry import build_planner
-from planner_core.simulation import loop as sim
 from planner_core.world.scene import Scene
 
 

@@ -271,7 +271,7 @@ def _load_scene(scene_id: str, agent_threshold: float, command: str):
 
 def cmd_inspect(args: argparse.Namespace) -> int:
     from heatviz.inspect import InspectError, InspectView, LoopMode, check_step, inspect_figure
-    from planner_core.simulation.loop import AgentsMode, EgoModel, SimConfig
+    from planner_core.simulation.config import AgentsMode, EgoModel, SimConfig
 
     planners = _build_planners(args.models, args) if args.models else []
     scene = _load_scene(args.scene_id, args.agent_threshold, args.command)
@@ -618,7 +618,7 @@ def _check_planners_accept(scene, planners) -> None:
 def _closed_loop_config(scene, steps: int | None, agents: str, ego_model: str = "tracker"):
     """The simulator settings of --steps, --agents and --ego-model, checked against the scene;
     prints the scene's notes (e.g. what a real log lacks)."""
-    from planner_core.simulation.loop import AgentsMode, EgoModel, SimConfig, SimConfigError, resolve_num_steps
+    from planner_core.simulation.config import AgentsMode, EgoModel, SimConfig, SimConfigError, resolve_num_steps
 
     try:
         sim_config = SimConfig(num_steps=steps, agents=AgentsMode(agents), ego_model=EgoModel(ego_model))
@@ -649,13 +649,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
     progress = not args.no_progress
     if path is None and args.viewer not in ("native", "web"):
         started = time.perf_counter()
-        steps, verdicts = run_replay(scene, planners, None, sim_config, sink_config, progress=progress,
-                                     target_config=targets)
-        print(f"replayed {scene.id} with {', '.join(names)}: {steps} steps in "
+        replayed = run_replay(scene, planners, None, sim_config, sink_config, progress=progress,
+                              target_config=targets, keep_records=serve is not None)
+        print(f"replayed {scene.id} with {', '.join(names)}: {replayed.steps} steps in "
               f"{time.perf_counter() - started:.1f} s (nothing saved)")
         for name in names:
-            print(f"{name}: {verdict_line(verdicts[name])}")
-        return _serve_viser(scene, planners, serve, sim_config, targets, progress) if serve else 0
+            print(f"{name}: {verdict_line(replayed.verdicts[name])}")
+        return _serve_viser(replayed.recording, planners, serve) if serve else 0
     flags = {"models": " ".join(names), "steps": str(args.steps or "all"),
              "agents": args.agents, "targets": args.targets, "channels": args.channels,
              "agent-threshold": f"{args.agent_threshold:g}"}
@@ -663,7 +663,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         target = path or Path(temp_dir) / "replay.rrd"  # a viewer needs a file even with --no-save
         try:
             stats = record_to_file(scene, planners, target, sim_config, sink_config, progress=progress,
-                                   target_config=targets, flags=flags)
+                                   target_config=targets, flags=flags, keep_records=serve is not None)
         except ReplayInterrupted as exc:
             kept = f"kept the recording of those steps in {path}" if path else "nothing saved (--no-save)"
             print(f"heatviz replay: interrupted after {exc.steps} steps; {kept}", file=sys.stderr)
@@ -679,7 +679,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
                 print(f"  {line}")
         failures = [f.t for v in stats.verdicts.values() for f in v.failures]
         _open_viewer(args.viewer, target, web, keep_file=path is not None, at_step=min(failures, default=None))
-    return _serve_viser(scene, planners, serve, sim_config, targets, progress) if serve else 0
+    return _serve_viser(stats.recording, planners, serve) if serve else 0  # the loop that was recorded
 
 
 def check_recording(path: Path) -> None:
@@ -749,16 +749,16 @@ def _viser_serve_config(host: str | None, port: int, command: str):
     return serve
 
 
-def _serve_viser(scene, planners, serve, sim_config, targets, progress: bool) -> int:
-    """Run the closed loops for the viser scene, serve it until Ctrl-C, then stop listening."""
+def _serve_viser(recording, planners, serve) -> int:
+    """Serve recorded closed loops as the viser scene until Ctrl-C, then stop listening."""
     from heatviz.viser_app import ExploreError, explore
 
     try:
-        app = explore(scene, planners, serve, sim_config, targets, progress=progress)
+        app = explore(recording, planners, serve)
     except ExploreError as exc:
         raise CliError(str(exc)) from None
     try:  # Ctrl-C may come as soon as the address is out
-        print(f"serving {scene.id} ({', '.join(p.name for p in planners)}, {app.recording.num_steps} steps) "
+        print(f"serving {recording.scene.id} ({', '.join(p.name for p in planners)}, {recording.num_steps} steps) "
               f"at {app.url} (Ctrl-C to stop)", flush=True)
         app.serve_forever()
     except KeyboardInterrupt:
@@ -777,7 +777,13 @@ def cmd_explore(args: argparse.Namespace) -> int:
     _check_planners_accept(scene, planners)
     sim_config = _closed_loop_config(scene, args.steps, args.agents, args.ego_model)
     targets = None if args.targets == "none" else target_config(args.targets)
-    return _serve_viser(scene, planners, serve, sim_config, targets, progress=not args.no_progress)
+    from heatviz.viser_app import ExploreError, record_runs
+
+    try:
+        recording = record_runs(scene, planners, sim_config, targets, progress=not args.no_progress)
+    except ExploreError as exc:
+        raise CliError(str(exc)) from None
+    return _serve_viser(recording, planners, serve)
 
 
 def cmd_export(args: argparse.Namespace) -> int:

@@ -33,6 +33,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Polygon, Rectangle
 
 from heatviz.palette import HEATMAP_COLORMAP, diverging_rgb
+from planner_core import simulation as sim
 from planner_core.bev.raster import Raster, RasterConfig, Rasterizer
 from planner_core.bev.targets import (
     TARGET_CONFIGS,
@@ -48,7 +49,6 @@ from planner_core.models.learned import Rasterizers
 from planner_core.models.plan_diagnostics import drawable_heatmap, goal_region
 from planner_core.models.zoo import ModelKind
 from planner_core.runtime.threads import inference_threads
-from planner_core.simulation import loop as sim
 from planner_core.world.scene import EgoState, Scene
 
 INSPECT_SIZE_PX = (2000, 820)  # (width, height) of the ground-truth rows; each planner adds a row

@@ -1,4 +1,6 @@
-"""Drive closed-loop runs of one or more planners on a scene and feed them to a Rerun recording."""
+"""Drive closed-loop runs of one or more planners on a scene: the one loop behind `heatviz replay`,
+`replay --viser` and `heatviz explore`. `run_replay` feeds each step to a Rerun recording and,
+when asked, keeps the records (a `Recording`) for the viser scene, so the loop runs once."""
 
 from __future__ import annotations
 
@@ -13,18 +15,67 @@ from dataclasses import dataclass
 from datetime import timedelta
 from pathlib import Path
 
+import numpy as np
 import rerun as rr
 
 from heatviz.rerun_sink import RerunSink, SinkConfig
+from planner_core import simulation as sim
 from planner_core.bev.raster import RasterConfig
 from planner_core.bev.targets import TargetConfig
 from planner_core.metrics import SceneResult
 from planner_core.models.base import Planner
 from planner_core.models.learned import Rasterizers
+from planner_core.models.plan_diagnostics import PlanDiagnostics, diagnose
 from planner_core.runtime.progress import progress_bar
 from planner_core.runtime.threads import inference_threads
-from planner_core.simulation import loop as sim
 from planner_core.world.scene import Scene
+
+
+@dataclass(frozen=True)
+class ModelRun:
+    """One planner's closed loop: its records, their diagnostics (one per record) and verdict."""
+
+    name: str
+    records: tuple[sim.StepRecord, ...]
+    diagnostics: tuple[PlanDiagnostics, ...]
+    verdict: SceneResult
+
+    def series(self, name: str) -> np.ndarray:
+        """(T,) float64 of a StepMetrics or PlanDiagnostics field, NaN where undefined."""
+        values = []
+        for record, diag in zip(self.records, self.diagnostics):
+            source = diag if hasattr(diag, name) else record.metrics
+            value = getattr(source, name, None) if source is not None else None
+            values.append(np.nan if value is None else float(value))
+        return np.array(values)
+
+
+@dataclass(frozen=True)
+class Recording:
+    """Every planner's run on one scene, kept in memory (what the viser scene shows)."""
+
+    scene: Scene
+    runs: tuple[ModelRun, ...]
+    raster_config: RasterConfig
+
+    @property
+    def num_steps(self) -> int:
+        return len(self.runs[0].records)
+
+    @property
+    def steps(self) -> tuple[int, ...]:
+        """The log steps t recorded, in order (the first run's; every run drives the same steps)."""
+        return tuple(r.t for r in self.runs[0].records)
+
+
+@dataclass(frozen=True)
+class Replayed:
+    """What `run_replay` drove: the steps per planner, the verdicts by planner name, and the
+    records when they were kept."""
+
+    steps: int
+    verdicts: dict[str, SceneResult]
+    recording: Recording | None = None
 
 
 @dataclass(frozen=True)
@@ -34,6 +85,7 @@ class ReplayStats:
     path: Path | None
     size_bytes: int
     verdicts: dict[str, SceneResult]
+    recording: Recording | None = None
 
 
 class RecordingWriteError(OSError):
@@ -106,10 +158,11 @@ def run_replay(
     raster_config: RasterConfig = RasterConfig(),
     progress: bool = True,
     target_config: TargetConfig | None = None,
-) -> tuple[int, dict[str, SceneResult]]:
+    keep_records: bool = False,
+) -> Replayed:
     """Roll every planner out on `scene`, logging each step and, at the end, each planner's
-    verdict to `rec` (None: log nothing). Returns the steps per planner and the verdicts by
-    planner name."""
+    verdict to `rec` (None: log nothing); with `keep_records`, keep every step's record and its
+    diagnostics as well (the `Recording` the viser scene serves)."""
     names = [p.name for p in planners]
     num_steps = sim.resolve_num_steps(scene, sim_config)
     heatmap_planners = [p.name for p in planners if getattr(p, "has_heatmap", False)]
@@ -117,6 +170,7 @@ def run_replay(
             if rec is not None else None)
     rasterizers = Rasterizers(scene, raster_config)  # each checkpoint sees the raster it was trained on
     verdicts: dict[str, SceneResult] = {}
+    runs: list[ModelRun] = []
     done = 0
     with inference_threads():
         for planner in planners:
@@ -125,12 +179,15 @@ def run_replay(
                               f"replay of {scene.id} with planner {planner.name}: {num_steps} steps")
             judged = sim.JudgedRun(scene, planner, rasterizers.for_planner(planner), sim_config, target_config)
             bar = progress_bar(judged, total=num_steps, desc=f"{scene.id} · {planner.name}", unit="step",
-                       disable=not progress, leave=False)
+                               disable=not progress, leave=False)
             last = None
+            kept: list[sim.StepRecord] = []
             try:
                 for record in bar:
                     if sink is not None:
                         sink.log_step(planner.name, record)
+                    if keep_records:
+                        kept.append(record)
                     last = record
                     done += 1
             except KeyboardInterrupt:
@@ -145,11 +202,14 @@ def run_replay(
                     sink.discard()
                 raise
             verdicts[planner.name] = judged.result
+            if keep_records:
+                diagnostics = tuple(diagnose(r.plan, r.raster, r.target) for r in kept)
+                runs.append(ModelRun(planner.name, tuple(kept), diagnostics, judged.result))
             if sink is not None and last is not None:
                 sink.log_verdict(planner.name, last.t, last.sim_time_s, judged.result)
     if sink is not None:
         sink.finish()
-    return num_steps, verdicts
+    return Replayed(num_steps, verdicts, Recording(scene, tuple(runs), raster_config) if keep_records else None)
 
 
 def cost_map_planners(planners: Sequence[Planner]) -> list[str]:
@@ -194,6 +254,7 @@ def record_to_file(
     progress: bool = True,
     target_config: TargetConfig | None = None,
     flags: Mapping[str, str] | None = None,
+    keep_records: bool = False,
 ) -> ReplayStats:
     """Replay into an .rrd at `path`, written to a temporary file beside it and moved into place
     only when complete, so a failed run leaves no partial file under `path`. An interrupt
@@ -202,12 +263,12 @@ def record_to_file(
     partial = path.with_name(path.name + ".partial")
     started = time.perf_counter()
     rec = new_recording(scene, planners, flags, FILE_BATCHING)
-    finished: tuple[int, dict[str, SceneResult]] | None = None
+    finished: Replayed | None = None
     stream = rec.binary_stream()
     data: bytes | None = None
     try:
         finished = run_replay(scene, planners, rec, sim_config, sink_config, raster_config, progress,
-                              target_config)
+                              target_config, keep_records)
         data = _encoded(rec, stream)
         _write_file(data, partial, path)
         os.replace(partial, path)
@@ -217,7 +278,7 @@ def record_to_file(
         if isinstance(exc, ReplayInterrupted):
             steps = exc.steps
         else:  # while encoding or writing: every step was logged
-            steps = finished[0] * len(planners) if finished is not None else 0
+            steps = finished.steps * len(planners) if finished is not None else 0
         raise ReplayInterrupted(steps, ReplayStats(steps=steps, wall_s=time.perf_counter() - started, path=path,
                                                    size_bytes=path.stat().st_size, verdicts={})) from None
     except BaseException:
@@ -227,6 +288,5 @@ def record_to_file(
         rec.disconnect()
         partial.unlink(missing_ok=True)
         raise
-    steps, verdicts = finished
-    return ReplayStats(steps=steps, wall_s=time.perf_counter() - started, path=path,
-                       size_bytes=path.stat().st_size, verdicts=verdicts)
+    return ReplayStats(steps=finished.steps, wall_s=time.perf_counter() - started, path=path,
+                       size_bytes=path.stat().st_size, verdicts=finished.verdicts, recording=finished.recording)

@@ -105,7 +105,7 @@ def record_runs(out_dir: Path, mode: RecordMode, progress: bool = True,
     from heatviz.replay import ReplayInterrupted, record_to_file
     from planner_core.bev.targets import target_config
     from planner_core.models.registry import HEATMAP_IDS, build_planner
-    from planner_core.simulation.loop import SimConfig
+    from planner_core.simulation.config import SimConfig
     from planner_core.sources import load_scene
 
     config, rows = read_run(out_dir)

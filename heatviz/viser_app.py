@@ -29,6 +29,7 @@ import viser
 import viser.uplot
 
 from heatviz.formatting import format_goal, format_number
+from heatviz.replay import ModelRun, Recording, run_replay
 from heatviz.viser_probes import (
     MAX_HEADING_RAD,
     MAX_LATERAL_M,
@@ -43,14 +44,12 @@ from heatviz.viser_probes import (
     what_if_plan,
 )
 from heatviz.viser_scene import CameraPreset, Layer, SceneNodes, camera_pose, colour_bar, step_view
+from planner_core import simulation as sim
 from planner_core.bev.raster import RasterConfig
 from planner_core.bev.targets import TargetConfig
-from planner_core.metrics import SceneResult
 from planner_core.models.base import Planner
 from planner_core.models.learned import Rasterizers
-from planner_core.models.plan_diagnostics import PlanDiagnostics, diagnose
 from planner_core.runtime.threads import inference_threads
-from planner_core.simulation import loop as sim
 from planner_core.world.geometry import world_to_local
 from planner_core.world.scene import Scene
 
@@ -85,25 +84,6 @@ def step_text(t: int, dt: float) -> str:
 
 
 @dataclass(frozen=True)
-class ModelRun:
-    """One planner's closed loop: its records, their diagnostics (one per record) and verdict."""
-
-    name: str
-    records: tuple[sim.StepRecord, ...]
-    diagnostics: tuple[PlanDiagnostics, ...]
-    verdict: SceneResult
-
-    def series(self, name: str) -> np.ndarray:
-        """(T,) float64 of a StepMetrics or PlanDiagnostics field, NaN where undefined."""
-        values = []
-        for record, diag in zip(self.records, self.diagnostics):
-            source = diag if hasattr(diag, name) else record.metrics
-            value = getattr(source, name, None) if source is not None else None
-            values.append(np.nan if value is None else float(value))
-        return np.array(values)
-
-
-@dataclass(frozen=True)
 class EventMark:
     """Something to jump to: log step `t` and what happened there, one line."""
 
@@ -126,44 +106,16 @@ def adjacent_event(marks: Sequence[EventMark], t: int, forward: bool) -> int | N
     return (min(later) if forward else max(later)) if later else None
 
 
-@dataclass(frozen=True)
-class Recording:
-    scene: Scene
-    runs: tuple[ModelRun, ...]
-    raster_config: RasterConfig
-
-    @property
-    def num_steps(self) -> int:
-        return len(self.runs[0].records)
-
-    @property
-    def steps(self) -> tuple[int, ...]:
-        """The log steps t recorded, in order (the first run's; every run drives the same steps)."""
-        return tuple(r.t for r in self.runs[0].records)
-
-
 def record_runs(scene: Scene, planners: Sequence[Planner], sim_config: sim.SimConfig | None = None,
                 target_config: TargetConfig | None = None, raster_config: RasterConfig | None = None,
                 progress: bool = False) -> Recording:
     """Roll every planner out on `scene` and keep what each step recorded (default settings:
-    those of `heatviz replay`, without ground truth unless `target_config`)."""
-    from planner_core.runtime.progress import progress_bar
-
+    those of `heatviz replay`, without ground truth unless `target_config`): heatviz.replay's
+    driver, logging nothing."""
     if not planners:
         raise ExploreError("explore needs at least one planner")
-    sim_config = sim_config or sim.SimConfig()
-    raster_config = raster_config or RasterConfig()
-    num_steps = sim.resolve_num_steps(scene, sim_config)
-    rasterizers = Rasterizers(scene, raster_config)  # each checkpoint sees the raster it was trained on
-    runs = []
-    with inference_threads():
-        for planner in planners:
-            judged = sim.JudgedRun(scene, planner, rasterizers.for_planner(planner), sim_config, target_config)
-            records = tuple(progress_bar(judged, total=num_steps, desc=f"{scene.id} · {planner.name}", unit="step",
-                                 disable=not progress, leave=False))
-            diagnostics = tuple(diagnose(r.plan, r.raster, r.target) for r in records)
-            runs.append(ModelRun(planner.name, records, diagnostics, judged.result))
-    return Recording(scene, tuple(runs), raster_config)
+    return run_replay(scene, planners, None, sim_config or sim.SimConfig(), raster_config=raster_config or RasterConfig(),
+                      progress=progress, target_config=target_config, keep_records=True).recording
 
 
 def scaled_series(values: np.ndarray) -> tuple[np.ndarray, float, float]:
@@ -744,8 +696,6 @@ class ExploreApp:
         self.what_if()
 
 
-def explore(scene: Scene, planners: Sequence[Planner], serve: ServeConfig, sim_config: sim.SimConfig,
-            target_config: TargetConfig | None, progress: bool = True) -> ExploreApp:
-    """Record the runs and serve them (not blocking): the app, built."""
-    recording = record_runs(scene, planners, sim_config, target_config, progress=progress)
+def explore(recording: Recording, planners: Sequence[Planner], serve: ServeConfig) -> ExploreApp:
+    """Serve the recorded runs (not blocking): the app, built. `planners` answer the what-if probes."""
     return ExploreApp(recording, planners, serve).build()

@@ -35,7 +35,8 @@ from heatviz.rerun_sink import AGENT_HEIGHTS_M
 from planner_core.bev.frame import BevConfig, BevFrame
 from planner_core.models.log import log_future_world
 from planner_core.models.plan_diagnostics import drawable_heatmap, goal_region
-from planner_core.simulation.loop import AgentRows, StepRecord
+from planner_core.simulation.agents import AgentRows
+from planner_core.simulation.loop import StepRecord
 from planner_core.world.geometry import local_to_world
 from planner_core.world.scene import AgentKind, LightState, Scene
 

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from planner_core import metrics as M
+from planner_core import simulation as sim
 from planner_core.bev.raster import LIGHT_CHANNELS, Rasterizer
 from planner_core.models.log import LogPlanner
-from planner_core.simulation import loop as sim
 from planner_core.sources import SceneIdError, describe_source, load_scene
 from planner_core.sources.av2 import Layout, find_files, load_av2_scene, quaternion_matrices
 from planner_core.sources.real_log import LogReadError

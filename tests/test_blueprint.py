@@ -162,7 +162,7 @@ def test_the_layout_round_trips_through_a_recording(small_recording):
 def small_recording(tmp_path_factory):
     from heatviz.replay import record_to_file
     from planner_core.models.registry import build_planner
-    from planner_core.simulation.loop import SimConfig
+    from planner_core.simulation.config import SimConfig
     from planner_core.sources import load_scene
 
     path = tmp_path_factory.mktemp("blueprint") / "m1-m2d.rrd"

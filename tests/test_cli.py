@@ -225,9 +225,9 @@ def test_sink_tolerates_a_faulty_plan_and_logs_its_event(tmp_path):
 
     from heatviz.replay import record_to_file
     from heatviz.rerun_sink import verdict_line
+    from planner_core import simulation as sim
     from planner_core.models.base import PlanOutput
     from planner_core.models.log import LogPlanner
-    from planner_core.simulation import loop as sim
     from planner_core.sources import load_scene
 
     class NanFromStep15(LogPlanner):
@@ -283,10 +283,10 @@ def test_heatmap_planner_diagnostics_are_logged(tmp_path):
     import numpy as np
 
     from heatviz.replay import record_to_file
+    from planner_core import simulation as sim
     from planner_core.bev.targets import target_config
     from planner_core.models.base import PlanOutput
     from planner_core.models.log import LogPlanner
-    from planner_core.simulation import loop as sim
     from planner_core.sources import load_scene
 
     class BlobPlanner(LogPlanner):
@@ -337,7 +337,7 @@ def crash_recording(tmp_path_factory) -> Path:
     """A log replay into a stopped car: one at-fault collision, at step 46 (steps 10-54)."""
     from heatviz.replay import record_to_file
     from planner_core.models.registry import build_planner
-    from planner_core.simulation.loop import SimConfig
+    from planner_core.simulation.config import SimConfig
     from tests.handmade import straight_scene
 
     path = tmp_path_factory.mktemp("crash") / "crash.rrd"

@@ -11,7 +11,7 @@ import pytest
 from real_data import real_data
 
 from planner_core import evaluation as E
-from planner_core.simulation import loop as sim
+from planner_core import simulation as sim
 from planner_core.sources import load_scene
 from planner_core.sources.discover import real_log_ids
 

@@ -10,8 +10,8 @@ import pytest
 from matplotlib import pyplot as plt
 
 from planner_core import evaluation as E
+from planner_core import simulation as sim
 from planner_core.evaluation.figures import first_failure_counts
-from planner_core.simulation import loop as sim
 from planner_core.simulation import perturb as P
 from planner_core.sources import load_scene
 

@@ -22,7 +22,7 @@ from heatviz.palette import BEV_GOAL_COLOUR, PLAN_COLOUR
 from heatviz.replay import record_to_file
 from heatviz.rerun_sink import ChannelMode, SinkConfig, map_lines
 from planner_core.models.registry import build_planner
-from planner_core.simulation.loop import SimConfig
+from planner_core.simulation.config import SimConfig
 from planner_core.sources import load_scene
 
 SCENE = "follow-0001"

@@ -15,7 +15,7 @@ from heatviz.replay import record_to_file
 from planner_core import evaluation as E
 from planner_core.models.log import LogPlanner
 from planner_core.models.zoo import build_network, default_model_config
-from planner_core.simulation.loop import SimConfig
+from planner_core.simulation.config import SimConfig
 from planner_core.training.checkpoint import save_checkpoint
 from tests.handmade import straight_scene
 from tests.test_checkpoint import CHANNELS, make_info

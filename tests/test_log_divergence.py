@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from planner_core import metrics as M
-from planner_core.simulation import loop as sim
+from planner_core import simulation as sim
 from planner_core.world.scene import MapData
 from tests.handmade import StopPlanner, straight_scene
 from tests.rrd_query import rows_of, scalars_of

@@ -15,7 +15,7 @@ from heatviz.rerun_columns import log_pixels, log_scalar
 from heatviz.rerun_sink import ChannelMode, SinkConfig, time_at
 from planner_core.bev.targets import target_config
 from planner_core.models.registry import build_planner
-from planner_core.simulation.loop import SimConfig
+from planner_core.simulation.config import SimConfig
 from planner_core.sources import load_scene
 from tests.rrd_query import images_of, read_contents, rows_of
 

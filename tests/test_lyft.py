@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from planner_core import metrics as M
+from planner_core import simulation as sim
 from planner_core.bev.raster import MAP_CHANNELS, Rasterizer
 from planner_core.models.log import LogPlanner
-from planner_core.simulation import loop as sim
 from planner_core.sources import SceneIdError, describe_source, load_scene
 from planner_core.sources.lyft import EGO_LENGTH_M, LABEL_KINDS, LABELS, load_lyft_scene, read_traffic_light_faces
 from planner_core.sources.real_log import LogReadError

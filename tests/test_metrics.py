@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from planner_core import metrics as M
+from planner_core import simulation as sim
 from planner_core.models.log import LogPlanner
-from planner_core.simulation import loop as sim
 from planner_core.world.scene import LightState
 from tests.handmade import straight_scene
 
@@ -140,7 +140,7 @@ def test_time_to_collision_at_constant_velocity():
     # the ego (front bumper at 2.4) at 10 m/s, a stopped car with its rear at 20.4: gap 18 m -> TTC 1.8 s
     scene = straight_scene(agents=[(1000.0, 0.0, 0.0, 0.0)])
     r = hand_rollout(scene, np.full(151, 0.0), np.zeros(151))
-    r = dataclasses.replace(r, agent_x=np.full((151, 1), 22.4))
+    r = dataclasses.replace(r, agents=dataclasses.replace(r.agents, x=np.full((151, 1), 22.4)))
     ttc = M.time_to_collision(scene, r)
     assert ttc.values[0] == pytest.approx(1.8) and ttc.valid.all()
 
@@ -153,14 +153,14 @@ def brute_force_ttc(r):
     out = np.full(r.num_steps, M.TTC_HORIZON_S)
     for k in range(r.num_steps):
         now = boxes_overlap(box_corners(r.x[k], r.y[k], r.yaw[k], r.length, r.width)[None],
-                            box_corners(r.agent_x[k], r.agent_y[k], r.agent_yaw[k], r.agent_length[k], r.agent_width[k]))
+                            box_corners(r.agents.x[k], r.agents.y[k], r.agents.yaw[k], r.agents.length[k], r.agents.width[k]))
         for tau in taus:
             ex, ey = r.x[k] + np.cos(r.yaw[k]) * r.speed[k] * tau, r.y[k] + np.sin(r.yaw[k]) * r.speed[k] * tau
-            ax, ay = r.agent_x[k] + r.agent_vx[k] * tau, r.agent_y[k] + r.agent_vy[k] * tau
+            ax, ay = r.agents.x[k] + r.agents.vx[k] * tau, r.agents.y[k] + r.agents.vy[k] * tau
             ahead = np.cos(r.yaw[k]) * (ax - ex) + np.sin(r.yaw[k]) * (ay - ey) > 0
             hit = boxes_overlap(box_corners(ex, ey, r.yaw[k], r.length, r.width)[None],
-                                box_corners(ax, ay, r.agent_yaw[k], r.agent_length[k], r.agent_width[k]))
-            if (hit & r.agent_valid[k] & ~now & ahead).any():
+                                box_corners(ax, ay, r.agents.yaw[k], r.agents.length[k], r.agents.width[k]))
+            if (hit & r.agents.valid[k] & ~now & ahead).any():
                 out[k] = tau
                 break
     return out

@@ -25,7 +25,8 @@ from planner_core.models.zoo import (
     model_kind,
     parameter_count,
 )
-from planner_core.simulation.loop import SimConfig, run
+from planner_core.simulation.config import SimConfig
+from planner_core.simulation.loop import run
 from planner_core.sources import load_scene
 from planner_core.training.batches import make_batch
 from planner_core.training.samples import SampleSpec, render_scene, scene_refs

@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 
 from planner_core import evaluation as E
+from planner_core import simulation as sim
 from planner_core.models.base import NUM_WAYPOINTS, Observation, PlanOutput
 from planner_core.models.registry import build_planner
-from planner_core.simulation import loop as sim
 from planner_core.sources import load_scene
 from planner_core.world.geometry import offset_polyline
 from planner_core.world.scene import EgoTrack, Lane, MapData, Route
@@ -144,8 +144,8 @@ def test_replay_compare_gives_each_planner_its_result_under_planner():
 
     scene = load_scene("nudge-0004")
     config = sim.SimConfig(num_steps=20)
-    _, alone = run_replay(scene, [build_planner("M0")], None, config, progress=False)
-    _, both = run_replay(scene, [build_planner("M1"), build_planner("M0")], None, config, progress=False)
-    _, m1_alone = run_replay(scene, [build_planner("M1")], None, config, progress=False)
+    alone = run_replay(scene, [build_planner("M0")], None, config, progress=False).verdicts
+    both = run_replay(scene, [build_planner("M1"), build_planner("M0")], None, config, progress=False).verdicts
+    m1_alone = run_replay(scene, [build_planner("M1")], None, config, progress=False).verdicts
     assert E.result_json(both["M0"]) == E.result_json(alone["M0"])
     assert E.result_json(both["M1"]) == E.result_json(m1_alone["M1"])

@@ -15,13 +15,13 @@ from rrd_query import read_contents, rows_of
 
 from heatviz.replay import record_to_file
 from heatviz.rerun_sink import ChannelMode, SinkConfig
+from planner_core import simulation as sim
 from planner_core.bev.frame import BevConfig
 from planner_core.bev.raster import Rasterizer
 from planner_core.bev.targets import target_config
-from planner_core.models.base import PlanOutput
+from planner_core.models.base import Observation, PlanOutput
 from planner_core.models.log import LogPlanner
 from planner_core.models.plan_diagnostics import diagnose, drawable_heatmap
-from planner_core.simulation import loop as sim
 from planner_core.sources import load_scene
 
 SHAPE = BevConfig().shape
@@ -157,7 +157,7 @@ def test_the_ego_brakes_from_the_first_faulty_step(scene):
 
 
 def test_plan_fault_accepts_every_well_formed_plan(scene):
-    plan = with_heatmap(LogPlanner().plan(sim.Observation(scene=scene, t=20, ego=sim.initial_state(scene,
+    plan = with_heatmap(LogPlanner().plan(Observation(scene=scene, t=20, ego=sim.initial_state(scene,
                                                                                                      sim.SimConfig()))))
     assert sim.plan_fault(plan, SHAPE) is None and sim.plan_fault(dataclasses.replace(plan, heatmap=None)) is None
 
@@ -165,7 +165,7 @@ def test_plan_fault_accepts_every_well_formed_plan(scene):
 @pytest.mark.parametrize("breaks", [nan_heatmap, inf_heatmap, small_heatmap, stacked_heatmap])
 def test_diagnostics_of_a_faulty_heatmap_are_unavailable_not_a_crash(scene, breaks):
     ego = sim.initial_state(scene, sim.SimConfig())
-    plan = breaks(with_heatmap(LogPlanner().plan(sim.Observation(scene=scene, t=10, ego=ego))))
+    plan = breaks(with_heatmap(LogPlanner().plan(Observation(scene=scene, t=10, ego=ego))))
     assert drawable_heatmap(plan, SHAPE) is None
     d = diagnose(plan, Rasterizer(scene).rasterize(10, ego))
     assert d.heatmap_max is None and d.heatmap_entropy_nats is None and d.heatmap_modes is None

@@ -36,7 +36,7 @@ from planner_core.bev.targets import target_config
 from planner_core.models.learned import LearnedPlanner
 from planner_core.models.registry import build_planner
 from planner_core.models.zoo import build_network, default_model_config
-from planner_core.simulation.loop import SimConfig
+from planner_core.simulation.config import SimConfig
 from planner_core.sources import load_scene
 
 SCENE = "follow-0001"

@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
+from planner_core import simulation as sim
 from planner_core.bev.raster import RasterConfig, Rasterizer
 from planner_core.bev.targets import TARGET_CONFIGS
 from planner_core.models.base import Observation
 from planner_core.models.learned import Rasterizers, raster_config_for
 from planner_core.models.registry import ARCHIVED_IDS, WEIGHTS_DIR, build_planner
-from planner_core.simulation import loop as sim
 from planner_core.sources import load_scene
 from planner_core.training.checkpoint import load_checkpoint, read_info
 from planner_core.training.openloop import openloop_figures, peak_figures

@@ -1,10 +1,12 @@
 import numpy as np
 import pytest
 
+from planner_core import simulation as sim
+from planner_core.metrics import EventKind
 from planner_core.models.base import PlanOutput
 from planner_core.models.log import LogPlanner
 from planner_core.models.registry import UnknownPlannerError, build_planner
-from planner_core.simulation import loop as sim
+from planner_core.world.scene import EgoState
 from tests.handmade import straight_scene
 
 
@@ -35,7 +37,7 @@ def test_log_planner_reproduces_the_log(make):
 
 def test_step_moves_to_first_waypoint_in_ego_frame():
     scene = straight_scene()
-    state = sim.EgoState.from_log(scene.ego, 10, 10)
+    state = EgoState.from_log(scene.ego, 10, 10)
     wps = np.zeros((20, 3))
     wps[0] = [1.0, 0.5, 0.1]
     nxt = sim.step(state, PlanOutput(waypoints=wps), 0.1)
@@ -73,7 +75,7 @@ def test_registry_names_valid_planners():
 
 def test_kinematic_step_lands_on_a_feasible_waypoint_and_limits_an_infeasible_one():
     scene = straight_scene()
-    state = sim.EgoState.from_log(scene.ego, 10, 10)  # 10 m/s straight ahead
+    state = EgoState.from_log(scene.ego, 10, 10)  # 10 m/s straight ahead
     limits = sim.KinematicLimits()
     wps = np.zeros((20, 3))
     wps[0] = [1.01, 0.0, 0.0]  # 10.1 m/s: within +0.4 m/s per step
@@ -95,7 +97,7 @@ def test_kinematic_step_lands_on_a_feasible_waypoint_and_limits_an_infeasible_on
 
 def test_step_is_pure():
     scene = straight_scene()
-    state = sim.EgoState.from_log(scene.ego, 10, 10)
+    state = EgoState.from_log(scene.ego, 10, 10)
     history = state.history.copy()
     wps = np.zeros((20, 3))
     wps[:, 0] = np.arange(1, 21) * 1.0
@@ -142,7 +144,7 @@ class NanAfter:
 def test_a_faulty_planner_is_a_planner_fault_the_ego_brakes_and_the_scene_fails(raise_instead):
     scene = straight_scene()
     run = sim.run_scene(scene, NanAfter(30, raise_instead), sim.SimConfig(num_steps=60))
-    faults = [e for e in run.events if e.kind is sim.EventKind.PLANNER_FAULT]
+    faults = [e for e in run.events if e.kind is EventKind.PLANNER_FAULT]
     assert faults[0].t == 30 and len(faults) == 40 and "\n" not in faults[0].message
     assert ("RuntimeError" in faults[0].message) == raise_instead
     speed = run.rollout.speed
@@ -167,12 +169,12 @@ def test_reactive_follower_brakes_for_the_ego_instead_of_rear_ending_it():
     assert replay.result.num_rear_collisions == 1
     reactive = sim.run_scene(scene, LogPlanner(), sim.SimConfig(agents=sim.AgentsMode.REACTIVE))
     assert reactive.result.collisions == ()
-    gap = reactive.rollout.x - reactive.rollout.agent_x[:, 0]
+    gap = reactive.rollout.x - reactive.rollout.agents.x[:, 0]
     assert gap.min() > 4.4  # bumper to bumper > 0
     # ahead of the ego and unhindered, a reactive vehicle replays its log
     ahead = straight_scene(agents=[(60.0, 0.0, 0.0, 12.0)])
     run = sim.run_scene(ahead, LogPlanner(), sim.SimConfig(agents=sim.AgentsMode.REACTIVE))
-    np.testing.assert_allclose(run.rollout.agent_x[:, 0], ahead.agents.x[run.rollout.t, 0], atol=1e-6)
+    np.testing.assert_allclose(run.rollout.agents.x[:, 0], ahead.agents.x[run.rollout.t, 0], atol=1e-6)
 
 
 def test_reactive_raster_and_observation_show_the_simulated_agents():

@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
+from planner_core import simulation as sim
 from planner_core.models.base import PlanOutput
 from planner_core.models.expert import ExpertPlanner
 from planner_core.models.log import LogPlanner
-from planner_core.simulation import loop as sim
 from planner_core.simulation.tracker import TrackerConfigError, TrackerLimits, plan_progress, pursuit_curvature, track
 from planner_core.world.scene import EgoState
 from tests.handmade import straight_scene

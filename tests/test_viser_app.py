@@ -55,11 +55,11 @@ from heatviz.viser_scene import (
     height_field_faces,
     height_field_glb,
 )
+from planner_core import simulation as sim
 from planner_core.bev.targets import target_config
 from planner_core.metrics import Event, EventKind, EventLevel, FailReason, Failure
 from planner_core.models.plan_diagnostics import goal_region
 from planner_core.models.registry import build_planner
-from planner_core.simulation import loop as sim
 from planner_core.sources import load_scene
 from planner_core.world.geometry import wrap_angle
 from planner_core.world.scene import EgoState
@@ -669,3 +669,40 @@ def test_real_logs_explore_like_built_in_scenes(relative):
         assert app.record.t == recording.runs[0].records[5].t
         app.show(2, "log")
         assert app.run.name == "log" and app.step_index == 2
+
+
+@pytest.mark.parametrize("save", ["--no-save", "--save"])
+def test_replay_viser_serves_the_loop_it_replayed_without_running_it_again(tmp_path, monkeypatch, save):
+    """`heatviz replay --viser` drives each planner once: the viser scene gets the records of the
+    replay itself, whether it was saved to a file or not."""
+    import heatviz.viser_app as viser_app
+    from heatviz import cli
+    from planner_core.simulation import loop
+
+    runs = []
+    real_run = loop.run
+
+    def counted(scene, planner, *args, **kwargs):
+        runs.append(planner.name)
+        return real_run(scene, planner, *args, **kwargs)
+
+    served = []
+
+    class FakeApp:
+        url = "http://127.0.0.1:0"
+
+        def serve_forever(self):
+            raise KeyboardInterrupt
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(loop, "run", counted)
+    monkeypatch.setattr(viser_app, "explore", lambda recording, planners, serve: served.append(recording) or FakeApp())
+    flags = ["--no-save"] if save == "--no-save" else ["--save", str(tmp_path / "r.rrd")]
+    assert cli.main(["replay", "follow-0001", "--models", "log", "expert", "--steps", "6", "--viser", "--viewer",
+                     "none", "--no-progress", *flags]) == 0
+    assert runs == ["log", "expert"]
+    (recording,) = served
+    assert [run.name for run in recording.runs] == ["log", "expert"]
+    assert recording.steps == tuple(range(10, 16)) and all(len(run.diagnostics) == 6 for run in recording.runs)

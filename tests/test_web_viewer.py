@@ -24,7 +24,7 @@ from heatviz.replay import record_to_file
 from heatviz.rerun_sink import HEATMAP_OPACITY, shown_heatmap
 from planner_core.bev.targets import target_config
 from planner_core.models.registry import build_planner
-from planner_core.simulation.loop import SimConfig
+from planner_core.simulation.config import SimConfig
 from planner_core.sources import load_scene
 
 ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
@@ -81,8 +81,8 @@ class ExpectedPanels:
 
 def expected_panels(scene, planner_ids, config: SimConfig, step: int) -> ExpectedPanels:
     """The panels at log step `step` (where the time cursor stands)."""
+    from planner_core import simulation as sim
     from planner_core.bev.raster import Rasterizer
-    from planner_core.simulation import loop as sim
 
     bev, ground_truth = {}, {}
     for planner_id in planner_ids:

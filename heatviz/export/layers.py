@@ -157,7 +157,7 @@ def world_layers(scene: Scene, planners: Sequence[str], records: Sequence[StepRe
 
 def scene_step_range(scene: Scene, start_step: int) -> tuple[int, int]:
     """The first and last log step of `scene`'s closed loop from `start_step`."""
-    from planner_core.simulation.loop import max_closed_loop_steps
+    from planner_core.simulation.config import max_closed_loop_steps
 
     return start_step, start_step + max_closed_loop_steps(scene, start_step) - 1
 
@@ -181,9 +181,9 @@ def steps_from_scene(scene: Scene, planners: Sequence, sim_config, first: int, l
     """Run every planner's closed loop on `scene` in lockstep from sim_config.start_step to step
     `last`, and yield what steps `first`..`last` show. The steps before `first` are simulated
     too, since they lead to the state at `first`."""
+    from planner_core import simulation as sim
     from planner_core.models.learned import Rasterizers
     from planner_core.runtime.threads import inference_threads
-    from planner_core.simulation import loop as sim
 
     config = dataclasses.replace(sim_config, num_steps=last - sim_config.start_step + 1, with_metrics=False)
     rasterizers = Rasterizers(scene, raster_config)

@@ -35,6 +35,7 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from planner_core import simulation as sim
 from planner_core.evaluation.backends import Items, run_jobs
 from planner_core.evaluation.figures import FAILURES_PNG
 from planner_core.evaluation.jobs import Backend, EvalConfig, EvalInterrupted, Job, check_checkpoints, jobs_of
@@ -58,7 +59,6 @@ from planner_core.runtime.command_line import (
     goal_selection_of,
 )
 from planner_core.runtime.interrupts import EXIT_INTERRUPTED, sigterm_raises_keyboard_interrupt
-from planner_core.simulation import loop as sim
 from planner_core.sources import LYFT_AGENT_THRESHOLD
 
 

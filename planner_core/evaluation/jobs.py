@@ -10,12 +10,12 @@ from pathlib import Path
 
 import numpy as np
 
+from planner_core import simulation as sim
 from planner_core.metrics import SceneResult
 from planner_core.models.goal_selection import ARGMAX, GoalSelection
 from planner_core.runtime.command_line import (
     did_you_mean,
 )
-from planner_core.simulation import loop as sim
 from planner_core.simulation.expert import ExpertError
 from planner_core.simulation.perturb import PerturbConfig, perturb
 from planner_core.sources import LYFT_AGENT_THRESHOLD, check_agent_threshold

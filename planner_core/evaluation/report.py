@@ -9,10 +9,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from planner_core import simulation as sim
 from planner_core.evaluation.figures import FAILURES_PNG, WALL_TIMES_PNG
 from planner_core.evaluation.jobs import UNAVAILABLE_LABEL, EvalConfig, Row, Unavailable, Variant
 from planner_core.models.registry import HEATMAP_IDS
-from planner_core.simulation import loop as sim
 from planner_core.sources import LYFT_AGENT_THRESHOLD
 from planner_core.world.scene import Category
 

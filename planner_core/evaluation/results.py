@@ -11,13 +11,13 @@ import shlex
 from collections.abc import Sequence
 from pathlib import Path
 
+from planner_core import simulation as sim
 from planner_core.evaluation.backends import Items
 from planner_core.evaluation.figures import write_figures
 from planner_core.evaluation.jobs import Backend, EvalConfig, Job, Row
 from planner_core.evaluation.report import FAILED_SCENES_HEADING, failure_section, report, scene_file_stem
 from planner_core.models.goal_selection import GoalSelection
 from planner_core.models.registry import HEATMAP_IDS
-from planner_core.simulation import loop as sim
 
 
 def _write_json(path: Path, data) -> None:

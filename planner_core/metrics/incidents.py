@@ -68,17 +68,17 @@ def collision_type(ego_corners: np.ndarray, agent_corners: np.ndarray, ego_pose:
 
 def collisions(r: Rollout) -> tuple[Collision, ...]:
     """Every agent the ego overlaps, once, at the first step it does."""
-    if r.agent_valid.shape[1] == 0:
+    if r.agents.valid.shape[1] == 0:
         return ()
     ego = r.ego_corners()
     agents = r.agent_corners()
-    overlap = boxes_overlap(ego[:, None], agents) & r.agent_valid  # (K, N)
+    overlap = boxes_overlap(ego[:, None], agents) & r.agents.valid  # (K, N)
     out = []
     for j in np.flatnonzero(overlap.any(0)):
         k = int(np.argmax(overlap[:, j]))
         kind = collision_type(ego[k], agents[k, j], (r.x[k], r.y[k], r.yaw[k]), (r.length, r.width))
         at_fault = bool(kind is not CollisionType.REAR and r.speed[k] >= STOPPED_SPEED_MPS)
-        out.append(Collision(k, int(r.t[k]), int(r.agent_ids[j]), kind, at_fault))
+        out.append(Collision(k, int(r.t[k]), int(r.agents.track_ids[j]), kind, at_fault))
     return tuple(sorted(out, key=lambda c: (c.k, c.agent_id)))
 
 

@@ -8,21 +8,20 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner_core.world.geometry import box_corners
-from planner_core.world.scene import Scene
+from planner_core.world.scene import Scene, Tracks
 
-# the fields of a Rollout indexed by step first (the others: dt, the ego's size, agent_kind, agent_ids)
-PER_STEP_FIELDS = ("t", "x", "y", "yaw", "speed", "agent_x", "agent_y", "agent_yaw", "agent_vx", "agent_vy",
-                   "agent_length", "agent_width", "agent_valid", "goal_world", "goal_valid", "planner_fault")
+# the ego's fields of a Rollout indexed by step (the agents slice themselves: Tracks.steps)
+PER_STEP_FIELDS = ("t", "x", "y", "yaw", "speed", "goal_world", "goal_valid", "planner_fault")
 
 
 @dataclass(frozen=True)
 class Rollout:
-    """A closed-loop run as arrays over its K steps.
+    """A closed-loop run as arrays over its K steps: the ego, and the agents it drove among.
 
-    t (K,) int64 log steps; ego x, y, yaw, speed (K,) float64; ego size in metres. Agents as
-    driven in the run (the log, or the reactive simulation): (K, N) float64 x, y, yaw, vx, vy,
-    length, width, (K, N) bool valid; agent_kind (N,) int8; agent_ids (N,) int64. goal_world
-    (K, 2) where the planner named a goal (goal_valid (K,) bool); planner_fault (K,) bool.
+    t (K,) int64 log steps; ego x, y, yaw, speed (K,) float64; ego size in metres. `agents`: the
+    other agents as driven in the run (the log, or the reactive simulation), Tracks over the same
+    K steps. goal_world (K, 2) where the planner named a goal (goal_valid (K,) bool);
+    planner_fault (K,) bool.
     """
 
     t: np.ndarray
@@ -33,16 +32,7 @@ class Rollout:
     speed: np.ndarray
     length: float
     width: float
-    agent_x: np.ndarray
-    agent_y: np.ndarray
-    agent_yaw: np.ndarray
-    agent_vx: np.ndarray
-    agent_vy: np.ndarray
-    agent_length: np.ndarray
-    agent_width: np.ndarray
-    agent_valid: np.ndarray
-    agent_kind: np.ndarray
-    agent_ids: np.ndarray
+    agents: Tracks
     goal_world: np.ndarray
     goal_valid: np.ndarray
     planner_fault: np.ndarray
@@ -52,12 +42,8 @@ class Rollout:
         for name in ("x", "y", "yaw", "speed", "goal_valid", "planner_fault"):
             if getattr(self, name).shape != k:
                 raise ValueError(f"rollout {name} must be shaped {k}, got {getattr(self, name).shape}")
-        shape = self.agent_valid.shape
-        if shape[0] != k[0]:
-            raise ValueError(f"rollout agents have {shape[0]} steps, ego has {k[0]}")
-        for name in ("agent_x", "agent_y", "agent_yaw", "agent_vx", "agent_vy", "agent_length", "agent_width"):
-            if getattr(self, name).shape != shape:
-                raise ValueError(f"rollout {name} must be shaped {shape}, got {getattr(self, name).shape}")
+        if self.agents.num_steps != k[0]:
+            raise ValueError(f"rollout agents have {self.agents.num_steps} steps, ego has {k[0]}")
         if self.goal_world.shape != k + (2,):
             raise ValueError(f"rollout goal_world must be shaped {k + (2,)}, got {self.goal_world.shape}")
 
@@ -70,14 +56,11 @@ class Rollout:
                         planner_fault=None) -> Rollout:
         """A rollout whose agents are the scene's logged ones at steps t."""
         t = np.asarray(t, dtype=np.int64)
-        a = scene.agents
         k = len(t)
         return cls(
             t=t, dt=scene.dt, x=np.asarray(x, float), y=np.asarray(y, float), yaw=np.asarray(yaw, float),
             speed=np.asarray(speed, float), length=scene.ego.length, width=scene.ego.width,
-            agent_x=a.x[t], agent_y=a.y[t], agent_yaw=a.yaw[t], agent_vx=a.vx[t], agent_vy=a.vy[t],
-            agent_length=a.length[t], agent_width=a.width[t], agent_valid=a.valid[t], agent_kind=a.kind,
-            agent_ids=a.track_ids,
+            agents=scene.agents.steps(t),
             goal_world=np.zeros((k, 2)) if goal_world is None else np.asarray(goal_world, float),
             goal_valid=np.zeros(k, bool) if goal_valid is None else np.asarray(goal_valid, bool),
             planner_fault=np.zeros(k, bool) if planner_fault is None else np.asarray(planner_fault, bool),
@@ -96,23 +79,27 @@ class Rollout:
 
     def agent_corners(self) -> np.ndarray:
         """(K, N, 4, 2)."""
-        return box_corners(self.agent_x, self.agent_y, self.agent_yaw, self.agent_length, self.agent_width)
+        a = self.agents
+        return box_corners(a.x, a.y, a.yaw, a.length, a.width)
 
     def front_bumper(self) -> np.ndarray:
         """(K, 2) the middle of the ego's front edge."""
         h = self.length / 2.0
         return np.stack([self.x + h * np.cos(self.yaw), self.y + h * np.sin(self.yaw)], -1)
 
+    def steps(self, index: slice) -> Rollout:
+        """The rollout over steps `index` (a slice of its K steps)."""
+        return dataclasses.replace(self, **{name: getattr(self, name)[index] for name in PER_STEP_FIELDS},
+                                   agents=self.agents.steps(index))
+
     def head(self, n: int) -> Rollout:
         """The first n steps."""
-        return dataclasses.replace(self, **{name: getattr(self, name)[:n] for name in PER_STEP_FIELDS})
+        return self.steps(slice(None, n))
 
     def tail(self, n: int) -> Rollout:
         """The last n steps."""
-        first = max(self.num_steps - n, 0)
-        return dataclasses.replace(self, **{name: getattr(self, name)[first:] for name in PER_STEP_FIELDS})
+        return self.steps(slice(max(self.num_steps - n, 0), None))
 
-    def agent_columns(self, cols: np.ndarray) -> Rollout:
+    def with_agents(self, cols: np.ndarray) -> Rollout:
         """The rollout with only agents `cols`."""
-        per_agent = {name: getattr(self, name)[:, cols] for name in PER_STEP_FIELDS if name.startswith("agent_")}
-        return dataclasses.replace(self, **per_agent, agent_kind=self.agent_kind[cols], agent_ids=self.agent_ids[cols])
+        return dataclasses.replace(self, agents=self.agents.columns(cols))

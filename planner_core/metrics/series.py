@@ -133,8 +133,8 @@ def lateral_acceleration(scene: Scene, r: Rollout) -> Series:
 def min_agent_distance(scene: Scene, r: Rollout) -> Series:
     """Distance between the ego's centre and the nearest valid agent's centre, minus nothing:
     a centre distance, cheap and monotone with clearance (box gaps are in `collisions`)."""
-    d = np.hypot(r.agent_x - r.x[:, None], r.agent_y - r.y[:, None])
-    d = np.where(r.agent_valid, d, np.inf)
+    d = np.hypot(r.agents.x - r.x[:, None], r.agents.y - r.y[:, None])
+    d = np.where(r.agents.valid, d, np.inf)
     out = d.min(1) if d.shape[1] else np.full(r.num_steps, np.inf)
     return Series(np.where(np.isfinite(out), out, 0.0), np.isfinite(out))
 
@@ -145,37 +145,37 @@ def time_to_collision(scene: Scene, r: Rollout) -> Series:
     TTC_HORIZON_S; valid where the ego moves and a collision lies within the horizon (else the
     value is the horizon itself and valid stays True: "no collision in sight"). Agents already
     overlapping are left to `collisions`."""
-    k, n = r.agent_valid.shape
+    k, n = r.agents.valid.shape
     out = np.full(k, TTC_HORIZON_S)
     valid = r.speed > STOPPED_SPEED_MPS
     if n == 0:
         return Series(out, valid)
     # only agents that could come near within the horizon
-    reach = (r.speed[:, None] + np.hypot(r.agent_vx, r.agent_vy)) * TTC_HORIZON_S + r.length + r.agent_length + 1.0
-    near = r.agent_valid & (np.hypot(r.agent_x - r.x[:, None], r.agent_y - r.y[:, None]) < reach)
+    reach = (r.speed[:, None] + np.hypot(r.agents.vx, r.agents.vy)) * TTC_HORIZON_S + r.length + r.agents.length + 1.0
+    near = r.agents.valid & (np.hypot(r.agents.x - r.x[:, None], r.agents.y - r.y[:, None]) < reach)
     cols = np.flatnonzero(near.any(0))
     if len(cols) == 0:
         return Series(out, valid)
     if len(cols) < n:
-        r = r.agent_columns(cols)
+        r = r.with_agents(cols)
     taus = np.arange(1, round(TTC_HORIZON_S / r.dt) + 1) * r.dt  # (H,)
     ex = r.x[:, None] + np.cos(r.yaw)[:, None] * r.speed[:, None] * taus  # (K, H)
     ey = r.y[:, None] + np.sin(r.yaw)[:, None] * r.speed[:, None] * taus
-    ax = r.agent_x[:, None, :] + r.agent_vx[:, None, :] * taus[None, :, None]  # (K, H, N)
-    ay = r.agent_y[:, None, :] + r.agent_vy[:, None, :] * taus[None, :, None]
+    ax = r.agents.x[:, None, :] + r.agents.vx[:, None, :] * taus[None, :, None]  # (K, H, N)
+    ay = r.agents.y[:, None, :] + r.agents.vy[:, None, :] * taus[None, :, None]
     now = boxes_overlap(r.ego_corners()[:, None], r.agent_corners())  # (K, N)
     # as nuPlan, only collisions the ego would cause count: the agent ahead of the ego's centre then
     ahead = (np.cos(r.yaw)[:, None, None] * (ax - ex[..., None]) + np.sin(r.yaw)[:, None, None] * (ay - ey[..., None])) > 0
     # boxes whose circumscribed circles are apart cannot overlap: the box test runs on the rest only
-    touching_distance = 0.5 * (np.hypot(r.length, r.width) + np.hypot(r.agent_length, r.agent_width))  # (K, N) centres
+    touching_distance = 0.5 * (np.hypot(r.length, r.width) + np.hypot(r.agents.length, r.agents.width))  # (K, N) centres
     close = np.hypot(ax - ex[..., None], ay - ey[..., None]) <= touching_distance[:, None, :] + 1e-9
-    candidate = close & r.agent_valid[:, None, :] & ~now[:, None, :] & ahead  # (K, H, N)
+    candidate = close & r.agents.valid[:, None, :] & ~now[:, None, :] & ahead  # (K, H, N)
     k_i, h_i, n_i = np.nonzero(candidate)
     hit = np.zeros_like(candidate)
     if len(k_i):
         ego = box_corners(ex[k_i, h_i], ey[k_i, h_i], r.yaw[k_i], r.length, r.width)  # (M, 4, 2)
-        agents = box_corners(ax[k_i, h_i, n_i], ay[k_i, h_i, n_i], r.agent_yaw[k_i, n_i], r.agent_length[k_i, n_i],
-                             r.agent_width[k_i, n_i])
+        agents = box_corners(ax[k_i, h_i, n_i], ay[k_i, h_i, n_i], r.agents.yaw[k_i, n_i], r.agents.length[k_i, n_i],
+                             r.agents.width[k_i, n_i])
         hit[k_i, h_i, n_i] = boxes_overlap(ego, agents)
     any_hit = hit.any(-1)  # (K, H)
     first = np.where(any_hit.any(-1), taus[np.argmax(any_hit, -1)], TTC_HORIZON_S)

@@ -190,10 +190,10 @@ def _obstacle(scene: Scene, r: Rollout) -> int | None:
     average than half the ego's logged top speed. None if there is none."""
     s_ego, _ = route_frame(scene, r)
     a = scene.agents
-    valid0 = r.agent_valid[0]
+    valid0 = r.agents.valid[0]
     if not valid0.any():
         return None
-    pts = np.stack([r.agent_x[0], r.agent_y[0]], -1)
+    pts = np.stack([r.agents.x[0], r.agents.y[0]], -1)
     s, d = project_to_polyline(pts, scene.route.polyline)
     mean_speed = np.array([np.hypot(a.vx[a.valid[:, j], j], a.vy[a.valid[:, j], j]).mean() if a.valid[:, j].any() else 0.0
                            for j in range(a.num_agents)])
@@ -207,12 +207,12 @@ def _obstacle(scene: Scene, r: Rollout) -> int | None:
 def _past(scene: Scene, r: Rollout, j: int) -> bool:
     """Whether the ego's rear is ahead of agent j's front along the route at the last step."""
     s_ego, _ = project_to_polyline(np.array([[r.x[-1], r.y[-1]]]), scene.route.polyline)
-    last = np.flatnonzero(r.agent_valid[:, j])
+    last = np.flatnonzero(r.agents.valid[:, j])
     if len(last) == 0:
         return True
     k = last[-1]
-    s_a, _ = project_to_polyline(np.array([[r.agent_x[k, j], r.agent_y[k, j]]]), scene.route.polyline)
-    return bool(s_ego[0] - r.length / 2.0 > s_a[0] + r.agent_length[k, j] / 2.0)
+    s_a, _ = project_to_polyline(np.array([[r.agents.x[k, j], r.agents.y[k, j]]]), scene.route.polyline)
+    return bool(s_ego[0] - r.length / 2.0 > s_a[0] + r.agents.length[k, j] / 2.0)
 
 
 def evaluate_rollout(scene: Scene, r: Rollout, fault_messages: dict[int, str] | None = None,
@@ -312,7 +312,7 @@ def _category_failures(scene: Scene, r: Rollout, log: Rollout, ratio: float, las
     if cat is Category.FLEXIBILITY:
         j = _obstacle(scene, r)
         if j is not None and _past(scene, log, j) and not _past(scene, r, j):
-            out.append(Failure(FailReason.NOT_PAST_OBSTACLE, last_t, f"not past agent {int(r.agent_ids[j])} by the end"))
+            out.append(Failure(FailReason.NOT_PAST_OBSTACLE, last_t, f"not past agent {int(r.agents.track_ids[j])} by the end"))
         stuck = stuck_time(scene, r)
         if (stuck.values > STUCK_DURATION_S).any():
             k = int(np.argmax(stuck.values > STUCK_DURATION_S))

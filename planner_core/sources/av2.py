@@ -30,7 +30,7 @@ import numpy as np
 from planner_core.map.lanes import LaneNetwork
 from planner_core.sources.real_log import (
     LOG_DT_S,
-    AgentRows,
+    AgentObservations,
     LogReadError,
     check_10hz,
     check_plausible_motion,
@@ -222,7 +222,7 @@ def _sensor_scene(files: Av2Files, scene_id: str) -> Scene:
     keep = categories != EGO_CATEGORY
     names, column = first_appearance_columns(cols["track_uuid"].astype(str)[keep])
     kind = majority_kind(column, np.array([SENSOR_KINDS[c] for c in categories[keep]], np.int8), len(names))
-    rows = AgentRows(step=step[keep], column=column, x=city[keep, 0], y=city[keep, 1],
+    rows = AgentObservations(step=step[keep], column=column, x=city[keep, 0], y=city[keep, 1],
                      yaw=np.arctan2(heading[keep, 1], heading[keep, 0]), vx=np.zeros(int(keep.sum())),
                      vy=np.zeros(int(keep.sum())), length=cols["length_m"][keep].astype(np.float64),
                      width=cols["width_m"][keep].astype(np.float64))
@@ -263,7 +263,7 @@ def _scenario_scene(files: Av2Files, scene_id: str) -> Scene:
     names, column = first_appearance_columns(ids[others])
     size = np.array([OBJECT_SIZES_M[t] for t in types[others]], np.float64).reshape(-1, 2)
     kind = majority_kind(column, np.array([SCENARIO_KINDS[t] for t in types[others]], np.int8), len(names))
-    rows = AgentRows(step=step[others], column=column, x=cols["position_x"][others], y=cols["position_y"][others],
+    rows = AgentObservations(step=step[others], column=column, x=cols["position_x"][others], y=cols["position_y"][others],
                      yaw=cols["heading"][others], vx=cols["velocity_x"][others], vy=cols["velocity_y"][others],
                      length=size[:, 0], width=size[:, 1])
     tracks = rows.to_tracks(num_steps, kind, integer_track_ids(names), path)

@@ -34,7 +34,7 @@ import numpy as np
 from planner_core.metrics import LOG_DIVERGENCE_M, LOG_DIVERGENCE_S
 from planner_core.sources.real_log import (
     LOG_DT_S,
-    AgentRows,
+    AgentObservations,
     check_10hz,
     check_plausible_motion,
     existing_path,
@@ -288,7 +288,7 @@ def filter_note(summary: AgentFilter, kept_per_frame: np.ndarray, all_per_frame:
 
 
 def _agents(group, path: Path, frames: np.ndarray,
-            threshold: float) -> tuple[AgentRows, np.ndarray, np.ndarray, AgentFilter, str]:
+            threshold: float) -> tuple[AgentObservations, np.ndarray, np.ndarray, AgentFilter, str]:
     """The scene's agent rows that pass the label filter at `threshold`, each track's kind (N,)
     int8 and track ids (N,) int64, what the filter kept and the note that says so."""
     iv = frames["agent_index_interval"]
@@ -315,7 +315,7 @@ def _agents(group, path: Path, frames: np.ndarray,
     mass = np.zeros((n, len(LABELS)))
     np.add.at(mass, column, probs[keep])
     kinds = np.array([LABEL_KINDS.get(name, AgentKind.UNKNOWN) for name in labels], np.int8)
-    agent_rows = AgentRows(step=step[keep], column=column, x=c[keep, 0], y=c[keep, 1], yaw=yaw[keep], vx=vel[keep, 0],
+    agent_rows = AgentObservations(step=step[keep], column=column, x=c[keep, 0], y=c[keep, 1], yaw=yaw[keep], vx=vel[keep, 0],
                            vy=vel[keep, 1], length=e[keep, 0], width=e[keep, 1])
     summary = AgentFilter(FILTER_RULE, float(threshold), n, len(np.unique(all_ids)) - n, int(keep.sum()),
                           int((~keep).sum()))

@@ -108,7 +108,7 @@ def track_velocities(x: np.ndarray, y: np.ndarray, valid: np.ndarray, dt: float)
 
 
 @dataclass(frozen=True)
-class AgentRows:
+class AgentObservations:
     """Per-row agent observations of a log, R rows: step (R,) int64 in [0, T), column (R,) int64
     in [0, N) (the track), and x, y, yaw, vx, vy, length, width (R,) float64."""
 

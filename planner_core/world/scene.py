@@ -170,6 +170,15 @@ class Tracks:
     def num_agents(self) -> int:
         return self.valid.shape[1]
 
+    def steps(self, index) -> "Tracks":
+        """The tracks at steps `index` (a slice or an index array into the T steps)."""
+        return dataclasses.replace(self, **{name: getattr(self, name)[index] for name in self.FLOAT_FIELDS + ("valid",)})
+
+    def columns(self, cols) -> "Tracks":
+        """Only agents `cols` (a slice, an index array or a mask over the N agents)."""
+        per_step = {name: getattr(self, name)[:, cols] for name in self.FLOAT_FIELDS + ("valid",)}
+        return dataclasses.replace(self, **per_step, kind=self.kind[cols], track_ids=self.track_ids[cols])
+
     @classmethod
     def empty(cls, num_steps: int) -> "Tracks":
         zeros = np.zeros((num_steps, 0))
