@@ -74,11 +74,10 @@ from heatviz.palette import (
     viridis_rgb,
 )
 from heatviz.rerun_columns import ColumnBuffer, RowLog, RowTemplate, log_pixels, log_scalar, packed_colours
+from heatviz.step_view import StepView, step_view
 from planner_core.metrics import Event, EventLevel
-from planner_core.models.log import log_future_world
-from planner_core.models.plan_diagnostics import diagnose, drawable_heatmap, goal_region
+from planner_core.models.plan_diagnostics import goal_region
 from planner_core.simulation.loop import StepRecord
-from planner_core.world.geometry import local_to_world
 from planner_core.world.scene import AgentKind, LightState, MapData, Scene
 
 GROUND_Z = 0.0
@@ -272,35 +271,18 @@ def log_ego(rec: RowLog, planner: str, scene: Scene, record: StepRecord, colour)
         colors=[colour], labels=[planner], fill_mode=rr.components.FillMode.Solid))
 
 
-def plan_line(record: StepRecord) -> np.ndarray | None:
-    """(P + 1, 2) world polyline from the ego through the plan's waypoints; None for a faulty
-    plan (its event says so, nothing to draw)."""
-    if not np.isfinite(record.plan.waypoints).all():
-        return None
-    plan_world = local_to_world(record.ego.pose, record.plan.waypoints[:, :2])
-    return np.concatenate([[[record.ego.x, record.ego.y]], plan_world])
-
-
-def log_future_line(scene: Scene, t: int) -> np.ndarray:
-    """(P + 1, 2) world polyline of the logged ego from step t through its 2 s future."""
-    future_world, _ = log_future_world(scene, t)
-    return np.concatenate([[[scene.ego.x[t], scene.ego.y[t]]], future_world[:, :2]])
-
-
-def log_trajectories(rec: RowLog, planner: str, scene: Scene, record: StepRecord) -> None:
+def log_trajectories(rec: RowLog, planner: str, view: StepView) -> None:
     """The plan and the log's 2 s future, in the world (3D) and in raster pixels (2D)."""
-    plan_world = plan_line(record)
+    plan_world, future_world = view.plan_world, view.log_future_world
     if plan_world is None:
         return
-    future_world = log_future_line(scene, record.t)
     rec.log(f"world/{planner}/plan", rr.LineStrips3D([_with_z(plan_world, 0.1)], colors=PLAN_COLOUR, radii=0.12))
     rec.log(f"world/{planner}/log_future", rr.LineStrips3D([_with_z(future_world, 0.08)],
                                                            colors=LOG_FUTURE_COLOUR, radii=0.08))
-    if record.raster is not None:
-        frame = record.raster.frame
-        rec.log(f"{planner}/bev/plan", rr.LineStrips2D([frame.world_to_uv(plan_world)], colors=PLAN_COLOUR,
+    if view.frame is not None:
+        rec.log(f"{planner}/bev/plan", rr.LineStrips2D([view.frame.world_to_uv(plan_world)], colors=PLAN_COLOUR,
                                                        radii=0.6, draw_order=20.0))
-        rec.log(f"{planner}/bev/log_future", rr.LineStrips2D([frame.world_to_uv(future_world)],
+        rec.log(f"{planner}/bev/log_future", rr.LineStrips2D([view.frame.world_to_uv(future_world)],
                                                              colors=LOG_FUTURE_COLOUR, radii=0.4, draw_order=19.0))
 
 
@@ -317,27 +299,10 @@ def log_bev(rec: RowLog, planner: str, record: StepRecord, mode: ChannelMode) ->
 HEATMAP_OPACITY = 0.8  # on top of the alpha ramp; change it in the viewer's selection panel
 
 
-def chosen_goal_px(plan) -> np.ndarray | None:
-    """The plan's goal (row, col) in raster pixels, None where it has none or a faulty one."""
-    if plan.goal_px is not None and np.shape(plan.goal_px) == (2,) and np.isfinite(plan.goal_px).all():
-        return np.asarray(plan.goal_px, np.float64)
-    return None
-
-
 def goal_label(heatmap: np.ndarray, goal_px: np.ndarray) -> str:
     """'goal 0.82': the heatmap's value at the chosen goal (row, col)."""
     row, col = np.clip(np.round(goal_px).astype(int), 0, np.array(heatmap.shape) - 1)
     return f"goal {float(heatmap[row, col]):.2f}"
-
-
-def top_modes_px(plan) -> tuple[np.ndarray, np.ndarray]:
-    """The top-k alternative goals (K, 2) as (row, col) raster pixels and their scores (K,)
-    (NaN where the plan gives none); K = 0 where there are none or they are malformed."""
-    modes = np.asarray(plan.topk_goals_px if plan.topk_goals_px is not None else np.zeros((0, 2)), np.float64)
-    if not (modes.ndim == 2 and modes.shape[1] == 2 and len(modes) and np.isfinite(modes).all()):
-        return np.zeros((0, 2)), np.zeros(0)
-    scores = plan.topk_scores if plan.topk_scores is not None else np.full(len(modes), np.nan)
-    return modes, np.asarray(scores, np.float64)
 
 
 def shown_heatmap(plan, raster, heatmap: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -345,9 +310,14 @@ def shown_heatmap(plan, raster, heatmap: np.ndarray) -> tuple[np.ndarray, np.nda
     region (plan_diagnostics.goal_region: the road in the box the argmax searched), alpha 0
     elsewhere, where the model was never trained; and that region (H, W) bool."""
     region = goal_region(plan, raster, heatmap.shape)
+    return region_overlay(heatmap, region), region
+
+
+def region_overlay(heatmap: np.ndarray, region: np.ndarray) -> np.ndarray:
+    """(H, W, 4) RGBA: palette.heatmap_overlay on `region` (H, W) bool, clear elsewhere."""
     overlay = heatmap_overlay(heatmap)
     overlay[~region] = 0
-    return overlay, region
+    return overlay
 
 
 COLOUR_LEVELS = 256
@@ -498,19 +468,17 @@ def log_colour_bar(rec: RowLog, entity: str, bar: ColourBar) -> None:
                                          "high": pa.array([bar.high], pa.float64())}))
 
 
-def log_heatmap(rec: RowLog, planner: str, record: StepRecord) -> None:
+def log_heatmap(rec: RowLog, planner: str, view: StepView) -> None:
     """The predicted heatmap as an overlay on the raster, on its goal region (bev/heatmap) and
     whole (bev/heatmap_full, hidden by the blueprint; levels coloured by HEATMAP_CLASSES), its
     colour bar over the goal region's values, the values themselves (pred/heatmap), the chosen
     goal with its label set off the modes and agents, the top-k alternatives (scores on hover);
     with a ground truth, the signed difference predicted minus ground truth."""
-    plan = record.plan
-    shape = record.raster.frame.config.shape if record.raster is not None else None
-    heatmap = drawable_heatmap(plan, shape)
+    record, heatmap, region = view.record, view.heatmap, view.goal_region
     if heatmap is None:  # none, or a faulty one: the planner-fault event says what was wrong
         return
     base = f"{planner}/bev/heatmap"
-    overlay, region = shown_heatmap(plan, record.raster, heatmap)
+    overlay = region_overlay(heatmap, region)
     log_pixels(rec, base, rr.Image, overlay, opacity=HEATMAP_OPACITY, draw_order=5.0)
     log_pixels(rec, f"{planner}/bev/heatmap_full", rr.SegmentationImage,
                levels_image(heatmap, 0.0, 1.0, FULL_HEATMAP_LEVELS), opacity=HEATMAP_OPACITY, draw_order=4.9)
@@ -518,8 +486,7 @@ def log_heatmap(rec: RowLog, planner: str, record: StepRecord) -> None:
     log_colour_bar(rec, f"{planner}/bev/legend/heatmap", ColourBar(float(shown.min()), float(shown.max())))
     log_values(rec, f"{planner}/pred/heatmap", heatmap)
     log_colour_bar(rec, f"{planner}/pred/legend/heatmap", ColourBar(float(heatmap.min()), float(heatmap.max())))
-    modes, scores = top_modes_px(plan)
-    goal = chosen_goal_px(plan)
+    modes, scores, goal = view.modes_px, view.mode_scores, view.goal_px
     if goal is not None:
         row, col = goal
         label = goal_label(heatmap, goal)
@@ -545,34 +512,6 @@ CHOSEN_CANDIDATE_COLOUR = (255, 230, 0)
 COST_SCALE = 32767  # int16 full scale for the largest |cost| of the step
 
 
-@dataclass(frozen=True)
-class CostMapReasoning:
-    """What M1 weighed at one step (PlanOutput.extras): its cost map (H, W), every lattice
-    candidate's waypoints (K, 20, 2) as (row, col) pixels, their costs (K,) and the index of the
-    chosen (cheapest) one."""
-
-    cost_map: np.ndarray
-    candidates_px: np.ndarray
-    costs: np.ndarray
-    chosen: int
-
-
-def cost_map_reasoning(plan, shape: tuple[int, int] | None) -> CostMapReasoning | None:
-    """The plan's cost map and candidates where it has them, finite and of the raster's shape
-    (`shape`, where known); None otherwise (every planner but M1)."""
-    extras = plan.extras or {}
-    cost_map = extras.get("cost_map")
-    if cost_map is None or cost_map.ndim != 2 or (shape is not None and cost_map.shape != tuple(shape)) \
-            or not np.isfinite(cost_map).all():
-        return None
-    candidates = np.asarray(extras.get("candidates_px", np.zeros((0, 0, 2))), np.float64)
-    costs = np.asarray(extras.get("candidate_costs", np.zeros(0)), np.float64)
-    if candidates.ndim != 3 or len(candidates) != len(costs) or not np.isfinite(candidates).all():
-        candidates, costs = np.zeros((0, 0, 2)), np.zeros(0)
-    chosen = int(extras.get("chosen_candidate", np.argmin(costs) if len(costs) else -1))
-    return CostMapReasoning(np.asarray(cost_map, np.float32), candidates, costs, chosen)
-
-
 def _cost_values_image(cost_map: np.ndarray) -> rr.DepthImage:
     """A signed cost map as int16 scaled so its largest |cost| is COST_SCALE (meter = that
     scale: hover shows the cost itself, exact to max|cost| / 32767), viridis over its range."""
@@ -588,14 +527,13 @@ def decode_costs(buffer: np.ndarray, meter: float) -> np.ndarray:
     return np.asarray(buffer, dtype=np.float32) / meter
 
 
-def log_cost_map(rec: RowLog, planner: str, record: StepRecord) -> None:
+def log_cost_map(rec: RowLog, planner: str, view: StepView) -> None:
     """M1's reasoning: its cost map as a colour overlay (bev/cost_map: levels over the map's range,
     cheap dark, expensive yellow; COST_MAP_CLASSES) with a colour bar and as
     values (pred/cost_map), every candidate trajectory it weighed (bev/candidates; each one's
     cost on hover) and the chosen, cheapest one (bev/candidates/chosen, labelled); nothing for a
     planner without a cost map."""
-    raster = record.raster
-    reasoning = cost_map_reasoning(record.plan, raster.frame.config.shape if raster is not None else None)
+    record, raster, reasoning = view.record, view.record.raster, view.cost_map
     if reasoning is None:
         return
     cost_map = reasoning.cost_map
@@ -666,10 +604,10 @@ def log_step_scalars(rec: RowLog, planner: str, record: StepRecord) -> None:
             log_scalar(rec, f"{planner}/metrics/{name}", value)
 
 
-def log_plan_diagnostics(rec: RowLog, planner: str, record: StepRecord) -> None:
+def log_plan_diagnostics(rec: RowLog, planner: str, view: StepView) -> None:
     """The plan's diagnostics (heatmap max, entropy, modes, value at the logged goal, goal error,
     loss against the ground truth, mass off road and on agents, ...) where they apply."""
-    for name, value in dataclasses.asdict(diagnose(record.plan, record.raster, record.target)).items():
+    for name, value in dataclasses.asdict(view.diagnostics).items():
         if value is not None and np.isfinite(value):
             log_scalar(rec, f"{planner}/metrics/{name}", value)
 
@@ -738,37 +676,37 @@ class StepLogger:
                 log_agents(rec, "world/agents", self.scene, record.t)
             log_lights(rec, self.scene, record.t)
             self._logged_frames.add(record.t)
+        view = step_view(self.scene, record)
         colour = EGO_COLOURS[self.planners.index(planner) % len(EGO_COLOURS)]
         log_ego(rec, planner, self.scene, record, colour)
-        log_trajectories(rec, planner, self.scene, record)
+        log_trajectories(rec, planner, view)
         log_bev(rec, planner, record, self.config.channels)
         if record.target is not None:
             log_target(rec, planner, record.target)
-        self._log_colour_maps(planner, record)
-        log_heatmap(rec, planner, record)
-        log_cost_map(rec, planner, record)
-        self._compare_heatmaps(planner, record)
+        self._log_colour_maps(planner, view)
+        log_heatmap(rec, planner, view)
+        log_cost_map(rec, planner, view)
+        self._compare_heatmaps(planner, view)
         log_step_scalars(rec, planner, record)
-        log_plan_diagnostics(rec, planner, record)
+        log_plan_diagnostics(rec, planner, view)
         log_step_events(rec, planner, record.events)
         rec.maybe_flush()
 
-    def _log_colour_maps(self, planner: str, record: StepRecord) -> None:
+    def _log_colour_maps(self, planner: str, view: StepView) -> None:
         """The colour maps of the layers logged as levels, static, the first time a planner has them."""
-        shape = record.raster.frame.config.shape if record.raster is not None else None
-        heatmap = drawable_heatmap(record.plan, shape)
-        layers = {f"{planner}/bev/heatmap_full": (HEATMAP_CLASSES, heatmap is not None),
-                  f"{planner}/gt/difference": (DIFFERENCE_CLASSES, heatmap is not None and record.target is not None),
-                  f"{planner}/bev/cost_map": (COST_MAP_CLASSES, cost_map_reasoning(record.plan, shape) is not None)}
+        drawn = view.heatmap is not None
+        layers = {f"{planner}/bev/heatmap_full": (HEATMAP_CLASSES, drawn),
+                  f"{planner}/gt/difference": (DIFFERENCE_CLASSES, drawn and view.record.target is not None),
+                  f"{planner}/bev/cost_map": (COST_MAP_CLASSES, view.cost_map is not None)}
         for entity, (classes, present) in layers.items():
             if present and entity not in self._colour_maps_logged:
                 self.rows.log(entity, classes, static=True)
                 self._colour_maps_logged.add(entity)
 
-    def _compare_heatmaps(self, planner: str, record: StepRecord) -> None:
+    def _compare_heatmaps(self, planner: str, view: StepView) -> None:
         """Planners run one after the other: keep the first's heatmaps by frame, and log the
         difference while the second runs."""
-        heatmap = drawable_heatmap(record.plan, record.raster.frame.config.shape if record.raster is not None else None)
+        heatmap, record = view.heatmap, view.record
         if self.heatmap_pair is None or heatmap is None:
             return
         first, second = self.heatmap_pair

@@ -43,7 +43,7 @@ from heatviz.viser_probes import (
     probe_goal,
     what_if_plan,
 )
-from heatviz.viser_scene import CameraPreset, Layer, SceneNodes, camera_pose, colour_bar, step_view
+from heatviz.viser_scene import CameraPreset, Layer, SceneNodes, camera_pose, colour_bar, scene_step
 from planner_core import simulation as sim
 from planner_core.bev.raster import RasterConfig
 from planner_core.bev.targets import TargetConfig
@@ -351,7 +351,7 @@ class ExploreApp:
                 self.model_index = names.index(model)
             self._shown_at = time.monotonic() if index != self.step_index else self._shown_at
             self.step_index = index
-            view = step_view(self.scene, self.record, self.origin, self.recording.raster_config.bev)
+            view = scene_step(self.scene, self.record, self.origin, self.recording.raster_config.bev)
             with self.server.atomic():
                 self.nodes.show(view)
                 self.nodes.show_egos(self.model_index, self._ego_poses(index))
@@ -600,7 +600,7 @@ class ExploreApp:
             if self._shown_at is None or time.monotonic() - self._shown_at < SETTLE_S:
                 return
             self._shown_at = None
-            view = step_view(self.scene, self.record, self.origin, self.recording.raster_config.bev)
+            view = scene_step(self.scene, self.record, self.origin, self.recording.raster_config.bev)
             with self.server.atomic():
                 self.nodes.show(view)
 

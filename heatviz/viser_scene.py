@@ -32,12 +32,11 @@ import viser
 from heatviz.formatting import format_number
 from heatviz.palette import AGENT_COLOURS, EGO_COLOURS, LIGHT_COLOURS, LOG_FUTURE_COLOUR, PLAN_COLOUR, viridis_rgb
 from heatviz.rerun_sink import AGENT_HEIGHTS_M
+from heatviz.step_view import step_view
 from planner_core.bev.frame import BevConfig, BevFrame
-from planner_core.models.log import log_future_world
-from planner_core.models.plan_diagnostics import drawable_heatmap, goal_region
+from planner_core.models.plan_diagnostics import goal_region
 from planner_core.simulation.agents import AgentRows
 from planner_core.simulation.loop import StepRecord
-from planner_core.world.geometry import local_to_world
 from planner_core.world.scene import AgentKind, LightState, Scene
 
 MAP_Z = 0.03
@@ -261,7 +260,7 @@ def agent_instances(scene: Scene, t: int, rows: AgentRows, origin: np.ndarray) -
 
 
 @dataclass(frozen=True)
-class StepView:
+class SceneStep:
     """What one recorded step shows, in display coordinates (world minus origin).
 
     ego (3,) x, y, yaw; bev_frame the raster's BevFrame (world); composite (H, W, 3) uint8;
@@ -290,36 +289,21 @@ def _lift(points: np.ndarray, origin: np.ndarray, z: float) -> np.ndarray:
     return np.concatenate([points - origin, np.full((len(points), 1), z)], -1)
 
 
-def step_view(scene: Scene, record: StepRecord, origin: np.ndarray, bev: BevConfig) -> StepView:
+def scene_step(scene: Scene, record: StepRecord, origin: np.ndarray, bev: BevConfig) -> SceneStep:
+    """The step's layers (heatviz.step_view, computed once) placed in display coordinates."""
+    view = step_view(scene, record)
     e = record.ego
-    raster = record.raster
-    frame = raster.frame if raster is not None else bev.frame(e.pose)
-    plan = record.plan
-    plan_line = None
-    if np.isfinite(plan.waypoints).all():
-        plan_line = _lift(np.concatenate([[[e.x, e.y]], local_to_world(e.pose, plan.waypoints[:, :2])]), origin, LINE_Z)
-    future, _ = log_future_world(scene, record.t)
-    future = _lift(np.concatenate([[[scene.ego.x[record.t], scene.ego.y[record.t]]], future[:, :2]]), origin, LINE_Z)
-    goal = None
-    if plan.goal_px is not None and np.isfinite(plan.goal_px).all():
-        goal = _lift(frame.pixel_to_world(np.asarray(plan.goal_px))[None], origin, LINE_Z)[0]
-    topk = np.zeros((0, 3))
-    if plan.topk_goals_px is not None and len(plan.topk_goals_px):
-        topk = _lift(frame.pixel_to_world(np.asarray(plan.topk_goals_px, float)), origin, LINE_Z)
-    heatmap = drawable_heatmap(plan, bev.shape)  # None for a faulty one (the step's event says so)
-    region = goal_region(plan, raster, bev.shape) if heatmap is not None else None
-    goal_value = None
-    if heatmap is not None and goal is not None:
-        row, col = np.round(plan.goal_px).astype(int)
-        if 0 <= row < bev.height_px and 0 <= col < bev.width_px:
-            goal_value = float(heatmap[row, col])
-    rows = record.agents if record.agents is not None else AgentRows.of_log(scene.agents, record.t)
-    return StepView(
+    frame = view.frame if view.frame is not None else bev.frame(e.pose)
+    plan_line = _lift(view.plan_world, origin, LINE_Z) if view.plan_world is not None else None
+    goal = _lift(frame.pixel_to_world(view.goal_px)[None], origin, LINE_Z)[0] if view.goal_px is not None else None
+    topk = _lift(frame.pixel_to_world(view.modes_px), origin, LINE_Z) if len(view.modes_px) else np.zeros((0, 3))
+    return SceneStep(
         ego=(e.x - origin[0], e.y - origin[1], e.yaw), bev_frame=frame,
-        composite=raster.composite() if raster is not None else None, heatmap=heatmap, goal_region=region,
-        truth=record.target.heatmap if record.target is not None else None,
-        agents=agent_instances(scene, record.t, rows, origin), plan=plan_line, log_future=future, goal=goal,
-        goal_value=goal_value, topk=topk, stop_colours=stop_line_colours(scene, record.t),
+        composite=record.raster.composite() if record.raster is not None else None, heatmap=view.heatmap,
+        goal_region=view.goal_region, truth=record.target.heatmap if record.target is not None else None,
+        agents=agent_instances(scene, record.t, view.agents, origin), plan=plan_line,
+        log_future=_lift(view.log_future_world, origin, LINE_Z), goal=goal, goal_value=view.goal_value, topk=topk,
+        stop_colours=stop_line_colours(scene, record.t),
     )
 
 
@@ -360,7 +344,7 @@ class SceneNodes:
         self.handles: dict[str, viser.SceneNodeHandle] = {}
         self.layers_on: frozenset[Layer] = frozenset(Layer) - frozenset(HIDDEN_AT_START)
         self._empty: set[Layer] = {Layer.WHAT_IF}  # layers with nothing to show yet
-        self.view: StepView | None = None
+        self.view: SceneStep | None = None
         self._build_map()
         self._build_step_nodes()
         self._build_probe_nodes()
@@ -470,7 +454,7 @@ class SceneNodes:
         x, y = np.asarray(frame.ego_pose[:2]) - self.origin
         return np.array([x - lateral_m * np.sin(yaw), y + lateral_m * np.cos(yaw), 0.0]), yaw_wxyz(yaw)
 
-    def show(self, view: StepView) -> None:
+    def show(self, view: SceneStep) -> None:
         h = self.handles
         self.view = view
         h["/bev"].position, h["/bev"].wxyz = self._frame_pose(view.bev_frame)

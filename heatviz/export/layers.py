@@ -13,19 +13,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from heatviz.palette import EGO_COLOURS
-from heatviz.rerun_sink import (
-    HEATMAP_OPACITY,
-    agent_boxes,
-    chosen_goal_px,
-    goal_label,
-    light_lines,
-    log_future_line,
-    plan_line,
-    shown_heatmap,
-    top_modes_px,
-)
+from heatviz.rerun_sink import HEATMAP_OPACITY, agent_boxes, goal_label, light_lines, region_overlay
+from heatviz.step_view import log_future_line, plan_line, step_view
 from planner_core.bev.raster import RasterConfig
-from planner_core.models.plan_diagnostics import drawable_heatmap
 from planner_core.simulation.loop import StepRecord
 from planner_core.world.scene import Scene
 
@@ -117,22 +107,20 @@ def bev_layers(scene: Scene, planner: str, record: StepRecord) -> BevLayers:
     """The BEV of `record` as rerun_sink.log_bev, log_trajectories and log_heatmap log it."""
     raster = record.raster
     shape = tuple(raster.frame.config.shape) if raster is not None else RasterConfig().bev.shape
-    heatmap = drawable_heatmap(record.plan, shape if raster is not None else None)
+    view = step_view(scene, record)
+    heatmap = view.heatmap
     plan_uv = future_uv = goal_uv = None
     modes_uv = np.zeros((0, 2))
-    if raster is not None:
-        to_uv = raster.frame.world_to_uv
-        plan_world = plan_line(record)
-        if plan_world is not None:  # the sink draws the log future only beside a plan
-            plan_uv, future_uv = to_uv(plan_world), to_uv(log_future_line(scene, record.t))
+    if view.frame is not None and view.plan_world is not None:  # the sink draws the log future only beside a plan
+        plan_uv, future_uv = view.frame.world_to_uv(view.plan_world), view.frame.world_to_uv(view.log_future_world)
+    goal = view.goal_px
     if heatmap is not None:  # the sink draws goal and modes only with a heatmap
-        goal = chosen_goal_px(record.plan)
         goal_uv = goal[::-1] if goal is not None else None
-        modes_uv = top_modes_px(record.plan)[0][:, ::-1]
+        modes_uv = view.modes_px[:, ::-1]
     overlay = heatmap_range = None
     if heatmap is not None:
-        overlay, region = shown_heatmap(record.plan, raster, heatmap)
-        shown = heatmap[region]
+        overlay = region_overlay(heatmap, view.goal_region)
+        shown = heatmap[view.goal_region]
         heatmap_range = (float(shown.min()), float(shown.max())) if shown.size else None
     return BevLayers(planner=planner, shape=shape, composite=raster.composite() if raster is not None else None,
                      heatmap_rgba=overlay, heatmap_opacity=HEATMAP_OPACITY, plan_uv=plan_uv, log_future_uv=future_uv,
