@@ -232,7 +232,7 @@ class AgentBoxes:
 
 
 def agent_boxes(scene: Scene, t: int, rows=None) -> AgentBoxes:
-    """The agents valid at step t: the log's, or `rows` (sim.AgentRows, the simulated agents of a
+    """The agents valid at step t: the log's, or `rows` (AgentStates, the simulated agents of a
     reactive run)."""
     a = scene.agents
     x, y, yaw, valid = (a.x[t], a.y[t], a.yaw[t], a.valid[t]) if rows is None else (rows.x, rows.y, rows.yaw, rows.valid)
@@ -245,7 +245,7 @@ def agent_boxes(scene: Scene, t: int, rows=None) -> AgentBoxes:
 
 def log_agents(rec: RowLog, entity: str, scene: Scene, t: int, rows=None) -> None:
     """The agents valid at step t as 3D boxes, labelled by track id: the log's, or `rows`
-    (sim.AgentRows, the simulated agents of a reactive run)."""
+    (AgentStates, the simulated agents of a reactive run)."""
     boxes = agent_boxes(scene, t, rows)
     heights = np.array([AGENT_HEIGHTS_M[k] for k in boxes.kinds])
     n = len(boxes.kinds)

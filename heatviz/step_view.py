@@ -17,10 +17,9 @@ import numpy as np
 from planner_core.bev.frame import BevFrame
 from planner_core.models.log import log_future_world
 from planner_core.models.plan_diagnostics import PlanDiagnostics, diagnose, drawable_heatmap, goal_region
-from planner_core.simulation.agents import AgentRows
 from planner_core.simulation.loop import StepRecord
 from planner_core.world.geometry import local_to_world
-from planner_core.world.scene import Scene
+from planner_core.world.scene import AgentStates, Scene
 
 
 def plan_line(record: StepRecord) -> np.ndarray | None:
@@ -105,7 +104,7 @@ class StepView:
     mode_scores: np.ndarray
     plan_world: np.ndarray | None
     log_future_world: np.ndarray
-    agents: AgentRows
+    agents: AgentStates
     cost_map: CostMapReasoning | None
 
     @property
@@ -129,7 +128,7 @@ def step_view(scene: Scene, record: StepRecord) -> StepView:
     heatmap = drawable_heatmap(plan, shape)
     region = goal_region(plan, raster, heatmap.shape) if heatmap is not None else None
     modes, scores = top_modes_px(plan)
-    agents = record.agents if record.agents is not None else AgentRows.of_log(scene.agents, record.t)
+    agents = record.agents if record.agents is not None else scene.agents.at(record.t)
     return StepView(record=record, frame=raster.frame if raster is not None else None, heatmap=heatmap,
                     goal_region=region, goal_px=chosen_goal_px(plan), modes_px=modes, mode_scores=scores,
                     plan_world=plan_line(record), log_future_world=log_future_line(scene, record.t), agents=agents,

@@ -35,9 +35,8 @@ from heatviz.rerun_sink import AGENT_HEIGHTS_M
 from heatviz.step_view import step_view
 from planner_core.bev.frame import BevConfig, BevFrame
 from planner_core.models.plan_diagnostics import goal_region
-from planner_core.simulation.agents import AgentRows
 from planner_core.simulation.loop import StepRecord
-from planner_core.world.scene import AgentKind, LightState, Scene
+from planner_core.world.scene import AgentKind, AgentStates, LightState, Scene
 
 MAP_Z = 0.03
 LINE_Z = 0.25
@@ -248,7 +247,7 @@ class AgentInstances:
     colours: np.ndarray  # (N, 3) uint8
 
 
-def agent_instances(scene: Scene, t: int, rows: AgentRows, origin: np.ndarray) -> AgentInstances:
+def agent_instances(scene: Scene, t: int, rows: AgentStates, origin: np.ndarray) -> AgentInstances:
     a = scene.agents
     kinds = [AgentKind(int(k)) for k in a.kind]
     heights = np.array([AGENT_HEIGHTS_M[k] for k in kinds])

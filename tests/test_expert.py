@@ -14,11 +14,11 @@ from planner_core.map.lanes import LaneNetwork
 from planner_core.models.base import NUM_WAYPOINTS, Observation
 from planner_core.models.expert import ExpertPlanner
 from planner_core.simulation.controls import LateralParams, lateral_step
-from planner_core.simulation.expert import AgentsNow, Expert, ExpertError, Manoeuvre, WorldView
+from planner_core.simulation.expert import Expert, ExpertError, Manoeuvre, WorldView
 from planner_core.sources.synthetic.families import Family
 from planner_core.sources.synthetic.world import make_scene
 from planner_core.world.geometry import box_corners, boxes_overlap, local_to_world, wrap_angle
-from planner_core.world.scene import AgentKind, EgoState, LightState, MapData, Route, StopLine
+from planner_core.world.scene import AgentKind, AgentStates, EgoState, LightState, MapData, Route, StopLine
 from tests.handmade import straight_lane
 
 DT = 0.1
@@ -27,19 +27,20 @@ STOP_LINE_X = 200.0
 
 
 def agents(*boxes: tuple[float, float, float, float], kind: AgentKind = AgentKind.VEHICLE,
-           size: tuple[float, float] = (4.6, 1.9)) -> AgentsNow:
+           size: tuple[float, float] = (4.6, 1.9)) -> AgentStates:
     """Agents from (x, y, yaw, speed) tuples, all of one kind and size."""
     a = np.array(boxes, dtype=np.float64).reshape(-1, 4)
     n = len(a)
-    return AgentsNow(a[:, 0], a[:, 1], a[:, 2], a[:, 3] * np.cos(a[:, 2]), a[:, 3] * np.sin(a[:, 2]),
-                     np.full(n, size[0]), np.full(n, size[1]), np.full(n, kind, np.int8))
+    return AgentStates(a[:, 0], a[:, 1], a[:, 2], a[:, 3] * np.cos(a[:, 2]), a[:, 3] * np.sin(a[:, 2]),
+                       np.full(n, size[0]), np.full(n, size[1]), np.ones(n, bool), np.full(n, kind, np.int8),
+                       np.arange(n, dtype=np.int64))
 
 
-def view(network: LaneNetwork, pose, speed: float, others: AgentsNow | None = None, light: LightState | None = None,
+def view(network: LaneNetwork, pose, speed: float, others: AgentStates | None = None, light: LightState | None = None,
          route: tuple[int, ...] = (1,), desired: float = 12.0) -> WorldView:
     lights = np.array([] if light is None else [light], np.int8)
     return WorldView(network, Route(route, network.lanes[route[0]].points), tuple(float(v) for v in pose),
-                     float(speed), EGO_LENGTH, EGO_WIDTH, others if others is not None else AgentsNow.none(), lights,
+                     float(speed), EGO_LENGTH, EGO_WIDTH, others if others is not None else AgentStates.empty(), lights,
                      desired)
 
 

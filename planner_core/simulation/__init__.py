@@ -7,7 +7,6 @@ from `planner_core.simulation` itself: `from planner_core import simulation as s
 """
 
 from planner_core.simulation.agents import (
-    AgentRows,
     ReactiveAgents,
     ReactiveState,
     SimulatedTracks,
@@ -57,7 +56,6 @@ __all__ = [
     "follows_plan_exactly",
     "ego_step",
     "braking_plan",
-    "AgentRows",
     "ReactiveState",
     "ReactiveAgents",
     "SimulatedTracks",

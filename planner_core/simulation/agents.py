@@ -9,23 +9,7 @@ import numpy as np
 
 from planner_core.simulation.controls import IdmParams, idm_accel
 from planner_core.world.geometry import polyline_arclength, project_to_polyline, wrap_angle
-from planner_core.world.scene import AgentKind, EgoState, Scene, Tracks
-
-
-@dataclass(frozen=True)
-class AgentRows:
-    """The other agents at one step: (N,) arrays as in Tracks (x, y, yaw, vx, vy, valid)."""
-
-    x: np.ndarray
-    y: np.ndarray
-    yaw: np.ndarray
-    vx: np.ndarray
-    vy: np.ndarray
-    valid: np.ndarray
-
-    @classmethod
-    def of_log(cls, tracks: Tracks, t: int) -> AgentRows:
-        return cls(tracks.x[t], tracks.y[t], tracks.yaw[t], tracks.vx[t], tracks.vy[t], tracks.valid[t])
+from planner_core.world.scene import AgentKind, AgentStates, EgoState, Scene, Tracks
 
 
 @dataclass(frozen=True)
@@ -65,8 +49,8 @@ class ReactiveAgents:
         a = self.scene.agents
         return ReactiveState(self.log_s[t].copy(), np.hypot(a.vx[t], a.vy[t]))
 
-    def rows(self, state: ReactiveState, t: int) -> AgentRows:
-        log = AgentRows.of_log(self.scene.agents, t)
+    def rows(self, state: ReactiveState, t: int) -> AgentStates:
+        log = self.scene.agents.at(t)
         x, y, yaw, vx, vy = (arr.copy() for arr in (log.x, log.y, log.yaw, log.vx, log.vy))
         for j, pts in enumerate(self.paths):
             if pts is None:
@@ -80,7 +64,7 @@ class ReactiveAgents:
             heading = math.atan2(seg[1], seg[0])
             yaw[j] = heading
             vx[j], vy[j] = state.v[j] * math.cos(heading), state.v[j] * math.sin(heading)
-        return AgentRows(x, y, yaw, vx, vy, log.valid)
+        return AgentStates(x, y, yaw, vx, vy, log.length, log.width, log.valid, log.kind, log.track_ids)
 
     def step(self, state: ReactiveState, t: int, ego: EgoState) -> ReactiveState:
         """The vehicles at t + 1, given the ego at t."""
@@ -127,7 +111,7 @@ class SimulatedTracks:
         self.log = log
         self.arrays = {name: getattr(log, name).copy() for name in self.MOVING_FIELDS}
 
-    def record(self, t: int, rows: AgentRows) -> Tracks:
+    def record(self, t: int, rows: AgentStates) -> Tracks:
         """Store the agents at step t and return the tracks as they stand."""
         for name, values in self.arrays.items():
             values[t] = getattr(rows, name)

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner_core.world.geometry import box_corners
-from planner_core.world.scene import AgentKind, LightState
+from planner_core.world.scene import AgentKind, AgentStates, LightState
 
 
 @dataclass(frozen=True)
@@ -124,3 +124,9 @@ def obstacle_corners(x, y, yaw, vx, vy, length, width, kind) -> np.ndarray:
     cx = np.where(walk, x + 0.5 * vx * PEDESTRIAN_LOOKAHEAD_S, x)
     cy = np.where(walk, y + 0.5 * vy * PEDESTRIAN_LOOKAHEAD_S, y)
     return box_corners(cx, cy, heading, np.where(walk, np.maximum(length, width) + reach, length), width).reshape(-1, 4, 2)
+
+
+def agent_obstacle_corners(agents: AgentStates) -> np.ndarray:
+    """(N, 4, 2) obstacle_corners of agent states."""
+    return obstacle_corners(agents.x, agents.y, agents.yaw, agents.vx, agents.vy, agents.length, agents.width,
+                            agents.kind)

@@ -31,70 +31,23 @@ from planner_core.simulation.controls import (
     STOP_SHORT_M,
     IdmParams,
     LateralParams,
+    agent_obstacle_corners,
     idm_accel,
     lateral_step,
     must_stop,
-    obstacle_corners,
     smoothstep,
 )
 from planner_core.world.geometry import wrap_angle
-from planner_core.world.scene import AgentKind, Route, Tracks
+from planner_core.world.scene import AgentKind, AgentStates, Route, Tracks
 
 
 class ExpertError(ValueError):
     """The expert cannot drive in this world (no map, no route, ego off every lane)."""
 
 
-@dataclass(frozen=True)
-class AgentsNow:
-    """Other road users at the current step, valid ones only: arrays (M,) in world metres;
-    kind (M,) int8 AgentKind."""
-
-    x: np.ndarray
-    y: np.ndarray
-    yaw: np.ndarray
-    vx: np.ndarray
-    vy: np.ndarray
-    length: np.ndarray
-    width: np.ndarray
-    kind: np.ndarray
-
-    def __post_init__(self) -> None:
-        m = self.x.shape
-        for name in ("y", "yaw", "vx", "vy", "length", "width", "kind"):
-            if getattr(self, name).shape != m:
-                raise ValueError(f"agents {name} must be shaped {m}, got {getattr(self, name).shape}")
-
-    @property
-    def count(self) -> int:
-        return int(self.x.shape[0])
-
-    @property
-    def corners(self) -> np.ndarray:
-        """Obstacle corners (M, 4, 2), see obstacle_corners."""
-        return obstacle_corners(self.x, self.y, self.yaw, self.vx, self.vy, self.length, self.width, self.kind)
-
-    @property
-    def velocity(self) -> np.ndarray:
-        return np.stack([self.vx, self.vy], -1)
-
-    @classmethod
-    def from_rows(cls, x, y, yaw, vx, vy, length, width, valid, kind) -> "AgentsNow":
-        """The valid entries of one step's rows (N,) each."""
-        m = np.asarray(valid, dtype=bool)
-        fields = (np.asarray(a, dtype=np.float64)[m] for a in (x, y, yaw, vx, vy, length, width))
-        return cls(*fields, kind=np.asarray(kind, dtype=np.int8)[m])
-
-    @classmethod
-    def none(cls) -> "AgentsNow":
-        e = np.zeros(0)
-        return cls(e, e, e, e, e, e, e, np.zeros(0, np.int8))
-
-
-def agents_at(tracks: Tracks, t: int) -> AgentsNow:
+def agents_at(tracks: Tracks, t: int) -> AgentStates:
     """The agents valid at step t of a scene's tracks."""
-    return AgentsNow.from_rows(*(getattr(tracks, name)[t] for name in Tracks.FLOAT_FIELDS), tracks.valid[t],
-                               tracks.kind)
+    return tracks.at(t).valid_only()
 
 
 @dataclass(frozen=True)
@@ -107,7 +60,7 @@ class WorldView:
     ego_speed: float
     ego_length: float
     ego_width: float
-    agents: AgentsNow
+    agents: AgentStates
     light_states: np.ndarray
     desired_speed_mps: float
 
@@ -199,7 +152,7 @@ class Expert:
         lane = net.locate(x, y, yaw, frozenset(route))
         if lane is None:
             raise ExpertError(f"the ego at ({x:.1f}, {y:.1f}) is not near any lane of the map")
-        corners = view.agents.corners
+        corners = agent_obstacle_corners(view.agents)
         velocity = view.agents.velocity
         here = self._frame(view, lane, route, corners, velocity)
         target, manoeuvre = self._choose_lane(view, lane, route, here, corners, velocity)

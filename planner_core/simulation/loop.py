@@ -23,11 +23,11 @@ from planner_core.bev.raster import Raster, Rasterizer
 from planner_core.bev.targets import Target, TargetBuilder, TargetConfig, road_mask_of
 from planner_core.metrics import Event, Rollout, SceneResult, StepMetrics
 from planner_core.models.base import Observation, Planner, PlanOutput
-from planner_core.simulation.agents import AgentRows, ReactiveAgents, SimulatedTracks
+from planner_core.simulation.agents import ReactiveAgents, SimulatedTracks
 from planner_core.simulation.config import AgentsMode, EgoModel, SimConfig, resolve_num_steps
 from planner_core.simulation.ego import brake, braking_plan, ego_step, follows_plan_exactly, plan_fault
 from planner_core.world.geometry import local_to_world
-from planner_core.world.scene import EgoState, Scene, Tracks
+from planner_core.world.scene import AgentStates, EgoState, Scene, Tracks
 
 
 @dataclass(frozen=True)
@@ -43,7 +43,7 @@ class StepRecord:
     target: Target | None = None  # where the log reaches 2 s ahead
     metrics: StepMetrics | None = None
     events: tuple[Event, ...] = ()
-    agents: AgentRows | None = None
+    agents: AgentStates | None = None
 
 
 class _Trace:
@@ -53,12 +53,12 @@ class _Trace:
         self.scene = scene
         self.t: list[int] = []
         self.ego: list[tuple[float, float, float, float]] = []
-        self.agents: list[AgentRows] = []
+        self.agents: list[AgentStates] = []
         self.goal: list[tuple[float, float]] = []
         self.goal_valid: list[bool] = []
         self.fault: list[bool] = []
 
-    def add(self, t: int, ego: EgoState, agents: AgentRows, plan: PlanOutput, fault: bool) -> None:
+    def add(self, t: int, ego: EgoState, agents: AgentStates, plan: PlanOutput, fault: bool) -> None:
         self.t.append(t)
         self.ego.append((ego.x, ego.y, ego.yaw, ego.speed))
         self.agents.append(agents)
@@ -155,7 +155,7 @@ def run(
     monitor = M.MonitorState()
     for k in range(num_steps):
         t = config.start_step + k
-        rows = reactive.rows(agent_state, t) if reactive is not None else AgentRows.of_log(scene.agents, t)
+        rows = reactive.rows(agent_state, t) if reactive is not None else scene.agents.at(t)
         seen_agents = simulated.record(t, rows) if simulated is not None else None
         observation, target = observe(scene, t, ego, seen_agents, rasterizer, targets, target_config)
         plan, fault = plan_step(planner, observation, config)

@@ -39,7 +39,7 @@ def make_batch(samples: SampleSet, indices: np.ndarray, device: torch.device) ->
     raster = torch.from_numpy(np.ascontiguousarray(samples.raster[idx])).to(device).float().div_(255.0)
     bev = samples.spec.raster.bev
     goal = samples.goal_px[idx]
-    goal_m = np.stack([(goal[:, 1] - bev.ego_col), (bev.ego_row - goal[:, 0])], -1) * bev.pixel_size_m
+    goal_m = bev.pixel_to_raster_m(goal)
 
     def tensor(a):
         return torch.from_numpy(np.ascontiguousarray(a)).to(device).float()

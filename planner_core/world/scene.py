@@ -126,6 +126,52 @@ class MapData:
 
 
 @dataclass(frozen=True)
+class AgentStates:
+    """The agents at one step, one row of `Tracks` (`Tracks.at(t)`): (N,) arrays x, y, yaw, vx,
+    vy, length, width (float64), valid (bool), kind (int8 AgentKind), track_ids (int64). What the
+    simulator, the expert and the viewers hold of the agents at a step; `valid_only()` keeps the
+    agents present then."""
+
+    x: np.ndarray
+    y: np.ndarray
+    yaw: np.ndarray
+    vx: np.ndarray
+    vy: np.ndarray
+    length: np.ndarray
+    width: np.ndarray
+    valid: np.ndarray
+    kind: np.ndarray
+    track_ids: np.ndarray
+
+    FIELDS = ("x", "y", "yaw", "vx", "vy", "length", "width", "valid", "kind", "track_ids")
+
+    def __post_init__(self) -> None:
+        n = np.shape(self.x)
+        for name in self.FIELDS:
+            _check(np.shape(getattr(self, name)) == n and len(n) == 1,
+                   f"agent states {name} must be shaped like x {n}, got {np.shape(getattr(self, name))}")
+
+    @property
+    def count(self) -> int:
+        return int(self.x.shape[0])
+
+    @property
+    def velocity(self) -> np.ndarray:
+        """(N, 2) world velocity."""
+        return np.stack([self.vx, self.vy], -1)
+
+    def valid_only(self) -> "AgentStates":
+        """Only the agents valid at this step."""
+        keep = np.asarray(self.valid, bool)
+        return AgentStates(*(getattr(self, name)[keep] for name in self.FIELDS))
+
+    @classmethod
+    def empty(cls) -> "AgentStates":
+        e = np.zeros(0)
+        return cls(e, e, e, e, e, e, e, np.zeros(0, bool), np.zeros(0, np.int8), np.zeros(0, np.int64))
+
+
+@dataclass(frozen=True)
 class Tracks:
     """Agent tracks. Arrays (T, N) float64 except `valid` (T, N) bool; `kind` (N,) int8 of
     AgentKind; `track_ids` (N,) int64. Values where `valid` is False are ignored (kept finite)."""
@@ -169,6 +215,11 @@ class Tracks:
     @property
     def num_agents(self) -> int:
         return self.valid.shape[1]
+
+    def at(self, t: int) -> AgentStates:
+        """Every agent at step t, valid or not."""
+        return AgentStates(*(getattr(self, name)[t] for name in self.FLOAT_FIELDS), valid=self.valid[t],
+                           kind=self.kind, track_ids=self.track_ids)
 
     def steps(self, index) -> "Tracks":
         """The tracks at steps `index` (a slice or an index array into the T steps)."""

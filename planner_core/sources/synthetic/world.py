@@ -21,14 +21,14 @@ import zlib
 import numpy as np
 
 from planner_core.map.lanes import LaneNetwork
-from planner_core.simulation.expert import AgentsNow, Expert, ExpertConfig, WorldView
+from planner_core.simulation.expert import Expert, ExpertConfig, WorldView
 from planner_core.sources.synthetic import traffic
 from planner_core.sources.synthetic.families import SCENE_DT_S, SCENE_STEPS, Family, build_layout
 from planner_core.sources.synthetic.layout import Layout
 from planner_core.sources.synthetic.suites import is_training_seed, parse_scene_id
 from planner_core.sources.synthetic.suites import scene_id as format_scene_id
 from planner_core.world.geometry import polyline_arclength, resample_polyline
-from planner_core.world.scene import AgentKind, EgoTrack, Route, Scene, Tracks
+from planner_core.world.scene import AgentKind, AgentStates, EgoTrack, Route, Scene, Tracks
 
 SOURCE = "synthetic"
 TRAINING_OVERTAKE_LOOKAHEAD_M = (12.0, ExpertConfig().overtake_lookahead_m)
@@ -99,6 +99,7 @@ def simulate_layout(layout: Layout, scene_id: str, expert_config: ExpertConfig =
     n_v, n_p, n_q = len(vehicles), len(parked), len(pedestrians)
     n = n_v + n_p + n_q
     kind = np.array([AgentKind.VEHICLE] * (n_v + n_p) + [AgentKind.PEDESTRIAN] * n_q, np.int8)
+    track_ids = np.arange(n, dtype=np.int64)
     rows = {name: np.zeros((num_steps, n)) for name in Tracks.FLOAT_FIELDS}
     valid = np.zeros((num_steps, n), bool)
     ego_log = np.zeros((num_steps, 4))
@@ -113,7 +114,8 @@ def simulate_layout(layout: Layout, scene_id: str, expert_config: ExpertConfig =
         if t == num_steps - 1:
             break
         view = WorldView(network, route, (ego.x, ego.y, ego.yaw), ego.speed, ego.length, ego.width,
-                         AgentsNow.from_rows(*(rows[k][t] for k in Tracks.FLOAT_FIELDS), valid[t], kind), lights[t],
+                         AgentStates(*(rows[k][t] for k in Tracks.FLOAT_FIELDS), valid[t], kind,
+                                     track_ids).valid_only(), lights[t],
                          float(layout.ego.desired_speed_mps))
         plan = expert.plan(view)
         vehicles = traffic.step_vehicles(network, vehicles, occ, lights[t], t, dt, params)
@@ -123,7 +125,7 @@ def simulate_layout(layout: Layout, scene_id: str, expert_config: ExpertConfig =
 
     for name in Tracks.FLOAT_FIELDS:  # keep invalid entries finite and tidy
         rows[name][~valid] = 0.0
-    tracks = Tracks(**rows, valid=valid, kind=kind, track_ids=np.arange(n, dtype=np.int64))
+    tracks = Tracks(**rows, valid=valid, kind=kind, track_ids=track_ids)
     ego_track = EgoTrack(ego_log[:, 0].copy(), ego_log[:, 1].copy(), np.ascontiguousarray(ego_log[:, 2]),
                          ego_log[:, 3].copy(), float(layout.ego.length_m), float(layout.ego.width_m))
     return Scene(scene_id, SOURCE, layout.category, dt, layout.map, tracks, ego_track, route, lights)
