@@ -114,8 +114,9 @@ def record_runs(scene: Scene, planners: Sequence[Planner], sim_config: sim.SimCo
     driver, logging nothing."""
     if not planners:
         raise ExploreError("explore needs at least one planner")
-    return run_replay(scene, planners, None, sim_config or sim.SimConfig(), raster_config=raster_config or RasterConfig(),
-                      progress=progress, target_config=target_config, keep_records=True).recording
+    return run_replay(scene, planners, None, sim_config or sim.SimConfig(),
+                      raster_config=raster_config or RasterConfig(), progress=progress, target_config=target_config,
+                      keep_records=True).recording
 
 
 def scaled_series(values: np.ndarray) -> tuple[np.ndarray, float, float]:
