@@ -49,8 +49,10 @@ class BevConfig:
     def pixel_to_raster_m(self, pixels, stack=np.stack):
         """Pixels (..., 2) (row, col) -> metres (..., 2) in the raster's own axes, from the ego:
         x = (col - ego_col) px along +col, y = (ego_row - row) px towards row 0 (the ego frame
-        when the rendering frame is not rotated). The one pixel <-> metre formula: `BevFrame`
-        adds the ego's world pose to it, the networks call it on tensors (`stack=torch.stack`)."""
+        when the rendering frame is not rotated). The pixel <-> metre formula the networks (on
+        tensors, `stack=torch.stack`), the batches and the viewers share; `BevFrame.uv_from_world`
+        writes the same convention as the affine matrix the rasterizer warps with, with the ego's
+        world pose and the rendering rotation added."""
         px = self.pixel_size_m
         return stack([(pixels[..., 1] - self.ego_col) * px, (self.ego_row - pixels[..., 0]) * px], -1)
 
