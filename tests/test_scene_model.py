@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from planner_core.bev.frame import BevConfig
-from planner_core.world.scene import EgoState, MapData, SceneError, Tracks
+from planner_core.world.scene import AgentStates, EgoState, MapData, SceneError, Tracks
 from tests.handmade import straight_lane, straight_scene
 
 
@@ -89,3 +89,30 @@ def test_bev_config_validation():
         BevConfig(pixel_size_m=0.0)
     with pytest.raises(ValueError, match="ego_fraction_col"):
         BevConfig(ego_fraction_col=1.5)
+
+
+def test_tracks_slice_by_step_and_agent_and_give_one_steps_agent_states():
+    tracks = straight_scene(agents=[(20.0, 0.0, 0.0, 5.0), (40.0, 3.5, 0.0, 0.0), (-30.0, 0.0, 0.0, 12.0)]).agents
+    part = tracks.steps(slice(5, 9)).columns(np.array([2, 0]))
+    assert part.valid.shape == (4, 2) and part.num_steps == 4 and part.num_agents == 2
+    np.testing.assert_array_equal(part.x, tracks.x[5:9][:, [2, 0]])
+    np.testing.assert_array_equal(part.track_ids, tracks.track_ids[[2, 0]])
+    picked = tracks.steps(np.array([3, 7]))
+    np.testing.assert_array_equal(picked.y, tracks.y[[3, 7]])
+    now = tracks.at(7)
+    assert isinstance(now, AgentStates) and now.count == 3
+    np.testing.assert_array_equal(now.x, tracks.x[7])
+    np.testing.assert_array_equal(now.velocity, np.stack([tracks.vx[7], tracks.vy[7]], -1))
+    np.testing.assert_array_equal(now.track_ids, tracks.track_ids)
+
+
+def test_agent_states_keep_only_the_valid_agents_and_check_their_shapes():
+    tracks = straight_scene(agents=[(20.0, 0.0, 0.0, 5.0), (40.0, 3.5, 0.0, 0.0)]).agents
+    valid = tracks.valid.copy()
+    valid[4, 0] = False
+    states = dataclasses.replace(tracks, valid=valid).at(4).valid_only()
+    assert states.count == 1 and states.track_ids.tolist() == [tracks.track_ids[1]]
+    assert states.valid.all() and states.x[0] == tracks.x[4, 1]
+    assert AgentStates.empty().count == 0
+    with pytest.raises(SceneError, match="agent states y must be shaped like x"):
+        AgentStates(*(np.zeros(2) if name != "y" else np.zeros(3) for name in AgentStates.FIELDS))

@@ -223,12 +223,20 @@ class Tracks:
 
     def steps(self, index) -> "Tracks":
         """The tracks at steps `index` (a slice or an index array into the T steps)."""
-        return dataclasses.replace(self, **{name: getattr(self, name)[index] for name in self.FLOAT_FIELDS + ("valid",)})
+        return self._part({name: getattr(self, name)[index] for name in self.FLOAT_FIELDS + ("valid",)})
 
     def columns(self, cols) -> "Tracks":
         """Only agents `cols` (a slice, an index array or a mask over the N agents)."""
         per_step = {name: getattr(self, name)[:, cols] for name in self.FLOAT_FIELDS + ("valid",)}
-        return dataclasses.replace(self, **per_step, kind=self.kind[cols], track_ids=self.track_ids[cols])
+        return self._part(dict(per_step, kind=self.kind[cols], track_ids=self.track_ids[cols]))
+
+    def _part(self, changes: dict) -> "Tracks":
+        """These tracks with `changes`, a part of them, not checked again: a part of valid tracks
+        is valid, and the monitor slices the run's tracks several times a step."""
+        part = object.__new__(Tracks)
+        for name in (f.name for f in dataclasses.fields(self)):
+            object.__setattr__(part, name, changes.get(name, getattr(self, name)))
+        return part
 
     @classmethod
     def empty(cls, num_steps: int) -> "Tracks":
