@@ -1,4 +1,5 @@
-"""Where jobs run: worker processes (each with one inference thread) or a Ray cluster, the results handed back as each job finishes."""
+"""Where jobs run: worker processes (each with one inference thread) or a Ray cluster, the results
+handed back as each job finishes."""
 
 from __future__ import annotations
 

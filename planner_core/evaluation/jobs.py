@@ -1,4 +1,5 @@
-"""What an evaluation runs: its settings (`EvalConfig`), one job per scene with every planner (`Job`), and the closed-loop runs of a job into result rows (`evaluate_job`)."""
+"""What an evaluation runs: its settings (`EvalConfig`), one job per scene with every planner
+(`Job`), and the closed-loop runs of a job into result rows (`evaluate_job`)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""report.md: Tables I-III beside the paper's figures, the real logs' verdicts, wall times, and the failed scenes with the command that opens each recording."""
+"""report.md: Tables I-III beside the paper's figures, the real logs' verdicts, wall times, and the
+failed scenes with the command that opens each recording."""
 
 from __future__ import annotations
 
@@ -19,8 +20,6 @@ from planner_core.world.scene import Category
 # The paper's figures (docs/design.md): collisions / rear-end in 1000 scenes, fails in 50, passes per
 # category, out-of-distribution pass rate. None where the paper gives no figure for a model.
 PAPER_TABLE_I = {"M0": (11, 9, 13), "M1": (27, 18, 21), "M2d": (8, 5, 4)}
-
-
 PAPER_TABLE_II = {"M0": (None, None, None, 5), "M2d": (8, 13, 10, 15)}
 PAPER_TABLE_III = {"M0": 0.63, "M1": 0.48, "M2d": 0.94}
 CATEGORY_ORDER = (Category.LANE_FOLLOWING, Category.LANE_CHANGING, Category.INTERSECTION, Category.FLEXIBILITY)

@@ -1,4 +1,5 @@
-"""The results folder: its config, one file per finished job (what `--resume` reuses), results.csv, the per-scene verdicts, report.md and its figures."""
+"""The results folder: its config, one file per finished job (what `--resume` reuses), results.csv,
+the per-scene verdicts, report.md and its figures."""
 
 from __future__ import annotations
 

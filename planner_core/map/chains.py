@@ -1,4 +1,5 @@
-"""Lane chains: consecutive lanes as one polyline (`Chain`), windows sampled along several chains at once, and the footprints of boxes in a chain's frame (arc length and lateral extents)."""
+"""Lane chains: consecutive lanes as one polyline (`Chain`), windows sampled along several chains at
+once, and the footprints of boxes in a chain's frame (arc length and lateral extents)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Discrete findings over a rollout: collisions (typed front / side / rear, at fault or not, as nuPlan types them) and red-light violations."""
+"""Discrete findings over a rollout: collisions (typed front / side / rear, at fault or not, as
+nuPlan types them) and red-light violations."""
 
 from __future__ import annotations
 

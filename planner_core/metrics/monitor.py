@@ -1,4 +1,5 @@
-"""The online monitor: metrics and events of each step as the run goes, from a window of its last steps and the state carried from the step before."""
+"""The online monitor: metrics and events of each step as the run goes, from a window of its last
+steps and the state carried from the step before."""
 
 from __future__ import annotations
 

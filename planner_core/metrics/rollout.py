@@ -1,4 +1,5 @@
-"""The record of one closed-loop run: the ego and the agents it drove among, as arrays over its steps."""
+"""The record of one closed-loop run: the ego and the agents it drove among, as arrays over its
+steps."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Per-step metrics of a rollout, each a `Series` (values and validity over the run's steps), registered by name in `STEP_METRICS`."""
+"""Per-step metrics of a rollout, each a `Series` (values and validity over the run's steps),
+registered by name in `STEP_METRICS`."""
 
 from __future__ import annotations
 
@@ -33,8 +34,6 @@ TTC_HORIZON_S = 3.0
 # but also only 4 m from the logged path; the one time-aligned bound here sits between the two.
 # It is a failure only where no map can judge the ego's path (map_checks_unavailable).
 LOG_DIVERGENCE_M = 8.0
-
-
 LOG_DIVERGENCE_S = 2.0
 
 

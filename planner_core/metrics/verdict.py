@@ -1,4 +1,5 @@
-"""The verdict on one scene: pass or fail with every reason and its step, and the nuPlan-style closed-loop score."""
+"""The verdict on one scene: pass or fail with every reason and its step, and the nuPlan-style
+closed-loop score."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""The other agents of a closed-loop run: replayed from the log, or (reactive) following IDM along their logged paths and reacting to the simulated ego; and the tracks the planner sees of them."""
+"""The other agents of a closed-loop run: replayed from the log, or (reactive) following IDM along
+their logged paths and reacting to the simulated ego; and the tracks the planner sees of them."""
 
 from __future__ import annotations
 

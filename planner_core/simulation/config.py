@@ -1,4 +1,5 @@
-"""How a closed-loop run is set up: the ego model, the other agents' mode, the kinematic limits, and the steps a scene allows."""
+"""How a closed-loop run is set up: the ego model, the other agents' mode, the kinematic limits, and
+the steps a scene allows."""
 
 from __future__ import annotations
 

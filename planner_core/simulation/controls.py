@@ -1,4 +1,5 @@
-"""The rules of motion the expert and the procedural traffic share: car following (IDM), when to stop for a light, the lateral controller, and the boxes a driver keeps clear of."""
+"""The rules of motion the expert and the procedural traffic share: car following (IDM), when to
+stop for a light, the lateral controller, and the boxes a driver keeps clear of."""
 
 from __future__ import annotations
 

@@ -1,4 +1,6 @@
-"""The ego's step: a learned planner's plan driven by the shared tracker, a reference planner's plan landed on exactly where a kinematic bicycle can get there, and braking on a plan that cannot be followed."""
+"""The ego's step: a learned planner's plan driven by the shared tracker, a reference planner's plan
+landed on exactly where a kinematic bicycle can get there, and braking on a plan that cannot be
+followed."""
 
 from __future__ import annotations
 
