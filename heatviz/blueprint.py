@@ -26,7 +26,7 @@ LAYOUT_PROPERTY = "layout"
 class PlannerKind(enum.Enum):
     """What a planner predicts besides its plan, so its column shows those tabs and no empty ones."""
 
-    HEATMAP = "heatmap"  # M2a-M2d: ground truth, predicted, predicted - truth
+    HEATMAP = "heatmap"  # M2a-M2d, M3: ground truth, predicted, predicted - truth
     COST_MAP = "cost_map"  # M1: cost map and candidate trajectories
     PLAN = "plan"  # M0, log, expert: the plan only
 

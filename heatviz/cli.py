@@ -62,7 +62,7 @@ def _add_closed_loop_flags(parser: argparse.ArgumentParser, targets_help: str) -
                              "for built-in scenes)")
     parser.add_argument("--agents", choices=["log", "reactive"], default="log",
                         help="other agents replay their logs (default) or follow IDM and react to the ego")
-    parser.add_argument("--targets", choices=["M2a", "M2b", "M2c", "M2d", "none"], default="M2d",
+    parser.add_argument("--targets", choices=["M2a", "M2b", "M2c", "M2d", "M3", "none"], default="M2d",
                         help=f"{targets_help} (default: M2d)")
     add_driving_flags(parser)
 
@@ -103,7 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
     p_replay.add_argument("scene_id", help="e.g. follow-0003, nudge-0007 (see `heatviz list`)")
     who = p_replay.add_mutually_exclusive_group()
     who.add_argument("--models", nargs="+", default=["M2d"], metavar="PLANNER",
-                     help="planner ids: log, expert, M0, M1, M2a-M2d (default: M2d, the shipped heatmap planner); "
+                     help="planner ids: log, expert, M0, M1, M2a-M2d, M3 (default: M2d, the shipped heatmap planner); "
                           "several side by side in one recording, e.g. --models M0 M2d (aliases: --planner ID, "
                           "--compare ID ...)")
     who.add_argument("--planner", nargs=1, dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
@@ -150,13 +150,17 @@ def build_parser() -> argparse.ArgumentParser:
     p_eval.add_argument("eval_args", nargs=argparse.REMAINDER)
 
     p_inspect = sub.add_parser("inspect", help="one figure of a step: the raster, the ground-truth heatmaps "
-                               "(M2a-M2d) and, with --models, each planner's prediction there")
+                               "(M2a-M2d, M3) and, with --models, each planner's prediction there")
     p_inspect.add_argument("scene_id", help="e.g. intersection-0003 (see `heatviz list`)")
     at = p_inspect.add_mutually_exclusive_group(required=True)
     at.add_argument("--step", type=int, metavar="STEP",
                     help="log step (0.1 s each: step 59 = 5.9 s), as replay's events name steps")
     at.add_argument("--frame", type=int, dest="step", help=argparse.SUPPRESS)
     p_inspect.add_argument("--out", type=Path, required=True, metavar="FILE.png", help="where to write the PNG")
+    p_inspect.add_argument("--target", choices=["M2a", "M2b", "M2c", "M2d", "M3"], default="M2d",
+                           help="the target configuration the second row takes apart, shown in the first row with "
+                                "the three before it; also what a planner not named after one is compared with "
+                                "(default: M2d)")
     who = p_inspect.add_mutually_exclusive_group()
     who.add_argument("--models", nargs="+", default=[], metavar="PLANNER",
                      help="planners whose prediction at the step is shown beside the ground truth: the heatmap "
@@ -281,7 +285,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     try:
         check_step(scene, args.step, mode if planners else None, sim_config)  # before any closed loop runs
         out = inspect_figure(scene, args.step, args.out.expanduser(), planners=planners, mode=mode,
-                             sim_config=sim_config)
+                             sim_config=sim_config, target=args.target)
     except InspectError as exc:
         raise CliError(str(exc)) from None
     shown = f" with {', '.join(p.name for p in planners)} ({InspectView(mode).describe()})" if planners else ""

@@ -1,17 +1,22 @@
 """`heatviz inspect`: one picture of a step's ground truth and of what planners predict there, for
 people who would rather look than read.
 
-`inspect_figure(scene, t, out_path)` writes a PNG of `inspect_size_px()`: the top row holds the
-raster composite (the logged ego's goal 2 s ahead, the other agents' boxes 2 s ahead, who got a
-negative kernel and who was left out as a follower) and the target heatmap of every heatmap
-model, M2a to M2d; the bottom row takes M2d apart: positive kernel (with the core disc its
-adaptive sigma kept clear of the other agents' boxes), summed negative kernels (one over each
-agent's box), road mask, relaxed-hourglass weight map, and the target over the raster, with the
-centre patch outlined. With planners (`predict_at`), one more row per planner shows its prediction
-at step t, after its own closed loop has driven from the scene's start to t (or, open loop, on the
-logged state at t): a heatmap planner's heatmap on the region its argmax searched and in full, its
-goal, top-k and plan, the M2d target in the same frame and the difference; M1's cost map and plan;
-M0's, the log's and the expert's plan. Colour maps are the viewers' (heatviz.palette), each with
+`inspect_figure(scene, t, out_path, target="M2d")` writes a PNG of `inspect_size_px()`: the top
+row holds the raster composite (the logged ego's goal 2 s ahead, the other agents' boxes 2 s
+ahead, who got a negative kernel and who was left out as a follower) and the target heatmap of
+the chosen configuration (`target`, a TARGET_CONFIGS key: M2a-M2d or M3; `heatviz inspect
+--target`) and of the up to three before it in TARGET_CONFIGS order (M2d: M2a to M2d; M3: M2b to
+M3); the bottom row takes the chosen one apart: positive kernel (with the core disc its adaptive
+sigma kept clear of the other agents' boxes), summed negative kernels (one over each agent's box;
+for M3 also along the way to each goal), road mask, loss weight map, and the target over the
+raster, with the loss region outlined. Where the chosen target is 0 beyond a red light's stop line
+(M3's stop_at_red), that zone is hatched on its panel and on the overlay and a title counts its
+pixels. With planners (`predict_at`), one more row per planner shows its prediction at step t,
+after its own closed loop has driven from the scene's start to t (or, open loop, on the logged
+state at t): a heatmap planner's heatmap on the region its argmax searched and in full, its goal,
+top-k and plan, the target in the same frame (the planner's own configuration when its name is a
+TARGET_CONFIGS key, else the chosen one) and the difference; M1's cost map and plan; M0's, the
+log's and the expert's plan. Colour maps are the viewers' (heatviz.palette), each with
 its colour bar. Drawn with matplotlib's Agg canvas (no display, no pyplot state) and written through
 a temporary file in the same folder, so a failure leaves no half-written file.
 """
@@ -37,10 +42,13 @@ from planner_core import simulation as sim
 from planner_core.bev.raster import Raster, RasterConfig, Rasterizer
 from planner_core.bev.targets import (
     TARGET_CONFIGS,
+    Composition,
+    LossRegion,
     SigmaRule,
     Target,
     TargetBuilder,
     TargetConfig,
+    TargetLoss,
     build_target_from_raster,
     road_mask_of,
 )
@@ -53,6 +61,8 @@ from planner_core.world.scene import EgoState, Scene
 
 INSPECT_SIZE_PX = (2000, 820)  # (width, height) of the ground-truth rows; each planner adds a row
 PLANNER_ROW_HEIGHT_PX = 410
+DEFAULT_TARGET = "M2d"  # the shipped heatmap planner's configuration
+TOP_ROW_TARGETS = 4  # target panels in the first row: the chosen configuration and those before it
 ZOOM_HALF_PX = 18  # the positive kernel's panel shows this many pixels around the goal on each side
 _DPI = 100
 _TITLE_PX, _BOTTOM_PX = 110, 60
@@ -62,6 +72,7 @@ _GOAL_STYLE = dict(marker="o", s=170, facecolors="none", edgecolors="#39ff14", l
 _PATCH_COLOUR = "#00e5ff"
 _CORE_COLOUR = "#ff9f1c"
 _BOX_COLOUR = "#ff4d4d"
+_RED_ZONE_COLOUR = "#ff2020"
 _PLAN_COLOUR = "#ff50c8"  # palette.PLAN_COLOUR
 _LOG_FUTURE_COLOUR = "white"
 _MODES_COLOUR = "#ffc800"  # palette.BEV_MODES_COLOUR
@@ -79,8 +90,8 @@ class InspectError(ValueError):
 @dataclass(frozen=True)
 class Prediction:
     """One planner at the inspected step: what it saw (`raster`, from its `ego`), what it planned,
-    the M2d target in the same frame (None where the log has no 2 s future) and the region its
-    argmax searched on the road (None without a heatmap)."""
+    the target it is compared with in the same frame (`target_config_for`; None where the log has
+    no 2 s future) and the region its argmax searched on the road (None without a heatmap)."""
 
     planner: str
     kind: ModelKind | None  # None: a reference planner (log, expert)
@@ -133,6 +144,27 @@ def check_step(scene: Scene, t: int, mode: LoopMode | None, sim_config: sim.SimC
                        f"2 s future): {valid}{why}")
 
 
+def check_target(target: str) -> TargetConfig:
+    """The TargetConfig named `target`; InspectError naming the valid ones otherwise."""
+    if target not in TARGET_CONFIGS:
+        raise InspectError(f"no target configuration {target!r}; valid: {', '.join(TARGET_CONFIGS)}")
+    return TARGET_CONFIGS[target]
+
+
+def top_row_targets(target: str) -> list[str]:
+    """The configurations the first row shows: `target` and the up to three before it in
+    TARGET_CONFIGS order (M2d: M2a M2b M2c M2d; M3: M2b M2c M2d M3)."""
+    names = list(TARGET_CONFIGS)
+    end = names.index(check_target(target).name) + 1
+    return names[max(0, end - TOP_ROW_TARGETS):end]
+
+
+def target_config_for(planner_name: str, target: str) -> TargetConfig:
+    """The configuration a planner's prediction is compared with: its own when its name is a
+    TARGET_CONFIGS key (an M3 planner with the M3 target), else `target`'s."""
+    return TARGET_CONFIGS.get(planner_name) or check_target(target)
+
+
 def inspect_targets(scene: Scene, t: int, raster_config: RasterConfig = RasterConfig()
                     ) -> tuple[Raster, dict[str, Target]]:
     """The raster of step t from the logged ego and the target of every TARGET_CONFIGS entry in
@@ -155,19 +187,22 @@ def prediction_kind(planner: Planner, plan: PlanOutput) -> ModelKind | None:
 
 
 def predict_at(scene: Scene, t: int, planners: Sequence[Planner], mode: LoopMode,
-               sim_config: sim.SimConfig = sim.SimConfig(), raster_config: RasterConfig = RasterConfig()
-               ) -> list[Prediction]:
+               sim_config: sim.SimConfig = sim.SimConfig(), raster_config: RasterConfig = RasterConfig(),
+               target: str = DEFAULT_TARGET) -> list[Prediction]:
     """Each planner's Prediction at step t: in closed loop after driving its own ego from
     `sim_config.start_step` to t (other agents as `sim_config.agents` says), in open loop on the
-    logged ego at t. Raises InspectError naming the valid steps."""
+    logged ego at t; compared with the target of `target_config_for(planner.name, target)`.
+    Raises InspectError naming the valid steps or configurations."""
     check_step(scene, t, mode, sim_config)
+    check_target(target)
     rasterizers = Rasterizers(scene, raster_config)
     with inference_threads():
-        return [_predict(scene, t, planner, rasterizers.for_planner(planner), mode, sim_config) for planner in planners]
+        return [_predict(scene, t, planner, rasterizers.for_planner(planner), mode, sim_config,
+                         target_config_for(planner.name, target)) for planner in planners]
 
 
 def _predict(scene: Scene, t: int, planner: Planner, rasterizer: Rasterizer, mode: LoopMode,
-             sim_config: sim.SimConfig) -> Prediction:
+             sim_config: sim.SimConfig, target_config: TargetConfig) -> Prediction:
     if mode is LoopMode.CLOSED:
         config = dataclasses.replace(sim_config, num_steps=t - sim_config.start_step + 1, with_metrics=False)
         *_, record = sim.run(scene, planner, rasterizer, config)
@@ -177,27 +212,28 @@ def _predict(scene: Scene, t: int, planner: Planner, rasterizer: Rasterizer, mod
         ego = EgoState.from_log(scene.ego, t, rasterizer.config.history_steps, scene.dt)
         raster = rasterizer.rasterize(t, ego)
         plan = planner.plan(Observation(scene=scene, t=t, ego=ego, raster=raster))
-    target = build_target_from_raster(scene, t, raster, TARGET_CONFIGS["M2d"])
+    target = build_target_from_raster(scene, t, raster, target_config)
     return Prediction(planner.name, prediction_kind(planner, plan), plan, raster, ego, target,
                       goal_region(plan, raster))
 
 
 def inspect_figure(scene: Scene, t: int, out_path: Path, raster_config: RasterConfig = RasterConfig(),
                    planners: Sequence[Planner] = (), mode: LoopMode = LoopMode.CLOSED,
-                   sim_config: sim.SimConfig = sim.SimConfig()) -> Path:
+                   sim_config: sim.SimConfig = sim.SimConfig(), target: str = DEFAULT_TARGET) -> Path:
     """Write the inspect picture of step t of `scene` to `out_path` (.png, in an existing folder),
-    with a row per planner in `planners` (predicted as `mode` says), and return the path. Raises
-    InspectError for a bad path or step."""
+    taking the `target` configuration apart, with a row per planner in `planners` (predicted as
+    `mode` says), and return the path. Raises InspectError for a bad path, step or target."""
     out_path = Path(out_path)
     if out_path.suffix.lower() != ".png":
         raise InspectError(f"the inspect figure is a PNG: give a path ending in .png, got {str(out_path)!r}")
     if not out_path.parent.is_dir():
         raise InspectError(f"folder {str(out_path.parent)!r} does not exist; create it or choose another")
+    check_target(target)
     view = InspectView(mode if planners else None, sim_config.start_step)
     check_step(scene, t, view.mode, sim_config)
     raster, targets = inspect_targets(scene, t, raster_config)
-    predictions = predict_at(scene, t, planners, mode, sim_config, raster_config) if planners else []
-    figure = draw_inspect(scene, t, raster, targets, predictions, view)
+    predictions = predict_at(scene, t, planners, mode, sim_config, raster_config, target) if planners else []
+    figure = draw_inspect(scene, t, raster, targets, predictions, view, target)
     _write_png_atomically(figure, out_path)
     return out_path
 
@@ -208,9 +244,10 @@ def inspect_title(scene: Scene, t: int, view: InspectView) -> str:
 
 
 def draw_inspect(scene: Scene, t: int, raster: Raster, targets: dict[str, Target],
-                 predictions: Sequence[Prediction] = (), view: InspectView = InspectView()) -> Figure:
+                 predictions: Sequence[Prediction] = (), view: InspectView = InspectView(),
+                 target: str = DEFAULT_TARGET) -> Figure:
     """The inspect figure (inspect_size_px(len(predictions)) at 100 dpi) of a raster, its targets
-    by config name and a row per planner's prediction."""
+    by config name (the `target` one taken apart) and a row per planner's prediction."""
     width_px, height_px = inspect_size_px(len(predictions))
     fig = Figure(figsize=(width_px / _DPI, height_px / _DPI), dpi=_DPI, facecolor="white")
     FigureCanvasAgg(fig)
@@ -219,46 +256,48 @@ def draw_inspect(scene: Scene, t: int, raster: Raster, targets: dict[str, Target
     bottom = _BOTTOM_PX / height_px
     axes = fig.subplots(rows, 5, squeeze=False, gridspec_kw=dict(left=0.01, right=0.985, top=top, bottom=bottom,
                                                                  wspace=0.14, hspace=0.2 + 0.05 * len(predictions)))
-    main = targets["M2d"]
+    main = targets[check_target(target).name]
     speed = float(scene.ego.speed[t])
     fig.suptitle(f"{inspect_title(scene, t, view)}\nlogged ego {speed:.1f} m/s · "
                  f"goal {main.goal_ego_m[0]:.1f} m ahead, {main.goal_ego_m[1]:+.1f} m left in 2 s · "
                  f"{raster.frame.config.pixel_size_m:g} m/px, ego heading right",
                  fontsize=13, fontweight="bold")
-    _draw_ground_truth(fig, axes[:2], raster, targets)
+    _draw_ground_truth(fig, axes[:2], raster, targets, main)
     for row, prediction in zip(axes[2:], predictions):
         _draw_prediction(fig, row, scene, t, prediction, view)
     return fig
 
 
-def _draw_ground_truth(fig: Figure, axes, raster: Raster, targets: dict[str, Target]) -> None:
-    main = targets["M2d"]
+def _draw_ground_truth(fig: Figure, axes, raster: Raster, targets: dict[str, Target], main: Target) -> None:
+    """The first row: the composite and the target of `main`'s configuration and of those before
+    it; the second: `main` taken apart."""
     _draw_composite(axes[0, 0], raster, main)
-    for ax, name in zip(axes[0, 1:], ("M2a", "M2b", "M2c", "M2d")):
+    shown = top_row_targets(main.config.name)
+    for ax, name in zip(axes[0, 1:], shown):
         tg = targets[name]
-        _show(fig, ax, tg.heatmap, f"{name} target  ·  σ = {tg.sigma_px:g} px\n{_describe(tg.config)}",
-              _HEATMAP_CMAP, 0.0, 1.0)
+        _show(fig, ax, tg.heatmap, f"{name} target  ·  σ = {tg.sigma_px:g} px\n{_describe(tg.config)}"
+              f"{_red_zone_line(tg)}", _HEATMAP_CMAP, 0.0, 1.0)
+        _hatch_red_zone(ax, tg)
         _mark_goal(ax, tg)
-        if name == "M2d":
+        if tg is main:
             _outline_patch(ax, tg)
+    for ax in axes[0, 1 + len(shown):]:
+        ax.set_axis_off()
 
-    n = len(main.followers)
-    followers = f", {n} follower{'s' if n > 1 else ''} left out" if n else ""
-    _show(fig, axes[1, 0], main.positive, f"M2d positive kernel at the goal (zoomed), cut at 3σ\n"
+    name = main.config.name
+    _show(fig, axes[1, 0], main.positive, f"{name} positive kernel at the goal (zoomed), cut at 3σ\n"
           f"{_sigma_note(main)}", _HEATMAP_CMAP, 0.0, 1.0)
     _outline_boxes(axes[1, 0], main, main.footprint_agents)
     _ring_core(axes[1, 0], main)
-    negative_sigma_m = main.config.negative_sigma_px * raster.frame.config.pixel_size_m
-    _show(fig, axes[1, 1], main.negative, f"M2d negative kernels (sum): agents' boxes at t + 2 s\n1 on the box, "
-          f"σ = {negative_sigma_m:g} m outside; {_boxes_in_view(main)} in view of {len(main.negative_agents)}"
-          f"{followers}", _HEATMAP_CMAP, 0.0, max(1.0, float(main.negative.max())))
+    _show(fig, axes[1, 1], main.negative, _negative_title(main, raster), _HEATMAP_CMAP, 0.0,
+          max(1.0, float(main.negative.max())))
     _outline_boxes(axes[1, 1], main, main.negative_agents)
-    _show(fig, axes[1, 2], main.road_mask.astype(np.float32), "M2d road mask\n(drivable area, off-road = 0)",
+    _show(fig, axes[1, 2], main.road_mask.astype(np.float32), _road_mask_title(main.config),
           _HEATMAP_CMAP, 0.0, 1.0, ticks=(0.0, 1.0))
     weight = main.loss_weight.astype(np.float32)
-    _show(fig, axes[1, 3], weight, f"M2d loss weight (relaxed hourglass)\n{main.config.relaxed_weight:g} where "
-          f"target = 0.5, else 1", _HEATMAP_CMAP, float(min(main.config.relaxed_weight, weight.min())), 1.0,
-          ticks=(main.config.relaxed_weight, 1.0))
+    low = float(min(main.config.relaxed_weight, weight.min()))
+    _show(fig, axes[1, 3], weight, _loss_weight_title(main.config), _HEATMAP_CMAP, low, 1.0,
+          ticks=(low, 1.0))
     _draw_overlay(fig, axes[1, 4], raster, main)
     for ax in axes[1]:
         _mark_goal(ax, main)
@@ -266,10 +305,53 @@ def _draw_ground_truth(fig: Figure, axes, raster: Raster, targets: dict[str, Tar
     _zoom_on_goal(axes[1, 0], main)
 
 
+def _negative_title(tg: Target, raster: Raster) -> str:
+    name = tg.config.name
+    if tg.config.composition is Composition.GOAL_ONLY:
+        return f"{name} negative kernels: none\n(goal only: the positive kernel on zeros)"
+    n = len(tg.followers)
+    followers = f", {n} follower{'s' if n > 1 else ''} left out" if n else ""
+    way = "\nand, in the loss region, along the way to each goal" if tg.config.swept_negatives else ""
+    sigma_m = tg.config.negative_sigma_px * raster.frame.config.pixel_size_m
+    return (f"{name} negative kernels (sum): agents' boxes at t + 2 s{way}\n1 on the box, σ = {sigma_m:g} m "
+            f"outside; {_boxes_in_view(tg)} in view of {len(tg.negative_agents)}{followers}")
+
+
+def _road_mask_title(config: TargetConfig) -> str:
+    if config.composition is Composition.GOAL_ONLY:
+        return f"{config.name} road mask\n(none: goal only, every pixel counts)"
+    return f"{config.name} road mask\n(drivable area, off-road = 0)"
+
+
+def _loss_weight_title(config: TargetConfig) -> str:
+    if config.loss is TargetLoss.L2:
+        return f"{config.name} loss weight (L2)\n1 everywhere"
+    return f"{config.name} loss weight (relaxed hourglass)\n{config.relaxed_weight:g} where target = 0.5, else 1"
+
+
+def _red_zone_line(tg: Target) -> str:
+    """A title's last line saying why a junction is dark: the pixels zeroed beyond a red light's
+    stop line the log stops at ("" when there are none)."""
+    n = int(tg.red_zone.sum())
+    return f"\n0 beyond the red light's stop line ({n} px)" if n else ""
+
+
+def _hatch_red_zone(ax, tg: Target) -> None:
+    """Outline and hatch the red-light zone (the view stays the image)."""
+    if not tg.red_zone.any():
+        return
+    zone = tg.red_zone.astype(np.float32)
+    hatch = ax.contourf(zone, levels=[0.5, 1.5], colors="none", hatches=["//"])
+    hatch.set_edgecolor(_RED_ZONE_COLOUR)
+    hatch.set_linewidth(0.0)
+    ax.contour(zone, levels=[0.5], colors=_RED_ZONE_COLOUR, linewidths=1.4)
+    _keep_view(ax, tg)
+
+
 def _draw_prediction(fig: Figure, axes, scene: Scene, t: int, p: Prediction, view: InspectView) -> None:
     """One planner's row: its raster with plan, goal, top-k and the log's 2 s future, then what
-    its kind has (heatmap: on the goal region, in full, the M2d target in its frame, the
-    difference; cost map); the rest of the row stays empty."""
+    its kind has (heatmap: on the goal region, in full, the target it is compared with in its
+    frame, the difference; cost map); the rest of the row stays empty."""
     how = "open loop: logged ego" if view.mode is LoopMode.OPEN else "closed loop: its own ego"
     _draw_plan(axes[0], scene, t, p, f"{p.planner} plan · {how}, {p.ego.speed:.1f} m/s\n"
                                      "goal, top-k, log's 2 s future (dashed)")
@@ -287,11 +369,13 @@ def _draw_prediction(fig: Figure, axes, scene: Scene, t: int, p: Prediction, vie
         _outline_box(axes[2], p.plan.search_box)
         used = 3
         if p.target is not None:
-            _show(fig, axes[3], p.target.heatmap, f"M2d target in {p.planner}'s frame\n(its ego at step {t})",
-                  _HEATMAP_CMAP, 0.0, 1.0)
+            name = p.target.config.name
+            _show(fig, axes[3], p.target.heatmap, f"{name} target in {p.planner}'s frame\n(its ego at step {t})"
+                  f"{_red_zone_line(p.target)}", _HEATMAP_CMAP, 0.0, 1.0)
+            _hatch_red_zone(axes[3], p.target)
             _mark_goal(axes[3], p.target)
             difference = np.ma.masked_where(~region, heatmap - p.target.heatmap)
-            _show(fig, axes[4], difference, f"{p.planner} heatmap − M2d target on the goal region\n"
+            _show(fig, axes[4], difference, f"{p.planner} heatmap − {name} target on the goal region\n"
                   "red above, blue below", _DIVERGING_CMAP, -1.0, 1.0)
             used = 5
     elif p.kind is ModelKind.COST_MAP:
@@ -460,7 +544,9 @@ def _draw_composite(ax, raster: Raster, tg: Target) -> None:
     _ring_core(ax, tg)
     ax.plot([], [], color=_CORE_COLOUR, linewidth=1.1, label=f"goal kernel's {tg.config.core_radius_sigmas:g}σ core")
     ax.plot([], [], color=_BOX_COLOUR, linewidth=1.1, label="agents in 2 s (negative kernel)")
-    ax.plot([], [], color="white", linewidth=1.1, linestyle=":", label="followers in 2 s (no kernel)")
+    no_kernel = "followers in 2 s (no kernel)" if tg.config.composition is Composition.ROAD_AND_AGENTS \
+        else "agents in 2 s (goal only: no kernel)"
+    ax.plot([], [], color="white", linewidth=1.1, linestyle=":", label=no_kernel)
     ax.legend(loc="lower left", fontsize=7.5, framealpha=0.75, facecolor="#222", labelcolor="white",
               edgecolor="none", borderaxespad=0.3)
     _style(ax, "raster composite (history fades)\nagents blue, ego orange, route tinted")
@@ -468,14 +554,17 @@ def _draw_composite(ax, raster: Raster, tg: Target) -> None:
 
 
 def _draw_overlay(fig: Figure, ax, raster: Raster, tg: Target) -> None:
-    """The raster composite with the M2d target blended over it where it departs from 0.5
-    on the road: red towards 1 (the goal), blue towards 0 (other agents)."""
+    """The raster composite with the target blended over it where it departs from 0.5 on the
+    road: red towards 1 (the goal), blue towards 0 (other agents, a red light's zone, hatched)."""
     ax.imshow(raster.composite(), interpolation="nearest")
     shown = np.ma.masked_where(~tg.road_mask | (np.abs(tg.heatmap - 0.5) < 0.02), tg.heatmap)
     im = ax.imshow(shown, cmap=_DIVERGING_CMAP, vmin=0.0, vmax=1.0, alpha=0.85, interpolation="nearest")
     bar = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
     bar.ax.tick_params(labelsize=8)
-    _style(ax, "M2d target over the raster (on-road, ≠ 0.5)\nred: goal, blue: agents; loss inside the patch")
+    _hatch_red_zone(ax, tg)
+    region = "inside the patch" if tg.config.loss_region is LossRegion.CENTRE_PATCH else "on the whole image"
+    _style(ax, f"{tg.config.name} target over the raster (on-road, ≠ 0.5)\nred: goal, blue: agents; "
+               f"loss {region}{_red_zone_line(tg)}")
 
 
 def _write_png_atomically(fig: Figure, out_path: Path) -> None:

@@ -26,7 +26,8 @@ Entity layout (one subtree per planner, so planners compare side by side in one 
                                 over [-1, 1] (DIFFERENCE_CLASSES; hover shows the difference)
   <planner>/gt/heatmap, /positive, /negative, /loss_weight  the ground truth and its parts, as
                                 16-bit values like pred/heatmap; /road_mask, /patch (loss region
-                                box), /goal, /sigma_px
+                                box), /goal, /sigma_px; with --targets M3 /red_zone (255 where the
+                                target is 0 beyond a red light's stop line)
   compare/heatmap_difference    with several heatmap planners: the first's heatmap minus the second's
   <planner>/metrics/<name>      scalars
   <planner>/events              text log
@@ -581,6 +582,8 @@ def log_target(rec: RowLog, planner: str, target) -> None:
     log_values(rec, f"{base}/negative", target.negative)
     log_image(rec, f"{base}/road_mask", target.road_mask.astype(np.uint8) * 255)
     log_values(rec, f"{base}/loss_weight", target.loss_weight)
+    if target.config.stop_at_red:  # M3: where the target is 0 beyond a red light's stop line
+        log_image(rec, f"{base}/red_zone", target.red_zone.astype(np.uint8) * 255)
     row0, col0, row1, col1 = target.patch
     rec.log(f"{base}/patch", rr.Boxes2D(mins=[[col0 - 0.5, row0 - 0.5]], sizes=[[col1 - col0, row1 - row0]],
                                         colors=(255, 255, 255), radii=0.3, draw_order=15.0))

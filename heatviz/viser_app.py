@@ -610,7 +610,7 @@ class ExploreApp:
     def _probe_help(self) -> str:
         if self.planner_answers_goals:
             return "Click the ground inside the raster to ask for the waypoints to that goal."
-        return f"{self.planner.name} has no goal-conditioned second stage: clicking a goal needs M2a-M2d."
+        return f"{self.planner.name} has no goal-conditioned second stage: clicking a goal needs M2a-M2d or M3."
 
     @property
     def planner_answers_goals(self) -> bool:

@@ -110,7 +110,7 @@ def probe_goal(planner: Planner, raster: Raster, ego: EgoState, goal_world: np.n
     """Run `planner`'s second stage on the goal at world point `goal_world` (2,) of `raster`."""
     if not (isinstance(planner, LearnedPlanner) and planner.has_heatmap):
         raise ProbeError(f"{planner.name} has no goal-conditioned second stage; "
-                         "only the heatmap models M2a-M2d answer a clicked goal")
+                         "only the heatmap models M2a-M2d and M3 answer a clicked goal")
     goal = np.asarray(goal_world, np.float64)
     px = raster.frame.world_to_pixel(goal)
     h, w = raster.shape

@@ -144,7 +144,7 @@ def test_a_planner_with_hysteresis_carries_its_goal_in_the_world_and_forgets_it_
 
 
 def test_options_are_refused_where_there_is_no_heatmap_and_bad_values_are_named():
-    with pytest.raises(PlannerInputError, match="heatmap models M2a-M2d only"):
+    with pytest.raises(PlannerInputError, match="heatmap models M2a-M2d and M3 only"):
         LearnedPlanner(_net("M0"), "M0", CHANNELS, goal_selection=GoalSelection(blur_sigma_px=2.0))
     for kwargs, word in (({"blur_sigma_px": -1.0}, "blur"), ({"hysteresis": 1.0}, "hysteresis"),
                          ({"reach_margin_m": float("nan")}, "margin")):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import struct
 from pathlib import Path
 
@@ -11,6 +12,7 @@ from handmade import StopPlanner, straight_scene
 from matplotlib.patches import Circle, Polygon
 
 from heatviz.inspect import (
+    DEFAULT_TARGET,
     INSPECT_SIZE_PX,
     InspectError,
     InspectView,
@@ -20,6 +22,8 @@ from heatviz.inspect import (
     inspect_size_px,
     inspect_targets,
     predict_at,
+    target_config_for,
+    top_row_targets,
 )
 from planner_core.bev.targets import TARGET_CONFIGS
 
@@ -57,8 +61,9 @@ def test_each_panel_shows_its_own_array():
         (ax,) = [ax for ax in figure.axes if ax.get_title().startswith(title_start)]
         return np.asarray(ax.images[0].get_array())
 
-    for name, tg in targets.items():
-        np.testing.assert_array_equal(shown(f"{name} target  ·"), tg.heatmap)
+    assert top_row_targets(DEFAULT_TARGET) == ["M2a", "M2b", "M2c", "M2d"]
+    for name in top_row_targets(DEFAULT_TARGET):
+        np.testing.assert_array_equal(shown(f"{name} target  ·"), targets[name].heatmap)
     assert not np.array_equal(targets["M2a"].heatmap, targets["M2d"].heatmap)  # so the check above tells them apart
     main = targets["M2d"]
     np.testing.assert_array_equal(shown("raster composite"), raster.composite())
@@ -216,7 +221,7 @@ def test_the_command_shows_the_models_and_says_what_is_wrong_in_one_line(tmp_pat
     assert main(["inspect", "follow-0001", "--step", "20", "--models", "M2x", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["heatviz inspect: error: unknown planner 'M2x'; valid planners: log, expert, M0, M1, M2a, M2b, "
-                   "M2c, M2d, M2d-prev; did you mean 'M2d'?"]
+                   "M2c, M2d, M3, M2d-prev; did you mean 'M2d'?"]
     assert main(["inspect", "follow-0001", "--step", "161", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["heatviz inspect: error: step 161 is outside scene follow-0001 (181 log steps, each needing a 2 s "
@@ -245,3 +250,105 @@ def test_the_cost_map_row_draws_every_candidate_and_the_chosen_one_with_its_cost
     assert lines[:3] == [("white", 0.5)] * 3 and lines[3] == ("#ffc800", 2.0)  # every candidate, then the chosen
     np.testing.assert_array_equal(ax.lines[3].get_ydata(), rows[1])
     assert [t.get_text() for t in ax.texts] == ["cost 1.25"]
+
+
+# --- --target: which configuration the figure takes apart ----------------------------------------
+
+
+@pytest.fixture(scope="module")
+def red_light():
+    """(scene, t): a procedural intersection at a step whose M3 target is 0 beyond a red light's
+    stop line the log stops at."""
+    from planner_core.sources.synthetic.world import make_scene_from_id
+    from planner_core.training.hard_cases import is_red_light
+
+    for s in range(21):
+        scene = make_scene_from_id(f"intersection-{s:04d}")
+        for t in range(10, min(121, scene.num_steps - 20), 2):
+            if is_red_light(scene, t) and inspect_targets(scene, t)[1]["M3"].red_zone.any():
+                return scene, t
+    pytest.fail("no procedural intersection has a red-light step with an M3 red zone")
+
+
+def titles(figure) -> list[str]:
+    return [ax.get_title().replace("\n", " ") for ax in figure.axes if ax.get_title()]
+
+
+def test_the_first_row_shows_the_chosen_target_and_the_three_before_it():
+    assert top_row_targets("M3") == ["M2b", "M2c", "M2d", "M3"]
+    assert top_row_targets("M2b") == ["M2a", "M2b"]
+    raster, targets = inspect_targets(SCENE, 40)
+    figure = draw_inspect(SCENE, 40, raster, targets, target="M2b")
+    rows = np.asarray(figure.axes[:10]).reshape(2, 5)
+    assert [ax.axison for ax in rows[0]] == [True, True, True, False, False]  # two targets, then empty
+    assert panel(figure, "M2b loss weight (L2)").images[0].get_array().min() == 1.0
+    with pytest.raises(InspectError, match=r"no target configuration 'M4'; valid: M2a, M2b, M2c, M2d, M3$"):
+        draw_inspect(SCENE, 40, raster, targets, target="M4")
+
+
+def test_m3_at_a_red_light_names_and_hatches_the_zone_beyond_the_stop_line(red_light, tmp_path):
+    scene, t = red_light
+    raster, targets = inspect_targets(scene, t)
+    m3 = targets["M3"]
+    figure = draw_inspect(scene, t, raster, targets, target="M3")
+    shown = titles(figure)
+    zone = f"0 beyond the red light's stop line ({int(m3.red_zone.sum())} px)"
+    assert [title.split(" target  ·")[0] for title in shown if "target  ·" in title] == ["M2b", "M2c", "M2d", "M3"]
+    assert [title for title in shown if zone in title] == [  # the M3 panel and the overlay; M2d has no zone
+        panel(figure, "M3 target  ·").get_title().replace("\n", " "),
+        panel(figure, "M3 target over").get_title().replace("\n", " ")]
+    for start in ("M3 positive kernel", "M3 negative kernels", "M3 road mask", "M3 loss weight"):
+        assert any(title.startswith(start) for title in shown), start
+    assert ("M3 negative kernels (sum): agents' boxes at t + 2 s and, in the loss region, along the way to each goal"
+            in panel(figure, "M3 negative kernels").get_title().replace("\n", " "))
+    np.testing.assert_array_equal(panel(figure, "M3 negative kernels").images[0].get_array(), m3.negative)
+    for start in ("M3 target  ·", "M3 target over"):
+        ax = panel(figure, start)
+        assert len(ax.collections) >= 2  # the zone's hatching and outline (the goal ring is a third)
+        assert ax.get_xlim() == (-0.5, m3.shape[1] - 0.5)  # the view stays the image
+    assert len(panel(figure, "M2d target  ·").collections) == 1  # only the goal ring
+    out = inspect_figure(scene, t, tmp_path / "m3.png", target="M3")
+    assert png_size(out) == inspect_size_px(0)
+
+
+def test_the_default_target_is_still_m2d(red_light):
+    scene, t = red_light
+    raster, targets = inspect_targets(scene, t)
+    shown = titles(draw_inspect(scene, t, raster, targets))
+    assert not any("M3" in title or "red light" in title for title in shown)
+    assert sum(title.startswith("M2d ") for title in shown) == 6  # its first-row panel and the five parts
+
+
+def test_a_planner_is_compared_with_its_own_target_else_the_chosen_one(shipped, red_light):
+    assert target_config_for("M2d", "M3").name == "M2d" and target_config_for("M3", "M2d").name == "M3"
+    assert target_config_for("M2d-prev", "M3").name == "M3" and target_config_for("M1", "M2a").name == "M2a"
+    scene, t = red_light
+    (m2d,) = predict_at(scene, t, [shipped["M2d"]], LoopMode.OPEN, target="M3")
+    assert m2d.target.config.name == "M2d"
+    raster, targets = inspect_targets(scene, t)
+    other = dataclasses.replace(m2d, planner="M2d-prev", target=targets["M3"])  # as an unnamed planner's would be
+    figure = draw_inspect(scene, t, raster, targets, [m2d, other], InspectView(LoopMode.OPEN), target="M3")
+    np.testing.assert_array_equal(panel(figure, "M2d target in M2d's frame").images[0].get_array(),
+                                  m2d.target.heatmap)
+    assert panel(figure, "M2d heatmap − M2d target")
+    compared = panel(figure, "M3 target in M2d-prev's frame")
+    assert "0 beyond the red light's stop line" in compared.get_title()
+    assert panel(figure, "M2d-prev heatmap − M3 target on the goal region")
+    assert figure._suptitle.get_text().splitlines()[1].startswith(
+        f"logged ego {scene.ego.speed[t]:.1f} m/s · goal {targets['M3'].goal_ego_m[0]:.1f} m ahead")
+
+
+def test_the_command_takes_a_target_and_rejects_an_unknown_one_in_one_line(red_light, tmp_path, capsys):
+    from heatviz.cli import build_parser, main
+
+    scene, t = red_light
+    assert build_parser().parse_args(["inspect", scene.id, "--step", str(t), "--out", "f.png"]).target == "M2d"
+    out = tmp_path / "m3.png"
+    assert main(["inspect", scene.id, "--step", str(t), "--target", "M3", "--out", str(out)]) == 0
+    assert capsys.readouterr().out.strip() == f"wrote {out}: {scene.id} step {t}"
+    assert png_size(out) == inspect_size_px(0)
+    with pytest.raises(SystemExit) as exit_info:
+        main(["inspect", scene.id, "--step", str(t), "--target", "M4", "--out", str(out)])
+    assert exit_info.value.code == 2
+    (err,) = capsys.readouterr().err.strip().splitlines()
+    assert err.startswith("heatviz inspect: error: argument --target: invalid choice: 'M4'") and "M3" in err

@@ -16,8 +16,8 @@ from planner_core.training.samples import SampleSpec, build_samples, scene_refs
 from planner_core.world.geometry import world_to_local
 from planner_core.world.scene import EgoState
 
-SHIPPED = ("M0", "M1", "M2a", "M2b", "M2c", "M2d")
-HEATMAP_MODELS = ("M2a", "M2b", "M2c", "M2d")
+SHIPPED = ("M0", "M1", "M2a", "M2b", "M2c", "M2d", "M3")
+HEATMAP_MODELS = ("M2a", "M2b", "M2c", "M2d", "M3")
 HELD_OUT_FIRST_SEED = 9000  # training used seeds from 1000 on; validation the next 30
 
 
@@ -25,7 +25,7 @@ def test_shipped_files_fit_the_size_budget():
     sizes = {m: (WEIGHTS_DIR / f"{m}.safetensors").stat().st_size for m in SHIPPED}
     assert all(size <= 5_000_000 for size in sizes.values()), sizes
     total = sum(p.stat().st_size for p in WEIGHTS_DIR.glob("*.safetensors") if ".interrupted" not in p.name)
-    assert total <= 30_000_000
+    assert total <= 36_000_000
 
 
 @pytest.mark.parametrize("model_id", SHIPPED)

@@ -35,8 +35,10 @@ import numpy as np
 
 from planner_core.bev.frame import BevConfig, BevFrame
 from planner_core.bev.raster import Raster
+from planner_core.bev.red_light_zone import red_light_zone
+from planner_core.bev.swept_negatives import swept_negative
 from planner_core.map.lanes import LaneNetwork
-from planner_core.world.geometry import box_corners, local_to_world, world_to_local, wrap_angle
+from planner_core.world.geometry import box_corners, box_distance_sq, local_to_world, world_to_local, wrap_angle
 from planner_core.world.scene import Scene
 
 PixelBox = tuple[int, int, int, int]  # (row0, col0, row1, col1), half-open like a slice
@@ -155,6 +157,12 @@ class TargetConfig:
     patch: PatchConfig = field(default_factory=PatchConfig)
     followers: FollowerRule = field(default_factory=FollowerRule)
     core_radius_sigmas: float = 1.0
+    # M3's additions (off for the paper's M2a-M2d): 0 beyond a stop line the log stops at for a
+    # red or yellow light (planner_core.bev.red_light_zone), and negatives along the way to each
+    # goal (planner_core.bev.swept_negatives, within the loss region), cut at `conflict_m`
+    stop_at_red: bool = False
+    swept_negatives: bool = False
+    conflict_m: float = 1.0
 
     def __post_init__(self) -> None:
         if not (isinstance(self.name, str) and self.name):
@@ -177,6 +185,14 @@ class TargetConfig:
             raise TargetError(f"horizon_s must be a positive number, got {self.horizon_s!r}")
         if not 0 < self.relaxed_weight <= 1:
             raise TargetError(f"relaxed_weight must lie in (0, 1], got {self.relaxed_weight!r}")
+        for name in ("stop_at_red", "swept_negatives"):
+            if not isinstance(getattr(self, name), bool):
+                raise TargetError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        if (self.stop_at_red or self.swept_negatives) and self.composition is not Composition.ROAD_AND_AGENTS:
+            raise TargetError("stop_at_red and swept_negatives need the road_and_agents composition "
+                              f"(a 0.5 road to lower), got {self.composition.value}")
+        if not (np.isfinite(self.conflict_m) and 0 < self.conflict_m <= 5):
+            raise TargetError(f"conflict_m must lie in (0, 5] m, got {self.conflict_m!r}")
 
     def horizon_steps(self, dt: float) -> int:
         steps = self.horizon_s / dt
@@ -192,11 +208,14 @@ TARGET_CONFIGS: dict[str, TargetConfig] = {
                         LossRegion.WHOLE_IMAGE),
     "M2d": TargetConfig("M2d", Composition.ROAD_AND_AGENTS, SigmaRule.ADAPTIVE, TargetLoss.RELAXED_HOURGLASS,
                         LossRegion.CENTRE_PATCH),
+    # ours, beyond the paper (issue 18): M2d's target, with red lights and the way to the goal
+    "M3": TargetConfig("M3", Composition.ROAD_AND_AGENTS, SigmaRule.ADAPTIVE, TargetLoss.RELAXED_HOURGLASS,
+                       LossRegion.CENTRE_PATCH, stop_at_red=True, swept_negatives=True),
 }
 
 
 def target_config(model_id: str) -> TargetConfig:
-    """The target configuration of a heatmap model id (M2a, M2b, M2c, M2d)."""
+    """The target configuration of a heatmap model id (M2a, M2b, M2c, M2d, M3)."""
     try:
         return TARGET_CONFIGS[model_id]
     except KeyError:
@@ -240,6 +259,7 @@ class Target:
     followers: np.ndarray
     footprints_px: np.ndarray
     footprint_agents: np.ndarray
+    red_zone: np.ndarray
 
     def __post_init__(self) -> None:
         self.validate()
@@ -247,7 +267,8 @@ class Target:
     def validate(self) -> None:
         shape = self.heatmap.shape
         for name, dtype in (("heatmap", np.float32), ("positive", np.float32), ("negative", np.float32),
-                            ("road_mask", np.bool_), ("loss_weight", np.float32), ("patch_mask", np.bool_)):
+                            ("road_mask", np.bool_), ("loss_weight", np.float32), ("patch_mask", np.bool_),
+                            ("red_zone", np.bool_)):
             arr = getattr(self, name)
             if not (isinstance(arr, np.ndarray) and arr.shape == shape and arr.ndim == 2 and arr.dtype == dtype):
                 got = f"{arr.dtype} {arr.shape}" if isinstance(arr, np.ndarray) else type(arr).__name__
@@ -299,19 +320,6 @@ def splat_kernels(centres: np.ndarray, sigma_px: float, shape: tuple[int, int]) 
     flat = rows[:, :, None] * w + cols[:, None, :]
     values = np.broadcast_to(profile[:, None] * profile[None, :], inside.shape)
     return np.bincount(flat[inside], weights=values[inside], minlength=h * w).reshape(h, w)
-
-
-def box_distance_sq(points: np.ndarray, corners: np.ndarray) -> np.ndarray:
-    """(K, P) squared distance from points (K, P, 2) to box k's corners (K, 4, 2) (the
-    geometry.box_corners order FL, RL, RR, FR, in any one frame): 0 inside and on the box."""
-    origin = corners[:, 1]  # rear-left; edges to front-left (length) and to rear-right (width)
-    rel = points - origin[:, None]  # (K, P, 2)
-    d2 = np.zeros(points.shape[:2])
-    for edge in (corners[:, 0] - origin, corners[:, 2] - origin):  # (K, 2)
-        size = np.sqrt((edge**2).sum(-1))[:, None]  # (K, 1)
-        along = np.einsum("kpi,ki->kp", rel, edge) / np.maximum(size, 1e-12)  # (K, P) position along it
-        d2 += np.maximum(np.maximum(-along, along - size), 0.0) ** 2
-    return d2
 
 
 def box_kernels(corners_px: np.ndarray, sigma_px: float, shape: tuple[int, int]) -> np.ndarray:
@@ -465,10 +473,13 @@ class TargetBuilder:
                         same_lane[k] = lane in own
         return agents[same_lane]
 
-    def build(self, t: int, frame: BevFrame, road_mask: np.ndarray | None, config: TargetConfig) -> Target:
+    def build(self, t: int, frame: BevFrame, road_mask: np.ndarray | None, config: TargetConfig,
+              drive: np.ndarray | None = None) -> Target:
         """The target of step t in `frame` (the raster's frame: the ego's current pose, possibly a
         closed-loop one, and any rendering rotation). `road_mask` (H, W) bool, or None when
-        nothing is known about the road (every pixel counts as road)."""
+        nothing is known about the road (every pixel counts as road). `drive` (horizon + 1, 3)
+        world poses from t on replaces the log's drive: its last pose is the goal (a closed-loop
+        state relabelled by the expert, planner_core.training.dagger)."""
         if not isinstance(config, TargetConfig):
             raise TargetError(f"config must be a TargetConfig, got {type(config).__name__}")
         horizon = self.check_frame(t, config)
@@ -483,7 +494,10 @@ class TargetBuilder:
             road = road.astype(bool, copy=False)
         future = t + horizon
 
-        goal_world = np.array([scene.ego.x[future], scene.ego.y[future]])
+        if drive is not None and np.shape(drive) != (horizon + 1, 3):
+            raise TargetError(f"drive must be ({horizon + 1}, 3) poses from step t on, got {np.shape(drive)}")
+        goal_world = np.array([scene.ego.x[future], scene.ego.y[future]]) if drive is None else \
+            np.asarray(drive, np.float64)[-1, :2]
         goal_px = frame.world_to_pixel(goal_world)
         goal_pixel = goal_pixel_of(goal_px)
         others = np.flatnonzero(tracks.valid[future])
@@ -505,6 +519,13 @@ class TargetBuilder:
             negative_px = goal_pixel_of(frame.world_to_pixel(
                 np.stack([tracks.x[future, negative_agents], tracks.y[future, negative_agents]], -1)))
             negative = box_kernels(corners_px[kept], config.negative_sigma_px, shape)
+            if config.swept_negatives:
+                r0, c0, r1, c1 = loss_region_of(config, frame.config)[0]
+                px = frame.config.pixel_size_m
+                negative[r0:r1, c0:c1] = swept_negative(
+                    frame, (r0, c0, r1, c1), self._corners[t:future + 1, negative_agents],
+                    tracks.valid[t:future + 1, negative_agents], horizon, config.negative_sigma_px * px,
+                    config.conflict_m)
             heatmap = np.clip(BASE_VALUE + KERNEL_SCALE * positive - KERNEL_SCALE * negative, 0.0, 1.0) * road
         else:
             followers = negative_agents = np.zeros(0, np.int64)
@@ -512,6 +533,10 @@ class TargetBuilder:
             negative = np.zeros(shape)
             road = np.ones(shape, bool)
             heatmap = positive
+        red_zone = np.zeros(shape, bool)
+        if config.stop_at_red and scene.map.stop_lines:
+            red_zone = red_light_zone(scene, t, frame, horizon, drive)
+            heatmap = np.where(red_zone, 0.0, heatmap)
         heatmap = heatmap.astype(np.float32)
 
         patch, patch_mask = loss_region_of(config, frame.config)
@@ -522,7 +547,7 @@ class TargetBuilder:
             goal_pixel=(int(goal_pixel[0]), int(goal_pixel[1])),
             goal_ego_m=world_to_local(frame.ego_pose, goal_world), negative_agents=negative_agents.astype(np.int64),
             negative_px=negative_px.reshape(-1, 2), followers=followers.astype(np.int64),
-            footprints_px=corners_px, footprint_agents=others.astype(np.int64),
+            footprints_px=corners_px, footprint_agents=others.astype(np.int64), red_zone=red_zone,
         )
 
 

@@ -1,4 +1,4 @@
-"""The learned models (M0, M1, M2a-M2d) behind the Planner interface.
+"""The learned models (M0, M1, M2a-M2d, M3) behind the Planner interface.
 
 `LearnedPlanner` turns a Raster into the network's input (channels checked against the ones the
 model was trained on, uint8 coverage scaled to [0, 1]), runs it on the CPU and returns a
@@ -66,7 +66,7 @@ class LearnedPlanner:
             raise PlannerInputError(f"goal_selection must be a GoalSelection, got {goal_selection!r}")
         if not goal_selection.is_argmax and not isinstance(network, HeatmapPlanner):
             raise PlannerInputError(f"{model_id} has no heatmap: goal selection options ({goal_selection.describe()}) "
-                                    "apply to the heatmap models M2a-M2d only")
+                                    "apply to the heatmap models M2a-M2d and M3 only")
         self.goal_selection = goal_selection
         self._previous_goal_world: np.ndarray | None = None  # for hysteresis
 
@@ -149,7 +149,7 @@ class LearnedPlanner:
         heatmap and top-k as usual."""
         if not self.has_heatmap:
             raise PlannerInputError(f"{self.name} has no goal-conditioned second stage; "
-                                    "only the heatmap models M2a-M2d take a goal")
+                                    "only the heatmap models M2a-M2d and M3 take a goal")
         goal = np.array(goal_px, np.float64)  # a copy: callers may pass views (negative strides)
         if goal.shape != (2,) or not np.isfinite(goal).all():
             raise PlannerInputError(f"goal_px must be a finite (row, col) pair, got {goal_px!r}")

@@ -1,5 +1,5 @@
 """Planner ids -> built planners: the reference planners (log, expert) and the learned models
-M0, M1, M2a-M2d with their shipped weights (planner_core/weights/<id>.safetensors)."""
+M0, M1, M2a-M2d and our M3 with their shipped weights (planner_core/weights/<id>.safetensors)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from planner_core.models.base import Planner
 from planner_core.runtime.command_line import did_you_mean
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
-TRAINED_IDS = ("M0", "M1", "M2a", "M2b", "M2c", "M2d")  # what `heatviz train` makes
+TRAINED_IDS = ("M0", "M1", "M2a", "M2b", "M2c", "M2d", "M3")  # what `heatviz train` makes
 # Earlier checkpoints kept for before/after comparisons (planner id -> the model they hold):
 # M2d-prev is the M2d of before issue 17 (no speed input, logged goals only, the old targets,
 # training mix and route), which drove by landing on its first waypoint.
@@ -72,7 +72,7 @@ PLANNERS: dict[str, Callable[[], Planner]] = {
 }
 
 
-HEATMAP_IDS = ("M2a", "M2b", "M2c", "M2d", "M2d-prev")
+HEATMAP_IDS = ("M2a", "M2b", "M2c", "M2d", "M3", "M2d-prev")
 
 
 def build_planner(planner_id: str, goal_selection=None) -> Planner:

@@ -23,7 +23,7 @@ DEFAULT_WIDTH = 16  # the shipped checkpoints' width: ~1M parameters, < 4 MB in 
 class ModelKind(enum.Enum):
     REGRESSION = "regression"  # M0
     COST_MAP = "cost_map"  # M1
-    HEATMAP = "heatmap"  # M2a-M2d
+    HEATMAP = "heatmap"  # M2a-M2d, M3
 
 
 MODEL_KINDS: dict[str, ModelKind] = {
@@ -33,6 +33,7 @@ MODEL_KINDS: dict[str, ModelKind] = {
     "M2b": ModelKind.HEATMAP,
     "M2c": ModelKind.HEATMAP,
     "M2d": ModelKind.HEATMAP,
+    "M3": ModelKind.HEATMAP,  # ours: M2d with the targets of issue 18 (planner_core.bev.targets)
 }
 MODEL_IDS: tuple[str, ...] = tuple(MODEL_KINDS)
 CONFIG_TYPES: dict[ModelKind, type] = {

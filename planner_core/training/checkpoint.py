@@ -31,6 +31,7 @@ from planner_core.models.zoo import (
     kind_of_config,
     model_kind,
 )
+from planner_core.training.dagger import DaggerRecord
 from planner_core.training.goal_jitter import GoalJitter
 from planner_core.training.samples import AugmentConfig
 from planner_core.training.sampling import SampleMix, SamplingConfig
@@ -75,6 +76,8 @@ class TrainingRecord:
     mix: SampleMix | None = None  # the expected mix of an epoch's draws; None before issue 17
     goal_jitter: GoalJitter | None = None  # the second stage's off-log goals (heatmap models); None: logged goals only
     lr_schedule: str = "constant"  # planner_core.training.train.LR_SCHEDULES; lr is the peak of a cosine
+    dagger: DaggerRecord | None = None  # expert relabelling rounds after the epochs; None: none
+    init_from: str | None = None  # the sha256 of the weights training started from; None: a fresh network
 
     def __post_init__(self) -> None:
         counts = {name: getattr(self, name) for name in ("num_train_samples", "num_val_samples", "steps", "epochs")}

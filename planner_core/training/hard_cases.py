@@ -6,8 +6,9 @@ tracks, and for red lights the map's stop lines and the logged light states; no 
 augmentation), so a training sample carries the flags of the logged situation it was rendered
 from, whatever pose perturbation it got.
 
-- The ego's path: its logged positions over the 2 s horizon (t .. t+20), then straight on along
-  its last logged heading; the part of it from the ego's front bumper to PATH_AHEAD_M beyond.
+- The ego's path and a red-light stop: as planner_core.world.logged_path defines them (the
+  logged path over the 2 s horizon and straight on beyond; a signalised stop line at red or
+  yellow that the path crosses in its lane's direction).
 - A slow agent: valid at t, moving at less than SLOW_SPEED_MPS or less than SLOW_SPEED_FRACTION
   of the ego's speed (a static agent is a slow one). At half the ego's speed the gap closes at
   half the ego's speed or more, so the ego has to react within seconds; the slow leaders of
@@ -23,14 +24,8 @@ from, whatever pose perturbation it got.
   first second of a slowlead scene, so its frames show the leader beside the path; training
   scenes are driven by experts that pull out later (planner_core.sources.synthetic.world), so
   theirs also show the leader in the path (interaction frames) before the pass.
-- A red-light stop: a signalised stop line (scene.map.stop_lines, light_id not None) whose light
-  is red or yellow at t and that the ego's path crosses in its lane's direction (the path's
-  segment that crosses it within 90 degrees of the lane's heading near the line, the direction
-  test of planner_core.metrics.red_light_violations). A stop line the front bumper has passed is
-  behind the path, so the frames are those of the approach, including those standing at the line
-  (the path runs on straight past a logged stop). Why: M2d runs red lights in closed loop, and
-  the frames approaching a red or yellow light are the ones that teach the braking. An unknown
-  light state (LightState.UNKNOWN) is not one to brake for.
+- Red-light frames: M2d runs red lights in closed loop, and the frames approaching a red or
+  yellow light (standing at the line included) are the ones that teach the braking.
 A frame is an interaction frame when it has an interaction agent, an overtake frame when it has
 an overtaken agent, a red-light frame when it has a red-light stop.
 """
@@ -40,35 +35,16 @@ from __future__ import annotations
 import numpy as np
 
 from planner_core.models.base import NUM_WAYPOINTS
-from planner_core.world.geometry import heading_near, interpolate_polyline, segments_cross, world_to_local, wrap_angle
-from planner_core.world.scene import LightState, Scene
+from planner_core.world.geometry import world_to_local, wrap_angle
+from planner_core.world.logged_path import ego_path, red_light_stops
+from planner_core.world.scene import Scene
 
-PATH_AHEAD_M = 30.0
-PATH_SPACING_M = 0.5  # path points this far apart: a box (>= 0.5 m long) cannot slip between two
 CORRIDOR_HALF_WIDTH_M = 1.75
 SLOW_SPEED_MPS = 2.0
 SLOW_SPEED_FRACTION = 0.5
 MOVING_SPEED_MPS = 0.5  # an overtaken agent moves; passing a standing one is a nudge (interaction)
 SAME_DIRECTION_RAD = np.pi / 4
-STOP_LIGHT_STATES = (LightState.RED, LightState.YELLOW)  # the lights a red-light frame brakes for
 PASS_LATERAL_M = 5.25  # one and a half lanes of 3.5 m: traffic in the same or the next lane
-
-
-def ego_path(scene: Scene, t: int, ahead_m: float = PATH_AHEAD_M, spacing_m: float = PATH_SPACING_M) -> np.ndarray:
-    """(P, 2) world points every `spacing_m` along the ego's path (see the module docstring) from
-    its front bumper (half its length along the path from its centre) to `ahead_m` beyond it."""
-    ego = scene.ego
-    end = min(t + NUM_WAYPOINTS, scene.num_steps - 1)
-    logged = np.stack([ego.x[t:end + 1], ego.y[t:end + 1]], -1)
-    moves = np.concatenate([[True], np.linalg.norm(np.diff(logged, axis=0), axis=-1) > 1e-6])
-    logged = logged[moves]  # a standing ego logs one point
-    start_m = ego.length / 2.0
-    travelled = float(np.linalg.norm(np.diff(logged, axis=0), axis=-1).sum())
-    beyond = max(start_m + ahead_m - travelled, 0.0) + spacing_m
-    heading = np.array([np.cos(ego.yaw[end]), np.sin(ego.yaw[end])])
-    polyline = np.concatenate([logged, logged[-1:] + beyond * heading])
-    points, _ = interpolate_polyline(polyline, np.arange(start_m, start_m + ahead_m + 1e-9, spacing_m))
-    return points
 
 
 def box_distances(points: np.ndarray, x: np.ndarray, y: np.ndarray, yaw: np.ndarray, length: np.ndarray,
@@ -118,29 +94,6 @@ def overtaken_agents(scene: Scene, t: int) -> np.ndarray:
         local = world_to_local(ego.pose(k), np.stack([a.x[k], a.y[k]], -1))
         passed |= candidates & a.valid[k] & (local[:, 0] < 0.0) & (np.abs(local[:, 1]) < PASS_LATERAL_M)
     return passed
-
-
-def red_light_stops(scene: Scene, t: int) -> np.ndarray:
-    """(S,) bool, one per scene.map.stop_lines: signalised, its light red or yellow at t, and
-    crossed by the ego's path in its lane's direction (see the module docstring)."""
-    stops = scene.map.stop_lines
-    out = np.zeros(len(stops), bool)
-    lit = [i for i, stop in enumerate(stops) if stop.light_id is not None
-           and int(scene.light_states[t, stop.light_id]) in STOP_LIGHT_STATES]
-    if not lit:
-        return out
-    path = ego_path(scene, t)
-    p0, p1 = path[:-1], path[1:]
-    lanes = scene.map.lanes_by_id
-    for i in lit:
-        stop = stops[i]
-        crossing = np.flatnonzero(segments_cross(p0, p1, stop.points[0], stop.points[1]))
-        if not len(crossing):
-            continue
-        _, lane_heading = heading_near(lanes[stop.lane_id].centreline, stop.points.mean(0))
-        d = p1[crossing] - p0[crossing]
-        out[i] = bool((np.cos(np.arctan2(d[:, 1], d[:, 0]) - lane_heading) > 0.0).any())
-    return out
 
 
 def is_interaction(scene: Scene, t: int) -> bool:

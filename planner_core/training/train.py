@@ -48,9 +48,19 @@ from planner_core.runtime.interrupts import (
 )
 from planner_core.sources.synthetic.suites import TRAIN_SEEDS
 from planner_core.training.batches import Batch, make_batch, with_jittered_goals
-from planner_core.training.checkpoint import FORMAT, CheckpointInfo, TrainingRecord, code_version, save_checkpoint
+from planner_core.training.checkpoint import (
+    FORMAT,
+    CheckpointInfo,
+    TrainingRecord,
+    code_version,
+    load_checkpoint,
+    save_checkpoint,
+    sha256_of,
+)
+from planner_core.training.dagger import NO_DAGGER, DaggerConfig, DaggerRecord
 from planner_core.training.goal_jitter import GoalJitter
 from planner_core.training.losses import heatmap_l2_loss, max_margin_loss, relaxed_hourglass_loss, waypoint_l2_loss
+from planner_core.training.relabel import merged, relabelled_samples, round_scenes
 from planner_core.training.samples import (
     METHOD_AUGMENTATION,
     NO_AUGMENTATION,
@@ -72,8 +82,10 @@ COST_MAP_REGULARISER = 1e-3  # weight of mean(cost^2): the max-margin loss ignor
 # none; the baselines M0 (as in ChauffeurNet) and M1 train with the same augmentation as M2d.
 DEFAULT_AUGMENTATION: dict[str, AugmentConfig] = {
     "M0": METHOD_AUGMENTATION, "M1": METHOD_AUGMENTATION, "M2a": NO_AUGMENTATION, "M2b": NO_AUGMENTATION,
-    "M2c": NO_AUGMENTATION, "M2d": METHOD_AUGMENTATION,
+    "M2c": NO_AUGMENTATION, "M2d": METHOD_AUGMENTATION, "M3": METHOD_AUGMENTATION,
 }
+# Expert relabelling per model (planner_core.training.dagger): ours, M3, only; the paper's models imitate the log.
+DEFAULT_DAGGER: dict[str, DaggerConfig] = {"M3": DaggerConfig(rounds=2)}
 
 
 class TrainConfigError(ValueError):
@@ -101,7 +113,10 @@ class TrainConfig:
     the model's default (DEFAULT_AUGMENTATION); waypoint_loss_weight: the heatmap models'
     second-stage L2 against their heatmap loss; goal_jitter: the heatmap models' second stage
     also learns goals moved around the logged one (planner_core.training.goal_jitter; None: logged goals
-    only); out: the weights path (default
+    only); dagger: expert relabelling rounds after the epochs (planner_core.training.dagger;
+    None: the model's default, DEFAULT_DAGGER); init_from: start from these weights (a
+    checkpoint of the same model) instead of a fresh network, e.g. with epochs 0 to run only the
+    DAgger rounds on a trained model; out: the weights path (default
     planner_core/weights/<model>.safetensors); cache_dir: None renders samples into memory.
 
     The defaults are the shipped recipe, sized for 45 minutes on a 2-core CPU: 500 scenes x 31
@@ -125,6 +140,8 @@ class TrainConfig:
     waypoint_loss_weight: float = 0.1
     goal_jitter: GoalJitter | None = GoalJitter()
     raster: RasterConfig = field(default_factory=RasterConfig)
+    dagger: DaggerConfig | None = None
+    init_from: str | None = None
     out: str | None = None
     cache_dir: str | None = str(DEFAULT_CACHE_DIR)
     workers: int = 2
@@ -133,7 +150,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         for name in ("width", "train_scenes", "val_scenes", "step_stride", "epochs", "batch_size", "workers"):
             value = getattr(self, name)
-            low = 0 if name in ("val_scenes", "workers") else 1
+            low = 0 if name in ("val_scenes", "workers", "epochs") else 1
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise TrainConfigError(f"{name} must be an integer >= {low}, got {value!r}")
         last = self.first_seed + self.train_scenes + self.val_scenes - 1
@@ -154,6 +171,11 @@ class TrainConfig:
             raise TrainConfigError(f"sampling must be a SamplingConfig, got {self.sampling!r}")
         if self.goal_jitter is not None and not isinstance(self.goal_jitter, GoalJitter):
             raise TrainConfigError(f"goal_jitter must be a GoalJitter or None, got {self.goal_jitter!r}")
+        if self.dagger is not None and not isinstance(self.dagger, DaggerConfig):
+            raise TrainConfigError(f"dagger must be a DaggerConfig or None, got {self.dagger!r}")
+        if self.epochs == 0 and self.init_from is None:
+            raise TrainConfigError("epochs 0 trains nothing from scratch: give init_from (--init-from WEIGHTS) "
+                                   "to run only the DAgger rounds on a trained model, or epochs >= 1")
 
     def augmentation(self, model_id: str) -> AugmentConfig:
         return DEFAULT_AUGMENTATION[model_id] if self.augment is None else self.augment
@@ -161,6 +183,9 @@ class TrainConfig:
     def sampling_of(self, model_id: str) -> SamplingConfig | None:
         """The draw weights `model_id` trains with; None: every sample once an epoch."""
         return self.sampling if self.augmentation(model_id).turn_balance else None
+
+    def dagger_of(self, model_id: str) -> DaggerConfig:
+        return DEFAULT_DAGGER.get(model_id, NO_DAGGER) if self.dagger is None else self.dagger
 
     def goal_jitter_of(self, model_id: str) -> GoalJitter | None:
         """The goal jitter `model_id` trains its second stage with (heatmap models only)."""
@@ -310,7 +335,17 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
     torch.manual_seed(config.seed)
     network = build_network(default_model_config(model_id, len(channel_names(config.raster)), config.raster.bev,
                                                  config.width))
+    if config.init_from is not None:
+        initial, initial_info = load_checkpoint(config.init_from, model_id)
+        if initial_info.architecture != network.config or initial_info.raster_config != config.raster:
+            raise TrainConfigError(f"--init-from {config.init_from}: its architecture or raster is not the one "
+                                   f"this run trains ({model_id}, width {config.width}); train from scratch instead")
+        network.load_state_dict(initial.state_dict())
     network = network.to(device, memory_format=torch.channels_last)
+    dagger = config.dagger_of(model_id)
+    if dagger.rounds and d.world > 1:
+        raise TrainConfigError("DAgger rounds run in one process; train with --dagger-rounds 0 under torchrun, "
+                               "then run the rounds with --init-from WEIGHTS --epochs 0")
     model: nn.Module = network
     if d.world > 1:
         model = nn.parallel.DistributedDataParallel(network, device_ids=[device] if device.type == "cuda" else None)
@@ -322,9 +357,10 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
     if config.max_steps is not None:
         total_steps = min(total_steps, config.max_steps)
     epochs = math.ceil(total_steps / steps_per_epoch)
-    bar = progress_bar(total=total_steps, desc=f"training {model_id}", unit="step", disable=not show)
+    bar = progress_bar(total=total_steps, desc=f"training {model_id}", unit="step", disable=not show or not total_steps)
     step, epoch, start = 0, 0, time.perf_counter()
     stopped = False  # Ctrl-C or SIGTERM: keep the weights of the last finished step
+    relabelling = _Relabelling(dagger)
     try:
         for epoch in range(epochs):
             model.train()
@@ -349,8 +385,15 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
                                 **{k: f"{v:.3g}" for k, v in parts.items()})
             if d.is_main and val_set is not None and show:
                 bar.write(f"epoch {epoch}: validation loss {validation_loss(network, objective, val_set, device):.4g}")
+        bar.close()
+        if dagger.rounds:
+            final_lr = learning_rate(config.lr, config.lr_schedule, max(total_steps - 1, 0), max(total_steps, 1))
+            step = relabelling.run(model_id, network, optimiser, objective, config, train_refs, spec, train_set,
+                                   weights if sampling is not None else None, goal_jitter, final_lr, step,
+                                   val_set, device, show)
     except KeyboardInterrupt:
         stopped = True
+        step = max(step, relabelling.step)
     bar.close()
     wall = time.perf_counter() - start
     path = config.weights_path(model_id)
@@ -376,6 +419,8 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
                 wall_time_s=round(wall, 2),
                 samples_per_s=round(step * config.batch_size * d.world / max(wall, 1e-9), 2), augmentation=augment,
                 interrupted=stopped, sampling=sampling, mix=mix, goal_jitter=goal_jitter,
+                dagger=relabelling.record() if dagger.rounds else None,
+                init_from=None if config.init_from is None else sha256_of(Path(config.init_from)),
             ),
             validation=figures, code_version=code_version(), weights_sha256="", weights_bytes=0,
         )
@@ -385,6 +430,88 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
         raise TrainInterrupted(step, total_steps, path if d.is_main else None)
     _barrier(d)
     return path
+
+
+class _Relabelling:
+    """The DAgger rounds of one run (planner_core.training.dagger): what they have done so far is
+    kept here, so an interrupted run still records its finished rounds."""
+
+    def __init__(self, config: DaggerConfig) -> None:
+        self.config = config
+        self.rounds: list = []
+        self.step = 0
+
+    def record(self) -> DaggerRecord:
+        return DaggerRecord(self.config, tuple(self.rounds))
+
+    def run(self, model_id: str, network: Network, optimiser: torch.optim.Optimizer, objective: Objective,
+            config: TrainConfig, train_refs, spec: SampleSpec, train_set: SampleSet, weights: np.ndarray | None,
+            goal_jitter: GoalJitter | None, lr: float, step: int, val_set: SampleSet | None,
+            device: torch.device, show: bool) -> int:
+        """Every round: roll out, relabel, fine-tune; returns the optimiser step count after them."""
+        from planner_core.models.learned import LearnedPlanner
+        from planner_core.runtime.progress import progress_bar
+        from planner_core.training.samples import _sample_set
+
+        dagger, channels = self.config, channel_names(config.raster)
+        relabelled: dict[str, np.ndarray] = {}
+        self.step = step
+        extra_per_batch = max(1, round(config.batch_size * dagger.batch_share))
+        for r in range(dagger.rounds):
+            began = time.perf_counter()
+            with torch.no_grad():
+                planner = LearnedPlanner(network, model_id, channels)
+                arrays, done = relabelled_samples(planner, round_scenes(train_refs, dagger, r), spec, dagger, r, show)
+            network.train()
+            relabelled = merged(relabelled, arrays)
+            if not relabelled:
+                self.rounds.append(done)
+                continue
+            extra = _sample_set(spec, tuple(train_refs), relabelled)
+            base_n = config.batch_size - extra_per_batch
+            if show:
+                print(f"DAgger round {r + 1}: {done.states} states labelled by the expert ({len(extra)} in all), "
+                      f"{done.perturbed_starts} of {len(done.scene_seeds)} runs from a perturbed start, "
+                      f"{done.expert_refusals} states the expert could not plan from; median goal gap to the "
+                      f"expert {done.goal_disagreement_median_m:.2f} m", flush=True)
+            bar = progress_bar(total=dagger.steps_per_round, desc=f"DAgger round {r + 1}: fine-tuning", unit="step",
+                               disable=not show)
+            p = None if weights is None else weights / weights.sum()
+            for k in range(dagger.steps_per_round):
+                rng = np.random.default_rng([config.seed, 1 + r, k])
+                with stop_signals_deferred():
+                    parts = [make_batch(extra, rng.choice(len(extra), extra_per_batch), device)]
+                    if base_n:
+                        parts.append(make_batch(train_set, rng.choice(len(train_set), base_n, p=p), device))
+                    batch = concat_batches(parts)
+                    if goal_jitter is not None:
+                        batch = with_jittered_goals(batch, goal_jitter, rng)
+                    loss, losses = objective.loss(network, batch)
+                    for group in optimiser.param_groups:
+                        group["lr"] = lr
+                    optimiser.zero_grad(set_to_none=True)
+                    loss.backward()
+                    optimiser.step()
+                    self.step += 1
+                bar.update()
+                bar.set_postfix(loss=f"{float(loss.detach()):.4g}", **{n: f"{v:.3g}" for n, v in losses.items()})
+            bar.close()
+            self.rounds.append(dataclasses.replace(done, steps=dagger.steps_per_round,
+                                                   wall_time_s=round(time.perf_counter() - began, 2)))
+            if val_set is not None and show:
+                print(f"DAgger round {r + 1}: validation loss {validation_loss(network, objective, val_set, device):.4g}",
+                      flush=True)
+        return self.step
+
+
+def concat_batches(parts: list[Batch]) -> Batch:
+    """Batches joined along the sample axis (the raster kept channels-last)."""
+    if len(parts) == 1:
+        return parts[0]
+    joined = {f.name: None if getattr(parts[0], f.name) is None else torch.cat([getattr(b, f.name) for b in parts])
+              for f in dataclasses.fields(Batch)}
+    joined["raster"] = joined["raster"].contiguous(memory_format=torch.channels_last)
+    return Batch(**joined)
 
 
 def learning_rate(lr: float, schedule: str, step: int, total_steps: int) -> float:
@@ -460,6 +587,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--junction-lights", action=argparse.BooleanOptionalAction, default=None,
                    help="raster: a light colours only its junction lanes, so the colour begins at the stop line "
                         "(RasterConfig.junction_lights; default off)")
+    p.add_argument("--dagger-rounds", type=int, default=None, metavar="N",
+                   help="expert relabelling rounds after the epochs: roll the model out on training scenes, label "
+                        "the states it visits with the expert's plan, fine-tune (default: 2 for M3, 0 otherwise)")
+    p.add_argument("--dagger-scenes", type=int, default=NO_DAGGER.scenes_per_round, metavar="N",
+                   help="training scenes rolled out per round")
+    p.add_argument("--dagger-steps", type=int, default=NO_DAGGER.steps_per_round, metavar="N",
+                   help="fine-tuning steps per round")
+    p.add_argument("--init-from", default=None, metavar="WEIGHTS",
+                   help="start from this checkpoint of the same model (with --epochs 0: only the DAgger rounds)")
     p.add_argument("--out", default=None, help="weights path (default planner_core/weights/<MODEL_ID>.safetensors)")
     p.add_argument("--cache-dir", default=defaults.cache_dir, help="sample cache folder")
     p.add_argument("--no-cache", action="store_true", help="render samples into memory, write no cache")
@@ -476,6 +612,18 @@ def augmentation_from_args(args: argparse.Namespace) -> AugmentConfig | None:
     return dataclasses.replace(DEFAULT_AUGMENTATION[args.model_id], **given) if given else None
 
 
+def dagger_from_args(args: argparse.Namespace) -> DaggerConfig | None:
+    """The model's DAgger default with the flags given; None when none was."""
+    base = DEFAULT_DAGGER.get(args.model_id, NO_DAGGER)
+    given = {"rounds": args.dagger_rounds}
+    if args.dagger_scenes != NO_DAGGER.scenes_per_round:
+        given["scenes_per_round"] = args.dagger_scenes
+    if args.dagger_steps != NO_DAGGER.steps_per_round:
+        given["steps_per_round"] = args.dagger_steps
+    given = {k: v for k, v in given.items() if v is not None}
+    return dataclasses.replace(base, **given) if given else None
+
+
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """The shipped recipe (TrainConfig's defaults) with the flags given."""
     raster = RasterConfig() if args.junction_lights is None else RasterConfig(junction_lights=args.junction_lights)
@@ -487,6 +635,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                                 overtake_weight=args.overtake_weight, red_light_weight=args.red_light_weight),
         goal_jitter=GoalJitter(args.goal_jitter, args.goal_jitter_m) if args.goal_jitter != 0 else None,
         cache_dir=None if args.no_cache else args.cache_dir, workers=args.workers, progress=not args.no_progress,
+        dagger=dagger_from_args(args), init_from=args.init_from,
     )
 
 

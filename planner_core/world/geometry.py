@@ -87,6 +87,19 @@ def box_corners(
     return np.stack([wx, wy], -1)
 
 
+def box_distance_sq(points: FloatArray, corners: FloatArray) -> FloatArray:
+    """(K, P) squared distance from points (K, P, 2) to box k's corners (K, 4, 2) (the
+    box_corners order FL, RL, RR, FR, in any one frame): 0 inside and on the box."""
+    origin = corners[:, 1]  # rear-left; edges to front-left (length) and to rear-right (width)
+    rel = points - origin[:, None]  # (K, P, 2)
+    d2 = np.zeros(points.shape[:2])
+    for edge in (corners[:, 0] - origin, corners[:, 2] - origin):  # (K, 2)
+        size = np.sqrt((edge**2).sum(-1))[:, None]  # (K, 1)
+        along = np.einsum("kpi,ki->kp", rel, edge) / np.maximum(size, 1e-12)  # (K, P) position along it
+        d2 += np.maximum(np.maximum(-along, along - size), 0.0) ** 2
+    return d2
+
+
 def _project_onto_axes(corners: FloatArray, axes: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Min and max of each box's corners along each axis: corners (..., 4, 2), axes (..., K, 2)."""
     proj = np.einsum("...ci,...ki->...kc", corners, axes)  # (..., K, 4)

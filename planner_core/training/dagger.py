@@ -1,0 +1,84 @@
+"""Expert relabelling (DAgger) for the learned planners, its settings and its record: roll the
+model out on training scenes, label the states it visits with the rule-based expert's 2 s plan
+from there, and train on them. The rollouts and labels are planner_core.training.relabel; the
+fine-tuning is planner_core.training.train's.
+
+Imitation learning only ever shows the model the expert's own states; in closed loop the model
+drifts into states it never saw, and nothing taught it the way back. A round here:
+
+1. rolls the current network out in closed loop (the shared tracker, the logged agents) on
+   `scenes_per_round` training scenes, a share of them from a perturbed start
+   (planner_core.simulation.perturb, the out-of-distribution starts' generator, seeded apart
+   from the evaluation's);
+2. at every step asks the expert (planner_core.models.expert.ExpertPlanner) what it would
+   drive from the state the model is in: the expert runs beside the model for the whole run so
+   its own state (lane changes under way) follows the model's drive, and every
+   `step_stride`-th state becomes a sample whose future, goal and target are the expert's plan
+   (planner_core.bev.targets.TargetBuilder.build's `drive`), rendered in the raster the model saw;
+3. fine-tunes for `steps_per_round` steps on batches mixing the original samples with all the
+   relabelled ones so far (`batch_share` of each batch).
+
+The states come from the model, the labels from the expert, never from the log: a test checks
+both (tests/test_dagger.py). A state the expert cannot plan from (ExpertError: no lane near)
+gives no sample and is counted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+class DaggerError(ValueError):
+    """DAgger settings that cannot be run."""
+
+
+@dataclass(frozen=True)
+class DaggerConfig:
+    """rounds: 0 trains without relabelling; scenes_per_round: training scenes rolled out per
+    round (each round takes the next ones); perturbed_share: the share of them started from a
+    perturbed pose; step_stride: every this many closed-loop steps a state is labelled;
+    steps_per_round: fine-tuning steps after each round; batch_share: the share of each
+    fine-tuning batch drawn from the relabelled states."""
+
+    rounds: int = 0
+    scenes_per_round: int = 60
+    perturbed_share: float = 0.5
+    step_stride: int = 5
+    steps_per_round: int = 500
+    batch_share: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name, low in (("rounds", 0), ("scenes_per_round", 1), ("step_stride", 1), ("steps_per_round", 1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise DaggerError(f"dagger {name} must be an integer >= {low}, got {value!r}")
+        for name in ("perturbed_share", "batch_share"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise DaggerError(f"dagger {name} must lie in [0, 1], got {value!r}")
+
+
+NO_DAGGER = DaggerConfig()
+
+
+@dataclass(frozen=True)
+class DaggerRound:
+    """What one round did: the scenes rolled out (seeds) and how many from a perturbed start,
+    the states labelled, the states the expert could not plan from, the median distance between
+    the model's and the expert's goals over the labelled states (how far the model's choice was
+    from the expert's where the model drove), the fine-tuning steps and the round's wall time."""
+
+    index: int
+    scene_seeds: tuple[int, ...]
+    perturbed_starts: int
+    states: int
+    expert_refusals: int
+    goal_disagreement_median_m: float
+    steps: int
+    wall_time_s: float
+
+
+@dataclass(frozen=True)
+class DaggerRecord:
+    config: DaggerConfig
+    rounds: tuple[DaggerRound, ...] = ()

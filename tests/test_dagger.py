@@ -1,0 +1,100 @@
+"""Expert relabelling (DAgger, issue 18): the states come from the model's own closed loop, the
+labels from the expert's plan there, never from the log; a training run records its rounds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from planner_core.bev.targets import TARGET_CONFIGS
+from planner_core.models.expert import ExpertPlanner
+from planner_core.sources import load_scene
+from planner_core.training.checkpoint import load_checkpoint, read_info, sha256_of
+from planner_core.training.dagger import DaggerConfig, DaggerError
+from planner_core.training.relabel import RelabellingPlanner, drive_of, relabel_scene, round_scenes
+from planner_core.training.samples import SampleSpec, scene_refs
+from planner_core.training.train import TrainConfigError, train
+from tests.handmade import StopPlanner
+from tests.test_train import tiny_config
+
+SPEC = SampleSpec(target=TARGET_CONFIGS["M3"])
+
+
+@pytest.fixture(scope="module")
+def stopped_run():
+    """A planner that stands still where it starts, on a training scene the log drives through at
+    about 10 m/s, relabelled by the expert every 10 steps."""
+    ref = scene_refs(1000, 1)[0]  # follow-1000
+    return ref, load_scene(ref.id), relabel_scene(StopPlanner(), ref, SPEC, 10, None)
+
+
+def test_the_states_are_the_models_and_the_labels_the_experts(stopped_run):
+    ref, scene, (arrays, refusals, gaps, perturbed) = stopped_run
+    assert refusals == 0 and not perturbed
+    t = arrays["t"].astype(int)
+    assert t[0] == 10 and (np.diff(t) == 10).all() and (arrays["scene"] == ref.seed).all()
+    # the model's state: standing where the closed loop started, while the log drives on
+    assert np.allclose(arrays["speed"][1:], 0.0, atol=0.05) and (scene.ego.speed[t[1:]] > 5.0).all()
+    # the label: the expert setting off from a standstill, 2 s from here; the log's goal is 20 m on
+    ahead_m = arrays["waypoints"][:, -1, 0]
+    assert (ahead_m[1:] < 10.0).all() and (ahead_m[1:] > 0.5).all()
+    logged_ahead = np.hypot(scene.ego.x[t + 20] - scene.ego.x[t], scene.ego.y[t + 20] - scene.ego.y[t])
+    assert (logged_ahead[1:] > 15.0).all()
+    assert len(gaps) == len(t) and np.median(gaps) > 0.5  # the stopping plan is not the expert's
+
+
+def test_the_target_sits_on_the_experts_goal(stopped_run):
+    _, _, (arrays, *_) = stopped_run
+    for heatmap, goal in zip(arrays["heatmap"], arrays["goal_px"]):
+        peak = np.unravel_index(np.argmax(heatmap), heatmap.shape)
+        assert np.abs(np.array(peak) - goal).max() <= 1.0
+        assert heatmap[peak] == pytest.approx(1.0)
+
+
+def test_the_expert_label_is_its_plan_from_the_models_state():
+    scene = load_scene("follow-1000")
+    labeller = RelabellingPlanner(StopPlanner(), ExpertPlanner(), stride=1)
+    from planner_core import simulation as sim
+    from planner_core.bev.raster import Rasterizer
+
+    list(sim.run(scene, labeller, Rasterizer(scene), sim.SimConfig(num_steps=3, with_metrics=False)))
+    visit = labeller.visits[-1]
+    expert = ExpertPlanner()  # a fresh expert, asked once from the same observation
+    expert.reset(scene)
+    again = expert.plan(visit.observation)
+    np.testing.assert_allclose(visit.expert.waypoints, again.waypoints, atol=1e-9)
+    drive = drive_of(visit.observation, visit.expert)
+    assert drive.shape == (21, 3)
+    np.testing.assert_allclose(drive[0], visit.observation.ego.pose)
+    assert np.hypot(*(drive[1, :2] - drive[0, :2])) < 2.0  # one step of 0.1 s
+
+
+def test_rounds_take_the_next_scenes_and_settings_are_checked():
+    refs = scene_refs(1000, 5)
+    config = DaggerConfig(rounds=3, scenes_per_round=2)
+    assert [tuple(r.seed for r in round_scenes(refs, config, i)) for i in range(3)] == \
+        [(1000, 1001), (1002, 1003), (1004, 1000)]
+    with pytest.raises(DaggerError, match="dagger rounds must be an integer >= 0"):
+        DaggerConfig(rounds=-1)
+    with pytest.raises(DaggerError, match="dagger batch_share must lie in"):
+        DaggerConfig(batch_share=1.5)
+
+
+def test_a_training_run_records_its_rounds_and_can_start_from_weights(tmp_path):
+    dagger = DaggerConfig(rounds=1, scenes_per_round=1, step_stride=40, steps_per_round=2)
+    path = train("M3", tiny_config(tmp_path, out=str(tmp_path / "M3.safetensors"), dagger=dagger))
+    info = read_info(path)
+    record = info.training.dagger
+    assert record.config == dagger and len(record.rounds) == 1
+    done = record.rounds[0]
+    assert done.scene_seeds == (1000,) and done.states > 0 and done.steps == 2
+    assert info.training.steps == 2 + 2 and info.training.init_from is None
+    with pytest.raises(TrainConfigError, match="epochs 0 trains nothing from scratch"):
+        tiny_config(tmp_path, epochs=0)
+    again = train("M3", tiny_config(tmp_path, out=str(tmp_path / "M3-again.safetensors"), epochs=0,
+                                    init_from=str(path), dagger=dagger))
+    info = read_info(again)
+    assert info.training.init_from == sha256_of(path) and info.training.steps == 2
+    load_checkpoint(again, "M3")
+    plain = read_info(train("M2d", tiny_config(tmp_path)))  # the paper's models imitate the log only
+    assert plain.training.dagger is None
