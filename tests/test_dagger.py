@@ -3,6 +3,8 @@ labels from the expert's plan there, never from the log; a training run records 
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -80,10 +82,13 @@ def test_rounds_take_the_next_scenes_and_settings_are_checked():
         DaggerConfig(batch_share=1.5)
 
 
-def test_a_training_run_records_its_rounds_and_can_start_from_weights(tmp_path):
+def test_a_training_run_records_its_rounds_its_target_and_can_start_from_weights(tmp_path):
     dagger = DaggerConfig(rounds=1, scenes_per_round=1, step_stride=40, steps_per_round=2)
-    path = train("M3", tiny_config(tmp_path, out=str(tmp_path / "M3.safetensors"), dagger=dagger))
+    without_swept = dataclasses.replace(TARGET_CONFIGS["M3"], swept_negatives=False)  # an ablation row's target
+    path = train("M3", tiny_config(tmp_path, out=str(tmp_path / "M3.safetensors"), dagger=dagger,
+                                   target=without_swept))
     info = read_info(path)
+    assert info.training.target == without_swept
     record = info.training.dagger
     assert record.config == dagger and len(record.rounds) == 1
     done = record.rounds[0]
@@ -97,4 +102,25 @@ def test_a_training_run_records_its_rounds_and_can_start_from_weights(tmp_path):
     assert info.training.init_from == sha256_of(path) and info.training.steps == 2
     load_checkpoint(again, "M3")
     plain = read_info(train("M2d", tiny_config(tmp_path)))  # the paper's models imitate the log only
-    assert plain.training.dagger is None
+    assert plain.training.dagger is None and plain.training.target is None
+
+
+def test_the_command_line_sets_rounds_and_target_options(capsys):
+    from planner_core.training.train import DEFAULT_DAGGER, build_parser, config_from_args, main
+
+    parser = build_parser()
+    assert config_from_args(parser.parse_args(["M3"])).dagger_of("M3") == DEFAULT_DAGGER["M3"]
+    assert config_from_args(parser.parse_args(["M2d"])).dagger_of("M2d").rounds == 0
+    given = config_from_args(parser.parse_args(["M2d", "--dagger-rounds", "3", "--dagger-scenes", "10",
+                                                "--init-from", "w.safetensors", "--epochs", "0"]))
+    assert (given.dagger.rounds, given.dagger.scenes_per_round, given.init_from, given.epochs) == \
+        (3, 10, "w.safetensors", 0)
+    ablation = config_from_args(parser.parse_args(["M3", "--no-stop-at-red"])).target
+    assert ablation == dataclasses.replace(TARGET_CONFIGS["M3"], stop_at_red=False)
+    assert config_from_args(parser.parse_args(["M3", "--stop-at-red"])).target is None  # M3's own target
+    for argv, message in ((["M1", "--stop-at-red"], "M1 has no heatmap target"),
+                          (["M2a", "--swept-negatives"], "need the road_and_agents composition"),
+                          (["M3", "--epochs", "0"], "epochs 0 trains nothing from scratch")):
+        assert main(argv + ["--no-progress"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("heatviz train: error: ") and message in err[0], err

@@ -70,9 +70,10 @@ def test_shipped_m2d_plans_faster_to_the_same_goal_from_a_faster_start():
     assert first_step[2] - first_step[0] > 0.1
 
 
-def test_shipped_m2d_finds_the_goal_and_reaches_it_open_loop():
-    network, info = load_checkpoint(WEIGHTS_DIR / "M2d.safetensors", "M2d")
-    spec = SampleSpec(raster=info.raster_config, target=TARGET_CONFIGS["M2d"], step_stride=10)  # in its own raster
+@pytest.mark.parametrize("model_id", ["M2d", "M3"])
+def test_shipped_heatmap_planner_finds_the_goal_and_reaches_it_open_loop(model_id):
+    network, info = load_checkpoint(WEIGHTS_DIR / f"{model_id}.safetensors", model_id)
+    spec = SampleSpec(raster=info.raster_config, target=TARGET_CONFIGS[model_id], step_stride=10)  # its own raster
     samples = build_samples(scene_refs(HELD_OUT_FIRST_SEED, 5), spec)
     figures = openloop_figures(network, samples)
     assert figures.num_samples >= 60
@@ -92,13 +93,17 @@ def test_shipped_baselines_follow_the_log_open_loop(model_id):
     assert figures.last_to_goal_median_m is None
 
 
-@pytest.mark.parametrize("scene_id", [f"nudge-{HELD_OUT_FIRST_SEED:04d}", f"slowlead-{HELD_OUT_FIRST_SEED:04d}",
-                                      f"intersection-{HELD_OUT_FIRST_SEED + 8:04d}"])
-def test_shipped_m2d_drives_held_out_scenes_of_the_hard_families(scene_id):
+HARD_HELD_OUT = [("M2d", f"nudge-{HELD_OUT_FIRST_SEED:04d}"), ("M2d", f"slowlead-{HELD_OUT_FIRST_SEED:04d}"),
+                 ("M2d", f"intersection-{HELD_OUT_FIRST_SEED + 8:04d}"), ("M3", f"nudge-{HELD_OUT_FIRST_SEED:04d}"),
+                 ("M3", f"slowlead-{HELD_OUT_FIRST_SEED:04d}"), ("M3", f"intersection-{HELD_OUT_FIRST_SEED + 3:04d}")]
+
+
+@pytest.mark.parametrize(("model_id", "scene_id"), HARD_HELD_OUT)
+def test_shipped_heatmap_planners_drive_held_out_scenes_of_the_hard_families(model_id, scene_id):
     """Closed loop under the shared tracker, on scenes no suite holds and training never saw: past
-    a parked car, past a slow leader, and a red light
-    (intersection-9008's log stops at it)."""
-    planner = build_planner("M2d")
+    a parked car, past a slow leader, and a red light (intersection-9008's log stops at it;
+    intersection-9003's slows to 1.1 m/s for one)."""
+    planner = build_planner(model_id)
     scene = load_scene(scene_id)
     run = sim.run_scene(scene, planner, sim.SimConfig(), Rasterizers(scene).for_planner(planner))
     assert run.result.passed, run.result.failures
@@ -109,6 +114,22 @@ def test_shipped_m2d_drives_held_out_scenes_of_the_hard_families(scene_id):
         ahead = world_to_local((r.x[-1], r.y[-1], r.yaw[-1]),
                                np.array([[scene.agents.x[t_end, leader], scene.agents.y[t_end, leader]]]))[0, 0]
         assert ahead < 0.0, "the ego ends behind the slow leader"
-    if scene_id.startswith("intersection"):
+    if scene_id == f"intersection-{HELD_OUT_FIRST_SEED + 8:04d}":
         # the log stops at the red; M2d slows to a crawl there (0.56 m/s) and does not cross at red
         assert scene.ego.speed.min() < 0.1 and r.speed.min() < 1.0
+    if scene_id == f"intersection-{HELD_OUT_FIRST_SEED + 3:04d}":
+        assert scene.ego.speed.min() < 1.1 and run.result.num_red_lights == 0
+
+
+def test_shipped_m3_records_its_target_and_its_expert_relabelling_rounds():
+    info = read_info(WEIGHTS_DIR / "M3.safetensors")
+    assert info.training.target is None  # M3's own target: TARGET_CONFIGS["M3"]
+    assert TARGET_CONFIGS["M3"].stop_at_red and TARGET_CONFIGS["M3"].swept_negatives
+    record = info.training.dagger
+    assert record is not None and len(record.rounds) == record.config.rounds == 2
+    for done in record.rounds:
+        assert done.states > 1000 and done.expert_refusals == 0 and done.steps == record.config.steps_per_round
+        assert all(1000 <= seed < 9000 for seed in done.scene_seeds)  # training seeds only
+    # the rounds ran on the epochs' checkpoint (`--init-from ... --epochs 0`): this run's steps are theirs
+    assert info.training.init_from is not None and info.training.epochs == 0
+    assert info.training.steps == 2 * record.config.steps_per_round

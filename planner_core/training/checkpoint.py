@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from planner_core.bev.raster import RasterConfig
+from planner_core.bev.targets import TargetConfig
 from planner_core.models.zoo import (
     CONFIG_TYPES,
     MODEL_IDS,
@@ -78,6 +79,7 @@ class TrainingRecord:
     lr_schedule: str = "constant"  # planner_core.training.train.LR_SCHEDULES; lr is the peak of a cosine
     dagger: DaggerRecord | None = None  # expert relabelling rounds after the epochs; None: none
     init_from: str | None = None  # the sha256 of the weights training started from; None: a fresh network
+    target: TargetConfig | None = None  # the heatmap target trained on when not the model's TARGET_CONFIGS entry
 
     def __post_init__(self) -> None:
         counts = {name: getattr(self, name) for name in ("num_train_samples", "num_val_samples", "steps", "epochs")}

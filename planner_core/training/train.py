@@ -116,7 +116,8 @@ class TrainConfig:
     only); dagger: expert relabelling rounds after the epochs (planner_core.training.dagger;
     None: the model's default, DEFAULT_DAGGER); init_from: start from these weights (a
     checkpoint of the same model) instead of a fresh network, e.g. with epochs 0 to run only the
-    DAgger rounds on a trained model; out: the weights path (default
+    DAgger rounds on a trained model; target: the heatmap target to train on (None: the model's
+    TARGET_CONFIGS entry; the sidecar records one that differs); out: the weights path (default
     planner_core/weights/<model>.safetensors); cache_dir: None renders samples into memory.
 
     The defaults are the shipped recipe, sized for 45 minutes on a 2-core CPU: 500 scenes x 31
@@ -142,6 +143,7 @@ class TrainConfig:
     raster: RasterConfig = field(default_factory=RasterConfig)
     dagger: DaggerConfig | None = None
     init_from: str | None = None
+    target: TargetConfig | None = None
     out: str | None = None
     cache_dir: str | None = str(DEFAULT_CACHE_DIR)
     workers: int = 2
@@ -209,9 +211,13 @@ class Objective:
     waypoint_weight: float
 
     @classmethod
-    def of(cls, model_id: str, raster: RasterConfig, waypoint_weight: float) -> Objective:
+    def of(cls, model_id: str, raster: RasterConfig, waypoint_weight: float,
+           target: TargetConfig | None = None) -> Objective:
+        """`target` replaces the model's TARGET_CONFIGS entry (a heatmap model trained with
+        other target options, e.g. M3 without one of its additions)."""
         kind = model_kind(model_id)
-        target = TARGET_CONFIGS[model_id] if kind is ModelKind.HEATMAP else None
+        if target is None and kind is ModelKind.HEATMAP:
+            target = TARGET_CONFIGS[model_id]
         region = None if target is None else torch.from_numpy(loss_region_of(target, raster.bev)[1])
         return cls(model_id, kind, target, region, waypoint_weight)
 
@@ -303,7 +309,9 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
         raise TrainConfigError(f"config must be a TrainConfig, got {type(config).__name__}")
     d, device = _init_distributed()
     augment = config.augmentation(model_id)
-    objective = Objective.of(model_id, config.raster, config.waypoint_loss_weight)
+    if config.target is not None and model_kind(model_id) is not ModelKind.HEATMAP:
+        raise TrainConfigError(f"{model_id} has no heatmap target: target options apply to M2a-M2d and M3")
+    objective = Objective.of(model_id, config.raster, config.waypoint_loss_weight, config.target)
     refs = scene_refs(config.first_seed, config.train_scenes + config.val_scenes)
     train_refs, val_refs = refs[:config.train_scenes], refs[config.train_scenes:]
     spec = SampleSpec(raster=config.raster, target=objective.target, augment=augment,
@@ -361,6 +369,7 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
     step, epoch, start = 0, 0, time.perf_counter()
     stopped = False  # Ctrl-C or SIGTERM: keep the weights of the last finished step
     relabelling = _Relabelling(dagger)
+    base_steps = 0  # the epochs' optimiser steps, before any DAgger round
     try:
         for epoch in range(epochs):
             model.train()
@@ -386,6 +395,7 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
             if d.is_main and val_set is not None and show:
                 bar.write(f"epoch {epoch}: validation loss {validation_loss(network, objective, val_set, device):.4g}")
         bar.close()
+        base_steps = step
         if dagger.rounds:
             final_lr = learning_rate(config.lr, config.lr_schedule, max(total_steps - 1, 0), max(total_steps, 1))
             step = relabelling.run(model_id, network, optimiser, objective, config, train_refs, spec, train_set,
@@ -393,6 +403,8 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
                                    val_set, device, show)
     except KeyboardInterrupt:
         stopped = True
+        if relabelling.step == 0:  # stopped during the epochs
+            base_steps = step
         step = max(step, relabelling.step)
     bar.close()
     wall = time.perf_counter() - start
@@ -414,13 +426,14 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
             training=TrainingRecord(
                 train_seeds=tuple(r.seed for r in train_refs), val_seeds=tuple(r.seed for r in val_refs),
                 num_train_samples=len(train_set), num_val_samples=0 if val_set is None else len(val_set),
-                step_stride=config.step_stride, steps=step, epochs=epoch + 1 if step else 0,
+                step_stride=config.step_stride, steps=step, epochs=epoch + 1 if base_steps else 0,
                 batch_size=config.batch_size, lr=config.lr, lr_schedule=config.lr_schedule, world_size=d.world,
                 wall_time_s=round(wall, 2),
                 samples_per_s=round(step * config.batch_size * d.world / max(wall, 1e-9), 2), augmentation=augment,
                 interrupted=stopped, sampling=sampling, mix=mix, goal_jitter=goal_jitter,
                 dagger=relabelling.record() if dagger.rounds else None,
                 init_from=None if config.init_from is None else sha256_of(Path(config.init_from)),
+                target=config.target,
             ),
             validation=figures, code_version=code_version(), weights_sha256="", weights_bytes=0,
         )
@@ -596,6 +609,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fine-tuning steps per round")
     p.add_argument("--init-from", default=None, metavar="WEIGHTS",
                    help="start from this checkpoint of the same model (with --epochs 0: only the DAgger rounds)")
+    p.add_argument("--stop-at-red", action=argparse.BooleanOptionalAction, default=None,
+                   help="heatmap target: 0 beyond a red light's stop line the log stops at (default: on for M3 only)")
+    p.add_argument("--swept-negatives", action=argparse.BooleanOptionalAction, default=None,
+                   help="heatmap target: negatives along the way to each goal, not only at it (default: on for M3 "
+                        "only)")
     p.add_argument("--out", default=None, help="weights path (default planner_core/weights/<MODEL_ID>.safetensors)")
     p.add_argument("--cache-dir", default=defaults.cache_dir, help="sample cache folder")
     p.add_argument("--no-cache", action="store_true", help="render samples into memory, write no cache")
@@ -624,6 +642,20 @@ def dagger_from_args(args: argparse.Namespace) -> DaggerConfig | None:
     return dataclasses.replace(base, **given) if given else None
 
 
+def target_from_args(args: argparse.Namespace) -> TargetConfig | None:
+    """The model's target with the target flags given; None when none was (or it is the same)."""
+    given = {k: v for k, v in (("stop_at_red", args.stop_at_red), ("swept_negatives", args.swept_negatives))
+             if v is not None}
+    if not given:
+        return None
+    if model_kind(args.model_id) is not ModelKind.HEATMAP:
+        raise TrainConfigError(f"{args.model_id} has no heatmap target: --stop-at-red and --swept-negatives "
+                               "apply to M2a-M2d and M3")
+    base = TARGET_CONFIGS[args.model_id]
+    changed = dataclasses.replace(base, **given)
+    return None if changed == base else changed
+
+
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """The shipped recipe (TrainConfig's defaults) with the flags given."""
     raster = RasterConfig() if args.junction_lights is None else RasterConfig(junction_lights=args.junction_lights)
@@ -635,7 +667,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                                 overtake_weight=args.overtake_weight, red_light_weight=args.red_light_weight),
         goal_jitter=GoalJitter(args.goal_jitter, args.goal_jitter_m) if args.goal_jitter != 0 else None,
         cache_dir=None if args.no_cache else args.cache_dir, workers=args.workers, progress=not args.no_progress,
-        dagger=dagger_from_args(args), init_from=args.init_from,
+        dagger=dagger_from_args(args), init_from=args.init_from, target=target_from_args(args),
     )
 
 
