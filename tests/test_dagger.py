@@ -35,13 +35,16 @@ def test_the_states_are_the_models_and_the_labels_the_experts(stopped_run):
     assert refusals == 0 and not perturbed
     t = arrays["t"].astype(int)
     assert t[0] == 10 and (np.diff(t) == 10).all() and (arrays["scene"] == ref.seed).all()
-    # the model's state: standing where the closed loop started, while the log drives on
-    assert np.allclose(arrays["speed"][1:], 0.0, atol=0.05) and (scene.ego.speed[t[1:]] > 5.0).all()
-    # the label: the expert setting off from a standstill, 2 s from here; the log's goal is 20 m on
-    ahead_m = arrays["waypoints"][:, -1, 0]
-    assert (ahead_m[1:] < 10.0).all() and (ahead_m[1:] > 0.5).all()
+    # the model's state: braking from the log's speed at step 10, standing from step 40 on, while
+    # the log drives on
+    standing = t >= 40
+    assert arrays["speed"][0] > 5.0 and np.allclose(arrays["speed"][standing], 0.0, atol=0.05)
+    assert (scene.ego.speed[t[standing]] > 5.0).all()
+    # the label: the expert setting off from a standstill, 2 s from there; the log's goal is 15 m on or more
+    ahead_m = arrays["waypoints"][standing, -1, 0]
+    assert (ahead_m < 10.0).all() and (ahead_m > 0.5).all()
     logged_ahead = np.hypot(scene.ego.x[t + 20] - scene.ego.x[t], scene.ego.y[t + 20] - scene.ego.y[t])
-    assert (logged_ahead[1:] > 15.0).all()
+    assert (logged_ahead[standing] > 15.0).all()
     assert len(gaps) == len(t) and np.median(gaps) > 0.5  # the stopping plan is not the expert's
 
 

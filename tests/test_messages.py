@@ -58,16 +58,16 @@ def test_a_scene_id_far_from_every_family_gets_no_guess(capsys):
 @pytest.mark.parametrize("argv, expected", [
     (["replay", "follow-0001", "--models", "M2x", *NO_OUTPUT],
      ("heatviz replay: error: unknown planner 'M2x'; valid planners: log, expert, M0, M1, M2a, M2b, M2c, M2d, "
-      "M2d-prev; did you mean 'M2d'?")),
+      "M3, M2d-prev; did you mean 'M2d'?")),
     (["replay", "follow-0001", "--planner", "exprt", *NO_OUTPUT],
      ("heatviz replay: error: unknown planner 'exprt'; valid planners: log, expert, M0, M1, M2a, M2b, M2c, M2d, "
-      "M2d-prev; did you mean 'expert'?")),
+      "M3, M2d-prev; did you mean 'expert'?")),
     (["eval", "--models", "m2c", "--scenes", "follow-0000"],
-     ("heatviz eval: error: unknown model 'm2c'; valid models: log, expert, M0, M1, M2a, M2b, M2c, M2d, M2d-prev; "
-      "did you mean 'M2c'?")),
+     ("heatviz eval: error: unknown model 'm2c'; valid models: log, expert, M0, M1, M2a, M2b, M2c, M2d, M3, "
+      "M2d-prev; did you mean 'M2c'?")),
     (["train", "M2"],
      ("heatviz train: error: argument model_id: invalid choice: 'M2' (choose from 'M0', 'M1', 'M2a', 'M2b', 'M2c', "
-      "'M2d'); did you mean 'M2d'? (see heatviz train --help)")),
+      "'M2d', 'M3'); did you mean 'M2d'? (see heatviz train --help)")),
 ])
 def test_a_mistyped_model_id_suggests_the_closest_planner(argv, expected, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)

@@ -117,8 +117,8 @@ def test_parameter_counts_scale_with_width():
 
 
 def test_unknown_model_lists_valid_ids():
-    with pytest.raises(UnknownModelError, match="valid models: M0, M1, M2a, M2b, M2c, M2d"):
-        default_model_config("M3", CHANNELS)
+    with pytest.raises(UnknownModelError, match="valid models: M0, M1, M2a, M2b, M2c, M2d, M3"):
+        default_model_config("M4", CHANNELS)
 
 
 def test_deterministic_for_a_fixed_seed():

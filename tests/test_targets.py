@@ -408,8 +408,11 @@ def test_bad_inputs_raise_clear_errors():
     scene = straight_scene()
     with pytest.raises(TargetError, match="road_mask must be shaped"):
         target(scene, 10, TARGET_CONFIGS["M2d"], road=np.ones((64, 64), bool))
-    with pytest.raises(TargetError, match="valid: M2a, M2b, M2c, M2d"):
-        target_config("M3")
+    with pytest.raises(TargetError, match=r"drive must be \(21, 3\) poses from step t on, got \(20, 3\)"):
+        TargetBuilder(scene).build(10, BevConfig().frame(scene.ego.pose(10)), None, TARGET_CONFIGS["M3"],
+                                   np.zeros((20, 3)))
+    with pytest.raises(TargetError, match="valid: M2a, M2b, M2c, M2d, M3"):
+        target_config("M4")
     assert target_config("M2c") is TARGET_CONFIGS["M2c"]
     with pytest.raises(TargetError, match="sigma_rule must be a SigmaRule"):
         TargetConfig("x", Composition.GOAL_ONLY, "adaptive", TargetLoss.L2, LossRegion.WHOLE_IMAGE)
