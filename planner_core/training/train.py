@@ -307,6 +307,7 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
                                + (f"; {hint}" if hint else ""))
     if not isinstance(config, TrainConfig):
         raise TrainConfigError(f"config must be a TrainConfig, got {type(config).__name__}")
+    initial, initial_info = load_checkpoint(config.init_from, model_id) if config.init_from is not None else (None, None)
     d, device = _init_distributed()
     augment = config.augmentation(model_id)
     if config.target is not None and model_kind(model_id) is not ModelKind.HEATMAP:
@@ -343,8 +344,7 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
     torch.manual_seed(config.seed)
     network = build_network(default_model_config(model_id, len(channel_names(config.raster)), config.raster.bev,
                                                  config.width))
-    if config.init_from is not None:
-        initial, initial_info = load_checkpoint(config.init_from, model_id)
+    if initial is not None:
         if initial_info.architecture != network.config or initial_info.raster_config != config.raster:
             raise TrainConfigError(f"--init-from {config.init_from}: its architecture or raster is not the one "
                                    f"this run trains ({model_id}, width {config.width}); train from scratch instead")
