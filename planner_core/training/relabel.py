@@ -84,7 +84,7 @@ def relabel_scene(model: Planner, ref: SceneRef, spec: SampleSpec, stride: int, 
                   scene: Scene | None = None) -> tuple[dict[str, np.ndarray], int, list[float], bool]:
     """One closed-loop run of `model` on training scene `ref` (from a perturbed start drawn with
     `perturb_seed`, or the logged one for None or a start the generator rejects as unrealistic),
-    relabelled by the expert. Returns the samples (SampleSet fields, the scene axis first), the
+    relabelled by the expert. Returns the samples (SampleSet fields, samples along axis 0), the
     expert's refusals, the goal disagreements (m) and whether the start was perturbed."""
     from planner_core.sources import load_scene
 
