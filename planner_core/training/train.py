@@ -57,7 +57,7 @@ from planner_core.training.checkpoint import (
     save_checkpoint,
     sha256_of,
 )
-from planner_core.training.dagger import NO_DAGGER, DaggerConfig, DaggerRecord
+from planner_core.training.dagger import NO_DAGGER, DaggerConfig, DaggerRecord, DaggerRound
 from planner_core.training.goal_jitter import GoalJitter
 from planner_core.training.losses import heatmap_l2_loss, max_margin_loss, relaxed_hourglass_loss, waypoint_l2_loss
 from planner_core.training.relabel import merged, relabelled_samples, round_scenes
@@ -451,7 +451,7 @@ class _Relabelling:
 
     def __init__(self, config: DaggerConfig) -> None:
         self.config = config
-        self.rounds: list = []
+        self.rounds: list[DaggerRound] = []
         self.step = 0
 
     def record(self) -> DaggerRecord:
