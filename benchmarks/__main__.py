@@ -16,11 +16,11 @@ from pathlib import Path
 
 from benchmarks.eval_bench import measure_evaluation
 from benchmarks.inference_bench import measure_inference, shipped_models
-from benchmarks.lyft_bench import MissingDataError, lyft_scene_id, missing_note
+from benchmarks.lyft_bench import MissingDataError, av2_scene_ids, lyft_scene_id, missing_note
 from benchmarks.memory_bench import measure_eval_worker_memory, measure_replay_memory
 from benchmarks.nms_bench import measure_nms
 from benchmarks.raster_bench import measure_raster
-from benchmarks.replay_bench import measure_recording_sizes, measure_replay
+from benchmarks.replay_bench import measure_real_log_sizes, measure_recording_sizes, measure_replay
 from benchmarks.scenes_bench import measure_scene_generation
 from benchmarks.targets_bench import measure_targets
 from benchmarks.train_bench import measure_training
@@ -64,9 +64,13 @@ def run(quick: bool) -> dict:
     inference = [measure_inference(model, replay_scene, frames=1 if quick else 20, repeats=1 if quick else 3)
                  for model in shipped_models()]
     nms = measure_nms(repeats=20 if quick else 200)
-    replay = [measure_replay(replay_scene, planner, repeats=max(repeats // 2, 1), num_steps=replay_steps)
+    replay = [measure_replay(replay_scene, planner, repeats=repeats, num_steps=replay_steps)
               for planner in ("M2d", "log")]
     sizes = measure_recording_sizes(replay_scene, "M2d", num_steps=replay_steps)
+    av2 = av2_scene_ids()
+    if not av2:
+        notes.append("real-log recording sizes skipped: no Argoverse 2 log under the data folder")
+    real_sizes = measure_real_log_sizes(av2, "M2d", num_steps=replay_steps)
     memory = measure_replay_memory(replay_scene.id, "M2d", num_steps=5 if quick else None, logged=not quick)
     worker_scenes = [replay_scene.id] if quick else [first_of_family("paper-50", f.value) for f in Family]
     memory.append(measure_eval_worker_memory(worker_scenes, "M2d", num_steps=5 if quick else None, ood=not quick))
@@ -91,6 +95,7 @@ def run(quick: bool) -> dict:
         "nms": nms,
         "replay": replay,
         "recording_sizes": sizes,
+        "real_log_recording_sizes": real_sizes,
         "peak_memory": memory,
         "training": training,
         "evaluation": evaluation,
@@ -102,6 +107,9 @@ def run(quick: bool) -> dict:
 JUDGED_PLANNER = "M2d"  # replay budgets are for one model; the others are reported beside it
 INFERENCE_BUDGET_MS = {"M2d": 20.0}
 MEMORY_BUDGET_BYTES = 2e9
+REPLAY_STEPS_PER_S = 40  # follow-0000 with M2d, logging at the defaults
+LOGGING_RATIO = 1.2  # the replay's wall time over the same loop's without a sink
+RECORDING_KB_PER_STEP = 100  # per planner, at the defaults, on built-in scenes and on real logs
 
 
 def verdict(value: float, limit: float, at_least: bool = False) -> str:
@@ -149,22 +157,31 @@ def table(results: dict) -> str:
                   f"{'yes' if n['same_goals'] else 'NO'}; {n['threads']} thread(s)")))
     for r in results["replay"]:
         judged = r["planner"] == JUDGED_PLANNER
-        fast, light = r["replay_steps_per_s"] >= 15, r["logging_overhead_ratio"] <= 1.3
+        fast = r["replay_steps_per_s"] >= REPLAY_STEPS_PER_S
+        light = r["logging_overhead_ratio"] <= LOGGING_RATIO
         missed = [name for name, ok in (("steps/s", fast), ("ratio", light)) if not ok]
-        rows.append((f"replay {r['scene']} · {r['planner']} ({r['steps']} steps, {r['sink']})",
+        rows.append((f"replay {r['scene']} · {r['planner']} ({r['steps']} steps, {r['sink']}; {r['repeats']} turns)",
                      f"{r['replay_wall_s_median']:.2f} s, {r['replay_steps_per_s']:.0f} steps/s",
-                     ">= 15 steps/s; ratio <= 1.3",
+                     f">= {REPLAY_STEPS_PER_S} steps/s; ratio <= {LOGGING_RATIO}",
                      ("ok" if not missed else "over budget: " + ", ".join(missed)) if judged
                      else f"not judged ({JUDGED_PLANNER} is)",
-                     f"no sink {r['no_sink_wall_s_median']:.2f} s, ratio {r['logging_overhead_ratio']:.2f}"))
+                     (f"no sink {r['no_sink_wall_s_median']:.2f} s ({r['no_sink_steps_per_s']:.0f} steps/s), "
+                      f"ratio {r['logging_overhead_ratio']:.2f}")))
         rows.append((f"recording size {r['scene']} · {r['planner']}",
                      f"{r['rrd_bytes'] / 1e6:.2f} MB, {r['rrd_bytes_per_step'] / 1e3:.1f} KB/step",
-                     "<= 150 KB/step", verdict(r["rrd_bytes_per_step"], 150e3), ""))
+                     f"<= {RECORDING_KB_PER_STEP} KB/step", verdict(r["rrd_bytes_per_step"], RECORDING_KB_PER_STEP * 1e3),
+                     ""))
     sizes = results["recording_sizes"]
     by_mode = sizes["rrd_bytes_per_step_by_channels"]
     rows.append((f"recording KB/step by --channels, {sizes['scene']} · {sizes['planner']}",
                  ", ".join(f"{mode} {size / 1e3:.0f}" for mode, size in by_mode.items()),
-                 "<= 150 KB at the default (all)", verdict(by_mode["all"], 150e3), ""))
+                 f"<= {RECORDING_KB_PER_STEP} KB at the default (all)",
+                 verdict(by_mode["all"], RECORDING_KB_PER_STEP * 1e3), ""))
+    for r in results["real_log_recording_sizes"]:
+        rows.append((f"recording size {_shown(r['scene'])} · {r['planner']} ({r['steps']} steps)",
+                     f"{r['rrd_bytes'] / 1e6:.2f} MB, {r['rrd_bytes_per_step'] / 1e3:.1f} KB/step",
+                     f"<= {RECORDING_KB_PER_STEP} KB/step", verdict(r["rrd_bytes_per_step"], RECORDING_KB_PER_STEP * 1e3),
+                     ""))
     for r in results["peak_memory"]:
         what = f"{r['scene']} · {r['planner']}" if "scene" in r else f"{r['scenes']} scene(s) · {r['model']}"
         rows.append((f"peak RSS, {r['process']} ({what}, steps {r['steps']})", f"{r['max_rss_bytes'] / 1e6:.0f} MB",

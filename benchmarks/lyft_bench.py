@@ -1,9 +1,10 @@
-"""The real Lyft scene for the raster benchmark (docs/design.md, "Real data").
+"""The real logs of the benchmarks (docs/design.md, "Real data"): the Lyft scene the raster is
+timed on, and the Argoverse 2 logs whose recordings are sized.
 
 The data folder is `$HEATVIZ_SHARED_DATA`, default `../shared/data` beside the repository, as
-for the tests. `lyft_scene_id()` is the scene's id, or None when the folder lacks the store; with
-HEATVIZ_REQUIRE_DATA=1 (as in CI) a missing store is a MissingDataError instead. Importing this
-module runs nothing.
+for the tests. `lyft_scene_id()` is the scene's id, or None when the folder lacks the store, and
+`av2_scene_ids()` the AV2 logs' ids, or []; with HEATVIZ_REQUIRE_DATA=1 (as in CI) missing data
+is a MissingDataError instead. Importing this module runs nothing.
 """
 
 from __future__ import annotations
@@ -52,3 +53,17 @@ def data_required() -> bool:
 def missing_note() -> str:
     return (f"Lyft raster skipped: {shared_data() / LYFT_STORE} not found "
             f"(set HEATVIZ_SHARED_DATA to the folder holding lyft/)")
+
+
+def av2_scene_ids() -> list[str]:
+    """The Argoverse 2 logs of the data folder, as scene ids ([] when it has none, or, under
+    HEATVIZ_REQUIRE_DATA=1, a MissingDataError)."""
+    from planner_core.sources.discover import real_log_ids
+
+    folder = shared_data() / "av2"
+    if folder.is_dir():
+        return list(real_log_ids(folder))
+    if data_required():
+        raise MissingDataError(f"real data {folder} not found and HEATVIZ_REQUIRE_DATA asks for it "
+                               f"(set HEATVIZ_SHARED_DATA to the folder holding av2/)")
+    return []

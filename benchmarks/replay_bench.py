@@ -12,6 +12,7 @@ from heatviz.rerun_sink import ChannelMode, SinkConfig
 from planner_core import simulation as sim
 from planner_core.bev.targets import target_config
 from planner_core.models.registry import build_planner
+from planner_core.sources import load_scene
 from planner_core.world.scene import Scene
 
 TARGETS = target_config("M2d")  # what `heatviz replay` logs by default
@@ -25,20 +26,21 @@ def _no_sink_loop(scene: Scene, planner_id: str, config: sim.SimConfig) -> float
 
 
 def measure_replay(scene: Scene, planner_id: str, repeats: int, num_steps: int | None = None) -> dict:
-    """Median wall time of a replay to .rrd (default sink settings) and of the bare loop."""
+    """Median wall time of a replay to .rrd (default sink settings) and of the bare loop, run in
+    turns (logged, bare, logged, ...) so that a machine whose speed drifts weighs on both alike."""
     config = sim.SimConfig(num_steps=num_steps)
     steps = sim.resolve_num_steps(scene, config)
+    logged, sizes, bare = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.rrd"
         record_to_file(scene, [build_planner(planner_id)], path, config, SinkConfig(), progress=False,
                        target_config=TARGETS)  # warm-up
-        logged, sizes = [], []
         for _ in range(repeats):
             stats = record_to_file(scene, [build_planner(planner_id)], path, config, SinkConfig(), progress=False,
                                    target_config=TARGETS)
             logged.append(stats.wall_s)
             sizes.append(stats.size_bytes)
-    bare = [_no_sink_loop(scene, planner_id, config) for _ in range(repeats)]
+            bare.append(_no_sink_loop(scene, planner_id, config))
     median_logged, median_bare = statistics.median(logged), statistics.median(bare)
     return {
         "scene": scene.id,
@@ -49,6 +51,7 @@ def measure_replay(scene: Scene, planner_id: str, repeats: int, num_steps: int |
         "replay_wall_s_median": median_logged,
         "replay_wall_s_min": min(logged),
         "replay_wall_s_max": max(logged),
+        "no_sink_steps_per_s": steps / median_bare,
         "replay_steps_per_s": steps / median_logged,
         "no_sink_wall_s_median": median_bare,
         "logging_overhead_ratio": median_logged / median_bare,
@@ -68,3 +71,17 @@ def measure_recording_sizes(scene: Scene, planner_id: str, num_steps: int | None
                                    SinkConfig(channels=mode), progress=False, target_config=TARGETS)
             sizes[mode.value] = stats.size_bytes / steps
     return {"scene": scene.id, "planner": planner_id, "steps": steps, "rrd_bytes_per_step_by_channels": sizes}
+
+
+def measure_real_log_sizes(scene_ids: list[str], planner_id: str, num_steps: int | None = None) -> list[dict]:
+    """Recording bytes per step of `planner_id` on each real log, at the default sink settings."""
+    results = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for scene_id in scene_ids:
+            scene = load_scene(scene_id)
+            config = sim.SimConfig(num_steps=num_steps)
+            stats = record_to_file(scene, [build_planner(planner_id)], Path(tmp) / "real.rrd", config, SinkConfig(),
+                                   progress=False, target_config=TARGETS)
+            results.append({"scene": scene_id, "planner": planner_id, "steps": stats.steps,
+                            "rrd_bytes": stats.size_bytes, "rrd_bytes_per_step": stats.size_bytes / stats.steps})
+    return results

@@ -653,7 +653,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     progress = not args.no_progress
     if path is None and args.viewer not in ("native", "web"):
         started = time.perf_counter()
-        replayed = run_replay(scene, planners, None, sim_config, sink_config, progress=progress,
+        replayed = run_replay(scene, planners, None, sim_config, progress=progress,
                               target_config=targets, keep_records=serve is not None)
         print(f"replayed {scene.id} with {', '.join(names)}: {replayed.steps} steps in "
               f"{time.perf_counter() - started:.1f} s (nothing saved)")

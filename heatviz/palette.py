@@ -29,19 +29,36 @@ MAP_LAYER_COLOURS = {"drivable_area": (90, 90, 90), "lane_boundaries": (200, 200
                      "lane_centrelines": (110, 110, 160), "crosswalks": (230, 230, 230), "route": (60, 200, 255)}
 
 
+def _viridis_levels() -> np.ndarray:
+    """(256, 3) uint8 RGB: OpenCV's viridis at each of the 256 levels."""
+    bgr = cv2.applyColorMap(np.arange(256, dtype=np.uint8)[None], cv2.COLORMAP_VIRIDIS)[0]
+    return np.ascontiguousarray(bgr[:, ::-1])
+
+
+VIRIDIS_LEVELS = _viridis_levels()
+_VIRIDIS_RGBA = np.concatenate([VIRIDIS_LEVELS, np.zeros((256, 1), np.uint8)], 1)  # alpha set per pixel
+
+
+def _levels(values: np.ndarray, vmax: float = 1.0) -> np.ndarray:
+    scaled = np.clip(np.asarray(values, dtype=np.float32) / vmax, 0.0, 1.0)
+    return np.round(scaled * 255).astype(np.uint8)
+
+
 def viridis_rgb(values: np.ndarray, vmax: float = 1.0) -> np.ndarray:
     """(H, W) values in [0, vmax] -> (H, W, 3) uint8 RGB, perceptual (viridis) colour map."""
-    scaled = np.clip(np.asarray(values, dtype=np.float32) / vmax, 0.0, 1.0)
-    bgr = cv2.applyColorMap(np.round(scaled * 255).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return VIRIDIS_LEVELS.take(_levels(values, vmax), axis=0)
 
 
-def heatmap_overlay(values: np.ndarray) -> np.ndarray:
+def heatmap_overlay(values: np.ndarray, region: np.ndarray | None = None) -> np.ndarray:
     """(H, W) values in [0, 1] -> (H, W, 4) uint8 RGBA: viridis colour, alpha the squared value, so
-    the raster shows through where the heatmap is cold and the modes stand out."""
+    the raster shows through where the heatmap is cold and the modes stand out; with `region`
+    (H, W) bool, clear outside it."""
     alpha = np.round(np.clip(values, 0.0, 1.0) ** 2 * 255).astype(np.uint8)
-    rgba = np.concatenate([viridis_rgb(values), alpha[..., None]], -1)
-    rgba[alpha == 0] = 0  # one value for every fully transparent pixel: compresses to nothing
+    if region is not None:
+        alpha *= region
+    rgba = _VIRIDIS_RGBA.take(_levels(values), axis=0)
+    rgba.view(np.uint32)[..., 0] *= alpha != 0  # one value for every clear pixel: compresses to nothing
+    rgba[..., 3] = alpha
     return rgba
 
 

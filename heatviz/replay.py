@@ -4,7 +4,6 @@ when asked, keeps the records (a `Recording`) for the viser scene, so the loop r
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import os
 import re
@@ -12,12 +11,12 @@ import shutil
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from datetime import timedelta
 from pathlib import Path
 
 import numpy as np
 import rerun as rr
 
+from heatviz.recording import RecordingSpec
 from heatviz.rerun_sink import RerunSink, SinkConfig
 from planner_core import simulation as sim
 from planner_core.bev.raster import RasterConfig
@@ -102,12 +101,6 @@ class ReplayInterrupted(KeyboardInterrupt):
         self.steps, self.stats = steps, stats
 
 
-# The recording goes to a file, not to a live viewer: large chunks compress better (about a third
-# smaller for heatmaps of neighbouring steps) and cost fewer calls; nothing waits on a flush.
-FILE_BATCHING = rr.ChunkBatcherConfig(flush_tick=timedelta(seconds=5), flush_num_bytes=8 << 20,
-                                      flush_num_rows=4096)
-
-
 def recording_id(scene: Scene, planner_names: Sequence[str]) -> str:
     """Deterministic: the same scene and planners give the same recording id."""
     return f"{scene.id}|{'+'.join(planner_names)}"
@@ -127,47 +120,45 @@ def checkpoint_description(planner: Planner) -> str:
     return f"{info.model_id} sha256:{info.weights_sha256[:16]} ({info.training.steps} steps, {info.code_version})"
 
 
-def new_recording(scene: Scene, planners: Sequence[Planner], flags: Mapping[str, str] | None = None,
-                  batching: rr.ChunkBatcherConfig | None = None) -> rr.RecordingStream:
-    """A recording stream for one replay, carrying what produced it as recording properties:
-    scene, planners, their checkpoints, the replay's flags and the code version."""
+def recording_spec(scene: Scene, planners: Sequence[Planner], flags: Mapping[str, str] | None = None) -> RecordingSpec:
+    """The recording of one replay: its id and name, and what produced it as recording
+    properties: scene, planners, their checkpoints, the replay's flags and the code version."""
     from planner_core.training.checkpoint import code_version
 
     names = [p.name for p in planners]
-    rec = rr.RecordingStream("heatviz", recording_id=recording_id(scene, names), send_properties=False,
-                             batcher_config=batching)
-    # Wall-clock timelines would make two replays of the same inputs differ.
-    rec.set_log_time_enabled(False)
-    rec.set_log_tick_enabled(False)
-    rec.send_recording_name(f"{scene.id} · {', '.join(names)}")
     flag_text = " ".join(f"--{k} {v}" for k, v in sorted((flags or {}).items()))
-    rec.send_property("heatviz", rr.AnyValues(
-        scene_id=scene.id, planners=names, checkpoints=[checkpoint_description(p) for p in planners],
-        flags=flag_text, code_version=code_version()))
+    properties = [("heatviz", {"scene_id": scene.id, "planners": names,
+                               "checkpoints": [checkpoint_description(p) for p in planners],
+                               "flags": flag_text, "code_version": code_version()})]
     if scene.agent_filter is not None:  # a real log's agents kept and dropped (Lyft's label filter)
-        rec.send_property("agent_filter", rr.AnyValues(**dataclasses.asdict(scene.agent_filter)))
-    return rec
+        properties.append(("agent_filter", dataclasses.asdict(scene.agent_filter)))
+    return RecordingSpec(recording_id(scene, names), f"{scene.id} · {', '.join(names)}", tuple(properties))
+
+
+def replay_sink(spec: RecordingSpec, scene: Scene, planners: Sequence[Planner],
+                sink_config: SinkConfig = SinkConfig()) -> RerunSink:
+    """The sink that records `planners` on `scene` into the recording `spec`: the heatmap
+    planners get heatmap tabs (the first two compared), M1 its cost map."""
+    heatmap_planners = [p.name for p in planners if getattr(p, "has_heatmap", False)]
+    return RerunSink(spec, scene, [p.name for p in planners], sink_config, heatmap_planners,
+                     cost_map_planners(planners))
 
 
 def run_replay(
     scene: Scene,
     planners: Sequence[Planner],
-    rec: rr.RecordingStream | None,
+    sink: RerunSink | None,
     sim_config: sim.SimConfig = sim.SimConfig(),
-    sink_config: SinkConfig = SinkConfig(),
     raster_config: RasterConfig = RasterConfig(),
     progress: bool = True,
     target_config: TargetConfig | None = None,
     keep_records: bool = False,
 ) -> Replayed:
-    """Roll every planner out on `scene`, logging each step and, at the end, each planner's
-    verdict to `rec` (None: log nothing); with `keep_records`, keep every step's record and its
-    diagnostics as well (the `Recording` the viser scene serves)."""
-    names = [p.name for p in planners]
+    """Roll every planner out on `scene`, feeding each step and, at the end, each planner's
+    verdict and the layout to `sink` (None: record nothing; the caller closes it); with
+    `keep_records`, keep every step's record and its diagnostics as well (the `Recording` the
+    viser scene serves)."""
     num_steps = sim.resolve_num_steps(scene, sim_config)
-    heatmap_planners = [p.name for p in planners if getattr(p, "has_heatmap", False)]
-    sink = (RerunSink(rec, scene, names, sink_config, heatmap_planners, cost_map_planners(planners))
-            if rec is not None else None)
     rasterizers = Rasterizers(scene, raster_config)  # each checkpoint sees the raster it was trained on
     verdicts: dict[str, SceneResult] = {}
     runs: list[ModelRun] = []
@@ -175,7 +166,7 @@ def run_replay(
     with inference_threads():
         for planner in planners:
             if sink is not None:
-                sink.log_text(planner.name, sim_config.start_step, 0.0,
+                sink.log_text(planner.name, sim_config.start_step,
                               f"replay of {scene.id} with planner {planner.name}: {num_steps} steps")
             judged = sim.JudgedRun(scene, planner, rasterizers.for_planner(planner), sim_config, target_config)
             bar = progress_bar(judged, total=num_steps, desc=f"{scene.id} · {planner.name}", unit="step",
@@ -192,8 +183,8 @@ def run_replay(
                     done += 1
             except KeyboardInterrupt:
                 if sink is not None and last is not None:
-                    sink.log_text(planner.name, last.t, last.sim_time_s,
-                                  f"interrupted after step {last.t}: the recording ends here", rr.TextLogLevel.WARN)
+                    sink.log_text(planner.name, last.t, f"interrupted after step {last.t}: the recording ends here",
+                                  rr.TextLogLevel.WARN)
                 if sink is not None:
                     sink.finish()
                 raise ReplayInterrupted(done) from None
@@ -206,7 +197,7 @@ def run_replay(
                 diagnostics = tuple(diagnose(r.plan, r.raster, r.target) for r in kept)
                 runs.append(ModelRun(planner.name, tuple(kept), diagnostics, judged.result))
             if sink is not None and last is not None:
-                sink.log_verdict(planner.name, last.t, last.sim_time_s, judged.result)
+                sink.log_verdict(planner.name, last.t, judged.result)
     if sink is not None:
         sink.finish()
     return Replayed(num_steps, verdicts, Recording(scene, tuple(runs), raster_config) if keep_records else None)
@@ -217,19 +208,6 @@ def cost_map_planners(planners: Sequence[Planner]) -> list[str]:
     from planner_core.models.costmap import CostMapPlanner
 
     return [p.name for p in planners if isinstance(getattr(p, "network", None), CostMapPlanner)]
-
-
-def _encoded(rec: rr.RecordingStream, stream: rr.BinaryStream) -> bytes:
-    """Everything logged to `rec`, flushed and encoded as one RRD stream; `rec` is closed.
-
-    The recording is written by us rather than by Rerun's FileSink: that sink writes on a thread of
-    its own, stops at its first failed write, and a flush can then wait on it for ever (one replay
-    in forty under a file-size limit). Memory holds the encoded recording, as large as its file,
-    until it is written.
-    """
-    data = stream.read(flush=True) or b""
-    rec.disconnect()
-    return data
 
 
 def _write_file(data: bytes, partial: Path, path: Path) -> None:
@@ -258,22 +236,24 @@ def record_to_file(
 ) -> ReplayStats:
     """Replay into an .rrd at `path`, written to a temporary file beside it and moved into place
     only when complete, so a failed run leaves no partial file under `path`. An interrupt
-    (KeyboardInterrupt) keeps what was recorded: the file is flushed and moved into place, and
-    ReplayInterrupted carries its stats."""
+    (KeyboardInterrupt) keeps what was recorded: the file is written and moved into place, and
+    ReplayInterrupted carries its stats.
+
+    The recording is written by us rather than by Rerun's FileSink: that sink writes on a thread of
+    its own, stops at its first failed write, and a flush can then wait on it for ever (one replay
+    in forty under a file-size limit). Memory holds the encoded recording, as large as its file,
+    until it is written.
+    """
     partial = path.with_name(path.name + ".partial")
     started = time.perf_counter()
-    rec = new_recording(scene, planners, flags, FILE_BATCHING)
+    sink = replay_sink(recording_spec(scene, planners, flags), scene, planners, sink_config)
     finished: Replayed | None = None
-    stream = rec.binary_stream()
-    data: bytes | None = None
     try:
-        finished = run_replay(scene, planners, rec, sim_config, sink_config, raster_config, progress,
-                              target_config, keep_records)
-        data = _encoded(rec, stream)
-        _write_file(data, partial, path)
+        finished = run_replay(scene, planners, sink, sim_config, raster_config, progress, target_config, keep_records)
+        _write_file(sink.close(), partial, path)
         os.replace(partial, path)
     except KeyboardInterrupt as exc:
-        _write_file(data if data is not None else _encoded(rec, stream), partial, path)
+        _write_file(sink.close(), partial, path)
         os.replace(partial, path)
         if isinstance(exc, ReplayInterrupted):
             steps = exc.steps
@@ -282,10 +262,7 @@ def record_to_file(
         raise ReplayInterrupted(steps, ReplayStats(steps=steps, wall_s=time.perf_counter() - started, path=path,
                                                    size_bytes=path.stat().st_size, verdicts={})) from None
     except BaseException:
-        if data is None:  # read what was logged and drop it: left in the stream, Rerun warns as it drops it
-            with contextlib.suppress(Exception):  # the error being raised is the one to report
-                _encoded(rec, stream)
-        rec.disconnect()
+        sink.discard()
         partial.unlink(missing_ok=True)
         raise
     return ReplayStats(steps=finished.steps, wall_s=time.perf_counter() - started, path=path,

@@ -18,6 +18,7 @@ many steps. Static data goes straight to the stream: it has no time and shadows 
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
@@ -52,8 +53,14 @@ class _Rows:
         self.payloads.append(payload)
 
     def indexes(self, timelines: Timelines) -> list[rr.TimeColumn]:
-        return [rr.TimeColumn(name, sequence=self.times[name]) if kind == "sequence"
-                else rr.TimeColumn(name, duration=self.times[name]) for name, kind in timelines]
+        return [rr.TimeColumn(name, sequence=np.asarray(self.times[name], np.int64)) if kind == "sequence"
+                else rr.TimeColumn(name, duration=_nanoseconds(self.times[name])) for name, kind in timelines]
+
+
+def _nanoseconds(seconds: list[float]) -> np.ndarray:
+    """Durations in seconds as timedelta64[ns], rounded as `rr.set_time(duration=...)` rounds one
+    (Rerun converts a list of floats one by one, a numpy array at once)."""
+    return np.round(np.asarray(seconds, np.float64) * 1e9).astype(np.int64).astype("timedelta64[ns]")
 
 
 def component_batches(archetypes: Iterable) -> list:
@@ -98,6 +105,38 @@ class RowTemplate:
                 for name, c in self.components.items()]
 
 
+@functools.cache
+def _strips_template(dims: int, colour: tuple[int, ...], radius: float, draw_order: float | None) -> RowTemplate:
+    archetype = rr.LineStrips3D if dims == 3 else rr.LineStrips2D
+    fields = {} if draw_order is None else {"draw_order": draw_order}
+    return RowTemplate(archetype([np.zeros((2, dims))], colors=colour, radii=radius, **fields))
+
+
+def strips_row(strips: list[np.ndarray], colour: tuple[int, ...], radius: float,
+               draw_order: float | None = None) -> list[DescribedArray]:
+    """The row `rr.LineStrips{2,3}D(strips, colors=colour, radii=radius, draw_order=...)` would
+    log (strips (P, 2) or (P, 3) each), with only the strips converted: the archetype's other
+    components come from a template."""
+    dims = strips[0].shape[-1]
+    batch = (rr.components.LineStrip3DBatch if dims == 3 else rr.components.LineStrip2DBatch)(strips)
+    return _strips_template(dims, colour, radius, draw_order).row({f"LineStrips{dims}D:strips": batch.as_arrow_array()})
+
+
+@functools.cache
+def _points_template(colour: tuple[int, ...], radius: float, draw_order: float, show_labels: bool) -> RowTemplate:
+    return RowTemplate(rr.Points2D([[0.0, 0.0]], colors=colour, radii=radius, labels=[""], show_labels=show_labels,
+                                   draw_order=draw_order))
+
+
+def points_row(positions: np.ndarray, labels: list[str], colour: tuple[int, ...], radius: float, draw_order: float,
+               show_labels: bool) -> list[DescribedArray]:
+    """The row `rr.Points2D(positions, colors=colour, radii=radius, labels=labels, show_labels=...,
+    draw_order=...)` would log, with only the positions (N, 2) and labels converted."""
+    return _points_template(colour, radius, draw_order, show_labels).row({
+        "Points2D:positions": rr.components.Position2DBatch(positions).as_arrow_array(),
+        "Points2D:labels": rr.components.TextBatch(labels).as_arrow_array()})
+
+
 def packed_colours(rgb: np.ndarray) -> pa.Array:
     """(N, 3) uint8 RGB -> Rerun's packed 0xRRGGBBAA colours, opaque."""
     rgb = np.asarray(rgb, np.uint32)
@@ -132,9 +171,7 @@ class ColumnBuffer:
     into `send_columns`. `flush()` sends everything pending; `maybe_flush()` does once rows of
     `flush_every_steps` distinct values of `step_timeline` are pending."""
 
-    def __init__(self, rec, flush_every_steps: int = 32, step_timeline: str = "step") -> None:
-        """`rec`: a RecordingStream, or anything with its `log(entity, *archetypes, static=True)`
-        and a `send_columns(entity, indexes, columns)` (heatviz.log_worker's pipe)."""
+    def __init__(self, rec: rr.RecordingStream, flush_every_steps: int = 32, step_timeline: str = "step") -> None:
         if flush_every_steps < 1:
             raise ValueError(f"flush_every_steps must be a positive integer, got {flush_every_steps!r}")
         self.rec = rec
@@ -198,10 +235,7 @@ class ColumnBuffer:
                 columns = [rr.ComponentColumn(descriptor, _Arrow(pa.concat_arrays(column)),
                                               lengths=[len(a) for a in column])
                            for descriptor, column in zip(key[2], zip(*rows.payloads))]
-            if isinstance(self.rec, rr.RecordingStream):
-                rr.send_columns(entity, indexes=rows.indexes(timelines), columns=columns, recording=self.rec)
-            else:
-                self.rec.send_columns(entity, rows.indexes(timelines), columns)
+            rr.send_columns(entity, indexes=rows.indexes(timelines), columns=columns, recording=self.rec)
 
 
 RowLog = rr.RecordingStream | ColumnBuffer  # what the logging functions write to

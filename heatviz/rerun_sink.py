@@ -71,10 +71,21 @@ from heatviz.palette import (
     MAP_LAYER_COLOURS,
     PLAN_COLOUR,
     diverging_rgb,
+    VIRIDIS_LEVELS,
     heatmap_overlay,
     viridis_rgb,
 )
-from heatviz.rerun_columns import ColumnBuffer, RowLog, RowTemplate, log_pixels, log_scalar, packed_colours
+from heatviz.recording import RecordingSpec
+from heatviz.rerun_columns import (
+    ColumnBuffer,
+    RowLog,
+    RowTemplate,
+    log_pixels,
+    log_scalar,
+    packed_colours,
+    points_row,
+    strips_row,
+)
 from heatviz.step_view import StepView, step_view
 from planner_core.metrics import Event, EventLevel
 from planner_core.models.plan_diagnostics import goal_region
@@ -264,12 +275,17 @@ def log_agents(rec: RowLog, entity: str, scene: Scene, t: int, rows=None) -> Non
 def log_ego(rec: RowLog, planner: str, scene: Scene, record: StepRecord, colour) -> None:
     """The ego as a transform (so a 3D camera can track it) carrying its box."""
     e = record.ego
-    height = 1.6
     rec.log(f"world/{planner}/ego", rr.Transform3D(
         translation=[e.x, e.y, 0.0], rotation_axis_angle=rr.RotationAxisAngle(axis=[0, 0, 1], radians=e.yaw)))
-    rec.log(f"world/{planner}/ego", rr.Boxes3D(
-        centers=[[0.0, 0.0, height / 2]], half_sizes=[[scene.ego.length / 2, scene.ego.width / 2, height / 2]],
-        colors=[colour], labels=[planner], fill_mode=rr.components.FillMode.Solid))
+    rec.log(f"world/{planner}/ego", _ego_box(planner, float(scene.ego.length), float(scene.ego.width), colour).row({}))
+
+
+@functools.cache
+def _ego_box(planner: str, length: float, width: float, colour: tuple[int, ...]) -> RowTemplate:
+    """The ego's box in its own frame: the same row at every step, converted once."""
+    height = 1.6
+    return RowTemplate(rr.Boxes3D(centers=[[0.0, 0.0, height / 2]], half_sizes=[[length / 2, width / 2, height / 2]],
+                                  colors=[colour], labels=[planner], fill_mode=rr.components.FillMode.Solid))
 
 
 def log_trajectories(rec: RowLog, planner: str, view: StepView) -> None:
@@ -277,14 +293,12 @@ def log_trajectories(rec: RowLog, planner: str, view: StepView) -> None:
     plan_world, future_world = view.plan_world, view.log_future_world
     if plan_world is None:
         return
-    rec.log(f"world/{planner}/plan", rr.LineStrips3D([_with_z(plan_world, 0.1)], colors=PLAN_COLOUR, radii=0.12))
-    rec.log(f"world/{planner}/log_future", rr.LineStrips3D([_with_z(future_world, 0.08)],
-                                                           colors=LOG_FUTURE_COLOUR, radii=0.08))
+    rec.log(f"world/{planner}/plan", strips_row([_with_z(plan_world, 0.1)], PLAN_COLOUR, 0.12))
+    rec.log(f"world/{planner}/log_future", strips_row([_with_z(future_world, 0.08)], LOG_FUTURE_COLOUR, 0.08))
     if view.frame is not None:
-        rec.log(f"{planner}/bev/plan", rr.LineStrips2D([view.frame.world_to_uv(plan_world)], colors=PLAN_COLOUR,
-                                                       radii=0.6, draw_order=20.0))
-        rec.log(f"{planner}/bev/log_future", rr.LineStrips2D([view.frame.world_to_uv(future_world)],
-                                                             colors=LOG_FUTURE_COLOUR, radii=0.4, draw_order=19.0))
+        rec.log(f"{planner}/bev/plan", strips_row([view.frame.world_to_uv(plan_world)], PLAN_COLOUR, 0.6, 20.0))
+        rec.log(f"{planner}/bev/log_future", strips_row([view.frame.world_to_uv(future_world)], LOG_FUTURE_COLOUR,
+                                                        0.4, 19.0))
 
 
 def log_bev(rec: RowLog, planner: str, record: StepRecord, mode: ChannelMode) -> None:
@@ -316,9 +330,7 @@ def shown_heatmap(plan, raster, heatmap: np.ndarray) -> tuple[np.ndarray, np.nda
 
 def region_overlay(heatmap: np.ndarray, region: np.ndarray) -> np.ndarray:
     """(H, W, 4) RGBA: palette.heatmap_overlay on `region` (H, W) bool, clear elsewhere."""
-    overlay = heatmap_overlay(heatmap)
-    overlay[~region] = 0
-    return overlay
+    return heatmap_overlay(heatmap, region)
 
 
 COLOUR_LEVELS = 256
@@ -436,7 +448,7 @@ class ColourBar:
         unit = np.clip((centres - self.vmin) / span, 0.0, 1.0)
         if self.diverging:
             return diverging_rgb(unit[None] * 2 - 1)[0]
-        return _VIRIDIS_LUT[np.round(unit * 255).astype(np.intp)]  # viridis_rgb's levels, without a cv2 call
+        return VIRIDIS_LEVELS[np.round(unit * 255).astype(np.intp)]
 
     def end_points(self) -> np.ndarray:
         """(2, 2) (u, v) of the labels of the low and the high end, just under the bar."""
@@ -444,7 +456,6 @@ class ColourBar:
         return np.array([[self.LEFT_PX, v], [self.LEFT_PX + self.LENGTH_PX, v]])
 
 
-_VIRIDIS_LUT = viridis_rgb(np.linspace(0.0, 1.0, 256)[None])[0]  # (256, 3)
 
 
 @functools.cache
@@ -491,15 +502,13 @@ def log_heatmap(rec: RowLog, planner: str, view: StepView) -> None:
     if goal is not None:
         row, col = goal
         label = goal_label(heatmap, goal)
-        rec.log(f"{base}/goal", rr.Points2D([[col, row]], colors=BEV_GOAL_COLOUR, radii=1.5, draw_order=22.0,
-                                            labels=[label], show_labels=False))
+        rec.log(f"{base}/goal", points_row(np.array([[col, row]]), [label], BEV_GOAL_COLOUR, 1.5, 22.0, False))
         avoid = np.concatenate([modes[:, ::-1], _agent_pixels_uv(record.raster)])
-        rec.log(f"{base}/goal/label", rr.Points2D([label_anchor(np.array([col, row]), label, avoid, heatmap.shape)],
-                                                  colors=BEV_GOAL_COLOUR, radii=0.01, labels=[label],
-                                                  show_labels=True, draw_order=22.5))
+        rec.log(f"{base}/goal/label", points_row(label_anchor(np.array([col, row]), label, avoid, heatmap.shape)[None],
+                                                 [label], BEV_GOAL_COLOUR, 0.01, 22.5, True))
     if len(modes):
-        rec.log(f"{base}/modes", rr.Points2D(modes[:, ::-1], colors=BEV_MODES_COLOUR, radii=1.0, draw_order=21.5,
-                                             labels=[f"{s:.2f}" for s in scores], show_labels=False))
+        rec.log(f"{base}/modes", points_row(modes[:, ::-1], [f"{s:.2f}" for s in scores], BEV_MODES_COLOUR, 1.0, 21.5,
+                                            False))
     if record.target is not None and record.target.heatmap.shape == heatmap.shape:  # DIFFERENCE_CLASSES colours it
         difference = heatmap - record.target.heatmap
         log_pixels(rec, f"{planner}/gt/difference", rr.SegmentationImage, levels_image(difference, -1.0, 1.0))
@@ -573,6 +582,9 @@ def log_heatmap_difference(rec: RowLog, first: np.ndarray, second: np.ndarray) -
     rec.log(COMPARE_DIFFERENCE, rr.Image(diverging_rgb(first - second)))
 
 
+GT_GOAL_COLOUR = (255, 60, 60)
+
+
 def log_target(rec: RowLog, planner: str, target) -> None:
     """The ground-truth heatmap and its parts (planner_core.bev.targets.Target) in raster pixels."""
     base = f"{planner}/gt"
@@ -588,8 +600,8 @@ def log_target(rec: RowLog, planner: str, target) -> None:
     rec.log(f"{base}/patch", rr.Boxes2D(mins=[[col0 - 0.5, row0 - 0.5]], sizes=[[col1 - col0, row1 - row0]],
                                         colors=(255, 255, 255), radii=0.3, draw_order=15.0))
     row, col = target.goal_px
-    rec.log(f"{base}/goal", rr.Points2D([[col, row]], colors=(255, 60, 60), radii=1.2, draw_order=21.0,
-                                        labels=[f"goal, sigma {target.sigma_px:g} px"], show_labels=False))
+    rec.log(f"{base}/goal", points_row(np.array([[col, row]]), [f"goal, sigma {target.sigma_px:g} px"], GT_GOAL_COLOUR,
+                                       1.2, 21.0, False))
     log_scalar(rec, f"{base}/sigma_px", target.sigma_px)
 
 
@@ -656,18 +668,25 @@ def log_failures(rec: RowLog, planner: str, dt: float, failures) -> None:
                                    f"{failure.message}", level=rr.TextLogLevel.ERROR), rr.Scalars(0.0))
 
 
-class StepLogger:
-    """Every step's rows of one or more planners on one scene, into a ColumnBuffer: the world, the
-    egos, the BEV and its layers, the ground truth, the scalars and events. It runs in the
-    replay's process or in a logging process of its own (heatviz.log_worker)."""
+class RecordingWriter:
+    """Everything a replay records, into the recording it opens (RecordingSpec): the map, the
+    route and the scene's notes at once, every step's rows of one or more planners (batched into
+    columns by a ColumnBuffer), the replay's events and verdicts, and at the end the layout and
+    the blueprint; `close` returns the encoded recording. It runs in the replay's process or in a
+    logging process of its own (heatviz.log_worker), which makes its calls by name."""
 
-    def __init__(self, rows: ColumnBuffer, scene: Scene, planners: Sequence[str], config: SinkConfig,
+    def __init__(self, spec: RecordingSpec, scene: Scene, planners: Sequence[str], config: SinkConfig,
                  heatmap_pair: tuple[str, str] | None) -> None:
-        self.rows, self.scene, self.planners, self.config, self.heatmap_pair = \
-            rows, scene, tuple(planners), config, heatmap_pair
+        self.rec, self.stream = spec.open()
+        self.rows = ColumnBuffer(self.rec, step_timeline=STEP_TIMELINE)
+        self.scene, self.planners, self.config, self.heatmap_pair = scene, tuple(planners), config, heatmap_pair
         self._first_heatmaps: dict[int, np.ndarray] = {}  # frame -> heatmap of heatmap_pair[0]
         self._logged_frames: set[int] = set()
         self._colour_maps_logged: set[str] = set()
+        log_map(self.rec, scene.map)
+        log_route(self.rec, scene)
+        for note in scene.notes:
+            self.rec.log("scene/notes", rr.TextLog(note, level=rr.TextLogLevel.WARN), static=True)
 
     def log_step(self, planner: str, record: StepRecord) -> None:
         rec = self.rows
@@ -695,6 +714,33 @@ class StepLogger:
         log_step_events(rec, planner, record.events)
         rec.maybe_flush()
 
+    def log_text(self, planner: str, frame: int, text: str, level: str = rr.TextLogLevel.INFO) -> None:
+        time_at(self.rec, frame, self.scene.dt)
+        log_event(self.rec, planner, text, level)
+
+    def log_verdict(self, planner: str, frame: int, result) -> None:
+        """The scene's verdict (metrics.SceneResult) at the last step: a pass, or each failure
+        with its reason and step, so a person can jump there; the closed-loop score as a scalar."""
+        time_at(self.rec, frame, self.scene.dt)
+        log_event(self.rec, planner, verdict_line(result),
+                  rr.TextLogLevel.INFO if result.passed else rr.TextLogLevel.ERROR)
+        self.rec.log(f"{planner}/metrics/score", rr.Scalars(result.score))
+        log_failures(self.rec, planner, self.scene.dt, result.failures)
+
+    def log_layout(self, layout: Layout) -> None:
+        """The blueprint of `layout`, and the layout itself as the recording property `layout`,
+        so that `heatviz view --at` can rebuild it."""
+        self.rec.send_property(LAYOUT_PROPERTY, layout.as_property())
+        self.rec.send_blueprint(blueprint(layout))
+
+    def close(self) -> bytes:
+        """Every pending row sent, and the whole recording, encoded as one RRD stream; the
+        recording is closed."""
+        self.rows.flush()
+        data = self.stream.read(flush=True) or b""
+        self.rec.disconnect()
+        return data
+
     def _log_colour_maps(self, planner: str, view: StepView) -> None:
         """The colour maps of the layers logged as levels, static, the first time a planner has them."""
         drawn = view.heatmap is not None
@@ -720,35 +766,40 @@ class StepLogger:
 
 
 class _InProcess:
-    """A StepLogger in this process, with the LoggingProcess's `log_step` and `close`."""
+    """A RecordingWriter in this process, called as a LoggingProcess calls its child's."""
 
-    def __init__(self, rec: rr.RecordingStream, make_logger) -> None:
-        self.rows = ColumnBuffer(rec, step_timeline=STEP_TIMELINE)
-        self.logger = make_logger(self.rows)
+    def __init__(self, writer: RecordingWriter) -> None:
+        self.writer = writer
+        self._data: bytes | None = None
 
-    def log_step(self, planner: str, record: StepRecord) -> None:
-        self.logger.log_step(planner, record)
+    def call(self, method: str, *args) -> None:
+        getattr(self.writer, method)(*args)
 
-    def close(self) -> None:
-        self.rows.flush()
+    def close(self) -> bytes:
+        if self._data is None:
+            self._data = self.writer.close()
+        return self._data
 
     def discard(self) -> None:
-        pass
+        if self._data is None:
+            self._data = b""
+            self.writer.stream.read(flush=False)  # left in the stream, Rerun would warn as it drops it
+            self.writer.rec.disconnect()
 
 
 class RerunSink:
-    """Feeds StepRecords of one or more planners on one scene into a Rerun recording stream. The
-    steps' rows are built by a StepLogger in a logging process of its own where the system can
-    fork (SinkConfig.process), else in this one; the map, events, verdicts and the blueprint are
-    logged here."""
+    """Feeds StepRecords of one or more planners on one scene into a recording (RecordingSpec),
+    which a RecordingWriter builds in a logging process of its own where the system can fork
+    (SinkConfig.process), else in this one; this side keeps the layout and the failures, which the
+    blueprint opens on. `close` returns the encoded recording."""
 
-    def __init__(self, rec: rr.RecordingStream, scene: Scene, planners: Sequence[str],
+    def __init__(self, spec: RecordingSpec, scene: Scene, planners: Sequence[str],
                  config: SinkConfig = SinkConfig(), heatmap_planners: Sequence[str] = (),
                  cost_map_planners: Sequence[str] = ()) -> None:
         """`heatmap_planners`: those of `planners` that predict heatmaps; with two or more, the
         first two are compared (compare/heatmap_difference). `cost_map_planners`: those that
         predict a cost map (M1). Their kinds choose the tabs of their columns in the blueprint."""
-        self.rec, self.scene, self.planners, self.config = rec, scene, tuple(planners), config
+        self.scene, self.planners, self.config = scene, tuple(planners), config
         pair = [p for p in self.planners if p in set(heatmap_planners)][:2]
         self.heatmap_pair: tuple[str, str] | None = (pair[0], pair[1]) if len(pair) == 2 else None
         kinds = {p: PlannerKind.COST_MAP for p in cost_map_planners}
@@ -757,49 +808,37 @@ class RerunSink:
                              heatmap_pair=self.heatmap_pair)
         self._failure_steps: dict[str, tuple[int, ...]] = {}
         self._first_step_seen = False  # the first step fixes the BEV size, channels and start pose
-        log_map(rec, scene.map)
-        log_route(rec, scene)
-        for note in scene.notes:
-            rec.log("scene/notes", rr.TextLog(note, level=rr.TextLogLevel.WARN), static=True)
-        make_logger = functools.partial(StepLogger, scene=scene, planners=self.planners, config=config,
-                                        heatmap_pair=self.heatmap_pair)
+        make_writer = functools.partial(RecordingWriter, spec, scene, self.planners, config, self.heatmap_pair)
         if config.process and "fork" in multiprocessing.get_all_start_methods():
             from heatviz.log_worker import LoggingProcess
 
-            self.steps = LoggingProcess(rec, make_logger)
+            self.writer = LoggingProcess(make_writer)
         else:
-            self.steps = _InProcess(rec, make_logger)
+            self.writer = _InProcess(make_writer())
 
     def log_step(self, planner: str, record: StepRecord) -> None:
         if not self._first_step_seen:
             self.layout = layout_at_first_step(self.layout, record)
             self._first_step_seen = True
-        self.steps.log_step(planner, record)
+        self.writer.call("log_step", planner, record)
 
-    def log_verdict(self, planner: str, frame: int, sim_time_s: float, result) -> None:
-        """The scene's verdict (metrics.SceneResult) at the last step: a pass, or each failure
-        with its reason and step, so a person can jump there; the closed-loop score as a scalar."""
-        time_at(self.rec, frame, self.scene.dt)
-        log_event(self.rec, planner, verdict_line(result),
-                  rr.TextLogLevel.INFO if result.passed else rr.TextLogLevel.ERROR)
-        self.rec.log(f"{planner}/metrics/score", rr.Scalars(result.score))
-        log_failures(self.rec, planner, self.scene.dt, result.failures)
+    def log_verdict(self, planner: str, frame: int, result) -> None:
+        """The scene's verdict (metrics.SceneResult) at its last step (RecordingWriter.log_verdict)."""
+        self.writer.call("log_verdict", planner, frame, result)
         self._failure_steps[planner] = tuple(f.t for f in result.failures)
 
-    def discard(self) -> None:
-        """Drop the steps' rows not yet logged and stop the logging process (the replay failed)."""
-        self.steps.discard()
+    def log_text(self, planner: str, frame: int, text: str, level: str = rr.TextLogLevel.INFO) -> None:
+        self.writer.call("log_text", planner, frame, text, level)
 
     def finish(self) -> None:
         """The blueprint, sent once at the end, when the first failure is known (the recording
-        opens there), and the layout it was built from as the recording property `layout`, so
-        that `heatviz view --at` can rebuild it. Waits for every step's rows to be logged."""
-        self.steps.close()
-        layout = with_failures(self.layout, self._failure_steps)
-        self.rec.send_property(LAYOUT_PROPERTY, layout.as_property())
-        self.rec.send_blueprint(blueprint(layout))
+        opens there)."""
+        self.writer.call("log_layout", with_failures(self.layout, self._failure_steps))
 
-    def log_text(self, planner: str, frame: int, sim_time_s: float, text: str,
-                 level: str = rr.TextLogLevel.INFO) -> None:
-        time_at(self.rec, frame, self.scene.dt)
-        log_event(self.rec, planner, text, level)
+    def close(self) -> bytes:
+        """The whole recording, encoded as one RRD stream, once every step's rows are in it."""
+        return self.writer.close()
+
+    def discard(self) -> None:
+        """Drop what was not recorded yet and stop the logging process (the replay failed)."""
+        self.writer.discard()

@@ -10,7 +10,7 @@ import torch
 
 from benchmarks.__main__ import main, table, verdict
 from benchmarks.inference_bench import shipped_models
-from benchmarks.lyft_bench import MissingDataError, lyft_scene_id
+from benchmarks.lyft_bench import MissingDataError, av2_scene_ids, lyft_scene_id
 from benchmarks.memory_bench import ChildError, run_child
 from benchmarks.train_bench import shipped_width
 from planner_core.models.registry import WEIGHTS_DIR
@@ -29,9 +29,9 @@ def test_quick_benchmark_writes_json_and_table(tmp_path, capsys):
     assert results["quick"] is True
     assert len(results["load_average"]["start"]) == 3 and len(results["load_average"]["end"]) == 3
 
-    lyft = lyft_scene_id()
+    lyft, av2 = lyft_scene_id(), av2_scene_ids()
     assert [r["scene"] for r in results["raster"]][2:] == ([lyft] if lyft else [])
-    assert (results["notes"] == []) == (lyft is not None)
+    assert (results["notes"] == []) == (lyft is not None and bool(av2))
     for r in results["raster"]:
         assert r["frames"] == 20 and r["median_ms"] > 0 and r["p90_ms"] >= r["median_ms"]
         assert r["naive_median_ms"] > 0 and r["ratio_to_naive"] > 0 and r["agents_per_frame"] > 0
@@ -56,6 +56,9 @@ def test_quick_benchmark_writes_json_and_table(tmp_path, capsys):
     for r in results["replay"]:
         assert r["steps"] == 10 and r["rrd_bytes"] > 0 and r["logging_overhead_ratio"] > 0
     assert [r["planner"] for r in results["replay"]] == ["M2d", "log"]
+    real = results["real_log_recording_sizes"]
+    assert [r["scene"] for r in real] == av2
+    assert all(r["steps"] == 10 and r["rrd_bytes_per_step"] == r["rrd_bytes"] / 10 > 0 for r in real)
 
     memory = results["peak_memory"]
     assert [r["process"] for r in memory] == ["replay, no sink", "eval worker"]

@@ -10,8 +10,9 @@ import pytest
 import rerun as rr
 
 from heatviz.log_worker import LoggingProcess, LoggingProcessError
+from heatviz.recording import RecordingSpec
 from heatviz.replay import record_to_file
-from heatviz.rerun_columns import log_pixels, log_scalar
+from heatviz.rerun_columns import ColumnBuffer, log_pixels, log_scalar
 from heatviz.rerun_sink import ChannelMode, SinkConfig, time_at
 from planner_core.bev.targets import target_config
 from planner_core.models.registry import build_planner
@@ -50,47 +51,69 @@ def test_a_logging_process_records_what_logging_in_process_does(both_ways):
 
 
 class _Steps:
-    """A step logger of a handful of rows a step, failing at step `fail_at` (None: never)."""
+    """A writer of one number a step, failing at step `fail_at` (None: never); `close` returns
+    what it was given, as bytes."""
 
-    def __init__(self, rows, fail_at: int | None = None) -> None:
-        self.rows, self.fail_at = rows, fail_at
+    def __init__(self, fail_at: int | None = None) -> None:
+        self.fail_at, self.values = fail_at, []
 
     def log_step(self, planner: str, step: int) -> None:
         if step == self.fail_at:
             raise ValueError(f"no row for step {step}")
+        self.values.append(f"{planner}:{step * 0.5}")
+
+    def close(self) -> bytes:
+        return " ".join(self.values).encode()
+
+
+def test_close_waits_for_every_call_and_returns_the_writers_bytes_and_the_child_ignores_ctrl_c():
+    worker = LoggingProcess(_Steps)
+    os.kill(worker._process.pid, signal.SIGINT)  # a Ctrl-C reaches the whole process group
+    for step in range(100):  # more than the queue holds: the loop waits for the child
+        worker.call("log_step", "p", step)
+    assert worker.close() == " ".join(f"p:{s * 0.5}" for s in range(100)).encode()
+    assert not worker._process.is_alive() and worker._process.exitcode == 0
+    assert worker.close() == " ".join(f"p:{s * 0.5}" for s in range(100)).encode()  # again: the same
+    with pytest.raises(LoggingProcessError, match="call\\('log_step'\\) after close"):
+        worker.call("log_step", "p", 100)
+
+
+def test_an_error_in_the_child_is_raised_here_with_its_traceback():
+    worker = LoggingProcess(lambda: _Steps(fail_at=3))
+    with pytest.raises(LoggingProcessError, match="(?s)the logging process failed:.*ValueError: no row for step 3"):
+        for step in range(200):  # the error surfaces at a later step or at close
+            worker.call("log_step", "p", step)
+        worker.close()
+    worker.discard()
+    assert not worker._process.is_alive()
+
+
+def test_a_writer_in_the_child_opens_its_own_recording_and_close_returns_all_of_it(tmp_path):
+    spec = RecordingSpec("worker-test", "worker test", (("heatviz", {"scene_id": "none"}),))
+    worker = LoggingProcess(lambda: _Recorder(spec))
+    for step in range(10):
+        worker.call("log_step", "p", step)
+    path = tmp_path / "rows.rrd"
+    path.write_bytes(worker.close())
+    assert rows_of(path, "/p/speed", "Scalars:scalars") == [(s, [s * 0.5]) for s in range(10)]
+    assert sorted(images_of(path, "/p/image")) == list(range(10))
+
+
+class _Recorder:
+    """Rows through a ColumnBuffer on the recording of `spec`, opened in the child."""
+
+    def __init__(self, spec: RecordingSpec) -> None:
+        self.rec, self.stream = spec.open()
+        self.rows = ColumnBuffer(self.rec, flush_every_steps=4)
+
+    def log_step(self, planner: str, step: int) -> None:
         time_at(self.rows, step, 0.1)
         log_scalar(self.rows, f"{planner}/speed", step * 0.5)
         log_pixels(self.rows, f"{planner}/image", rr.Image, np.full((2, 3), step, np.uint8))
         self.rows.maybe_flush()
 
-
-def _stream(path):
-    rec = rr.RecordingStream("test_log_worker")
-    rec.save(path)
-    return rec
-
-
-def test_close_waits_for_every_row_and_the_child_ignores_ctrl_c(tmp_path):
-    path = tmp_path / "rows.rrd"
-    rec = _stream(path)
-    worker = LoggingProcess(rec, _Steps, flush_every_steps=4)
-    os.kill(worker._process.pid, signal.SIGINT)  # a Ctrl-C reaches the whole process group
-    for step in range(10):
-        worker.log_step("p", step)
-    worker.close()
-    assert not worker._process.is_alive() and worker._process.exitcode == 0
-    rec.flush()
-    rec.disconnect()
-    assert rows_of(path, "/p/speed", "Scalars:scalars") == [(s, [s * 0.5]) for s in range(10)]
-    assert sorted(images_of(path, "/p/image")) == list(range(10))
-
-
-def test_an_error_in_the_child_is_raised_here_with_its_traceback(tmp_path):
-    rec = _stream(tmp_path / "fails.rrd")
-    worker = LoggingProcess(rec, lambda rows: _Steps(rows, fail_at=3))
-    with pytest.raises(LoggingProcessError, match="(?s)the logging process failed:.*ValueError: no row for step 3"):
-        for step in range(200):  # the error surfaces at a later step or at close
-            worker.log_step("p", step)
-        worker.close()
-    worker.discard()
-    assert not worker._process.is_alive()
+    def close(self) -> bytes:
+        self.rows.flush()
+        data = self.stream.read(flush=True)
+        self.rec.disconnect()
+        return data

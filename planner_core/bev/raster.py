@@ -168,19 +168,32 @@ class Raster:
         """(H, W, 3) uint8 RGB picture for display: grey road, lanes, crosswalks, the route
         tinted blue, lanes in their light's colour, agents in blue and the ego in orange, each
         with its history fading behind it."""
-        h, w = self.shape
-        rgb = np.empty((h, w, 3), np.float32)
-        rgb[:] = _BACKGROUND
-        names = set(self.channel_names)
+        rgb = np.empty((3, *self.shape), np.float32)  # colour planes: each blend runs along whole rows
+        rgb[:] = _BACKGROUND[:, None, None]
+        index = {name: i for i, name in enumerate(self.channel_names)}
+        rows_covered, cols_covered = self.data.any(2), self.data.any(1)  # (C, H), (C, W): every channel at once
+
+        def layers(names: list[str], colours: list[np.ndarray], alphas: list[float]) -> None:
+            """The channels `names` blended in order, inside the bounding box of all they cover."""
+            ks = [index[name] for name in names]
+            rows, cols = np.flatnonzero(rows_covered[ks].any(0)), np.flatnonzero(cols_covered[ks].any(0))
+            if len(rows) == 0:
+                return
+            window = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+            for k, colour, alpha in zip(ks, colours, alphas):
+                if rows_covered[k].any():
+                    _blend(rgb[:, window[0], window[1]], self.data[k][window], colour, alpha)
+
         for name, colour, alpha in _MAP_STYLE:
-            if name in names:
-                _blend(rgb, self.channel(name), colour, alpha)
+            if name in index:
+                layers([name], [colour], [alpha])
         for prefix, colour in (("agents", _AGENT_COLOUR), ("ego", _EGO_COLOUR)):
             history = [n for n in self.channel_names if n.startswith(prefix + "_t")]
-            for age, name in reversed(list(enumerate(history))):  # oldest first, the present on top
-                fade = 1.0 - 0.75 * age / max(len(history) - 1, 1)
-                _blend(rgb, self.channel(name), colour * (0.55 + 0.45 * fade), 0.35 + 0.65 * fade)
-        return np.clip(rgb + 0.5, 0, 255).astype(np.uint8)
+            oldest_first = list(reversed(list(enumerate(history))))  # the present on top
+            fades = [1.0 - 0.75 * age / max(len(history) - 1, 1) for age, _ in oldest_first]
+            layers([name for _, name in oldest_first], [colour * (0.55 + 0.45 * fade) for fade in fades],
+                   [0.35 + 0.65 * fade for fade in fades])
+        return np.ascontiguousarray(np.clip(rgb + 0.5, 0, 255).astype(np.uint8).transpose(1, 2, 0))
 
 
 _BACKGROUND = np.array([18, 19, 24], np.float32)
@@ -199,14 +212,11 @@ _MAP_STYLE = (  # drawn in this order: (channel, RGB, opacity)
 
 
 def _blend(rgb: np.ndarray, coverage: np.ndarray, colour: np.ndarray, alpha: float) -> None:
-    """rgb (H, W, 3) float32 <- over-composite `colour` with per-pixel opacity alpha * coverage.
-    Only the bounding box of the covered pixels is touched: most channels are nearly empty."""
-    rows, cols = np.flatnonzero(coverage.any(1)), np.flatnonzero(coverage.any(0))
-    if len(rows) == 0:
-        return
-    window = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
-    a = coverage[window].astype(np.float32)[..., None] * np.float32(alpha / 255.0)
-    rgb[window] += a * (colour - rgb[window])
+    """rgb (3, h, w) float32 colour planes <- over-composite `colour` (3,) with per-pixel opacity
+    alpha * coverage (h, w) uint8 (0 where the channel is empty: those pixels stay as they are)."""
+    a = coverage.astype(np.float32) * np.float32(alpha / 255.0)
+    for plane, value in zip(rgb, colour):
+        plane += a * (value - plane)
 
 
 # --- map geometry and drawing (shared by the cache and by any per-frame renderer) -------------
