@@ -3,7 +3,7 @@
 Turning a StepRecord into Rerun rows (the raster channels, the heatmap layers and their colour
 bars, the ground truth, forty scalars) and encoding them is Python and Rust work of about as much
 time as the simulation step itself. `LoggingProcess` forks a child that builds the recording's
-writer (heatviz.rerun_sink.RecordingWriter) and does all of it there: the replay's loop only
+writer (heatviz.recorder.RecordingWriter) and does all of it there: the replay's loop only
 queues each call, and `close` returns the encoded recording. The child opens the recording
 itself, so nothing of it is built, encoded or compressed in the replay's process; the recording
 is the same as one written in-process: the same rows at the same times, cut into the same chunks.

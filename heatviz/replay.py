@@ -17,7 +17,8 @@ import numpy as np
 import rerun as rr
 
 from heatviz.recording import RecordingSpec
-from heatviz.rerun_sink import RerunSink, SinkConfig
+from heatviz.recorder import RerunSink
+from heatviz.rerun_sink import SinkConfig
 from planner_core import simulation as sim
 from planner_core.bev.raster import RasterConfig
 from planner_core.bev.targets import TargetConfig
