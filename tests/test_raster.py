@@ -487,6 +487,36 @@ def test_composite_is_an_rgb_image_with_distinct_ego_and_agents():
     assert r[10, 10] < 40 and g[10, 10] < 40  # off the road: dark
 
 
+def _composite_by_hand(raster) -> np.ndarray:
+    """The composite's definition, one whole-image over-blend a channel: background, the map
+    layers in _MAP_STYLE's order, then agents and ego, each history oldest first, fading."""
+    from planner_core.bev.raster import _AGENT_COLOUR, _BACKGROUND, _EGO_COLOUR, _MAP_STYLE
+
+    rgb = np.empty((*raster.shape, 3), np.float32)
+    rgb[:] = _BACKGROUND
+    layers = [(name, colour, alpha) for name, colour, alpha in _MAP_STYLE if name in raster.channel_names]
+    for prefix, colour in (("agents", _AGENT_COLOUR), ("ego", _EGO_COLOUR)):
+        history = [n for n in raster.channel_names if n.startswith(prefix + "_t")]
+        for age, name in reversed(list(enumerate(history))):
+            fade = 1.0 - 0.75 * age / max(len(history) - 1, 1)
+            layers.append((name, colour * (0.55 + 0.45 * fade), 0.35 + 0.65 * fade))
+    for name, colour, alpha in layers:
+        a = raster.channel(name).astype(np.float32)[..., None] * np.float32(alpha / 255.0)
+        rgb += a * (colour - rgb)
+    return np.clip(rgb + 0.5, 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("scene_id, step", [("intersection-0003", 60), ("nudge-0007", 30), ("follow-0000", 20)])
+def test_the_composite_is_its_definition_pixel_for_pixel(scene_id, step):
+    from planner_core.sources import load_scene
+    from planner_core.world.scene import EgoState
+
+    scene = load_scene(scene_id)
+    raster = Rasterizer(scene).rasterize(step, EgoState.from_log(scene.ego, step, 10, scene.dt))
+    assert raster.data.any(axis=(1, 2)).sum() > 10  # map layers and histories to blend
+    np.testing.assert_array_equal(raster.composite(), _composite_by_hand(raster))
+
+
 def test_the_route_channel_holds_the_overtaking_lane_the_log_drives_in():
     from planner_core.bev.raster import route_neighbour_lane_ids
     from planner_core.sources import load_scene

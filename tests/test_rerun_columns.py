@@ -7,7 +7,15 @@ import pyarrow as pa
 import pytest
 import rerun as rr
 
-from heatviz.rerun_columns import ColumnBuffer, RowTemplate, log_pixels, log_scalar, packed_colours
+from heatviz.rerun_columns import (
+    ColumnBuffer,
+    RowTemplate,
+    log_pixels,
+    log_scalar,
+    packed_colours,
+    points_row,
+    strips_row,
+)
 from heatviz.rerun_sink import time_at
 from tests.rrd_query import images_of, read_contents, rows_of
 
@@ -100,3 +108,28 @@ def test_set_time_needs_exactly_one_kind_of_value():
         rows.set_time("step")
     with pytest.raises(ValueError, match="flush_every_steps must be a positive integer"):
         ColumnBuffer(rr.RecordingStream("test_columns"), flush_every_steps=0)
+
+
+def _components(row) -> dict:
+    """component name -> (descriptor, Arrow array) of a row (DescribedArrays, or an archetype)."""
+    batches = row.as_component_batches() if hasattr(row, "as_component_batches") else row
+    return {b.component_descriptor().component: (b.component_descriptor(), b.as_arrow_array()) for b in batches}
+
+
+@pytest.mark.parametrize("dims, draw_order", [(2, 20.0), (3, None)])
+def test_a_strips_row_is_the_row_its_archetype_would_log(dims, draw_order):
+    strips = [np.random.default_rng(dims).normal(size=(20, dims)) * 50]
+    fields = {} if draw_order is None else {"draw_order": draw_order}
+    archetype = (rr.LineStrips3D if dims == 3 else rr.LineStrips2D)(strips, colors=(255, 80, 200), radii=0.6, **fields)
+    assert _components(strips_row(strips, (255, 80, 200), 0.6, draw_order)) == _components(archetype)
+
+
+def test_a_points_row_is_the_row_its_archetype_would_log():
+    positions = np.array([[12.5, 40.0], [3.0, 7.25], [90.0, 1.0]])
+    labels = ["0.91", "0.40", "0.12"]
+    archetype = rr.Points2D(positions, colors=(255, 200, 0), radii=1.0, labels=labels, show_labels=False,
+                            draw_order=21.5)
+    assert _components(points_row(positions, labels, (255, 200, 0), 1.0, 21.5, False)) == _components(archetype)
+    one = points_row(np.array([[5.0, 6.0]]), ["goal 0.82"], (255, 255, 255), 1.5, 22.0, True)
+    assert _components(one) == _components(rr.Points2D([[5.0, 6.0]], colors=(255, 255, 255), radii=1.5,
+                                                       labels=["goal 0.82"], show_labels=True, draw_order=22.0))
