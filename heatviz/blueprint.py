@@ -156,7 +156,7 @@ def _planner_column(planner: str, layout: Layout) -> rrb.Vertical:
     the planner's kind and its raster channels, then its events (failures included)."""
     bev = rrb.Spatial2DView(origin=f"{planner}/bev", name=f"{planner} BEV", visual_bounds=_bev_bounds(layout.bev_shape),
                             contents=["+ $origin/**", "- $origin/channels/**"],
-                            overrides={f"{planner}/bev/heatmap_full": rrb.EntityBehavior(visible=False)})
+                            overrides={f"{planner}/bev/heatmap_band": rrb.EntityBehavior(visible=False)})
     tabs = rrb.Tabs(*_kind_tabs(planner, layout), _channels_view(planner, layout))
     events = rrb.TextLogView(origin=f"{planner}/events", name=f"{planner} events")
     return rrb.Vertical(bev, tabs, events, row_shares=[3, 3, 2])

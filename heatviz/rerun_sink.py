@@ -10,24 +10,29 @@ Entity layout (one subtree per planner, so planners compare side by side in one 
   <planner>/bev/channels/<name> every raster channel (with --channels all)
   <planner>/bev/plan, /log_future  2D lines in raster pixels
   <planner>/bev/heatmap         the predicted heatmap as a colour overlay on its goal region (the road in
-                                the box the argmax searched; transparent elsewhere), /goal (value on
-                                hover), /goal/label (the label, set off the modes and agents), /modes
-                                (top-k, scores on hover)
-  <planner>/bev/heatmap_full    the same overlay on the whole raster (the blueprint hides it)
+                                the box the argmax searched; a clear class elsewhere): 255 levels
+                                (GOAL_REGION_CLASSES; hover shows the value), /goal (value on hover),
+                                /goal/label (the label, set off the modes and agents), /modes (top-k,
+                                scores on hover)
+  <planner>/bev/heatmap_band    the same overlay on the rest of the raster, the unsupervised band around
+                                the goal region, 64 levels (the blueprint hides it; shown, it completes
+                                bev/heatmap to the whole heatmap)
   <planner>/<view>/legend/<layer>  colour bar of a colour-mapped layer (bev: heatmap, cost_map; pred:
                                 heatmap, cost_map; gt: heatmap, difference): segments, and /range, its
                                 ends labelled with the shown values (AnyValues low, high)
-  <planner>/pred/heatmap        the predicted heatmap's values (16-bit, exact to 2e-5; hover shows them)
+  <planner>/pred/heatmap        the predicted heatmap's values in the box the argmax searched, the loss
+                                region (16-bit, exact to 2e-5; hover shows them), 0 outside
   <planner>/bev/cost_map        M1's cost map as a colour overlay (viridis over its range)
   <planner>/pred/cost_map       its values (int16, meter = the scale: hover shows the cost)
   <planner>/bev/candidates      M1's candidate trajectories in raster pixels (cost on hover), /chosen the
                                 cheapest, the plan (AnyValues index, cost)
-  <planner>/gt/difference       predicted minus ground-truth heatmap (blue below, red above), levels
-                                over [-1, 1] (DIFFERENCE_CLASSES; hover shows the difference)
-  <planner>/gt/heatmap, /positive, /negative, /loss_weight  the ground truth and its parts, as
-                                16-bit values like pred/heatmap; /road_mask, /patch (loss region
-                                box), /goal, /sigma_px; with --targets M3 /red_zone (255 where the
-                                target is 0 beyond a red light's stop line)
+  <planner>/gt/difference       predicted minus ground-truth heatmap (blue below, red above) on the loss
+                                region, 255 levels over [-1, 1] (DIFFERENCE_CLASSES; hover shows the
+                                difference), a clear class outside
+  <planner>/gt/heatmap, /positive, /negative, /loss_weight  the ground truth and its parts on the
+                                loss region, as 16-bit values like pred/heatmap (0 outside); /road_mask,
+                                /patch (loss region box), /goal, /sigma_px; with --targets M3 /red_zone
+                                (255 where the target is 0 beyond a red light's stop line)
   compare/heatmap_difference    with several heatmap planners: the first's heatmap minus the second's
   <planner>/metrics/<name>      scalars
   <planner>/events              text log
@@ -323,39 +328,59 @@ def region_overlay(heatmap: np.ndarray, region: np.ndarray) -> np.ndarray:
 
 
 COLOUR_LEVELS = 256
-# The whole heatmap, hidden by default, is mostly the unsupervised band's noise: 64 steps of
-# viridis read as well there and compress a third smaller (the <= 100 KB/step/model budget).
-FULL_HEATMAP_LEVELS = 64
+# The heatmap outside its goal region, hidden by default, is mostly the unsupervised band's noise:
+# 64 steps of viridis read as well there and compress a third smaller (the <= 100 KB/step budget).
+BAND_LEVELS = 64
+# A layer shown on a region only (the heatmap on its goal region, the difference to the truth on
+# the loss region) takes levels 0..254 for its values and OUTSIDE for the rest, a clear class:
+# one byte a pixel, and the rest compresses to nothing. Over [-1, 1], 255 levels put 0 on one.
+REGION_LEVELS = 255
+OUTSIDE = REGION_LEVELS
 
 
 def colour_map_classes(alpha: np.ndarray, labels: list[str] | None = None,
-                       rgb: np.ndarray | None = None) -> rr.AnnotationContext:
+                       rgb: np.ndarray | None = None, outside: str | None = None) -> rr.AnnotationContext:
     """Class i of len(alpha) levels = `rgb`[i] (default viridis at i / (levels - 1)) with
     `alpha`[i] (uint8): the colour map of a layer logged as a segmentation image of levels
-    (levels_image)."""
+    (levels_image); with `outside`, one more class after them, clear, labelled `outside` (what a
+    hover over a pixel outside the layer's region says)."""
     levels = len(alpha)
     rgb = viridis_rgb(np.linspace(0.0, 1.0, levels)[None])[0] if rgb is None else rgb
-    return rr.AnnotationContext([rr.ClassDescription(info=rr.AnnotationInfo(
+    classes = [rr.ClassDescription(info=rr.AnnotationInfo(
         id=i, label=labels[i] if labels else None, color=(*map(int, rgb[i]), int(alpha[i]))))
-        for i in range(levels)])
+        for i in range(levels)]
+    if outside is not None:
+        classes.append(rr.ClassDescription(info=rr.AnnotationInfo(id=levels, label=outside, color=(0, 0, 0, 0))))
+    return rr.AnnotationContext(classes)
 
 
-_FULL = np.linspace(0.0, 1.0, FULL_HEATMAP_LEVELS)
-# the heatmap's overlay as classes: alpha the squared value, as palette.heatmap_overlay; hover shows the value
-HEATMAP_CLASSES = colour_map_classes(np.round(_FULL ** 2 * 255), [f"{v:.2f}" for v in _FULL])
+def _value_classes(levels: int, outside: str | None = None) -> rr.AnnotationContext:
+    """A heatmap's overlay as classes: viridis, alpha the squared value as
+    palette.heatmap_overlay, the value as each class's label (hover shows it)."""
+    values = np.linspace(0.0, 1.0, levels)
+    return colour_map_classes(np.round(values ** 2 * 255), [f"{v:.2f}" for v in values], outside=outside)
+
+
+BAND_CLASSES = _value_classes(BAND_LEVELS)
+GOAL_REGION_CLASSES = _value_classes(REGION_LEVELS, "outside the goal region (never trained there)")
 COST_MAP_CLASSES = colour_map_classes(np.full(COLOUR_LEVELS, 255))
-_SIGNED = np.linspace(-1.0, 1.0, COLOUR_LEVELS)
-DIFFERENCE_CLASSES = colour_map_classes(np.full(COLOUR_LEVELS, 255), [f"{v:+.2f}" for v in _SIGNED],
-                                        diverging_rgb(_SIGNED[None])[0])
+_SIGNED = np.linspace(-1.0, 1.0, REGION_LEVELS)
+DIFFERENCE_CLASSES = colour_map_classes(np.full(REGION_LEVELS, 255), [f"{v:+.2f}" for v in _SIGNED],
+                                        diverging_rgb(_SIGNED[None])[0], outside="outside the loss region")
 
 
-def levels_image(values: np.ndarray, low: float, high: float, levels: int = COLOUR_LEVELS) -> np.ndarray:
+def levels_image(values: np.ndarray, low: float, high: float, levels: int = COLOUR_LEVELS,
+                 outside: np.ndarray | None = None) -> np.ndarray:
     """(H, W) values -> uint8 levels 0..levels - 1 over [low, high]: a colour-mapped layer as a
     segmentation image, a quarter of the bytes of its RGBA overlay and as compressible as the
-    values are smooth (the whole heatmap's unsupervised band and M1's cost map are not)."""
+    values are smooth (the whole heatmap's unsupervised band and M1's cost map are not); with
+    `outside` (H, W) bool, level `levels` there (the clear class of colour_map_classes)."""
     span = high - low if high > low else 1.0
     scaled = np.clip((np.asarray(values, np.float32) - low) / span, 0.0, 1.0)
-    return np.round(scaled * (levels - 1)).astype(np.uint8)
+    image = np.round(scaled * (levels - 1)).astype(np.uint8)
+    if outside is not None:
+        image[outside] = levels
+    return image
 
 
 LABEL_GAP_PX = 2.0  # between a point and its label's box
@@ -470,23 +495,29 @@ def log_colour_bar(rec: RowLog, entity: str, bar: ColourBar) -> None:
 
 
 def log_heatmap(rec: RowLog, planner: str, view: StepView) -> None:
-    """The predicted heatmap as an overlay on the raster, on its goal region (bev/heatmap) and
-    whole (bev/heatmap_full, hidden by the blueprint; levels coloured by HEATMAP_CLASSES), its
-    colour bar over the goal region's values, the values themselves (pred/heatmap), the chosen
-    goal with its label set off the modes and agents, the top-k alternatives (scores on hover);
-    with a ground truth, the signed difference predicted minus ground truth."""
-    record, heatmap, region = view.record, view.heatmap, view.goal_region
+    """The predicted heatmap as an overlay on the raster, on its goal region (bev/heatmap: levels
+    coloured by GOAL_REGION_CLASSES, clear elsewhere) and on the band around it (bev/heatmap_band,
+    hidden by the blueprint; BAND_CLASSES, clear on the goal region, so the two together show
+    the whole heatmap once), its colour bar over the goal region's values, its values where the
+    argmax searched (pred/heatmap: the loss region, where the model was trained; 0 outside), the
+    chosen goal with its label set off the modes and agents, the top-k alternatives (scores on
+    hover); with a ground truth, the signed difference predicted minus ground truth on the loss
+    region."""
+    record, heatmap, region, searched = view.record, view.heatmap, view.goal_region, view.searched
     if heatmap is None:  # none, or a faulty one: the planner-fault event says what was wrong
         return
     base = f"{planner}/bev/heatmap"
-    overlay = region_overlay(heatmap, region)
-    log_pixels(rec, base, rr.Image, overlay, opacity=HEATMAP_OPACITY, draw_order=5.0)
-    log_pixels(rec, f"{planner}/bev/heatmap_full", rr.SegmentationImage,
-               levels_image(heatmap, 0.0, 1.0, FULL_HEATMAP_LEVELS), opacity=HEATMAP_OPACITY, draw_order=4.9)
+    log_pixels(rec, base, rr.SegmentationImage, levels_image(heatmap, 0.0, 1.0, REGION_LEVELS, ~region),
+               opacity=HEATMAP_OPACITY, draw_order=5.0)
+    band = levels_image(heatmap, 0.0, 1.0, BAND_LEVELS)
+    band[region] = 0  # level 0 is clear
+    log_pixels(rec, f"{planner}/bev/heatmap_band", rr.SegmentationImage, band, opacity=HEATMAP_OPACITY,
+               draw_order=4.9)
     shown = heatmap[region]
     log_colour_bar(rec, f"{planner}/bev/legend/heatmap", ColourBar(float(shown.min()), float(shown.max())))
-    log_values(rec, f"{planner}/pred/heatmap", heatmap)
-    log_colour_bar(rec, f"{planner}/pred/legend/heatmap", ColourBar(float(heatmap.min()), float(heatmap.max())))
+    log_values(rec, f"{planner}/pred/heatmap", np.where(searched, heatmap, 0.0))
+    trained = heatmap[searched]
+    log_colour_bar(rec, f"{planner}/pred/legend/heatmap", ColourBar(float(trained.min()), float(trained.max())))
     modes, scores, goal = view.modes_px, view.mode_scores, view.goal_px
     if goal is not None:
         row, col = goal
@@ -498,11 +529,14 @@ def log_heatmap(rec: RowLog, planner: str, view: StepView) -> None:
     if len(modes):
         rec.log(f"{base}/modes", points_row(modes[:, ::-1], [f"{s:.2f}" for s in scores], BEV_MODES_COLOUR, 1.0, 21.5,
                                             False))
-    if record.target is not None and record.target.heatmap.shape == heatmap.shape:  # DIFFERENCE_CLASSES colours it
-        difference = heatmap - record.target.heatmap
-        log_pixels(rec, f"{planner}/gt/difference", rr.SegmentationImage, levels_image(difference, -1.0, 1.0))
+    target = record.target
+    if target is not None and target.heatmap.shape == heatmap.shape:  # DIFFERENCE_CLASSES colours it
+        difference = heatmap - target.heatmap
+        log_pixels(rec, f"{planner}/gt/difference", rr.SegmentationImage,
+                   levels_image(difference, -1.0, 1.0, REGION_LEVELS, ~target.patch_mask))
+        compared = difference[target.patch_mask]
         log_colour_bar(rec, f"{planner}/gt/legend/difference",
-                       ColourBar(float(difference.min()), float(difference.max()), -1.0, 1.0, diverging=True))
+                       ColourBar(float(compared.min()), float(compared.max()), -1.0, 1.0, diverging=True))
 
 
 COST_MAP_OPACITY = 0.6
@@ -575,14 +609,16 @@ GT_GOAL_COLOUR = (255, 60, 60)
 
 
 def log_target(rec: RowLog, planner: str, target) -> None:
-    """The ground-truth heatmap and its parts (planner_core.bev.targets.Target) in raster pixels."""
-    base = f"{planner}/gt"
-    log_values(rec, f"{base}/heatmap", target.heatmap)
-    log_colour_bar(rec, f"{base}/legend/heatmap", ColourBar(float(target.heatmap.min()), float(target.heatmap.max())))
-    log_values(rec, f"{base}/positive", target.positive)
-    log_values(rec, f"{base}/negative", target.negative)
+    """The ground-truth heatmap and its parts (planner_core.bev.targets.Target) in raster pixels:
+    the values on the loss region (target.patch_mask), which is all the loss compares (0 outside,
+    as pred/heatmap); the road mask, the patch's box, the goal and the kernel width."""
+    base, loss_region = f"{planner}/gt", target.patch_mask
+    compared = target.heatmap[loss_region]
+    log_values(rec, f"{base}/heatmap", np.where(loss_region, target.heatmap, 0.0))
+    log_colour_bar(rec, f"{base}/legend/heatmap", ColourBar(float(compared.min()), float(compared.max())))
+    for part in ("positive", "negative", "loss_weight"):
+        log_values(rec, f"{base}/{part}", np.where(loss_region, getattr(target, part), 0.0))
     log_image(rec, f"{base}/road_mask", target.road_mask.astype(np.uint8) * 255)
-    log_values(rec, f"{base}/loss_weight", target.loss_weight)
     if target.config.stop_at_red:  # M3: where the target is 0 beyond a red light's stop line
         log_image(rec, f"{base}/red_zone", target.red_zone.astype(np.uint8) * 255)
     row0, col0, row1, col1 = target.patch

@@ -16,7 +16,7 @@ import numpy as np
 
 from planner_core.bev.frame import BevFrame
 from planner_core.models.log import log_future_world
-from planner_core.models.plan_diagnostics import PlanDiagnostics, diagnose, drawable_heatmap, goal_region
+from planner_core.models.plan_diagnostics import PlanDiagnostics, diagnose, drawable_heatmap, goal_region, search_mask
 from planner_core.simulation.loop import StepRecord
 from planner_core.world.geometry import local_to_world
 from planner_core.world.scene import AgentStates, Scene
@@ -87,8 +87,10 @@ class StepView:
     """One planner's step as the viewers draw it.
 
     frame: the raster's BevFrame (None without a raster); heatmap (H, W) where it can be drawn
-    (finite, of the raster's shape; None otherwise: a faulty plan's event says why) and
-    goal_region (H, W) bool, where it is shown by default; goal_px (2,) the chosen goal (row, col)
+    (finite, of the raster's shape; None otherwise: a faulty plan's event says why),
+    searched (H, W) bool the box its argmax searched (the heatmap models' loss region, where their
+    output was trained) and goal_region (H, W) bool the road in that box, where it is shown by
+    default; goal_px (2,) the chosen goal (row, col)
     or None; modes_px (K, 2) and mode_scores (K,) the alternatives; plan_world (21, 2) the ego and
     the plan's waypoints in the world, None for a faulty plan; log_future_world (21, 2) the
     logged ego from t through its 2 s future; agents every agent at t (the log's, or the
@@ -98,6 +100,7 @@ class StepView:
     record: StepRecord
     frame: BevFrame | None
     heatmap: np.ndarray | None
+    searched: np.ndarray | None
     goal_region: np.ndarray | None
     goal_px: np.ndarray | None
     modes_px: np.ndarray
@@ -126,10 +129,11 @@ def step_view(scene: Scene, record: StepRecord) -> StepView:
     raster, plan = record.raster, record.plan
     shape = raster.frame.config.shape if raster is not None else None
     heatmap = drawable_heatmap(plan, shape)
+    searched = search_mask(plan, heatmap.shape) if heatmap is not None else None
     region = goal_region(plan, raster, heatmap.shape) if heatmap is not None else None
     modes, scores = top_modes_px(plan)
     agents = record.agents if record.agents is not None else scene.agents.at(record.t)
     return StepView(record=record, frame=raster.frame if raster is not None else None, heatmap=heatmap,
-                    goal_region=region, goal_px=chosen_goal_px(plan), modes_px=modes, mode_scores=scores,
-                    plan_world=plan_line(record), log_future_world=log_future_line(scene, record.t), agents=agents,
-                    cost_map=cost_map_reasoning(plan, shape))
+                    searched=searched, goal_region=region, goal_px=chosen_goal_px(plan), modes_px=modes,
+                    mode_scores=scores, plan_world=plan_line(record), log_future_world=log_future_line(scene, record.t),
+                    agents=agents, cost_map=cost_map_reasoning(plan, shape))

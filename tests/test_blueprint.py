@@ -131,7 +131,7 @@ def test_each_planner_kind_gets_its_own_tabs_and_no_empty_ones():
 def test_the_full_heatmap_is_hidden_in_the_bev_and_the_masked_one_shown():
     bp = blueprint(layout("M2d"))
     (bev,) = [v for v in views(bp.root_container) if v.name == "M2d BEV"]
-    (behaviour,) = [bev.visualizer_overrides["M2d/bev/heatmap_full"]]
+    (behaviour,) = [bev.visualizer_overrides["M2d/bev/heatmap_band"]]
     assert isinstance(behaviour, rrb.EntityBehavior)
     assert behaviour.visible.as_arrow_array().to_pylist() == [False]
     assert "M2d/bev/heatmap" not in bev.visualizer_overrides  # shown, as its contents "+ $origin/**" say

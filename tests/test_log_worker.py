@@ -45,7 +45,7 @@ def test_a_logging_process_records_what_logging_in_process_does(both_ways):
                               ("/M2d/gt/sigma_px", "Scalars:scalars"), ("/world/agents", "Boxes3D:centers")]:
         assert rows_of(forked, entity, component) == rows_of(local, entity, component), entity
     for entity, archetype in [("/M2d/bev/raster", "Image"), ("/M2d/bev/channels/route", "Image"),
-                              ("/M2d/pred/heatmap", "DepthImage"), ("/M2d/bev/heatmap_full", "SegmentationImage")]:
+                              ("/M2d/pred/heatmap", "DepthImage"), ("/M2d/bev/heatmap_band", "SegmentationImage")]:
         a, b = images_of(forked, entity, archetype), images_of(local, entity, archetype)
         assert sorted(a) == sorted(b) and len(a) == 12 and all(np.array_equal(a[s], b[s]) for s in a), entity
 

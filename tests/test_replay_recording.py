@@ -20,10 +20,10 @@ from handmade import straight_scene
 from progress_bars import read_until_done
 from rrd_query import images_of, read_contents, rows_of, scalars_of, static_rows_of, times_of
 
-from heatviz.palette import heatmap_overlay
 from heatviz.replay import ReplayInterrupted, record_to_file
 from heatviz.rerun_sink import (
     COMPARE_DIFFERENCE,
+    OUTSIDE,
     decode_costs,
     decode_values,
     label_anchor,
@@ -70,7 +70,7 @@ def test_recording_verifies_with_rerun(compare_recording):
 def test_every_entity_of_a_heatmap_planner_is_there_on_both_timelines(compare_recording, planner):
     contents = read_contents(compare_recording)
     assert {"step", "time"} <= contents.timelines and not {"frame", "sim_time"} & contents.timelines
-    per_step = [f"/{planner}/bev/raster", f"/{planner}/bev/heatmap", f"/{planner}/bev/heatmap_full",
+    per_step = [f"/{planner}/bev/raster", f"/{planner}/bev/heatmap", f"/{planner}/bev/heatmap_band",
                 f"/{planner}/bev/legend/heatmap", f"/{planner}/bev/legend/heatmap/range",
                 f"/{planner}/bev/heatmap/goal", f"/{planner}/bev/heatmap/goal/label", f"/{planner}/bev/heatmap/modes",
                 f"/{planner}/bev/plan", f"/{planner}/bev/log_future",
@@ -130,14 +130,17 @@ def test_goal_error_agrees_with_the_logged_goals(compare_recording):
         assert error == pytest.approx(pixels * pixel_size_m, abs=0.5 * np.sqrt(2) * pixel_size_m + 1e-6)
 
 
-def test_ground_truth_parts_are_exact_values(compare_recording):
+def test_ground_truth_parts_are_exact_values_on_the_loss_region(compare_recording):
     gt = {f: decode_values(h) for f, h in images_of(compare_recording, "/M2d/gt/heatmap", "DepthImage").items()}
-    weights = {f: decode_values(w) for f, w in images_of(compare_recording, "/M2d/gt/loss_weight", "DepthImage").items()}
+    weights = {f: decode_values(w)
+               for f, w in images_of(compare_recording, "/M2d/gt/loss_weight", "DepthImage").items()}
     config = target_config("M2d")
+    patch = _box(BevConfig().shape, build_planner("M2d").network.config.goal_search_box)  # M2d's loss region
     for frame, heatmap in gt.items():
         assert heatmap.max() == pytest.approx(1.0, abs=1e-4)  # the kernel peaks at the goal
-        np.testing.assert_allclose(np.unique(np.round(weights[frame], 4)), sorted({config.relaxed_weight, 1.0}),
+        np.testing.assert_allclose(np.unique(np.round(weights[frame][patch], 4)), sorted({config.relaxed_weight, 1.0}),
                                    atol=1e-4)
+        assert not heatmap[~patch].any() and not weights[frame][~patch].any()  # no loss sees the band
 
 
 def test_the_first_two_heatmap_planners_get_an_a_minus_b_view(compare_recording):
@@ -145,10 +148,13 @@ def test_the_first_two_heatmap_planners_get_an_a_minus_b_view(compare_recording)
     assert set(differences) == set(images_of(compare_recording, "/M2c/pred/heatmap", "DepthImage"))
     m2d = images_of(compare_recording, "/M2d/pred/heatmap", "DepthImage")
     m2c = images_of(compare_recording, "/M2c/pred/heatmap", "DepthImage")
+    both = _box(BevConfig().shape, build_planner("M2d").network.config.goal_search_box)  # where both logged values
+    both &= _box(both.shape, untrained_heatmap_planner().network.config.goal_search_box)
     for frame, image in differences.items():
         delta = decode_values(m2d[frame]) - decode_values(m2c[frame])
         red_above = image[..., 0].astype(int) > image[..., 2].astype(int)
-        assert np.array_equal(red_above[np.abs(delta) > 0.05], (delta > 0)[np.abs(delta) > 0.05])
+        clear = both & (np.abs(delta) > 0.05)
+        assert clear.any() and np.array_equal(red_above[clear], (delta > 0)[clear])
 
 
 def test_blueprint_and_properties_are_sent(compare_recording):
@@ -216,34 +222,66 @@ def kinds_recording(tmp_path_factory):
     return path, {name: dict(zip(range(start, start + STEPS), p.seen)) for name, p in (("M2d", m2d), ("M1", m1))}
 
 
-def _goal_region(raster, box) -> np.ndarray:
+def _box(shape, box) -> np.ndarray:
     r0, c0, r1, c1 = box
-    inside = np.zeros(raster.data.shape[1:], bool)
+    inside = np.zeros(shape, bool)
     inside[r0:r1, c0:c1] = True
+    return inside
+
+
+def _goal_region(raster, box) -> np.ndarray:
+    inside = _box(raster.data.shape[1:], box)
     on_road = inside & (raster.channel("drivable_area") >= 128)
     return on_road if on_road.any() else inside
 
 
 def test_the_heatmap_overlay_shows_only_the_goal_region(kinds_recording):
     path, seen = kinds_recording
-    overlays = images_of(path, "/M2d/bev/heatmap")
+    overlays = images_of(path, "/M2d/bev/heatmap", "SegmentationImage")
     assert set(overlays) == set(seen["M2d"])
     for step, (raster, plan) in seen["M2d"].items():
         region = _goal_region(raster, plan.search_box)
         assert 0 < region.sum() < region.size
-        overlay = overlays[step]
-        assert overlay.shape == (*region.shape, 4)
-        assert not overlay[~region].any()  # alpha (and colour) 0 outside
-        np.testing.assert_array_equal(overlay[region], heatmap_overlay(plan.heatmap)[region])
+        levels = overlays[step]
+        assert levels.shape == region.shape and levels.dtype == np.uint8
+        assert (levels[~region] == OUTSIDE).all()  # the clear class outside
+        np.testing.assert_array_equal(levels[region], np.round(np.clip(plan.heatmap, 0, 1) * 254)[region])
+    ((context,),) = static_rows_of(path, "/M2d/bev/heatmap", "AnnotationContext:context")
+    colours = {c["class_id"]: c["class_description"]["info"]["color"] for c in context}
+    labels = {c["class_id"]: c["class_description"]["info"]["label"] for c in context}
+    assert len(context) == 256 and colours[OUTSIDE] & 255 == 0 and "outside the goal region" in labels[OUTSIDE]
+    assert colours[0] & 255 == 0 and colours[254] & 255 == 255 and colours[127] & 255 == round((127 / 254) ** 2 * 255)
+    assert labels[0] == "0.00" and labels[127] == "0.50" and labels[254] == "1.00"  # hover shows the value
 
 
-def test_the_full_heatmap_is_there_as_levels_with_its_colour_map(kinds_recording):
+def test_the_values_are_kept_where_the_argmax_searched(kinds_recording):
+    """pred/heatmap: exact on the loss region (the searched box, the road and the off-road in it),
+    0 on the unsupervised band around it."""
     path, seen = kinds_recording
-    levels = images_of(path, "/M2d/bev/heatmap_full", "SegmentationImage")
-    assert set(levels) == set(seen["M2d"])
+    values = {step: decode_values(image) for step, image in images_of(path, "/M2d/pred/heatmap", "DepthImage").items()}
+    assert set(values) == set(seen["M2d"])
     for step, (_, plan) in seen["M2d"].items():
-        np.testing.assert_array_equal(levels[step], np.round(np.clip(plan.heatmap, 0, 1) * 63).astype(np.uint8))
-    ((context,),) = static_rows_of(path, "/M2d/bev/heatmap_full", "AnnotationContext:context")
+        box = _box(plan.heatmap.shape, plan.search_box)
+        assert 0 < box.sum() < box.size
+        np.testing.assert_allclose(values[step][box], np.clip(plan.heatmap, 0, 1)[box], atol=1 / 65535)
+        assert not values[step][~box].any()
+    lows = dict(rows_of(path, "/M2d/pred/legend/heatmap/range", "low"))
+    highs = dict(rows_of(path, "/M2d/pred/legend/heatmap/range", "high"))
+    for step, (_, plan) in seen["M2d"].items():
+        trained = plan.heatmap[_box(plan.heatmap.shape, plan.search_box)]
+        assert (lows[step][0], highs[step][0]) == pytest.approx((float(trained.min()), float(trained.max())))
+
+
+def test_the_band_around_the_goal_region_is_there_as_levels_with_its_colour_map(kinds_recording):
+    path, seen = kinds_recording
+    levels = images_of(path, "/M2d/bev/heatmap_band", "SegmentationImage")
+    assert set(levels) == set(seen["M2d"])
+    for step, (raster, plan) in seen["M2d"].items():
+        region = _goal_region(raster, plan.search_box)
+        expected = np.round(np.clip(plan.heatmap, 0, 1) * 63).astype(np.uint8)
+        np.testing.assert_array_equal(levels[step][~region], expected[~region])
+        assert not levels[step][region].any()  # clear where bev/heatmap shows the values
+    ((context,),) = static_rows_of(path, "/M2d/bev/heatmap_band", "AnnotationContext:context")
     assert len(context) == 64
     alpha = {c["class_id"]: c["class_description"]["info"]["color"] & 255 for c in context}
     labels = {c["class_id"]: c["class_description"]["info"]["label"] for c in context}
@@ -251,18 +289,23 @@ def test_the_full_heatmap_is_there_as_levels_with_its_colour_map(kinds_recording
     assert labels[0] == "0.00" and labels[63] == "1.00"  # hover shows the value
 
 
-def test_the_difference_to_the_truth_is_there_as_signed_levels(compare_recording):
+def test_the_difference_to_the_truth_is_there_as_signed_levels_on_the_loss_region(compare_recording):
     differences = images_of(compare_recording, "/M2d/gt/difference", "SegmentationImage")
     predicted = images_of(compare_recording, "/M2d/pred/heatmap", "DepthImage")
     truth = images_of(compare_recording, "/M2d/gt/heatmap", "DepthImage")
+    patch = _box(BevConfig().shape, build_planner("M2d").network.config.goal_search_box)  # M2d's loss region
     assert set(differences) == set(predicted) and len(differences) == STEPS
     for step, levels in differences.items():
         delta = decode_values(predicted[step]) - decode_values(truth[step])
-        np.testing.assert_allclose(levels / 255 * 2 - 1, delta, atol=1 / 255 + 1e-4)
+        np.testing.assert_allclose(levels[patch] / 254 * 2 - 1, delta[patch], atol=1 / 254 + 1e-4)
+        assert (levels[~patch] == OUTSIDE).all()
     ((context,),) = static_rows_of(compare_recording, "/M2d/gt/difference", "AnnotationContext:context")
     colours = {c["class_id"]: c["class_description"]["info"]["color"] for c in context}
-    red, blue = colours[255] >> 24, (colours[0] >> 8) & 255
-    assert red > 150 and blue > 150 and colours[255] & 255 == 255  # red above, blue below, opaque
+    labels = {c["class_id"]: c["class_description"]["info"]["label"] for c in context}
+    red, blue = colours[254] >> 24, (colours[0] >> 8) & 255
+    assert red > 150 and blue > 150 and colours[254] & 255 == 255  # red above, blue below, opaque
+    assert labels[127] == "+0.00" and colours[127] >> 8 == 0xFFFFFF  # zero difference: white, a level of its own
+    assert colours[OUTSIDE] & 255 == 0 and labels[OUTSIDE] == "outside the loss region"
 
 
 def test_the_heatmap_colour_bar_spans_the_shown_regions_values(kinds_recording):
@@ -296,13 +339,15 @@ def test_every_values_view_has_a_colour_bar_of_its_range(compare_recording):
     bars = {name: _bar_range(compare_recording, f"/M2d/{name}")
             for name in ("pred/legend/heatmap", "gt/legend/heatmap", "gt/legend/difference")}
     assert all(set(bar) == set(predicted) for bar in bars.values())
+    patch = _box(BevConfig().shape, build_planner("M2d").network.config.goal_search_box)
     for step in predicted:
-        for name, image in (("pred/legend/heatmap", predicted[step]), ("gt/legend/heatmap", truth[step])):
-            values = decode_values(image)
+        for name, values in (("pred/legend/heatmap", decode_values(predicted[step])[patch]),
+                             ("gt/legend/heatmap", decode_values(truth[step]))):
             assert bars[name][step] == pytest.approx((values.min(), values.max()), abs=1e-4)
         low, high = bars["gt/legend/difference"][step]
+        shown = differences[step][patch]
         assert low < 0 < high and (low, high) == pytest.approx(
-            (differences[step].min() / 127.5 - 1, differences[step].max() / 127.5 - 1), abs=1 / 255 + 1e-4)
+            (shown.min() / 127 - 1, shown.max() / 127 - 1), abs=1 / 254 + 1e-4)
     colours = dict(rows_of(compare_recording, "/M2d/gt/legend/difference", "LineStrips2D:colors"))
     first, last = colours[min(colours)][0], colours[min(colours)][-1]
     assert (first >> 8) & 255 > first >> 24 and last >> 24 > (last >> 8) & 255  # blue at the low end, red at the high

@@ -76,7 +76,7 @@ class ExpectedPanels:
     themselves (not read back from the recording, which a logging bug would spoil alike)."""
 
     bev: dict[str, np.ndarray]  # planner -> (H, W, 3) uint8: its raster composite, a heatmap over it
-    ground_truth: dict[str, np.ndarray]  # heatmap planner -> the target heatmap in viridis
+    ground_truth: dict[str, np.ndarray]  # heatmap planner -> the target heatmap on its loss region in viridis
 
 
 def expected_panels(scene, planner_ids, config: SimConfig, step: int) -> ExpectedPanels:
@@ -93,7 +93,7 @@ def expected_panels(scene, planner_ids, config: SimConfig, step: int) -> Expecte
             overlay, _ = shown_heatmap(last.plan, last.raster, last.plan.heatmap)
             alpha = overlay[..., 3:].astype(np.float64) / 255 * HEATMAP_OPACITY
             image = image * (1.0 - alpha) + overlay[..., :3] * alpha
-            ground_truth[planner_id] = viridis(last.target.heatmap)
+            ground_truth[planner_id] = viridis(np.where(last.target.patch_mask, last.target.heatmap, 0.0))  # as logged
         bev[planner_id] = np.round(image).astype(np.uint8)
     return ExpectedPanels(bev, ground_truth)
 

@@ -107,16 +107,48 @@ def _read_rows(path: Path, wanted) -> tuple[_Rows, dict[str, object]]:
     return rows, properties
 
 
-def _image(rows: _Rows, entity: str, frame: int) -> np.ndarray | None:
-    buffer, fmt = rows.get(entity, frame, "Image:buffer"), rows.get(entity, frame, "Image:format")
+def _pixels(rows: _Rows, entity: str, frame: int, archetype: str = "Image") -> np.ndarray | None:
+    """(H, W, channels) uint8 of an 8-bit image row of `archetype` (Image, SegmentationImage), or None."""
+    buffer, fmt = rows.get(entity, frame, f"{archetype}:buffer"), rows.get(entity, frame, f"{archetype}:format")
     if buffer is None or fmt is None:
         return None
     fmt = fmt.as_py()[0]
-    dtype, channels = _IMAGE_DTYPES.get(fmt["channel_datatype"]), _COLOUR_CHANNELS.get(fmt["color_model"])
-    if dtype is not np.uint8 or channels not in (3, 4):
+    dtype, channels = _IMAGE_DTYPES.get(fmt["channel_datatype"]), _COLOUR_CHANNELS.get(fmt.get("color_model"))
+    if dtype is not np.uint8 or channels is None:
         return None
     data = buffer.values[0].values.to_numpy(zero_copy_only=False)
     return np.asarray(data, np.uint8).reshape(fmt["height"], fmt["width"], channels)
+
+
+def _image(rows: _Rows, entity: str, frame: int) -> np.ndarray | None:
+    """An RGB or RGBA image row, (H, W, 3 | 4) uint8."""
+    image = _pixels(rows, entity, frame)
+    return image if image is not None and image.shape[-1] in (3, 4) else None
+
+
+def _class_colours(rows: _Rows, entity: str) -> np.ndarray | None:
+    """(256, 4) uint8 RGBA by class id of `entity`'s static AnnotationContext (clear where it names none)."""
+    context = rows.static.get(entity, {}).get("AnnotationContext:context")
+    if context is None:
+        return None
+    table = np.zeros((256, 4), np.uint8)
+    for entry in (context.as_py() or [[]])[0]:  # a batch of one context
+        packed = entry["class_description"]["info"]["color"]
+        if packed is not None and 0 <= entry["class_id"] < 256:
+            table[entry["class_id"]] = (*_rgb(packed), packed & 255)
+    return table
+
+
+def _overlay(rows: _Rows, entity: str, frame: int) -> tuple[np.ndarray | None, object]:
+    """A colour overlay row as (H, W, 4) RGBA and its opacity component: an RGBA image, or a
+    segmentation image of levels coloured by its entity's annotation context."""
+    rgba = _image(rows, entity, frame)
+    if rgba is not None:
+        return (rgba if rgba.shape[-1] == 4 else None), rows.get(entity, frame, "Image:opacity")
+    levels, colours = _pixels(rows, entity, frame, "SegmentationImage"), _class_colours(rows, entity)
+    if levels is None or colours is None:
+        return None, None
+    return colours.take(levels[..., 0], axis=0), rows.get(entity, frame, "SegmentationImage:opacity")
 
 
 def _points(value, dims: int = 2) -> np.ndarray:
@@ -239,15 +271,14 @@ def _wanted_entity(entity: str, with_bev: bool, with_world: bool) -> bool:
 def _recorded_bev(rows: _Rows, planner: str, t: int) -> BevLayers:
     base = f"/{planner}/bev"
     composite = _image(rows, f"{base}/raster", t)
-    overlay = _image(rows, f"{base}/heatmap", t)
+    overlay, opacity = _overlay(rows, f"{base}/heatmap", t)
     shape = (composite.shape[:2] if composite is not None else overlay.shape[:2] if overlay is not None
              else RasterConfig().bev.shape)
-    opacity = rows.get(f"{base}/heatmap", t, "Image:opacity")
     goal = _points(rows.get(f"{base}/heatmap/goal", t, "Points2D:positions"))
     labels = rows.get(f"{base}/heatmap/goal", t, "Points2D:labels")
     return BevLayers(
         planner=planner, shape=tuple(shape), composite=composite[..., :3] if composite is not None else None,
-        heatmap_rgba=overlay if overlay is not None and overlay.shape[-1] == 4 else None,
+        heatmap_rgba=overlay,
         heatmap_opacity=float(opacity.as_py()[0]) if opacity is not None and opacity.as_py() else HEATMAP_OPACITY,
         plan_uv=_first_strip(rows.get(f"{base}/plan", t, "LineStrips2D:strips"), 2),
         log_future_uv=_first_strip(rows.get(f"{base}/log_future", t, "LineStrips2D:strips"), 2),
