@@ -307,11 +307,13 @@ def test_heatmap_planner_diagnostics_are_logged(tmp_path):
     for name in ("heatmap_max", "heatmap_entropy_nats", "heatmap_modes", "heatmap_at_logged_goal", "goal_error_m",
                  "target_loss", "mass_off_road", "mass_on_agents", "last_waypoint_to_goal_m", "inference_ms"):
         assert contents.rows_per_entity[f"/blob/metrics/{name}"] == 5, name
-    for entity in ("/blob/bev/heatmap", "/blob/bev/heatmap/goal", "/blob/bev/heatmap/modes"):
+    for entity in ("/blob/bev/heatmap/goal", "/blob/bev/heatmap/modes"):
         assert contents.rows_per_entity[entity] == 5, entity
-    # the difference is logged as levels: one static row holds its colour table, then one row a step
-    assert contents.rows_per_entity["/blob/gt/difference"] == 5 + 1
-    assert len(static_rows_of(path, "/blob/gt/difference", "AnnotationContext:context")) == 1
+    # the overlays and the difference are logged as levels: one static row holds each one's colour
+    # table, then one row a step
+    for entity in ("/blob/bev/heatmap", "/blob/bev/heatmap_band", "/blob/gt/difference"):
+        assert contents.rows_per_entity[entity] == 5 + 1, entity
+        assert len(static_rows_of(path, entity, "AnnotationContext:context")) == 1, entity
 
 
 def test_compare_puts_each_planner_in_its_own_subtree(tmp_path):
