@@ -19,7 +19,6 @@ from heatviz.rerun_columns import ColumnBuffer
 from heatviz.rerun_sink import (
     COST_MAP_CLASSES,
     DIFFERENCE_CLASSES,
-    GOAL_REGION_CLASSES,
     BAND_CLASSES,
     STEP_TIMELINE,
     SinkConfig,
@@ -123,8 +122,7 @@ class RecordingWriter:
     def _log_colour_maps(self, planner: str, view: StepView) -> None:
         """The colour maps of the layers logged as levels, static, the first time a planner has them."""
         drawn = view.heatmap is not None
-        layers = {f"{planner}/bev/heatmap": (GOAL_REGION_CLASSES, drawn),
-                  f"{planner}/bev/heatmap_band": (BAND_CLASSES, drawn),
+        layers = {f"{planner}/bev/heatmap_band": (BAND_CLASSES, drawn),
                   f"{planner}/gt/difference": (DIFFERENCE_CLASSES, drawn and view.record.target is not None),
                   f"{planner}/bev/cost_map": (COST_MAP_CLASSES, view.cost_map is not None)}
         for entity, (classes, present) in layers.items():

@@ -10,10 +10,9 @@ Entity layout (one subtree per planner, so planners compare side by side in one 
   <planner>/bev/channels/<name> every raster channel (with --channels all)
   <planner>/bev/plan, /log_future  2D lines in raster pixels
   <planner>/bev/heatmap         the predicted heatmap as a colour overlay on its goal region (the road in
-                                the box the argmax searched; a clear class elsewhere): 255 levels
-                                (GOAL_REGION_CLASSES; hover shows the value), /goal (value on hover),
-                                /goal/label (the label, set off the modes and agents), /modes (top-k,
-                                scores on hover)
+                                the box the argmax searched; transparent elsewhere), /goal (value on
+                                hover), /goal/label (the label, set off the modes and agents), /modes
+                                (top-k, scores on hover)
   <planner>/bev/heatmap_band    the same overlay on the rest of the raster, the unsupervised band around
                                 the goal region, 64 levels (the blueprint hides it; shown, it completes
                                 bev/heatmap to the whole heatmap)
@@ -331,8 +330,8 @@ COLOUR_LEVELS = 256
 # The heatmap outside its goal region, hidden by default, is mostly the unsupervised band's noise:
 # 64 steps of viridis read as well there and compress a third smaller (the <= 100 KB/step budget).
 BAND_LEVELS = 64
-# A layer shown on a region only (the heatmap on its goal region, the difference to the truth on
-# the loss region) takes levels 0..254 for its values and OUTSIDE for the rest, a clear class:
+# A layer shown on a region only (the difference to the truth on the loss region) takes levels
+# 0..254 for its values and OUTSIDE for the rest, a clear class:
 # one byte a pixel, and the rest compresses to nothing. Over [-1, 1], 255 levels put 0 on one.
 REGION_LEVELS = 255
 OUTSIDE = REGION_LEVELS
@@ -354,15 +353,9 @@ def colour_map_classes(alpha: np.ndarray, labels: list[str] | None = None,
     return rr.AnnotationContext(classes)
 
 
-def _value_classes(levels: int, outside: str | None = None) -> rr.AnnotationContext:
-    """A heatmap's overlay as classes: viridis, alpha the squared value as
-    palette.heatmap_overlay, the value as each class's label (hover shows it)."""
-    values = np.linspace(0.0, 1.0, levels)
-    return colour_map_classes(np.round(values ** 2 * 255), [f"{v:.2f}" for v in values], outside=outside)
-
-
-BAND_CLASSES = _value_classes(BAND_LEVELS)
-GOAL_REGION_CLASSES = _value_classes(REGION_LEVELS, "outside the goal region (never trained there)")
+_BAND = np.linspace(0.0, 1.0, BAND_LEVELS)
+# the band's overlay as classes: alpha the squared value, as palette.heatmap_overlay; hover shows the value
+BAND_CLASSES = colour_map_classes(np.round(_BAND ** 2 * 255), [f"{v:.2f}" for v in _BAND])
 COST_MAP_CLASSES = colour_map_classes(np.full(COLOUR_LEVELS, 255))
 _SIGNED = np.linspace(-1.0, 1.0, REGION_LEVELS)
 DIFFERENCE_CLASSES = colour_map_classes(np.full(REGION_LEVELS, 255), [f"{v:+.2f}" for v in _SIGNED],
@@ -495,8 +488,8 @@ def log_colour_bar(rec: RowLog, entity: str, bar: ColourBar) -> None:
 
 
 def log_heatmap(rec: RowLog, planner: str, view: StepView) -> None:
-    """The predicted heatmap as an overlay on the raster, on its goal region (bev/heatmap: levels
-    coloured by GOAL_REGION_CLASSES, clear elsewhere) and on the band around it (bev/heatmap_band,
+    """The predicted heatmap as an overlay on the raster, on its goal region (bev/heatmap: RGBA,
+    palette.heatmap_overlay, clear elsewhere) and on the band around it (bev/heatmap_band,
     hidden by the blueprint; BAND_CLASSES, clear on the goal region, so the two together show
     the whole heatmap once), its colour bar over the goal region's values, its values where the
     argmax searched (pred/heatmap: the loss region, where the model was trained; 0 outside), the
@@ -507,8 +500,9 @@ def log_heatmap(rec: RowLog, planner: str, view: StepView) -> None:
     if heatmap is None:  # none, or a faulty one: the planner-fault event says what was wrong
         return
     base = f"{planner}/bev/heatmap"
-    log_pixels(rec, base, rr.SegmentationImage, levels_image(heatmap, 0.0, 1.0, REGION_LEVELS, ~region),
-               opacity=HEATMAP_OPACITY, draw_order=5.0)
+    # RGBA, not levels: Rerun's web viewer under a software rasterizer falls minutes behind a
+    # recording whose on-screen BEV draws a segmentation image every step (measured in headless Chromium)
+    log_pixels(rec, base, rr.Image, region_overlay(heatmap, region), opacity=HEATMAP_OPACITY, draw_order=5.0)
     band = levels_image(heatmap, 0.0, 1.0, BAND_LEVELS)
     band[region] = 0  # level 0 is clear
     log_pixels(rec, f"{planner}/bev/heatmap_band", rr.SegmentationImage, band, opacity=HEATMAP_OPACITY,

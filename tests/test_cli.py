@@ -307,11 +307,11 @@ def test_heatmap_planner_diagnostics_are_logged(tmp_path):
     for name in ("heatmap_max", "heatmap_entropy_nats", "heatmap_modes", "heatmap_at_logged_goal", "goal_error_m",
                  "target_loss", "mass_off_road", "mass_on_agents", "last_waypoint_to_goal_m", "inference_ms"):
         assert contents.rows_per_entity[f"/blob/metrics/{name}"] == 5, name
-    for entity in ("/blob/bev/heatmap/goal", "/blob/bev/heatmap/modes"):
+    for entity in ("/blob/bev/heatmap", "/blob/bev/heatmap/goal", "/blob/bev/heatmap/modes"):
         assert contents.rows_per_entity[entity] == 5, entity
-    # the overlays and the difference are logged as levels: one static row holds each one's colour
+    # the band and the difference are logged as levels: one static row holds each one's colour
     # table, then one row a step
-    for entity in ("/blob/bev/heatmap", "/blob/bev/heatmap_band", "/blob/gt/difference"):
+    for entity in ("/blob/bev/heatmap_band", "/blob/gt/difference"):
         assert contents.rows_per_entity[entity] == 5 + 1, entity
         assert len(static_rows_of(path, entity, "AnnotationContext:context")) == 1, entity
 

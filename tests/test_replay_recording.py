@@ -20,6 +20,7 @@ from handmade import straight_scene
 from progress_bars import read_until_done
 from rrd_query import images_of, read_contents, rows_of, scalars_of, static_rows_of, times_of
 
+from heatviz.palette import heatmap_overlay
 from heatviz.replay import ReplayInterrupted, record_to_file
 from heatviz.rerun_sink import (
     COMPARE_DIFFERENCE,
@@ -237,21 +238,15 @@ def _goal_region(raster, box) -> np.ndarray:
 
 def test_the_heatmap_overlay_shows_only_the_goal_region(kinds_recording):
     path, seen = kinds_recording
-    overlays = images_of(path, "/M2d/bev/heatmap", "SegmentationImage")
+    overlays = images_of(path, "/M2d/bev/heatmap")
     assert set(overlays) == set(seen["M2d"])
     for step, (raster, plan) in seen["M2d"].items():
         region = _goal_region(raster, plan.search_box)
         assert 0 < region.sum() < region.size
-        levels = overlays[step]
-        assert levels.shape == region.shape and levels.dtype == np.uint8
-        assert (levels[~region] == OUTSIDE).all()  # the clear class outside
-        np.testing.assert_array_equal(levels[region], np.round(np.clip(plan.heatmap, 0, 1) * 254)[region])
-    ((context,),) = static_rows_of(path, "/M2d/bev/heatmap", "AnnotationContext:context")
-    colours = {c["class_id"]: c["class_description"]["info"]["color"] for c in context}
-    labels = {c["class_id"]: c["class_description"]["info"]["label"] for c in context}
-    assert len(context) == 256 and colours[OUTSIDE] & 255 == 0 and "outside the goal region" in labels[OUTSIDE]
-    assert colours[0] & 255 == 0 and colours[254] & 255 == 255 and colours[127] & 255 == round((127 / 254) ** 2 * 255)
-    assert labels[0] == "0.00" and labels[127] == "0.50" and labels[254] == "1.00"  # hover shows the value
+        overlay = overlays[step]
+        assert overlay.shape == (*region.shape, 4)
+        assert not overlay[~region].any()  # alpha (and colour) 0 outside
+        np.testing.assert_array_equal(overlay[region], heatmap_overlay(plan.heatmap)[region])
 
 
 def test_the_values_are_kept_where_the_argmax_searched(kinds_recording):

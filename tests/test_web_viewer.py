@@ -76,7 +76,7 @@ class ExpectedPanels:
     themselves (not read back from the recording, which a logging bug would spoil alike)."""
 
     bev: dict[str, np.ndarray]  # planner -> (H, W, 3) uint8: its raster composite, a heatmap over it
-    ground_truth: dict[str, np.ndarray]  # heatmap planner -> the target heatmap on its loss region in viridis
+    ground_truth: dict[str, np.ndarray]  # heatmap planner -> the target heatmap inside its loss region, viridis
 
 
 def expected_panels(scene, planner_ids, config: SimConfig, step: int) -> ExpectedPanels:
@@ -93,7 +93,8 @@ def expected_panels(scene, planner_ids, config: SimConfig, step: int) -> Expecte
             overlay, _ = shown_heatmap(last.plan, last.raster, last.plan.heatmap)
             alpha = overlay[..., 3:].astype(np.float64) / 255 * HEATMAP_OPACITY
             image = image * (1.0 - alpha) + overlay[..., :3] * alpha
-            ground_truth[planner_id] = viridis(np.where(last.target.patch_mask, last.target.heatmap, 0.0))  # as logged
+            row0, col0, row1, col1 = last.target.patch  # logged on the loss region, its box drawn on the edge
+            ground_truth[planner_id] = viridis(last.target.heatmap[row0 + 1:row1 - 1, col0 + 1:col1 - 1])
         bev[planner_id] = np.round(image).astype(np.uint8)
     return ExpectedPanels(bev, ground_truth)
 
@@ -201,7 +202,7 @@ def test_web_viewer_shows_a_failing_compare_recording_in_its_panels_in_headless_
         browser.get(url.group(1))
         assert browser.execute_script("return document.querySelectorAll('canvas').length") >= 1
         # the viewer opens at the end of the timeline; wait until it has drawn every panel, then check
-        deadline, problems = time.monotonic() + 180, ["no screenshot"]  # the deadline only stops a hang
+        deadline, problems = time.monotonic() + 420, ["no screenshot"]  # only stops a hang: a slow VM takes minutes
         while problems and time.monotonic() < deadline:
             time.sleep(5)
             image = screenshot(browser, shot)
