@@ -330,9 +330,9 @@ COLOUR_LEVELS = 256
 # The heatmap outside its goal region, hidden by default, is mostly the unsupervised band's noise:
 # 64 steps of viridis read as well there and compress a third smaller (the <= 100 KB/step budget).
 BAND_LEVELS = 64
-# A layer shown on a region only (the difference to the truth on the loss region) takes levels
-# 0..254 for its values and OUTSIDE for the rest, a clear class:
-# one byte a pixel, and the rest compresses to nothing. Over [-1, 1], 255 levels put 0 on one.
+# A layer shown on a region only (the difference to the truth, on the loss region) takes levels
+# 0..254 for its values (over [-1, 1], 255 levels put 0 on one of them) and OUTSIDE, a clear
+# class, for the rest, which compresses to nothing.
 REGION_LEVELS = 255
 OUTSIDE = REGION_LEVELS
 
@@ -500,8 +500,8 @@ def log_heatmap(rec: RowLog, planner: str, view: StepView) -> None:
     if heatmap is None:  # none, or a faulty one: the planner-fault event says what was wrong
         return
     base = f"{planner}/bev/heatmap"
-    # RGBA, not levels: Rerun's web viewer under a software rasterizer falls minutes behind a
-    # recording whose on-screen BEV draws a segmentation image every step (measured in headless Chromium)
+    # RGBA, not levels (6 KB a step more on a real log): with a segmentation image here, headless
+    # Chromium's software-rendered viewer had not loaded a 40-step replay after 3 minutes, twice
     log_pixels(rec, base, rr.Image, region_overlay(heatmap, region), opacity=HEATMAP_OPACITY, draw_order=5.0)
     band = levels_image(heatmap, 0.0, 1.0, BAND_LEVELS)
     band[region] = 0  # level 0 is clear
