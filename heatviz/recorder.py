@@ -17,9 +17,9 @@ from heatviz.palette import EGO_COLOURS
 from heatviz.recording import RecordingSpec
 from heatviz.rerun_columns import ColumnBuffer
 from heatviz.rerun_sink import (
+    BAND_CLASSES,
     COST_MAP_CLASSES,
     DIFFERENCE_CLASSES,
-    BAND_CLASSES,
     STEP_TIMELINE,
     SinkConfig,
     log_agents,
