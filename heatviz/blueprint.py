@@ -120,13 +120,13 @@ def _bev_bounds(bev_shape: tuple[int, int]) -> rrb.VisualBounds2D:
 
 
 def _channels_view(planner: str, layout: Layout) -> rrb.Container | rrb.View:
-    """The raster channels (logged with --channels all): a grid, one view per channel."""
-    bounds = _bev_bounds(layout.bev_shape)
+    """The raster channels (logged with --channels all): a grid, one view per channel. Each view
+    shows one image, which the viewer fits: bounds would cost 2 KB of blueprint a view."""
     origin = f"{planner}/bev/channels"
     if not layout.channels:
-        return rrb.Spatial2DView(origin=origin, name=f"{planner} channels", visual_bounds=bounds)
-    return rrb.Grid(*[rrb.Spatial2DView(origin=f"{origin}/{c}", name=c, visual_bounds=bounds, contents=["$origin"])
-                      for c in layout.channels], name=f"{planner} channels")
+        return rrb.Spatial2DView(origin=origin, name=f"{planner} channels", visual_bounds=_bev_bounds(layout.bev_shape))
+    return rrb.Grid(*[rrb.Spatial2DView(origin=f"{origin}/{c}", name=c, contents=["$origin"]) for c in layout.channels],
+                    name=f"{planner} channels")
 
 
 def _kind_tabs(planner: str, layout: Layout) -> list[rrb.View | rrb.Container]:
@@ -178,7 +178,8 @@ def _plotted(group: MetricGroup, layout: Layout) -> list[str]:
 
 def series_name(path: str) -> str:
     """'M2d speed_mps' for M2d/metrics/speed_mps: legends and hovers name a line by its planner
-    and metric, short enough that a legend stays in its corner."""
+    and metric, short enough that a legend stays in its corner. The recording names each series
+    so (a static rr.SeriesLines), which costs a seventh of an override in every plot's view."""
     return f"{path.split('/', 1)[0]} {path.rsplit('/', 1)[-1]}"
 
 
@@ -186,9 +187,7 @@ def _metric_view(group: MetricGroup, layout: Layout) -> rrb.TimeSeriesView:
     """One plot per unit; every plot also shows the failure markers (at 0) of the planners."""
     series = _plotted(group, layout)
     markers = [f"{p}/{FAILURES}" for p in layout.planners]
-    return rrb.TimeSeriesView(origin="/", name=group.name, contents=series + markers,
-                              overrides={path: rr.SeriesLines(names=[series_name(path)]) for path in series},
-                              plot_legend=_legend(len(series)))
+    return rrb.TimeSeriesView(origin="/", name=group.name, contents=series + markers, plot_legend=_legend(len(series)))
 
 
 def metric_views(layout: Layout) -> rrb.Grid:

@@ -12,7 +12,15 @@ from collections.abc import Sequence
 import numpy as np
 import rerun as rr
 
-from heatviz.blueprint import LAYOUT_PROPERTY, Layout, PlannerKind, blueprint, layout_at_first_step, with_failures
+from heatviz.blueprint import (
+    LAYOUT_PROPERTY,
+    Layout,
+    PlannerKind,
+    blueprint,
+    layout_at_first_step,
+    series_name,
+    with_failures,
+)
 from heatviz.palette import EGO_COLOURS
 from heatviz.recording import RecordingSpec
 from heatviz.rerun_columns import ColumnBuffer
@@ -46,6 +54,11 @@ from planner_core.simulation.loop import StepRecord
 from planner_core.world.scene import Scene
 
 
+# Rows of this many steps go out as one chunk per entity: a recording goes to a file, and each
+# chunk carries its own schema (on an AV2 log's 126 steps, 32-step chunks cost 3.6 KB a step more)
+FILE_CHUNK_STEPS = 128
+
+
 class RecordingWriter:
     """Everything a replay records, into the recording it opens (RecordingSpec): the map, the
     route and the scene's notes at once, every step's rows of one or more planners (batched into
@@ -56,7 +69,7 @@ class RecordingWriter:
     def __init__(self, spec: RecordingSpec, scene: Scene, planners: Sequence[str], config: SinkConfig,
                  heatmap_pair: tuple[str, str] | None) -> None:
         self.rec, self.stream = spec.open()
-        self.rows = ColumnBuffer(self.rec, step_timeline=STEP_TIMELINE)
+        self.rows = ColumnBuffer(self.rec, FILE_CHUNK_STEPS, STEP_TIMELINE, series_name)
         self.scene, self.planners, self.config, self.heatmap_pair = scene, tuple(planners), config, heatmap_pair
         self._first_heatmaps: dict[int, np.ndarray] = {}  # frame -> heatmap of heatmap_pair[0]
         self._logged_frames: set[int] = set()
@@ -102,7 +115,9 @@ class RecordingWriter:
         time_at(self.rec, frame, self.scene.dt)
         log_event(self.rec, planner, verdict_line(result),
                   rr.TextLogLevel.INFO if result.passed else rr.TextLogLevel.ERROR)
-        self.rec.log(f"{planner}/metrics/score", rr.Scalars(result.score))
+        score = f"{planner}/metrics/score"
+        self.rec.log(score, rr.SeriesLines(names=[series_name(score)]), static=True)
+        self.rec.log(score, rr.Scalars(result.score))
         log_failures(self.rec, planner, self.scene.dt, result.failures)
 
     def log_layout(self, layout: Layout) -> None:

@@ -8,7 +8,8 @@ sequence=... | duration=...)` and `log(entity, *archetypes)`, and two cheaper wa
 
 - `image(entity, rr.Image | rr.DepthImage | rr.SegmentationImage, pixels, **fields)` keeps only
   the pixels; the archetype is built once per flush and its buffers filled from the stacked rows;
-- `scalar(entity, value)` keeps the number.
+- `scalar(entity, value)` keeps the number; with `series_name`, a series is named the first time
+  it appears (a static rr.SeriesLines), which is what a plot's legend and hover show.
 
 Every `flush_every_steps` steps (or on `flush()`) each entity's pending rows go out with one
 `rr.send_columns`. The recording holds the same rows at the same times, cut into the same chunks
@@ -19,7 +20,7 @@ many steps. Static data goes straight to the stream: it has no time and shadows 
 from __future__ import annotations
 
 import functools
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -169,13 +170,17 @@ def image_columns(archetype: type, pixels: list[np.ndarray], fields: dict) -> li
 class ColumnBuffer:
     """A RecordingStream's `set_time` and `log`, and `image` and `scalar` rows, batched per entity
     into `send_columns`. `flush()` sends everything pending; `maybe_flush()` does once rows of
-    `flush_every_steps` distinct values of `step_timeline` are pending."""
+    `flush_every_steps` distinct values of `step_timeline` are pending. `series_name(entity)`,
+    if given, names each scalar series once, statically, when its first row arrives."""
 
-    def __init__(self, rec: rr.RecordingStream, flush_every_steps: int = 32, step_timeline: str = "step") -> None:
+    def __init__(self, rec: rr.RecordingStream, flush_every_steps: int = 32, step_timeline: str = "step",
+                 series_name: Callable[[str], str] | None = None) -> None:
         if flush_every_steps < 1:
             raise ValueError(f"flush_every_steps must be a positive integer, got {flush_every_steps!r}")
         self.rec = rec
         self.flush_every_steps, self.step_timeline = flush_every_steps, step_timeline
+        self.series_name = series_name
+        self._named: set[str] = set()
         self._now: dict[str, tuple[str, float | int]] = {}
         self._timelines: Timelines = ()
         self._pending: dict[tuple, _Rows] = {}
@@ -217,6 +222,9 @@ class ColumnBuffer:
 
     def scalar(self, entity: str, value: float) -> None:
         """One row of rr.Scalars(value)."""
+        if self.series_name is not None and entity not in self._named:
+            self.rec.log(entity, rr.SeriesLines(names=[self.series_name(entity)]), static=True)
+            self._named.add(entity)
         self._add(("scalar", entity), float(value))
 
     def maybe_flush(self) -> None:

@@ -14,7 +14,7 @@ Entity layout (one subtree per planner, so planners compare side by side in one 
                                 hover), /goal/label (the label, set off the modes and agents), /modes
                                 (top-k, scores on hover)
   <planner>/bev/heatmap_band    the same overlay on the rest of the raster, the unsupervised band around
-                                the goal region, 64 levels (the blueprint hides it; shown, it completes
+                                the goal region, 32 levels (the blueprint hides it; shown, it completes
                                 bev/heatmap to the whole heatmap)
   <planner>/<view>/legend/<layer>  colour bar of a colour-mapped layer (bev: heatmap, cost_map; pred:
                                 heatmap, cost_map; gt: heatmap, difference): segments, and /range, its
@@ -328,8 +328,8 @@ def region_overlay(heatmap: np.ndarray, region: np.ndarray) -> np.ndarray:
 
 COLOUR_LEVELS = 256
 # The heatmap outside its goal region, hidden by default, is mostly the unsupervised band's noise:
-# 64 steps of viridis read as well there and compress a third smaller (the <= 100 KB/step budget).
-BAND_LEVELS = 64
+# 32 steps of viridis read as well there and cost a third of 256 (9 KB a step less on an AV2 log).
+BAND_LEVELS = 32
 # A layer shown on a region only (the difference to the truth, on the loss region) takes levels
 # 0..254 for its values (over [-1, 1], 255 levels put 0 on one of them) and OUTSIDE, a clear
 # class, for the rest, which compresses to nothing.

@@ -18,6 +18,7 @@ from heatviz.blueprint import (
     blueprint,
     group_of,
     read_layout,
+    series_name,
 )
 from planner_core.metrics import StepMetrics
 from planner_core.models.plan_diagnostics import PlanDiagnostics
@@ -94,11 +95,8 @@ def test_metric_plots_by_unit_with_the_failure_markers_and_legends_off_crowded_p
         return bool(view.properties["PlotLegend"].visible.as_arrow_array().to_pylist()[0])
 
     assert legend_visible(speed) and not legend_visible(distances)  # 2 series vs 14
-    # legends and hovers name each line by planner and metric, not by its entity path
-    names = {path: override.as_component_batches() for path, override in speed.visualizer_overrides.items()}
-    assert set(names) == {"M2d/metrics/speed_mps", "M0/metrics/speed_mps"}
-    assert [b.as_arrow_array().to_pylist() for b in names["M0/metrics/speed_mps"] if "name" in str(b.component_descriptor())] \
-        == [["M0 speed_mps"]]
+    # the recording names each line (test_replay_recording): no override in the blueprint
+    assert not speed.visualizer_overrides and series_name("M0/metrics/speed_mps") == "M0 speed_mps"
 
 
 def test_no_heatmap_plot_without_a_heatmap_planner():

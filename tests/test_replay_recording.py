@@ -173,6 +173,18 @@ def test_blueprint_and_properties_are_sent(compare_recording):
     assert flags[1] == ["--compare M2d M2c expert"]
 
 
+def test_every_plotted_series_is_named_by_its_planner_and_metric(compare_recording):
+    """Legends and hovers say "M2d speed_mps", not the entity path: the recording names each
+    scalar series once, statically, the blueprint holds no override for it."""
+    contents = read_contents(compare_recording)
+    series = [e for e in contents.entities if "/metrics/" in e or e.endswith("/gt/sigma_px")]
+    assert {"/M2d/metrics/speed_mps", "/M2d/metrics/heatmap_max", "/expert/metrics/score", "/M2d/gt/sigma_px"} \
+        <= set(series)
+    for entity in series:
+        planner, name = entity.split("/")[1], entity.rsplit("/", 1)[1]
+        assert static_rows_of(compare_recording, entity, "SeriesLines:names") == [[f"{planner} {name}"]], entity
+
+
 def test_a_step_is_on_both_timelines_at_t_times_dt(tmp_path):
     path = tmp_path / "clock.rrd"
     rec = rr.RecordingStream("heatviz-clock-test")
@@ -273,15 +285,15 @@ def test_the_band_around_the_goal_region_is_there_as_levels_with_its_colour_map(
     assert set(levels) == set(seen["M2d"])
     for step, (raster, plan) in seen["M2d"].items():
         region = _goal_region(raster, plan.search_box)
-        expected = np.round(np.clip(plan.heatmap, 0, 1) * 63).astype(np.uint8)
+        expected = np.round(np.clip(plan.heatmap, 0, 1) * 31).astype(np.uint8)  # 32 levels
         np.testing.assert_array_equal(levels[step][~region], expected[~region])
         assert not levels[step][region].any()  # clear where bev/heatmap shows the values
     ((context,),) = static_rows_of(path, "/M2d/bev/heatmap_band", "AnnotationContext:context")
-    assert len(context) == 64
+    assert len(context) == 32
     alpha = {c["class_id"]: c["class_description"]["info"]["color"] & 255 for c in context}
     labels = {c["class_id"]: c["class_description"]["info"]["label"] for c in context}
-    assert alpha[0] == 0 and alpha[63] == 255 and alpha[32] == round((32 / 63) ** 2 * 255)  # as heatmap_overlay
-    assert labels[0] == "0.00" and labels[63] == "1.00"  # hover shows the value
+    assert alpha[0] == 0 and alpha[31] == 255 and alpha[16] == round((16 / 31) ** 2 * 255)  # as heatmap_overlay
+    assert labels[0] == "0.00" and labels[31] == "1.00"  # hover shows the value
 
 
 def test_the_difference_to_the_truth_is_there_as_signed_levels_on_the_loss_region(compare_recording):

@@ -17,7 +17,7 @@ from heatviz.rerun_columns import (
     strips_row,
 )
 from heatviz.rerun_sink import time_at
-from tests.rrd_query import images_of, read_contents, rows_of
+from tests.rrd_query import images_of, read_contents, rows_of, static_rows_of
 
 BAR = RowTemplate(rr.LineStrips2D([[[0, 0], [1, 0]], [[1, 0], [2, 0]]], colors=[(0, 0, 0)] * 2, radii=1.0),
                   rr.AnyValues(low=0.0))
@@ -95,6 +95,35 @@ def test_rows_wait_for_a_flush_every_n_steps_and_static_data_goes_straight_throu
     assert [s for s, _ in rows_of(path, "/a/speed", "Scalars:scalars")] == list(range(6))
     assert read_contents(path).rows_per_entity["/a/speed"] == 6
     assert "/a/colours" in read_contents(path).static_entities
+
+
+def test_each_scalar_series_is_named_once_when_it_first_appears(tmp_path):
+    path = tmp_path / "named.rrd"
+    rec = rr.RecordingStream("test_columns")
+    rec.save(path)
+    rows = ColumnBuffer(rec, flush_every_steps=2, series_name=lambda entity: entity.upper())
+    for step in range(5):
+        time_at(rows, step, 0.1)
+        rows.scalar("a/speed", float(step))
+        if step >= 3:  # a series that starts late is named then
+            rows.scalar("a/ttc", 1.0)
+        rows.maybe_flush()
+    rows.flush()
+    rec.flush()
+    rec.disconnect()
+    assert static_rows_of(path, "/a/speed", "SeriesLines:names") == [["A/SPEED"]]
+    assert static_rows_of(path, "/a/ttc", "SeriesLines:names") == [["A/TTC"]]
+    assert [s for s, _ in rows_of(path, "/a/ttc", "Scalars:scalars")] == [3, 4]
+    unnamed = tmp_path / "unnamed.rrd"
+    rec = rr.RecordingStream("test_columns")
+    rec.save(unnamed)
+    rows = ColumnBuffer(rec)
+    time_at(rows, 0, 0.1)
+    rows.scalar("a/speed", 1.0)
+    rows.flush()
+    rec.flush()
+    rec.disconnect()
+    assert static_rows_of(unnamed, "/a/speed", "SeriesLines:names") == []
 
 
 def test_a_template_row_names_only_components_it_has():
