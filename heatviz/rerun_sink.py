@@ -328,7 +328,7 @@ def region_overlay(heatmap: np.ndarray, region: np.ndarray) -> np.ndarray:
 
 COLOUR_LEVELS = 256
 # The heatmap outside its goal region, hidden by default, is mostly the unsupervised band's noise:
-# 32 steps of viridis read as well there and cost a third of 256 (9 KB a step less on an AV2 log).
+# 32 steps of viridis read as well there (on the AV2 sensor log: 6.6 KB a step, 8.8 at 64 levels).
 BAND_LEVELS = 32
 # A layer shown on a region only (the difference to the truth, on the loss region) takes levels
 # 0..254 for its values (over [-1, 1], 255 levels put 0 on one of them) and OUTSIDE, a clear
