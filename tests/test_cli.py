@@ -57,7 +57,8 @@ def test_replay_recording_entities_and_timelines(log_recording):
         assert entity in contents.entities
     for part in ("heatmap", "positive", "negative", "road_mask", "loss_weight", "patch", "goal", "sigma_px"):
         assert f"/log/gt/{part}" in contents.entities
-        assert contents.rows_per_entity[f"/log/gt/{part}"] == 30
+        named = part == "sigma_px"  # a plotted series: one static row names it
+        assert contents.rows_per_entity[f"/log/gt/{part}"] == 30 + named
     assert "/world/map/lane_centrelines" in contents.static_entities
     assert "/world/agents" not in contents.static_entities
     assert contents.rows_per_entity["/log/bev/raster"] == 30
@@ -306,7 +307,7 @@ def test_heatmap_planner_diagnostics_are_logged(tmp_path):
     contents = read_contents(path)
     for name in ("heatmap_max", "heatmap_entropy_nats", "heatmap_modes", "heatmap_at_logged_goal", "goal_error_m",
                  "target_loss", "mass_off_road", "mass_on_agents", "last_waypoint_to_goal_m", "inference_ms"):
-        assert contents.rows_per_entity[f"/blob/metrics/{name}"] == 5, name
+        assert contents.rows_per_entity[f"/blob/metrics/{name}"] == 5 + 1, name  # and the static row naming it
     for entity in ("/blob/bev/heatmap", "/blob/bev/heatmap/goal", "/blob/bev/heatmap/modes"):
         assert contents.rows_per_entity[entity] == 5, entity
     # the band and the difference are logged as levels: one static row holds each one's colour

@@ -16,8 +16,10 @@ from planner_core.bev.targets import TARGET_CONFIGS
 from planner_core.sources.synthetic.families import Family
 from planner_core.training import samples as samples_module
 from planner_core.training.checkpoint import load_checkpoint, read_info
+from planner_core.simulation.perturb import HistoryRule
 from planner_core.training.samples import (
     METHOD_AUGMENTATION,
+    AugmentConfig,
     SampleError,
     SampleSpec,
     SceneRef,
@@ -32,6 +34,8 @@ from planner_core.training.train import (
     LR_FLOOR,
     TrainConfig,
     TrainConfigError,
+    augmentation_from_args,
+    build_parser,
     epoch_indices,
     learning_rate,
     main,
@@ -63,6 +67,29 @@ def test_perturbation_keeps_the_end_point_and_moves_the_start():
     assert abs(wrap_angle(new_future[0, 2] - 0.5)) < 0.15  # leaves along the perturbed heading
     np.testing.assert_allclose(new_history[-1], history[-1])  # the past blends back into the log
     assert perturb_pose(*straight_track(0.5), lateral_m=1.0, heading_rad=0.2) is None  # nearly standing
+
+
+def test_a_rigid_perturbation_moves_the_whole_past_with_the_ego():
+    current, future, history = straight_track(10.0)
+    start, new_future, new_history = perturb_pose(current, future, history, lateral_m=1.0, heading_rad=0.2,
+                                                  history_rule=HistoryRule.RIGID)
+    left = np.array([-np.sin(0.3), np.cos(0.3)])
+    np.testing.assert_allclose(start[:2], current[:2] + left)
+    np.testing.assert_allclose(new_history[:, :2], history[:, :2] + left)  # every past pose moved alike
+    np.testing.assert_allclose(new_history[:, 2], history[:, 2] + 0.2)
+    np.testing.assert_allclose(new_future[-1], future[-1])  # the label still returns to the log
+    faded = perturb_pose(current, future, history, lateral_m=1.0, heading_rad=0.2)[2]
+    assert np.hypot(*(new_history[-1, :2] - history[-1, :2])) > 0.9 > np.hypot(*(faded[-1, :2] - history[-1, :2]))
+
+
+def test_the_perturbation_history_rule_is_checked_and_given_by_a_flag():
+    with pytest.raises(SampleError, match="perturb_history must be one of \\['rigid', 'fade'\\], got 'rigid'"):
+        AugmentConfig(perturb_history="rigid")
+    args = build_parser().parse_args(["M2d", "--perturb-history", "rigid"])
+    augment = augmentation_from_args(args)
+    assert augment.perturb_history is HistoryRule.RIGID
+    assert augment.perturb_prob == METHOD_AUGMENTATION.perturb_prob  # the rest is the model's recipe
+    assert augmentation_from_args(build_parser().parse_args(["M2d"])) is None
 
 
 def test_samples_are_consistent_and_deterministic():

@@ -106,7 +106,8 @@ def shift_ego(state: EgoState, lateral_m: float, heading_rad: float,
     """The one ego perturbation: `state` moved `lateral_m` to its left (negative: right) and
     turned by `heading_rad` (counter-clockwise), its past poses moved by `history`. The
     out-of-distribution starts and the viewer's what-if use RIGID, so that the raster shows a
-    consistent past; the training augmentation uses FADE (planner_core.training.samples.perturb_pose)."""
+    consistent past; the training augmentation uses FADE unless its AugmentConfig.perturb_history
+    says RIGID (planner_core.training.samples.perturb_pose)."""
     offset = np.array([-np.sin(state.yaw) * lateral_m, np.cos(state.yaw) * lateral_m, heading_rad])
     past = shifted_history(state.history, offset, history) if len(state.history) else state.history.copy()
     return dataclasses.replace(state, x=state.x + offset[0], y=state.y + offset[1],

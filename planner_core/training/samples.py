@@ -65,13 +65,17 @@ class AugmentConfig:
     sample once an epoch; rotation_max_rad: rotation noise U(-max, max) of the rendering frame;
     perturb_prob: chance of a pose perturbation, shifting the ego sideways by
     U(-perturb_lateral_m, perturb_lateral_m) and turning it by
-    U(-perturb_heading_rad, perturb_heading_rad)."""
+    U(-perturb_heading_rad, perturb_heading_rad); perturb_history: what the shift does to the
+    ego's past (planner_core.simulation.perturb.HistoryRule): FADE, it has just drifted off its
+    log; RIGID, it has been driving there, as an out-of-distribution start and as a closed loop
+    that drifted parallel to its log."""
 
     turn_balance: bool = False
     rotation_max_rad: float = 0.0
     perturb_prob: float = 0.0
     perturb_lateral_m: float = 1.0
     perturb_heading_rad: float = 0.25
+    perturb_history: HistoryRule = HistoryRule.FADE
 
     def __post_init__(self) -> None:
         if not isinstance(self.turn_balance, bool):
@@ -82,6 +86,9 @@ class AugmentConfig:
             raise SampleError(f"perturb_prob must lie in [0, 1], got {self.perturb_prob!r}")
         if not (0.0 <= self.perturb_lateral_m <= 5.0 and 0.0 <= self.perturb_heading_rad <= np.pi / 2):
             raise SampleError("perturb_lateral_m must lie in [0, 5] m and perturb_heading_rad in [0, pi/2]")
+        if not isinstance(self.perturb_history, HistoryRule):
+            raise SampleError(f"perturb_history must be one of {[r.value for r in HistoryRule]}, "
+                              f"got {self.perturb_history!r}")
 
 
 NO_AUGMENTATION = AugmentConfig()
@@ -143,11 +150,12 @@ def turn_class(scene: Scene, t: int) -> int:
 
 
 def perturb_pose(current: np.ndarray, future: np.ndarray, history: np.ndarray, lateral_m: float,
-                 heading_rad: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+                 heading_rad: float, history_rule: HistoryRule = HistoryRule.FADE,
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """ChauffeurNet-style perturbation. current (3,), future (20, 3) and history (H, 3) world
     poses (history row k = k + 1 steps ago). The current pose moves `lateral_m` to its left and
-    turns by `heading_rad`, its past by the FADE rule (planner_core.simulation.perturb.shift_ego: the ego has
-    just drifted off its log); the future becomes a cubic Hermite curve from there to the fixed
+    turns by `heading_rad`, its past by `history_rule` (planner_core.simulation.perturb.shift_ego;
+    FADE: the ego has just drifted off its log); the future becomes a cubic Hermite curve from there to the fixed
     last logged pose (tangents along both headings, scaled by the chord), sampled at the log's
     own fractions of travelled distance (so the speed profile is kept), headings along the
     curve. Returns (current, future, history) perturbed, or None when the ego travels less than
@@ -157,7 +165,7 @@ def perturb_pose(current: np.ndarray, future: np.ndarray, history: np.ndarray, l
     if travelled[-1] < MIN_PERTURB_TRAVEL_M:
         return None
     moved = shift_ego(EgoState(float(current[0]), float(current[1]), float(current[2]), 0.0, np.asarray(history),
-                               np.ones(len(history), bool)), lateral_m, heading_rad, HistoryRule.FADE)
+                               np.ones(len(history), bool)), lateral_m, heading_rad, history_rule)
     start, start_yaw = np.array([moved.x, moved.y]), moved.yaw
     end, end_yaw = future[-1, :2], future[-1, 2]
     chord = float(np.hypot(*(end - start)))
@@ -197,7 +205,7 @@ def render_scene(ref: SceneRef, spec: SampleSpec, scene: Scene | None = None) ->
         if aug.perturb_prob and rng.random() < aug.perturb_prob:
             lateral = rng.uniform(-aug.perturb_lateral_m, aug.perturb_lateral_m)
             heading = rng.uniform(-aug.perturb_heading_rad, aug.perturb_heading_rad)
-            moved = perturb_pose(np.array(ego.pose), future, ego.history, lateral, heading)
+            moved = perturb_pose(np.array(ego.pose), future, ego.history, lateral, heading, aug.perturb_history)
             if moved is not None:
                 current, future, history = moved
                 ego = EgoState(float(current[0]), float(current[1]), float(current[2]), ego.speed, history,

@@ -46,6 +46,7 @@ from planner_core.runtime.interrupts import (
     stop_signals_deferred,
     stop_signals_ignored,
 )
+from planner_core.simulation.perturb import HistoryRule
 from planner_core.sources.synthetic.suites import TRAIN_SEEDS
 from planner_core.training.batches import Batch, make_batch, with_jittered_goals
 from planner_core.training.checkpoint import (
@@ -597,6 +598,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="largest sideways shift of a perturbed pose")
     p.add_argument("--perturb-heading", type=float, default=None, metavar="RAD",
                    help="largest heading change of a perturbed pose")
+    p.add_argument("--perturb-history", choices=[r.value for r in HistoryRule], default=None,
+                   help="a perturbed pose's past: fade (it has just drifted off its log) or rigid (it has been "
+                        "driving there, as an out-of-distribution start)")
     p.add_argument("--junction-lights", action=argparse.BooleanOptionalAction, default=None,
                    help="raster: a light colours only its junction lanes, so the colour begins at the stop line "
                         "(RasterConfig.junction_lights; default off)")
@@ -625,7 +629,8 @@ def build_parser() -> argparse.ArgumentParser:
 def augmentation_from_args(args: argparse.Namespace) -> AugmentConfig | None:
     """The model's recipe with the perturbation flags that were given; None when none was."""
     given = {"perturb_prob": args.perturb, "perturb_lateral_m": args.perturb_lateral_m,
-             "perturb_heading_rad": args.perturb_heading}
+             "perturb_heading_rad": args.perturb_heading,
+             "perturb_history": None if args.perturb_history is None else HistoryRule(args.perturb_history)}
     given = {k: v for k, v in given.items() if v is not None}
     return dataclasses.replace(DEFAULT_AUGMENTATION[args.model_id], **given) if given else None
 
