@@ -179,7 +179,7 @@ def _plotted(group: MetricGroup, layout: Layout) -> list[str]:
 def series_name(path: str) -> str:
     """'M2d speed_mps' for M2d/metrics/speed_mps: legends and hovers name a line by its planner
     and metric, short enough that a legend stays in its corner. The recording names each series
-    so (a static rr.SeriesLines), which costs a seventh of an override in every plot's view."""
+    so (a static rr.SeriesLines), at about a quarter of the bytes of a blueprint override."""
     return f"{path.split('/', 1)[0]} {path.rsplit('/', 1)[-1]}"
 
 
