@@ -85,3 +85,46 @@ def measure_real_log_sizes(scene_ids: list[str], planner_id: str, num_steps: int
             results.append({"scene": scene_id, "planner": planner_id, "steps": stats.steps,
                             "rrd_bytes": stats.size_bytes, "rrd_bytes_per_step": stats.size_bytes / stats.steps})
     return results
+
+
+# What each part of a heatmap planner's recording takes: entity paths under /<planner>/, an entry
+# ending in "/" stands for everything under it
+RECORDING_PARTS = {
+    "composite raster": ("bev/raster",),
+    "raster channels": ("bev/channels/",),
+    "pred/heatmap (values on the loss region)": ("pred/heatmap",),
+    "bev/heatmap (RGBA overlay)": ("bev/heatmap",),
+    "ground truth's parts": ("gt/heatmap", "gt/positive", "gt/negative", "gt/loss_weight"),
+    "bev/heatmap_band": ("bev/heatmap_band",),
+    "gt/difference": ("gt/difference",),
+}
+
+
+def measure_recording_parts(path: Path, planner: str, steps: int, parts: dict = RECORDING_PARTS) -> dict:
+    """KB a step of each part of the recording at `path` (its size less the size `rerun rrd filter
+    --drop-entity` leaves without that part's entities; the other chunks are kept as they are), and
+    of its blueprint (the recording's own layout sent alone)."""
+    import subprocess
+    import sys
+
+    import rerun.chunk as rrc
+
+    from heatviz.blueprint import blueprint, read_layout
+    from heatviz.recording import RecordingSpec
+
+    rerun_cli = Path(sys.executable).with_name("rerun")
+    entities = {str(chunk.entity_path) for chunk in rrc.RrdReader(path).stream()}
+    size, sizes = path.stat().st_size, {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, paths in parts.items():
+            full = [f"/{planner}/{p}" for p in paths]
+            dropped = sorted(e for e in entities if any(e == p or (p.endswith("/") and e.startswith(p)) for p in full))
+            out = Path(tmp) / "without.rrd"
+            subprocess.run([str(rerun_cli), "rrd", "filter", *[a for e in dropped for a in ("--drop-entity", e)],
+                            str(path), "-o", str(out)], check=True, capture_output=True)
+            sizes[name] = (size - out.stat().st_size) / steps / 1000
+    rec, stream = RecordingSpec("blueprint-size", "blueprint size").open()
+    stream.read(flush=True)
+    rec.send_blueprint(blueprint(read_layout(path).layout))
+    blueprint_bytes = len(stream.read(flush=True) or b"")
+    return {"recording": str(path), "steps": steps, "kb_per_step": sizes, "blueprint_bytes": blueprint_bytes}

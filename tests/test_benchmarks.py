@@ -181,3 +181,24 @@ def test_recovery_probe_refuses_seeds_outside_the_fresh_range(capsys):
     with pytest.raises(SystemExit):
         recovery_main(["--seeds", "1000", "1005"])
     assert "--seeds must be fresh seeds within 9000-9999" in capsys.readouterr().err
+
+
+def test_recording_parts_are_what_dropping_their_entities_saves(tmp_path):
+    from pathlib import Path
+
+    from benchmarks.replay_bench import TARGETS, measure_recording_parts
+    from heatviz.replay import record_to_file
+    from planner_core import simulation as sim
+    from planner_core.models.registry import build_planner
+    from planner_core.sources import load_scene
+
+    path = Path(tmp_path) / "parts.rrd"
+    record_to_file(load_scene("follow-0001"), [build_planner("M2d")], path, sim.SimConfig(num_steps=6),
+                   progress=False, target_config=TARGETS)
+    parts = {"composite": ("bev/raster",), "channels": ("bev/channels/",), "nothing": ("no/such/entity",)}
+    result = measure_recording_parts(path, "M2d", 6, parts)
+    sizes = result["kb_per_step"]
+    assert sizes["nothing"] == 0.0
+    assert sizes["channels"] > sizes["composite"] > 0.0  # 30 images against one
+    assert sum(sizes.values()) * 6 * 1000 < path.stat().st_size
+    assert result["blueprint_bytes"] > 10_000  # the layout of one heatmap planner, views and all

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from planner_core.bev.raster import channel_names
 from planner_core.bev.targets import TARGET_CONFIGS
 from planner_core.sources.synthetic.families import Family
 from planner_core.training import samples as samples_module
@@ -90,6 +91,20 @@ def test_the_perturbation_history_rule_is_checked_and_given_by_a_flag():
     assert augment.perturb_history is HistoryRule.RIGID
     assert augment.perturb_prob == METHOD_AUGMENTATION.perturb_prob  # the rest is the model's recipe
     assert augmentation_from_args(build_parser().parse_args(["M2d"])) is None
+
+
+def test_rendered_samples_take_the_history_rule_of_their_augmentation():
+    ref = SceneRef(Family.FOLLOW, 1000)
+    spec = SampleSpec(augment=AugmentConfig(perturb_prob=1.0), step_stride=40, seed=3)
+    faded = render_scene(ref, spec)
+    rigid = render_scene(ref, dataclasses.replace(spec, augment=AugmentConfig(perturb_prob=1.0,
+                                                                             perturb_history=HistoryRule.RIGID)))
+    assert faded["perturbed"].all() and rigid["perturbed"].all()
+    np.testing.assert_array_equal(rigid["waypoints"], faded["waypoints"])  # the same shift, the same label
+    ego_past = [i for i, name in enumerate(channel_names(spec.raster)) if name.startswith("ego_t-")]
+    others = [i for i in range(rigid["raster"].shape[1]) if i not in ego_past]
+    assert (rigid["raster"][:, ego_past] != faded["raster"][:, ego_past]).any()  # only the ego's past differs
+    np.testing.assert_array_equal(rigid["raster"][:, others], faded["raster"][:, others])
 
 
 def test_samples_are_consistent_and_deterministic():
