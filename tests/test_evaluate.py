@@ -133,6 +133,28 @@ def test_perturbation_is_within_the_ranges_deterministic_and_filters_unrealistic
         P.PerturbConfig(ego_lateral_m=(3.0, 1.0))
 
 
+def test_a_start_that_leaves_its_route_before_it_could_steer_is_filtered_out():
+    from planner_core.world.scene import EgoState
+    from tests.handmade import straight_scene
+
+    scene = straight_scene(ego_speed=12.0)  # the route is lane 1, along y = 0
+    wide = np.array([[-50.0, -20.0], [250.0, -20.0], [250.0, 20.0], [-50.0, 20.0]])
+    scene = scene.replace(map=dataclasses.replace(scene.map, drivable_areas=(wide,)))  # no road edge in the way
+
+    def start(y: float, yaw: float) -> EgoState:
+        return EgoState(scene.ego.x[10], y, yaw, 12.0, np.zeros((10, 3)), np.ones(10, bool))
+
+    # 3 m right of the route (no lane there), turned 0.5 rad further away: braking straight covers
+    # 3.2 m in 0.3 s, 1.5 m of it sideways, so the ego is 4.5 m from the route (> 4) before any
+    # steering acts
+    assert P._rejection(scene, start(-3.0, -0.5), 10, P.PerturbConfig()) is P.Unrealistic.UNAVOIDABLE_OFF_ROUTE
+    assert P._rejection(scene, start(-4.5, 0.0), 10, P.PerturbConfig()) is P.Unrealistic.UNAVOIDABLE_OFF_ROUTE
+    assert P._rejection(scene, start(-3.0, 0.5), 10, P.PerturbConfig()) is None  # turned back towards it
+    assert P._rejection(scene, start(-3.0, -0.2), 10, P.PerturbConfig()) is None  # 3.6 m after 0.3 s
+    # to the left lies lane 2, beside the route and driving its way: not off the route
+    assert P._rejection(scene, start(3.0, 0.5), 10, P.PerturbConfig()) is None
+
+
 def test_one_ego_shift_moves_the_past_rigidly_or_fades_it_into_the_log():
     from planner_core.world.scene import EgoState
 

@@ -9,7 +9,8 @@ from planner_core import simulation as sim
 from planner_core.models.base import PlanOutput
 from planner_core.models.expert import ExpertPlanner
 from planner_core.models.log import LogPlanner
-from planner_core.simulation.tracker import TrackerConfigError, TrackerLimits, plan_progress, pursuit_curvature, track
+from planner_core.simulation.tracker import (TrackerConfigError, TrackerLimits, plan_path, plan_progress, pursuit_curvature,
+                                             terminal_curvature, track)
 from planner_core.world.scene import EgoState
 from tests.handmade import straight_scene
 
@@ -36,6 +37,29 @@ def test_pursuit_on_a_circle_steers_its_curvature_and_keeps_the_speed():
     assert nxt.x == pytest.approx(20 * math.sin(0.05), abs=1e-3)
     assert nxt.y == pytest.approx(20 * (1 - math.cos(0.05)), abs=1e-4)
     assert nxt.yaw == pytest.approx(0.05, abs=1e-4)
+
+
+@pytest.mark.parametrize("speed", [0.2, 0.5, 1.0])
+def test_a_creeping_plan_shorter_than_the_lookahead_is_steered_at_its_own_curvature(speed):
+    # at 0.5 m/s the plan is 1 m long and the lookahead 3 m: the path goes on along the plan's
+    # circle, so pursuit steers 1 / R (going on straight gave 0.55 / R)
+    radius = 8.0
+    nxt = track(_ego(speed), _circle_plan(radius, speed), DT, TrackerLimits(), curvature_now=1.0 / radius)
+    ds = 0.5 * (speed + nxt.speed) * DT
+    assert nxt.yaw / ds == pytest.approx(1.0 / radius, rel=1e-3)
+
+
+def test_terminal_curvature_follows_the_plans_end_and_ignores_a_stop():
+    _, arc = plan_path(_circle_plan(10.0, 5.0))
+    assert terminal_curvature(_circle_plan(10.0, 5.0), arc, 0.3) == pytest.approx(0.1, rel=1e-3)  # chords
+    assert terminal_curvature(_circle_plan(2.0, 5.0), arc, 0.3) == pytest.approx(0.3)  # clipped to the limit
+    # a turn that ends straight: the second second has no heading change, so neither has the way on
+    s = 0.5 * np.arange(1, 21)
+    yaw = np.where(np.arange(20) < 10, 0.02 * np.arange(1, 21), 0.2)
+    exit_turn = PlanOutput(np.stack([s, np.zeros(20), yaw], -1))
+    assert terminal_curvature(exit_turn, plan_path(exit_turn)[1], 0.3) == pytest.approx(0.0, abs=1e-12)
+    stop = PlanOutput(np.stack([np.full(20, 0.1), np.zeros(20), np.full(20, 0.5)], -1))  # 0.1 m, turned
+    assert terminal_curvature(stop, plan_path(stop)[1], 0.3) == 0.0
 
 
 def test_pursuit_curvature_by_hand():

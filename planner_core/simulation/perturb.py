@@ -15,8 +15,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner_core.metrics import OFF_ROAD_TOLERANCE_M
-from planner_core.world.geometry import box_corners, boxes_overlap, distance_outside_polygons, wrap_angle
+from planner_core.map.route import in_route_neighbour_lane
+from planner_core.metrics import OFF_ROAD_TOLERANCE_M, OFF_ROUTE_DISTANCE_M
+from planner_core.world.geometry import (box_corners, boxes_overlap, distance_outside_polygons, project_to_polyline,
+                                         wrap_angle)
 from planner_core.world.scene import AgentKind, EgoState, Scene, Tracks
 
 
@@ -36,7 +38,7 @@ class PerturbConfig:
     agent_pace: tuple[float, float] = (0.9, 1.1)
     brake_mps2: float = 8.0
     unavoidable_horizon_s: float = 1.5
-    unavoidable_off_road_s: float = 0.3  # too soon for any steering within the ego's limits
+    unavoidable_off_road_s: float = 0.3  # too soon for any steering within the ego's limits (off the route too)
 
     def __post_init__(self) -> None:
         for name in ("ego_lateral_m", "ego_heading_rad", "agent_pace"):
@@ -54,6 +56,7 @@ class Unrealistic(enum.Enum):
     START_OVERLAP = "start_overlap"
     UNAVOIDABLE_COLLISION = "unavoidable_collision"
     UNAVOIDABLE_OFF_ROAD = "unavoidable_off_road"
+    UNAVOIDABLE_OFF_ROUTE = "unavoidable_off_route"
     AGENTS_OVERLAP = "agents_overlap"
 
 
@@ -159,6 +162,12 @@ def _agents_overlap(tracks: Tracks, from_step: int) -> bool:
     return bool(hit.any())
 
 
+def _off_route(scene: Scene, x: float, y: float) -> bool:
+    """As the verdict's off-route (`metrics.off_route`), for one point."""
+    _, lateral = project_to_polyline(np.array([[x, y]]), scene.route.polyline)
+    return bool(abs(lateral[0]) > OFF_ROUTE_DISTANCE_M) and not in_route_neighbour_lane(scene, np.array([[x, y]]))[0]
+
+
 def _rejection(scene: Scene, start: EgoState, t0: int, config: PerturbConfig) -> Unrealistic | None:
     ego = scene.ego
     corners = box_corners(start.x, start.y, start.yaw, ego.length, ego.width)
@@ -169,9 +178,13 @@ def _rejection(scene: Scene, start: EgoState, t0: int, config: PerturbConfig) ->
     if (boxes_overlap(corners[None], agent_corners, margin=0.3) & a.valid[t0]).any():
         return Unrealistic.START_OVERLAP
     # full braking straight ahead: does the ego still drive into someone (not rear-ended), or
-    # off the road before it could steer?
+    # off the road or its route before it could steer? (Off-route fails a run as off-road does:
+    # a start 3 m off a lane-change route, turned 0.45 rad further away at 12 m/s, is 4 m off
+    # within 0.2 s whatever any planner does.)
     n = round(config.unavoidable_horizon_s / scene.dt)
     n_road = round(config.unavoidable_off_road_s / scene.dt)
+    if scene.route is not None and _off_route(scene, start.x, start.y):
+        return Unrealistic.UNAVOIDABLE_OFF_ROUTE
     for k in range(1, min(n, scene.num_steps - 1 - t0) + 1):
         tau = k * scene.dt
         v = max(start.speed - config.brake_mps2 * tau, 0.0)
@@ -181,6 +194,8 @@ def _rejection(scene: Scene, start: EgoState, t0: int, config: PerturbConfig) ->
         if k <= n_road and scene.map.drivable_areas and \
                 distance_outside_polygons(box, scene.map.drivable_areas).max() > OFF_ROAD_TOLERANCE_M:
             return Unrealistic.UNAVOIDABLE_OFF_ROAD
+        if k <= n_road and scene.route is not None and _off_route(scene, ex, ey):
+            return Unrealistic.UNAVOIDABLE_OFF_ROUTE
         t = t0 + k
         others = box_corners(a.x[t], a.y[t], a.yaw[t], a.length[t], a.width[t])
         hit = boxes_overlap(box[None], others) & a.valid[t]
@@ -195,8 +210,8 @@ def _rejection(scene: Scene, start: EgoState, t0: int, config: PerturbConfig) ->
 def perturb(scene: Scene, start_step: int, history_steps: int, config: PerturbConfig = PerturbConfig(),
             seed: int = 0) -> Perturbation:
     """The perturbed case for `scene` and `seed` (a pure function of both). The shift goes to the
-    drawn side, or to the other one where the drawn side leaves the road: a shift of up to 3 m
-    off a two-lane road would be filtered out in a third of the scenes."""
+    drawn side, or to the other one where the drawn side leaves the road or the route at once: a
+    shift of up to 3 m off a two-lane road would be filtered out in a third of the scenes."""
     rng = seed_for(scene.id, seed)
     lateral = _signed(rng, config.ego_lateral_m)
     heading = _signed(rng, config.ego_heading_rad)
@@ -205,7 +220,7 @@ def perturb(scene: Scene, start_step: int, history_steps: int, config: PerturbCo
     logged = dataclasses.replace(EgoState.from_log(scene.ego, start_step, history_steps), accel=0.0)
     start = shift_ego(logged, lateral, heading)
     rejected = _rejection(perturbed, start, start_step, config)
-    if rejected in (Unrealistic.START_OFF_ROAD, Unrealistic.UNAVOIDABLE_OFF_ROAD):
+    if rejected in (Unrealistic.START_OFF_ROAD, Unrealistic.UNAVOIDABLE_OFF_ROAD, Unrealistic.UNAVOIDABLE_OFF_ROUTE):
         other = shift_ego(logged, -lateral, -heading)
         other_rejected = _rejection(perturbed, other, start_step, config)
         if other_rejected is None:

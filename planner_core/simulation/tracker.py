@@ -4,7 +4,10 @@ A plan is 20 poses over 2 s; a real vehicle does not jump onto the first of them
 turns the plan into one step of a kinematic bicycle, as a car's own controller would:
 
 - steering by pure pursuit: the arc through the plan's point `lookahead_s` of the ego's current
-  speed ahead (at least `min_lookahead_m`) along the plan's path;
+  speed ahead (at least `min_lookahead_m`) along the plan's path. A slow plan is shorter than
+  that: beyond its end the path goes on along the plan's own terminal curvature. Going on
+  straight, as a first version did, steered a 1 m plan on a 10 m circle at 55% of its curvature
+  (36% at 0.6 m), so a car creeping through a turn drifted to its outside;
 - speed from the plan's timing: the constant acceleration that puts the ego where the plan is
   at `speed_horizon_s`, i.e. a = 2 (s_plan(T) - v T) / T^2;
 - limits, all documented in TrackerLimits: acceleration in [-max_brake, +max_accel], its change
@@ -66,11 +69,34 @@ def plan_path(plan: PlanOutput) -> tuple[np.ndarray, np.ndarray]:
     return points, arc
 
 
-def point_at_arc(points: np.ndarray, arc: np.ndarray, s: float, end_yaw: float) -> np.ndarray:
-    """The point at arc length s along the path; beyond its end, straight on along `end_yaw`
-    (a plan that slows down is shorter than the lookahead)."""
+MIN_TERMINAL_ARC_M = 0.25
+
+
+def terminal_curvature(plan: PlanOutput, arc: np.ndarray, limit: float) -> float:
+    """The plan's curvature over its second second, the heading it turns through per metre, or
+    over the whole plan where the second second covers less than MIN_TERMINAL_ARC_M; clipped to
+    +-limit. 0 where the whole plan is that short (a stop): its headings say nothing of a path."""
+    yaw = np.concatenate([[0.0], np.asarray(plan.waypoints, np.float64)[:, 2]])  # the ego heads along +x
+    mid = len(yaw) // 2
+    for start in (mid, 0):
+        span = arc[-1] - arc[start]
+        if span >= MIN_TERMINAL_ARC_M:
+            return float(np.clip(wrap_angle(yaw[-1] - yaw[start]) / span, -limit, limit))
+    return 0.0
+
+
+def point_at_arc(points: np.ndarray, arc: np.ndarray, s: float, end_yaw: float, end_curvature: float = 0.0) -> np.ndarray:
+    """The point at arc length s along the path; beyond its end, on along the circle of
+    `end_curvature` from its last point and heading `end_yaw` (a plan that slows down is shorter
+    than the lookahead)."""
     if s >= arc[-1]:
-        return points[-1] + (s - arc[-1]) * np.array([math.cos(end_yaw), math.sin(end_yaw)])
+        extra = s - arc[-1]
+        turn = end_curvature * extra
+        if abs(turn) < 1e-9:
+            return points[-1] + extra * np.array([math.cos(end_yaw), math.sin(end_yaw)])
+        r = 1.0 / end_curvature
+        return points[-1] + r * np.array([math.sin(end_yaw + turn) - math.sin(end_yaw),
+                                          math.cos(end_yaw) - math.cos(end_yaw + turn)])
     i = int(np.searchsorted(arc, s, side="right")) - 1
     u = (s - arc[i]) / max(arc[i + 1] - arc[i], 1e-12)
     return points[i] + u * (points[i + 1] - points[i])
@@ -114,7 +140,8 @@ def track(state: EgoState, plan: PlanOutput, dt: float, limits: TrackerLimits, c
     points, arc = plan_path(plan)
     end_yaw = float(plan.waypoints[-1, 2])
     lookahead = max(limits.min_lookahead_m, v * limits.lookahead_s)
-    kappa = pursuit_curvature(point_at_arc(points, arc, lookahead, end_yaw))
+    end_curvature = terminal_curvature(plan, arc, limits.max_curvature_per_m)
+    kappa = pursuit_curvature(point_at_arc(points, arc, lookahead, end_yaw, end_curvature))
     rate = limits.max_curvature_rate_per_m_s * dt
     kappa = min(max(kappa, curvature_now - rate, -limits.max_curvature_per_m),
                 curvature_now + rate, limits.max_curvature_per_m)
