@@ -26,8 +26,8 @@ from planner_core.bev.raster import (
     draw_polylines,
     fill_polygons,
     light_lane_indices,
-    route_lane_ids,
 )
+from planner_core.map.route import route_lane_ids
 from planner_core.world.geometry import offset_polyline
 from planner_core.world.scene import (
     AgentKind,

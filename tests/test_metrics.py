@@ -82,12 +82,19 @@ def test_leaving_the_road_is_off_road_at_the_expected_step():
     assert not result.drivable_compliant and result.score == 0.0
 
 
-def test_drifting_far_from_the_route_is_off_route():
-    scene = straight_scene()
+def test_drifting_far_from_the_route_is_off_route_unless_in_the_lane_beside_it():
+    scene = straight_scene()  # the route is lane 1 (y = 0); lane 2 beside it, its way, spans y 1.75..5.25
     t = np.arange(START, END + 1)
-    r = hand_rollout(scene, t.astype(float), 0.05 * (t - START))  # 4 m off at t = 90, then beyond
-    events = [e for e in M.rollout_events(scene, r) if e.kind is M.EventKind.OFF_ROUTE]
-    assert [e.t for e in events] == [91]
+
+    def off_route_steps(y: np.ndarray) -> tuple[list[int], list[int]]:
+        r = hand_rollout(scene, t.astype(float), y)
+        events = [e.t for e in M.rollout_events(scene, r) if e.kind is M.EventKind.OFF_ROUTE]
+        return events, [f.t for f in M.evaluate_rollout(scene, r).failures if f.reason is M.FailReason.OFF_ROUTE]
+
+    assert off_route_steps(-0.045 * (t - START)) == ([99], [99])  # to the right: 4.005 m off at t = 99
+    # to the left the ego is in lane 2 until it crosses its far line at 5.25 m (5.265 m at t = 127)
+    assert off_route_steps(0.045 * (t - START)) == ([127], [127])
+    np.testing.assert_array_equal(M.off_route(scene, hand_rollout(scene, t.astype(float), np.full(len(t), 4.5))), False)
 
 
 def test_crossing_a_red_stop_line_is_a_violation_and_a_green_one_is_not():

@@ -518,7 +518,7 @@ def test_the_composite_is_its_definition_pixel_for_pixel(scene_id, step):
 
 
 def test_the_route_channel_holds_the_overtaking_lane_the_log_drives_in():
-    from planner_core.bev.raster import route_neighbour_lane_ids
+    from planner_core.map.route import route_neighbour_lane_ids
     from planner_core.sources import load_scene
 
     scene = load_scene("slowlead-9001")  # a fresh seed: the ego's lane has a slow leader, a free lane to its left

@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 
 from planner_core.bev.frame import BevConfig, BevFrame
+from planner_core.map.route import route_lane_ids, route_neighbour_lane_ids
 from planner_core.world.geometry import box_corners, boxes_overlap
 from planner_core.world.scene import EgoState, LightState, MapData, Scene, Tracks
 
@@ -371,19 +372,6 @@ def render_lane_areas(geometry: MapGeometry, frame: BevFrame, lane_indices: np.n
     keep = np.intersect1d(lane_indices, _visible(geometry.lane_area_boxes, frame_world_bounds(frame), 0.0))
     fill_polygons(image, frame, geometry.lane_areas, keep)
     return image
-
-
-def route_lane_ids(scene: Scene) -> tuple[int, ...]:
-    return () if scene.route is None else tuple(scene.route.lane_ids)
-
-
-def route_neighbour_lane_ids(scene: Scene) -> tuple[int, ...]:
-    """The same-direction lanes directly beside a route lane that are not on the route."""
-    route = route_lane_ids(scene)
-    lanes = scene.map.lanes_by_id
-    beside = {n for lane_id in route if lane_id in lanes
-              for n in (lanes[lane_id].left_neighbour, lanes[lane_id].right_neighbour) if n is not None}
-    return tuple(sorted(beside - set(route)))
 
 
 def render_route(geometry: MapGeometry, frame: BevFrame, route_lanes: np.ndarray,

@@ -23,6 +23,7 @@ from planner_core.metrics.series import (
     divergence_steps,
     map_checks_unavailable,
     off_road_distance,
+    off_route as off_route_steps,
     route_frame,
     time_to_collision,
 )
@@ -118,7 +119,8 @@ def monitor_step(scene: Scene, window: Rollout, state: MonitorState,
     if off_road and not state.off_road:
         events.append(Event(EventKind.OFF_ROAD, t, EventLevel.ERROR,
                             f"ego {metrics.off_road_m:.2f} m outside the drivable area"))
-    off_route = metrics.route_distance_m > OFF_ROUTE_DISTANCE_M
+    # the distance first: the lanes beside the route are only looked at when it is over the limit
+    off_route = metrics.route_distance_m > OFF_ROUTE_DISTANCE_M and bool(off_route_steps(scene, window.tail(1))[0])
     if off_route and not state.off_route:
         events.append(Event(EventKind.OFF_ROUTE, t, EventLevel.ERROR, f"ego {metrics.route_distance_m:.1f} m from the route"))
     if stuck_s > STUCK_DURATION_S >= state.stuck_steps * window.dt:

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from planner_core.map.route import in_route_neighbour_lane
 from planner_core.metrics.rollout import Rollout
 from planner_core.world.geometry import (
     box_corners,
@@ -192,6 +193,20 @@ def route_distance(scene: Scene, r: Rollout) -> Series:
         return Series(np.zeros(r.num_steps), np.zeros(r.num_steps, bool))
     _, d = route_frame(scene, r)
     return Series(np.abs(d), np.ones(r.num_steps, bool))
+
+
+def off_route(scene: Scene, r: Rollout) -> np.ndarray:
+    """(K,) bool: the ego's centre more than OFF_ROUTE_DISTANCE_M from the route's centreline and
+    outside every same-direction lane beside the route. An overtaking ego may drive anywhere in
+    the lane beside its own, which the logged drive itself uses; measured from the route alone,
+    hugging that lane's far line (4.0-4.4 m from the route, the ego's body inside the lane) was
+    called off-route."""
+    if scene.route is None:
+        return np.zeros(r.num_steps, bool)
+    far = route_distance(scene, r).values > OFF_ROUTE_DISTANCE_M
+    if far.any():
+        far[far] = ~in_route_neighbour_lane(scene, np.stack([r.x[far], r.y[far]], -1))
+    return far
 
 
 @step_metric("progress_m")

@@ -15,13 +15,13 @@ from planner_core.metrics.series import (
     LOG_DIVERGENCE_M,
     LOG_DIVERGENCE_S,
     OFF_ROAD_TOLERANCE_M,
-    OFF_ROUTE_DISTANCE_M,
     STUCK_DURATION_S,
     TTC_HORIZON_S,
     divergence_steps,
     log_distance,
     map_checks_unavailable,
     off_road_distance,
+    off_route,
     progress,
     route_distance,
     route_frame,
@@ -249,7 +249,7 @@ def evaluate_rollout(scene: Scene, r: Rollout, fault_messages: dict[int, str] | 
     ego_progress = log_progress = 0.0
     if scene.route is not None:
         dist = route_distance(scene, r)
-        off = dist.values > OFF_ROUTE_DISTANCE_M
+        off = off_route(scene, r)
         if off.any():
             k = int(np.argmax(off))
             failures.append(Failure(FailReason.OFF_ROUTE, int(r.t[k]), f"{dist.values[k]:.1f} m from the route"))
