@@ -183,6 +183,29 @@ def test_recovery_probe_refuses_seeds_outside_the_fresh_range(capsys):
     assert "--seeds must be fresh seeds within 9000-9999" in capsys.readouterr().err
 
 
+def test_the_grid_probe_finds_a_2x2_pattern_and_none_on_a_smooth_heatmap():
+    from benchmarks.heatmap_grid import phase_means
+
+    rows, cols = np.mgrid[0:40, 0:40]
+    smooth = np.exp(-((rows - 20.3) ** 2 + (cols - 17.8) ** 2) / (2 * 6.0**2))[None]
+    assert np.ptp(phase_means(smooth)) < 1e-4  # a Gaussian's curvature, the same at every phase
+    pattern = smooth + 0.02 * ((rows % 2 == 0) & (cols % 2 == 0))  # one pixel of each block raised
+    means = phase_means(pattern) - phase_means(smooth)
+    assert means[0, 0] == pytest.approx(0.02)  # its neighbours are all of other phases
+    np.testing.assert_allclose(means[[0, 1, 1], [1, 0, 1]], [-0.01, -0.01, 0.0], atol=1e-9)
+
+
+def test_the_grid_probe_refuses_seeds_outside_the_fresh_range_and_missing_weights(capsys, tmp_path):
+    from benchmarks.heatmap_grid import main as grid_main
+
+    with pytest.raises(SystemExit):
+        grid_main(["--seeds", "1000", "1002"])
+    assert "--seeds must lie within 9000-9999" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        grid_main(["--weights", str(tmp_path / "none.safetensors")])
+    assert "none.safetensors: no such file" in capsys.readouterr().err
+
+
 def test_recording_parts_are_what_dropping_their_entities_saves(tmp_path):
     from pathlib import Path
 

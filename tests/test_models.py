@@ -13,9 +13,10 @@ from planner_core.bev.raster import RasterConfig, Rasterizer, channel_names
 from planner_core.bev.targets import TARGET_CONFIGS
 from planner_core.models.base import NUM_WAYPOINTS, PlanOutput
 from planner_core.models.costmap import LatticeConfig, lattice, rotate_poses
-from planner_core.models.heatmap import PixelGrid, _window_max, nms_topk
+from planner_core.models.heatmap import HeatmapPlannerConfig, PixelGrid, _window_max, nms_topk
 from planner_core.models.learned import LearnedPlanner, PlannerInputError
 from planner_core.models.resnet import ModelConfigError
+from planner_core.models.unet import OutputUpsampling, output_head
 from planner_core.models.zoo import (
     MODEL_IDS,
     ModelKind,
@@ -31,6 +32,7 @@ from planner_core.sources import load_scene
 from planner_core.training.batches import make_batch
 from planner_core.training.samples import SampleSpec, render_scene, scene_refs
 from planner_core.training.train import Objective
+from planner_core.world.json_values import SchemaError, from_json_value, to_json_value
 
 WIDTH = 8
 CHANNELS = len(channel_names(RasterConfig()))
@@ -106,6 +108,35 @@ def test_the_speed_reaches_the_second_stage_and_old_configs_do_without():
     assert old.infer(x, goal).waypoints.shape == (1, NUM_WAYPOINTS, 3)  # no speed needed
     m0 = build_network(dataclasses.replace(network("M0").config, speed_input=False))
     assert m0.head[0].in_features == net.config.encoder.embedding_dim
+
+
+@pytest.mark.parametrize("upsampling", list(OutputUpsampling))
+def test_the_output_head_keeps_a_flat_input_flat_unless_it_shuffles_pixels(upsampling):
+    torch.manual_seed(0)
+    head = output_head(8, 1, upsampling).eval()
+    with torch.no_grad():
+        out = head(torch.ones(1, 8, 16, 16))[0, 0, 2:-2, 2:-2]  # away from the conv's zero padding
+    assert out.shape == (28, 28)
+    phases = torch.stack([out[r::2, c::2].mean() for r in (0, 1) for c in (0, 1)])  # the 2x2 block's pixels
+    if upsampling is OutputUpsampling.BILINEAR:
+        assert float(out.max() - out.min()) < 1e-6  # one set of weights for every output pixel
+    else:
+        assert float(phases.max() - phases.min()) > 1e-3  # each pixel of a block has weights of its own
+
+
+def test_new_heatmap_models_upsample_bilinearly_and_old_sidecars_mean_pixel_shuffle():
+    config = default_model_config("M2d", CHANNELS, width=WIDTH)
+    assert config.output_upsampling is OutputUpsampling.BILINEAR
+    assert not any(isinstance(m, torch.nn.PixelShuffle) for m in build_network(config).modules())
+    data = to_json_value(config)
+    assert data["output_upsampling"] == "bilinear"
+    assert from_json_value(HeatmapPlannerConfig, data, "architecture") == config
+    del data["output_upsampling"]  # a sidecar written before the field
+    old = from_json_value(HeatmapPlannerConfig, data, "architecture")
+    assert old.output_upsampling is OutputUpsampling.PIXEL_SHUFFLE
+    assert any(isinstance(m, torch.nn.PixelShuffle) for m in build_network(old).modules())
+    with pytest.raises(SchemaError, match="'nearest' is not one of \\['bilinear', 'pixel_shuffle'\\]"):
+        from_json_value(HeatmapPlannerConfig, {**data, "output_upsampling": "nearest"}, "architecture")
 
 
 def test_parameter_counts_scale_with_width():

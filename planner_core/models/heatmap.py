@@ -15,7 +15,7 @@ The MLP predicts waypoints as a residual on the straight line to the goal, so wa
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -32,7 +32,8 @@ from planner_core.models.goal_selection import (
     subpixel_peak,
 )
 from planner_core.models.resnet import EncoderConfig, ModelConfigError, ResNet18Encoder, pooled_embedding
-from planner_core.models.unet import UNetDecoder
+from planner_core.models.unet import OutputUpsampling, UNetDecoder
+from planner_core.world.json_values import JSON_ABSENT
 
 GOAL_SCALE_M = 20.0  # goals enter the MLP divided by this
 SPEED_SCALE_MPS = 10.0  # so does the ego's speed
@@ -65,7 +66,9 @@ class HeatmapPlannerConfig:
     waypoint MLP's hidden layer; goal_search_box: (row0, col0, row1, col1), half-open, where the
     argmax goal and the top-k goals are searched (the loss region the model was trained on; the
     whole image for models trained on it); top_k and nms_radius_px: alternative goals;
-    speed_input: the MLP takes the ego's speed (False: checkpoints from before it did)."""
+    speed_input: the MLP takes the ego's speed (False: checkpoints from before it did);
+    output_upsampling: the decoder's last doubling (planner_core.models.unet; PIXEL_SHUFFLE for
+    checkpoints from before BILINEAR, whose sidecars do not name it)."""
 
     encoder: EncoderConfig
     bev: BevConfig
@@ -74,8 +77,13 @@ class HeatmapPlannerConfig:
     top_k: int = 5
     nms_radius_px: int = 4
     speed_input: bool = False
+    output_upsampling: OutputUpsampling = field(default=OutputUpsampling.BILINEAR,
+                                                metadata={JSON_ABSENT: OutputUpsampling.PIXEL_SHUFFLE})
 
     def __post_init__(self) -> None:
+        if not isinstance(self.output_upsampling, OutputUpsampling):
+            raise ModelConfigError(f"output_upsampling must be one of {[u.value for u in OutputUpsampling]}, "
+                                   f"got {self.output_upsampling!r}")
         if not isinstance(self.speed_input, bool):
             raise ModelConfigError(f"speed_input must be true or false, got {self.speed_input!r}")
         if not isinstance(self.encoder, EncoderConfig) or not isinstance(self.bev, BevConfig):
@@ -142,7 +150,7 @@ class HeatmapPlanner(nn.Module):
         self.config = config
         self.grid = PixelGrid.of(config.bev)
         self.encoder = ResNet18Encoder(config.encoder)
-        self.decoder = UNetDecoder(config.encoder, out_channels=1)
+        self.decoder = UNetDecoder(config.encoder, out_channels=1, upsampling=config.output_upsampling)
         self.waypoint_mlp = nn.Sequential(
             nn.Linear(config.encoder.embedding_dim + 2 + int(config.speed_input), config.hidden_dim),
             nn.ReLU(inplace=True),

@@ -1,12 +1,23 @@
 """A UNet decoder (Ronneberger et al., 2015) over the ResNet18 encoder's feature maps, up to the
 input's full resolution: each stage doubles the resolution, concatenates the encoder map of that
 size and applies two 3x3 conv-BN-ReLU layers (one, narrower, at the stem's half resolution, the costly size on a
-CPU); a sub-pixel
-convolution (a 3x3 conv to 4 x out channels, then PixelShuffle(2), Shi et al., 2016) makes the
-full-resolution output. A full-resolution conv stage over the input raster costs more than the
-whole encoder on a CPU (measured: 1 s per batch of 32 at width 16) and is left out."""
+CPU). The last doubling is the output head (OutputUpsampling):
+
+- BILINEAR: the half-resolution features upsampled bilinearly, then one 3x3 conv to the output.
+  Every output pixel comes from the same weights, so a flat input gives a flat output;
+- PIXEL_SHUFFLE (checkpoints from before it): a sub-pixel convolution (a 3x3 conv to 4 x out
+  channels, then PixelShuffle(2), Shi et al., 2016). Each pixel of a 2x2 block has weights of its
+  own, and the trained heatmaps carry that 2x2 pattern: on the flat top of a goal peak, where
+  neighbours differ by 0.005-0.01, the pattern (about 0.02) decided the argmax, which landed on
+  one phase of the grid, half a metre beside the log's goal.
+
+A full conv stage over the input raster at full resolution costs more than the whole encoder on
+a CPU (measured: 1 s per batch of 32 at width 16) and is left out; the BILINEAR head's one conv
+of w/2 channels to 1 costs little."""
 
 from __future__ import annotations
+
+import enum
 
 import torch
 import torch.nn.functional as F
@@ -32,11 +43,27 @@ class UpBlock(nn.Module):
         return self.convs(torch.cat([x, skip], dim=1))
 
 
+class OutputUpsampling(enum.Enum):
+    """How the decoder's head doubles the half-resolution features to the output (see above)."""
+
+    BILINEAR = "bilinear"
+    PIXEL_SHUFFLE = "pixel_shuffle"
+
+
+def output_head(in_ch: int, out_ch: int, upsampling: OutputUpsampling) -> nn.Sequential:
+    """(B, in_ch, H/2, W/2) -> (B, out_ch, H, W)."""
+    if upsampling is OutputUpsampling.BILINEAR:
+        return nn.Sequential(nn.Upsample(scale_factor=2, mode="bilinear", align_corners=False),
+                             nn.Conv2d(in_ch, out_ch, 3, 1, 1))
+    return nn.Sequential(nn.Conv2d(in_ch, 4 * out_ch, 3, 1, 1), nn.PixelShuffle(2))
+
+
 class UNetDecoder(nn.Module):
     """[stem, layer1..layer4] features of an input (B, C, H, W) -> (B, out_channels, H, W)
     logits (no activation)."""
 
-    def __init__(self, config: EncoderConfig, out_channels: int = 1) -> None:
+    def __init__(self, config: EncoderConfig, out_channels: int = 1,
+                 upsampling: OutputUpsampling = OutputUpsampling.PIXEL_SHUFFLE) -> None:
         super().__init__()
         c0, c1, c2, c3, c4 = config.stage_channels
         w = config.width
@@ -44,7 +71,7 @@ class UNetDecoder(nn.Module):
         self.up2 = UpBlock(c3, c2, c2)  # -> H/8
         self.up1 = UpBlock(c2, c1, c1)  # -> H/4
         self.up0 = UpBlock(c1, c0, w // 2, convs=1)  # -> H/2, one narrow conv: this size dominates the cost
-        self.head = nn.Sequential(nn.Conv2d(w // 2, 4 * out_channels, 3, 1, 1), nn.PixelShuffle(2))  # -> H
+        self.head = output_head(w // 2, out_channels, upsampling)  # -> H
 
     def forward(self, features: list[torch.Tensor]) -> torch.Tensor:
         s, f1, f2, f3, f4 = features
