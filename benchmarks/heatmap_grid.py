@@ -101,6 +101,7 @@ def measure(name: str, weights: Path, seeds: range, step_stride: int = 4) -> Gri
 
 
 PICTURE_SCENE, PICTURE_STEP, CROP_PX = "intersection-9000", 40, 12
+RESIDUAL_LIMIT = 0.03
 
 
 def draw_picture(named: list[tuple[str, Path]], png: Path) -> None:
@@ -118,8 +119,8 @@ def draw_picture(named: list[tuple[str, Path]], png: Path) -> None:
     from planner_core.world.scene import EgoState
 
     scene = load_scene(PICTURE_SCENE)
-    fig, axes = plt.subplots(2, len(named), figsize=(3.6 * len(named), 6.6), squeeze=False)
-    for k, (name, path) in enumerate(named):
+    panels = []
+    for name, path in named:
         network, info = load_checkpoint(path)
         network.eval()
         ego = EgoState.from_log(scene.ego, PICTURE_STEP, info.raster_config.history_steps)
@@ -129,18 +130,22 @@ def draw_picture(named: list[tuple[str, Path]], png: Path) -> None:
         heatmap = out.heatmap[0].numpy()
         r, c = np.floor(raster.frame.world_to_pixel(log_future_world(scene, PICTURE_STEP)[0][-1, :2]) + 0.5).astype(int)
         window = (slice(r - CROP_PX, r + CROP_PX + 1), slice(c - CROP_PX, c + CROP_PX + 1))
-        crop = heatmap[window]
-        residual = (heatmap - (np.roll(heatmap, 1, 0) + np.roll(heatmap, -1, 0) + np.roll(heatmap, 1, 1)
-                               + np.roll(heatmap, -1, 1)) / 4.0)[window]
-        g = out.goal_px[0].numpy() - np.array([r - CROP_PX, c - CROP_PX])
-        for row, (image, title, cmap) in enumerate([(crop, "heatmap", "viridis"),
-                                                    (residual, "pixel - neighbours' mean", "RdBu_r")]):
+        residual = heatmap - (np.roll(heatmap, 1, 0) + np.roll(heatmap, -1, 0) + np.roll(heatmap, 1, 1)
+                              + np.roll(heatmap, -1, 1)) / 4.0
+        head = info.architecture.output_upsampling.value.replace("_", " ")
+        panels.append((f"{Path(name).stem}, {head} head", heatmap[window], residual[window],
+                       out.goal_px[0].numpy() - np.array([r - CROP_PX, c - CROP_PX])))
+    limit = RESIDUAL_LIMIT  # the peak's scale: the road's edge saturates
+    fig, axes = plt.subplots(2, len(panels), figsize=(3.8 * len(panels), 6.6), squeeze=False)
+    for k, (label, crop, residual, goal) in enumerate(panels):
+        for row, (image, title, cmap, scale) in enumerate([
+                (crop, "heatmap", "viridis", {}),
+                (residual, "pixel minus neighbours", "RdBu_r", {"vmin": -limit, "vmax": limit})]):
             ax = axes[row, k]
-            limit = float(np.abs(residual[crop >= 0.8 * crop.max()]).max())  # the peak's top, not the road's edge
-            shown = ax.imshow(image, cmap=cmap, **({} if row == 0 else {"vmin": -limit, "vmax": limit}))
+            shown = ax.imshow(image, cmap=cmap, **scale)
             ax.plot(CROP_PX, CROP_PX, "w+", ms=12, mew=2, label="logged goal")
-            ax.plot(g[1], g[0], "rx", ms=10, mew=2, label="argmax")
-            ax.set_title(f"{Path(name).stem}: {title}", fontsize=9)
+            ax.plot(goal[1], goal[0], "rx", ms=10, mew=2, label="argmax")
+            ax.set_title(f"{label}:\n{title}", fontsize=9)
             ax.set_xticks([]), ax.set_yticks([])
             fig.colorbar(shown, ax=ax, fraction=0.046)
         axes[0, k].legend(loc="lower left", fontsize=7)

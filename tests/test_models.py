@@ -124,9 +124,10 @@ def test_the_output_head_keeps_a_flat_input_flat_unless_it_shuffles_pixels(upsam
         assert float(phases.max() - phases.min()) > 1e-3  # each pixel of a block has weights of its own
 
 
-def test_new_heatmap_models_upsample_bilinearly_and_old_sidecars_mean_pixel_shuffle():
-    config = default_model_config("M2d", CHANNELS, width=WIDTH)
-    assert config.output_upsampling is OutputUpsampling.BILINEAR
+def test_the_heatmap_head_is_recorded_and_a_sidecar_without_it_means_pixel_shuffle():
+    shipped = default_model_config("M2d", CHANNELS, width=WIDTH)
+    assert shipped.output_upsampling is OutputUpsampling.PIXEL_SHUFFLE  # the shipped models' head
+    config = default_model_config("M2d", CHANNELS, width=WIDTH, output_upsampling=OutputUpsampling.BILINEAR)
     assert not any(isinstance(m, torch.nn.PixelShuffle) for m in build_network(config).modules())
     data = to_json_value(config)
     assert data["output_upsampling"] == "bilinear"

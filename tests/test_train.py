@@ -262,3 +262,18 @@ def test_the_schedule_reaches_the_optimiser_and_the_sidecar(tmp_path, monkeypatc
     assert read_info(path).training.lr_schedule == "cosine" and read_info(path).training.lr == 3e-4
     with pytest.raises(TrainConfigError, match="lr_schedule must be one of constant, cosine, got 'step'"):
         tiny_config(tmp_path, lr_schedule="step")
+
+
+def test_the_heatmap_head_is_a_flag_and_the_checkpoint_records_it(tmp_path):
+    from planner_core.models.unet import OutputUpsampling
+    from planner_core.training.train import config_from_args
+
+    assert config_from_args(build_parser().parse_args(["M2d"])).output_upsampling is OutputUpsampling.PIXEL_SHUFFLE
+    args = build_parser().parse_args(["M2d", "--output-upsampling", "bilinear"])
+    assert config_from_args(args).output_upsampling is OutputUpsampling.BILINEAR
+    path = train("M2d", tiny_config(tmp_path, output_upsampling=OutputUpsampling.BILINEAR))
+    network, info = load_checkpoint(path, "M2d")
+    assert info.architecture.output_upsampling is OutputUpsampling.BILINEAR
+    assert not any(isinstance(m, torch.nn.PixelShuffle) for m in network.modules())
+    with pytest.raises(TrainConfigError, match="output_upsampling must be one of \\['bilinear', 'pixel_shuffle'\\]"):
+        tiny_config(tmp_path, output_upsampling="bilinear")

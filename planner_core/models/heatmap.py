@@ -15,7 +15,7 @@ The MLP predicts waypoints as a residual on the straight line to the goal, so wa
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -33,7 +33,6 @@ from planner_core.models.goal_selection import (
 )
 from planner_core.models.resnet import EncoderConfig, ModelConfigError, ResNet18Encoder, pooled_embedding
 from planner_core.models.unet import OutputUpsampling, UNetDecoder
-from planner_core.world.json_values import JSON_ABSENT
 
 GOAL_SCALE_M = 20.0  # goals enter the MLP divided by this
 SPEED_SCALE_MPS = 10.0  # so does the ego's speed
@@ -67,8 +66,8 @@ class HeatmapPlannerConfig:
     argmax goal and the top-k goals are searched (the loss region the model was trained on; the
     whole image for models trained on it); top_k and nms_radius_px: alternative goals;
     speed_input: the MLP takes the ego's speed (False: checkpoints from before it did);
-    output_upsampling: the decoder's last doubling (planner_core.models.unet; PIXEL_SHUFFLE for
-    checkpoints from before BILINEAR, whose sidecars do not name it)."""
+    output_upsampling: the decoder's last doubling (planner_core.models.unet); PIXEL_SHUFFLE, the
+    shipped models' (and what a sidecar that does not name it means)."""
 
     encoder: EncoderConfig
     bev: BevConfig
@@ -77,8 +76,7 @@ class HeatmapPlannerConfig:
     top_k: int = 5
     nms_radius_px: int = 4
     speed_input: bool = False
-    output_upsampling: OutputUpsampling = field(default=OutputUpsampling.BILINEAR,
-                                                metadata={JSON_ABSENT: OutputUpsampling.PIXEL_SHUFFLE})
+    output_upsampling: OutputUpsampling = OutputUpsampling.PIXEL_SHUFFLE
 
     def __post_init__(self) -> None:
         if not isinstance(self.output_upsampling, OutputUpsampling):

@@ -3,13 +3,14 @@ input's full resolution: each stage doubles the resolution, concatenates the enc
 size and applies two 3x3 conv-BN-ReLU layers (one, narrower, at the stem's half resolution, the costly size on a
 CPU). The last doubling is the output head (OutputUpsampling):
 
+- PIXEL_SHUFFLE, the shipped models': a sub-pixel convolution (a 3x3 conv to 4 x out channels,
+  then PixelShuffle(2), Shi et al., 2016). Each pixel of a 2x2 block has weights of its own, and
+  the trained heatmaps carry that 2x2 pattern: on the flat top of a goal peak, where neighbours
+  differ by 0.005-0.01, the pattern (about 0.02) decides where the argmax lands;
 - BILINEAR: the half-resolution features upsampled bilinearly, then one 3x3 conv to the output.
-  Every output pixel comes from the same weights, so a flat input gives a flat output;
-- PIXEL_SHUFFLE (checkpoints from before it): a sub-pixel convolution (a 3x3 conv to 4 x out
-  channels, then PixelShuffle(2), Shi et al., 2016). Each pixel of a 2x2 block has weights of its
-  own, and the trained heatmaps carry that 2x2 pattern: on the flat top of a goal peak, where
-  neighbours differ by 0.005-0.01, the pattern (about 0.02) decided the argmax, which landed on
-  one phase of the grid, half a metre beside the log's goal.
+  Every output pixel comes from the same weights, so a flat input gives a flat output. An M2d
+  trained with it localised its goal better open loop and drove no better (README, "What else
+  was measured"), so it is an option (`heatviz train --output-upsampling bilinear`).
 
 A full conv stage over the input raster at full resolution costs more than the whole encoder on
 a CPU (measured: 1 s per batch of 32 at width 16) and is left out; the BILINEAR head's one conv

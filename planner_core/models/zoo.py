@@ -13,6 +13,7 @@ from planner_core.models.costmap import CostMapPlanner, CostMapPlannerConfig
 from planner_core.models.heatmap import HeatmapPlanner, HeatmapPlannerConfig
 from planner_core.models.regression import RegressionPlanner, RegressionPlannerConfig
 from planner_core.models.resnet import EncoderConfig, ModelConfigError
+from planner_core.models.unet import OutputUpsampling
 
 ModelConfig = RegressionPlannerConfig | CostMapPlannerConfig | HeatmapPlannerConfig
 Network = RegressionPlanner | CostMapPlanner | HeatmapPlanner
@@ -62,10 +63,12 @@ def kind_of_config(config: ModelConfig) -> ModelKind:
 
 
 def default_model_config(model_id: str, in_channels: int, bev: BevConfig = BevConfig(),
-                         width: int = DEFAULT_WIDTH) -> ModelConfig:
+                         width: int = DEFAULT_WIDTH,
+                         output_upsampling: OutputUpsampling = OutputUpsampling.PIXEL_SHUFFLE) -> ModelConfig:
     """The configuration of `model_id` for rasters of `in_channels` channels on grid `bev`. The
     heatmap models search their goal where their loss was computed (M2d: the centre patch); M0
-    and the heatmap models' second stage take the ego's speed (M1's lattice starts from it)."""
+    and the heatmap models' second stage take the ego's speed (M1's lattice starts from it);
+    `output_upsampling` is the heatmap models' decoder head (planner_core.models.unet)."""
     kind = model_kind(model_id)
     encoder = EncoderConfig(in_channels=in_channels, width=width)
     if kind is ModelKind.REGRESSION:
@@ -73,7 +76,8 @@ def default_model_config(model_id: str, in_channels: int, bev: BevConfig = BevCo
     if kind is ModelKind.COST_MAP:
         return CostMapPlannerConfig(encoder, bev)
     box, _ = loss_region_of(target_config(model_id), bev)
-    return HeatmapPlannerConfig(encoder, bev, goal_search_box=tuple(int(v) for v in box), speed_input=True)
+    return HeatmapPlannerConfig(encoder, bev, goal_search_box=tuple(int(v) for v in box), speed_input=True,
+                                output_upsampling=output_upsampling)
 
 
 def build_network(config: ModelConfig) -> Network:

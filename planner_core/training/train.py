@@ -30,6 +30,7 @@ from torch import nn
 
 from planner_core.bev.raster import RasterConfig, channel_names
 from planner_core.bev.targets import TARGET_CONFIGS, TargetConfig, TargetLoss, loss_region_of
+from planner_core.models.unet import OutputUpsampling
 from planner_core.models.zoo import (
     DEFAULT_WIDTH,
     MODEL_IDS,
@@ -118,7 +119,8 @@ class TrainConfig:
     None: the model's default, DEFAULT_DAGGER); init_from: start from these weights (a
     checkpoint of the same model) instead of a fresh network, e.g. with epochs 0 to run only the
     DAgger rounds on a trained model; target: the heatmap target to train on (None: the model's
-    TARGET_CONFIGS entry; the sidecar records one that differs); out: the weights path (default
+    TARGET_CONFIGS entry; the sidecar records one that differs); output_upsampling: the heatmap
+    models' decoder head (planner_core.models.unet; the sidecar's architecture records it); out: the weights path (default
     planner_core/weights/<model>.safetensors); cache_dir: None renders samples into memory.
 
     The defaults are the shipped recipe, sized for 45 minutes on a 2-core CPU: 500 scenes x 31
@@ -145,6 +147,7 @@ class TrainConfig:
     dagger: DaggerConfig | None = None
     init_from: str | None = None
     target: TargetConfig | None = None
+    output_upsampling: OutputUpsampling = OutputUpsampling.PIXEL_SHUFFLE
     out: str | None = None
     cache_dir: str | None = str(DEFAULT_CACHE_DIR)
     workers: int = 2
@@ -170,6 +173,9 @@ class TrainConfig:
             raise TrainConfigError(f"waypoint_loss_weight must be >= 0, got {self.waypoint_loss_weight!r}")
         if self.augment is not None and not isinstance(self.augment, AugmentConfig):
             raise TrainConfigError(f"augment must be an AugmentConfig or None, got {self.augment!r}")
+        if not isinstance(self.output_upsampling, OutputUpsampling):
+            raise TrainConfigError(f"output_upsampling must be one of {[u.value for u in OutputUpsampling]}, "
+                                   f"got {self.output_upsampling!r}")
         if not isinstance(self.sampling, SamplingConfig):
             raise TrainConfigError(f"sampling must be a SamplingConfig, got {self.sampling!r}")
         if self.goal_jitter is not None and not isinstance(self.goal_jitter, GoalJitter):
@@ -344,7 +350,7 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
 
     torch.manual_seed(config.seed)
     network = build_network(default_model_config(model_id, len(channel_names(config.raster)), config.raster.bev,
-                                                 config.width))
+                                                 config.width, config.output_upsampling))
     if initial is not None:
         if initial_info.architecture != network.config or initial_info.raster_config != config.raster:
             raise TrainConfigError(f"--init-from {config.init_from}: its architecture or raster is not the one "
@@ -611,6 +617,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="training scenes rolled out per round")
     p.add_argument("--dagger-steps", type=int, default=NO_DAGGER.steps_per_round, metavar="N",
                    help="fine-tuning steps per round")
+    p.add_argument("--output-upsampling", choices=[u.value for u in OutputUpsampling],
+                   default=defaults.output_upsampling.value,
+                   help="heatmap models: the decoder's last doubling (pixel_shuffle, the shipped models'; bilinear: "
+                        "upsample, then one conv, no 2x2 pattern on the heatmap)")
     p.add_argument("--init-from", default=None, metavar="WEIGHTS",
                    help="start from this checkpoint of the same model (with --epochs 0: only the DAgger rounds)")
     p.add_argument("--stop-at-red", action=argparse.BooleanOptionalAction, default=None,
@@ -673,6 +683,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         goal_jitter=GoalJitter(args.goal_jitter, args.goal_jitter_m) if args.goal_jitter != 0 else None,
         cache_dir=None if args.no_cache else args.cache_dir, workers=args.workers, progress=not args.no_progress,
         dagger=dagger_from_args(args), init_from=args.init_from, target=target_from_args(args),
+        output_upsampling=OutputUpsampling(args.output_upsampling),
     )
 
 
