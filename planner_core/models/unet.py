@@ -6,15 +6,15 @@ CPU). The last doubling is the output head (OutputUpsampling):
 - PIXEL_SHUFFLE, the shipped models': a sub-pixel convolution (a 3x3 conv to 4 x out channels,
   then PixelShuffle(2), Shi et al., 2016). Each pixel of a 2x2 block has weights of its own, and
   the trained heatmaps carry that 2x2 pattern: on the flat top of a goal peak, where neighbours
-  differ by 0.005-0.01, the pattern (about 0.02) decides where the argmax lands;
+  differ by 0.005-0.01, the pattern (its four positions 0.035 apart) decides where the argmax lands;
 - BILINEAR: the half-resolution features upsampled bilinearly, then one 3x3 conv to the output.
   Every output pixel comes from the same weights, so a flat input gives a flat output. An M2d
   trained with it localised its goal better open loop and drove no better (README, "What else
   was measured"), so it is an option (`heatviz train --output-upsampling bilinear`).
 
 A full conv stage over the input raster at full resolution costs more than the whole encoder on
-a CPU (measured: 1 s per batch of 32 at width 16) and is left out; the BILINEAR head's one conv
-of w/2 channels to 1 costs little."""
+a CPU (measured: 1 s per batch of 32 at width 16) and is left out; the BILINEAR head has one
+conv at full resolution, from w/2 channels to the output's."""
 
 from __future__ import annotations
 
