@@ -47,19 +47,23 @@ class GridFigures:
         return float(self.phase_means.max() - self.phase_means.min())
 
 
+def minus_neighbours(heatmaps: np.ndarray) -> np.ndarray:
+    """(..., H, W): each pixel minus the mean of its 4 neighbours (wrapping at the edges)."""
+    return heatmaps - (np.roll(heatmaps, 1, -2) + np.roll(heatmaps, -1, -2) + np.roll(heatmaps, 1, -1)
+                       + np.roll(heatmaps, -1, -1)) / 4.0
+
+
 def phase_means(heatmaps: np.ndarray, border: int = 8) -> np.ndarray:
-    """(2, 2): each pixel of (B, H, W) minus the mean of its 4 neighbours, averaged over the
-    pixels of each (row parity, column parity), `border` pixels from the edges left out."""
-    neighbours = (np.roll(heatmaps, 1, 1) + np.roll(heatmaps, -1, 1) + np.roll(heatmaps, 1, 2)
-                  + np.roll(heatmaps, -1, 2)) / 4.0
-    d = (heatmaps - neighbours)[:, border:-border, border:-border]
+    """(2, 2): `minus_neighbours` of (B, H, W), averaged over the pixels of each (row parity,
+    column parity), `border` pixels from the edges left out."""
+    d = minus_neighbours(heatmaps)[:, border:-border, border:-border]
     return np.array([[d[:, r::2, c::2].mean() for c in (0, 1)] for r in (0, 1)])
 
 
 def measure(name: str, weights: Path, seeds: range, step_stride: int = 4) -> GridFigures:
     import torch
 
-    from planner_core.bev.targets import TARGET_CONFIGS
+    from planner_core.bev.targets import TARGET_CONFIGS, goal_pixel_of
     from planner_core.models.heatmap import HeatmapPlanner, PixelGrid
     from planner_core.sources.synthetic.families import Family
     from planner_core.training.batches import make_batch
@@ -84,7 +88,7 @@ def measure(name: str, weights: Path, seeds: range, step_stride: int = 4) -> Gri
             logged = torch.from_numpy(np.ascontiguousarray(samples.goal_px[idx]))
             error = (out.goal_m - grid.to_metres(logged)).numpy()  # raster metres: x ahead, y left
             goal_px.append(out.goal_px.numpy())
-            logged_px.append(np.floor(samples.goal_px[idx] + 0.5))
+            logged_px.append(goal_pixel_of(samples.goal_px[idx]))
             errors.append(np.hypot(error[:, 0], error[:, 1]))
             if family == "intersection":
                 lateral.append(error[samples.turn[idx] == TurnClass.STRAIGHT, 1])
@@ -112,6 +116,7 @@ def draw_picture(named: list[tuple[str, Path]], png: Path) -> None:
     import torch
 
     from planner_core.bev.raster import Rasterizer
+    from planner_core.bev.targets import goal_pixel_of
     from planner_core.models.learned import raster_tensor
     from planner_core.sources import load_scene
     from planner_core.training.checkpoint import load_checkpoint
@@ -128,10 +133,9 @@ def draw_picture(named: list[tuple[str, Path]], png: Path) -> None:
         with torch.no_grad():
             out = network.infer(raster_tensor(raster), speed=torch.tensor([float(ego.speed)]))
         heatmap = out.heatmap[0].numpy()
-        r, c = np.floor(raster.frame.world_to_pixel(log_future_world(scene, PICTURE_STEP)[0][-1, :2]) + 0.5).astype(int)
+        r, c = goal_pixel_of(raster.frame.world_to_pixel(log_future_world(scene, PICTURE_STEP)[0][-1, :2]))
         window = (slice(r - CROP_PX, r + CROP_PX + 1), slice(c - CROP_PX, c + CROP_PX + 1))
-        residual = heatmap - (np.roll(heatmap, 1, 0) + np.roll(heatmap, -1, 0) + np.roll(heatmap, 1, 1)
-                              + np.roll(heatmap, -1, 1)) / 4.0
+        residual = minus_neighbours(heatmap)
         head = info.architecture.output_upsampling.value.replace("_", " ")
         panels.append((f"{Path(name).stem}, {head} head", heatmap[window], residual[window],
                        out.goal_px[0].numpy() - np.array([r - CROP_PX, c - CROP_PX])))

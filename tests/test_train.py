@@ -277,3 +277,5 @@ def test_the_heatmap_head_is_a_flag_and_the_checkpoint_records_it(tmp_path):
     assert not any(isinstance(m, torch.nn.PixelShuffle) for m in network.modules())
     with pytest.raises(TrainConfigError, match="output_upsampling must be one of \\['bilinear', 'pixel_shuffle'\\]"):
         tiny_config(tmp_path, output_upsampling="bilinear")
+    with pytest.raises(TrainConfigError, match="--output-upsampling bilinear is for the heatmap models .*; M1 has no heatmap"):
+        train("M1", tiny_config(tmp_path, output_upsampling=OutputUpsampling.BILINEAR))

@@ -314,6 +314,9 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
                                + (f"; {hint}" if hint else ""))
     if not isinstance(config, TrainConfig):
         raise TrainConfigError(f"config must be a TrainConfig, got {type(config).__name__}")
+    if config.output_upsampling is not OutputUpsampling.PIXEL_SHUFFLE and model_kind(model_id) is not ModelKind.HEATMAP:
+        raise TrainConfigError(f"--output-upsampling {config.output_upsampling.value} is for the heatmap models "
+                               f"(M2a-M2d, M3); {model_id} has no heatmap")
     initial, initial_info = load_checkpoint(config.init_from, model_id) if config.init_from is not None else (None, None)
     d, device = _init_distributed()
     augment = config.augmentation(model_id)
