@@ -77,3 +77,20 @@ def test_points_in_polygon_concave():
 def test_offset_polyline_left_is_positive():
     line = np.array([[0.0, 0.0], [10.0, 0.0]])
     np.testing.assert_allclose(g.offset_polyline(line, 2.0), [[0, 2], [10, 2]])
+
+
+def test_grow_boxes_along_moves_each_side_out_by_the_reach_projected_on_its_axis():
+    car = g.box_corners(10.0, 0.0, 0.0, 4.0, 2.0)  # FL, RL, RR, FR
+    ahead = g.grow_boxes_along(car, 0.0, 2.4)  # along the car's length: 2.4 m onto each end
+    np.testing.assert_allclose(ahead, g.box_corners(10.0, 0.0, 0.0, 8.8, 2.0), atol=1e-12)
+    np.testing.assert_allclose(g.grow_boxes_along(car, np.pi, 2.4), ahead, atol=1e-12)  # a segment: no sign
+    across = g.grow_boxes_along(car, np.pi / 2, 2.4)  # across it: onto each side
+    np.testing.assert_allclose(across, g.box_corners(10.0, 0.0, 0.0, 4.0, 6.8), atol=1e-12)
+    turned = g.box_corners(0.0, 5.0, np.pi / 2, 4.0, 2.0)  # a crossing car, seen along +x: grows across
+    np.testing.assert_allclose(g.grow_boxes_along(turned, 0.0, 2.4), g.box_corners(0.0, 5.0, np.pi / 2, 4.0, 6.8),
+                               atol=1e-12)
+    diagonal = g.grow_boxes_along(car, np.pi / 4, 2.0)  # both axes by 2 cos 45
+    np.testing.assert_allclose(diagonal, g.box_corners(10.0, 0.0, 0.0, 4.0 + 2 * np.sqrt(2), 2.0 + 2 * np.sqrt(2)),
+                               atol=1e-12)
+    assert g.grow_boxes_along(np.stack([car, turned]), 0.0, 1.0).shape == (2, 4, 2)
+    np.testing.assert_allclose(g.grow_boxes_along(car, 0.3, 0.0), car, atol=1e-12)  # no reach: the box

@@ -117,7 +117,7 @@ def test_swept_distance_by_hand():
 
 
 def test_the_m3_options_need_a_road_to_lower():
-    with pytest.raises(TargetError, match="stop_at_red and swept_negatives need the road_and_agents composition"):
+    with pytest.raises(TargetError, match="stop_at_red, swept_negatives and ego_length_negatives need the road_and_agents composition"):
         dataclasses.replace(TARGET_CONFIGS["M2a"], stop_at_red=True)
     with pytest.raises(TargetError, match="conflict_m must lie in"):
         dataclasses.replace(M3, conflict_m=0.0)

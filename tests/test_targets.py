@@ -161,6 +161,33 @@ def test_negative_kernels_are_sized_by_the_footprint():
     assert before[px(30.5, 3.5)] == 0.0 and before[px(40.0, 3.5)] == pytest.approx(np.exp(-81 / 18))
 
 
+def test_ego_length_negatives_grow_each_box_by_the_egos_half_length_along_its_heading():
+    """A standing 4 x 2 m car in the ego's lane at x = 30.25 m (box x 28.25..32.25, y -1..1) and a
+    4.8 m ego: a goal centre at x = 27 m puts the ego's front 1.15 m into the car. The paper's
+    kernel leaves that goal at 0.5 - 0.5 exp(-2.5^2 / 8) (1.25 m = 2.5 px from the box); grown by
+    2.4 m along the ego's heading, the box reaches back to x = 25.85 m and the goal is 0. Beside
+    the car nothing changes: the kernel's fall-off there stays the ego's half width."""
+    scene = straight_scene(ego_speed=5.0, agents=[(30.25, 0.0, 0.0, 0.0)])
+    assert scene.ego.length == 4.8
+    paper = target(scene, 0, TARGET_CONFIGS["M2d"])
+    grown = target(scene, 0, dataclasses.replace(TARGET_CONFIGS["M2d"], ego_length_negatives=True))
+    inside = px(27.0, 0.0)
+    assert paper.negative[inside] == pytest.approx(np.exp(-2.5**2 / 8))
+    assert paper.heatmap[inside] == pytest.approx(0.5 - 0.5 * np.exp(-2.5**2 / 8), abs=1e-6)
+    assert grown.negative[inside] == 1.0 and grown.heatmap[inside] == 0.0
+    assert grown.negative[px(25.0, 0.0)] == pytest.approx(np.exp(-1.7**2 / 8))  # 0.85 m behind the grown box
+    assert grown.negative[px(35.0, 0.0)] == pytest.approx(np.exp(-0.7**2 / 8))  # and 0.35 m beyond its front
+    for beside in (px(30.0, 2.0), px(30.0, 3.5)):  # 1 m beside the box, and the next lane's centre
+        assert grown.negative[beside] == pytest.approx(paper.negative[beside])
+    assert (grown.negative == 1.0).sum() == 18 * 5  # centres x 26..34.5, y -1..1 (edges included): 18 x 5
+    assert grown.heatmap[px(10.0, 0.0)] == paper.heatmap[px(10.0, 0.0)] == 1.0  # the logged goal, 16 m back
+    with pytest.raises(TargetError, match="not combined: choose one"):
+        dataclasses.replace(TARGET_CONFIGS["M3"], ego_length_negatives=True)
+    with pytest.raises(TargetError, match="ego_length_negatives need the road_and_agents composition"):
+        dataclasses.replace(TARGET_CONFIGS["M2b"], ego_length_negatives=True)
+    assert not any(c.ego_length_negatives for c in TARGET_CONFIGS.values())  # an option; off in every model
+
+
 def test_box_kernel_of_a_turned_box_measures_the_distance_to_its_edges():
     # a 4 x 4 px square standing on a corner, centre (10, 24): FL, RL, RR, FR in (row, col)
     square = np.array([[[6.0, 24.0], [10.0, 20.0], [14.0, 24.0], [10.0, 28.0]]])

@@ -279,3 +279,21 @@ def test_the_heatmap_head_is_a_flag_and_the_checkpoint_records_it(tmp_path):
         tiny_config(tmp_path, output_upsampling="bilinear")
     with pytest.raises(TrainConfigError, match="--output-upsampling bilinear is for the heatmap models .*; M1 has no heatmap"):
         train("M1", tiny_config(tmp_path, output_upsampling=OutputUpsampling.BILINEAR))
+
+
+def test_ego_length_negatives_is_a_target_flag_the_sidecar_records(tmp_path, capsys):
+    from planner_core.training.train import config_from_args, main
+
+    assert config_from_args(build_parser().parse_args(["M2d"])).target is None  # the paper's target
+    given = config_from_args(build_parser().parse_args(["M2d", "--ego-length-negatives"])).target
+    assert given == dataclasses.replace(TARGET_CONFIGS["M2d"], ego_length_negatives=True)
+    assert config_from_args(build_parser().parse_args(["M2d", "--no-ego-length-negatives"])).target is None
+    path = train("M2d", tiny_config(tmp_path, target=given))
+    assert read_info(path).training.target.ego_length_negatives
+    for argv, message in ((["M2b", "--ego-length-negatives"], "M2b's target: stop_at_red, swept_negatives and "
+                                                              "ego_length_negatives need the road_and_agents"),
+                          (["M3", "--ego-length-negatives"], "not combined: choose one"),
+                          (["M0", "--ego-length-negatives"], "M0 has no heatmap target")):
+        assert main(argv + ["--no-progress"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("heatviz train: error: ") and message in err[0], err

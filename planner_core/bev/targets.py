@@ -38,7 +38,8 @@ from planner_core.bev.raster import Raster
 from planner_core.bev.red_light_zone import red_light_zone
 from planner_core.bev.swept_negatives import swept_negative
 from planner_core.map.lanes import LaneNetwork
-from planner_core.world.geometry import box_corners, box_distance_sq, local_to_world, world_to_local, wrap_angle
+from planner_core.world.geometry import (box_corners, box_distance_sq, grow_boxes_along, local_to_world, world_to_local,
+                                         wrap_angle)
 from planner_core.world.scene import Scene
 
 PixelBox = tuple[int, int, int, int]  # (row0, col0, row1, col1), half-open like a slice
@@ -163,6 +164,12 @@ class TargetConfig:
     stop_at_red: bool = False
     swept_negatives: bool = False
     conflict_m: float = 1.0
+    # An option (off in every shipped target): the goal is the ego's centre, so a goal within
+    # half the ego's length of an agent's box, along the ego's heading at the goal, puts the ego's
+    # body into it. Off, such a goal behind a stopped car is plain road (0.47-0.5); on, each box
+    # is grown by the ego's half length along that heading before its negative kernel
+    # (geometry.grow_boxes_along). Sideways the kernel's 1 m fall-off stays the ego's half width.
+    ego_length_negatives: bool = False
 
     def __post_init__(self) -> None:
         if not (isinstance(self.name, str) and self.name):
@@ -185,12 +192,16 @@ class TargetConfig:
             raise TargetError(f"horizon_s must be a positive number, got {self.horizon_s!r}")
         if not 0 < self.relaxed_weight <= 1:
             raise TargetError(f"relaxed_weight must lie in (0, 1], got {self.relaxed_weight!r}")
-        for name in ("stop_at_red", "swept_negatives"):
+        for name in ("stop_at_red", "swept_negatives", "ego_length_negatives"):
             if not isinstance(getattr(self, name), bool):
                 raise TargetError(f"{name} must be true or false, got {getattr(self, name)!r}")
-        if (self.stop_at_red or self.swept_negatives) and self.composition is not Composition.ROAD_AND_AGENTS:
-            raise TargetError("stop_at_red and swept_negatives need the road_and_agents composition "
-                              f"(a 0.5 road to lower), got {self.composition.value}")
+        if ((self.stop_at_red or self.swept_negatives or self.ego_length_negatives)
+                and self.composition is not Composition.ROAD_AND_AGENTS):
+            raise TargetError("stop_at_red, swept_negatives and ego_length_negatives need the road_and_agents "
+                              f"composition (a 0.5 road to lower), got {self.composition.value}")
+        if self.swept_negatives and self.ego_length_negatives:
+            raise TargetError("ego_length_negatives grows the boxes at t + 2 s only; swept_negatives replaces them "
+                              "inside the loss region, so the two are not combined: choose one")
         if not (np.isfinite(self.conflict_m) and 0 < self.conflict_m <= 5):
             raise TargetError(f"conflict_m must lie in (0, 5] m, got {self.conflict_m!r}")
 
@@ -518,7 +529,12 @@ class TargetBuilder:
             negative_agents = others[kept]
             negative_px = goal_pixel_of(frame.world_to_pixel(
                 np.stack([tracks.x[future, negative_agents], tracks.y[future, negative_agents]], -1)))
-            negative = box_kernels(corners_px[kept], config.negative_sigma_px, shape)
+            negative_corners_px = corners_px[kept]
+            if config.ego_length_negatives:
+                goal_yaw = scene.ego.yaw[future] if drive is None else float(np.asarray(drive)[-1, 2])
+                grown = grow_boxes_along(corners[kept], goal_yaw, scene.ego.length / 2.0)
+                negative_corners_px = frame.world_to_pixel(grown).reshape(-1, 4, 2)
+            negative = box_kernels(negative_corners_px, config.negative_sigma_px, shape)
             if config.swept_negatives:
                 r0, c0, r1, c1 = loss_region_of(config, frame.config)[0]
                 px = frame.config.pixel_size_m

@@ -29,7 +29,7 @@ import torch.distributed as dist
 from torch import nn
 
 from planner_core.bev.raster import RasterConfig, channel_names
-from planner_core.bev.targets import TARGET_CONFIGS, TargetConfig, TargetLoss, loss_region_of
+from planner_core.bev.targets import TARGET_CONFIGS, TargetConfig, TargetError, TargetLoss, loss_region_of
 from planner_core.models.unet import OutputUpsampling
 from planner_core.models.zoo import (
     DEFAULT_WIDTH,
@@ -631,6 +631,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--swept-negatives", action=argparse.BooleanOptionalAction, default=None,
                    help="heatmap target: negatives along the way to each goal, not only at it (default: on for M3 "
                         "only)")
+    p.add_argument("--ego-length-negatives", action=argparse.BooleanOptionalAction, default=None,
+                   help="heatmap target: grow each agent's negative box by the ego's half length along the ego's "
+                        "heading at the goal, so a goal that puts the ego's body into a car is 0 (M2c, M2d; "
+                        "default off)")
     p.add_argument("--out", default=None, help="weights path (default planner_core/weights/<MODEL_ID>.safetensors)")
     p.add_argument("--cache-dir", default=defaults.cache_dir, help="sample cache folder")
     p.add_argument("--no-cache", action="store_true", help="render samples into memory, write no cache")
@@ -662,15 +666,18 @@ def dagger_from_args(args: argparse.Namespace) -> DaggerConfig | None:
 
 def target_from_args(args: argparse.Namespace) -> TargetConfig | None:
     """The model's target with the target flags given; None when none was (or it is the same)."""
-    given = {k: v for k, v in (("stop_at_red", args.stop_at_red), ("swept_negatives", args.swept_negatives))
-             if v is not None}
+    given = {k: v for k, v in (("stop_at_red", args.stop_at_red), ("swept_negatives", args.swept_negatives),
+                               ("ego_length_negatives", args.ego_length_negatives)) if v is not None}
     if not given:
         return None
     if model_kind(args.model_id) is not ModelKind.HEATMAP:
-        raise TrainConfigError(f"{args.model_id} has no heatmap target: --stop-at-red and --swept-negatives "
-                               "apply to M2a-M2d and M3")
+        raise TrainConfigError(f"{args.model_id} has no heatmap target: --stop-at-red, --swept-negatives and "
+                               "--ego-length-negatives apply to M2a-M2d and M3")
     base = TARGET_CONFIGS[args.model_id]
-    changed = dataclasses.replace(base, **given)
+    try:
+        changed = dataclasses.replace(base, **given)
+    except TargetError as e:
+        raise TrainConfigError(f"{args.model_id}'s target: {e}") from None
     return None if changed == base else changed
 
 

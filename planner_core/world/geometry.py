@@ -87,6 +87,26 @@ def box_corners(
     return np.stack([wx, wy], -1)
 
 
+def grow_boxes_along(corners: FloatArray, yaw: float, reach: float) -> FloatArray:
+    """Boxes (..., 4, 2) (box_corners order) grown to cover every point within `reach` of them
+    along the direction `yaw`: each side moves out by reach times the cosine between its axis and
+    that direction. This is the box, in its own axes, around the Minkowski sum of the box and the
+    segment of half-length `reach`; it is exactly that sum when the direction lies along an axis."""
+    corners = np.asarray(corners, np.float64)
+    centre = corners.mean(-2)
+    length_axis = corners[..., 0, :] - corners[..., 1, :]  # rear-left to front-left
+    width_axis = corners[..., 1, :] - corners[..., 2, :]  # rear-right to rear-left
+    half_l = np.linalg.norm(length_axis, axis=-1, keepdims=True) / 2.0
+    half_w = np.linalg.norm(width_axis, axis=-1, keepdims=True) / 2.0
+    length_axis = length_axis / np.maximum(2.0 * half_l, 1e-12)
+    width_axis = width_axis / np.maximum(2.0 * half_w, 1e-12)
+    direction = np.array([np.cos(yaw), np.sin(yaw)])
+    along = (half_l + reach * np.abs(length_axis @ direction)[..., None]) * length_axis
+    across = (half_w + reach * np.abs(width_axis @ direction)[..., None]) * width_axis
+    return np.stack([centre + along + across, centre - along + across, centre - along - across,
+                     centre + along - across], -2)
+
+
 def box_distance_sq(points: FloatArray, corners: FloatArray) -> FloatArray:
     """(K, P) squared distance from points (K, P, 2) to box k's corners (K, 4, 2) (the
     box_corners order FL, RL, RR, FR, in any one frame): 0 inside and on the box."""
