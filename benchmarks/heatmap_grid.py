@@ -64,14 +64,14 @@ def measure(name: str, weights: Path, seeds: range, step_stride: int = 4) -> Gri
     import torch
 
     from planner_core.bev.targets import TARGET_CONFIGS, goal_pixel_of
-    from planner_core.models.heatmap import HeatmapPlanner, PixelGrid
+    from planner_core.models.heatmap import GoalHeatmapModel, PixelGrid
     from planner_core.sources.synthetic.families import Family
     from planner_core.training.batches import make_batch
     from planner_core.training.checkpoint import load_checkpoint
     from planner_core.training.samples import SampleSpec, SceneRef, TurnClass, build_samples
 
     network, info = load_checkpoint(weights)
-    if not isinstance(network, HeatmapPlanner):
+    if not isinstance(network, GoalHeatmapModel):
         raise SystemExit(f"{name}: not a heatmap planner ({info.model_id}); only M2a-M2d and M3 have a heatmap")
     network.eval()
     spec = SampleSpec(raster=info.raster_config, target=TARGET_CONFIGS["M2d"], step_stride=step_stride)

@@ -67,7 +67,9 @@ class HeatmapPlannerConfig:
     whole image for models trained on it); top_k and nms_radius_px: alternative goals;
     speed_input: the MLP takes the ego's speed (False: checkpoints from before it did);
     output_upsampling: the decoder's last doubling (planner_core.models.unet); PIXEL_SHUFFLE, the
-    shipped models' (and what a sidecar that does not name it means)."""
+    shipped models' (and what a sidecar that does not name it means); members: how many networks
+    of this configuration one model averages (planner_core.models.ensemble; 1: a single network,
+    what a sidecar that does not name it means)."""
 
     encoder: EncoderConfig
     bev: BevConfig
@@ -77,6 +79,7 @@ class HeatmapPlannerConfig:
     nms_radius_px: int = 4
     speed_input: bool = False
     output_upsampling: OutputUpsampling = OutputUpsampling.PIXEL_SHUFFLE
+    members: int = 1
 
     def __post_init__(self) -> None:
         if not isinstance(self.output_upsampling, OutputUpsampling):
@@ -91,7 +94,7 @@ class HeatmapPlannerConfig:
         if not (0 <= r0 < r1 <= h and 0 <= c0 < c1 <= w):
             raise ModelConfigError(f"goal_search_box must lie inside the {h}x{w} raster with positive size, "
                                    f"got {self.goal_search_box}")
-        for name in ("hidden_dim", "top_k", "nms_radius_px"):
+        for name in ("hidden_dim", "top_k", "nms_radius_px", "members"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ModelConfigError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
 
@@ -142,44 +145,23 @@ class HeatmapInference:
     topk_scores: torch.Tensor
 
 
-class HeatmapPlanner(nn.Module):
+class GoalHeatmapModel(nn.Module):
+    """What every heatmap model does with its heatmap: choose the goal (the argmax inside the
+    search box, or what a GoalSelection asks for), the top-k alternatives, and the second stage's
+    waypoints to the goal. Subclasses give `encode` (raster -> heatmap and an embedding) and
+    `waypoints_for_goal` (embedding, goal, speed -> waypoints)."""
+
     def __init__(self, config: HeatmapPlannerConfig) -> None:
         super().__init__()
         self.config = config
         self.grid = PixelGrid.of(config.bev)
-        self.encoder = ResNet18Encoder(config.encoder)
-        self.decoder = UNetDecoder(config.encoder, out_channels=1, upsampling=config.output_upsampling)
-        self.waypoint_mlp = nn.Sequential(
-            nn.Linear(config.encoder.embedding_dim + 2 + int(config.speed_input), config.hidden_dim),
-            nn.ReLU(inplace=True),
-            nn.Linear(config.hidden_dim, NUM_WAYPOINTS * 3),
-        )
-        fraction = torch.arange(1, NUM_WAYPOINTS + 1, dtype=torch.float32) / NUM_WAYPOINTS
-        self.register_buffer("fraction", fraction, persistent=False)  # (20,)
 
     def encode(self, raster: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """raster (B, C, H, W) in [0, 1] -> heatmap (B, H, W) in [0, 1] and embedding (B, 8w)."""
-        features = self.encoder(raster)
-        heatmap = torch.sigmoid(self.decoder(features))[:, 0]  # (B, H, W)
-        return heatmap, pooled_embedding(features)
+        raise NotImplementedError
 
     def waypoints_for_goal(self, embedding: torch.Tensor, goal_m: torch.Tensor,
                            speed: torch.Tensor | None = None) -> torch.Tensor:
-        """embedding (B, 8w), goal_m (B, 2) raster metres, speed (B,) m/s (where the config
-        takes it) -> waypoints (B, 20, 3)."""
-        inputs = [embedding, goal_m / GOAL_SCALE_M]
-        if self.config.speed_input:
-            inputs.append(speed_column(speed, len(goal_m)).to(goal_m.dtype) / SPEED_SCALE_MPS)
-        out = self.waypoint_mlp(torch.cat(inputs, -1)).view(-1, NUM_WAYPOINTS, 3)
-        xy = self.fraction[None, :, None] * goal_m[:, None, :] + RESIDUAL_SCALE_M * out[..., :2]  # (B, 20, 2)
-        return torch.cat([xy, out[..., 2:]], -1)
-
-    def forward(self, raster: torch.Tensor, goal_m: torch.Tensor,
-                speed: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Training forward (teacher forcing): raster (B, C, H, W), the goal (B, 2), the ego's
-        speed (B,) -> heatmap (B, H, W) and waypoints (B, 20, 3)."""
-        heatmap, embedding = self.encode(raster)
-        return heatmap, self.waypoints_for_goal(embedding, goal_m, speed)
+        raise NotImplementedError
 
     def search_scores(self, heatmap: torch.Tensor) -> torch.Tensor:
         """heatmap (B, H, W) with -inf outside goal_search_box."""
@@ -231,3 +213,46 @@ class HeatmapPlanner(nn.Module):
         goal_m = self.grid.to_metres(goal_px)
         return HeatmapInference(heatmap, goal_px, goal_m, self.waypoints_for_goal(embedding, goal_m, speed),
                                 topk_px, topk_scores)
+
+
+class HeatmapPlanner(GoalHeatmapModel):
+    """One network: the encoder, the heatmap decoder and the waypoint MLP."""
+
+    def __init__(self, config: HeatmapPlannerConfig) -> None:
+        if config.members != 1:
+            raise ModelConfigError(f"a HeatmapPlanner is one network; {config.members} members make a "
+                                   "HeatmapEnsemble (planner_core.models.ensemble)")
+        super().__init__(config)
+        self.encoder = ResNet18Encoder(config.encoder)
+        self.decoder = UNetDecoder(config.encoder, out_channels=1, upsampling=config.output_upsampling)
+        self.waypoint_mlp = nn.Sequential(
+            nn.Linear(config.encoder.embedding_dim + 2 + int(config.speed_input), config.hidden_dim),
+            nn.ReLU(inplace=True),
+            nn.Linear(config.hidden_dim, NUM_WAYPOINTS * 3),
+        )
+        fraction = torch.arange(1, NUM_WAYPOINTS + 1, dtype=torch.float32) / NUM_WAYPOINTS
+        self.register_buffer("fraction", fraction, persistent=False)  # (20,)
+
+    def encode(self, raster: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """raster (B, C, H, W) in [0, 1] -> heatmap (B, H, W) in [0, 1] and embedding (B, 8w)."""
+        features = self.encoder(raster)
+        heatmap = torch.sigmoid(self.decoder(features))[:, 0]  # (B, H, W)
+        return heatmap, pooled_embedding(features)
+
+    def waypoints_for_goal(self, embedding: torch.Tensor, goal_m: torch.Tensor,
+                           speed: torch.Tensor | None = None) -> torch.Tensor:
+        """embedding (B, 8w), goal_m (B, 2) raster metres, speed (B,) m/s (where the config
+        takes it) -> waypoints (B, 20, 3)."""
+        inputs = [embedding, goal_m / GOAL_SCALE_M]
+        if self.config.speed_input:
+            inputs.append(speed_column(speed, len(goal_m)).to(goal_m.dtype) / SPEED_SCALE_MPS)
+        out = self.waypoint_mlp(torch.cat(inputs, -1)).view(-1, NUM_WAYPOINTS, 3)
+        xy = self.fraction[None, :, None] * goal_m[:, None, :] + RESIDUAL_SCALE_M * out[..., :2]  # (B, 20, 2)
+        return torch.cat([xy, out[..., 2:]], -1)
+
+    def forward(self, raster: torch.Tensor, goal_m: torch.Tensor,
+                speed: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Training forward (teacher forcing): raster (B, C, H, W), the goal (B, 2), the ego's
+        speed (B,) -> heatmap (B, H, W) and waypoints (B, 20, 3)."""
+        heatmap, embedding = self.encode(raster)
+        return heatmap, self.waypoints_for_goal(embedding, goal_m, speed)

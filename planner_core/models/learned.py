@@ -22,7 +22,7 @@ from planner_core.bev.raster import Raster, RasterConfig, Rasterizer
 from planner_core.models.base import Observation, PlanOutput
 from planner_core.models.costmap import CostMapPlanner
 from planner_core.models.goal_selection import ARGMAX, GoalSelection
-from planner_core.models.heatmap import HeatmapPlanner
+from planner_core.models.heatmap import GoalHeatmapModel
 from planner_core.models.regression import RegressionPlanner
 from planner_core.models.zoo import Network
 from planner_core.training.checkpoint import CheckpointInfo, check_channels, load_checkpoint
@@ -64,7 +64,7 @@ class LearnedPlanner:
         self.info = info
         if not isinstance(goal_selection, GoalSelection):
             raise PlannerInputError(f"goal_selection must be a GoalSelection, got {goal_selection!r}")
-        if not goal_selection.is_argmax and not isinstance(network, HeatmapPlanner):
+        if not goal_selection.is_argmax and not isinstance(network, GoalHeatmapModel):
             raise PlannerInputError(f"{model_id} has no heatmap: goal selection options ({goal_selection.describe()}) "
                                     "apply to the heatmap models M2a-M2d and M3 only")
         self.goal_selection = goal_selection
@@ -78,7 +78,7 @@ class LearnedPlanner:
 
     @property
     def has_heatmap(self) -> bool:
-        return isinstance(self.network, HeatmapPlanner)
+        return isinstance(self.network, GoalHeatmapModel)
 
     def reset(self, scene: Scene) -> None:
         self._previous_goal_world = None  # the networks keep no state; hysteresis keeps last step's goal
@@ -101,7 +101,7 @@ class LearnedPlanner:
         net = self.network
         speed = torch.tensor([float(obs.ego.speed)])
         with torch.no_grad():
-            if isinstance(net, HeatmapPlanner):
+            if isinstance(net, GoalHeatmapModel):
                 previous = None
                 if self._previous_goal_world is not None:
                     previous = torch.tensor(np.array(raster.frame.world_to_pixel(self._previous_goal_world))[None]).float()

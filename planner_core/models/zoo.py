@@ -10,13 +10,14 @@ from torch import nn
 from planner_core.bev.frame import BevConfig
 from planner_core.bev.targets import loss_region_of, target_config
 from planner_core.models.costmap import CostMapPlanner, CostMapPlannerConfig
+from planner_core.models.ensemble import HeatmapEnsemble
 from planner_core.models.heatmap import HeatmapPlanner, HeatmapPlannerConfig
 from planner_core.models.regression import RegressionPlanner, RegressionPlannerConfig
 from planner_core.models.resnet import EncoderConfig, ModelConfigError
 from planner_core.models.unet import OutputUpsampling
 
 ModelConfig = RegressionPlannerConfig | CostMapPlannerConfig | HeatmapPlannerConfig
-Network = RegressionPlanner | CostMapPlanner | HeatmapPlanner
+Network = RegressionPlanner | CostMapPlanner | HeatmapPlanner | HeatmapEnsemble
 
 DEFAULT_WIDTH = 16  # the shipped checkpoints' width: ~1M parameters, < 4 MB in float32 (64 = the paper's)
 
@@ -86,7 +87,7 @@ def build_network(config: ModelConfig) -> Network:
         return RegressionPlanner(config)
     if kind is ModelKind.COST_MAP:
         return CostMapPlanner(config)
-    return HeatmapPlanner(config)
+    return HeatmapEnsemble(config) if config.members > 1 else HeatmapPlanner(config)
 
 
 def parameter_count(network: nn.Module) -> int:

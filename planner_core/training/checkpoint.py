@@ -41,6 +41,7 @@ from planner_core.world.json_values import SchemaError, from_json_value, to_json
 FORMAT = "heatviz-checkpoint/1"
 WEIGHTS_SUFFIX = ".safetensors"
 SIDECAR_SUFFIX = ".json"
+WEIGHTS_DTYPES = ("float32", "float16")  # float16 halves an ensemble's file (planner_core.training.ensemble)
 MAX_SIDECAR_BYTES = 1 << 20  # a sidecar is a few kB; anything far larger is not one (and is not parsed)
 
 
@@ -50,6 +51,34 @@ class CheckpointError(ValueError):
 
 class RasterChannelError(ValueError):
     """A raster whose channels are not the ones the model was trained on."""
+
+
+@dataclass(frozen=True)
+class OpenLoopFigures:
+    """Open-loop figures on held-out samples, metres. goal error: the model's goal (M2: the
+    heatmap argmax; M0, M1: the plan's last waypoint) to the logged goal; ADE/FDE: the waypoints
+    to the log; last_to_goal: M2's last waypoint to the goal it was given (None otherwise)."""
+
+    num_samples: int
+    goal_error_median_m: float
+    goal_error_mean_m: float
+    ade_m: float
+    fde_m: float
+    last_to_goal_median_m: float | None
+
+
+@dataclass(frozen=True)
+class MemberRecord:
+    """One network of an ensemble (planner_core.models.ensemble): the checkpoint it was taken
+    from (its weights' SHA-256, float32), its training seed, steps and wall time, its own
+    validation figures, and its heatmap target where it is not the model's TARGET_CONFIGS entry."""
+
+    weights_sha256: str
+    seed: int
+    steps: int
+    wall_time_s: float
+    validation: OpenLoopFigures | None
+    target: TargetConfig | None = None
 
 
 @dataclass(frozen=True)
@@ -80,6 +109,10 @@ class TrainingRecord:
     dagger: DaggerRecord | None = None  # expert relabelling rounds after the epochs; None: none
     init_from: str | None = None  # the sha256 of the weights training started from; None: a fresh network
     target: TargetConfig | None = None  # the heatmap target trained on when not the model's TARGET_CONFIGS entry
+    seed: int = 0  # the training run's seed (initial weights, sample draws, augmentation)
+    # an ensemble's members, each trained by this record's recipe with its own seed; empty: one network.
+    # The record's own figures (steps, wall time) are then the members' summed
+    members: tuple[MemberRecord, ...] = ()
 
     def __post_init__(self) -> None:
         counts = {name: getattr(self, name) for name in ("num_train_samples", "num_val_samples", "steps", "epochs")}
@@ -91,20 +124,6 @@ class TrainingRecord:
                 raise CheckpointError(f"training.{name} must be >= 1, got {getattr(self, name)}")
         if not self.lr > 0 or self.wall_time_s < 0 or self.samples_per_s < 0:
             raise CheckpointError("training.lr must be > 0 and its wall time and rate >= 0")
-
-
-@dataclass(frozen=True)
-class OpenLoopFigures:
-    """Open-loop figures on held-out samples, metres. goal error: the model's goal (M2: the
-    heatmap argmax; M0, M1: the plan's last waypoint) to the logged goal; ADE/FDE: the waypoints
-    to the log; last_to_goal: M2's last waypoint to the goal it was given (None otherwise)."""
-
-    num_samples: int
-    goal_error_median_m: float
-    goal_error_mean_m: float
-    ade_m: float
-    fde_m: float
-    last_to_goal_median_m: float | None
 
 
 @dataclass(frozen=True)
@@ -120,8 +139,11 @@ class CheckpointInfo:
     code_version: str
     weights_sha256: str
     weights_bytes: int
+    weights_dtype: str = "float32"  # what the tensors are stored in; they load as float32 either way
 
     def __post_init__(self) -> None:
+        if self.weights_dtype not in WEIGHTS_DTYPES:
+            raise CheckpointError(f"weights_dtype must be one of {', '.join(WEIGHTS_DTYPES)}, got {self.weights_dtype!r}")
         if self.format != FORMAT:
             raise CheckpointError(f"format {self.format!r} is not {FORMAT!r}")
         if self.model_id not in MODEL_IDS:
@@ -146,13 +168,14 @@ def info_from_json(data) -> CheckpointInfo:
     hints = dict(typing.get_type_hints(CheckpointInfo))
     hints["architecture"] = CONFIG_TYPES[kind]
     fields = [f.name for f in dataclasses.fields(CheckpointInfo)]
+    optional = {f.name for f in dataclasses.fields(CheckpointInfo) if f.default is not dataclasses.MISSING}
     unknown = sorted(set(data) - set(fields))
-    missing = sorted(set(fields) - set(data))
+    missing = sorted(set(fields) - set(data) - optional)
     if unknown:
         raise SchemaError(f"sidecar: unknown key {unknown[0]!r}")
     if missing:
         raise SchemaError(f"sidecar: missing key {missing[0]!r}")
-    kwargs = {name: from_json_value(hints[name], data[name], f"sidecar.{name}") for name in fields}
+    kwargs = {name: from_json_value(hints[name], data[name], f"sidecar.{name}") for name in fields if name in data}
     return CheckpointInfo(**kwargs)
 
 
@@ -197,7 +220,9 @@ def save_checkpoint(weights_path: str | os.PathLike, network: Network, info: Che
     """Write the network's tensors to `weights_path` (.safetensors) and the sidecar beside it;
     the sidecar's weights_sha256 and weights_bytes are filled in here. Both files are written to
     temporary names first and moved into place, the sidecar last, both by `open` (safetensors'
-    own save_file creates its file 0600 whatever the umask)."""
+    own save_file creates its file 0600 whatever the umask). The floating-point tensors are
+    stored in `info.weights_dtype`."""
+    import torch
     from safetensors.torch import save
 
     path = Path(weights_path)
@@ -205,7 +230,9 @@ def save_checkpoint(weights_path: str | os.PathLike, network: Network, info: Che
         raise CheckpointError(f"checkpoint {path}: the weights file must end in {WEIGHTS_SUFFIX}")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    state = {k: v.detach().contiguous().cpu() for k, v in network.state_dict().items()}
+    dtype = getattr(torch, info.weights_dtype)
+    state = {k: v.detach().cpu().to(dtype if v.is_floating_point() else v.dtype).contiguous()
+             for k, v in network.state_dict().items()}
     tmp.write_bytes(save(state, metadata={"format": FORMAT, "model_id": info.model_id}))
     info = dataclasses.replace(info, weights_sha256=sha256_of(tmp), weights_bytes=tmp.stat().st_size)
     os.replace(tmp, path)

@@ -14,7 +14,7 @@ import torch
 
 from planner_core.bev.targets import ROAD_COVERAGE_THRESHOLD
 from planner_core.models.costmap import CostMapPlanner
-from planner_core.models.heatmap import HeatmapPlanner, PixelGrid
+from planner_core.models.heatmap import GoalHeatmapModel, PixelGrid
 from planner_core.models.zoo import Network
 from planner_core.runtime.threads import inference_threads, spare_core_threads
 from planner_core.training.batches import make_batch
@@ -26,7 +26,7 @@ from planner_core.training.samples import SampleSet
 def predict(network: Network, raster: torch.Tensor, speed: torch.Tensor,
             rotation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Waypoints (B, 20, 3) and goal (B, 2), raster metres, of a network at inference."""
-    if isinstance(network, HeatmapPlanner):
+    if isinstance(network, GoalHeatmapModel):
         out = network.infer(raster, speed=speed)
         return out.waypoints, out.goal_m
     if isinstance(network, CostMapPlanner):
@@ -59,7 +59,7 @@ def openloop_figures(network: Network, samples: SampleSet, batch_size: int = 32,
     return OpenLoopFigures(
         num_samples=len(samples), goal_error_median_m=float(np.median(goal_err)),
         goal_error_mean_m=float(goal_err.mean()), ade_m=float(ade.mean()), fde_m=float(fde.mean()),
-        last_to_goal_median_m=float(np.median(last)) if isinstance(network, HeatmapPlanner) else None,
+        last_to_goal_median_m=float(np.median(last)) if isinstance(network, GoalHeatmapModel) else None,
     )
 
 
@@ -76,7 +76,7 @@ class PeakFigures:
 
 
 @torch.no_grad()
-def peak_figures(network: HeatmapPlanner, samples: SampleSet, batch_size: int = 32) -> PeakFigures:
+def peak_figures(network: GoalHeatmapModel, samples: SampleSet, batch_size: int = 32) -> PeakFigures:
 
     network.eval()
     at_goal, maximum, on_road = [], [], []
@@ -145,7 +145,7 @@ def openloop_table(model_ids: Sequence[str], scenes: int, step_stride: int, firs
         last = "—" if figures.last_to_goal_median_m is None else f"{figures.last_to_goal_median_m:.2f}"
         params = sum(p.numel() for p in network.parameters())
         peaks = "—"
-        if isinstance(network, HeatmapPlanner):
+        if isinstance(network, GoalHeatmapModel):
             p = peak_figures(network, samples)
             peaks = f"{p.at_goal:.2f} / {p.maximum:.2f} / {p.on_road:.2f}"
         rows.append(f"| {model_id} | {params / 1e6:.2f} M | {inference_ms(network, samples):.1f} "

@@ -443,7 +443,7 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
                 interrupted=stopped, sampling=sampling, mix=mix, goal_jitter=goal_jitter,
                 dagger=relabelling.record() if dagger.rounds else None,
                 init_from=None if config.init_from is None else sha256_of(Path(config.init_from)),
-                target=config.target,
+                target=config.target, seed=config.seed,
             ),
             validation=figures, code_version=code_version(), weights_sha256="", weights_bytes=0,
         )
@@ -635,6 +635,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="heatmap target: grow each agent's negative box by the ego's half length along the ego's "
                         "heading at the goal, so a goal that puts the ego's body into a car is 0 (M2c, M2d; "
                         "default off)")
+    p.add_argument("--members", type=int, default=1, metavar="N",
+                   help="heatmap models: train N networks by this recipe (seeds --seed, --seed + 1, ...) and write "
+                        "their ensemble, which chooses its goal from the mean heatmap (default 1: one network)")
     p.add_argument("--out", default=None, help="weights path (default planner_core/weights/<MODEL_ID>.safetensors)")
     p.add_argument("--cache-dir", default=defaults.cache_dir, help="sample cache folder")
     p.add_argument("--no-cache", action="store_true", help="render samples into memory, write no cache")
@@ -706,7 +709,12 @@ def main(argv: list[str] | None = None) -> int:
     sigterm_raises_keyboard_interrupt()
     try:
         config = config_from_args(args)
-        path = train(args.model_id, config)
+        if args.members != 1:
+            from planner_core.training.ensemble import train_members
+
+            path = train_members(args.model_id, config, args.members)
+        else:
+            path = train(args.model_id, config)
     except (TrainConfigError, ValueError) as e:
         print(f"heatviz train: error: {e}", file=sys.stderr)
         return EXIT_USAGE
