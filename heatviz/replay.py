@@ -114,11 +114,14 @@ def default_recording_path(folder: Path, scene_id: str, planner_names: Sequence[
 
 
 def checkpoint_description(planner: Planner) -> str:
-    """The weights a planner runs: file digest and training steps, or 'none' for rule-based ones."""
+    """The weights a planner runs: file digest and training steps (and an ensemble's member count),
+    or 'none' for rule-based ones."""
     info = getattr(planner, "info", None)
     if info is None:
         return "none"
-    return f"{info.model_id} sha256:{info.weights_sha256[:16]} ({info.training.steps} steps, {info.code_version})"
+    members = f"{len(info.training.members)} members, " if info.training.members else ""
+    return (f"{info.model_id} sha256:{info.weights_sha256[:16]} ({members}{info.training.steps} steps, "
+            f"{info.code_version})")
 
 
 def recording_spec(scene: Scene, planners: Sequence[Planner], flags: Mapping[str, str] | None = None) -> RecordingSpec:

@@ -16,6 +16,7 @@ from planner_core.models.resnet import ModelConfigError
 from planner_core.models.zoo import build_network, default_model_config
 from planner_core.training.checkpoint import CheckpointError, load_checkpoint, read_info, save_checkpoint
 from planner_core.training.ensemble import combine, ensemble_info, train_members
+from planner_core.training.ensemble import main as ensemble_main
 from planner_core.training.train import TrainConfigError, main
 from tests.test_checkpoint import make_info
 from tests.test_train import tiny_config
@@ -91,7 +92,7 @@ def test_an_ensemble_checkpoint_is_float16_on_disk_and_loads_as_float32(tmp_path
     assert float((network.infer(x, speed=speed).heatmap - exact.infer(x, speed=speed).heatmap).abs().max()) < 1e-3
 
 
-def test_members_must_be_one_recipe(tmp_path):
+def test_members_must_be_one_recipe(tmp_path, capsys):
     first = saved_members(tmp_path / "a")[0]
     other_lr = saved_members(tmp_path / "b", lr=3e-4)[1]
     with pytest.raises(CheckpointError, match=r"one recipe but for their seeds and targets; training\.lr differs"):
@@ -101,6 +102,9 @@ def test_members_must_be_one_recipe(tmp_path):
         combine([first, interrupted], tmp_path / "M2d.safetensors")
     with pytest.raises(CheckpointError, match="at least 2 checkpoints, got 1"):
         ensemble_info([read_info(first)], None)
+    assert ensemble_main([str(first), str(other_lr), "--out", str(tmp_path / "M2d.safetensors")]) == 2
+    assert capsys.readouterr().err == ("ensemble: error: ensemble members must share one recipe but for their seeds "
+                                       "and targets; training.lr differs\n")
     assert not (tmp_path / "M2d.safetensors").exists()  # nothing half-written
 
 
@@ -122,5 +126,8 @@ def test_members_flag_errors_are_one_line(tmp_path, capsys):
     assert main(["M0", "--members", "2", "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert err == "heatviz train: error: --members: M0 has no heatmap; ensembles are of M2a-M2d and M3\n"
+    assert main(["M2d", "--members", "0", "--no-progress"]) == 2
+    assert capsys.readouterr().err == ("heatviz train: error: --members must be at least 2 (1 is the single network), "
+                                       "got 0\n")
     with pytest.raises(TrainConfigError, match="--members must be at least 2"):
-        train_members("M2d", tiny_config(tmp_path), 0)
+        train_members("M2d", tiny_config(tmp_path), 1)
