@@ -15,9 +15,9 @@ from planner_core.models.heatmap import HeatmapPlanner
 from planner_core.models.resnet import ModelConfigError
 from planner_core.models.zoo import build_network, default_model_config
 from planner_core.training.checkpoint import CheckpointError, load_checkpoint, read_info, save_checkpoint
-from planner_core.training.ensemble import combine, ensemble_info, train_members
+from planner_core.training.ensemble import combine, ensemble_info
 from planner_core.training.ensemble import main as ensemble_main
-from planner_core.training.train import TrainConfigError, main
+from planner_core.training.train import TrainConfigError, main, train_members
 from tests.test_checkpoint import make_info
 from tests.test_train import tiny_config
 

@@ -1,7 +1,8 @@
 """Ensembles of a heatmap model (planner_core.models.ensemble): train the members one by one, each
 by the same recipe with its own seed, and write them as one checkpoint.
 
-`heatviz train M2d --members 2` trains seeds s and s + 1 (s: --seed) and writes their ensemble.
+`heatviz train M2d --members 2` (planner_core.training.train.train_members) trains seeds s and
+s + 1 (s: --seed) and writes their ensemble.
 Each member's own checkpoint is kept under the sample cache folder
 (`members/<model>-<recipe>-seed<s>.safetensors`), so a run stopped after its first member starts
 again at the second. The ensemble is stored in float16: two width-16 networks take the 3.9 MB of
@@ -17,7 +18,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import sys
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -132,35 +132,9 @@ def finished_member(path: Path, seed: int) -> bool:
     return info.training.seed == seed and not info.training.interrupted
 
 
-def train_members(model_id: str, config, members: int) -> Path:
-    """Train `members` networks of `model_id` by `config` with seeds config.seed, config.seed + 1,
-    ... (each one's checkpoint kept under the cache folder and reused when it is there), and
-    write their ensemble where `config` says; returns its path."""
-    from planner_core.training.train import TrainConfigError, train
-
-    if model_kind(model_id) is not ModelKind.HEATMAP:
-        raise TrainConfigError(f"--members: {model_id} has no heatmap; ensembles are of M2a-M2d and M3")
-    if not isinstance(members, int) or members < 2:
-        raise TrainConfigError(f"--members must be at least 2 (1 is the single network), got {members!r}")
-    with tempfile.TemporaryDirectory(prefix="heatviz-members-") as scratch:
-        folder = Path(config.cache_dir).expanduser() / "members" if config.cache_dir else Path(scratch)
-        folder.mkdir(parents=True, exist_ok=True)
-        paths = []
-        for i in range(members):
-            seed = config.seed + i
-            path = folder / f"{model_id}-{recipe_key(config)}-seed{seed}.safetensors"
-            if finished_member(path, seed):
-                print(f"{model_id} member {i + 1}/{members} (seed {seed}): {path}, trained before", flush=True)
-            else:
-                print(f"{model_id} member {i + 1}/{members} (seed {seed}) -> {path}", flush=True)
-                train(model_id, dataclasses.replace(config, seed=seed, out=str(path)))
-            paths.append(path)
-        return combine(paths, config.weights_path(model_id), config.cache_dir, config.progress)
-
-
 def main(argv: list[str] | None = None) -> int:
     from planner_core.runtime.command_line import EXIT_USAGE, OneLineArgumentParser
-    from planner_core.training.train import DEFAULT_CACHE_DIR
+    from planner_core.training.samples import DEFAULT_CACHE_DIR
 
     parser = OneLineArgumentParser(prog="python -m planner_core.training.ensemble",
                                    description="write the ensemble of trained checkpoints of one heatmap model")

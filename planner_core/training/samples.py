@@ -306,6 +306,9 @@ def _build_arrays(refs: tuple[SceneRef, ...], spec: SampleSpec, workers: int, pr
     bar.close()
 
 
+DEFAULT_CACHE_DIR = Path("~/.cache/heatviz/samples")  # heatviz train's sample cache
+
+
 def build_samples(refs: tuple[SceneRef, ...], spec: SampleSpec, cache_dir: str | os.PathLike | None = None,
                   workers: int = 1, progress: bool = False) -> SampleSet:
     """The samples of `refs` under `spec`: read from the cache under `cache_dir` when it holds

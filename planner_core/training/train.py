@@ -19,6 +19,7 @@ import dataclasses
 import math
 import os
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -64,6 +65,7 @@ from planner_core.training.goal_jitter import GoalJitter
 from planner_core.training.losses import heatmap_l2_loss, max_margin_loss, relaxed_hourglass_loss, waypoint_l2_loss
 from planner_core.training.relabel import merged, relabelled_samples, round_scenes
 from planner_core.training.samples import (
+    DEFAULT_CACHE_DIR,
     METHOD_AUGMENTATION,
     NO_AUGMENTATION,
     AugmentConfig,
@@ -75,7 +77,6 @@ from planner_core.training.samples import (
 from planner_core.training.sampling import HARD_CASE_SAMPLING, SamplingConfig, format_mix, mix_of, weights_of
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
-DEFAULT_CACHE_DIR = Path("~/.cache/heatviz/samples")
 LR_SCHEDULES = ("constant", "cosine")
 LR_FLOOR = 0.05  # the cosine schedule ends at this share of the peak lr rather than at 0
 COST_MAP_REGULARISER = 1e-3  # weight of mean(cost^2): the max-margin loss ignores the cost map's offset
@@ -527,6 +528,32 @@ class _Relabelling:
         return self.step
 
 
+def train_members(model_id: str, config: TrainConfig, members: int) -> Path:
+    """Train `members` networks of `model_id` by `config` with seeds config.seed, config.seed + 1,
+    ... (each one's checkpoint kept under the cache folder and reused when it is there), and
+    write their ensemble where `config` says; returns its path."""
+    from planner_core.training.ensemble import combine, finished_member, recipe_key
+
+    if model_kind(model_id) is not ModelKind.HEATMAP:
+        raise TrainConfigError(f"--members: {model_id} has no heatmap; ensembles are of M2a-M2d and M3")
+    if not isinstance(members, int) or members < 2:
+        raise TrainConfigError(f"--members must be at least 2 (1 is the single network), got {members!r}")
+    with tempfile.TemporaryDirectory(prefix="heatviz-members-") as scratch:
+        folder = Path(config.cache_dir).expanduser() / "members" if config.cache_dir else Path(scratch)
+        folder.mkdir(parents=True, exist_ok=True)
+        paths = []
+        for i in range(members):
+            seed = config.seed + i
+            path = folder / f"{model_id}-{recipe_key(config)}-seed{seed}.safetensors"
+            if finished_member(path, seed):
+                print(f"{model_id} member {i + 1}/{members} (seed {seed}): {path}, trained before", flush=True)
+            else:
+                print(f"{model_id} member {i + 1}/{members} (seed {seed}) -> {path}", flush=True)
+                train(model_id, dataclasses.replace(config, seed=seed, out=str(path)))
+            paths.append(path)
+        return combine(paths, config.weights_path(model_id), config.cache_dir, config.progress)
+
+
 def concat_batches(parts: list[Batch]) -> Batch:
     """Batches joined along the sample axis (the raster kept channels-last)."""
     if len(parts) == 1:
@@ -710,8 +737,6 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = config_from_args(args)
         if args.members != 1:
-            from planner_core.training.ensemble import train_members
-
             path = train_members(args.model_id, config, args.members)
         else:
             path = train(args.model_id, config)
