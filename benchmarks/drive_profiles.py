@@ -4,6 +4,8 @@ scenes, for (planner, ego model) pairs, beside the log; and a picture of one sce
     python -m benchmarks.drive_profiles \\
         --runs M2d-prev:waypoint M2d-prev:tracker M2d:tracker --plot nudge-0001 --out docs/images/nudge-0001-drive.png
 
+`--checkpoint NAME=PATH` runs a checkpoint file under NAME (`--runs M2d cand --checkpoint cand=c.safetensors`).
+
 For each run it prints, over all steps of all scenes: the median |acceleration| and |yaw rate|,
 the number of steps whose goal moved more than 4 m in the world from the step before, the
 passes, and the same for the log. The figures are the closed loop's, under the simulator's
@@ -48,12 +50,17 @@ class Drive:
         return int(np.sum(step[np.isfinite(step)] > GOAL_JUMP_M))
 
 
-def drive(scene, planner_id: str, ego_model: str) -> Drive:
+def drive(scene, planner_id: str, ego_model: str, checkpoints: dict[str, Path] | None = None) -> Drive:
+    """One closed-loop run; `checkpoints` maps extra planner names to checkpoint files."""
     from planner_core import simulation as sim
-    from planner_core.models.learned import Rasterizers
+    from planner_core.models.learned import LearnedPlanner, Rasterizers
     from planner_core.models.registry import build_planner
 
-    planner = build_planner(planner_id)
+    if checkpoints and planner_id in checkpoints:
+        planner = LearnedPlanner.from_checkpoint(checkpoints[planner_id])
+        planner.name = planner_id
+    else:
+        planner = build_planner(planner_id)
     config = sim.SimConfig(ego_model=sim.EgoModel(ego_model))
     run = sim.run_scene(scene, planner, config, Rasterizers(scene).for_planner(planner))
     r = run.rollout
@@ -122,6 +129,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenes", nargs="+", default=None, help="scene ids (default: paper-50's flexibility scenes)")
     p.add_argument("--runs", nargs="+", default=["M2d-prev:waypoint", "M2d-prev:tracker", "M2d:tracker"],
                    help="PLANNER:EGO_MODEL pairs (ego models: tracker, waypoint, ideal)")
+    p.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
+                   help="a checkpoint file to run under NAME in --runs (repeatable), e.g. a candidate beside the "
+                        "shipped M2d")
     p.add_argument("--plot", default=None, help="scene id to draw (it need not be in --scenes)")
     p.add_argument("--out", type=Path, default=Path("drive.png"), help="the picture's path")
     args = p.parse_args(argv)
@@ -131,6 +141,12 @@ def main(argv: list[str] | None = None) -> int:
     if ids is None:
         ids = [sid for sid in suite_ids("paper-50") if load_scene(sid).category is Category.FLEXIBILITY]
     runs = [tuple(r.split(":", 1)) if ":" in r else (r, "tracker") for r in args.runs]
+    checkpoints = {}
+    for given in args.checkpoint:
+        name, sep, path = given.partition("=")
+        if not (sep and name and Path(path).expanduser().is_file()):
+            p.error(f"--checkpoint {given!r}: give NAME=PATH with PATH an existing .safetensors file")
+        checkpoints[name] = Path(path).expanduser()
     by_run: dict[str, list[Drive]] = {}
     logs = []
     from planner_core.runtime.progress import progress_bar
@@ -138,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
     for sid in progress_bar(ids, desc="drives", unit="scene"):
         scene = load_scene(sid)
         for planner_id, ego_model in runs:
-            d = drive(scene, planner_id, ego_model)
+            d = drive(scene, planner_id, ego_model, checkpoints)
             by_run.setdefault(d.label, []).append(d)
         first = by_run[next(iter(by_run))][-1]
         logs.append(log_drive(scene, int(round(first.t[0] / scene.dt)), len(first.t)))
@@ -148,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {label:28s} {summary(drives)}")
     if args.plot:
         scene = load_scene(args.plot)
-        drives = [drive(scene, pid, em) for pid, em in runs]
+        drives = [drive(scene, pid, em, checkpoints) for pid, em in runs]
         plot(scene, drives + [log_drive(scene, int(round(drives[0].t[0] / scene.dt)), len(drives[0].t))], args.out)
         print(f"wrote {args.out}")
     return 0

@@ -3,6 +3,7 @@
 import json
 import os
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -152,12 +153,17 @@ def test_drive_profiles_prints_each_run_beside_the_log_and_draws_one_scene(tmp_p
     from benchmarks.drive_profiles import main as profiles_main
 
     out = tmp_path / "drive.png"
-    assert profiles_main(["--scenes", "nudge-0001", "--runs", "M2d:tracker", "--plot", "nudge-0001",
-                          "--out", str(out)]) == 0
+    shipped = Path(__file__).resolve().parents[1] / "planner_core" / "weights" / "M2d.safetensors"
+    # a checkpoint file run by name (here the shipped M2d's)
+    assert profiles_main(["--scenes", "nudge-0001", "--runs", "copy:tracker", "--plot", "nudge-0001",
+                          "--checkpoint", f"copy={shipped}", "--out", str(out)]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines[0] == "1 scenes"
-    assert lines[1].split()[0] == "log" and lines[2].split()[:2] == ["M2d", "(tracker)"]
+    assert lines[1].split()[0] == "log" and lines[2].split()[:2] == ["copy", "(tracker)"]
     assert "passed 1/1" in lines[1] and "median |accel|" in lines[2]
+    with pytest.raises(SystemExit):
+        profiles_main(["--runs", "cand", "--checkpoint", "cand=missing.safetensors"])
+    assert "--checkpoint 'cand=missing.safetensors': give NAME=PATH" in capsys.readouterr().err
     from matplotlib import pyplot as plt
 
     image = plt.imread(out)

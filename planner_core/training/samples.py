@@ -39,6 +39,7 @@ from planner_core.simulation.perturb import HistoryRule, shift_ego
 from planner_core.sources.synthetic.families import Family
 from planner_core.sources.synthetic.suites import TRAIN_SEEDS, scene_id
 from planner_core.training.hard_cases import is_interaction, is_overtake, is_red_light
+from planner_core.training.speedup import speed_up
 from planner_core.world.geometry import wrap_angle
 from planner_core.world.json_values import to_json_value
 from planner_core.world.scene import EgoState, Scene
@@ -68,7 +69,9 @@ class AugmentConfig:
     U(-perturb_heading_rad, perturb_heading_rad); perturb_history: what the shift does to the
     ego's past (planner_core.simulation.perturb.HistoryRule): FADE, it has just drifted off its
     log; RIGID, it has been driving there, as an out-of-distribution start and as a closed loop
-    that drifted parallel to its log."""
+    that drifted parallel to its log; speedup_prob: chance of a speed perturbation
+    (planner_core.training.speedup): the ego's past drawn as if it had come in U(1, speedup_max)
+    times faster, the label still the logged goal."""
 
     turn_balance: bool = False
     rotation_max_rad: float = 0.0
@@ -76,6 +79,8 @@ class AugmentConfig:
     perturb_lateral_m: float = 1.0
     perturb_heading_rad: float = 0.25
     perturb_history: HistoryRule = HistoryRule.FADE
+    speedup_prob: float = 0.0
+    speedup_max: float = 1.5
 
     def __post_init__(self) -> None:
         if not isinstance(self.turn_balance, bool):
@@ -89,6 +94,10 @@ class AugmentConfig:
         if not isinstance(self.perturb_history, HistoryRule):
             raise SampleError(f"perturb_history must be one of {[r.value for r in HistoryRule]}, "
                               f"got {self.perturb_history!r}")
+        if not 0.0 <= self.speedup_prob <= 1.0:
+            raise SampleError(f"speedup_prob must lie in [0, 1], got {self.speedup_prob!r}")
+        if not 1.0 < self.speedup_max <= 3.0:
+            raise SampleError(f"speedup_max must lie in (1, 3], got {self.speedup_max!r}")
 
 
 NO_AUGMENTATION = AugmentConfig()
@@ -211,6 +220,13 @@ def render_scene(ref: SceneRef, spec: SampleSpec, scene: Scene | None = None) ->
                 ego = EgoState(float(current[0]), float(current[1]), float(current[2]), ego.speed, history,
                                ego.history_valid)
                 perturbed = True
+        if aug.speedup_prob and rng.random() < aug.speedup_prob:
+            faster = speed_up(np.array(ego.pose), ego.history, future, ego.speed,
+                              float(rng.uniform(1.0, aug.speedup_max)), scene.dt)
+            if faster is not None and ego.history_valid.all():
+                history, future, speed = faster
+                ego = EgoState(ego.x, ego.y, ego.yaw, speed, history, ego.history_valid)
+                perturbed = True
         raster = rasterizer.rasterize(t, ego, rotation)
         frame = raster.frame
         out["raster"].append(raster.data)
@@ -240,7 +256,11 @@ FIELDS = ("raster", "heatmap", "waypoints", "goal_px", "speed", "rotation", "tur
 
 
 def _spec_json(spec: SampleSpec, refs: tuple[SceneRef, ...]) -> str:
-    return json.dumps({"version": CACHE_VERSION, "spec": to_json_value(spec),
+    spec_value = to_json_value(spec)
+    if not spec.augment.speedup_prob:  # caches rendered before the speed perturbation existed stay valid
+        for name in ("speedup_prob", "speedup_max"):
+            del spec_value["augment"][name]
+    return json.dumps({"version": CACHE_VERSION, "spec": spec_value,
                        "scenes": [r.id for r in refs]}, sort_keys=True)
 
 
@@ -254,8 +274,8 @@ class SampleSet:
     raster (N, C, H, W) uint8; heatmap (N, H, W) float32 or None; waypoints (N, 20, 3) float32
     in raster metres; goal_px (N, 2) float32 (row, col) of the logged goal; speed (N,),
     rotation (N,) float32; turn (N,) int8 (TurnClass); interaction, overtake, red_light (N,) bool
-    (the logged frame's hard cases, planner_core.training.hard_cases); perturbed (N,) bool; t (N,) int16 the
-    scene step; scene (N,) int32 the scene seed."""
+    (the logged frame's hard cases, planner_core.training.hard_cases); perturbed (N,) bool (a
+    pose or a speed perturbation); t (N,) int16 the scene step; scene (N,) int32 the scene seed."""
 
     spec: SampleSpec
     refs: tuple[SceneRef, ...]

@@ -637,6 +637,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--perturb-history", choices=[r.value for r in HistoryRule], default=None,
                    help="a perturbed pose's past: fade (it has just drifted off its log) or rigid (it has been "
                         "driving there, as an out-of-distribution start)")
+    p.add_argument("--speedup", type=float, default=None, metavar="SHARE",
+                   help="share of samples whose ego comes in faster than its log, the label still the logged goal "
+                        "(planner_core.training.speedup; default 0)")
+    p.add_argument("--speedup-max", type=float, default=None, metavar="FACTOR",
+                   help="largest speed factor of a sped-up sample (default 1.5)")
     p.add_argument("--junction-lights", action=argparse.BooleanOptionalAction, default=None,
                    help="raster: a light colours only its junction lanes, so the colour begins at the stop line "
                         "(RasterConfig.junction_lights; default off)")
@@ -674,10 +679,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def augmentation_from_args(args: argparse.Namespace) -> AugmentConfig | None:
-    """The model's recipe with the perturbation flags that were given; None when none was."""
+    """The model's recipe with the perturbation flags (pose and speed) that were given; None when none was."""
     given = {"perturb_prob": args.perturb, "perturb_lateral_m": args.perturb_lateral_m,
              "perturb_heading_rad": args.perturb_heading,
-             "perturb_history": None if args.perturb_history is None else HistoryRule(args.perturb_history)}
+             "perturb_history": None if args.perturb_history is None else HistoryRule(args.perturb_history),
+             "speedup_prob": args.speedup, "speedup_max": args.speedup_max}
     given = {k: v for k, v in given.items() if v is not None}
     return dataclasses.replace(DEFAULT_AUGMENTATION[args.model_id], **given) if given else None
 

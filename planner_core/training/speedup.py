@@ -1,0 +1,88 @@
+"""Speed perturbation: the ego arrives faster than its log, and the label still brings it to the
+logged goal.
+
+In closed loop M2d reaches a red stop line, or a queue, faster than the logged driver did (it
+crossed intersection-0002's red line at 4.8 m/s where the log had slowed to 0.3), a state the
+expert's frames never show: there the goal 2 s ahead always fits the speed the history
+channels show, and the network learns to read the goal's distance off the ego's past. A
+speed-perturbed sample shows the same scene with the ego's past drawn as if it had come in
+`factor` times faster, and keeps the logged goal, so the network must place the goal by the
+scene (the line, the car ahead), whatever the speed:
+
+- the history: the pose k steps ago moves to `factor` times its logged distance back along the
+  logged path (straight on behind the oldest pose beyond it), headings along the path;
+- the speed: `factor` times the logged one;
+- the future: the logged path re-timed to leave at the new speed and end on the logged goal at
+  2 s: s'(t) = s(t) + (factor - 1) v t (1 - t / T), held monotone. The extra term adds
+  (factor - 1) v to the first waypoint's speed and vanishes at T;
+- feasibility: the factor is lowered until the constant deceleration from the new speed to the
+  goal, 2 (v' T - s(T)) / T^2, is at most `max_decel_mps2`; a sample that allows less than
+  MIN_FACTOR keeps its log.
+
+A nearly standing ego (less than MIN_TRAVEL_M over the history or the horizon) keeps its log:
+there is no speed to scale. All poses are world (x, y, yaw).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+MIN_TRAVEL_M = 1.0
+MIN_FACTOR = 1.05  # below this a perturbation would change nothing a raster pixel shows
+MAX_DECEL_MPS2 = 4.0  # a firm stop a driver makes on purpose, below the tracker's 6 m/s2 limit
+
+
+def _arc(points: np.ndarray) -> np.ndarray:
+    return np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(points[:, :2], axis=0).T))])
+
+
+def _poses_at(poses: np.ndarray, arc: np.ndarray, s: np.ndarray, beyond_sign: float) -> np.ndarray:
+    """Poses (K, 3) at arc lengths s along the polyline of `poses` (N, 3) with arcs `arc` (N,);
+    beyond its end, straight on along the last pose's heading (times beyond_sign: -1 goes
+    backwards, as behind the oldest history pose)."""
+    keep = np.concatenate([[True], np.diff(arc) > 1e-9])
+    poses, arc = poses[keep], arc[keep]
+    yaw = np.unwrap(poses[:, 2])
+    x, y = np.interp(s, arc, poses[:, 0]), np.interp(s, arc, poses[:, 1])
+    extra = np.clip(s - arc[-1], 0.0, None) * beyond_sign
+    x, y = x + extra * math.cos(yaw[-1]), y + extra * math.sin(yaw[-1])
+    return np.stack([x, y, np.interp(s, arc, yaw)], -1)
+
+
+def feasible_factor(factor: float, speed: float, future_travel_m: float, horizon_s: float,
+                    max_decel_mps2: float) -> float:
+    """`factor` lowered so that braking from factor * speed onto a goal `future_travel_m` ahead
+    in `horizon_s` takes at most max_decel_mps2 on average."""
+    if speed <= 0.0:
+        return 1.0
+    limit = (future_travel_m + 0.5 * max_decel_mps2 * horizon_s**2) / (speed * horizon_s)
+    return float(min(factor, limit))
+
+
+def speed_up(current: np.ndarray, history: np.ndarray, future: np.ndarray, speed: float, factor: float,
+             dt: float, max_decel_mps2: float = MAX_DECEL_MPS2) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """current (3,), history (H, 3) (row k = k + 1 steps ago), future (20, 3) world poses, the
+    logged speed -> (history, future, speed) as if the ego had come in `factor` times faster
+    (lowered to the feasible factor), or None where the log is kept (see the module docstring)."""
+    past = np.concatenate([current[None], history])
+    ahead = np.concatenate([current[None], future])
+    past_arc, ahead_arc = _arc(past), _arc(ahead)
+    if past_arc[-1] < MIN_TRAVEL_M or ahead_arc[-1] < MIN_TRAVEL_M:
+        return None
+    horizon = dt * len(future)
+    factor = feasible_factor(factor, speed, float(ahead_arc[-1]), horizon, max_decel_mps2)
+    if factor < MIN_FACTOR:
+        return None
+    # the history polyline runs backwards, so its headings point the other way along it: walk
+    # it with the logged yaw and extrapolate against the heading
+    new_history = _poses_at(past, past_arc, factor * past_arc[1:], beyond_sign=-1.0)
+    tau = dt * np.arange(1, len(future) + 1)
+    s = ahead_arc[1:] + (factor - 1.0) * speed * tau * (1.0 - tau / horizon)
+    s = np.minimum(np.maximum.accumulate(s), ahead_arc[-1])
+    new_future = _poses_at(ahead, ahead_arc, s, beyond_sign=1.0)
+    new_future[-1] = future[-1]
+    new_history[:, 2] = np.arctan2(np.sin(new_history[:, 2]), np.cos(new_history[:, 2]))
+    new_future[:, 2] = np.arctan2(np.sin(new_future[:, 2]), np.cos(new_future[:, 2]))
+    return new_history, new_future, factor * speed

@@ -1,0 +1,113 @@
+"""The speed perturbation: the ego's past drawn faster than its log, the label still the logged goal."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from planner_core.bev.raster import channel_names
+from planner_core.bev.targets import TARGET_CONFIGS
+from planner_core.sources.synthetic.families import Family
+from planner_core.training.samples import (
+    AugmentConfig,
+    SampleError,
+    SampleSpec,
+    SceneRef,
+    _spec_json,
+    render_scene,
+    scene_refs,
+)
+from planner_core.training.speedup import MAX_DECEL_MPS2, feasible_factor, speed_up
+from planner_core.training.train import augmentation_from_args, build_parser, main
+
+DT = 0.1
+
+
+def _straight(speed: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """current, history (10, 3) and future (20, 3) of an ego driving along +x at `speed`."""
+    step = speed * DT
+    history = np.stack([-step * np.arange(1, 11), np.zeros(10), np.zeros(10)], -1)
+    future = np.stack([step * np.arange(1, 21), np.zeros(20), np.zeros(20)], -1)
+    return np.zeros(3), history, future
+
+
+def test_a_faster_past_is_the_same_path_drawn_wider_and_the_goal_stays():
+    current, history, future = _straight(10.0)
+    new_history, new_future, speed = speed_up(current, history, future, 10.0, 1.3, DT)
+    assert speed == pytest.approx(13.0)
+    np.testing.assert_allclose(new_history[:, 0], -1.3 * np.arange(1, 11), atol=1e-9)  # beyond the log: straight on
+    np.testing.assert_allclose(new_history[:, 1:], 0.0, atol=1e-12)
+    np.testing.assert_array_equal(new_future[-1], future[-1])
+    # s'(t) = s(t) + 3 t (1 - t / 2): the first waypoint leaves at 12.85 m/s, the pace falls to 7 m/s at the goal
+    t = DT * np.arange(1, 21)
+    np.testing.assert_allclose(new_future[:, 0], 10.0 * t + 3.0 * t * (1 - t / 2.0), atol=1e-9)
+    pace = np.diff(np.concatenate([[0.0], new_future[:, 0]])) / DT
+    assert pace[0] == pytest.approx(12.85) and pace[-1] == pytest.approx(7.15)
+    assert (pace > 0).all()
+
+
+def test_a_curved_past_keeps_to_its_logged_arc():
+    radius, speed = 30.0, 8.0
+    angles = speed * DT * np.arange(-10, 21) / radius  # steps -10 ... 20 on a left-hand circle about (0, 30)
+    poses = np.stack([radius * np.sin(angles), radius * (1 - np.cos(angles)), angles], -1)
+    current, history, future = poses[10], poses[:10][::-1], poses[11:]
+    new_history, _, _ = speed_up(current, history, future, speed, 1.2, DT)
+    inside = slice(0, 8)  # 1.2 times the first 8 steps back stays within the logged 10
+    np.testing.assert_allclose(np.hypot(new_history[inside, 0], new_history[inside, 1] - radius), radius, atol=0.02)
+    np.testing.assert_allclose(new_history[inside, 2], -1.2 * speed * DT * np.arange(1, 9) / radius, atol=2e-3)
+
+
+def test_the_factor_is_lowered_to_a_feasible_stop_and_a_standing_ego_keeps_its_log():
+    # 5 m/s stopping within 5 m: from 1.5 x 5 m/s the stop would need 5.5 m/s2; at most 4 m/s2 allows 1.3
+    assert feasible_factor(1.5, 5.0, 5.0, 2.0, MAX_DECEL_MPS2) == pytest.approx(1.3)
+    current, history, future = _straight(5.0)
+    future[:, 0] = np.minimum(future[:, 0], 5.0)
+    _, new_future, speed = speed_up(current, history, future, 5.0, 1.5, DT)
+    assert speed == pytest.approx(6.5)
+    assert (np.diff(new_future[:, 0]) >= 0).all() and new_future[-1, 0] == 5.0  # never backwards, ends on the goal
+    assert speed_up(*_straight(0.05), 0.05, 1.5, DT) is None  # nothing to scale
+    current, history, future = _straight(2.0)
+    future[:, 0] = np.minimum(future[:, 0], 1.5)  # a stop within 1.5 m at 0.5 m/s2 allows 0.625x: below MIN_FACTOR
+    assert speed_up(current, history, future, 2.0, 1.5, DT, max_decel_mps2=0.5) is None
+
+
+def test_sped_up_samples_keep_label_target_and_scene_and_change_only_the_egos_past():
+    ref = SceneRef(Family.FOLLOW, 1000)
+    spec = SampleSpec(target=TARGET_CONFIGS["M2d"], step_stride=20, seed=3)
+    logged = render_scene(ref, spec)
+    faster = render_scene(ref, dataclasses.replace(spec, augment=AugmentConfig(speedup_prob=1.0)))
+    moved = faster["perturbed"]
+    assert moved.sum() >= len(moved) - 1  # all but a standing start
+    assert (faster["speed"][moved] > 1.04 * logged["speed"][moved]).all()
+    np.testing.assert_array_equal(faster["goal_px"], logged["goal_px"])
+    np.testing.assert_array_equal(faster["heatmap"], logged["heatmap"])
+    np.testing.assert_allclose(faster["waypoints"][:, -1], logged["waypoints"][:, -1], atol=1e-5)
+    first_pace = np.hypot(*faster["waypoints"][moved, 0, :2].T) / DT
+    assert (first_pace > np.hypot(*logged["waypoints"][moved, 0, :2].T) / DT).all()
+    names = channel_names(spec.raster)
+    ego_past = [i for i, name in enumerate(names) if name.startswith("ego_t-")]
+    others = [i for i in range(len(names)) if i not in ego_past]
+    np.testing.assert_array_equal(faster["raster"][:, others], logged["raster"][:, others])
+    assert (faster["raster"][moved][:, ego_past] != logged["raster"][moved][:, ego_past]).any()
+
+
+def test_caches_without_the_speed_perturbation_keep_their_key():
+    refs = scene_refs(1000, 2)
+    spec_json = json.loads(_spec_json(SampleSpec(), refs))
+    assert "speedup_prob" not in spec_json["spec"]["augment"]
+    sped = json.loads(_spec_json(SampleSpec(augment=AugmentConfig(speedup_prob=0.3)), refs))
+    assert sped["spec"]["augment"]["speedup_prob"] == 0.3 and sped["spec"]["augment"]["speedup_max"] == 1.5
+
+
+def test_the_speedup_flags_reach_the_recipe_and_bad_values_are_one_line_errors(capsys):
+    augment = augmentation_from_args(build_parser().parse_args(["M2d", "--speedup", "0.3", "--speedup-max", "1.4"]))
+    assert (augment.speedup_prob, augment.speedup_max) == (0.3, 1.4)
+    assert augment.rotation_max_rad > 0 and augment.turn_balance  # the rest is M2d's recipe
+    for argv, message in ((["--speedup", "2"], "speedup_prob must lie in [0, 1], got 2.0"),
+                          (["--speedup-max", "1"], "speedup_max must lie in (1, 3], got 1.0")):
+        assert main(["M2d", *argv, "--no-progress"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err == [f"heatviz train: error: {message}"]
+    with pytest.raises(SampleError, match="speedup_max"):
+        AugmentConfig(speedup_max=3.5)
