@@ -18,7 +18,7 @@ from planner_core.training.samples import (
     render_scene,
     scene_refs,
 )
-from planner_core.training.speedup import MAX_DECEL_MPS2, feasible_factor, speed_up
+from planner_core.training.speedup import MAX_DECEL_MPS2, ROLL_IN_SPEED_MPS, feasible_factor, roll_in, speed_up
 from planner_core.training.train import augmentation_from_args, build_parser, main
 
 DT = 0.1
@@ -111,3 +111,69 @@ def test_the_speedup_flags_reach_the_recipe_and_bad_values_are_one_line_errors(c
         assert err == [f"heatviz train: error: {message}"]
     with pytest.raises(SampleError, match="speedup_max"):
         AugmentConfig(speedup_max=3.5)
+
+
+def _standing_track(steps: int = 40) -> np.ndarray:
+    """An ego that drove along +x at 5 m/s and has stood at the origin for the last 15 steps."""
+    x = np.minimum(0.5 * (np.arange(steps) - (steps - 16)), 0.0)
+    return np.stack([x, np.zeros(steps), np.zeros(steps)], -1)
+
+
+def test_a_standing_ego_rolls_in_along_its_track_and_brakes_onto_its_logged_pose():
+    future = np.zeros((20, 3))
+    current, history, new_future = roll_in(_standing_track(), future, 10, 2.0, 2.0, DT)
+    np.testing.assert_allclose(current, [-1.0, 0.0, 0.0], atol=1e-9)  # v^2 / 2a = 1 m back
+    np.testing.assert_allclose(history[:, 0], -1.0 - 0.2 * np.arange(1, 11), atol=1e-9)  # 2 m/s behind it
+    travel = new_future[:, 0] + 1.0
+    np.testing.assert_allclose(travel[0], 2.0 * DT - 0.5 * 2.0 * DT**2, atol=1e-9)
+    assert (np.diff(new_future[:, 0]) >= -1e-12).all()
+    np.testing.assert_allclose(new_future[9:], future[9:], atol=1e-9)  # stopped after 1 s, on the logged pose
+    # a log that creeps on after the stop: braking onto the pose, the log's own travel added
+    creep = np.stack([0.8 * np.arange(1, 21) ** 2 / 400, np.zeros(20), np.zeros(20)], -1)
+    _, _, new_future = roll_in(_standing_track(), creep, 10, 2.0, 2.0, DT)
+    np.testing.assert_allclose(new_future[-1], creep[-1])
+    assert (np.diff(new_future[:, 0]) > 0).all()
+
+
+def test_roll_in_keeps_a_moving_ego_and_a_stop_beyond_the_horizon():
+    _, history, future = _straight(5.0)
+    track = np.concatenate([history[::-1], np.zeros((1, 3))])
+    assert roll_in(track, future, 10, 2.0, 2.0, DT) is None
+    pulling_away = np.stack([0.1 * np.arange(1, 21) ** 2 / 4, np.zeros(20), np.zeros(20)], -1)  # at green
+    assert roll_in(_standing_track(), pulling_away, 10, 2.0, 2.0, DT) is None
+    assert roll_in(_standing_track(), np.zeros((20, 3)), 10, 3.0, 1.0, DT) is None  # 3 s to stop
+    # standing since the log began: straight back along its heading
+    still = np.tile([5.0, 1.0, np.pi / 2], (3, 1))
+    current, history, _ = roll_in(still, np.tile(still[0], (20, 1)), 10, 1.0, 1.0, DT)
+    np.testing.assert_allclose(current, [5.0, 0.5, np.pi / 2], atol=1e-9)
+    np.testing.assert_allclose(history[-1, :2], [5.0, 0.5 - 1.0], atol=1e-9)
+
+
+def test_rolled_in_samples_keep_the_logged_goal_in_the_world():
+    ref = SceneRef(Family.INTERSECTION, 1002)  # stands at a red light
+    spec = SampleSpec(target=TARGET_CONFIGS["M2d"], step_stride=10, seed=3)
+    logged = render_scene(ref, spec)
+    rolled = render_scene(ref, dataclasses.replace(spec, augment=AugmentConfig(roll_in_prob=1.0)))
+    moved = rolled["perturbed"]
+    assert moved.any() and (logged["speed"][moved] < 1.0).all()
+    assert (np.hypot(*logged["waypoints"][moved, -1, :2].T) < 1.0).all()  # it stands over its horizon
+    low, high = ROLL_IN_SPEED_MPS
+    assert ((rolled["speed"][moved] >= low) & (rolled["speed"][moved] <= high)).all()
+    # the goal is the logged one, now further ahead of the moved-back ego
+    ahead = np.hypot(*rolled["waypoints"][moved, -1, :2].T)
+    assert (ahead > np.hypot(*logged["waypoints"][moved, -1, :2].T) + 0.05).all()
+    assert (rolled["goal_px"][moved] != logged["goal_px"][moved]).any(-1).all()
+    for name in ("raster", "heatmap", "waypoints", "goal_px", "speed"):
+        np.testing.assert_array_equal(rolled[name][~moved], logged[name][~moved])
+
+
+def test_roll_in_is_a_flag_and_old_caches_keep_their_key(capsys):
+    refs = scene_refs(1000, 2)
+    assert "roll_in_prob" not in json.loads(_spec_json(SampleSpec(), refs))["spec"]["augment"]
+    rolled = json.loads(_spec_json(SampleSpec(augment=AugmentConfig(roll_in_prob=0.5)), refs))
+    assert rolled["spec"]["augment"]["roll_in_prob"] == 0.5
+    augment = augmentation_from_args(build_parser().parse_args(["M2d", "--roll-in", "0.5"]))
+    assert augment.roll_in_prob == 0.5 and augment.turn_balance
+    assert main(["M2d", "--roll-in", "-0.1", "--no-progress"]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "heatviz train: error: roll_in_prob must lie in [0, 1], got -0.1"]

@@ -39,8 +39,8 @@ from planner_core.simulation.perturb import HistoryRule, shift_ego
 from planner_core.sources.synthetic.families import Family
 from planner_core.sources.synthetic.suites import TRAIN_SEEDS, scene_id
 from planner_core.training.hard_cases import is_interaction, is_overtake, is_red_light
-from planner_core.training.speedup import speed_up
-from planner_core.world.geometry import wrap_angle
+from planner_core.training.speedup import ROLL_IN_DECEL_MPS2, ROLL_IN_SPEED_MPS, roll_in, speed_up
+from planner_core.world.geometry import box_corners, boxes_overlap, wrap_angle
 from planner_core.world.json_values import to_json_value
 from planner_core.world.scene import EgoState, Scene
 
@@ -71,7 +71,8 @@ class AugmentConfig:
     log; RIGID, it has been driving there, as an out-of-distribution start and as a closed loop
     that drifted parallel to its log; speedup_prob: chance of a speed perturbation
     (planner_core.training.speedup): the ego's past drawn as if it had come in U(1, speedup_max)
-    times faster, the label still the logged goal."""
+    times faster, the label still the logged goal; roll_in_prob: chance that a standing ego is
+    drawn rolling in at a low speed and braking onto its logged pose (speedup.roll_in)."""
 
     turn_balance: bool = False
     rotation_max_rad: float = 0.0
@@ -81,6 +82,7 @@ class AugmentConfig:
     perturb_history: HistoryRule = HistoryRule.FADE
     speedup_prob: float = 0.0
     speedup_max: float = 1.5
+    roll_in_prob: float = 0.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.turn_balance, bool):
@@ -98,6 +100,8 @@ class AugmentConfig:
             raise SampleError(f"speedup_prob must lie in [0, 1], got {self.speedup_prob!r}")
         if not 1.0 < self.speedup_max <= 3.0:
             raise SampleError(f"speedup_max must lie in (1, 3], got {self.speedup_max!r}")
+        if not 0.0 <= self.roll_in_prob <= 1.0:
+            raise SampleError(f"roll_in_prob must lie in [0, 1], got {self.roll_in_prob!r}")
 
 
 NO_AUGMENTATION = AugmentConfig()
@@ -189,6 +193,26 @@ def perturb_pose(current: np.ndarray, future: np.ndarray, history: np.ndarray, l
     return np.array([moved.x, moved.y, moved.yaw]), new_future, moved.history
 
 
+def _rolled_in(scene: Scene, t: int, future: np.ndarray, ego: EgoState, speed: float,
+               decel: float) -> tuple[EgoState, np.ndarray] | None:
+    """The standing ego at step t rolled in (speedup.roll_in), or None where it is not standing or
+    its moved box would overlap an agent's at t."""
+    log = scene.ego
+    track = np.stack([log.x[:t + 1], log.y[:t + 1], log.yaw[:t + 1]], -1)
+    rolled = roll_in(track, future, len(ego.history), speed, decel, scene.dt)
+    if rolled is None:
+        return None
+    current, history, future = rolled
+    agents = scene.agents
+    valid = agents.valid[t]
+    if valid.any():
+        theirs = box_corners(agents.x[t, valid], agents.y[t, valid], agents.yaw[t, valid], agents.length[t, valid],
+                             agents.width[t, valid])
+        if boxes_overlap(box_corners(*current, log.length, log.width)[None], theirs).any():
+            return None
+    return EgoState(float(current[0]), float(current[1]), float(current[2]), speed, history, ego.history_valid), future
+
+
 # --- rendering --------------------------------------------------------------------------------------
 
 
@@ -227,6 +251,12 @@ def render_scene(ref: SceneRef, spec: SampleSpec, scene: Scene | None = None) ->
                 history, future, speed = faster
                 ego = EgoState(ego.x, ego.y, ego.yaw, speed, history, ego.history_valid)
                 perturbed = True
+        if aug.roll_in_prob and not perturbed and ego.history_valid.all() and rng.random() < aug.roll_in_prob:
+            rolled = _rolled_in(scene, t, future, ego, float(rng.uniform(*ROLL_IN_SPEED_MPS)),
+                                float(rng.uniform(*ROLL_IN_DECEL_MPS2)))
+            if rolled is not None:
+                ego, future = rolled
+                perturbed = True
         raster = rasterizer.rasterize(t, ego, rotation)
         frame = raster.frame
         out["raster"].append(raster.data)
@@ -260,6 +290,8 @@ def _spec_json(spec: SampleSpec, refs: tuple[SceneRef, ...]) -> str:
     if not spec.augment.speedup_prob:  # caches rendered before the speed perturbation existed stay valid
         for name in ("speedup_prob", "speedup_max"):
             del spec_value["augment"][name]
+    if not spec.augment.roll_in_prob:
+        del spec_value["augment"]["roll_in_prob"]
     return json.dumps({"version": CACHE_VERSION, "spec": spec_value,
                        "scenes": [r.id for r in refs]}, sort_keys=True)
 

@@ -20,7 +20,15 @@ scene (the line, the car ahead), whatever the speed:
   MIN_FACTOR keeps its log.
 
 A nearly standing ego (less than MIN_TRAVEL_M over the history or the horizon) keeps its log:
-there is no speed to scale. All poses are world (x, y, yaw).
+there is no speed to scale. `roll_in` covers it: the ego is drawn as if it were still rolling in
+at a low speed v (ROLL_IN_SPEED_MPS) and braking at a (ROLL_IN_DECEL_MPS2) onto its logged pose,
+the stop at the logged goal's place or before it. Its current pose moves v^2 / (2a) back along its
+logged track (straight back behind the track's start), its past rolls at v behind that, and its
+future brakes onto the logged pose (the log's own creep added), ending on the logged goal. In closed
+loop a network that read the goal's distance off the past kept its goal about 2 m ahead at 1 m/s
+and crept over a red stop line; the expert's frames never show a slow ego whose goal is where it
+stands. Only an ego that stands over its past and its horizon both is rolled in (a start at
+green keeps its log). All poses are world (x, y, yaw).
 """
 
 from __future__ import annotations
@@ -32,6 +40,8 @@ import numpy as np
 MIN_TRAVEL_M = 1.0
 MIN_FACTOR = 1.05  # below this a perturbation would change nothing a raster pixel shows
 MAX_DECEL_MPS2 = 4.0  # a firm stop a driver makes on purpose, below the tracker's 6 m/s2 limit
+ROLL_IN_SPEED_MPS = (0.5, 3.0)
+ROLL_IN_DECEL_MPS2 = (1.5, 3.0)  # with the speeds above every stop ends within the 2 s horizon
 
 
 def _arc(points: np.ndarray) -> np.ndarray:
@@ -86,3 +96,38 @@ def speed_up(current: np.ndarray, history: np.ndarray, future: np.ndarray, speed
     new_history[:, 2] = np.arctan2(np.sin(new_history[:, 2]), np.cos(new_history[:, 2]))
     new_future[:, 2] = np.arctan2(np.sin(new_future[:, 2]), np.cos(new_future[:, 2]))
     return new_history, new_future, factor * speed
+
+
+def roll_in(track: np.ndarray, future: np.ndarray, history_steps: int, speed: float, decel: float,
+            dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """track (t + 1, 3) the logged ego poses up to now (the last row the current pose), future
+    (20, 3) world poses -> (current, history (history_steps, 3), future) of an ego rolling in at
+    `speed` that brakes at `decel` onto the logged current pose and stays there as the log does;
+    None where the ego moves MIN_TRAVEL_M or more over the last `history_steps` steps or over the
+    horizon (it is not standing: an ego pulling away keeps its log) or the stop would not end
+    within the horizon."""
+    horizon = dt * len(future)
+    if speed <= 0.0 or decel <= 0.0 or speed / decel > horizon + 1e-9:
+        return None
+    past_travel = _arc(track[-(history_steps + 1):])[-1]
+    if max(past_travel, _arc(np.concatenate([track[-1:], future]))[-1]) >= MIN_TRAVEL_M:
+        return None
+    stop = speed**2 / (2.0 * decel)  # the braking distance onto the logged pose
+    back = track[::-1]  # the current pose first, walking back along the log
+    back_arc = _arc(back)
+    behind = _poses_at(back, back_arc, stop + speed * dt * np.arange(history_steps + 1), beyond_sign=-1.0)
+    start, history = behind[0], behind[1:]
+    between = back[(back_arc > 1e-9) & (back_arc < stop)][::-1]  # logged poses from the new start to now
+    ahead = np.concatenate([start[None], between, track[-1][None], future])
+    ahead_arc = _arc(ahead)
+    at_logged = float(ahead_arc[len(between) + 1])
+    tau = dt * np.arange(1, len(future) + 1)
+    braking = np.where(tau < speed / decel, speed * tau - 0.5 * decel * tau**2, stop)
+    logged = _arc(np.concatenate([track[-1][None], future]))[1:]
+    s = np.minimum(np.maximum.accumulate(braking * at_logged / stop + logged), ahead_arc[-1])
+    new_future = _poses_at(ahead, ahead_arc, s, beyond_sign=1.0)
+    new_future[-1] = future[-1]
+    for poses in (history, new_future):
+        poses[:, 2] = np.arctan2(np.sin(poses[:, 2]), np.cos(poses[:, 2]))
+    start[2] = math.atan2(math.sin(start[2]), math.cos(start[2]))
+    return start, history, new_future
