@@ -18,7 +18,7 @@ from planner_core.training.samples import (
     render_scene,
     scene_refs,
 )
-from planner_core.training.speedup import MAX_DECEL_MPS2, ROLL_IN_SPEED_MPS, feasible_factor, roll_in, speed_up
+from planner_core.training.speedup import MAX_ACCEL_MPS2, MAX_DECEL_MPS2, ROLL_IN_SPEED_MPS, feasible_factor, roll_in, speed_up
 from planner_core.training.train import augmentation_from_args, build_parser, main
 
 DT = 0.1
@@ -68,7 +68,7 @@ def test_the_factor_is_lowered_to_a_feasible_stop_and_a_standing_ego_keeps_its_l
     assert (np.diff(new_future[:, 0]) >= 0).all() and new_future[-1, 0] == 5.0  # never backwards, ends on the goal
     assert speed_up(*_straight(0.05), 0.05, 1.5, DT) is None  # nothing to scale
     current, history, future = _straight(2.0)
-    future[:, 0] = np.minimum(future[:, 0], 1.5)  # a stop within 1.5 m at 0.5 m/s2 allows 0.625x: below MIN_FACTOR
+    future[:, 0] = np.minimum(future[:, 0], 1.5)  # a stop within 1.5 m at 0.5 m/s2 allows 0.625x: within MIN_CHANGE of 1
     assert speed_up(current, history, future, 2.0, 1.5, DT, max_decel_mps2=0.5) is None
 
 
@@ -177,3 +177,42 @@ def test_roll_in_is_a_flag_and_old_caches_keep_their_key(capsys):
     assert main(["M2d", "--roll-in", "-0.1", "--no-progress"]) == 2
     assert capsys.readouterr().err.strip().splitlines() == [
         "heatviz train: error: roll_in_prob must lie in [0, 1], got -0.1"]
+
+
+def test_a_slower_past_speeds_up_onto_the_same_goal_within_the_acceleration_limit():
+    current, history, future = _straight(10.0)
+    new_history, new_future, speed = speed_up(current, history, future, 10.0, 0.85, DT)
+    assert speed == pytest.approx(8.5)
+    np.testing.assert_allclose(new_history[:, 0], -0.85 * np.arange(1, 11), atol=1e-9)
+    np.testing.assert_allclose(new_future[-1], future[-1])
+    pace = np.diff(np.concatenate([[0.0], new_future[:, 0]])) / DT
+    assert pace[0] < 10.0 and (np.diff(pace) > -1e-9).all()  # leaves slower, gains speed all the way
+    # 20 m in 2 s from 5 m/s would need 5 m/s2; the tracker's 2 m/s2 allows 0.8 of 10 m/s at most
+    assert feasible_factor(0.5, 10.0, 20.0, 2.0, MAX_DECEL_MPS2, MAX_ACCEL_MPS2) == pytest.approx(0.8)
+    assert speed_up(current, history, future, 10.0, 0.5, DT)[2] == pytest.approx(8.0)
+    assert feasible_factor(0.7, 1.0, 1.0, 2.0, MAX_DECEL_MPS2) == pytest.approx(0.7)  # a slow ego: any factor
+    assert speed_up(current, history, future, 10.0, 0.97, DT) is None  # within MIN_CHANGE of 1
+
+
+def test_slowed_down_samples_share_the_draw_with_sped_up_ones(capsys):
+    ref = SceneRef(Family.FOLLOW, 1000)
+    spec = SampleSpec(target=TARGET_CONFIGS["M2d"], step_stride=20, seed=3)
+    logged = render_scene(ref, spec)
+    slower = render_scene(ref, dataclasses.replace(spec, augment=AugmentConfig(slowdown_prob=1.0)))
+    moved = slower["perturbed"]
+    assert moved.sum() >= len(moved) - 1
+    assert (slower["speed"][moved] < 0.96 * logged["speed"][moved]).all()
+    np.testing.assert_allclose(slower["waypoints"][:, -1], logged["waypoints"][:, -1], atol=1e-5)
+    both = render_scene(ref, dataclasses.replace(spec, augment=AugmentConfig(speedup_prob=0.5, slowdown_prob=0.5)))
+    ratio = both["speed"][moved] / logged["speed"][moved]
+    assert (ratio > 1.04).any() and (ratio < 0.96).any()
+    only_faster = render_scene(ref, dataclasses.replace(spec, augment=AugmentConfig(speedup_prob=0.5)))
+    assert ((only_faster["speed"] >= logged["speed"] - 1e-6)).all()
+    refs = scene_refs(1000, 2)
+    assert "slowdown_prob" not in json.loads(_spec_json(SampleSpec(), refs))["spec"]["augment"]
+    augment = augmentation_from_args(build_parser().parse_args(["M2d", "--slowdown", "0.2", "--slowdown-min", "0.7"]))
+    assert (augment.slowdown_prob, augment.slowdown_min, augment.speedup_prob) == (0.2, 0.7, 0.0)
+    for argv, message in ((["--speedup", "0.6", "--slowdown", "0.6"], "slowdown_prob must lie in [0, 1 - speedup_prob], got 0.6"),
+                          (["--slowdown-min", "1"], "slowdown_min must lie in [0.3, 1), got 1.0")):
+        assert main(["M2d", *argv, "--no-progress"]) == 2
+        assert capsys.readouterr().err.strip().splitlines() == [f"heatviz train: error: {message}"]

@@ -71,8 +71,10 @@ class AugmentConfig:
     log; RIGID, it has been driving there, as an out-of-distribution start and as a closed loop
     that drifted parallel to its log; speedup_prob: chance of a speed perturbation
     (planner_core.training.speedup): the ego's past drawn as if it had come in U(1, speedup_max)
-    times faster, the label still the logged goal; roll_in_prob: chance that a standing ego is
-    drawn rolling in at a low speed and braking onto its logged pose (speedup.roll_in)."""
+    times faster, the label still the logged goal; slowdown_prob: chance of the same drawn
+    U(slowdown_min, 1) times slower (a share of its own, beside speedup_prob); roll_in_prob:
+    chance that a standing ego is drawn rolling in at a low speed and braking onto its logged
+    pose (speedup.roll_in)."""
 
     turn_balance: bool = False
     rotation_max_rad: float = 0.0
@@ -82,6 +84,8 @@ class AugmentConfig:
     perturb_history: HistoryRule = HistoryRule.FADE
     speedup_prob: float = 0.0
     speedup_max: float = 1.5
+    slowdown_prob: float = 0.0
+    slowdown_min: float = 0.6
     roll_in_prob: float = 0.0
 
     def __post_init__(self) -> None:
@@ -100,6 +104,10 @@ class AugmentConfig:
             raise SampleError(f"speedup_prob must lie in [0, 1], got {self.speedup_prob!r}")
         if not 1.0 < self.speedup_max <= 3.0:
             raise SampleError(f"speedup_max must lie in (1, 3], got {self.speedup_max!r}")
+        if not (0.0 <= self.slowdown_prob <= 1.0 and self.speedup_prob + self.slowdown_prob <= 1.0):
+            raise SampleError(f"slowdown_prob must lie in [0, 1 - speedup_prob], got {self.slowdown_prob!r}")
+        if not 0.3 <= self.slowdown_min < 1.0:
+            raise SampleError(f"slowdown_min must lie in [0.3, 1), got {self.slowdown_min!r}")
         if not 0.0 <= self.roll_in_prob <= 1.0:
             raise SampleError(f"roll_in_prob must lie in [0, 1], got {self.roll_in_prob!r}")
 
@@ -193,6 +201,18 @@ def perturb_pose(current: np.ndarray, future: np.ndarray, history: np.ndarray, l
     return np.array([moved.x, moved.y, moved.yaw]), new_future, moved.history
 
 
+def _speed_factor(aug: AugmentConfig, rng: np.random.Generator) -> float | None:
+    """The speed perturbation's factor for one sample (above 1 faster, below 1 slower), or None."""
+    if not (aug.speedup_prob or aug.slowdown_prob):
+        return None
+    share = rng.random()
+    if share < aug.speedup_prob:
+        return float(rng.uniform(1.0, aug.speedup_max))
+    if share < aug.speedup_prob + aug.slowdown_prob:
+        return float(rng.uniform(aug.slowdown_min, 1.0))
+    return None
+
+
 def _rolled_in(scene: Scene, t: int, future: np.ndarray, ego: EgoState, speed: float,
                decel: float) -> tuple[EgoState, np.ndarray] | None:
     """The standing ego at step t rolled in (speedup.roll_in), or None where it is not standing or
@@ -244,11 +264,11 @@ def render_scene(ref: SceneRef, spec: SampleSpec, scene: Scene | None = None) ->
                 ego = EgoState(float(current[0]), float(current[1]), float(current[2]), ego.speed, history,
                                ego.history_valid)
                 perturbed = True
-        if aug.speedup_prob and rng.random() < aug.speedup_prob:
-            faster = speed_up(np.array(ego.pose), ego.history, future, ego.speed,
-                              float(rng.uniform(1.0, aug.speedup_max)), scene.dt)
-            if faster is not None and ego.history_valid.all():
-                history, future, speed = faster
+        factor = _speed_factor(aug, rng)
+        if factor is not None:
+            retimed = speed_up(np.array(ego.pose), ego.history, future, ego.speed, factor, scene.dt)
+            if retimed is not None and ego.history_valid.all():
+                history, future, speed = retimed
                 ego = EgoState(ego.x, ego.y, ego.yaw, speed, history, ego.history_valid)
                 perturbed = True
         if aug.roll_in_prob and not perturbed and ego.history_valid.all() and rng.random() < aug.roll_in_prob:
@@ -289,6 +309,9 @@ def _spec_json(spec: SampleSpec, refs: tuple[SceneRef, ...]) -> str:
     spec_value = to_json_value(spec)
     if not spec.augment.speedup_prob:  # caches rendered before the speed perturbation existed stay valid
         for name in ("speedup_prob", "speedup_max"):
+            del spec_value["augment"][name]
+    if not spec.augment.slowdown_prob:
+        for name in ("slowdown_prob", "slowdown_min"):
             del spec_value["augment"][name]
     if not spec.augment.roll_in_prob:
         del spec_value["augment"]["roll_in_prob"]

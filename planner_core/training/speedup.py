@@ -16,8 +16,15 @@ scene (the line, the car ahead), whatever the speed:
   2 s: s'(t) = s(t) + (factor - 1) v t (1 - t / T), held monotone. The extra term adds
   (factor - 1) v to the first waypoint's speed and vanishes at T;
 - feasibility: the factor is lowered until the constant deceleration from the new speed to the
-  goal, 2 (v' T - s(T)) / T^2, is at most `max_decel_mps2`; a sample that allows less than
-  MIN_FACTOR keeps its log.
+  goal, 2 (v' T - s(T)) / T^2, is at most `max_decel_mps2`; a sample that allows a factor
+  within MIN_CHANGE of 1 keeps its log.
+
+A factor below 1 is the slow-down: the ego came in slower than its log and the label still
+reaches the logged goal, so it must speed up to it. It answers the other half of the same
+habit: after a green light a network that had braked for the red kept its goal a few metres
+ahead and pulled away at half the log's pace, never leaving the junction in time. The factor
+is raised until the constant acceleration onto the goal, 2 (s(T) - v' T) / T^2, is at most
+`max_accel_mps2` (the tracker's own limit).
 
 A nearly standing ego (less than MIN_TRAVEL_M over the history or the horizon) keeps its log:
 there is no speed to scale. `roll_in` covers it: the ego is drawn as if it were still rolling in
@@ -38,8 +45,9 @@ import math
 import numpy as np
 
 MIN_TRAVEL_M = 1.0
-MIN_FACTOR = 1.05  # below this a perturbation would change nothing a raster pixel shows
+MIN_CHANGE = 0.05  # a factor closer to 1 would change nothing a raster pixel shows
 MAX_DECEL_MPS2 = 4.0  # a firm stop a driver makes on purpose, below the tracker's 6 m/s2 limit
+MAX_ACCEL_MPS2 = 2.0  # the tracker's acceleration limit (simulation.tracker.TrackerLimits)
 ROLL_IN_SPEED_MPS = (0.5, 3.0)
 ROLL_IN_DECEL_MPS2 = (1.5, 3.0)  # with the speeds above every stop ends within the 2 s horizon
 
@@ -62,28 +70,32 @@ def _poses_at(poses: np.ndarray, arc: np.ndarray, s: np.ndarray, beyond_sign: fl
 
 
 def feasible_factor(factor: float, speed: float, future_travel_m: float, horizon_s: float,
-                    max_decel_mps2: float) -> float:
-    """`factor` lowered so that braking from factor * speed onto a goal `future_travel_m` ahead
-    in `horizon_s` takes at most max_decel_mps2 on average."""
+                    max_decel_mps2: float, max_accel_mps2: float = MAX_ACCEL_MPS2) -> float:
+    """`factor` moved towards 1 (never past it) so that reaching a goal `future_travel_m` ahead in `horizon_s`
+    from factor * speed takes at most max_decel_mps2 of braking (factor above 1) or
+    max_accel_mps2 of acceleration (below 1) on average."""
     if speed <= 0.0:
         return 1.0
-    limit = (future_travel_m + 0.5 * max_decel_mps2 * horizon_s**2) / (speed * horizon_s)
-    return float(min(factor, limit))
+    if factor >= 1.0:
+        return float(max(min(factor, (future_travel_m + 0.5 * max_decel_mps2 * horizon_s**2) / (speed * horizon_s)), 1.0))
+    return float(min(max(factor, (future_travel_m - 0.5 * max_accel_mps2 * horizon_s**2) / (speed * horizon_s)), 1.0))
 
 
 def speed_up(current: np.ndarray, history: np.ndarray, future: np.ndarray, speed: float, factor: float,
-             dt: float, max_decel_mps2: float = MAX_DECEL_MPS2) -> tuple[np.ndarray, np.ndarray, float] | None:
+             dt: float, max_decel_mps2: float = MAX_DECEL_MPS2,
+             max_accel_mps2: float = MAX_ACCEL_MPS2) -> tuple[np.ndarray, np.ndarray, float] | None:
     """current (3,), history (H, 3) (row k = k + 1 steps ago), future (20, 3) world poses, the
     logged speed -> (history, future, speed) as if the ego had come in `factor` times faster
-    (lowered to the feasible factor), or None where the log is kept (see the module docstring)."""
+    (slower below 1; moved towards 1 to the feasible factor), or None where the log is kept (see
+    the module docstring)."""
     past = np.concatenate([current[None], history])
     ahead = np.concatenate([current[None], future])
     past_arc, ahead_arc = _arc(past), _arc(ahead)
     if past_arc[-1] < MIN_TRAVEL_M or ahead_arc[-1] < MIN_TRAVEL_M:
         return None
     horizon = dt * len(future)
-    factor = feasible_factor(factor, speed, float(ahead_arc[-1]), horizon, max_decel_mps2)
-    if factor < MIN_FACTOR:
+    factor = feasible_factor(factor, speed, float(ahead_arc[-1]), horizon, max_decel_mps2, max_accel_mps2)
+    if abs(factor - 1.0) < MIN_CHANGE:
         return None
     # the history polyline runs backwards, so its headings point the other way along it: walk
     # it with the logged yaw and extrapolate against the heading
