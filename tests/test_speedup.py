@@ -216,3 +216,4 @@ def test_slowed_down_samples_share_the_draw_with_sped_up_ones(capsys):
                           (["--slowdown-min", "1"], "slowdown_min must lie in [0.3, 1), got 1.0")):
         assert main(["M2d", *argv, "--no-progress"]) == 2
         assert capsys.readouterr().err.strip().splitlines() == [f"heatviz train: error: {message}"]
+

@@ -297,3 +297,16 @@ def test_ego_length_negatives_is_a_target_flag_the_sidecar_records(tmp_path, cap
         assert main(argv + ["--no-progress"]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("heatviz train: error: ") and message in err[0], err
+
+
+def test_a_network_without_a_goal_peak_is_warned_about():
+    import dataclasses
+
+    from planner_core.training.checkpoint import OpenLoopFigures
+    from planner_core.training.train import goal_warning
+
+    learned = OpenLoopFigures(930, 0.96, 1.07, 0.47, 1.08, 0.02)
+    assert goal_warning(learned) is None
+    lost = dataclasses.replace(learned, goal_error_median_m=4.89)
+    assert goal_warning(lost).startswith("the held-out goal error is 4.9 m (above 3 m)")
+    assert "--seed" in goal_warning(lost) and "\n" not in goal_warning(lost)

@@ -54,6 +54,7 @@ from planner_core.training.batches import Batch, make_batch, with_jittered_goals
 from planner_core.training.checkpoint import (
     FORMAT,
     CheckpointInfo,
+    OpenLoopFigures,
     TrainingRecord,
     code_version,
     load_checkpoint,
@@ -686,6 +687,19 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+GOAL_WARNING_M = 3.0  # a heatmap that has learned its goal peak puts it within about 1 m (M2d 0.85)
+
+
+def goal_warning(figures: OpenLoopFigures) -> str | None:
+    """A one-line warning where the held-out goal error says the network found no goal: a
+    training draw can converge on the road and the negatives and never learn the peak."""
+    if figures.goal_error_median_m <= GOAL_WARNING_M:
+        return None
+    return (f"the held-out goal error is {figures.goal_error_median_m:.1f} m (above {GOAL_WARNING_M:.0f} m): this "
+            f"network has not learned where the goal is; check it with `heatviz inspect` before use, or train "
+            f"again with another --seed")
+
+
 def augmentation_from_args(args: argparse.Namespace) -> AugmentConfig | None:
     """The model's recipe with the perturbation flags (pose and speed) that were given; None when none was."""
     given = {"perturb_prob": args.perturb, "perturb_lateral_m": args.perturb_lateral_m,
@@ -780,6 +794,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"open loop on {v.num_samples} held-out samples: goal error median {v.goal_error_median_m:.2f} m, "
                   f"ADE {v.ade_m:.2f} m, FDE {v.fde_m:.2f} m"
                   + ("" if v.last_to_goal_median_m is None else f", last waypoint to goal {v.last_to_goal_median_m:.2f} m"))
+            warning = goal_warning(v)
+            if warning:
+                print(f"heatviz train: warning: {warning}", file=sys.stderr)
     if dist.is_initialized():
         dist.destroy_process_group()
     return 0
