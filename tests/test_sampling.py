@@ -352,8 +352,8 @@ def test_mix_counts_and_shares_of_a_small_seed_range(small_set):
     for c, part in enumerate(mix.turns):
         assert np.mean(turn[drawn] == c) == pytest.approx(part.share, abs=0.01)
     table = format_mix(mix)
-    assert table.count("\n") == 1 + len(Family) + 3 + 3 and "interaction" in table and "median ego speed" in table
-    assert "red_light" in table
+    assert table.count("\n") == 1 + len(Family) + 3 + 4 and "interaction" in table and "median ego speed" in table
+    assert "red_light" in table and "pull_away" in table
 
 
 def test_uniform_mix_is_the_share_of_samples(small_set):
@@ -486,3 +486,24 @@ def test_benchmark_prints_the_mix_before_and_after(capsys):
     assert [share(t, "interaction") for t in tables] == ["10.0%", f"{2 / 38:.1%}", f"{6 / 33:.1%}"]
     assert [share(t, "overtake") for t in tables] == ["5.0%", f"{1 / 38:.1%}", f"{3 / 33:.1%}"]
     assert [share(t, "red_light") for t in tables] == ["10.0%", f"{2 / 38:.1%}", f"{6 / 33:.1%}"]
+
+
+def test_pull_away_samples_are_read_off_the_label_and_weighted_only_when_asked():
+    from planner_core.training.hard_cases import pull_away
+
+    speed = np.array([0.0, 0.0, 2.0, 2.0, 8.0])
+    reach = np.array([2.5, 1.5, 6.5, 5.0, 30.0])  # metres to the label's last waypoint
+    waypoints = np.zeros((5, 20, 3))
+    waypoints[:, -1, 0] = reach
+    # 0 m/s -> at least 2 m; 2 m/s -> at least 6 m; 8 m/s is no pull-away however far its goal
+    np.testing.assert_array_equal(pull_away(speed, waypoints), [True, False, True, False, False])
+    straight = np.zeros(5, np.int64)
+    none = np.zeros(5, bool)
+    pulling = pull_away(speed, waypoints)
+    np.testing.assert_allclose(draw_weights(straight, none, none, none, SamplingConfig(), pulling), 1.0)
+    np.testing.assert_allclose(draw_weights(straight, none, none, none, SamplingConfig(pull_away_weight=5.0), pulling),
+                               [5, 1, 5, 1, 1])
+    with pytest.raises(SamplingError, match="pull_away_weight must be a number in \\[1, 100\\], got 0.5"):
+        SamplingConfig(pull_away_weight=0.5)
+    mix = sample_mix(np.zeros(5), straight, none, none, none, speed, np.where(pulling, 5.0, 1.0), pulling)
+    assert mix.pull_away.samples == 2 and mix.pull_away.share == pytest.approx(10 / 13, abs=1e-6)

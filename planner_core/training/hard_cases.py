@@ -28,6 +28,13 @@ from, whatever pose perturbation it got.
   yellow light (standing at the line included) are the ones that teach the braking.
 A frame is an interaction frame when it has an interaction agent, an overtake frame when it has
 an overtaken agent, a red-light frame when it has a red-light stop.
+
+- Pull-away samples (`pull_away`), the one flag read off a sample's own label rather than the
+  log, so that it holds after a speed perturbation too: the ego slower than PULL_AWAY_SPEED_MPS
+  and its 2 s goal at least PULL_AWAY_GAIN_M beyond where its speed would take it, an average
+  acceleration of 1 m/s2 or more. Most are starts at a green light or behind a queue that moves
+  off. In closed loop M2d pulls away from a red light at half the log's pace or less and fails
+  to leave the junction in time, its goal 2 s of its own speed ahead.
 """
 
 from __future__ import annotations
@@ -45,6 +52,8 @@ SLOW_SPEED_FRACTION = 0.5
 MOVING_SPEED_MPS = 0.5  # an overtaken agent moves; passing a standing one is a nudge (interaction)
 SAME_DIRECTION_RAD = np.pi / 4
 PASS_LATERAL_M = 5.25  # one and a half lanes of 3.5 m: traffic in the same or the next lane
+PULL_AWAY_SPEED_MPS = 3.0
+PULL_AWAY_GAIN_M = 2.0  # 1 m/s2 held over the 2 s horizon
 
 
 def box_distances(points: np.ndarray, x: np.ndarray, y: np.ndarray, yaw: np.ndarray, length: np.ndarray,
@@ -106,3 +115,12 @@ def is_overtake(scene: Scene, t: int) -> bool:
 
 def is_red_light(scene: Scene, t: int) -> bool:
     return bool(red_light_stops(scene, t).any())
+
+
+def pull_away(speed: np.ndarray, waypoints: np.ndarray, horizon_s: float = 2.0) -> np.ndarray:
+    """(N,) bool: samples whose ego, slower than PULL_AWAY_SPEED_MPS (speed (N,) m/s), has its
+    label's last waypoint (waypoints (N, 20, 3+), ego frame, metres) at least PULL_AWAY_GAIN_M
+    beyond speed * horizon_s."""
+    speed = np.asarray(speed, np.float64)
+    reach = np.hypot(waypoints[:, -1, 0], waypoints[:, -1, 1])
+    return (speed < PULL_AWAY_SPEED_MPS) & (reach >= speed * horizon_s + PULL_AWAY_GAIN_M)

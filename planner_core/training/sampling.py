@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from planner_core.sources.synthetic.families import Family
+from planner_core.training.hard_cases import pull_away
 from planner_core.training.samples import SampleSet, TurnClass
 
 
@@ -56,18 +57,22 @@ class SamplingConfig:
 
     A sidecar written before the red-light flag has no red_light_weight: it reads as 1.0 (the
     "json_absent" metadata, planner_core.world.json_values.from_json_value), as those checkpoints did
-    not up-weight red-light frames; the default 3.0 is for new training runs."""
+    not up-weight red-light frames; the default 3.0 is for new training runs.
+
+    pull_away_weight: the weight of a pull-away sample (hard_cases.pull_away: a slow ego whose
+    label accelerates it); 1 (the default, as every shipped recipe) leaves them as they are."""
 
     turns: TurnWeighting = TurnWeighting.CAPPED
     turn_cap: float = 4.0
     interaction_weight: float = 3.0
     overtake_weight: float = 3.0
     red_light_weight: float = field(default=3.0, metadata={"json_absent": 1.0})
+    pull_away_weight: float = 1.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.turns, TurnWeighting):
             raise SamplingError(f"turns must be one of {[w.value for w in TurnWeighting]}, got {self.turns!r}")
-        for name in ("turn_cap", "interaction_weight", "overtake_weight", "red_light_weight"):
+        for name in ("turn_cap", "interaction_weight", "overtake_weight", "red_light_weight", "pull_away_weight"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
                     or not 1.0 <= value <= 100.0:
@@ -97,10 +102,11 @@ def turn_class_weights(turn: np.ndarray, config: SamplingConfig) -> np.ndarray:
 
 
 def draw_weights(turn: np.ndarray, interaction: np.ndarray, overtake: np.ndarray, red_light: np.ndarray,
-                 config: SamplingConfig) -> np.ndarray:
-    """(N,) float64 weight of each sample: turn (N,) TurnClass, interaction, overtake and
-    red_light (N,) bool. weight = max(turn_class_weights[turn], interaction_weight if
-    interaction, overtake_weight if overtake, red_light_weight if red_light)."""
+                 config: SamplingConfig, pulling_away: np.ndarray | None = None) -> np.ndarray:
+    """(N,) float64 weight of each sample: turn (N,) TurnClass, interaction, overtake, red_light
+    and pulling_away (N,) bool (None: no sample is). weight = max(turn_class_weights[turn],
+    interaction_weight if interaction, overtake_weight if overtake, red_light_weight if
+    red_light, pull_away_weight if pulling_away)."""
     turn = np.asarray(turn, np.int64)
     interaction, overtake = np.asarray(interaction, bool), np.asarray(overtake, bool)
     red_light = np.asarray(red_light, bool)
@@ -109,9 +115,13 @@ def draw_weights(turn: np.ndarray, interaction: np.ndarray, overtake: np.ndarray
                             f"{interaction.shape}, {overtake.shape}, {red_light.shape}")
     if turn.size and not ((turn >= 0) & (turn <= 2)).all():
         raise SamplingError("turn holds values that are not turn classes (0, 1, 2)")
+    pulling_away = np.zeros(turn.shape, bool) if pulling_away is None else np.asarray(pulling_away, bool)
+    if pulling_away.shape != turn.shape:
+        raise SamplingError(f"pulling_away must be (N,) as turn, got {pulling_away.shape}")
     hard = np.maximum.reduce([np.where(interaction, config.interaction_weight, 0.0),
                               np.where(overtake, config.overtake_weight, 0.0),
-                              np.where(red_light, config.red_light_weight, 0.0)])
+                              np.where(red_light, config.red_light_weight, 0.0),
+                              np.where(pulling_away, config.pull_away_weight, 0.0)])
     return np.maximum(turn_class_weights(turn, config)[turn], hard)
 
 
@@ -119,7 +129,8 @@ def weights_of(samples: SampleSet, config: SamplingConfig | None) -> np.ndarray:
     """draw_weights of a sample set; None: every sample weighs 1 (each drawn once an epoch)."""
     if config is None:
         return np.ones(len(samples))
-    return draw_weights(samples.turn, samples.interaction, samples.overtake, samples.red_light, config)
+    return draw_weights(samples.turn, samples.interaction, samples.overtake, samples.red_light, config,
+                        pull_away(samples.speed, samples.waypoints))
 
 
 # --- the mix ----------------------------------------------------------------------------------------
@@ -149,6 +160,7 @@ class SampleMix:
     median_speed_mps: float
     sample_median_speed_mps: float
     red_light: MixShare | None = None
+    pull_away: MixShare | None = None
 
 
 def weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
@@ -159,7 +171,8 @@ def weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
 
 
 def sample_mix(family: np.ndarray, turn: np.ndarray, interaction: np.ndarray, overtake: np.ndarray,
-               red_light: np.ndarray, speed: np.ndarray, weights: np.ndarray) -> SampleMix:
+               red_light: np.ndarray, speed: np.ndarray, weights: np.ndarray,
+               pulling_away: np.ndarray | None = None) -> SampleMix:
     """The mix of draws with probability proportional to `weights` (N,): family (N,) index into
     Family, turn (N,) TurnClass, interaction, overtake and red_light (N,) bool, speed (N,) m/s."""
     family, turn = np.asarray(family, np.int64), np.asarray(turn, np.int64)
@@ -182,6 +195,7 @@ def sample_mix(family: np.ndarray, turn: np.ndarray, interaction: np.ndarray, ov
         turns=tuple(part(name, turn == i) for i, name in enumerate(TurnClass.NAMES)),
         interaction=part("interaction", interaction), overtake=part("overtake", overtake),
         red_light=part("red_light", red_light),
+        pull_away=None if pulling_away is None else part("pull_away", np.asarray(pulling_away, bool)),
         median_speed_mps=round(weighted_median(speed, weights), 3),
         sample_median_speed_mps=round(float(np.median(speed)), 3),
     )
@@ -197,13 +211,13 @@ def sample_families(samples: SampleSet) -> np.ndarray:
 
 def mix_of(samples: SampleSet, weights: np.ndarray) -> SampleMix:
     return sample_mix(sample_families(samples), samples.turn, samples.interaction, samples.overtake,
-                      samples.red_light, samples.speed, weights)
+                      samples.red_light, samples.speed, weights, pull_away(samples.speed, samples.waypoints))
 
 
 def format_mix(mix: SampleMix, title: str = "training mix") -> str:
     """A short table: each part's samples, its share of the samples and of the draws."""
     lines = [f"{title} ({mix.num_samples} samples; share of samples -> expected share of draws)"]
-    hard = tuple(p for p in (mix.interaction, mix.overtake, mix.red_light) if p is not None)
+    hard = tuple(p for p in (mix.interaction, mix.overtake, mix.red_light, mix.pull_away) if p is not None)
     groups = (("family", mix.families), ("turn", mix.turns), ("hard case", hard))
     for group, parts in groups:
         for part in parts:

@@ -623,6 +623,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--red-light-weight", type=float, default=sampling.red_light_weight,
                    help="weight factor of red-light frames (a red or yellow light's stop line within 30 m "
                         "in the ego's path)")
+    p.add_argument("--pull-away-weight", type=float, default=sampling.pull_away_weight,
+                   help="weight factor of pull-away samples (an ego below 3 m/s whose label accelerates it, "
+                        "as at a green light; default 1: not up-weighted)")
     jitter = defaults.goal_jitter
     p.add_argument("--goal-jitter", type=float, default=jitter.prob, metavar="SHARE",
                    help="share of the heatmap models' training goals moved off the log, paths re-timed (0: none)")
@@ -748,7 +751,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         step_stride=args.step_stride, epochs=args.epochs, batch_size=args.batch_size,
         max_steps=args.max_steps, seed=args.seed, out=args.out,
         sampling=SamplingConfig(turn_cap=args.turn_cap, interaction_weight=args.interaction_weight,
-                                overtake_weight=args.overtake_weight, red_light_weight=args.red_light_weight),
+                                overtake_weight=args.overtake_weight, red_light_weight=args.red_light_weight,
+                                pull_away_weight=args.pull_away_weight),
         goal_jitter=GoalJitter(args.goal_jitter, args.goal_jitter_m) if args.goal_jitter != 0 else None,
         cache_dir=None if args.no_cache else args.cache_dir, workers=args.workers, progress=not args.no_progress,
         dagger=dagger_from_args(args), init_from=args.init_from, target=target_from_args(args),
