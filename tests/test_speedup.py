@@ -217,3 +217,25 @@ def test_slowed_down_samples_share_the_draw_with_sped_up_ones(capsys):
         assert main(["M2d", *argv, "--no-progress"]) == 2
         assert capsys.readouterr().err.strip().splitlines() == [f"heatviz train: error: {message}"]
 
+
+
+def test_history_dropout_blanks_only_the_egos_past():
+    ref = SceneRef(Family.FOLLOW, 1000)
+    spec = SampleSpec(target=TARGET_CONFIGS["M2d"], step_stride=20, seed=3)
+    logged = render_scene(ref, spec)
+    dropped = render_scene(ref, dataclasses.replace(spec, augment=AugmentConfig(history_dropout_prob=1.0)))
+    names = channel_names(spec.raster)
+    ego_past = [i for i, name in enumerate(names) if name.startswith("ego_t-")]
+    others = [i for i in range(len(names)) if i not in ego_past]
+    assert ego_past and (logged["raster"][:, ego_past] > 0).any()
+    assert not dropped["raster"][:, ego_past].any()
+    np.testing.assert_array_equal(dropped["raster"][:, others], logged["raster"][:, others])
+    for name in ("heatmap", "waypoints", "goal_px", "speed"):
+        np.testing.assert_array_equal(dropped[name], logged[name])
+    assert not dropped["perturbed"].any()  # neither the pose nor the speed moved
+    refs = scene_refs(1000, 2)
+    assert "history_dropout_prob" not in json.loads(_spec_json(SampleSpec(), refs))["spec"]["augment"]
+    augment = augmentation_from_args(build_parser().parse_args(["M2d", "--history-dropout", "0.5"]))
+    assert augment.history_dropout_prob == 0.5 and augment.turn_balance
+    with pytest.raises(SampleError, match=r"history_dropout_prob must lie in \[0, 1\], got 1.5"):
+        AugmentConfig(history_dropout_prob=1.5)

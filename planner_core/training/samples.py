@@ -74,7 +74,9 @@ class AugmentConfig:
     times faster, the label still the logged goal; slowdown_prob: chance of the same drawn
     U(slowdown_min, 1) times slower (a share of its own, beside speedup_prob); roll_in_prob:
     chance that a standing ego is drawn rolling in at a low speed and braking onto its logged
-    pose (speedup.roll_in)."""
+    pose (speedup.roll_in); history_dropout_prob: chance that the raster shows none of the ego's
+    past (the past-motion dropout of ChauffeurNet: the goal must then be read off the scene;
+    the speed input and the label stay)."""
 
     turn_balance: bool = False
     rotation_max_rad: float = 0.0
@@ -87,6 +89,7 @@ class AugmentConfig:
     slowdown_prob: float = 0.0
     slowdown_min: float = 0.6
     roll_in_prob: float = 0.0
+    history_dropout_prob: float = 0.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.turn_balance, bool):
@@ -110,6 +113,8 @@ class AugmentConfig:
             raise SampleError(f"slowdown_min must lie in [0.3, 1), got {self.slowdown_min!r}")
         if not 0.0 <= self.roll_in_prob <= 1.0:
             raise SampleError(f"roll_in_prob must lie in [0, 1], got {self.roll_in_prob!r}")
+        if not 0.0 <= self.history_dropout_prob <= 1.0:
+            raise SampleError(f"history_dropout_prob must lie in [0, 1], got {self.history_dropout_prob!r}")
 
 
 NO_AUGMENTATION = AugmentConfig()
@@ -277,6 +282,8 @@ def render_scene(ref: SceneRef, spec: SampleSpec, scene: Scene | None = None) ->
             if rolled is not None:
                 ego, future = rolled
                 perturbed = True
+        if aug.history_dropout_prob and rng.random() < aug.history_dropout_prob:
+            ego = dataclasses.replace(ego, history_valid=np.zeros_like(ego.history_valid))
         raster = rasterizer.rasterize(t, ego, rotation)
         frame = raster.frame
         out["raster"].append(raster.data)
@@ -313,8 +320,9 @@ def _spec_json(spec: SampleSpec, refs: tuple[SceneRef, ...]) -> str:
     if not spec.augment.slowdown_prob:
         for name in ("slowdown_prob", "slowdown_min"):
             del spec_value["augment"][name]
-    if not spec.augment.roll_in_prob:
-        del spec_value["augment"]["roll_in_prob"]
+    for name in ("roll_in_prob", "history_dropout_prob"):
+        if not getattr(spec.augment, name):
+            del spec_value["augment"][name]
     return json.dumps({"version": CACHE_VERSION, "spec": spec_value,
                        "scenes": [r.id for r in refs]}, sort_keys=True)
 

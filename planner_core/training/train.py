@@ -651,6 +651,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(a share beside --speedup's; default 0)")
     p.add_argument("--slowdown-min", type=float, default=None, metavar="FACTOR",
                    help="smallest speed factor of a slowed-down sample (default 0.6)")
+    p.add_argument("--history-dropout", type=float, default=None, metavar="SHARE",
+                   help="share of samples whose raster shows none of the ego's past, so that the goal is read off "
+                        "the scene (past-motion dropout; default 0)")
     p.add_argument("--roll-in", type=float, default=None, metavar="SHARE",
                    help="share of standing egos drawn rolling in at 0.5-3 m/s and braking onto their logged pose "
                         "(planner_core.training.speedup.roll_in; default 0)")
@@ -709,7 +712,8 @@ def augmentation_from_args(args: argparse.Namespace) -> AugmentConfig | None:
              "perturb_heading_rad": args.perturb_heading,
              "perturb_history": None if args.perturb_history is None else HistoryRule(args.perturb_history),
              "speedup_prob": args.speedup, "speedup_max": args.speedup_max,
-             "slowdown_prob": args.slowdown, "slowdown_min": args.slowdown_min, "roll_in_prob": args.roll_in}
+             "slowdown_prob": args.slowdown, "slowdown_min": args.slowdown_min, "roll_in_prob": args.roll_in,
+             "history_dropout_prob": args.history_dropout}
     given = {k: v for k, v in given.items() if v is not None}
     return dataclasses.replace(DEFAULT_AUGMENTATION[args.model_id], **given) if given else None
 
