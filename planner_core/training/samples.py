@@ -312,17 +312,22 @@ FIELDS = ("raster", "heatmap", "waypoints", "goal_px", "speed", "rotation", "tur
           "red_light", "perturbed", "t", "scene")
 
 
+# Augmentations added after caches existed, by the share that switches each on: while it is 0
+# its fields stay out of the cache key, so caches rendered before them stay valid.
+_LATER_AUGMENTATIONS = {
+    "speedup_prob": ("speedup_prob", "speedup_max"),
+    "slowdown_prob": ("slowdown_prob", "slowdown_min"),
+    "roll_in_prob": ("roll_in_prob",),
+    "history_dropout_prob": ("history_dropout_prob",),
+}
+
+
 def _spec_json(spec: SampleSpec, refs: tuple[SceneRef, ...]) -> str:
     spec_value = to_json_value(spec)
-    if not spec.augment.speedup_prob:  # caches rendered before the speed perturbation existed stay valid
-        for name in ("speedup_prob", "speedup_max"):
-            del spec_value["augment"][name]
-    if not spec.augment.slowdown_prob:
-        for name in ("slowdown_prob", "slowdown_min"):
-            del spec_value["augment"][name]
-    for name in ("roll_in_prob", "history_dropout_prob"):
-        if not getattr(spec.augment, name):
-            del spec_value["augment"][name]
+    for switch, names in _LATER_AUGMENTATIONS.items():
+        if not getattr(spec.augment, switch):
+            for name in names:
+                del spec_value["augment"][name]
     return json.dumps({"version": CACHE_VERSION, "spec": spec_value,
                        "scenes": [r.id for r in refs]}, sort_keys=True)
 
