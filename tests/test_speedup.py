@@ -239,3 +239,25 @@ def test_history_dropout_blanks_only_the_egos_past():
     assert augment.history_dropout_prob == 0.5 and augment.turn_balance
     with pytest.raises(SampleError, match=r"history_dropout_prob must lie in \[0, 1\], got 1.5"):
         AugmentConfig(history_dropout_prob=1.5)
+
+
+def test_a_roll_in_that_would_put_the_ego_into_an_agent_keeps_the_log():
+    import copy
+
+    from planner_core.sources import load_scene
+    from planner_core.training.samples import _rolled_in
+    from planner_core.world.scene import EgoState
+
+    scene = copy.deepcopy(load_scene("intersection-1002"))  # stands at a red light
+    for t in range(10, scene.num_steps - 21):  # the first step it stands at, clear of every agent
+        ego = EgoState.from_log(scene.ego, t, 10)
+        future = np.stack([scene.ego.x[t + 1:t + 21], scene.ego.y[t + 1:t + 21], scene.ego.yaw[t + 1:t + 21]], -1)
+        rolled = _rolled_in(scene, t, future, ego, 3.0, 1.5)
+        if rolled is not None:
+            break
+    assert rolled is not None and rolled[0].speed == 3.0
+    start = rolled[0]
+    assert np.hypot(start.x - ego.x, start.y - ego.y) == pytest.approx(3.0, abs=0.05)  # 3^2 / (2 * 1.5) back
+    a = scene.agents
+    a.x[t, 0], a.y[t, 0], a.yaw[t, 0], a.valid[t, 0] = start.x, start.y, start.yaw, True  # a car where it would be
+    assert _rolled_in(scene, t, future, ego, 3.0, 1.5) is None
