@@ -189,6 +189,38 @@ def test_recovery_probe_refuses_seeds_outside_the_fresh_range(capsys):
     assert "--seeds must be fresh seeds within 9000-9999" in capsys.readouterr().err
 
 
+def test_road_edge_pixels_are_road_pixels_beside_off_road_and_the_image_border_is_none():
+    from benchmarks.goal_edges import edge_pixels
+
+    road = np.zeros((6, 5), bool)
+    road[1:5] = True  # rows 1-4 are road across the whole width
+    edges = edge_pixels(road)
+    assert edges[1].all() and edges[4].all()  # beside the off-road rows 0 and 5
+    assert not edges[2:4].any() and not edges[[0, 5]].any()  # the interior, and off-road itself
+    assert not edge_pixels(np.ones((4, 4), bool)).any()  # beyond the image is unknown, not off-road
+
+
+def test_goal_edge_summary_reports_the_lateral_bias_and_the_edge_shares():
+    from benchmarks.goal_edges import GoalProbe, summary_line
+
+    probes = [GoalProbe("intersection", (0.5, -1.5), True, False), GoalProbe("intersection", (0.0, -0.5), False, False),
+              GoalProbe("intersection", (0.0, 0.0), False, True), GoalProbe("intersection", (0.0, 0.0), False, False)]
+    line = summary_line("M2d argmax intersection", probes)
+    assert line.startswith("M2d argmax intersection: 4 steps, lateral -0.50 m (mean), |lateral| 0.50 m, > 1 m 25%")
+    assert "on the road's edge 25% (logged goals 25%)" in line
+
+
+def test_goal_edge_probe_refuses_seeds_outside_the_fresh_range_and_a_bad_step(capsys):
+    from benchmarks.goal_edges import main as edges_main
+
+    with pytest.raises(SystemExit):
+        edges_main(["--seeds", "1000", "1005"])
+    assert "--seeds must be fresh seeds within 9000-9999" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        edges_main(["--profile", "intersection-9028", "thirty"])
+    assert "--profile STEP must be a log step (an integer), got 'thirty'" in capsys.readouterr().err
+
+
 def test_the_grid_probe_finds_a_2x2_pattern_and_none_on_a_smooth_heatmap():
     from benchmarks.heatmap_grid import phase_means
 

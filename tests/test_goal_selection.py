@@ -158,3 +158,95 @@ def test_the_command_line_names_a_bad_goal_option_in_one_line():
                          capture_output=True, text=True)
     assert out.returncode == 2
     assert out.stderr.strip().splitlines() == ["heatviz eval: error: goal hysteresis must be in [0, 1), got 1.5"]
+
+
+def _saved_heatmap_checkpoint(tmp_path, model_id: str, goal_selection: GoalSelection):
+    import dataclasses
+
+    from planner_core.training.checkpoint import save_checkpoint
+    from tests.test_checkpoint import make_info
+
+    net = _net(model_id)
+    info = dataclasses.replace(make_info(model_id, net), goal_selection=goal_selection)
+    return save_checkpoint(tmp_path / f"{model_id}.safetensors", net, info)
+
+
+def test_a_checkpoint_names_its_own_goal_rule_and_a_caller_may_name_another(tmp_path):
+    import json
+
+    from planner_core.training.checkpoint import read_info, sidecar_path
+
+    blurred = GoalSelection(blur_sigma_px=1.0)
+    path = _saved_heatmap_checkpoint(tmp_path, "M2d", blurred)
+    assert read_info(path).goal_selection == blurred  # the sidecar round trip
+    assert LearnedPlanner.from_checkpoint(path).goal_selection == blurred  # no rule given: the checkpoint's
+    assert LearnedPlanner.from_checkpoint(path, goal_selection=ARGMAX).goal_selection == ARGMAX  # the caller's wins
+    sidecar = json.loads(sidecar_path(path).read_text())
+    del sidecar["goal_selection"]  # a sidecar from before the field existed
+    sidecar_path(path).write_text(json.dumps(sidecar))
+    assert read_info(path).goal_selection == ARGMAX and LearnedPlanner.from_checkpoint(path).goal_selection == ARGMAX
+
+
+def test_a_checkpoint_without_a_heatmap_cannot_name_a_goal_rule():
+    import dataclasses
+
+    from planner_core.training.checkpoint import CheckpointError
+    from tests.test_checkpoint import make_info
+
+    info = make_info("M0", _net("M0"))
+    with pytest.raises(CheckpointError, match="model M0 has no heatmap, so its goal selection must be the argmax"):
+        dataclasses.replace(info, goal_selection=GoalSelection(blur_sigma_px=1.0))
+
+
+def test_no_goal_flag_means_each_checkpoints_own_rule_and_blur_0_forces_the_argmax():
+    import argparse
+
+    from planner_core.runtime.command_line import add_driving_flags, goal_selection_of
+
+    parser = argparse.ArgumentParser()
+    add_driving_flags(parser)
+    assert goal_selection_of(parser.parse_args([])) is None
+    assert goal_selection_of(parser.parse_args(["--goal-blur", "0"])) == ARGMAX
+    assert goal_selection_of(parser.parse_args(["--goal-subpixel"])) == GoalSelection(subpixel=True)
+    assert goal_selection_of(parser.parse_args(["--goal-blur", "1", "--goal-hysteresis", "0.2"])) == \
+        GoalSelection(blur_sigma_px=1.0, hysteresis=0.2)
+
+
+def test_cached_results_are_keyed_by_the_rule_each_model_drove_with():
+    import dataclasses
+
+    from planner_core import simulation as sim
+    from planner_core.evaluation import job_settings
+    from planner_core.evaluation.jobs import Job
+
+    job = Job("follow-0000", ("paper-50",), ("M2d", "M3"), False, 0, sim.AgentsMode.LOG, None)
+    own = {"M2d": ARGMAX, "M3": GoalSelection(blur_sigma_px=1.0)}
+    assert job_settings(job, "M2d", {}, own)["goal_selection"] == dataclasses.asdict(ARGMAX)
+    assert job_settings(job, "M3", {}, own)["goal_selection"]["blur_sigma_px"] == 1.0
+    assert job_settings(job, "M3", {})["goal_selection"] == dataclasses.asdict(ARGMAX)  # no sidecar rule known
+    given = dataclasses.replace(job, goal_selection=ARGMAX)  # --goal-blur 0: every model on the argmax
+    assert job_settings(given, "M3", {}, own)["goal_selection"] == dataclasses.asdict(ARGMAX)
+
+
+def test_the_report_and_its_replay_commands_name_the_rule_the_run_used():
+    from planner_core.evaluation.jobs import EvalConfig
+    from planner_core.evaluation.report import goal_rules, replay_flags
+
+    own = {"M2d": ARGMAX, "M3": GoalSelection(blur_sigma_px=1.0)}
+    assert goal_rules(None, ("M2d", "M3"), own) == "each checkpoint's own (M2d argmax, M3 argmax after blur 1 px)"
+    assert goal_rules(ARGMAX, ("M3",), own) == "argmax"
+    config = EvalConfig(models=("M3",), out_dir="/tmp/never-written")
+    assert config.goal_selection is None and replay_flags(config, "M3") == []  # replay, too, uses M3's own rule
+    forced = EvalConfig(models=("M3",), out_dir="/tmp/never-written", goal_selection=ARGMAX)
+    assert replay_flags(forced, "M3") == ["--goal-blur", "0"]
+
+
+def test_training_writes_each_models_own_goal_rule():
+    from planner_core.training.train import TrainConfig, TrainConfigError, build_parser, config_from_args, train
+
+    assert TrainConfig().goal_selection_of("M3") == GoalSelection(blur_sigma_px=1.0)
+    assert TrainConfig().goal_selection_of("M2d") == ARGMAX  # the paper's models keep the paper's argmax
+    given = config_from_args(build_parser().parse_args(["M3", "--goal-blur", "0"]))
+    assert given.goal_selection_of("M3") == ARGMAX
+    with pytest.raises(TrainConfigError, match="--goal-blur is for the heatmap models"):
+        train("M1", TrainConfig(goal_selection=GoalSelection(blur_sigma_px=1.0)))

@@ -95,14 +95,15 @@ def test_shipped_baselines_follow_the_log_open_loop(model_id):
 
 HARD_HELD_OUT = [("M2d", f"nudge-{HELD_OUT_FIRST_SEED:04d}"), ("M2d", f"slowlead-{HELD_OUT_FIRST_SEED:04d}"),
                  ("M2d", f"intersection-{HELD_OUT_FIRST_SEED + 8:04d}"), ("M3", f"nudge-{HELD_OUT_FIRST_SEED:04d}"),
-                 ("M3", f"slowlead-{HELD_OUT_FIRST_SEED:04d}"), ("M3", f"intersection-{HELD_OUT_FIRST_SEED + 3:04d}")]
+                 ("M3", f"slowlead-{HELD_OUT_FIRST_SEED:04d}"), ("M3", f"intersection-{HELD_OUT_FIRST_SEED + 11:04d}")]
 
 
 @pytest.mark.parametrize(("model_id", "scene_id"), HARD_HELD_OUT)
 def test_shipped_heatmap_planners_drive_held_out_scenes_of_the_hard_families(model_id, scene_id):
     """Closed loop under the shared tracker, on scenes no suite holds and training never saw: past
     a parked car, past a slow leader, and a red light (intersection-9008's log stops at it;
-    intersection-9003's slows to 1.1 m/s for one)."""
+    intersection-9011's slows to 2.2 m/s for one and then turns, where M2d's argmax goal drifts
+    to the side of its lane and leaves the road; M3 drives by its own goal rule, a 1-px blur)."""
     planner = build_planner(model_id)
     scene = load_scene(scene_id)
     run = sim.run_scene(scene, planner, sim.SimConfig(), Rasterizers(scene).for_planner(planner))

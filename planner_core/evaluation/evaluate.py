@@ -43,6 +43,7 @@ from planner_core.evaluation.report import RECORDINGS_DIR, TRIAGE_PAGE
 from planner_core.evaluation.results import (
     JOBS_DIR,
     checkpoint_digests,
+    checkpoint_goal_selections,
     job_settings,
     read_job,
     write_config,
@@ -70,7 +71,8 @@ def run_evaluation(config: EvalConfig) -> Path:
     started = time.perf_counter()
     jobs = jobs_of(config)
     digests = checkpoint_digests(config.models)
-    settings = {(job.scene_id, m): job_settings(job, m, digests) for job in jobs for m in job.models}
+    own_selections = checkpoint_goal_selections(config.models)
+    settings = {(job.scene_id, m): job_settings(job, m, digests, own_selections) for job in jobs for m in job.models}
     done: dict[tuple[str, str], Items] = {
         (job.scene_id, m): items for job in jobs for m in job.models if config.resume
         for items in [read_job(out_dir, job, m, settings[(job.scene_id, m)])] if items is not None}
@@ -96,7 +98,7 @@ def run_evaluation(config: EvalConfig) -> Path:
         whole = sum(all((job.scene_id, m) in done for m in job.models) for job in jobs)
         raise EvalInterrupted(whole, len(jobs), out_dir) from None
     items = [item for job in jobs for m in job.models for item in done[(job.scene_id, m)]]
-    return write_results(out_dir, config, items, time.perf_counter() - started)
+    return write_results(out_dir, config, items, time.perf_counter() - started, own_selections)
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:

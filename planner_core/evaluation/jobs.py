@@ -13,7 +13,7 @@ import numpy as np
 
 from planner_core import simulation as sim
 from planner_core.metrics import SceneResult
-from planner_core.models.goal_selection import ARGMAX, GoalSelection
+from planner_core.models.goal_selection import GoalSelection
 from planner_core.runtime.command_line import (
     did_you_mean,
 )
@@ -67,7 +67,7 @@ class EvalConfig:
     resume: bool = False  # skip scenes whose results out_dir/jobs holds under the same settings
     agent_threshold: float = LYFT_AGENT_THRESHOLD  # Lyft agents' label filter (sources.check_agent_threshold)
     ego_model: sim.EgoModel = sim.EgoModel.TRACKER  # how learned planners' plans move the ego
-    goal_selection: GoalSelection = ARGMAX  # the heatmap models' goal rule
+    goal_selection: GoalSelection | None = None  # the heatmap models' goal rule; None: each checkpoint's own
 
     def __post_init__(self) -> None:
         from planner_core.models.registry import PLANNERS
@@ -91,8 +91,8 @@ class EvalConfig:
             raise EvalError(f"steps must be a positive number, got {self.num_steps}")
         if not isinstance(self.backend, Backend) or not isinstance(self.agents, sim.AgentsMode):
             raise EvalError("backend must be a Backend and agents an AgentsMode")
-        if not isinstance(self.ego_model, sim.EgoModel) or not isinstance(self.goal_selection, GoalSelection):
-            raise EvalError("ego_model must be an EgoModel and goal_selection a GoalSelection")
+        if not isinstance(self.ego_model, sim.EgoModel) or not isinstance(self.goal_selection, (GoalSelection, type(None))):
+            raise EvalError("ego_model must be an EgoModel and goal_selection a GoalSelection or None")
         if self.scene_ids is not None and not self.scene_ids:
             raise EvalError("scene_ids, when given, must name at least one scene")
         suites = [s for s in self.scene_ids or () if s in SUITES]
@@ -119,7 +119,7 @@ class Job:
     num_steps: int | None
     agent_threshold: float = LYFT_AGENT_THRESHOLD
     ego_model: sim.EgoModel = sim.EgoModel.TRACKER
-    goal_selection: GoalSelection = ARGMAX
+    goal_selection: GoalSelection | None = None
 
 
 @dataclass(frozen=True)

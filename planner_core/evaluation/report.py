@@ -13,6 +13,7 @@ from pathlib import Path
 from planner_core import simulation as sim
 from planner_core.evaluation.figures import FAILURES_PNG, WALL_TIMES_PNG
 from planner_core.evaluation.jobs import UNAVAILABLE_LABEL, EvalConfig, Row, Unavailable, Variant
+from planner_core.models.goal_selection import GoalSelection
 from planner_core.models.registry import HEATMAP_IDS
 from planner_core.sources import LYFT_AGENT_THRESHOLD
 from planner_core.world.scene import Category
@@ -123,8 +124,8 @@ def replay_flags(config: EvalConfig, model: str) -> list[str]:
     if config.ego_model is not sim.EgoModel.TRACKER:
         flags += ["--ego-model", config.ego_model.value]
     selection = config.goal_selection
-    if model in HEATMAP_IDS:
-        flags += ["--goal-blur", f"{selection.blur_sigma_px:g}"] if selection.blur_sigma_px else []
+    if model in HEATMAP_IDS and selection is not None:  # None: the checkpoint's own rule, replay's default too
+        flags += ["--goal-blur", f"{selection.blur_sigma_px:g}"]
         flags += ["--goal-reachable"] if selection.reachable else []
         flags += ["--goal-hysteresis", f"{selection.hysteresis:g}"] if selection.hysteresis else []
         flags += ["--goal-subpixel"] if selection.subpixel else []
@@ -169,8 +170,20 @@ def failure_section(config: EvalConfig, rows: Sequence[Row]) -> list[str]:
     return lines
 
 
-def report(config: EvalConfig, rows: list[Row], wall_s: float) -> str:
-    """The Markdown report: Tables I-III (ours beside the paper's), wall times, failures."""
+def goal_rules(selection: GoalSelection | None, models: Sequence[str],
+               own_selections: dict[str, GoalSelection] | None = None) -> str:
+    """The heatmap models' goal rule in words: the run's, or each checkpoint's own."""
+    if selection is not None:
+        return selection.describe()
+    own = {m: rule for m, rule in (own_selections or {}).items() if m in models}
+    named = [f"{m} {rule.describe()}" for m, rule in own.items()]
+    return "each checkpoint's own" + (f" ({', '.join(named)})" if named else "")
+
+
+def report(config: EvalConfig, rows: list[Row], wall_s: float,
+           own_selections: dict[str, GoalSelection] | None = None) -> str:
+    """The Markdown report: Tables I-III (ours beside the paper's), wall times, failures.
+    own_selections: the heatmap models' own goal rules, named where the run gave none."""
     models = config.models
     nominal = [r for r in rows if r.variant == Variant.NOMINAL.value]
     in_suite = lambda r, s: s in r.suites.split("+")
@@ -182,7 +195,7 @@ def report(config: EvalConfig, rows: list[Row], wall_s: float) -> str:
                   f"{' or '.join(config.suites)}")
     lines = ["# Closed-loop evaluation", "",
              f"Models: {', '.join(models)}. {scenes}. Agents: {config.agents.value}. "
-             f"Ego: {config.ego_model.value}; heatmap goals: {config.goal_selection.describe()}. "
+             f"Ego: {config.ego_model.value}; heatmap goals: {goal_rules(config.goal_selection, models, own_selections)}. "
              f"Total wall time {wall_s:.1f} s with {config.workers} worker(s).", ""]
 
     lines += ["## Table I: collisions and fails", "",

@@ -17,7 +17,7 @@ from planner_core.evaluation.backends import Items
 from planner_core.evaluation.figures import write_figures
 from planner_core.evaluation.jobs import Backend, EvalConfig, Job, Row
 from planner_core.evaluation.report import FAILED_SCENES_HEADING, failure_section, report, scene_file_stem
-from planner_core.models.goal_selection import GoalSelection
+from planner_core.models.goal_selection import ARGMAX, GoalSelection
 from planner_core.models.registry import HEATMAP_IDS
 
 
@@ -39,7 +39,10 @@ def write_config(out_dir: Path, config: EvalConfig) -> None:
     _write_json(out_dir / "config.json", {f.name: plain(getattr(config, f.name)) for f in dataclasses.fields(config)})
 
 
-def write_results(out_dir: Path, config: EvalConfig, items: list[tuple[Row, dict | None]], wall_s: float) -> Path:
+def write_results(out_dir: Path, config: EvalConfig, items: list[tuple[Row, dict | None]], wall_s: float,
+                  own_selections: dict[str, GoalSelection] | None = None) -> Path:
+    """own_selections: the heatmap models' own goal rules (checkpoint_goal_selections), which the
+    report names where the run gave none."""
     out_dir.mkdir(parents=True, exist_ok=True)
     items = sorted(items, key=lambda it: (it[0].model, it[0].variant, it[0].scene_id))
     write_config(out_dir, config)
@@ -54,7 +57,7 @@ def write_results(out_dir: Path, config: EvalConfig, items: list[tuple[Row, dict
             writer.writerow(dataclasses.asdict(row))
     rows = [row for row, _ in items]
     write_figures(out_dir, config.models, rows)
-    (out_dir / "report.md").write_text(report(config, rows, wall_s))
+    (out_dir / "report.md").write_text(report(config, rows, wall_s, own_selections))
     return out_dir
 
 
@@ -85,7 +88,7 @@ def load_config(out_dir: Path) -> EvalConfig:
             ood=data["ood"], ood_seed=data["ood_seed"], agents=sim.AgentsMode(data["agents"]),
             num_steps=data["num_steps"], backend=Backend(data["backend"]), progress=data["progress"],
             agent_threshold=data["agent_threshold"], ego_model=sim.EgoModel(data["ego_model"]),
-            goal_selection=GoalSelection(**data["goal_selection"]))
+            goal_selection=None if data["goal_selection"] is None else GoalSelection(**data["goal_selection"]))
     except FileNotFoundError:
         raise ResultsError(f"{str(out_dir)!r} holds no evaluation (no config.json); run heatviz eval --out "
                            f"{shlex.quote(str(out_dir))} first") from None
@@ -114,15 +117,19 @@ def read_rows(out_dir: Path) -> list[Row]:
 JOBS_DIR = "jobs"
 
 
-def job_settings(job: Job, model: str, checkpoints: dict[str, str]) -> dict:
+def job_settings(job: Job, model: str, checkpoints: dict[str, str],
+                 own_selections: dict[str, GoalSelection] | None = None) -> dict:
     """What one model's results on a job's scene depend on, as JSON: the job with that model
-    alone, and the digest of its checkpoint when it is learned. Not the suites the scene is in
-    (a collision-1000 run's results serve a later run over paper-50 and collision-1000)."""
+    alone, the digest of its checkpoint when it is learned, and for a heatmap model the goal rule
+    it drove with (the job's, or where the job names none its checkpoint's own from
+    `own_selections`, the argmax if absent). Not the suites the scene is in (a collision-1000
+    run's results serve a later run over paper-50 and collision-1000)."""
     settings = {f.name: getattr(job, f.name) for f in dataclasses.fields(Job) if f.name not in ("models", "suites")}
     settings["agents"] = job.agents.value
     settings["ego_model"] = job.ego_model.value  # always: results from before the tracker are not reused
     if model in HEATMAP_IDS:
-        settings["goal_selection"] = dataclasses.asdict(job.goal_selection)
+        selection = job.goal_selection or (own_selections or {}).get(model, ARGMAX)
+        settings["goal_selection"] = dataclasses.asdict(selection)
     else:
         del settings["goal_selection"]
     if not job.scene_id.startswith("lyft:"):  # only Lyft logs carry the label probabilities it filters
@@ -169,3 +176,11 @@ def checkpoint_digests(models: Sequence[str]) -> dict[str, str]:
     from planner_core.training.checkpoint import read_info
 
     return {m: read_info(shipped_weights(m)).weights_sha256 for m in models if m in LEARNED_IDS}
+
+
+def checkpoint_goal_selections(models: Sequence[str]) -> dict[str, GoalSelection]:
+    """Each shipped heatmap model's own goal rule, from its sidecar."""
+    from planner_core.models.registry import shipped_weights
+    from planner_core.training.checkpoint import read_info
+
+    return {m: read_info(shipped_weights(m)).goal_selection for m in models if m in HEATMAP_IDS}

@@ -57,11 +57,15 @@ class LearnedPlanner:
     """A trained network as a Planner. `channels` are the raster channels it was trained on."""
 
     def __init__(self, network: Network, model_id: str, channels: tuple[str, ...],
-                 info: CheckpointInfo | None = None, goal_selection: GoalSelection = ARGMAX) -> None:
+                 info: CheckpointInfo | None = None, goal_selection: GoalSelection | None = None) -> None:
+        """goal_selection: how a heatmap model picks its goal; None for the checkpoint's own
+        (CheckpointInfo.goal_selection: the argmax unless its sidecar names another rule)."""
         self.network = network.eval().to(memory_format=torch.channels_last)  # the input's layout
         self.name = model_id
         self.channels = tuple(channels)
         self.info = info
+        if goal_selection is None:
+            goal_selection = info.goal_selection if info is not None else ARGMAX
         if not isinstance(goal_selection, GoalSelection):
             raise PlannerInputError(f"goal_selection must be a GoalSelection, got {goal_selection!r}")
         if not goal_selection.is_argmax and not isinstance(network, GoalHeatmapModel):
@@ -72,7 +76,7 @@ class LearnedPlanner:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, model_id: str | None = None,
-                        goal_selection: GoalSelection = ARGMAX) -> "LearnedPlanner":
+                        goal_selection: GoalSelection | None = None) -> "LearnedPlanner":
         network, info = load_checkpoint(path, model_id)
         return cls(network, info.model_id, info.raster_channels, info, goal_selection)
 

@@ -43,9 +43,8 @@ def shipped_weights(model_id: str) -> Path:
 def _learned(model_id: str, goal_selection=None) -> Planner:
     """The shipped checkpoint of `model_id`; a missing one is a CheckpointError naming the file
     and the command that trains it. `goal_selection` (goal_selection.GoalSelection) replaces the
-    argmax of the heatmap models."""
+    checkpoint's own rule (its sidecar's, the argmax unless it names another) for the heatmap models."""
     from planner_core.bev.raster import RasterConfig, channel_names
-    from planner_core.models.goal_selection import ARGMAX
     from planner_core.models.learned import LearnedPlanner
     from planner_core.training.checkpoint import CheckpointError
 
@@ -54,7 +53,7 @@ def _learned(model_id: str, goal_selection=None) -> Planner:
         how = f"train it with `heatviz train {model_id}`" if model_id in TRAINED_IDS else \
             "it is an archived checkpoint: restore it from the repository (git checkout -- planner_core/weights)"
         raise CheckpointError(f"checkpoint {path}: not found; {how}")
-    planner = LearnedPlanner.from_checkpoint(path, ARCHIVED_IDS.get(model_id, model_id), goal_selection or ARGMAX)
+    planner = LearnedPlanner.from_checkpoint(path, ARCHIVED_IDS.get(model_id, model_id), goal_selection)
     planner.name = model_id
     # each checkpoint is shown the raster it was trained on (learned.raster_config_for), but on
     # the grid and with the channels that replays display and compare side by side
@@ -77,7 +76,7 @@ HEATMAP_IDS = ("M2a", "M2b", "M2c", "M2d", "M3", "M2d-prev")
 
 def build_planner(planner_id: str, goal_selection=None) -> Planner:
     """The planner `planner_id` names. `goal_selection` (goal_selection.GoalSelection, None for
-    the argmax) applies to the heatmap models and is ignored by the others."""
+    each checkpoint's own rule) applies to the heatmap models and is ignored by the others."""
     try:
         factory = PLANNERS[planner_id]
     except (KeyError, TypeError):

@@ -72,20 +72,28 @@ def add_driving_flags(parser: argparse.ArgumentParser) -> None:
                         help="how a learned planner's plan moves the ego: the shared tracker (default; pure pursuit "
                              "and a speed profile within limits), landing on the first waypoint where a kinematic "
                              "bicycle can (before the tracker), or landing on it whatever it is")
-    parser.add_argument("--goal-blur", type=float, default=0.0, metavar="PX",
-                        help="heatmap models: blur the heatmap by a Gaussian of this sigma before the argmax (default 0)")
-    parser.add_argument("--goal-reachable", action="store_true",
+    parser.add_argument("--goal-blur", type=float, default=None, metavar="PX",
+                        help="heatmap models: blur the heatmap by a Gaussian of this sigma before the argmax; 0 is the "
+                             "paper's plain argmax. Without any --goal-* flag each checkpoint picks its goal by its own "
+                             "rule, named in its sidecar: the argmax for M2a-M2d, a 1-px blur for M3")
+    parser.add_argument("--goal-reachable", action="store_true", default=None,
                         help="heatmap models: only goals the ego can reach in 2 s from its speed")
-    parser.add_argument("--goal-hysteresis", type=float, default=0.0, metavar="F",
+    parser.add_argument("--goal-hysteresis", type=float, default=None, metavar="F",
                         help="heatmap models: keep last step's goal while its score is within this fraction of the "
                              "best (default 0)")
-    parser.add_argument("--goal-subpixel", action="store_true",
+    parser.add_argument("--goal-subpixel", action="store_true", default=None,
                         help="heatmap models: refine the chosen pixel to the heatmap's sub-pixel peak")
 
 
+GOAL_FLAGS = ("goal_blur", "goal_reachable", "goal_hysteresis", "goal_subpixel")
+
+
 def goal_selection_of(args: argparse.Namespace):
-    """The GoalSelection of the parsed --goal-* flags; raises GoalSelectionError (a ValueError)."""
+    """The GoalSelection of the parsed --goal-* flags, or None where none was given (each
+    checkpoint's own rule); raises GoalSelectionError (a ValueError)."""
     from planner_core.models.goal_selection import GoalSelection
 
-    return GoalSelection(blur_sigma_px=args.goal_blur, reachable=args.goal_reachable, hysteresis=args.goal_hysteresis,
-                         subpixel=args.goal_subpixel)
+    if all(getattr(args, name, None) is None for name in GOAL_FLAGS):
+        return None
+    return GoalSelection(blur_sigma_px=args.goal_blur or 0.0, reachable=bool(args.goal_reachable),
+                         hysteresis=args.goal_hysteresis or 0.0, subpixel=bool(args.goal_subpixel))

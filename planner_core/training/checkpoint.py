@@ -22,6 +22,7 @@ from pathlib import Path
 
 from planner_core.bev.raster import RasterConfig
 from planner_core.bev.targets import TargetConfig
+from planner_core.models.goal_selection import ARGMAX, GoalSelection
 from planner_core.models.zoo import (
     CONFIG_TYPES,
     MODEL_IDS,
@@ -140,8 +141,16 @@ class CheckpointInfo:
     weights_sha256: str
     weights_bytes: int
     weights_dtype: str = "float32"  # what the tensors are stored in; they load as float32 either way
+    # how the model picks its goal from its heatmap unless the caller names a rule (--goal-* flags);
+    # absent: the paper's argmax, as for every checkpoint before the field existed
+    goal_selection: GoalSelection = ARGMAX
 
     def __post_init__(self) -> None:
+        if not isinstance(self.goal_selection, GoalSelection):
+            raise CheckpointError(f"goal_selection must be a GoalSelection, got {self.goal_selection!r}")
+        if not self.goal_selection.is_argmax and self.model_kind is not ModelKind.HEATMAP:
+            raise CheckpointError(f"model {self.model_id} has no heatmap, so its goal selection must be the argmax, "
+                                  f"got {self.goal_selection.describe()}")
         if self.weights_dtype not in WEIGHTS_DTYPES:
             raise CheckpointError(f"weights_dtype must be one of {', '.join(WEIGHTS_DTYPES)}, got {self.weights_dtype!r}")
         if self.format != FORMAT:

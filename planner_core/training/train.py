@@ -31,6 +31,7 @@ from torch import nn
 
 from planner_core.bev.raster import RasterConfig, channel_names
 from planner_core.bev.targets import TARGET_CONFIGS, TargetConfig, TargetError, TargetLoss, loss_region_of
+from planner_core.models.goal_selection import ARGMAX, GoalSelection
 from planner_core.models.unet import OutputUpsampling
 from planner_core.models.zoo import (
     DEFAULT_WIDTH,
@@ -90,6 +91,10 @@ DEFAULT_AUGMENTATION: dict[str, AugmentConfig] = {
 }
 # Expert relabelling per model (planner_core.training.dagger): ours, M3, only; the paper's models imitate the log.
 DEFAULT_DAGGER: dict[str, DaggerConfig] = {"M3": DaggerConfig(rounds=2)}
+# The goal rule each checkpoint names for itself (CheckpointInfo.goal_selection): the paper's argmax for
+# M2a-M2d; ours, M3, blurs its heatmap by 1 px first, so that the flat top of a goal kernel cut off at the
+# road's edge does not put the goal on the edge's last pixel (README, "Why M2d failed": cause 9).
+DEFAULT_GOAL_SELECTION: dict[str, GoalSelection] = {"M3": GoalSelection(blur_sigma_px=1.0)}
 
 
 class TrainConfigError(ValueError):
@@ -122,7 +127,9 @@ class TrainConfig:
     checkpoint of the same model) instead of a fresh network, e.g. with epochs 0 to run only the
     DAgger rounds on a trained model; target: the heatmap target to train on (None: the model's
     TARGET_CONFIGS entry; the sidecar records one that differs); output_upsampling: the heatmap
-    models' decoder head (planner_core.models.unet; the sidecar's architecture records it); out: the weights path (default
+    models' decoder head (planner_core.models.unet; the sidecar's architecture records it);
+    goal_selection: the goal rule the checkpoint names for itself (None: the model's default,
+    DEFAULT_GOAL_SELECTION; callers may still name another); out: the weights path (default
     planner_core/weights/<model>.safetensors); cache_dir: None renders samples into memory.
 
     The defaults are the shipped recipe, sized for 45 minutes on a 2-core CPU: 500 scenes x 31
@@ -150,6 +157,7 @@ class TrainConfig:
     init_from: str | None = None
     target: TargetConfig | None = None
     output_upsampling: OutputUpsampling = OutputUpsampling.PIXEL_SHUFFLE
+    goal_selection: GoalSelection | None = None
     out: str | None = None
     cache_dir: str | None = str(DEFAULT_CACHE_DIR)
     workers: int = 2
@@ -180,6 +188,8 @@ class TrainConfig:
                                    f"got {self.output_upsampling!r}")
         if not isinstance(self.sampling, SamplingConfig):
             raise TrainConfigError(f"sampling must be a SamplingConfig, got {self.sampling!r}")
+        if self.goal_selection is not None and not isinstance(self.goal_selection, GoalSelection):
+            raise TrainConfigError(f"goal_selection must be a GoalSelection or None, got {self.goal_selection!r}")
         if self.goal_jitter is not None and not isinstance(self.goal_jitter, GoalJitter):
             raise TrainConfigError(f"goal_jitter must be a GoalJitter or None, got {self.goal_jitter!r}")
         if self.dagger is not None and not isinstance(self.dagger, DaggerConfig):
@@ -197,6 +207,10 @@ class TrainConfig:
 
     def dagger_of(self, model_id: str) -> DaggerConfig:
         return DEFAULT_DAGGER.get(model_id, NO_DAGGER) if self.dagger is None else self.dagger
+
+    def goal_selection_of(self, model_id: str) -> GoalSelection:
+        """The goal rule `model_id`'s checkpoint names for itself."""
+        return DEFAULT_GOAL_SELECTION.get(model_id, ARGMAX) if self.goal_selection is None else self.goal_selection
 
     def goal_jitter_of(self, model_id: str) -> GoalJitter | None:
         """The goal jitter `model_id` trains its second stage with (heatmap models only)."""
@@ -319,6 +333,8 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
     if config.output_upsampling is not OutputUpsampling.PIXEL_SHUFFLE and model_kind(model_id) is not ModelKind.HEATMAP:
         raise TrainConfigError(f"--output-upsampling {config.output_upsampling.value} is for the heatmap models "
                                f"(M2a-M2d, M3); {model_id} has no heatmap")
+    if not config.goal_selection_of(model_id).is_argmax and model_kind(model_id) is not ModelKind.HEATMAP:
+        raise TrainConfigError(f"--goal-blur is for the heatmap models (M2a-M2d, M3); {model_id} has no heatmap")
     initial, initial_info = load_checkpoint(config.init_from, model_id) if config.init_from is not None else (None, None)
     d, device = _init_distributed()
     augment = config.augmentation(model_id)
@@ -448,6 +464,7 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
                 target=config.target, seed=config.seed,
             ),
             validation=figures, code_version=code_version(), weights_sha256="", weights_bytes=0,
+            goal_selection=config.goal_selection_of(model_id),
         )
         with stop_signals_ignored():  # a second Ctrl-C must not leave half a checkpoint
             save_checkpoint(path, network.cpu(), info)
@@ -682,6 +699,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="heatmap target: grow each agent's negative box by the ego's half length along the ego's "
                         "heading at the goal, so a goal that puts the ego's body into a car is 0 (M2c, M2d; "
                         "default off)")
+    p.add_argument("--goal-blur", type=float, default=None, metavar="PX",
+                   help="heatmap models: the goal rule the checkpoint names for itself, a blur of this sigma before "
+                        "the argmax (0: the paper's argmax; default: M3 1 px, the others 0); eval, replay and "
+                        "inspect use it unless given --goal-* flags")
     p.add_argument("--members", type=int, default=1, metavar="N",
                    help="heatmap models: train N networks by this recipe (seeds --seed, --seed + 1, ...) and write "
                         "their ensemble, which chooses its goal from the mean heatmap (default 1: one network)")
@@ -761,6 +782,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         cache_dir=None if args.no_cache else args.cache_dir, workers=args.workers, progress=not args.no_progress,
         dagger=dagger_from_args(args), init_from=args.init_from, target=target_from_args(args),
         output_upsampling=OutputUpsampling(args.output_upsampling),
+        goal_selection=None if args.goal_blur is None else GoalSelection(blur_sigma_px=args.goal_blur),
     )
 
 
