@@ -102,6 +102,12 @@ def test_members_must_be_one_recipe(tmp_path, capsys):
         combine([first, interrupted], tmp_path / "M2d.safetensors")
     with pytest.raises(CheckpointError, match="at least 2 checkpoints, got 1"):
         ensemble_info([read_info(first)], None)
+    from planner_core.models.goal_selection import GoalSelection
+
+    blurred = dataclasses.replace(read_info(first), goal_selection=GoalSelection(blur_sigma_px=1.0))
+    with pytest.raises(CheckpointError, match="must name one goal rule; argmax and argmax after blur 1 px differ"):
+        ensemble_info([read_info(first), blurred], None)
+    assert ensemble_info([blurred, blurred], None).goal_selection == GoalSelection(blur_sigma_px=1.0)  # kept
     assert ensemble_main([str(first), str(other_lr), "--out", str(tmp_path / "M2d.safetensors")]) == 2
     assert capsys.readouterr().err == ("ensemble: error: ensemble members must share one recipe but for their seeds "
                                        "and targets; training.lr differs\n")

@@ -68,6 +68,9 @@ def ensemble_info(infos: Sequence[CheckpointInfo], validation) -> CheckpointInfo
             raise CheckpointError("ensemble members must share one architecture and raster; these differ")
         if info.training.interrupted:
             raise CheckpointError(f"an interrupted training ({info.training.steps} steps) is not an ensemble member")
+        if info.goal_selection != first.goal_selection:
+            raise CheckpointError(f"ensemble members must name one goal rule; {first.goal_selection.describe()} and "
+                                  f"{info.goal_selection.describe()} differ")
         difference = _first_difference(_recipe_of(info.training), _recipe_of(first.training))
         if difference:
             raise CheckpointError(f"ensemble members must share one recipe but for their seeds and targets; "
