@@ -27,7 +27,7 @@ import numpy as np
 
 FAMILIES = ("follow", "intersection", "nudge", "slowlead", "lanechange")
 STEP_EVERY = 5
-EDGE_ERROR_M = 1.0  # a goal this far to the side of the log's is a lane's half width off
+SIDE_ERROR_M = 1.0  # a goal this far to the side of the log's is a lane's half width off
 PROFILE_BLUR_PX = 1.0  # the blur the profile draws beside the heatmap (M3's own goal rule)
 
 
@@ -55,7 +55,7 @@ def summary_line(label: str, probes: list[GoalProbe]) -> str:
     err = np.array([p.error_m for p in probes], float).reshape(-1, 2)
     lateral = err[:, 1]
     return (f"{label}: {len(probes)} steps, lateral {lateral.mean():+.2f} m (mean), |lateral| {np.abs(lateral).mean():.2f} m, "
-            f"> {EDGE_ERROR_M:g} m {np.mean(np.abs(lateral) > EDGE_ERROR_M):.0%}, goal error {np.median(np.hypot(*err.T)):.2f} m "
+            f"> {SIDE_ERROR_M:g} m {np.mean(np.abs(lateral) > SIDE_ERROR_M):.0%}, goal error {np.median(np.hypot(*err.T)):.2f} m "
             f"(median), on the road's edge {np.mean([p.on_edge for p in probes]):.0%} "
             f"(logged goals {np.mean([p.log_on_edge for p in probes]):.0%})")
 
@@ -112,10 +112,9 @@ def draw_profile(model_id: str, scene_id: str, step: int, out_path: str) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from planner_core.models.goal_selection import gaussian_blur
-
     from planner_core.bev.targets import build_target_from_raster, target_config
     from planner_core.models.base import Observation
+    from planner_core.models.goal_selection import gaussian_blur
     from planner_core.models.learned import Rasterizers
     from planner_core.models.registry import build_planner
     from planner_core.sources import load_scene
