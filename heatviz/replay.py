@@ -114,14 +114,15 @@ def default_recording_path(folder: Path, scene_id: str, planner_names: Sequence[
 
 
 def checkpoint_description(planner: Planner) -> str:
-    """The weights a planner runs: file digest and training steps (and an ensemble's member count),
-    or 'none' for rule-based ones."""
+    """The weights a planner runs: file digest and training steps (and an ensemble's member count)
+    and, for a heatmap model, the goal rule it drove with; 'none' for rule-based ones."""
     info = getattr(planner, "info", None)
     if info is None:
         return "none"
     members = f"{len(info.training.members)} members, " if info.training.members else ""
+    rule = getattr(planner, "goal_selection", None) if getattr(planner, "has_heatmap", False) else None
     return (f"{info.model_id} sha256:{info.weights_sha256[:16]} ({members}{info.training.steps} steps, "
-            f"{info.code_version})")
+            f"{info.code_version})" + (f", goals: {rule.describe()}" if rule is not None else ""))
 
 
 def recording_spec(scene: Scene, planners: Sequence[Planner], flags: Mapping[str, str] | None = None) -> RecordingSpec:

@@ -169,6 +169,7 @@ def test_blueprint_and_properties_are_sent(compare_recording):
     assert planners[1] == ["M2d", "M2c", "expert"]
     (checkpoints,) = rows_of(compare_recording, "/__properties/heatviz", "checkpoints")
     assert checkpoints[1][0].startswith("M2d sha256:") and checkpoints[1][2] == "none"
+    assert checkpoints[1][0].endswith(", goals: argmax")  # the rule each heatmap model drove with
     (flags,) = rows_of(compare_recording, "/__properties/heatviz", "flags")
     assert flags[1] == ["--compare M2d M2c expert"]
 
