@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from benchmarks.fresh_seeds import add_seeds_argument, fresh_seeds
+
 FAMILIES = ("follow", "intersection", "nudge", "slowlead", "lanechange")
 STEP_EVERY = 5
 SIDE_ERROR_M = 1.0  # a goal this far to the side of the log's is a lane's half width off
@@ -159,8 +161,7 @@ def draw_profile(model_id: str, scene_id: str, step: int, out_path: str) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.goal_edges", description=__doc__.split("\n\n")[0])
     p.add_argument("--models", nargs="+", default=["M2d"])
-    p.add_argument("--seeds", nargs=2, type=int, default=[9040, 9046], metavar=("FIRST", "STOP"),
-                   help="fresh seeds FIRST..STOP-1, within 9000-9999")
+    add_seeds_argument(p, (9040, 9046))
     p.add_argument("--blur", nargs="+", type=float, default=[0.0, 1.0, 2.0],
                    help="goal blurs to compare, in pixels (0: the argmax; see --goal-blur)")
     p.add_argument("--profile", nargs=2, metavar=("SCENE", "STEP"), help="draw one step's profile instead")
@@ -173,13 +174,11 @@ def main(argv: list[str] | None = None) -> int:
         for model_id in args.models:
             print(draw_profile(model_id, scene_id, int(step), args.out))
         return 0
-    first, stop = args.seeds
-    if not 9000 <= first < stop <= 10000:
-        p.error(f"--seeds must be fresh seeds within 9000-9999 with FIRST < STOP, got {first} {stop}")
+    seeds = fresh_seeds(p, args.seeds)
     if any(not 0.0 <= b <= 10.0 for b in args.blur):
         p.error(f"--blur values must lie in 0..10 pixels, got {args.blur}")
     for model_id in args.models:
-        by_blur = probe(model_id, args.blur, range(first, stop))
+        by_blur = probe(model_id, args.blur, seeds)
         for blur, probes in by_blur.items():
             selection = "argmax" if blur == 0 else f"blur {blur:g} px"
             for family in FAMILIES:

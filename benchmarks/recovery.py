@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from benchmarks.fresh_seeds import add_seeds_argument, fresh_seeds
+
 SHIFTS_M = (-1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 1.5)
 FAMILIES = ("follow", "intersection", "nudge", "slowlead", "lanechange")
 MIN_SPEED_MPS = 2.0  # a standing ego's end point says nothing about steering
@@ -92,15 +94,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--models", nargs="+", default=["M2d"])
     p.add_argument("--history", choices=["rigid", "fade"], default="rigid",
                    help="how the ego's past moves with it (planner_core.simulation.perturb.HistoryRule; default rigid)")
-    p.add_argument("--seeds", nargs=2, type=int, default=[9000, 9004], metavar=("FIRST", "STOP"),
-                   help="fresh seeds FIRST..STOP-1, within 9000-9999")
+    add_seeds_argument(p, (9000, 9004))
     args = p.parse_args(argv)
-    first, stop = args.seeds
-    if not 9000 <= first < stop <= 10000:
-        p.error(f"--seeds must be fresh seeds within 9000-9999 with FIRST < STOP, got {first} {stop}")
+    seeds = fresh_seeds(p, args.seeds)
     for model_id in args.models:
         print("\n".join(summary_lines(f"{model_id} (past: {args.history})",
-                                       probe_model(model_id, range(first, stop), args.history))))
+                                       probe_model(model_id, seeds, args.history))))
     return 0
 
 

@@ -263,3 +263,65 @@ def test_recording_parts_are_what_dropping_their_entities_saves(tmp_path):
     assert sizes["channels"] > sizes["composite"] > 0.0  # 30 images against one
     assert sum(sizes.values()) * 6 * 1000 < path.stat().st_size
     assert result["blueprint_bytes"] > 10_000  # the layout of one heatmap planner, views and all
+
+
+def test_red_light_gaps_are_the_bumpers_distance_short_of_the_line_along_its_lane():
+    from benchmarks.red_lights import gap_to_line, goal_gap
+
+    # a line across a lane heading +y through (10, 20); egos 4 m long heading +y and +x
+    gaps = gap_to_line(np.array([[10.0, 10.0], [12.0, 19.0], [10.0, 25.0]]), np.full(3, np.pi / 2), 2.0,
+                       np.array([10.0, 20.0]), np.pi / 2)
+    np.testing.assert_allclose(gaps, [8.0, -1.0, -7.0], atol=1e-9)
+    # sideways to the lane, the bumper is no nearer the line than the centre
+    assert gap_to_line(np.array([[10.0, 10.0]]), np.array([0.0]), 2.0, np.array([10.0, 20.0]), np.pi / 2)[0] == \
+        pytest.approx(10.0)
+    # an ego whose bumper is 10 m short: a goal 7 m ahead leaves it 3 m short, 11 m ahead 1 m past
+    assert goal_gap(np.array([10.0, 8.0]), np.pi / 2, np.array([7.0, 0.0]), 2.0, np.array([10.0, 20.0]),
+                    np.pi / 2) == pytest.approx(3.0)
+    assert goal_gap(np.array([10.0, 8.0]), np.pi / 2, np.array([11.0, 0.0]), 2.0, np.array([10.0, 20.0]),
+                    np.pi / 2) == pytest.approx(-1.0)
+
+
+def test_the_logs_speed_at_a_gap_is_read_off_its_approach_only():
+    from benchmarks.red_lights import speed_at_gap
+
+    gaps = np.array([20.0, 15.0, 10.0, 5.0, 5.0, 5.0, -1.0, -8.0, 12.0])  # waits at 5 m, crosses, a later line
+    speeds = np.array([10.0, 8.0, 6.0, 0.0, 0.0, 0.0, 3.0, 5.0, 9.0])
+    assert speed_at_gap(gaps, speeds, 12.5) == pytest.approx(7.0)
+    assert speed_at_gap(gaps, speeds, 5.0) == pytest.approx(0.0)
+    assert speed_at_gap(gaps, speeds, 2.0) == pytest.approx(1.5)  # half way from 5 m (0 m/s) to -1 m (3 m/s)
+    assert np.isnan(speed_at_gap(gaps, speeds, 25.0))  # the log never was that far short
+
+
+def test_red_light_summaries_count_binding_steps_and_bin_the_speed_excess():
+    from benchmarks.red_lights import LineStep, closed_loop_line, open_loop_line
+
+    opened = [LineStep(3.0, False, 2.0, 2.0, True, True), LineStep(8.0, True, 9.0, 9.0, True, True),
+              LineStep(4.0, True, 10.0, 10.0, False, False)]
+    assert open_loop_line("M3", opened) == ("M3 open loop: binds: 2 steps, goal past the line 50%; "
+                                            "free: 1 steps, goal past the line 100%")
+    closed = [LineStep(6.0, False, 5.0, 3.5, False, True), LineStep(7.0, True, 5.0, 4.0, False, True),
+              LineStep(22.0, False, 8.0, 8.0, False, True), LineStep(1.0, False, 1.0, float("nan"), False, True)]
+    line = closed_loop_line("M3", closed, 36, 2)
+    assert line.startswith("M3 closed loop: 2 of 36 runs cross a red line; 4 steps approaching a red line, "
+                           "goal past it 25%; speed minus the log's at the same gap +1.00 m/s (median; ")
+    assert "0-5 m -, 5-10 m +1.2, 10-15 m -, 15-20 m -, 20-25 m +0.0, 25-30 m -)" in line
+
+
+def test_red_light_probe_on_the_log_finds_binding_steps_and_refuses_bad_seeds(capsys, tmp_path):
+    from benchmarks.red_lights import APPROACH_M, main as red_main, open_loop
+    from planner_core.models.registry import build_planner
+    from planner_core.sources import load_scene
+
+    steps = open_loop(build_planner("M3"), load_scene("intersection-9014"))  # the log brakes for a long red
+    assert any(s.binds for s in steps) and all(0.0 <= s.gap_m <= APPROACH_M for s in steps)
+    assert all(s.speed == s.log_speed for s in steps)  # open loop: the ego is its log
+    with pytest.raises(SystemExit):
+        red_main(["--seeds", "1000", "1005"])
+    assert "--seeds must be fresh seeds within 9000-9999" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        red_main(["--weights", str(tmp_path / "none.safetensors")])
+    assert "none.safetensors: no such file" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        red_main(["--models", "M1", "--seeds", "9000", "9001"])
+    assert "M1 has no heatmap" in capsys.readouterr().err

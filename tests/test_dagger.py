@@ -104,6 +104,17 @@ def test_a_training_run_records_its_rounds_its_target_and_can_start_from_weights
     info = read_info(again)
     assert info.training.init_from == sha256_of(path) and info.training.steps == 2
     load_checkpoint(again, "M3")
+    # the start's round is continued: the next scene, and one record of both rounds
+    both = info.training.dagger
+    assert both.config == dataclasses.replace(dagger, rounds=2)
+    assert [(r.index, r.scene_seeds) for r in both.rounds] == [(0, (1000,)), (1, (1001,))]
+    assert both.rounds[0] == record.rounds[0] and both.rounds[1].states > 0 and both.rounds[1].steps == 2
+    other = dataclasses.replace(dagger, steps_per_round=3)
+    with pytest.raises(DaggerError, match=r"ran 1 DAgger rounds with scenes_per_round 1, .*steps_per_round 2, "
+                                          r".*continue them with the same settings"):
+        train("M3", tiny_config(tmp_path, out=str(tmp_path / "M3-other.safetensors"), epochs=0,
+                                init_from=str(path), dagger=other))
+    assert not (tmp_path / "M3-other.safetensors").exists()
     plain = read_info(train("M2d", tiny_config(tmp_path)))  # the paper's models imitate the log only
     assert plain.training.dagger is None and plain.training.target is None
 

@@ -19,12 +19,14 @@ drifts into states it never saw, and nothing taught it the way back. A round her
    relabelled ones so far (`batch_share` of each batch).
 
 The states come from the model, the labels from the expert, never from the log: a test checks
-both (tests/test_dagger.py). A state the expert cannot plan from (ExpertError: no lane near)
+both (tests/test_dagger.py). Rounds run on a checkpoint that had rounds of its own (`--init-from
+WEIGHTS --epochs 0`) continue them: the next scenes, and one record of all the rounds. A state the expert cannot plan from (ExpertError: no lane near)
 gives no sample and is counted.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 
@@ -82,3 +84,29 @@ class DaggerRound:
 class DaggerRecord:
     config: DaggerConfig
     rounds: tuple[DaggerRound, ...] = ()
+
+
+def _settings(config: DaggerConfig) -> DaggerConfig:
+    return dataclasses.replace(config, rounds=0)
+
+
+def earlier_rounds(start: DaggerRecord | None, config: DaggerConfig, start_name: str) -> tuple[DaggerRound, ...]:
+    """The rounds a run that starts from a checkpoint (`start_name`, its record `start`) and runs
+    `config`'s rounds continues: the start's own, so that the new rounds take the training scenes
+    after them and the new sidecar lists them all. None when this run relabels nothing or the
+    start has no rounds. A continuation with other settings would not be the recipe of its
+    record: DaggerError. The relabelled states of the earlier rounds are not kept in a checkpoint,
+    so a continuation fine-tunes on its own rounds' states (and the logged samples) only."""
+    if start is None or not start.rounds or not config.rounds:
+        return ()
+    if _settings(start.config) != _settings(config):
+        theirs = ", ".join(f"{k} {v}" for k, v in vars(_settings(start.config)).items() if k != "rounds")
+        raise DaggerError(f"{start_name} ran {len(start.rounds)} DAgger rounds with {theirs}; "
+                          f"continue them with the same settings or start from weights without rounds")
+    return start.rounds
+
+
+def continued(record: DaggerRecord, earlier: tuple[DaggerRound, ...]) -> DaggerRecord:
+    """`record` of this run's rounds after the `earlier` ones, counted together."""
+    return DaggerRecord(dataclasses.replace(record.config, rounds=len(earlier) + record.config.rounds),
+                        earlier + record.rounds)

@@ -62,7 +62,14 @@ from planner_core.training.checkpoint import (
     save_checkpoint,
     sha256_of,
 )
-from planner_core.training.dagger import NO_DAGGER, DaggerConfig, DaggerRecord, DaggerRound
+from planner_core.training.dagger import (
+    NO_DAGGER,
+    DaggerConfig,
+    DaggerRecord,
+    DaggerRound,
+    continued,
+    earlier_rounds,
+)
 from planner_core.training.goal_jitter import GoalJitter
 from planner_core.training.losses import heatmap_l2_loss, max_margin_loss, relaxed_hourglass_loss, waypoint_l2_loss
 from planner_core.training.relabel import merged, relabelled_samples, round_scenes
@@ -336,6 +343,8 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
     if not config.goal_selection_of(model_id).is_argmax and model_kind(model_id) is not ModelKind.HEATMAP:
         raise TrainConfigError(f"--goal-blur is for the heatmap models (M2a-M2d, M3); {model_id} has no heatmap")
     initial, initial_info = load_checkpoint(config.init_from, model_id) if config.init_from is not None else (None, None)
+    earlier = earlier_rounds(None if initial_info is None else initial_info.training.dagger,
+                             config.dagger_of(model_id), f"--init-from {config.init_from}")
     d, device = _init_distributed()
     augment = config.augmentation(model_id)
     if config.target is not None and model_kind(model_id) is not ModelKind.HEATMAP:
@@ -396,7 +405,7 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
     bar = progress_bar(total=total_steps, desc=f"training {model_id}", unit="step", disable=not show or not total_steps)
     step, epoch, start = 0, 0, time.perf_counter()
     stopped = False  # Ctrl-C or SIGTERM: keep the weights of the last finished step
-    relabelling = _Relabelling(dagger)
+    relabelling = _Relabelling(dagger, earlier)
     base_steps = 0  # the epochs' optimiser steps, before any DAgger round
     try:
         for epoch in range(epochs):
@@ -478,13 +487,14 @@ class _Relabelling:
     """The DAgger rounds of one run (planner_core.training.dagger): what they have done so far is
     kept here, so an interrupted run still records its finished rounds."""
 
-    def __init__(self, config: DaggerConfig) -> None:
+    def __init__(self, config: DaggerConfig, earlier: tuple[DaggerRound, ...] = ()) -> None:
         self.config = config
+        self.earlier = earlier  # the starting checkpoint's rounds, which these continue
         self.rounds: list[DaggerRound] = []
         self.step = 0
 
     def record(self) -> DaggerRecord:
-        return DaggerRecord(self.config, tuple(self.rounds))
+        return continued(DaggerRecord(self.config, tuple(self.rounds)), self.earlier)
 
     def run(self, model_id: str, network: Network, optimiser: torch.optim.Optimizer, objective: Objective,
             config: TrainConfig, train_refs, spec: SampleSpec, train_set: SampleSet, weights: np.ndarray | None,
@@ -499,7 +509,7 @@ class _Relabelling:
         relabelled: dict[str, np.ndarray] = {}
         self.step = step
         extra_per_batch = max(1, round(config.batch_size * dagger.batch_share))
-        for r in range(dagger.rounds):
+        for r in range(len(self.earlier), len(self.earlier) + dagger.rounds):
             began = time.perf_counter()
             with torch.no_grad():
                 planner = LearnedPlanner(network, model_id, channels)
@@ -689,7 +699,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="heatmap models: the decoder's last doubling (pixel_shuffle, the shipped models'; bilinear: "
                         "upsample, then one conv, no 2x2 pattern on the heatmap)")
     p.add_argument("--init-from", default=None, metavar="WEIGHTS",
-                   help="start from this checkpoint of the same model (with --epochs 0: only the DAgger rounds)")
+                   help="start from this checkpoint of the same model (with --epochs 0: only the DAgger rounds; "
+                        "rounds on a checkpoint that had its own continue them, on the next scenes)")
     p.add_argument("--stop-at-red", action=argparse.BooleanOptionalAction, default=None,
                    help="heatmap target: 0 beyond a red light's stop line the log stops at (default: on for M3 only)")
     p.add_argument("--swept-negatives", action=argparse.BooleanOptionalAction, default=None,
