@@ -17,7 +17,11 @@ where a signalised stop line on the ego's path is red or yellow and the ego's fr
   line, and on the approach to a red line the share of steps whose goal lies past it and the
   ego's speed against the log's at the same distance to the same line (median of the
   difference, per 5 m of distance). A model that brakes later than its log comes to the line
-  faster than any logged state it learned from.
+  faster than any logged state it learned from;
+- after a green (a red or yellow turning green while the log is 0-30 m short of the line, and
+  the ego too, in its lane): how much later than its log the ego's bumper is 3 m past the line,
+  and the starts after which it is not within the run (a hesitant pull-away fails the
+  intersection's junction-exit check).
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ from benchmarks.fresh_seeds import add_seeds_argument, fresh_seeds
 
 APPROACH_M = 30.0  # a stop line this far ahead, or less, is being approached
 BIN_M = 5.0
+CLEAR_M = 3.0  # this far past the line the ego is in the junction (measured along the lane: a turn goes no further)
 MAX_ACROSS_M = 3.5  # a lane's width: the line of the ego's lane or the next one's
 OPEN_LOOP_EVERY = 2
 
@@ -140,16 +145,58 @@ def open_loop(planner, scene) -> list[LineStep]:
     return out
 
 
-def closed_loop(planner, scene) -> tuple[list[LineStep], bool]:
-    """The approach steps of the model's own drive, and whether it ran a red light."""
+def clearing_step(gaps: np.ndarray, first: int) -> int | None:
+    """The first index from `first` on at which the bumper is CLEAR_M past the line; None: never."""
+    past = np.flatnonzero(np.asarray(gaps)[first:] <= -CLEAR_M)
+    return None if not len(past) else first + int(past[0])
+
+
+def green_starts(light_states: np.ndarray, log_gaps: np.ndarray) -> list[int]:
+    """Steps at which a light (T,) turns green from red or yellow while the log's bumper (T,) is
+    0-30 m short of its line: the log waited at it, or was coming up to it."""
+    from planner_core.world.scene import LightState
+
+    states = np.asarray(light_states, np.int64)
+    turned = np.flatnonzero((states[1:] == LightState.GREEN) & (states[:-1] != LightState.GREEN)) + 1
+    return [int(t) for t in turned if 0.0 <= log_gaps[t] <= APPROACH_M]
+
+
+def pull_away_lags(scene, lines, ego_t: np.ndarray, ego_pose: np.ndarray) -> list[float | None]:
+    """For each green start (green_starts) at a line the ego is also short of then, in its lane: how many seconds after its log the ego's bumper is CLEAR_M past the line (None: not
+    within the run)."""
+    out: list[float | None] = []
+    half = scene.ego.length / 2
+    for line in lines:
+        _, centre, heading, light = line
+        log_gaps = _log_gaps(scene, line)
+        for t in green_starts(scene.light_states[:, light], log_gaps):
+            log_clear = clearing_step(log_gaps, t)
+            k = np.flatnonzero(ego_t == t)
+            if log_clear is None or not len(k):
+                continue
+            gaps = gap_to_line(ego_pose[:, :2], ego_pose[:, 2], half, centre, heading)
+            offset = ego_pose[k[0], :2] - centre
+            across = abs(float(offset @ np.array([-np.sin(heading), np.cos(heading)])))
+            if not (0.0 <= gaps[k[0]] <= APPROACH_M and across <= MAX_ACROSS_M / 2):  # its own lane's line
+                continue
+            cleared = clearing_step(gaps, int(k[0]))
+            out.append(None if cleared is None else float(ego_t[cleared] - log_clear) * scene.dt)
+    return out
+
+
+def closed_loop(planner, scene) -> tuple[list[LineStep], bool, list[float | None]]:
+    """The approach steps of the model's own drive, whether it ran a red light, and its pull-away
+    lags after each green (pull_away_lags)."""
     from planner_core.models.learned import Rasterizers
     from planner_core.simulation.loop import JudgedRun, SimConfig
     from planner_core.world.scene import LightState
 
     run = JudgedRun(scene, planner, Rasterizers(scene).for_planner(planner), SimConfig())
-    lines, out = _lines(scene), []
+    lines, out, ego_t, ego_pose = _lines(scene), [], [], []
     for rec in run:
         e = rec.ego
+        ego_t.append(rec.t)
+        ego_pose.append((e.x, e.y, e.yaw))
         found = _approached(scene, lines, rec.t, e.x, e.y, e.yaw)
         if found is None or rec.plan.goal_m is None:
             continue
@@ -160,7 +207,8 @@ def closed_loop(planner, scene) -> tuple[list[LineStep], bool]:
         past = goal_gap(np.array([e.x, e.y]), e.yaw, rec.plan.goal_m, scene.ego.length / 2, centre, heading) < 0
         log_speed = speed_at_gap(_log_gaps(scene, line), scene.ego.speed, gap)
         out.append(LineStep(gap, bool(past), e.speed, log_speed, False, True))
-    return out, run.result.num_red_lights > 0
+    lags = pull_away_lags(scene, lines, np.array(ego_t), np.array(ego_pose, float).reshape(-1, 3))
+    return out, run.result.num_red_lights > 0, lags
 
 
 def open_loop_line(label: str, steps: list[LineStep]) -> str:
@@ -184,6 +232,13 @@ def closed_loop_line(label: str, steps: list[LineStep], runs: int, ran_red: int)
             + ", ".join(bins) + ")")
 
 
+def pull_away_line(label: str, lags: list[float | None]) -> str:
+    done = np.array([lag for lag in lags if lag is not None])
+    median = f"{np.median(done):+.1f} s" if len(done) else "-"
+    return (f"{label} after a green: {len(lags)} starts; {CLEAR_M:g} m past the line {median} after the log "
+            f"(median), {int(np.sum(done > 1.0))} more than 1 s late, {len(lags) - len(done)} not within the run")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.red_lights", description=__doc__.split("\n\n")[0])
     p.add_argument("--models", nargs="+", default=["M3"])
@@ -204,15 +259,17 @@ def main(argv: list[str] | None = None) -> int:
     for name, planner in named:
         if not getattr(planner, "has_heatmap", False):
             p.error(f"{name} has no heatmap; give a heatmap model (M2a-M2d, M3)")
-        opened, closed, ran_red = [], [], 0
+        opened, closed, lags, ran_red = [], [], [], 0
         for seed in progress_bar(seeds, desc=f"{name} red lights", unit="scene"):
             scene = load_scene(f"intersection-{seed:04d}")
             opened += open_loop(planner, scene)
-            steps, ran = closed_loop(planner, scene)
+            steps, ran, pulled = closed_loop(planner, scene)
             closed += steps
+            lags += pulled
             ran_red += int(ran)
         print(open_loop_line(name, opened))
         print(closed_loop_line(name, closed, len(seeds), ran_red))
+        print(pull_away_line(name, lags))
     return 0
 
 

@@ -325,3 +325,17 @@ def test_red_light_probe_on_the_log_finds_binding_steps_and_refuses_bad_seeds(ca
     with pytest.raises(SystemExit):
         red_main(["--models", "M1", "--seeds", "9000", "9001"])
     assert "M1 has no heatmap" in capsys.readouterr().err
+
+
+def test_pull_away_lags_compare_the_egos_clearing_of_the_line_with_the_logs_after_each_green():
+    from benchmarks.red_lights import clearing_step, green_starts, pull_away_line
+
+    log_gaps = np.array([40.0, 25.0, 10.0, 2.0, 2.0, 2.0, -1.0, -4.0, -20.0])
+    lights = np.array([1, 1, 1, 1, 1, 3, 3, 3, 3])  # red, then green at step 5
+    assert green_starts(lights, log_gaps) == [5]
+    assert green_starts(np.array([1, 3, 3, 3, 1, 1, 1, 3, 3]), log_gaps) == [1]  # the log was 4 m past at step 7
+    assert clearing_step(log_gaps, 5) == 7 and clearing_step(log_gaps, 0) == 7
+    assert clearing_step(np.array([3.0, -2.9]), 0) is None
+    line = pull_away_line("M3", [0.4, 1.5, None, -0.2])
+    assert line == "M3 after a green: 4 starts; 3 m past the line +0.4 s after the log (median), 1 more than 1 s late, " \
+        "1 not within the run"
