@@ -115,6 +115,11 @@ def test_a_training_run_records_its_rounds_its_target_and_can_start_from_weights
         train("M3", tiny_config(tmp_path, out=str(tmp_path / "M3-other.safetensors"), epochs=0,
                                 init_from=str(path), dagger=other))
     assert not (tmp_path / "M3-other.safetensors").exists()
+    # the draw of the relabelled states may change: each round records its own
+    weighted = train("M3", tiny_config(tmp_path, out=str(tmp_path / "M3-weighted.safetensors"), epochs=0,
+                                       init_from=str(path), dagger=dataclasses.replace(dagger, weighted=True)))
+    rounds = read_info(weighted).training.dagger.rounds
+    assert [(r.index, r.weighted) for r in rounds] == [(0, False), (1, True)]
     plain = read_info(train("M2d", tiny_config(tmp_path)))  # the paper's models imitate the log only
     assert plain.training.dagger is None and plain.training.target is None
 
@@ -129,6 +134,9 @@ def test_the_command_line_sets_rounds_and_target_options(capsys):
                                                 "--init-from", "w.safetensors", "--epochs", "0"]))
     assert (given.dagger.rounds, given.dagger.scenes_per_round, given.init_from, given.epochs) == \
         (3, 10, "w.safetensors", 0)
+    assert not given.dagger.weighted
+    assert config_from_args(parser.parse_args(["M3", "--dagger-weighted"])).dagger_of("M3") == \
+        dataclasses.replace(DEFAULT_DAGGER["M3"], weighted=True)
     ablation = config_from_args(parser.parse_args(["M3", "--no-stop-at-red"])).target
     assert ablation == dataclasses.replace(TARGET_CONFIGS["M3"], stop_at_red=False)
     assert config_from_args(parser.parse_args(["M3", "--stop-at-red"])).target is None  # M3's own target
@@ -138,3 +146,10 @@ def test_the_command_line_sets_rounds_and_target_options(capsys):
         assert main(argv + ["--no-progress"]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("heatviz train: error: ") and message in err[0], err
+
+
+def test_a_sidecar_from_before_weighted_draws_reads_as_uniform_draws():
+    from planner_core.models.registry import shipped_weights
+
+    record = read_info(shipped_weights("M3")).training.dagger  # written before the field
+    assert not record.config.weighted and record.rounds and not any(r.weighted for r in record.rounds)

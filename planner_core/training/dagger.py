@@ -16,7 +16,9 @@ drifts into states it never saw, and nothing taught it the way back. A round her
    `step_stride`-th state becomes a sample whose future, goal and target are the expert's plan
    (planner_core.bev.targets.TargetBuilder.build's `drive`), rendered in the raster the model saw;
 3. fine-tunes for `steps_per_round` steps on batches mixing the original samples with all the
-   relabelled ones so far (`batch_share` of each batch).
+   relabelled ones so far (`batch_share` of each batch); with `weighted`, the relabelled states
+   are drawn by the run's sampling weights (planner_core.training.sampling: its hard cases and
+   turn cap, read off each state and its expert label) as the logged ones are, else uniformly.
 
 The states come from the model, the labels from the expert, never from the log: a test checks
 both (tests/test_dagger.py). Rounds run on a checkpoint that had rounds of its own (`--init-from
@@ -27,7 +29,9 @@ gives no sample and is counted.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+
+from planner_core.world.json_values import JSON_ABSENT
 
 
 class DaggerError(ValueError):
@@ -40,7 +44,8 @@ class DaggerConfig:
     round (each round takes the next ones); perturbed_share: the share of them started from a
     perturbed pose; step_stride: every this many closed-loop steps a state is labelled;
     steps_per_round: fine-tuning steps after each round; batch_share: the share of each
-    fine-tuning batch drawn from the relabelled states."""
+    fine-tuning batch drawn from the relabelled states; weighted: draw those by the run's
+    sampling weights (a sidecar without the field drew them uniformly)."""
 
     rounds: int = 0
     scenes_per_round: int = 60
@@ -48,6 +53,7 @@ class DaggerConfig:
     step_stride: int = 5
     steps_per_round: int = 500
     batch_share: float = 0.5
+    weighted: bool = field(default=False, metadata={JSON_ABSENT: False})
 
     def __post_init__(self) -> None:
         for name, low in (("rounds", 0), ("scenes_per_round", 1), ("step_stride", 1), ("steps_per_round", 1)):
@@ -68,7 +74,8 @@ class DaggerRound:
     """What one round did: the scenes rolled out (seeds) and how many from a perturbed start,
     the states labelled, the states the expert could not plan from, the median distance between
     the model's and the expert's goals over the labelled states (how far the model's choice was
-    from the expert's where the model drove), the fine-tuning steps and the round's wall time."""
+    from the expert's where the model drove), the fine-tuning steps, whether its relabelled
+    states were drawn by the sampling weights, and the round's wall time."""
 
     index: int
     scene_seeds: tuple[int, ...]
@@ -78,6 +85,7 @@ class DaggerRound:
     goal_disagreement_median_m: float
     steps: int
     wall_time_s: float
+    weighted: bool = field(default=False, metadata={JSON_ABSENT: False})
 
 
 @dataclass(frozen=True)
@@ -87,7 +95,9 @@ class DaggerRecord:
 
 
 def _settings(config: DaggerConfig) -> DaggerConfig:
-    return dataclasses.replace(config, rounds=0)
+    """What a continuation must share with its start: all but the count of rounds and the draw
+    of the relabelled states, which each round records for itself (DaggerRound.weighted)."""
+    return dataclasses.replace(config, rounds=0, weighted=False)
 
 
 def earlier_rounds(start: DaggerRecord | None, config: DaggerConfig, start_name: str) -> tuple[DaggerRound, ...]:
@@ -100,7 +110,8 @@ def earlier_rounds(start: DaggerRecord | None, config: DaggerConfig, start_name:
     if start is None or not start.rounds or not config.rounds:
         return ()
     if _settings(start.config) != _settings(config):
-        theirs = ", ".join(f"{k} {v}" for k, v in vars(_settings(start.config)).items() if k != "rounds")
+        theirs = ", ".join(f"{k} {v}" for k, v in vars(_settings(start.config)).items()
+                           if k not in ("rounds", "weighted"))
         raise DaggerError(f"{start_name} ran {len(start.rounds)} DAgger rounds with {theirs}; "
                           f"continue them with the same settings or start from weights without rounds")
     return start.rounds

@@ -529,10 +529,14 @@ class _Relabelling:
             bar = progress_bar(total=dagger.steps_per_round, desc=f"DAgger round {r + 1}: fine-tuning", unit="step",
                                disable=not show)
             p = None if weights is None else weights / weights.sum()
+            extra_p = None
+            if dagger.weighted and config.sampling_of(model_id) is not None:
+                extra_weights = weights_of(extra, config.sampling_of(model_id))
+                extra_p = extra_weights / extra_weights.sum()
             for k in range(dagger.steps_per_round):
                 rng = np.random.default_rng([config.seed, 1 + r, k])
                 with stop_signals_deferred():
-                    parts = [make_batch(extra, rng.choice(len(extra), extra_per_batch), device)]
+                    parts = [make_batch(extra, rng.choice(len(extra), extra_per_batch, p=extra_p), device)]
                     if base_n:
                         parts.append(make_batch(train_set, rng.choice(len(train_set), base_n, p=p), device))
                     batch = concat_batches(parts)
@@ -548,7 +552,7 @@ class _Relabelling:
                 bar.update()
                 bar.set_postfix(loss=f"{float(loss.detach()):.4g}", **{n: f"{v:.3g}" for n, v in losses.items()})
             bar.close()
-            self.rounds.append(dataclasses.replace(done, steps=dagger.steps_per_round,
+            self.rounds.append(dataclasses.replace(done, steps=dagger.steps_per_round, weighted=extra_p is not None,
                                                    wall_time_s=round(time.perf_counter() - began, 2)))
             if val_set is not None and show:
                 print(f"DAgger round {r + 1}: validation loss {validation_loss(network, objective, val_set, device):.4g}",
@@ -694,6 +698,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="training scenes rolled out per round")
     p.add_argument("--dagger-steps", type=int, default=NO_DAGGER.steps_per_round, metavar="N",
                    help="fine-tuning steps per round")
+    p.add_argument("--dagger-weighted", action="store_true",
+                   help="draw the relabelled states by the run's sampling weights (hard cases, turn cap) as the "
+                        "logged samples are (default: uniformly)")
     p.add_argument("--output-upsampling", choices=[u.value for u in OutputUpsampling],
                    default=defaults.output_upsampling.value,
                    help="heatmap models: the decoder's last doubling (pixel_shuffle, the shipped models'; bilinear: "
@@ -758,6 +765,8 @@ def dagger_from_args(args: argparse.Namespace) -> DaggerConfig | None:
         given["scenes_per_round"] = args.dagger_scenes
     if args.dagger_steps != NO_DAGGER.steps_per_round:
         given["steps_per_round"] = args.dagger_steps
+    if args.dagger_weighted:
+        given["weighted"] = True
     given = {k: v for k, v in given.items() if v is not None}
     return dataclasses.replace(base, **given) if given else None
 
