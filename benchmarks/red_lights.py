@@ -4,6 +4,7 @@
     python -m benchmarks.red_lights --models M3 --weights /tmp/new/M3.safetensors
 
 `--weights` adds checkpoints by path (named by their file), each with its own goal rule.
+`--plot SCENE --out P.png` draws each model's speed against its distance to the scene's red line.
 
 On fresh intersection scenes (seeds 9000-9999, in no suite and no training set), a step counts
 where a signalised stop line on the ego's path is red or yellow and the ego's front bumper is
@@ -232,6 +233,94 @@ def closed_loop_line(label: str, steps: list[LineStep], runs: int, ran_red: int)
             + ", ".join(bins) + ")")
 
 
+def approach_curve(planner, scene, line) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The model's own drive on `scene` against stop line `line` (_lines): the step, the front
+    bumper's gap to the line and the speed, at every step."""
+    from planner_core.models.learned import Rasterizers
+    from planner_core.simulation.loop import JudgedRun, SimConfig
+
+    _, centre, heading, _ = line
+    t, pose, speed = [], [], []
+    for rec in JudgedRun(scene, planner, Rasterizers(scene).for_planner(planner), SimConfig()):
+        t.append(rec.t)
+        pose.append((rec.ego.x, rec.ego.y, rec.ego.yaw))
+        speed.append(rec.ego.speed)
+    pose = np.array(pose, float)
+    return np.array(t), gap_to_line(pose[:, :2], pose[:, 2], scene.ego.length / 2, centre, heading), np.array(speed)
+
+
+def first_red_line(scene):
+    """The line of the ego's lane the log first comes up to on red (0-30 m short), or None."""
+    from planner_core.world.scene import LightState
+
+    lines = _lines(scene)
+    for t in range(scene.num_steps):
+        found = _approached(scene, lines, t, scene.ego.x[t], scene.ego.y[t], scene.ego.yaw[t])
+        if found is not None and int(scene.light_states[t, found[0][3]]) == LightState.RED:
+            return found[0]
+    return None
+
+
+def _approach_window(gaps: np.ndarray) -> np.ndarray:
+    """Steps from APPROACH_M + 10 m short of the line to the first 12 m past it (a turn's
+    distance along the lane stops growing, and what follows is no longer the approach)."""
+    past = np.flatnonzero(gaps < -12.0)
+    end = int(past[0]) if len(past) else len(gaps)
+    window = np.zeros(len(gaps), bool)
+    window[:end] = gaps[:end] <= APPROACH_M + 10
+    return window
+
+
+def draw_approach(named: list[tuple[str, object]], scene_id: str, out_path: str) -> str:
+    """Speed against the distance to the red line of `scene_id`, for the log and each model's
+    own drive, the green marked on each; returns what was drawn, in words."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from planner_core.sources import load_scene
+    from planner_core.world.scene import LightState
+
+    scene = load_scene(scene_id)
+    line = first_red_line(scene)
+    if line is None:
+        raise SystemExit(f"--plot {scene_id}: its log comes up to no red light; give an intersection scene whose "
+                         f"log stops at one")
+    log_gaps = _log_gaps(scene, line)
+    greens = green_starts(scene.light_states[:, line[3]], log_gaps)
+    fig, ax = plt.subplots(figsize=(7, 3.8), dpi=120)
+    said = []
+    for k, (name, planner) in enumerate(named):
+        t, gaps, speed = approach_curve(planner, scene, line)
+        label = Path(name).stem
+        shown = _approach_window(gaps)
+        ax.plot(gaps[shown], speed[shown], lw=1.6, color=f"C{k}", label=label)
+        at_green = np.flatnonzero(t == greens[0]) if greens else []
+        if len(at_green):
+            i = int(at_green[0])
+            ax.plot(gaps[i], speed[i], "o", color=f"C{k}", ms=6)
+            said.append(f"{label} {gaps[i]:.1f} m short at {speed[i]:.1f} m/s at the green")
+        crossed = np.flatnonzero((gaps[:-1] >= 0) & (gaps[1:] < 0))
+        if len(crossed) and int(scene.light_states[t[crossed[0] + 1], line[3]]) == LightState.RED:
+            said.append(f"{label} crosses on red at step {t[crossed[0] + 1]}")
+    shown = _approach_window(log_gaps)
+    ax.plot(log_gaps[shown], scene.ego.speed[shown], "k--", lw=1.2, label="log")
+    if greens:
+        ax.plot(log_gaps[greens[0]], scene.ego.speed[greens[0]], "ko", ms=6)
+        said.append(f"log {log_gaps[greens[0]]:.1f} m short at {scene.ego.speed[greens[0]]:.1f} m/s at the green")
+    ax.axvline(0.0, color="tab:red", lw=2)
+    ax.invert_xaxis()  # driving towards the line, left to right
+    ax.set_xlabel("front bumper short of the stop line, m (past it: negative)")
+    ax.set_ylabel("speed, m/s")
+    ax.set_title(f"{scene_id}: the approach to its red light (dots: the light turns green)", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out_path)
+    plt.close(fig)
+    return f"wrote {out_path}: " + "; ".join(said)
+
+
 def pull_away_line(label: str, lags: list[float | None]) -> str:
     done = np.array([lag for lag in lags if lag is not None])
     median = f"{np.median(done):+.1f} s" if len(done) else "-"
@@ -244,6 +333,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--models", nargs="+", default=["M3"])
     p.add_argument("--weights", nargs="*", default=[], type=Path, help="more checkpoints, by path")
     add_seeds_argument(p, (9000, 9036), "intersection seeds")
+    p.add_argument("--plot", metavar="SCENE", help="draw speed against the distance to SCENE's red line instead")
+    p.add_argument("--out", default="red-light-approach.png", help="where --plot writes its PNG")
     args = p.parse_args(argv)
     seeds = fresh_seeds(p, args.seeds)
     for path in args.weights:
@@ -256,6 +347,9 @@ def main(argv: list[str] | None = None) -> int:
 
     named = [(m, build_planner(m)) for m in args.models] + [(str(w), LearnedPlanner.from_checkpoint(w))
                                                            for w in args.weights]
+    if args.plot:
+        print(draw_approach(named, args.plot, args.out))
+        return 0
     for name, planner in named:
         if not getattr(planner, "has_heatmap", False):
             p.error(f"{name} has no heatmap; give a heatmap model (M2a-M2d, M3)")

@@ -339,3 +339,16 @@ def test_pull_away_lags_compare_the_egos_clearing_of_the_line_with_the_logs_afte
     line = pull_away_line("M3", [0.4, 1.5, None, -0.2])
     assert line == "M3 after a green: 4 starts; 3 m past the line +0.4 s after the log (median), 1 more than 1 s late, " \
         "1 not within the run"
+
+
+def test_the_approach_picture_draws_each_drive_against_the_red_line(tmp_path):
+    from benchmarks.red_lights import draw_approach
+    from planner_core.models.registry import build_planner
+
+    out = tmp_path / "approach.png"
+    said = draw_approach([("M3", build_planner("M3"))], "intersection-9014", str(out))
+    assert out.stat().st_size > 10_000 and said.startswith(f"wrote {out}: ")
+    assert "log " in said and "m short at" in said  # the log waits for its green short of the line
+    with pytest.raises(SystemExit, match="follow-9000: its log comes up to no red light"):
+        draw_approach([("M3", build_planner("M3"))], "follow-9000", str(tmp_path / "none.png"))
+    assert not (tmp_path / "none.png").exists()

@@ -148,8 +148,19 @@ def test_the_command_line_sets_rounds_and_target_options(capsys):
         assert len(err) == 1 and err[0].startswith("heatviz train: error: ") and message in err[0], err
 
 
-def test_a_sidecar_from_before_weighted_draws_reads_as_uniform_draws():
+def test_a_sidecar_from_before_weighted_draws_reads_as_uniform_draws(tmp_path):
+    import json
+    import shutil
+
     from planner_core.models.registry import shipped_weights
 
-    record = read_info(shipped_weights("M3")).training.dagger  # written before the field
+    weights = shipped_weights("M3")
+    sidecar = json.loads(weights.with_suffix(".json").read_text())
+    dagger = sidecar["training"]["dagger"]
+    del dagger["config"]["weighted"]  # as every sidecar written before the field
+    for done in dagger["rounds"]:
+        del done["weighted"]
+    shutil.copy(weights, tmp_path / "M3.safetensors")
+    (tmp_path / "M3.json").write_text(json.dumps(sidecar))
+    record = read_info(tmp_path / "M3.safetensors").training.dagger
     assert not record.config.weighted and record.rounds and not any(r.weighted for r in record.rounds)

@@ -127,10 +127,14 @@ def test_shipped_m3_records_its_target_and_its_expert_relabelling_rounds():
     assert info.training.target is None  # M3's own target: TARGET_CONFIGS["M3"]
     assert TARGET_CONFIGS["M3"].stop_at_red and TARGET_CONFIGS["M3"].swept_negatives
     record = info.training.dagger
-    assert record is not None and len(record.rounds) == record.config.rounds == 2
+    assert record is not None and len(record.rounds) == record.config.rounds == 6
     for done in record.rounds:
         assert done.states > 1000 and done.expert_refusals == 0 and done.steps == record.config.steps_per_round
         assert all(1000 <= seed < 9000 for seed in done.scene_seeds)  # training seeds only
-    # the rounds ran on the epochs' checkpoint (`--init-from ... --epochs 0`): this run's steps are theirs
+    # each continuation took the next training scenes; the last four rounds drew their states weighted
+    assert [done.scene_seeds[0] for done in record.rounds] == [1000 + 60 * i for i in range(6)]
+    assert [done.weighted for done in record.rounds] == [False, False, True, True, True, True]
+    assert info.training.sampling.pull_away_weight == 3.0
+    # the last two rounds ran on the checkpoint of the four before (`--init-from ... --epochs 0`)
     assert info.training.init_from is not None and info.training.epochs == 0
     assert info.training.steps == 2 * record.config.steps_per_round
