@@ -103,9 +103,10 @@ def build_parser() -> argparse.ArgumentParser:
     p_replay.add_argument("scene_id", help="e.g. follow-0003, nudge-0007 (see `heatviz list`)")
     who = p_replay.add_mutually_exclusive_group()
     who.add_argument("--models", nargs="+", default=["M2d"], metavar="PLANNER",
-                     help="planner ids: log, expert, M0, M1, M2a-M2d, M3 (default: M2d, the shipped heatmap planner); "
-                          "several side by side in one recording, e.g. --models M0 M2d (aliases: --planner ID, "
-                          "--compare ID ...)")
+                     help="planner ids: log, expert, M0, M1, M2a-M2d, M3 (default: M2d, the shipped heatmap planner), "
+                          "or checkpoint files (.safetensors, named by their stem); several side by side in one "
+                          "recording, e.g. --models M0 M2d, or --models M3 new/M3-new.safetensors to compare a "
+                          "candidate with the shipped M3 (aliases: --planner ID, --compare ID ...)")
     who.add_argument("--planner", nargs=1, dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     who.add_argument("--compare", nargs="+", dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     _add_closed_loop_flags(p_replay, targets_help="ground-truth configuration logged under <planner>/gt each step")
@@ -588,7 +589,7 @@ def _port_free(port: int, host: str = "127.0.0.1") -> bool:
 
 def _build_planners(planner_ids: list[str], args: argparse.Namespace):
     from planner_core.models.goal_selection import GoalSelectionError
-    from planner_core.models.registry import UnknownPlannerError, build_planner
+    from planner_core.models.registry import UnknownPlannerError
     from planner_core.training.checkpoint import CheckpointError
 
     if len(set(planner_ids)) != len(planner_ids):
@@ -598,11 +599,38 @@ def _build_planners(planner_ids: list[str], args: argparse.Namespace):
     except GoalSelectionError as exc:
         raise CliError(str(exc)) from None
     try:
-        return [build_planner(planner_id, selection) for planner_id in planner_ids]
+        planners = [_planner_of(planner_id, selection) for planner_id in planner_ids]
     except UnknownPlannerError as exc:
         raise CliError(str(exc)) from None
     except CheckpointError as exc:
         raise CliError(str(exc), EXIT_DATA) from None
+    names = [p.name for p in planners]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise CliError(f"--models names two planners {twice[0]}: a checkpoint file is named by its stem; "
+                       f"rename it (e.g. {twice[0]}-new.safetensors)")
+    return planners
+
+
+CHECKPOINT_SUFFIX = ".safetensors"
+CHECKPOINT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+
+
+def _planner_of(planner_id: str, selection):
+    """A planner id (registry.build_planner), or a checkpoint file of a learned model, named by
+    its file's stem in recordings, plots and messages: a candidate beside the shipped model."""
+    from planner_core.models.learned import LearnedPlanner
+    from planner_core.models.registry import build_planner
+
+    if not planner_id.endswith(CHECKPOINT_SUFFIX):
+        return build_planner(planner_id, selection)
+    path = Path(planner_id)
+    if not CHECKPOINT_NAME.fullmatch(path.stem):
+        raise CliError(f"--models {planner_id}: name the checkpoint file with letters, digits, '.', '-' or '_' "
+                       f"(its stem names the planner in the recording)")
+    planner = LearnedPlanner.from_checkpoint(path, goal_selection=selection)
+    planner.name = path.stem
+    return planner
 
 
 def _check_planners_accept(scene, planners) -> None:

@@ -159,6 +159,12 @@ def top_row_targets(target: str) -> list[str]:
     return names[max(0, end - TOP_ROW_TARGETS):end]
 
 
+def model_id_of(planner) -> str:
+    """The model a planner is: a learned one's model id (a candidate checkpoint is named by its
+    file, but an M3 is an M3), else its name."""
+    return getattr(planner, "model_id", planner.name)
+
+
 def target_config_for(planner_name: str, target: str) -> TargetConfig:
     """The configuration a planner's prediction is compared with: its own when its name is a
     TARGET_CONFIGS key (an M3 planner with the M3 target), else `target`'s."""
@@ -191,14 +197,14 @@ def predict_at(scene: Scene, t: int, planners: Sequence[Planner], mode: LoopMode
                target: str = DEFAULT_TARGET) -> list[Prediction]:
     """Each planner's Prediction at step t: in closed loop after driving its own ego from
     `sim_config.start_step` to t (other agents as `sim_config.agents` says), in open loop on the
-    logged ego at t; compared with the target of `target_config_for(planner.name, target)`.
+    logged ego at t; compared with the target of `target_config_for(model_id_of(planner), target)`.
     Raises InspectError naming the valid steps or configurations."""
     check_step(scene, t, mode, sim_config)
     check_target(target)
     rasterizers = Rasterizers(scene, raster_config)
     with inference_threads():
         return [_predict(scene, t, planner, rasterizers.for_planner(planner), mode, sim_config,
-                         target_config_for(planner.name, target)) for planner in planners]
+                         target_config_for(model_id_of(planner), target)) for planner in planners]
 
 
 def _predict(scene: Scene, t: int, planner: Planner, rasterizer: Rasterizer, mode: LoopMode,

@@ -497,3 +497,35 @@ def test_the_recording_keeps_its_failures_in_its_layout(crash_recording):
     recorded = read_layout(crash_recording)
     assert recorded.layout.failure_steps == {"log": (46,)} and recorded.layout.first_failure == 46
     assert recorded.layout.kinds == {"log": PlannerKind.PLAN} and recorded.steps == (10, 54)
+
+
+def test_replay_compares_a_checkpoint_file_with_the_shipped_model_it_is_named_by_its_stem(tmp_path, capsys):
+    import shutil
+
+    from rrd_query import rows_of
+
+    from heatviz import cli
+    from planner_core.models.registry import shipped_weights
+
+    candidate = tmp_path / "M3-candidate.safetensors"
+    for suffix in (".safetensors", ".json"):
+        shutil.copy(shipped_weights("M3").with_suffix(suffix), candidate.with_suffix(suffix))
+    out = tmp_path / "both.rrd"
+    assert cli.main(["replay", "nudge-0003", "--models", "M3", str(candidate), "--steps", "4", "--save", str(out),
+                     "--viewer", "none", "--no-progress"]) == 0
+    (planners,) = rows_of(out, "/__properties/heatviz", "planners")
+    assert planners[1] == ["M3", "M3-candidate"]
+    (checkpoints,) = rows_of(out, "/__properties/heatviz", "checkpoints")
+    assert checkpoints[1][0] == checkpoints[1][1] and checkpoints[1][1].startswith("M3 sha256:")  # the same weights
+    capsys.readouterr()
+    renamed = tmp_path / "other" / "M3.safetensors"
+    renamed.parent.mkdir()
+    shutil.copy(candidate, renamed)
+    shutil.copy(candidate.with_suffix(".json"), renamed.with_suffix(".json"))
+    for argv, code, message in (
+            ([str(renamed)], 2, "--models names two planners M3: a checkpoint file is named by its stem"),
+            ([str(tmp_path / "none.safetensors")], 1, "none.safetensors: weights file not found"),
+            ([str(tmp_path / "M3 new.safetensors")], 2, "name the checkpoint file with letters, digits")):
+        assert cli.main(["replay", "nudge-0003", "--models", "M3", *argv, "--no-save", "--viewer", "none"]) == code
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], err

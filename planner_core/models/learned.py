@@ -61,7 +61,8 @@ class LearnedPlanner:
         """goal_selection: how a heatmap model picks its goal; None for the checkpoint's own
         (CheckpointInfo.goal_selection: the argmax unless its sidecar names another rule)."""
         self.network = network.eval().to(memory_format=torch.channels_last)  # the input's layout
-        self.name = model_id
+        self.model_id = model_id
+        self.name = model_id  # what recordings call it; a checkpoint given by path is named by its file
         self.channels = tuple(channels)
         self.info = info
         if goal_selection is None:
