@@ -21,9 +21,10 @@ drifts into states it never saw, and nothing taught it the way back. A round her
    turn cap, read off each state and its expert label) as the logged ones are, else uniformly.
 
 The states come from the model, the labels from the expert, never from the log: a test checks
-both (tests/test_dagger.py). Rounds run on a checkpoint that had rounds of its own (`--init-from
-WEIGHTS --epochs 0`) continue them: the next scenes, and one record of all the rounds. A state the expert cannot plan from (ExpertError: no lane near)
-gives no sample and is counted.
+both (tests/test_dagger.py). A state the expert cannot plan from (ExpertError: no lane near)
+gives no sample and is counted. Rounds run on a checkpoint that had rounds of its own
+(`--init-from WEIGHTS --epochs 0`) continue them: the next scenes, and one record of all the
+rounds.
 """
 
 from __future__ import annotations
@@ -103,7 +104,7 @@ def _settings(config: DaggerConfig) -> DaggerConfig:
 def earlier_rounds(start: DaggerRecord | None, config: DaggerConfig, start_name: str) -> tuple[DaggerRound, ...]:
     """The rounds a run that starts from a checkpoint (`start_name`, its record `start`) and runs
     `config`'s rounds continues: the start's own, so that the new rounds take the training scenes
-    after them and the new sidecar lists them all. None when this run relabels nothing or the
+    after them and the new sidecar lists them all; () when this run relabels nothing or the
     start has no rounds. A continuation with other settings would not be the recipe of its
     record: DaggerError. The relabelled states of the earlier rounds are not kept in a checkpoint,
     so a continuation fine-tunes on its own rounds' states (and the logged samples) only."""
