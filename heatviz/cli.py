@@ -165,8 +165,8 @@ def build_parser() -> argparse.ArgumentParser:
     who = p_inspect.add_mutually_exclusive_group()
     who.add_argument("--models", nargs="+", default=[], metavar="PLANNER",
                      help="planners whose prediction at the step is shown beside the ground truth: the heatmap "
-                          "models' heatmap, goal, top-k and plan, M1's cost map and plan, the others' plan "
-                          "(alias: --planner)")
+                          "models' heatmap, goal, top-k and plan, M1's cost map and plan, the others' plan; ids or "
+                          "checkpoint files, as in replay (alias: --planner)")
     who.add_argument("--planner", nargs="+", dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     p_inspect.add_argument("--open-loop", action="store_true",
                            help="plan on the logged state at the step (default: each planner's closed loop drives "
@@ -181,8 +181,8 @@ def build_parser() -> argparse.ArgumentParser:
     p_explore.add_argument("scene_id", help="e.g. intersection-0003, nudge-0007 (see `heatviz list`)")
     who = p_explore.add_mutually_exclusive_group()
     who.add_argument("--models", nargs="+", default=["M2d"], metavar="PLANNER",
-                     help="planners to run, switchable in the GUI (default: M2d); e.g. --models M2d M0 "
-                          "(aliases, as in replay: --planner ID, --compare ID ...)")
+                     help="planners to run, switchable in the GUI (default: M2d); e.g. --models M2d M0; ids or "
+                          "checkpoint files, as in replay (aliases, as in replay: --planner ID, --compare ID ...)")
     who.add_argument("--planner", nargs=1, dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     who.add_argument("--compare", nargs="+", dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     _add_closed_loop_flags(p_explore, targets_help="ground-truth heatmap shown as the second surface")
@@ -204,7 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
                                "world frame, every planner's ego and plan; compare: the planners' BEVs side by side")
     who = p_export.add_mutually_exclusive_group()
     who.add_argument("--models", nargs="+", default=None, metavar="PLANNER",
-                     help="planner ids, as in replay (default: M2d for a scene, the recorded ones for a recording); "
+                     help="planner ids or checkpoint files, as in replay (default: M2d for a scene, the recorded "
+                          "ones for a recording); "
                           "--view compare takes two or more (aliases: --planner ID, --compare ID ...)")
     who.add_argument("--planner", nargs=1, dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     who.add_argument("--compare", nargs="+", dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
