@@ -165,10 +165,10 @@ def model_id_of(planner) -> str:
     return getattr(planner, "model_id", planner.name)
 
 
-def target_config_for(planner_name: str, target: str) -> TargetConfig:
-    """The configuration a planner's prediction is compared with: its own when its name is a
-    TARGET_CONFIGS key (an M3 planner with the M3 target), else `target`'s."""
-    return TARGET_CONFIGS.get(planner_name) or check_target(target)
+def target_config_for(model_id: str, target: str) -> TargetConfig:
+    """The configuration a planner's prediction is compared with: its own when its model id
+    (model_id_of) is a TARGET_CONFIGS key (an M3 planner with the M3 target), else `target`'s."""
+    return TARGET_CONFIGS.get(model_id) or check_target(target)
 
 
 def inspect_targets(scene: Scene, t: int, raster_config: RasterConfig = RasterConfig()
