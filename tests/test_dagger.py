@@ -12,7 +12,7 @@ from planner_core.bev.targets import TARGET_CONFIGS
 from planner_core.models.expert import ExpertPlanner
 from planner_core.sources import load_scene
 from planner_core.training.checkpoint import load_checkpoint, read_info, sha256_of
-from planner_core.training.dagger import DaggerConfig, DaggerError
+from planner_core.training.dagger import DaggerConfig, DaggerError, DaggerStage, stages_of
 from planner_core.training.relabel import RelabellingPlanner, drive_of, relabel_scene, round_scenes
 from planner_core.training.samples import SampleSpec, scene_refs
 from planner_core.training.train import TrainConfigError, train
@@ -93,7 +93,8 @@ def test_a_training_run_records_its_rounds_its_target_and_can_start_from_weights
     info = read_info(path)
     assert info.training.target == without_swept
     record = info.training.dagger
-    assert record.config == dagger and len(record.rounds) == 1
+    assert record.config == dataclasses.replace(dagger, stages=(DaggerStage(1, pull_away_weight=1.0),))
+    assert len(record.rounds) == 1
     done = record.rounds[0]
     assert done.scene_seeds == (1000,) and done.states > 0 and done.steps == 2
     assert info.training.steps == 2 + 2 and info.training.init_from is None
@@ -106,8 +107,8 @@ def test_a_training_run_records_its_rounds_its_target_and_can_start_from_weights
     load_checkpoint(again, "M3")
     # the start's round is continued: the next scene, and one record of both rounds
     both = info.training.dagger
-    assert both.config == dataclasses.replace(dagger, rounds=2)
-    assert [(r.index, r.scene_seeds) for r in both.rounds] == [(0, (1000,)), (1, (1001,))]
+    assert both.config == dataclasses.replace(dagger, rounds=2, stages=(DaggerStage(1, pull_away_weight=1.0),) * 2)
+    assert [(r.index, r.scene_seeds, r.stage) for r in both.rounds] == [(0, (1000,), 0), (1, (1001,), 1)]
     assert both.rounds[0] == record.rounds[0] and both.rounds[1].states > 0 and both.rounds[1].steps == 2
     other = dataclasses.replace(dagger, steps_per_round=3)
     with pytest.raises(DaggerError, match=r"ran 1 DAgger rounds with scenes_per_round 1, .*steps_per_round 2, "
@@ -135,8 +136,15 @@ def test_the_command_line_sets_rounds_and_target_options(capsys):
     assert (given.dagger.rounds, given.dagger.scenes_per_round, given.init_from, given.epochs) == \
         (3, 10, "w.safetensors", 0)
     assert not given.dagger.weighted
-    assert config_from_args(parser.parse_args(["M3", "--dagger-weighted"])).dagger_of("M3") == \
-        dataclasses.replace(DEFAULT_DAGGER["M3"], weighted=True)
+    # M3's recipe: six rounds in three stages; the round flags make one stage of them
+    assert [(s.rounds, s.weighted, s.pull_away_weight) for s in DEFAULT_DAGGER["M3"].plan()] == \
+        [(2, False, None), (2, True, 3.0), (2, True, 3.0)]
+    assert config_from_args(parser.parse_args(["M3", "--dagger-weighted"])).dagger_of("M3").plan() == \
+        (DaggerStage(6, weighted=True),)
+    assert config_from_args(parser.parse_args(["M3", "--dagger-rounds", "2"])).dagger_of("M3").plan() == \
+        (DaggerStage(2),)
+    steps = config_from_args(parser.parse_args(["M3", "--dagger-steps", "7"])).dagger_of("M3")
+    assert steps.steps_per_round == 7 and steps.stages == DEFAULT_DAGGER["M3"].stages
     ablation = config_from_args(parser.parse_args(["M3", "--no-stop-at-red"])).target
     assert ablation == dataclasses.replace(TARGET_CONFIGS["M3"], stop_at_red=False)
     assert config_from_args(parser.parse_args(["M3", "--stop-at-red"])).target is None  # M3's own target
@@ -164,3 +172,54 @@ def test_a_sidecar_from_before_weighted_draws_reads_as_uniform_draws(tmp_path):
     (tmp_path / "M3.json").write_text(json.dumps(sidecar))
     record = read_info(tmp_path / "M3.safetensors").training.dagger
     assert not record.config.weighted and record.rounds and not any(r.weighted for r in record.rounds)
+
+
+def test_stages_are_checked_and_read_back_from_the_rounds():
+    with pytest.raises(DaggerError, match="dagger stages add up to 3 rounds, not the 2 of rounds"):
+        DaggerConfig(rounds=2, stages=(DaggerStage(1), DaggerStage(2)))
+    with pytest.raises(DaggerError, match="with stages, give each DaggerStage its weighted"):
+        DaggerConfig(rounds=1, weighted=True, stages=(DaggerStage(1),))
+    with pytest.raises(DaggerError, match="a dagger stage's rounds must be an integer >= 1, got 0"):
+        DaggerStage(0)
+    with pytest.raises(DaggerError, match="pull_away_weight must be a number > 0 or None, got -1"):
+        DaggerStage(1, pull_away_weight=-1)
+    assert DaggerConfig(rounds=0).plan() == () and DaggerConfig(rounds=3, weighted=True).plan() == \
+        (DaggerStage(3, weighted=True),)
+    from planner_core.training.dagger import DaggerRound
+
+    def done(stage, weighted=False, pull_away=None):
+        return DaggerRound(0, (1000,), 0, 1, 0, 1.0, 1, 1.0, weighted, stage, pull_away)
+
+    assert stages_of((done(0), done(0), done(1, True, 3.0), done(2, True, 3.0))) == \
+        (DaggerStage(2), DaggerStage(1, True, 3.0), DaggerStage(1, True, 3.0))
+    # a sidecar from before stages: the draws tell them apart, no more
+    assert stages_of((done(None), done(None, True), done(None, True))) == (DaggerStage(1), DaggerStage(2, True))
+
+
+def test_one_run_of_stages_gives_the_weights_of_the_chain_of_runs_that_does_one_stage_each(tmp_path):
+    """M3's recipe was first made as a chain of continuations; as one command it must be the
+    same training: each stage a fresh optimiser, its own rounds' states, its own draws."""
+    import torch
+    from safetensors.torch import load_file
+
+    from planner_core.training.sampling import HARD_CASE_SAMPLING
+
+    common = dict(scenes_per_round=1, step_stride=40, steps_per_round=2)
+    staged = DaggerConfig(rounds=2, stages=(DaggerStage(1), DaggerStage(1, weighted=True, pull_away_weight=3.0)),
+                          **common)
+    one = train("M3", tiny_config(tmp_path, out=str(tmp_path / "one.safetensors"), dagger=staged))
+    first = train("M3", tiny_config(tmp_path, out=str(tmp_path / "first.safetensors"),
+                                    dagger=DaggerConfig(rounds=1, **common)))
+    chain = train("M3", tiny_config(tmp_path, out=str(tmp_path / "chain.safetensors"), epochs=0, init_from=str(first),
+                                    dagger=DaggerConfig(rounds=1, weighted=True, **common),
+                                    sampling=dataclasses.replace(HARD_CASE_SAMPLING, pull_away_weight=3.0)))
+    ours, theirs = load_file(one), load_file(chain)
+    assert ours.keys() == theirs.keys()
+    assert all(torch.equal(ours[k], theirs[k]) for k in ours)
+    assert not torch.equal(ours[next(iter(ours))], load_file(first)[next(iter(ours))])  # the second stage trained
+    a, b = read_info(one).training.dagger, read_info(chain).training.dagger
+    assert a.config == b.config == dataclasses.replace(staged, stages=(DaggerStage(1, pull_away_weight=1.0),
+                                                                      DaggerStage(1, True, 3.0)))
+    keep = ("index", "scene_seeds", "states", "steps", "weighted", "stage", "pull_away_weight")
+    assert [[getattr(r, k) for k in keep] for r in a.rounds] == [[getattr(r, k) for k in keep] for r in b.rounds] == \
+        [[0, (1000,), a.rounds[0].states, 2, False, 0, 1.0], [1, (1001,), a.rounds[1].states, 2, True, 1, 3.0]]

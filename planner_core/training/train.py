@@ -67,8 +67,10 @@ from planner_core.training.dagger import (
     DaggerConfig,
     DaggerRecord,
     DaggerRound,
-    continued,
+    DaggerStage,
     earlier_rounds,
+    record_of,
+    stages_of,
 )
 from planner_core.training.goal_jitter import GoalJitter
 from planner_core.training.losses import heatmap_l2_loss, max_margin_loss, relaxed_hourglass_loss, waypoint_l2_loss
@@ -97,7 +99,11 @@ DEFAULT_AUGMENTATION: dict[str, AugmentConfig] = {
     "M2c": NO_AUGMENTATION, "M2d": METHOD_AUGMENTATION, "M3": METHOD_AUGMENTATION,
 }
 # Expert relabelling per model (planner_core.training.dagger): ours, M3, only; the paper's models imitate the log.
-DEFAULT_DAGGER: dict[str, DaggerConfig] = {"M3": DaggerConfig(rounds=2)}
+# M3's six rounds in three stages: two with uniform draws, then four with the relabelled states drawn by the
+# sampling weights and pull-away samples up-weighted 3x, which took the red-light runs of two rounds away
+# without leaving the ego standing after the green (README, "M3").
+DEFAULT_DAGGER: dict[str, DaggerConfig] = {"M3": DaggerConfig(rounds=6, stages=(
+    DaggerStage(2), DaggerStage(2, weighted=True, pull_away_weight=3.0), DaggerStage(2, weighted=True, pull_away_weight=3.0)))}
 # The goal rule each checkpoint names for itself (CheckpointInfo.goal_selection): the paper's argmax for
 # M2a-M2d; ours, M3, blurs its heatmap by 1 px first, so that the flat top of a goal kernel cut off at the
 # road's edge does not put the goal on the edge's last pixel (README, "Why M2d failed": cause 9).
@@ -434,10 +440,8 @@ def train(model_id: str, config: TrainConfig = TrainConfig()) -> Path:
         bar.close()
         base_steps = step
         if dagger.rounds:
-            final_lr = learning_rate(config.lr, config.lr_schedule, max(total_steps - 1, 0), max(total_steps, 1))
-            step = relabelling.run(model_id, network, optimiser, objective, config, train_refs, spec, train_set,
-                                   weights if sampling is not None else None, goal_jitter, final_lr, step,
-                                   val_set, device, show)
+            step = relabelling.run(model_id, network, objective, config, train_refs, spec, train_set, goal_jitter,
+                                   step, val_set, device, show)
     except KeyboardInterrupt:
         stopped = True
         if relabelling.step == 0:  # stopped during the epochs
@@ -494,22 +498,46 @@ class _Relabelling:
         self.step = 0
 
     def record(self) -> DaggerRecord:
-        return continued(DaggerRecord(self.config, tuple(self.rounds)), self.earlier)
+        return record_of(self.config, self.earlier + tuple(self.rounds))
 
-    def run(self, model_id: str, network: Network, optimiser: torch.optim.Optimizer, objective: Objective,
-            config: TrainConfig, train_refs, spec: SampleSpec, train_set: SampleSet, weights: np.ndarray | None,
-            goal_jitter: GoalJitter | None, lr: float, step: int, val_set: SampleSet | None,
-            device: torch.device, show: bool) -> int:
-        """Every round: roll out, relabel, fine-tune; returns the optimiser step count after them."""
+    def run(self, model_id: str, network: Network, objective: Objective, config: TrainConfig, train_refs,
+            spec: SampleSpec, train_set: SampleSet, goal_jitter: GoalJitter | None, step: int,
+            val_set: SampleSet | None, device: torch.device, show: bool) -> int:
+        """Every stage, every round of it: roll out, relabel, fine-tune; returns the optimiser step
+        count after them. A stage starts a fresh optimiser at config.lr and a pool of its own
+        rounds' states, as a run of `--init-from W --epochs 0` for that stage alone would."""
+        self.step = step
+        r = len(self.earlier)
+        first_stage = len(stages_of(self.earlier))
+        for j, stage in enumerate(self.config.plan()):
+            sampling = config.sampling_of(model_id)
+            if sampling is not None and stage.pull_away_weight is not None:
+                sampling = dataclasses.replace(sampling, pull_away_weight=stage.pull_away_weight)
+            if show:
+                print(f"DAgger stage {first_stage + j + 1}: rounds {r + 1}-{r + stage.rounds}, "
+                      f"{stage.describe()}", flush=True)
+            optimiser = torch.optim.Adam(network.parameters(), lr=config.lr)
+            self._stage(model_id, network, optimiser, objective, config, train_refs, spec, train_set, sampling,
+                        goal_jitter, stage, first_stage + j, range(r, r + stage.rounds), val_set, device, show)
+            r += stage.rounds
+        return self.step
+
+    def _stage(self, model_id: str, network: Network, optimiser: torch.optim.Optimizer, objective: Objective,
+               config: TrainConfig, train_refs, spec: SampleSpec, train_set: SampleSet,
+               sampling: SamplingConfig | None, goal_jitter: GoalJitter | None, stage: DaggerStage,
+               stage_index: int, round_indices: range, val_set: SampleSet | None, device: torch.device,
+               show: bool) -> None:
         from planner_core.models.learned import LearnedPlanner
         from planner_core.runtime.progress import progress_bar
         from planner_core.training.samples import _sample_set
 
         dagger, channels = self.config, channel_names(config.raster)
         relabelled: dict[str, np.ndarray] = {}
-        self.step = step
         extra_per_batch = max(1, round(config.batch_size * dagger.batch_share))
-        for r in range(len(self.earlier), len(self.earlier) + dagger.rounds):
+        weights = None if sampling is None else weights_of(train_set, sampling)
+        p = None if weights is None else weights / weights.sum()
+        recorded = dict(stage=stage_index, pull_away_weight=None if sampling is None else sampling.pull_away_weight)
+        for r in round_indices:
             began = time.perf_counter()
             with torch.no_grad():
                 planner = LearnedPlanner(network, model_id, channels)
@@ -517,7 +545,7 @@ class _Relabelling:
             network.train()
             relabelled = merged(relabelled, arrays)
             if not relabelled:
-                self.rounds.append(done)
+                self.rounds.append(dataclasses.replace(done, **recorded))
                 continue
             extra = _sample_set(spec, tuple(train_refs), relabelled)
             base_n = config.batch_size - extra_per_batch
@@ -528,10 +556,9 @@ class _Relabelling:
                       f"expert {done.goal_disagreement_median_m:.2f} m", flush=True)
             bar = progress_bar(total=dagger.steps_per_round, desc=f"DAgger round {r + 1}: fine-tuning", unit="step",
                                disable=not show)
-            p = None if weights is None else weights / weights.sum()
             extra_p = None
-            if dagger.weighted and config.sampling_of(model_id) is not None:
-                extra_weights = weights_of(extra, config.sampling_of(model_id))
+            if stage.weighted and sampling is not None:
+                extra_weights = weights_of(extra, sampling)
                 extra_p = extra_weights / extra_weights.sum()
             for k in range(dagger.steps_per_round):
                 rng = np.random.default_rng([config.seed, 1 + r, k])
@@ -543,8 +570,6 @@ class _Relabelling:
                     if goal_jitter is not None:
                         batch = with_jittered_goals(batch, goal_jitter, rng)
                     loss, losses = objective.loss(network, batch)
-                    for group in optimiser.param_groups:
-                        group["lr"] = lr
                     optimiser.zero_grad(set_to_none=True)
                     loss.backward()
                     optimiser.step()
@@ -553,11 +578,10 @@ class _Relabelling:
                 bar.set_postfix(loss=f"{float(loss.detach()):.4g}", **{n: f"{v:.3g}" for n, v in losses.items()})
             bar.close()
             self.rounds.append(dataclasses.replace(done, steps=dagger.steps_per_round, weighted=extra_p is not None,
-                                                   wall_time_s=round(time.perf_counter() - began, 2)))
+                                                   wall_time_s=round(time.perf_counter() - began, 2), **recorded))
             if val_set is not None and show:
                 print(f"DAgger round {r + 1}: validation loss {validation_loss(network, objective, val_set, device):.4g}",
                       flush=True)
-        return self.step
 
 
 def train_members(model_id: str, config: TrainConfig, members: int) -> Path:
@@ -693,14 +717,16 @@ def build_parser() -> argparse.ArgumentParser:
                         "(RasterConfig.junction_lights; default off)")
     p.add_argument("--dagger-rounds", type=int, default=None, metavar="N",
                    help="expert relabelling rounds after the epochs: roll the model out on training scenes, label "
-                        "the states it visits with the expert's plan, fine-tune (default: 2 for M3, 0 otherwise)")
+                        "the states it visits with the expert's plan, fine-tune; N gives one stage of N rounds "
+                        "(default: M3 six, in three stages: 2 uniform, then 2 and 2 with --dagger-weighted and "
+                        "pull-away weight 3; 0 otherwise)")
     p.add_argument("--dagger-scenes", type=int, default=NO_DAGGER.scenes_per_round, metavar="N",
                    help="training scenes rolled out per round")
     p.add_argument("--dagger-steps", type=int, default=NO_DAGGER.steps_per_round, metavar="N",
                    help="fine-tuning steps per round")
     p.add_argument("--dagger-weighted", action="store_true",
-                   help="draw the relabelled states by the run's sampling weights (hard cases, turn cap) as the "
-                        "logged samples are (default: uniformly)")
+                   help="one stage of rounds whose relabelled states are drawn by the run's sampling weights (hard "
+                        "cases, turn cap) as the logged samples are (default: uniformly)")
     p.add_argument("--output-upsampling", choices=[u.value for u in OutputUpsampling],
                    default=defaults.output_upsampling.value,
                    help="heatmap models: the decoder's last doubling (pixel_shuffle, the shipped models'; bilinear: "
@@ -758,7 +784,8 @@ def augmentation_from_args(args: argparse.Namespace) -> AugmentConfig | None:
 
 
 def dagger_from_args(args: argparse.Namespace) -> DaggerConfig | None:
-    """The model's DAgger default with the flags given; None when none was."""
+    """The model's DAgger default with the flags given; None when none was. --dagger-rounds or
+    --dagger-weighted make the rounds one stage (of the default's count unless given)."""
     base = DEFAULT_DAGGER.get(args.model_id, NO_DAGGER)
     given = {"rounds": args.dagger_rounds}
     if args.dagger_scenes != NO_DAGGER.scenes_per_round:
@@ -768,6 +795,8 @@ def dagger_from_args(args: argparse.Namespace) -> DaggerConfig | None:
     if args.dagger_weighted:
         given["weighted"] = True
     given = {k: v for k, v in given.items() if v is not None}
+    if "rounds" in given or "weighted" in given:
+        given["stages"] = ()
     return dataclasses.replace(base, **given) if given else None
 
 
