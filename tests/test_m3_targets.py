@@ -101,6 +101,35 @@ def test_a_crossing_car_marks_the_goals_whose_way_it_crosses():
     assert m3.heatmap[goal] < m2d.heatmap[goal]
 
 
+def test_with_the_egos_length_the_way_behind_a_queued_car_is_marked_where_the_egos_front_would_reach_it():
+    """intersection-0008's collision (README, "M3"): the ego creeps towards a car queued at a red
+    light with its goal about a metre ahead. The goal is the ego's centre, so M3's target leaves a
+    goal that puts the ego's front into the car's rear 2 m from the box, beyond the swept cut
+    (1 m), under only the end-point kernel; with the ego's length the box reaches back 2.4 m along
+    the ego's heading and that goal gets the whole kernel, the logged one stays high and the next
+    lane is as before."""
+    t = 10  # the ego (4.8 m) stands at x = 0; a standing 4 x 2 m car centred at x = 6 m: its rear 1.6 m ahead
+    queue = straight_scene(ego_speed=0.0, agents=[(6.0, 0.0, 0.0, 0.0)])
+    with_length = dataclasses.replace(M3, ego_length_negatives=True)
+    frame, (m3, grown) = targets_at(queue, t, M3, with_length)
+    creep = tuple(int(v) for v in np.round(frame.world_to_pixel(np.array([2.0, 0.0]))))
+    x = frame.pixel_to_world(np.array(creep, np.float64))[0]
+    assert x + 2.4 > 4.0 and 4.0 - x > M3.conflict_m  # the ego's front inside the car, its centre beyond the cut
+    assert m3.negative[creep] == pytest.approx(np.exp(-(4.0 - x) ** 2 / 2.0), rel=1e-5)  # end point, sigma 1 m
+    assert m3.heatmap[creep] > 0.4
+    assert grown.negative[creep] == 1.0  # the whole kernel: the heatmap there is the logged goal's positive alone
+    assert grown.heatmap[creep] == pytest.approx(0.5 * grown.positive[creep], abs=1e-6)
+    assert grown.heatmap[creep] < m3.heatmap[creep] - 0.3
+    logged = grown.goal_pixel  # the ego's own position: 1.6 m short of the grown box
+    assert grown.heatmap[logged] > 0.8 and m3.heatmap[logged] > 0.8
+    rows, cols = np.indices(BEV.shape)
+    world = frame.pixel_to_world(np.stack([rows, cols], -1).astype(np.float64))
+    beside = (np.abs(world[..., 1] - 3.5) < 0.3) & (np.abs(world[..., 0] - 5.5) < 1.1)  # the next lane, beside the car
+    assert beside.sum() == 5
+    np.testing.assert_allclose(grown.negative[beside], m3.negative[beside])
+    assert (grown.negative >= m3.negative - 1e-6).all()  # the body holds the centre: never less marked
+
+
 def test_swept_distance_by_hand():
     scene = straight_scene(agents=[(40.0, 5.0, 0.0, 0.0)])  # a parked 4 x 2 m box at (40, 5)
     t = 10

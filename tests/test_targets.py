@@ -181,8 +181,6 @@ def test_ego_length_negatives_grow_each_box_by_the_egos_half_length_along_its_he
         assert grown.negative[beside] == pytest.approx(paper.negative[beside])
     assert (grown.negative == 1.0).sum() == 18 * 5  # centres x 26..34.5, y -1..1 (edges included): 18 x 5
     assert grown.heatmap[px(10.0, 0.0)] == paper.heatmap[px(10.0, 0.0)] == 1.0  # the logged goal, 16 m back
-    with pytest.raises(TargetError, match="not combined: choose one"):
-        dataclasses.replace(TARGET_CONFIGS["M3"], ego_length_negatives=True)
     with pytest.raises(TargetError, match="ego_length_negatives need the road_and_agents composition"):
         dataclasses.replace(TARGET_CONFIGS["M2b"], ego_length_negatives=True)
     assert not any(c.ego_length_negatives for c in TARGET_CONFIGS.values())  # an option; off in every model

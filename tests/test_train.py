@@ -288,11 +288,12 @@ def test_ego_length_negatives_is_a_target_flag_the_sidecar_records(tmp_path, cap
     given = config_from_args(build_parser().parse_args(["M2d", "--ego-length-negatives"])).target
     assert given == dataclasses.replace(TARGET_CONFIGS["M2d"], ego_length_negatives=True)
     assert config_from_args(build_parser().parse_args(["M2d", "--no-ego-length-negatives"])).target is None
+    m3 = config_from_args(build_parser().parse_args(["M3", "--ego-length-negatives"])).target  # with the swept ones
+    assert m3 == dataclasses.replace(TARGET_CONFIGS["M3"], ego_length_negatives=True) and m3.swept_negatives
     path = train("M2d", tiny_config(tmp_path, target=given))
     assert read_info(path).training.target.ego_length_negatives
     for argv, message in ((["M2b", "--ego-length-negatives"], "M2b's target: stop_at_red, swept_negatives and "
                                                               "ego_length_negatives need the road_and_agents"),
-                          (["M3", "--ego-length-negatives"], "not combined: choose one"),
                           (["M0", "--ego-length-negatives"], "M0 has no heatmap target")):
         assert main(argv + ["--no-progress"]) == 2
         err = capsys.readouterr().err.strip().splitlines()

@@ -15,6 +15,12 @@ sampled steps before the horizon, cut where d > conflict_m (the ego's half width
 that the two boxes overlap), and M2d's end-point kernel where it is larger. The cut keeps the
 swept term off the 0.5 plateau: a car passing in the next lane leaves it untouched. The swept
 term is computed over the pixels of one box (the loss region), the end-point kernel everywhere.
+
+The ego is its centre unless `ego_reach_m` is given (TargetConfig.ego_length_negatives: half the
+ego's length): then it is the centre and the points half and all of that reach ahead of it along
+the way to the goal, its front included, and each distance is the nearest of them. A goal a
+metre short of a queued car whose rear is 2 m ahead is then marked where the ego's front would
+reach the car, while the way out into the next lane beside it keeps its own distances.
 """
 
 from __future__ import annotations
@@ -29,24 +35,33 @@ SAMPLE_EVERY_STEPS = 2  # 0.2 s: a box 4 m long is not skipped at up to 20 m/s o
 
 
 def swept_distances_m(frame: BevFrame, box: PixelBox, corners: np.ndarray, valid: np.ndarray,
-                      horizon_steps: int) -> tuple[np.ndarray, np.ndarray]:
+                      horizon_steps: int, ego_reach_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """For each goal pixel of `box` (row0, col0, row1, col1), half-open, and each agent n:
     (N, h, w) the distance from the goal to the agent's box at t + horizon (inf where it is not
     valid then), and (N, h, w) the smallest distance over the sampled steps k in (0, horizon)
     between the ego driving straight from `frame`'s ego pose to that goal at an even pace and
-    the agent's box at t + k (inf where no sampled step has the agent). Metres.
+    the agent's box at t + k (inf where no sampled step has the agent). Metres. With `ego_reach_m`
+    each distance is the nearest of the ego's centre and the points up to that reach ahead of it
+    along the way (the ego's heading for a goal within a pixel of its start).
     `corners` (horizon + 1, N, 4, 2) world, steps t .. t + horizon; `valid` (horizon + 1, N)."""
     row0, col0, row1, col1 = box
     rows, cols = np.mgrid[row0:row1, col0:col1]
     goals = frame.pixel_to_world(np.stack([rows, cols], -1).reshape(-1, 2).astype(np.float64))  # (P, 2)
     start = np.asarray(frame.ego_pose[:2], np.float64)
     n = corners.shape[1]
+    way = goals - start
+    length = np.linalg.norm(way, axis=-1, keepdims=True)
+    heading = np.array([np.cos(frame.ego_pose[2]), np.sin(frame.ego_pose[2])])
+    direction = np.where(length > frame.config.pixel_size_m, way / np.maximum(length, 1e-12), heading)
+    body = [0.0] if ego_reach_m <= 0 else [0.0, 0.5 * ego_reach_m, ego_reach_m]  # metres ahead of the centre
 
-    def nearest_sq(points: np.ndarray, k: int) -> np.ndarray:  # (N, P), inf for agents absent at k
-        out = np.full((n, len(points)), np.inf)
+    def nearest_sq(centres: np.ndarray, k: int) -> np.ndarray:  # (N, P), inf for agents absent at k
+        out = np.full((n, len(centres)), np.inf)
         present = np.flatnonzero(valid[k])
-        if len(present):
-            out[present] = box_distance_sq(np.broadcast_to(points, (len(present), *points.shape)), corners[k, present])
+        for ahead in body if len(present) else []:
+            points = centres + ahead * direction
+            out[present] = np.minimum(out[present], box_distance_sq(
+                np.broadcast_to(points, (len(present), *points.shape)), corners[k, present]))
         return out
 
     end = nearest_sq(goals, horizon_steps)
@@ -57,12 +72,12 @@ def swept_distances_m(frame: BevFrame, box: PixelBox, corners: np.ndarray, valid
 
 
 def swept_negative(frame: BevFrame, box: PixelBox, corners: np.ndarray, valid: np.ndarray, horizon_steps: int,
-                   sigma_m: float, conflict_m: float) -> np.ndarray:
+                   sigma_m: float, conflict_m: float, ego_reach_m: float = 0.0) -> np.ndarray:
     """(h, w) float64 over the pixels of `box`: the sum over agents of the larger of the end-point
     kernel (exp(-d^2 / (2 sigma^2)) of the distance at t + horizon, cut beyond 3 sigma, M2d's) and
     the swept kernel (the same of the smallest distance along the way, cut beyond conflict_m); see
     the module docstring and swept_distances_m."""
-    end, along = swept_distances_m(frame, box, corners, valid, horizon_steps)
+    end, along = swept_distances_m(frame, box, corners, valid, horizon_steps, ego_reach_m)
 
     def kernel(d: np.ndarray, cut: float) -> np.ndarray:
         return np.where(d <= cut + 1e-9, np.exp(-np.minimum(d, 1e6) ** 2 / (2.0 * sigma_m**2)), 0.0)

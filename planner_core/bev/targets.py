@@ -169,6 +169,8 @@ class TargetConfig:
     # body into it. Off, such a goal behind a stopped car is plain road (0.47-0.5); on, each box
     # is grown by the ego's half length along that heading before its negative kernel
     # (geometry.grow_boxes_along). Sideways the kernel's 1 m fall-off stays the ego's half width.
+    # With swept_negatives the ego along the way is its centre and the points ahead of it up to its
+    # front, along the way to each goal (swept_negatives.swept_distances_m).
     ego_length_negatives: bool = False
 
     def __post_init__(self) -> None:
@@ -199,9 +201,6 @@ class TargetConfig:
                 and self.composition is not Composition.ROAD_AND_AGENTS):
             raise TargetError("stop_at_red, swept_negatives and ego_length_negatives need the road_and_agents "
                               f"composition (a 0.5 road to lower), got {self.composition.value}")
-        if self.swept_negatives and self.ego_length_negatives:
-            raise TargetError("ego_length_negatives grows the boxes at t + 2 s only; swept_negatives replaces them "
-                              "inside the loss region, so the two are not combined: choose one")
         if not (np.isfinite(self.conflict_m) and 0 < self.conflict_m <= 5):
             raise TargetError(f"conflict_m must lie in (0, 5] m, got {self.conflict_m!r}")
 
@@ -541,7 +540,7 @@ class TargetBuilder:
                 negative[r0:r1, c0:c1] = swept_negative(
                     frame, (r0, c0, r1, c1), self._corners[t:future + 1, negative_agents],
                     tracks.valid[t:future + 1, negative_agents], horizon, config.negative_sigma_px * px,
-                    config.conflict_m)
+                    config.conflict_m, scene.ego.length / 2.0 if config.ego_length_negatives else 0.0)
             heatmap = np.clip(BASE_VALUE + KERNEL_SCALE * positive - KERNEL_SCALE * negative, 0.0, 1.0) * road
         else:
             followers = negative_agents = np.zeros(0, np.int64)

@@ -741,8 +741,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "only)")
     p.add_argument("--ego-length-negatives", action=argparse.BooleanOptionalAction, default=None,
                    help="heatmap target: grow each agent's negative box by the ego's half length along the ego's "
-                        "heading at the goal, so a goal that puts the ego's body into a car is 0 (M2c, M2d; "
-                        "default off)")
+                        "heading at the goal, so a goal that puts the ego's body into a car is 0 (M2c, M2d; with M3's "
+                        "swept negatives the ego's front along the way counts too; default off)")
     p.add_argument("--goal-blur", type=float, default=None, metavar="PX",
                    help="heatmap models: the goal rule the checkpoint names for itself, a blur of this sigma before "
                         "the argmax (0: the paper's argmax; default: M3 1 px, the others 0); eval, replay and "
