@@ -58,7 +58,9 @@ def swept_distances_m(frame: BevFrame, box: PixelBox, corners: np.ndarray, valid
     def nearest_sq(centres: np.ndarray, k: int) -> np.ndarray:  # (N, P), inf for agents absent at k
         out = np.full((n, len(centres)), np.inf)
         present = np.flatnonzero(valid[k])
-        for ahead in body if len(present) else []:
+        if not len(present):
+            return out
+        for ahead in body:
             points = centres + ahead * direction
             out[present] = np.minimum(out[present], box_distance_sq(
                 np.broadcast_to(points, (len(present), *points.shape)), corners[k, present]))
