@@ -145,6 +145,27 @@ def test_swept_distance_by_hand():
     assert along[0, 0, 0] == pytest.approx(1.0)
 
 
+def test_the_points_ahead_are_measured_only_where_they_can_come_within_the_bound():
+    """exact_within_m skips the ego's points ahead where its centre is too far for them to matter:
+    over the whole loss region, with agents ahead, beside and crossing, every distance up to the
+    bound equals the unbounded one, every larger one is still larger than the bound and no nearer
+    than the truth, and the bound does skip work (some centre distances are reported)."""
+    scene = straight_scene(agents=[(14.0, 0.0, 3.0, 0.0), (25.0, 3.5, 0.0, 0.0), (30.0, -6.0, 0.0, 4.0)])
+    t, reach, bound = 10, 2.4, 3.0
+    frame = BEV.frame(scene.ego.pose(t))
+    box = loss_region_of(M3, BEV)[0]
+    corners, valid = TargetBuilder(scene)._corners[t:t + 21], scene.agents.valid[t:t + 21]
+    truth = swept_distances_m(frame, box, corners, valid, 20, reach)
+    centre = swept_distances_m(frame, box, corners, valid, 20)
+    bounded = swept_distances_m(frame, box, corners, valid, 20, reach, exact_within_m=bound)
+    for exact, fast, only_centre in zip(truth, bounded, centre):
+        close = exact <= bound
+        assert close.any() and (~close).any()
+        np.testing.assert_allclose(fast[close], exact[close])
+        assert (fast[~close] > bound).all() and (fast[~close] >= exact[~close] - 1e-9).all()
+        assert ((fast > exact + 1e-6) & (fast == only_centre)).any()
+
+
 def test_the_m3_options_need_a_road_to_lower():
     with pytest.raises(TargetError, match="stop_at_red, swept_negatives and ego_length_negatives need the road_and_agents composition"):
         dataclasses.replace(TARGET_CONFIGS["M2a"], stop_at_red=True)

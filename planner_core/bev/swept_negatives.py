@@ -35,7 +35,8 @@ SAMPLE_EVERY_STEPS = 2  # 0.2 s: a box 4 m long is not skipped at up to 20 m/s o
 
 
 def swept_distances_m(frame: BevFrame, box: PixelBox, corners: np.ndarray, valid: np.ndarray,
-                      horizon_steps: int, ego_reach_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+                      horizon_steps: int, ego_reach_m: float = 0.0,
+                      exact_within_m: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
     """For each goal pixel of `box` (row0, col0, row1, col1), half-open, and each agent n:
     (N, h, w) the distance from the goal to the agent's box at t + horizon (inf where it is not
     valid then), and (N, h, w) the smallest distance over the sampled steps k in (0, horizon)
@@ -43,6 +44,10 @@ def swept_distances_m(frame: BevFrame, box: PixelBox, corners: np.ndarray, valid
     the agent's box at t + k (inf where no sampled step has the agent). Metres. With `ego_reach_m`
     each distance is the nearest of the ego's centre and the points up to that reach ahead of it
     along the way (the ego's heading for a goal within a pixel of its start).
+    `exact_within_m` bounds where the points ahead are measured: a point `a` metres ahead is
+    measured only where the centre is within exact_within_m + a of the box (farther, the point
+    cannot come within exact_within_m), so distances up to exact_within_m are exact and larger
+    ones may be the centre's. A kernel cut at or below it is unchanged, at a fraction of the cost.
     `corners` (horizon + 1, N, 4, 2) world, steps t .. t + horizon; `valid` (horizon + 1, N)."""
     row0, col0, row1, col1 = box
     rows, cols = np.mgrid[row0:row1, col0:col1]
@@ -53,17 +58,21 @@ def swept_distances_m(frame: BevFrame, box: PixelBox, corners: np.ndarray, valid
     length = np.linalg.norm(way, axis=-1, keepdims=True)
     heading = np.array([np.cos(frame.ego_pose[2]), np.sin(frame.ego_pose[2])])
     direction = np.where(length > frame.config.pixel_size_m, way / np.maximum(length, 1e-12), heading)
-    body = [0.0] if ego_reach_m <= 0 else [0.0, 0.5 * ego_reach_m, ego_reach_m]  # metres ahead of the centre
+    ahead_m = [] if ego_reach_m <= 0 else [0.5 * ego_reach_m, ego_reach_m]  # body points before the centre
 
     def nearest_sq(centres: np.ndarray, k: int) -> np.ndarray:  # (N, P), inf for agents absent at k
         out = np.full((n, len(centres)), np.inf)
         present = np.flatnonzero(valid[k])
         if not len(present):
             return out
-        for ahead in body:
-            points = centres + ahead * direction
-            out[present] = np.minimum(out[present], box_distance_sq(
-                np.broadcast_to(points, (len(present), *points.shape)), corners[k, present]))
+        boxes = corners[k, present]
+        near = box_distance_sq(np.broadcast_to(centres, (len(present), *centres.shape)), boxes)
+        for ahead in ahead_m:
+            agent, pixel = np.nonzero(near < (exact_within_m + ahead) ** 2)
+            points = centres[pixel] + ahead * direction[pixel]
+            near[agent, pixel] = np.minimum(near[agent, pixel],
+                                            box_distance_sq(points[:, None], boxes[agent])[:, 0])
+        out[present] = near
         return out
 
     end = nearest_sq(goals, horizon_steps)
@@ -79,7 +88,8 @@ def swept_negative(frame: BevFrame, box: PixelBox, corners: np.ndarray, valid: n
     kernel (exp(-d^2 / (2 sigma^2)) of the distance at t + horizon, cut beyond 3 sigma, M2d's) and
     the swept kernel (the same of the smallest distance along the way, cut beyond conflict_m); see
     the module docstring and swept_distances_m."""
-    end, along = swept_distances_m(frame, box, corners, valid, horizon_steps, ego_reach_m)
+    end, along = swept_distances_m(frame, box, corners, valid, horizon_steps, ego_reach_m,
+                                   exact_within_m=max(3.0 * sigma_m, conflict_m))
 
     def kernel(d: np.ndarray, cut: float) -> np.ndarray:
         return np.where(d <= cut + 1e-9, np.exp(-np.minimum(d, 1e6) ** 2 / (2.0 * sigma_m**2)), 0.0)
