@@ -244,7 +244,7 @@ def test_the_report_and_its_replay_commands_name_the_rule_the_run_used():
 def test_training_writes_each_models_own_goal_rule():
     from planner_core.training.train import TrainConfig, TrainConfigError, build_parser, config_from_args, train
 
-    assert TrainConfig().goal_selection_of("M3") == GoalSelection(blur_sigma_px=1.0)
+    assert TrainConfig().goal_selection_of("M3") == GoalSelection(blur_sigma_px=1.0, subpixel=True)
     assert TrainConfig().goal_selection_of("M2d") == ARGMAX  # the paper's models keep the paper's argmax
     given = config_from_args(build_parser().parse_args(["M3", "--goal-blur", "0"]))
     assert given.goal_selection_of("M3") == ARGMAX

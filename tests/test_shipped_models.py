@@ -7,12 +7,14 @@ from planner_core import simulation as sim
 from planner_core.bev.raster import RasterConfig, Rasterizer
 from planner_core.bev.targets import TARGET_CONFIGS
 from planner_core.models.base import Observation
+from planner_core.models.goal_selection import GoalSelection
 from planner_core.models.learned import Rasterizers, raster_config_for
 from planner_core.models.registry import ARCHIVED_IDS, WEIGHTS_DIR, build_planner
 from planner_core.sources import load_scene
 from planner_core.training.checkpoint import load_checkpoint, read_info
 from planner_core.training.openloop import openloop_figures, peak_figures
 from planner_core.training.samples import SampleSpec, build_samples, scene_refs
+from planner_core.training.train import TrainConfig
 from planner_core.world.geometry import world_to_local
 from planner_core.world.scene import EgoState
 
@@ -103,7 +105,7 @@ def test_shipped_heatmap_planners_drive_held_out_scenes_of_the_hard_families(mod
     """Closed loop under the shared tracker, on scenes no suite holds and training never saw: past
     a parked car, past a slow leader, and a red light (intersection-9008's log stops at it;
     intersection-9011's slows to 2.2 m/s for one and then turns, where M2d's argmax goal drifts
-    to the side of its lane and leaves the road; M3 drives by its own goal rule, a 1-px blur)."""
+    to the side of its lane and leaves the road; M3 drives by its own goal rule, a 1-px blur and the sub-pixel peak)."""
     planner = build_planner(model_id)
     scene = load_scene(scene_id)
     run = sim.run_scene(scene, planner, sim.SimConfig(), Rasterizers(scene).for_planner(planner))
@@ -138,3 +140,5 @@ def test_shipped_m3_records_its_target_and_its_expert_relabelling_rounds():
     # the last two rounds ran on the checkpoint of the four before (`--init-from ... --epochs 0`)
     assert info.training.init_from is not None and info.training.epochs == 0
     assert info.training.steps == 2 * record.config.steps_per_round
+    # its goal rule, chosen on the fresh scenes (README, "M3": the goal rule), is the training default
+    assert info.goal_selection == GoalSelection(blur_sigma_px=1.0, subpixel=True) == TrainConfig().goal_selection_of("M3")

@@ -75,7 +75,7 @@ def add_driving_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--goal-blur", type=float, default=None, metavar="PX",
                         help="heatmap models: blur the heatmap by a Gaussian of this sigma before the argmax; 0 is the "
                              "paper's plain argmax. Without any --goal-* flag each checkpoint picks its goal by its own "
-                             "rule, named in its sidecar: the argmax for M2a-M2d, a 1-px blur for M3")
+                             "rule, named in its sidecar: the argmax for M2a-M2d, a 1-px blur and the sub-pixel peak for M3")
     parser.add_argument("--goal-reachable", action="store_true", default=None,
                         help="heatmap models: only goals the ego can reach in 2 s from its speed")
     parser.add_argument("--goal-hysteresis", type=float, default=None, metavar="F",

@@ -106,8 +106,10 @@ DEFAULT_DAGGER: dict[str, DaggerConfig] = {"M3": DaggerConfig(rounds=6, stages=(
     DaggerStage(2), DaggerStage(2, weighted=True, pull_away_weight=3.0), DaggerStage(2, weighted=True, pull_away_weight=3.0)))}
 # The goal rule each checkpoint names for itself (CheckpointInfo.goal_selection): the paper's argmax for
 # M2a-M2d; ours, M3, blurs its heatmap by 1 px first, so that the flat top of a goal kernel cut off at the
-# road's edge does not put the goal on the edge's last pixel (README, "Why M2d failed": cause 9).
-DEFAULT_GOAL_SELECTION: dict[str, GoalSelection] = {"M3": GoalSelection(blur_sigma_px=1.0)}
+# road's edge does not put the goal on the edge's last pixel (README, "Why M2d failed": cause 9), and
+# refines the chosen pixel to its sub-pixel peak, which passed more fresh scenes than the blur alone
+# (README, "M3": the goal rule).
+DEFAULT_GOAL_SELECTION: dict[str, GoalSelection] = {"M3": GoalSelection(blur_sigma_px=1.0, subpixel=True)}
 
 
 class TrainConfigError(ValueError):
