@@ -58,7 +58,7 @@ def swept_distances_m(frame: BevFrame, box: PixelBox, corners: np.ndarray, valid
     length = np.linalg.norm(way, axis=-1, keepdims=True)
     heading = np.array([np.cos(frame.ego_pose[2]), np.sin(frame.ego_pose[2])])
     direction = np.where(length > frame.config.pixel_size_m, way / np.maximum(length, 1e-12), heading)
-    ahead_m = [] if ego_reach_m <= 0 else [0.5 * ego_reach_m, ego_reach_m]  # body points before the centre
+    ahead_m = [] if ego_reach_m <= 0 else [0.5 * ego_reach_m, ego_reach_m]  # the body ahead of its centre
 
     def nearest_sq(centres: np.ndarray, k: int) -> np.ndarray:  # (N, P), inf for agents absent at k
         out = np.full((n, len(centres)), np.inf)
