@@ -57,3 +57,44 @@ def measure_targets(scene: Scene, start: int = 10, steps: int = 151, repeats: in
         "p90_ms": float(np.percentile(ms, 90)),
         "best_median_ms": float(np.median(ms.min(0))),
     }
+
+
+def ego_length_cost(scene_ids: list[str], start: int = 10, steps: int = 40, repeats: int = 3) -> list[dict]:
+    """Per scene, M3's target and M3's with `ego_length_negatives` (the ego's front along the way):
+    best-of-repeats median ms of each and their ratio, measured in the same run."""
+    import dataclasses
+
+    from planner_core.sources import load_scene
+
+    m3 = TARGET_CONFIGS["M3"]
+    with_length = dataclasses.replace(m3, ego_length_negatives=True)
+    rows = []
+    for scene_id in scene_ids:
+        scene = load_scene(scene_id)
+        base = measure_targets(scene, start, steps, repeats, m3)["best_median_ms"]
+        grown = measure_targets(scene, start, steps, repeats, with_length)["best_median_ms"]
+        rows.append({"scene": scene_id, "m3_ms": base, "ego_length_ms": grown, "ratio": grown / base})
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m benchmarks.targets_bench [SCENE ...]`: the ego-length option's target cost."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.targets_bench", description=main.__doc__)
+    parser.add_argument("scenes", nargs="*", default=[f"{f}-9100" for f in
+                                                      ("follow", "lanechange", "intersection", "nudge", "slowlead")])
+    parser.add_argument("--start", type=int, default=10)
+    parser.add_argument("--steps", type=int, default=40)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args(argv)
+    rows = ego_length_cost(args.scenes, args.start, args.steps, args.repeats)
+    print("| scene | M3 ms | with ego length ms | ratio |\n| --- | --- | --- | --- |")
+    for r in rows:
+        print(f"| {r['scene']} | {r['m3_ms']:.2f} | {r['ego_length_ms']:.2f} | {r['ratio']:.2f} |")
+    print(f"median ratio {np.median([r['ratio'] for r in rows]):.2f} (best of {args.repeats} repeats per sample)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -568,6 +568,17 @@ def test_targets_benchmark_reports_per_sample_times():
         measure_targets(straight_scene(num_steps=41), start=21, steps=4)
 
 
+def test_targets_benchmark_prints_the_ego_length_options_cost_beside_m3s(capsys):
+    from benchmarks.targets_bench import main
+
+    assert main(["slowlead-9100", "--steps", "2", "--repeats", "1"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    row = out[2].split(" | ")
+    assert out[0].startswith("| scene | M3 ms") and row[0] == "| slowlead-9100" and len(out) == 4
+    assert float(row[3].rstrip(" |")) == pytest.approx(float(row[2]) / float(row[1]), abs=0.02)
+    assert out[3].startswith("median ratio ")
+
+
 def test_sigma_benchmark_compares_with_the_rule_it_replaced():
     from benchmarks.targets_sigma import Tally, square_support_sigma, tally_scene
 

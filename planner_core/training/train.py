@@ -747,8 +747,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "swept negatives the ego's front along the way counts too; default off)")
     p.add_argument("--goal-blur", type=float, default=None, metavar="PX",
                    help="heatmap models: the goal rule the checkpoint names for itself, a blur of this sigma before "
-                        "the argmax (0: the paper's argmax; default: M3 1 px, the others 0); eval, replay and "
-                        "inspect use it unless given --goal-* flags")
+                        "the argmax (0: the paper's argmax; default: M3 1 px and the sub-pixel peak, the others 0; "
+                        "given, the blur alone); eval, replay and inspect use it unless given --goal-* flags")
     p.add_argument("--members", type=int, default=1, metavar="N",
                    help="heatmap models: train N networks by this recipe (seeds --seed, --seed + 1, ...) and write "
                         "their ensemble, which chooses its goal from the mean heatmap (default 1: one network)")
