@@ -221,6 +221,27 @@ def test_goal_edge_probe_refuses_seeds_outside_the_fresh_range_and_a_bad_step(ca
     assert "--profile STEP must be a log step (an integer), got 'thirty'" in capsys.readouterr().err
 
 
+def test_plan_speed_bands_report_each_measures_median_excess_over_the_log():
+    from benchmarks.plan_speed import band_lines
+
+    # (logged speed, log's progress, plan's arc, plan's progress along heading) over 1 s
+    rows = np.array([[0.0, 0.01, 0.70, -0.10], [0.2, 0.03, 0.60, 0.00], [0.1, 0.02, 0.65, -0.20],
+                     [8.0, 8.00, 7.90, 7.85]])
+    lines = band_lines("M3", rows)
+    assert lines[0] == ("M3 logged 0-0.5 m/s: 3 states, log covers 0.02 m; plan's arc +0.630 m over it, "
+                        "along heading -0.110 m")
+    assert lines[1].startswith("M3 logged 5-10 m/s: 1 states") and lines[1].endswith("arc -0.100 m over it, along heading -0.150 m")
+    assert len(lines) == 2  # empty bands are left out
+
+
+def test_plan_speed_probe_refuses_seeds_outside_the_fresh_range(capsys):
+    from benchmarks.plan_speed import main as speed_main
+
+    with pytest.raises(SystemExit):
+        speed_main(["--seeds", "8990", "9001"])
+    assert "--seeds must be fresh seeds within 9000-9999" in capsys.readouterr().err
+
+
 def test_the_grid_probe_finds_a_2x2_pattern_and_none_on_a_smooth_heatmap():
     from benchmarks.heatmap_grid import phase_means
 

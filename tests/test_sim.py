@@ -113,7 +113,7 @@ def test_step_is_pure():
 def test_kinematic_limits_are_checked():
     with pytest.raises(sim.SimConfigError, match="positive and finite"):
         sim.KinematicLimits(max_accel_mps2=-1.0)
-    with pytest.raises(sim.SimConfigError, match="ego_model must be one of tracker, waypoint, ideal"):
+    with pytest.raises(sim.SimConfigError, match="ego_model must be one of tracker, tracker-heading, waypoint, ideal"):
         sim.SimConfig(ego_model="fast")
 
 

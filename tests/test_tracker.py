@@ -9,8 +9,8 @@ from planner_core import simulation as sim
 from planner_core.models.base import PlanOutput
 from planner_core.models.expert import ExpertPlanner
 from planner_core.models.log import LogPlanner
-from planner_core.simulation.tracker import (TrackerConfigError, TrackerLimits, plan_path, plan_progress, pursuit_curvature,
-                                             terminal_curvature, track)
+from planner_core.simulation.tracker import (TrackerConfigError, TrackerLimits, plan_path, plan_progress,
+                                             plan_progress_along_heading, pursuit_curvature, terminal_curvature, track)
 from planner_core.world.scene import EgoState
 from tests.handmade import straight_scene
 
@@ -82,6 +82,38 @@ def test_a_faster_plan_accelerates_within_the_jerk_limit():
     assert track(_ego(10.0, 1.5), straight, DT, TrackerLimits(), 0.0).accel == pytest.approx(2.0)
 
 
+def _drifting_stop_plan() -> PlanOutput:
+    """A stop plan as the heatmap models make them: the poses drift 0.3 m sideways over 2 s with
+    5 cm of forward jitter, heading straight on, and end 2 cm ahead at 1 s."""
+    x = np.tile([0.05, -0.05], 10)
+    x[9] = 0.02
+    return PlanOutput(np.stack([x, np.linspace(0.03, 0.3, 20), np.zeros(20)], -1))
+
+
+def test_progress_along_heading_ignores_sideways_drift_and_jitter():
+    drift = _drifting_stop_plan()
+    assert plan_progress(drift, DT, 1.0) > 0.6  # the arc: drift and jitter summed
+    assert plan_progress_along_heading(drift, DT, 1.0) == pytest.approx(0.02)  # the jitter cancels
+    # on a circle, the sum of the chords, 2 R sin(ds / 2R) a step
+    assert plan_progress_along_heading(_circle_plan(10.0, 8.0), DT, 1.0) == pytest.approx(10 * 20.0 * math.sin(0.04))
+    straight = PlanOutput(np.stack([12.0 * DT * np.arange(1, 21), np.zeros(20), np.zeros(20)], -1))
+    assert plan_progress_along_heading(straight, DT, 1.0) == pytest.approx(12.0)
+    # sideways at the ego's speed is no progress: it brakes as for a stop (jerk-limited from 0)
+    sideways = PlanOutput(np.stack([np.zeros(20), 0.5 * DT * np.arange(1, 21), np.zeros(20)], -1))
+    assert track(_ego(0.6), sideways, DT, TrackerLimits(), 0.0, along_heading=True).accel == pytest.approx(-1.0)
+
+
+def test_a_drifting_stop_plan_creeps_under_the_arc_and_stops_along_heading():
+    def settle(along_heading: bool) -> float:
+        ego = _ego(0.65)
+        for _ in range(30):
+            ego = track(ego, _drifting_stop_plan(), DT, TrackerLimits(), 0.0, along_heading=along_heading)
+        return ego.speed
+
+    assert settle(True) == pytest.approx(0.02, abs=0.01)  # the plan's own 2 cm in its first second
+    assert settle(False) == pytest.approx(plan_progress(_drifting_stop_plan(), DT, 1.0), abs=0.05)  # v = s_plan(1 s)
+
+
 def test_a_stop_plan_brakes_up_to_the_limit_and_never_reverses():
     stop = PlanOutput(np.zeros((20, 3)))
     ego = _ego(3.0)
@@ -145,6 +177,11 @@ def test_reference_planners_are_landed_on_and_learned_ones_tracked():
     assert landed[1] == pytest.approx(min(15.0, 10.0 + 0.4))  # the waypoint model's 4 m/s2
     assert np.diff(tracked).max() <= 0.2 + 1e-9  # the tracker's 2 m/s2
     assert tracked[-1] > tracked[0]
+    # the heading option drives the same straight plan the same way, and still lands the log
+    heading = sim.SimConfig(num_steps=12, ego_model=sim.EgoModel.TRACKER_HEADING)
+    assert [r.ego.speed for r in sim.run(scene, Straight(), None, heading)] == pytest.approx(tracked)
+    logged = [(r.ego.x, r.ego.y) for r in sim.run(scene, LogPlanner(), None, heading)]
+    assert np.allclose(logged, np.stack([scene.ego.x, scene.ego.y], -1)[10:10 + len(logged)])
 
 
 def test_a_replay_state_carries_the_logged_acceleration():

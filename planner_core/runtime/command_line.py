@@ -68,10 +68,12 @@ AGENT_THRESHOLD_HELP = ("Lyft logs: keep an agent where its label probabilities 
 def add_driving_flags(parser: argparse.ArgumentParser) -> None:
     """--ego-model and the heatmap models' goal selection (--goal-blur, --goal-reachable,
     --goal-hysteresis, --goal-subpixel), shared by the commands that drive planners in closed loop."""
-    parser.add_argument("--ego-model", choices=["tracker", "waypoint", "ideal"], default="tracker",
+    parser.add_argument("--ego-model", choices=["tracker", "tracker-heading", "waypoint", "ideal"], default="tracker",
                         help="how a learned planner's plan moves the ego: the shared tracker (default; pure pursuit "
-                             "and a speed profile within limits), landing on the first waypoint where a kinematic "
-                             "bicycle can (before the tracker), or landing on it whatever it is")
+                             "and a speed profile within limits), the tracker with its speed from the plan's progress "
+                             "along its headings rather than its arc length (an option: sideways drift of a stop plan "
+                             "is then no speed), landing on the first waypoint where a kinematic bicycle can (before "
+                             "the tracker), or landing on it whatever it is")
     parser.add_argument("--goal-blur", type=float, default=None, metavar="PX",
                         help="heatmap models: blur the heatmap by a Gaussian of this sigma before the argmax; 0 is the "
                              "paper's plain argmax. Without any --goal-* flag each checkpoint picks its goal by its own "

@@ -18,6 +18,7 @@ class SimConfigError(ValueError):
 
 class EgoModel(enum.Enum):
     TRACKER = "tracker"  # the shared controller drives the plan (reference planners land on theirs, as in WAYPOINT)
+    TRACKER_HEADING = "tracker-heading"  # the same, its speed from the plan's progress along its headings (an option)
     WAYPOINT = "waypoint"  # the ego lands on the plan's first pose when a kinematic bicycle can get there within its limits
     IDEAL = "ideal"  # the ego lands on the plan's first pose, whatever it is
 

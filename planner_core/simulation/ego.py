@@ -111,7 +111,7 @@ def follows_plan_exactly(planner: Planner) -> bool:
 
 def ego_step(state: EgoState, plan: PlanOutput, dt: float, config: SimConfig, exact: bool) -> EgoState:
     """The ego one step later under `config.ego_model`: the shared tracker drives the plan, or
-    (WAYPOINT, and reference planners under TRACKER) `step` lands on its first pose within the
+    (WAYPOINT, and reference planners under either tracker) `step` lands on its first pose within the
     kinematic limits, or (IDEAL) it lands there whatever it is. A faulty plan brakes."""
     if plan_fault(plan) is not None:
         return brake(state, dt, config.limits.fault_brake_mps2, config.limits)
@@ -119,7 +119,8 @@ def ego_step(state: EgoState, plan: PlanOutput, dt: float, config: SimConfig, ex
         return step(state, plan, dt, None)
     if config.ego_model is EgoModel.WAYPOINT or exact:
         return step(state, plan, dt, config.limits)
-    return track(state, plan, dt, config.tracker, current_curvature(state, config.limits.min_arc_m))
+    return track(state, plan, dt, config.tracker, current_curvature(state, config.limits.min_arc_m),
+                 along_heading=config.ego_model is EgoModel.TRACKER_HEADING)
 
 
 def braking_plan(state: EgoState, dt: float, decel_mps2: float) -> PlanOutput:

@@ -9,7 +9,8 @@ turns the plan into one step of a kinematic bicycle, as a car's own controller w
   straight, as a first version did, steered a 1 m plan on a 10 m circle at 55% of its curvature
   (36% at 0.6 m), so a car creeping through a turn drifted to its outside;
 - speed from the plan's timing: the constant acceleration that puts the ego where the plan is
-  at `speed_horizon_s`, i.e. a = 2 (s_plan(T) - v T) / T^2;
+  at `speed_horizon_s`, i.e. a = 2 (s_plan(T) - v T) / T^2, s_plan the plan's arc length (or,
+  as an option, its progress along its own headings: `plan_progress_along_heading`);
 - limits, all documented in TrackerLimits: acceleration in [-max_brake, +max_accel], its change
   by at most max_jerk per second, curvature at most max_curvature, its change by at most
   max_curvature_rate per second.
@@ -122,6 +123,24 @@ def plan_progress(plan: PlanOutput, dt: float, horizon_s: float) -> float:
     return float(np.interp(horizon_s, times, arc))
 
 
+def plan_progress_along_heading(plan: PlanOutput, dt: float, horizon_s: float) -> float:
+    """How far forward the plan has gone at horizon_s (linear between waypoints): each step's
+    displacement along the plan's own heading over it (the mean of its end yaws), summed with its
+    sign, the distance a car's wheels would cover. The path's arc length also counts sideways drift
+    and jitter: a stop plan whose poses drift 0.3 m sideways with centimetres of jitter has an arc
+    of 0.6 m in its first second, so the arc tracker drives it at a 0.6 m/s creep. On a circle each
+    step's chord points along its mean heading, so there the two agree to the chord's length.
+    The shared tracker keeps the arc (`--ego-model tracker`); this drives `tracker-heading`, an
+    option the README measures."""
+    points, _ = plan_path(plan)
+    yaw = np.concatenate([[0.0], np.asarray(plan.waypoints, np.float64)[:, 2]])
+    heading = yaw[:-1] + 0.5 * wrap_angle(np.diff(yaw))
+    step = np.diff(points, axis=0)
+    forward = np.concatenate([[0.0], np.cumsum(step[:, 0] * np.cos(heading) + step[:, 1] * np.sin(heading))])
+    times = dt * np.arange(len(forward))
+    return float(np.interp(horizon_s, times, forward))
+
+
 def integrate_arc(state: EgoState, speed_next: float, curvature: float, dt: float) -> EgoState:
     """The kinematic bicycle over one step, exactly, at constant curvature and acceleration;
     the step's acceleration becomes the state's."""
@@ -133,9 +152,11 @@ def integrate_arc(state: EgoState, speed_next: float, curvature: float, dt: floa
                           float(wrap_angle(state.yaw + dyaw)), speed_next, (speed_next - state.speed) / dt)
 
 
-def track(state: EgoState, plan: PlanOutput, dt: float, limits: TrackerLimits, curvature_now: float) -> EgoState:
+def track(state: EgoState, plan: PlanOutput, dt: float, limits: TrackerLimits, curvature_now: float,
+          along_heading: bool = False) -> EgoState:
     """The ego one step later, following `plan` (finite, checked by the caller) within `limits`.
-    `curvature_now` is the ego's current curvature (the steering's state)."""
+    `curvature_now` is the ego's current curvature (the steering's state); `along_heading`: the
+    plan's progress by `plan_progress_along_heading` instead of its arc length."""
     v = state.speed
     points, arc = plan_path(plan)
     end_yaw = float(plan.waypoints[-1, 2])
@@ -147,7 +168,8 @@ def track(state: EgoState, plan: PlanOutput, dt: float, limits: TrackerLimits, c
                 curvature_now + rate, limits.max_curvature_per_m)
 
     horizon = limits.speed_horizon_s
-    accel = 2.0 * (plan_progress(plan, dt, horizon) - v * horizon) / (horizon * horizon)
+    progress = plan_progress_along_heading if along_heading else plan_progress
+    accel = 2.0 * (progress(plan, dt, horizon) - v * horizon) / (horizon * horizon)
     jerk = limits.max_jerk_mps3 * dt
     accel = min(max(accel, state.accel - jerk, -limits.max_brake_mps2), state.accel + jerk, limits.max_accel_mps2)
     speed_next = max(v + accel * dt, 0.0)

@@ -1,0 +1,82 @@
+"""How fast does a plan ask the ego to go? An open-loop probe on fresh procedural scenes (seeds
+9000-9999): at every fifth logged step the ego sits on its log, the model plans, and the plan's
+progress over its first second is compared with the distance the log covers in that second, both
+as the tracker measures it (the path's arc length) and along the plan's own headings (the
+`tracker-heading` option, planner_core.simulation.tracker.plan_progress_along_heading).
+
+    python -m benchmarks.plan_speed --models M3 M2d --families intersection --seeds 9036 9044
+
+The tracker sets its acceleration from that progress, so a plan whose poses stand still but drift
+sideways with centimetres of jitter reads as a creep: printed per band of logged speed, the median
+excess of each measure over the log's own progress (m in 1 s, i.e. m/s), and the states counted.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from benchmarks.fresh_seeds import add_seeds_argument, fresh_seeds
+
+FAMILIES = ("follow", "lanechange", "intersection", "nudge", "slowlead")
+STEP_EVERY = 5
+ONE_SECOND_STEPS = 10
+SPEED_BANDS_MPS = ((0.0, 0.5), (0.5, 2.0), (2.0, 5.0), (5.0, 10.0), (10.0, 40.0))
+
+
+def probe(model_id: str, families: list[str], seeds: range) -> np.ndarray:
+    """Rows (logged speed, log's progress, plan's arc, plan's progress along heading), each in 1 s."""
+    from planner_core.models.base import Observation
+    from planner_core.models.learned import Rasterizers
+    from planner_core.models.registry import build_planner
+    from planner_core.simulation.tracker import plan_progress, plan_progress_along_heading
+    from planner_core.sources import load_scene
+    from planner_core.world.scene import EgoState
+
+    planner = build_planner(model_id)
+    rows = []
+    for family in families:
+        for seed in seeds:
+            scene = load_scene(f"{family}-{seed:04d}")
+            rasterizer = Rasterizers(scene).for_planner(planner)
+            history = rasterizer.config.history_steps
+            log = scene.ego
+            for t in range(history, scene.num_steps - 20, STEP_EVERY):
+                ego = EgoState.from_log(log, t, history, scene.dt)
+                planner.reset(scene)
+                plan = planner.plan(Observation(scene, t, ego, rasterizer.rasterize(t, ego)))
+                span = slice(t, t + ONE_SECOND_STEPS + 1)
+                logged = float(np.hypot(np.diff(log.x[span]), np.diff(log.y[span])).sum())
+                horizon = ONE_SECOND_STEPS * scene.dt
+                rows.append((float(log.speed[t]), logged, plan_progress(plan, scene.dt, horizon),
+                             plan_progress_along_heading(plan, scene.dt, horizon)))
+    return np.array(rows).reshape(-1, 4)
+
+
+def band_lines(model_id: str, rows: np.ndarray) -> list[str]:
+    out = []
+    for lo, hi in SPEED_BANDS_MPS:
+        band = rows[(rows[:, 0] >= lo) & (rows[:, 0] < hi)]
+        if len(band):
+            arc, heading = np.median(band[:, 2] - band[:, 1]), np.median(band[:, 3] - band[:, 1])
+            out.append(f"{model_id} logged {lo:g}-{hi:g} m/s: {len(band)} states, log covers "
+                       f"{np.median(band[:, 1]):.2f} m; plan's arc {arc:+.3f} m over it, along heading {heading:+.3f} m")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.plan_speed", description=__doc__.split("\n\n")[0])
+    p.add_argument("--models", nargs="+", default=["M3"])
+    p.add_argument("--families", nargs="+", default=list(FAMILIES), choices=FAMILIES)
+    add_seeds_argument(p, (9036, 9044))
+    args = p.parse_args(argv)
+    seeds = fresh_seeds(p, args.seeds)
+    for model_id in args.models:
+        for line in band_lines(model_id, probe(model_id, args.families, seeds)):
+            print(line)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
