@@ -691,7 +691,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         return _serve_viser(replayed.recording, planners, serve) if serve else 0
     flags = {"models": " ".join(names), "steps": str(args.steps or "all"),
              "agents": args.agents, "targets": args.targets, "channels": args.channels,
-             "agent-threshold": f"{args.agent_threshold:g}"}
+             "agent-threshold": f"{args.agent_threshold:g}", "ego-model": args.ego_model}
     with tempfile.TemporaryDirectory(prefix="heatviz-") as temp_dir:
         target = path or Path(temp_dir) / "replay.rrd"  # a viewer needs a file even with --no-save
         try:

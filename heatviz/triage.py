@@ -123,7 +123,8 @@ def record_runs(out_dir: Path, mode: RecordMode, progress: bool = True,
                 folder.mkdir(parents=True, exist_ok=True)
                 flags = {"models": row.model, "steps": str(config.num_steps or "all"),
                          "agents": config.agents.value, "targets": "M2d", "channels": "all",
-                         "agent-threshold": f"{config.agent_threshold:g}", "from-eval": str(out_dir)}
+                         "agent-threshold": f"{config.agent_threshold:g}", "ego-model": config.ego_model.value,
+                         "from-eval": str(out_dir)}
                 try:
                     stats = record_to_file(scene, [planner], path, sim_config, progress=progress,
                                            target_config=target_config("M2d"), flags=flags)

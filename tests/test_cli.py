@@ -415,6 +415,21 @@ def test_replay_prints_the_command_that_opens_each_failure_at_its_step(tmp_path,
     assert f"heatviz view {out_path} --at 46 --viewer web" in out
 
 
+def test_a_replay_recording_names_the_ego_model_it_drove_with(tmp_path, monkeypatch, capsys):
+    import heatviz.cli as cli
+    from tests.handmade import straight_scene
+    from tests.rrd_query import rows_of
+
+    monkeypatch.setattr(cli, "_load_scene", lambda *args: straight_scene())
+    out_path = tmp_path / "heading.rrd"
+    code, _, err = run_main(capsys, "replay", "handmade-straight", "--models", "log", "--steps", "5", "--save",
+                            str(out_path), "--viewer", "none", "--no-progress", "--ego-model", "tracker-heading")
+    assert code == 0, err
+    ((_, (flags,)),) = rows_of(out_path, "/__properties/heatviz", "flags")
+    assert " --ego-model tracker-heading " in f" {flags} "
+    assert " --models log " in f" {flags} "
+
+
 def test_the_failure_marker_is_logged_at_the_failure_step(crash_recording):
     from tests.rrd_query import rows_of
 
