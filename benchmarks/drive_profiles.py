@@ -128,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.drive_profiles", description=__doc__.split("\n\n")[0])
     p.add_argument("--scenes", nargs="+", default=None, help="scene ids (default: paper-50's flexibility scenes)")
     p.add_argument("--runs", nargs="+", default=["M2d-prev:waypoint", "M2d-prev:tracker", "M2d:tracker"],
-                   help="PLANNER:EGO_MODEL pairs (ego models: tracker, waypoint, ideal)")
+                   help="PLANNER:EGO_MODEL pairs (ego models: tracker, tracker-heading, waypoint, ideal)")
     p.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
                    help="a checkpoint file to run under NAME in --runs (repeatable), e.g. a candidate beside the "
                         "shipped M2d")
