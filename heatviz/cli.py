@@ -106,7 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="planner ids: log, expert, M0, M1, M2a-M2d, M3 (default: M2d, the shipped heatmap planner), "
                           "or checkpoint files (.safetensors, named by their stem); several side by side in one "
                           "recording, e.g. --models M0 M2d, or --models M3 new/M3-new.safetensors to compare a "
-                          "candidate with the shipped M3 (aliases: --planner ID, --compare ID ...)")
+                          "candidate with the shipped M3; PLANNER:EGO_MODEL drives that planner under its own ego "
+                          "model, e.g. --models M3 M3:tracker-heading (aliases: --planner ID, --compare ID ...)")
     who.add_argument("--planner", nargs=1, dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     who.add_argument("--compare", nargs="+", dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     _add_closed_loop_flags(p_replay, targets_help="ground-truth configuration logged under <planner>/gt each step")
@@ -182,7 +183,8 @@ def build_parser() -> argparse.ArgumentParser:
     who = p_explore.add_mutually_exclusive_group()
     who.add_argument("--models", nargs="+", default=["M2d"], metavar="PLANNER",
                      help="planners to run, switchable in the GUI (default: M2d); e.g. --models M2d M0; ids or "
-                          "checkpoint files, as in replay (aliases, as in replay: --planner ID, --compare ID ...)")
+                          "checkpoint files or PLANNER:EGO_MODEL pairs, as in replay (aliases, as in replay: "
+                          "--planner ID, --compare ID ...)")
     who.add_argument("--planner", nargs=1, dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     who.add_argument("--compare", nargs="+", dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     _add_closed_loop_flags(p_explore, targets_help="ground-truth heatmap shown as the second surface")
@@ -595,6 +597,10 @@ def _build_planners(planner_ids: list[str], args: argparse.Namespace):
 
     if len(set(planner_ids)) != len(planner_ids):
         raise CliError(f"--models names a planner twice: {' '.join(planner_ids)}")
+    paired = next((i for i in planner_ids if ":" in i and not i.endswith(CHECKPOINT_SUFFIX)), None)
+    if paired is not None:
+        raise CliError(f"--models {paired}: a PLANNER:EGO_MODEL pair is for replay and explore; "
+                       f"here give the planner and --ego-model")
     try:
         selection = goal_selection_of(args)
     except GoalSelectionError as exc:
@@ -605,12 +611,50 @@ def _build_planners(planner_ids: list[str], args: argparse.Namespace):
         raise CliError(str(exc)) from None
     except CheckpointError as exc:
         raise CliError(str(exc), EXIT_DATA) from None
+    _check_unique_names(planners)
+    return planners
+
+
+def _driven_planners(specs: list[str], args: argparse.Namespace):
+    """replay and explore: the planners of --models, each entry a planner (as `_build_planners`
+    takes it) or PLANNER:EGO_MODEL, that planner under its own ego model (named PLANNER-EGO_MODEL
+    in the recording), e.g. `--models M3 M3:tracker-heading` puts one network under two
+    controllers side by side. Returns the planners and the ego model of each pair's name."""
+    from planner_core.simulation.config import EgoModel
+
+    if len(set(specs)) != len(specs):
+        raise CliError(f"--models names a planner twice: {' '.join(specs)}")
+    planners, ego_models = [], {}
+    for spec in specs:
+        planner_id, ego_model = _split_ego_model(spec)
+        (planner,) = _build_planners([planner_id], args)
+        if ego_model is not None:
+            planner.name = f"{planner.name}-{ego_model}"
+            ego_models[planner.name] = EgoModel(ego_model)
+        planners.append(planner)
+    _check_unique_names(planners)
+    return planners, ego_models
+
+
+def _check_unique_names(planners) -> None:
     names = [p.name for p in planners]
     twice = sorted({n for n in names if names.count(n) > 1})
     if twice:
         raise CliError(f"--models names two planners {twice[0]}: a checkpoint file is named by its stem; "
                        f"rename it (e.g. {twice[0]}-new.safetensors)")
-    return planners
+
+
+def _split_ego_model(spec: str) -> tuple[str, str | None]:
+    """'M3:tracker-heading' -> ('M3', 'tracker-heading'); 'M3' -> ('M3', None)."""
+    from planner_core.simulation.config import EgoModel
+
+    planner_id, sep, ego_model = spec.rpartition(":")
+    if not sep or spec.endswith(CHECKPOINT_SUFFIX):  # a checkpoint path may hold a colon
+        return spec, None
+    valid = [m.value for m in EgoModel]
+    if ego_model not in valid or not planner_id:
+        raise CliError(f"--models {spec}: give PLANNER:EGO_MODEL with an ego model of {', '.join(valid)}")
+    return planner_id, ego_model
 
 
 CHECKPOINT_SUFFIX = ".safetensors"
@@ -668,7 +712,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from heatviz.rerun_sink import ChannelMode, SinkConfig, open_at_commands, verdict_line
     from planner_core.bev.targets import target_config
 
-    planners = _build_planners(args.models, args)
+    planners, ego_models = _driven_planners(args.models, args)
     names = [p.name for p in planners]
     scene = _load_scene(args.scene_id, args.agent_threshold, args.command)
     _check_planners_accept(scene, planners)
@@ -683,7 +727,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if path is None and args.viewer not in ("native", "web"):
         started = time.perf_counter()
         replayed = run_replay(scene, planners, None, sim_config, progress=progress,
-                              target_config=targets, keep_records=serve is not None)
+                              target_config=targets, keep_records=serve is not None, ego_models=ego_models)
         print(f"replayed {scene.id} with {', '.join(names)}: {replayed.steps} steps in "
               f"{time.perf_counter() - started:.1f} s (nothing saved)")
         for name in names:
@@ -696,7 +740,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         target = path or Path(temp_dir) / "replay.rrd"  # a viewer needs a file even with --no-save
         try:
             stats = record_to_file(scene, planners, target, sim_config, sink_config, progress=progress,
-                                   target_config=targets, flags=flags, keep_records=serve is not None)
+                                   target_config=targets, flags=flags, keep_records=serve is not None,
+                                   ego_models=ego_models)
         except ReplayInterrupted as exc:
             kept = f"kept the recording of those steps in {path}" if path else "nothing saved (--no-save)"
             print(f"heatviz replay: interrupted after {exc.steps} steps; {kept}", file=sys.stderr)
@@ -805,7 +850,7 @@ def cmd_explore(args: argparse.Namespace) -> int:
     from planner_core.bev.targets import target_config
 
     serve = _viser_serve_config(args.host, args.port, args.command)  # before the replay, not after it
-    planners = _build_planners(args.models, args)
+    planners, ego_models = _driven_planners(args.models, args)
     scene = _load_scene(args.scene_id, args.agent_threshold, args.command)
     _check_planners_accept(scene, planners)
     sim_config = _closed_loop_config(scene, args.steps, args.agents, args.ego_model)
@@ -813,7 +858,8 @@ def cmd_explore(args: argparse.Namespace) -> int:
     from heatviz.viser_app import ExploreError, record_runs
 
     try:
-        recording = record_runs(scene, planners, sim_config, targets, progress=not args.no_progress)
+        recording = record_runs(scene, planners, sim_config, targets, progress=not args.no_progress,
+                                ego_models=ego_models)
     except ExploreError as exc:
         raise CliError(str(exc)) from None
     return _serve_viser(recording, planners, serve)

@@ -158,11 +158,13 @@ def run_replay(
     progress: bool = True,
     target_config: TargetConfig | None = None,
     keep_records: bool = False,
+    ego_models: Mapping[str, sim.EgoModel] | None = None,
 ) -> Replayed:
     """Roll every planner out on `scene`, feeding each step and, at the end, each planner's
     verdict and the layout to `sink` (None: record nothing; the caller closes it); with
     `keep_records`, keep every step's record and its diagnostics as well (the `Recording` the
-    viser scene serves)."""
+    viser scene serves). `ego_models` drives the planners it names (by name) under their own ego
+    model instead of `sim_config`'s: one planner under two controllers, side by side."""
     num_steps = sim.resolve_num_steps(scene, sim_config)
     rasterizers = Rasterizers(scene, raster_config)  # each checkpoint sees the raster it was trained on
     verdicts: dict[str, SceneResult] = {}
@@ -173,7 +175,9 @@ def run_replay(
             if sink is not None:
                 sink.log_text(planner.name, sim_config.start_step,
                               f"replay of {scene.id} with planner {planner.name}: {num_steps} steps")
-            judged = sim.JudgedRun(scene, planner, rasterizers.for_planner(planner), sim_config, target_config)
+            own = (ego_models or {}).get(planner.name)
+            config = sim_config if own is None else dataclasses.replace(sim_config, ego_model=own)
+            judged = sim.JudgedRun(scene, planner, rasterizers.for_planner(planner), config, target_config)
             bar = progress_bar(judged, total=num_steps, desc=f"{scene.id} · {planner.name}", unit="step",
                                disable=not progress, leave=False)
             last = None
@@ -238,6 +242,7 @@ def record_to_file(
     target_config: TargetConfig | None = None,
     flags: Mapping[str, str] | None = None,
     keep_records: bool = False,
+    ego_models: Mapping[str, sim.EgoModel] | None = None,
 ) -> ReplayStats:
     """Replay into an .rrd at `path`, written to a temporary file beside it and moved into place
     only when complete, so a failed run leaves no partial file under `path`. An interrupt
@@ -254,7 +259,8 @@ def record_to_file(
     sink = replay_sink(recording_spec(scene, planners, flags), scene, planners, sink_config)
     finished: Replayed | None = None
     try:
-        finished = run_replay(scene, planners, sink, sim_config, raster_config, progress, target_config, keep_records)
+        finished = run_replay(scene, planners, sink, sim_config, raster_config, progress, target_config, keep_records,
+                              ego_models)
         _write_file(sink.close(), partial, path)
         os.replace(partial, path)
     except KeyboardInterrupt as exc:

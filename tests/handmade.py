@@ -76,3 +76,21 @@ class StopPlanner:
         from planner_core.models.base import NUM_WAYPOINTS, PlanOutput
 
         return PlanOutput(waypoints=np.zeros((NUM_WAYPOINTS, 3)), speeds=np.zeros(NUM_WAYPOINTS))
+
+
+class DriftingStop:
+    """A learned-style stop plan whose poses drift 0.3 m sideways with 5 cm of forward jitter."""
+
+    def __init__(self, name):
+        self.name = name
+
+    def reset(self, scene):
+        pass
+
+    def plan(self, obs):
+        from planner_core.models.base import PlanOutput
+
+        x = np.tile([0.05, -0.05], 10)
+        x[9] = 0.0
+        return PlanOutput(np.stack([x, np.linspace(0.03, 0.3, 20), np.zeros(20)], -1))
+

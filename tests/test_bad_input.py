@@ -119,6 +119,13 @@ USAGE_ROWS = {
                                                "in [-1, 1] (-1 keeps every agent), got 'half'"),
     "agent threshold nan (explore)": (["explore", "follow-0001", "--agent-threshold", "nan", "--port", "{port}"],
                                       "argument --agent-threshold: expected a label probability threshold in [-1, 1]"),
+    "planner under an unknown ego model": (["replay", "follow-0001", "--models", "M3:warp", *NO_OUTPUT],
+                                           "--models M3:warp: give PLANNER:EGO_MODEL with an ego model of tracker, "
+                                           "tracker-heading, waypoint, ideal"),
+    "planner:ego model pair outside replay and explore": (["inspect", "follow-0001", "--models", "M3:tracker-heading",
+                                                           "--frame", "20", "--out", "{tmp}/f.png"],
+                                                          "--models M3:tracker-heading: a PLANNER:EGO_MODEL pair is "
+                                                          "for replay and explore; here give the planner and --ego-model"),
     "agent threshold below -1 (eval)": (["eval", "--models", "log", "--agent-threshold=-2", "--out", "{tmp}/ev"],
                                         "argument --agent-threshold: expected a label probability threshold in "
                                         "[-1, 1] (-1 keeps every agent), got '-2'"),

@@ -415,6 +415,21 @@ def test_replay_prints_the_command_that_opens_each_failure_at_its_step(tmp_path,
     assert f"heatviz view {out_path} --at 46 --viewer web" in out
 
 
+def test_one_planner_under_two_ego_models_side_by_side(tmp_path, monkeypatch, capsys):
+    import heatviz.cli as cli
+    from tests.handmade import straight_scene
+    from tests.rrd_query import read_contents
+
+    monkeypatch.setattr(cli, "_load_scene", lambda *args: straight_scene())
+    out_path = tmp_path / "pair.rrd"
+    code, out, err = run_main(capsys, "replay", "handmade-straight", "--models", "log", "log:tracker-heading",
+                              "--steps", "5", "--save", str(out_path), "--viewer", "none", "--no-progress")
+    assert code == 0, err
+    assert "log: PASS handmade-straight" in out and "log-tracker-heading: PASS handmade-straight" in out
+    entities = read_contents(out_path).entities
+    assert any(e.startswith("/log/") for e in entities) and any(e.startswith("/log-tracker-heading/") for e in entities)
+
+
 def test_a_replay_recording_names_the_ego_model_it_drove_with(tmp_path, monkeypatch, capsys):
     import heatviz.cli as cli
     from tests.handmade import straight_scene

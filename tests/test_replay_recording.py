@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import rerun as rr
 import torch
-from handmade import straight_scene
+from handmade import DriftingStop, straight_scene
 from progress_bars import read_until_done
 from rrd_query import images_of, read_contents, rows_of, scalars_of, static_rows_of, times_of
 
@@ -569,3 +569,15 @@ def test_view_rejects_a_truncated_recording(compare_recording, tmp_path):
     proc = run_view(str(cut), cwd=tmp_path)
     assert proc.returncode == 1 and "not a readable Rerun recording" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_each_planner_drives_under_its_own_ego_model_where_one_is_given():
+    from heatviz.replay import run_replay
+    from planner_core.simulation.config import EgoModel
+
+    planners = [DriftingStop("arc"), DriftingStop("heading")]
+    replayed = run_replay(straight_scene(), planners, None, SimConfig(num_steps=60), progress=False,
+                          keep_records=True, ego_models={"heading": EgoModel.TRACKER_HEADING})
+    end = {run.name: run.records[-1].ego.speed for run in replayed.recording.runs}
+    assert end["heading"] == 0.0  # the plan's forward progress is nil: it stops
+    assert end["arc"] > 0.5  # the arc counts the drift and the jitter: it creeps on

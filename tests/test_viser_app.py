@@ -706,3 +706,12 @@ def test_replay_viser_serves_the_loop_it_replayed_without_running_it_again(tmp_p
     (recording,) = served
     assert [run.name for run in recording.runs] == ["log", "expert"]
     assert recording.steps == tuple(range(10, 16)) and all(len(run.diagnostics) == 6 for run in recording.runs)
+
+
+def test_explore_runs_one_planner_under_two_ego_models():
+    from handmade import DriftingStop, straight_scene
+
+    recording = record_runs(straight_scene(), [DriftingStop("arc"), DriftingStop("heading")],
+                            sim.SimConfig(num_steps=60), ego_models={"heading": sim.EgoModel.TRACKER_HEADING})
+    end = {run.name: run.records[-1].ego.speed for run in recording.runs}
+    assert end["heading"] == 0.0 and end["arc"] > 0.5
