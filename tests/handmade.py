@@ -93,4 +93,3 @@ class DriftingStop:
         x = np.tile([0.05, -0.05], 10)
         x[9] = 0.0
         return PlanOutput(np.stack([x, np.linspace(0.03, 0.3, 20), np.zeros(20)], -1))
-
