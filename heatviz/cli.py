@@ -64,6 +64,10 @@ def _add_closed_loop_flags(parser: argparse.ArgumentParser, targets_help: str) -
                         help="other agents replay their logs (default) or follow IDM and react to the ego")
     parser.add_argument("--targets", choices=["M2a", "M2b", "M2c", "M2d", "M3", "none"], default="M2d",
                         help=f"{targets_help} (default: M2d)")
+    parser.add_argument("--perturbed", type=int, nargs="?", const=0, default=None, metavar="SEED",
+                        help="start from the evaluation's out-of-distribution start instead of the logged one: the ego "
+                             "shifted 1-3 m sideways and turned 0.2-0.6 rad, the other agents perturbed, as `heatviz "
+                             "eval` draws it with --ood-seed SEED (default 0, the evaluation's)")
     add_driving_flags(parser)
 
 
@@ -707,6 +711,24 @@ def _closed_loop_config(scene, steps: int | None, agents: str, ego_model: str = 
     return sim_config
 
 
+def _start_of(scene, sim_config, seed: int | None):
+    """The scene and the ego's start state a closed loop runs from: the logged start (None), or
+    the evaluation's out-of-distribution start drawn with `seed` (the perturbed scene, whose
+    agents are perturbed too); a start the evaluation filters out as unrealistic is a one-line
+    error."""
+    if seed is None:
+        return scene, None
+    from planner_core.simulation.perturb import PerturbConfig, perturb
+
+    case = perturb(scene, sim_config.start_step, sim_config.history_steps, PerturbConfig(), seed)
+    if case.rejected is not None:
+        raise CliError(f"the perturbed start of {scene.id} with seed {seed} is one the evaluation filters out "
+                       f"({case.rejected.value}); try another seed, e.g. --perturbed {seed + 1}", EXIT_DATA)
+    print(f"perturbed start (seed {seed}): the ego {case.lateral_m:+.2f} m sideways, turned {case.heading_rad:+.2f} rad",
+          file=sys.stderr)
+    return case.scene, case.start
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     from heatviz.replay import RecordingWriteError, ReplayInterrupted, record_to_file, run_replay
     from heatviz.rerun_sink import ChannelMode, SinkConfig, open_at_commands, verdict_line
@@ -717,6 +739,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     scene = _load_scene(args.scene_id, args.agent_threshold, args.command)
     _check_planners_accept(scene, planners)
     sim_config = _closed_loop_config(scene, args.steps, args.agents, args.ego_model)
+    scene, start = _start_of(scene, sim_config, args.perturbed)
 
     web = _web_serve_config(args) if args.viewer == "web" else None  # before the replay, not after it
     serve = _viser_serve_config(args.host, args.viser_port, args.command) if args.viser else None
@@ -727,7 +750,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if path is None and args.viewer not in ("native", "web"):
         started = time.perf_counter()
         replayed = run_replay(scene, planners, None, sim_config, progress=progress,
-                              target_config=targets, keep_records=serve is not None, ego_models=ego_models)
+                              target_config=targets, keep_records=serve is not None, ego_models=ego_models,
+                              start=start)
         print(f"replayed {scene.id} with {', '.join(names)}: {replayed.steps} steps in "
               f"{time.perf_counter() - started:.1f} s (nothing saved)")
         for name in names:
@@ -736,12 +760,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
     flags = {"models": " ".join(names), "steps": str(args.steps or "all"),
              "agents": args.agents, "targets": args.targets, "channels": args.channels,
              "agent-threshold": f"{args.agent_threshold:g}", "ego-model": args.ego_model}
+    if args.perturbed is not None:
+        flags["perturbed"] = str(args.perturbed)
     with tempfile.TemporaryDirectory(prefix="heatviz-") as temp_dir:
         target = path or Path(temp_dir) / "replay.rrd"  # a viewer needs a file even with --no-save
         try:
             stats = record_to_file(scene, planners, target, sim_config, sink_config, progress=progress,
                                    target_config=targets, flags=flags, keep_records=serve is not None,
-                                   ego_models=ego_models)
+                                   ego_models=ego_models, start=start)
         except ReplayInterrupted as exc:
             kept = f"kept the recording of those steps in {path}" if path else "nothing saved (--no-save)"
             print(f"heatviz replay: interrupted after {exc.steps} steps; {kept}", file=sys.stderr)
@@ -854,12 +880,13 @@ def cmd_explore(args: argparse.Namespace) -> int:
     scene = _load_scene(args.scene_id, args.agent_threshold, args.command)
     _check_planners_accept(scene, planners)
     sim_config = _closed_loop_config(scene, args.steps, args.agents, args.ego_model)
+    scene, start = _start_of(scene, sim_config, args.perturbed)
     targets = None if args.targets == "none" else target_config(args.targets)
     from heatviz.viser_app import ExploreError, record_runs
 
     try:
         recording = record_runs(scene, planners, sim_config, targets, progress=not args.no_progress,
-                                ego_models=ego_models)
+                                ego_models=ego_models, start=start)
     except ExploreError as exc:
         raise CliError(str(exc)) from None
     return _serve_viser(recording, planners, serve)

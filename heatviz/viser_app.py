@@ -51,7 +51,7 @@ from planner_core.models.base import Planner
 from planner_core.models.learned import Rasterizers
 from planner_core.runtime.threads import inference_threads
 from planner_core.world.geometry import world_to_local
-from planner_core.world.scene import Scene
+from planner_core.world.scene import EgoState, Scene
 
 PLAYBACK_HZ = 10.0  # the log's rate: 1x plays in real time
 EVENT_DOT_Y = 0.96  # where the plot's event dots sit on its 0-1 axis: along the top
@@ -108,15 +108,16 @@ def adjacent_event(marks: Sequence[EventMark], t: int, forward: bool) -> int | N
 
 def record_runs(scene: Scene, planners: Sequence[Planner], sim_config: sim.SimConfig | None = None,
                 target_config: TargetConfig | None = None, raster_config: RasterConfig | None = None,
-                progress: bool = False, ego_models: Mapping[str, sim.EgoModel] | None = None) -> Recording:
+                progress: bool = False, ego_models: Mapping[str, sim.EgoModel] | None = None,
+                start: EgoState | None = None) -> Recording:
     """Roll every planner out on `scene` and keep what each step recorded (default settings:
     those of `heatviz replay`, without ground truth unless `target_config`): heatviz.replay's
-    driver, logging nothing."""
+    driver, logging nothing; `start` as run_replay's."""
     if not planners:
         raise ExploreError("explore needs at least one planner")
     return run_replay(scene, planners, None, sim_config or sim.SimConfig(),
                       raster_config=raster_config or RasterConfig(), progress=progress, target_config=target_config,
-                      keep_records=True, ego_models=ego_models).recording
+                      keep_records=True, ego_models=ego_models, start=start).recording
 
 
 def scaled_series(values: np.ndarray) -> tuple[np.ndarray, float, float]:

@@ -442,7 +442,7 @@ def test_a_replay_recording_names_the_ego_model_it_drove_with(tmp_path, monkeypa
     assert code == 0, err
     ((_, (flags,)),) = rows_of(out_path, "/__properties/heatviz", "flags")
     assert " --ego-model tracker-heading " in f" {flags} "
-    assert " --models log " in f" {flags} "
+    assert " --models log " in f" {flags} " and "--perturbed" not in flags  # from the logged start
 
 
 def test_the_failure_marker_is_logged_at_the_failure_step(crash_recording):
@@ -559,3 +559,49 @@ def test_replay_compares_a_checkpoint_file_with_the_shipped_model_it_is_named_by
         assert cli.main(["replay", "nudge-0003", "--models", "M3", *argv, "--no-save", "--viewer", "none"]) == code
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and message in err[0], err
+
+
+def test_the_report_replays_an_out_of_distribution_failure_from_its_perturbed_start(tmp_path, capsys):
+    # eval, then the report's command for its OOD row: the replay starts where the evaluation's
+    # perturbed start did and fails the same way at the same step (off the route, M3 under the
+    # shared tracker, a fresh scene in no suite)
+    import csv
+    import shlex
+
+    out = tmp_path / "run"
+    code, _, err = run_main(capsys, "eval", "--scenes", "lanechange-9012", "--models", "M3", "--steps", "40",
+                            "--workers", "1", "--no-progress", "--out", str(out))
+    assert code == 0, err
+    (ood,) = [r for r in csv.DictReader(open(out / "results.csv")) if r["variant"] == "ood"]
+    assert ood["passed"] == "False" and ood["fail_reasons"].split(";")[0] == "off_route"
+    (command,) = [line.split("`")[1] for line in (out / "report.md").read_text().splitlines()
+                  if "| ood |" in line and "heatviz replay" in line]
+    argv = shlex.split(command)
+    assert argv[:2] == ["heatviz", "replay"] and argv[-2:] == ["--perturbed", "0"]
+    code, text, err = run_main(capsys, *argv[1:], "--no-save", "--viewer", "none", "--no-progress")
+    assert code == 0, err
+    assert "M3: FAIL lanechange-9012, score" in text and f"off_route at step {ood['first_fail_step']} " in text
+    assert "perturbed start (seed 0): the ego" in err
+    # from the logged start the same replay drives another run
+    code, text, _ = run_main(capsys, *argv[1:-2], "--no-save", "--viewer", "none", "--no-progress")
+    assert code == 0 and f"off_route at step {ood['first_fail_step']} " not in text
+
+
+def test_a_perturbed_replay_names_its_seed_in_the_recording_and_refuses_a_filtered_start(tmp_path, capsys):
+    from tests.rrd_query import rows_of
+
+    out_path = tmp_path / "ood.rrd"
+    code, _, err = run_main(capsys, "replay", "lanechange-9000", "--models", "log", "--steps", "5", "--perturbed",
+                            "--save", str(out_path), "--viewer", "none", "--no-progress")
+    assert code == 0, err
+    ((_, (flags,)),) = rows_of(out_path, "/__properties/heatviz", "flags")
+    assert " --perturbed 0 " in f" {flags} "
+    # follow-9007's perturbed start (seed 0) puts two agents on top of each other: the evaluation
+    # filters it out, and so does the replay, before anything is written
+    filtered = tmp_path / "filtered.rrd"
+    code, _, err = run_main(capsys, "replay", "follow-9007", "--models", "log", "--perturbed", "--save", str(filtered),
+                            "--viewer", "none", "--no-progress")
+    lines = err.strip().splitlines()
+    assert code == 1 and not filtered.exists()
+    assert lines[-1] == ("heatviz replay: error: the perturbed start of follow-9007 with seed 0 is one the evaluation "
+                         "filters out (agents_overlap); try another seed, e.g. --perturbed 1")

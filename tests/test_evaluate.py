@@ -282,6 +282,8 @@ def test_the_replay_command_of_a_failure_drives_it_as_the_run_did(tmp_path):
     assert E.open_command(config, failure) == f"heatviz view {recording} --at 59"
     ood = dataclasses.replace(failure, variant="ood")  # a perturbed start: the recording is not its run
     assert E.open_command(config, ood).startswith("heatviz replay nudge-0007 --models M2d ")
+    assert E.open_command(config, ood).endswith(" --agent-threshold -1 --perturbed 0")  # the run's start again
+    assert E.open_command(dataclasses.replace(config, ood_seed=7), ood).endswith(" --perturbed 7")
     assert E.recording_name("lyft:/data/a.zarr#3", "M0") == "lyft_data_a.zarr#3-M0.rrd"
 
 

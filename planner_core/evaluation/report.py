@@ -143,11 +143,13 @@ def recording_path(out_dir: Path, failure: Failure) -> Path | None:
 
 def open_command(config: EvalConfig, failure: Failure) -> str:
     """The one command that shows a failure at its step: its recording opened there, or, without
-    one, the replay of its run (as the run drove it; an OOD start is not replayed)."""
+    one, the replay of its run as the run drove it (from the same perturbed start for an OOD row)."""
     path = recording_path(config.out_dir, failure)
     if path is not None:
         return f"heatviz view {shlex.quote(str(path))} --at {failure.step}"
     words = ["heatviz", "replay", failure.scene_id, "--models", failure.model, *replay_flags(config, failure.model)]
+    if failure.variant == Variant.OOD.value:
+        words += ["--perturbed", str(config.ood_seed)]
     return shlex.join(words)
 
 
