@@ -373,3 +373,26 @@ def test_the_approach_picture_draws_each_drive_against_the_red_line(tmp_path):
     with pytest.raises(SystemExit, match="follow-9000: its log comes up to no red light"):
         draw_approach([("M3", build_planner("M3"))], "follow-9000", str(tmp_path / "none.png"))
     assert not (tmp_path / "none.png").exists()
+
+
+def test_ood_turn_back_measures_outward_drift_and_the_time_back_on_its_path():
+    from benchmarks.ood_turn_back import TurnBack, distance_from_path, summary_line
+
+    path = np.stack([np.arange(0.0, 50.0), np.zeros(50)], -1)
+    np.testing.assert_allclose(distance_from_path(path, np.array([[10.5, 1.5], [20.0, -2.0]])), [1.5, 2.0])
+    # 1.5 m off, out to 2.3 m, back within 0.5 m at step 12 (1.2 s); the other never back in the window
+    out_and_back = TurnBack("a", np.array([1.5, 1.9, 2.3] + list(np.linspace(2.2, 0.6, 9)) + [0.4] * 19), False)
+    stays_out = TurnBack("b", np.array([2.0, 2.5, 4.1] + [4.5] * 28), True)
+    assert out_and_back.drift_m == pytest.approx(0.8) and out_and_back.back_s == pytest.approx(1.2)
+    assert stays_out.back_s == pytest.approx(3.0)
+    assert summary_line("M3", 0.6, [out_and_back, stays_out]) == (
+        "M3 lookahead 0.6 s: 2 starts, outward drift median 1.65 m, back within 0.5 m after 2.1 s (median), "
+        "off the road or route within 3 s: 1")
+
+
+def test_ood_turn_back_refuses_a_lookahead_not_above_zero(capsys):
+    from benchmarks.ood_turn_back import main as turn_main
+
+    with pytest.raises(SystemExit):
+        turn_main(["--lookahead-s", "0.6", "0"])
+    assert "--lookahead-s must be seconds > 0, got 0.6 0" in capsys.readouterr().err

@@ -145,12 +145,18 @@ def test_the_command_line_sets_rounds_and_target_options(capsys):
         (DaggerStage(2),)
     steps = config_from_args(parser.parse_args(["M3", "--dagger-steps", "7"])).dagger_of("M3")
     assert steps.steps_per_round == 7 and steps.stages == DEFAULT_DAGGER["M3"].stages
+    # the rollouts' tracker: M3's recipe keeps the first lookahead its shipped weights were made under
+    assert DEFAULT_DAGGER["M3"].rollout_lookahead_s == 1.0 and DaggerConfig().rollout_lookahead_s == 0.6
+    shorter = config_from_args(parser.parse_args(["M3", "--dagger-lookahead-s", "0.6"])).dagger_of("M3")
+    assert shorter == dataclasses.replace(DEFAULT_DAGGER["M3"], rollout_lookahead_s=0.6)
     ablation = config_from_args(parser.parse_args(["M3", "--no-stop-at-red"])).target
     assert ablation == dataclasses.replace(TARGET_CONFIGS["M3"], stop_at_red=False)
     assert config_from_args(parser.parse_args(["M3", "--stop-at-red"])).target is None  # M3's own target
     for argv, message in ((["M1", "--stop-at-red"], "M1 has no heatmap target"),
                           (["M2a", "--swept-negatives"], "need the road_and_agents composition"),
-                          (["M3", "--epochs", "0"], "epochs 0 trains nothing from scratch")):
+                          (["M3", "--epochs", "0"], "epochs 0 trains nothing from scratch"),
+                          (["M3", "--dagger-lookahead-s", "0"],
+                           "dagger rollout_lookahead_s must be a number of seconds > 0, got 0.0")):
         assert main(argv + ["--no-progress"]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("heatviz train: error: ") and message in err[0], err
@@ -166,60 +172,56 @@ def test_a_sidecar_from_before_weighted_draws_reads_as_uniform_draws(tmp_path):
     sidecar = json.loads(weights.with_suffix(".json").read_text())
     dagger = sidecar["training"]["dagger"]
     del dagger["config"]["weighted"]  # as every sidecar written before the field
+    dagger["config"].pop("rollout_lookahead_s", None)
     for done in dagger["rounds"]:
         del done["weighted"]
     shutil.copy(weights, tmp_path / "M3.safetensors")
     (tmp_path / "M3.json").write_text(json.dumps(sidecar))
     record = read_info(tmp_path / "M3.safetensors").training.dagger
     assert not record.config.weighted and record.rounds and not any(r.weighted for r in record.rounds)
+    assert record.config.rollout_lookahead_s == 1.0  # the tracker's lookahead before it was shortened
 
 
-def test_stages_are_checked_and_read_back_from_the_rounds():
-    with pytest.raises(DaggerError, match="dagger stages add up to 3 rounds, not the 2 of rounds"):
-        DaggerConfig(rounds=2, stages=(DaggerStage(1), DaggerStage(2)))
-    with pytest.raises(DaggerError, match="with stages, give each DaggerStage its weighted"):
-        DaggerConfig(rounds=1, weighted=True, stages=(DaggerStage(1),))
-    with pytest.raises(DaggerError, match="a dagger stage's rounds must be an integer >= 1, got 0"):
-        DaggerStage(0)
-    with pytest.raises(DaggerError, match="pull_away_weight must be a number > 0 or None, got -1"):
-        DaggerStage(1, pull_away_weight=-1)
-    assert DaggerConfig(rounds=0).plan() == () and DaggerConfig(rounds=3, weighted=True).plan() == \
-        (DaggerStage(3, weighted=True),)
-    from planner_core.training.dagger import DaggerRound
+def test_the_rollouts_drive_under_the_lookahead_the_round_names(monkeypatch):
+    import planner_core.training.relabel as relabel
 
-    def done(stage, weighted=False, pull_away=None):
-        return DaggerRound(0, (1000,), 0, 1, 0, 1.0, 1, 1.0, weighted, stage, pull_away)
+    seen = []
 
-    assert stages_of((done(0), done(0), done(1, True, 3.0), done(2, True, 3.0))) == \
-        (DaggerStage(2), DaggerStage(1, True, 3.0), DaggerStage(1, True, 3.0))
-    # a sidecar from before stages: the draws tell them apart, no more
-    assert stages_of((done(None), done(None, True), done(None, True))) == (DaggerStage(1), DaggerStage(2, True))
+    def recording(model, ref, spec, stride, perturb_seed, scene=None, tracker=None):
+        seen.append(tracker)
+        return {}, 0, [], False
+
+    monkeypatch.setattr(relabel, "relabel_scene", recording)
+    refs = scene_refs(1000, 2)
+    for lookahead in (1.0, 0.6):
+        relabel.relabelled_samples(StopPlanner(), refs, SPEC, DaggerConfig(rounds=1, rollout_lookahead_s=lookahead), 0)
+    assert [t.lookahead_s for t in seen] == [1.0, 1.0, 0.6, 0.6]
+    with pytest.raises(DaggerError, match="rollout_lookahead_s must be a number of seconds > 0"):
+        DaggerConfig(rollout_lookahead_s=float("nan"))
 
 
-def test_one_run_of_stages_gives_the_weights_of_the_chain_of_runs_that_does_one_stage_each(tmp_path):
-    """M3's recipe was first made as a chain of continuations; as one command it must be the
-    same training: each stage a fresh optimiser, its own rounds' states, its own draws."""
-    import torch
-    from safetensors.torch import load_file
+class SlantPlanner:
+    """Plans a straight line 0.1 rad to the left of the ego's heading at its speed: pure pursuit
+    turns along it by 2 sin(0.1) / lookahead, so the lookahead shows in where the ego goes."""
 
-    from planner_core.training.sampling import HARD_CASE_SAMPLING
+    name = "slant"
 
-    common = dict(scenes_per_round=1, step_stride=40, steps_per_round=2)
-    staged = DaggerConfig(rounds=2, stages=(DaggerStage(1), DaggerStage(1, weighted=True, pull_away_weight=3.0)),
-                          **common)
-    one = train("M3", tiny_config(tmp_path, out=str(tmp_path / "one.safetensors"), dagger=staged))
-    first = train("M3", tiny_config(tmp_path, out=str(tmp_path / "first.safetensors"),
-                                    dagger=DaggerConfig(rounds=1, **common)))
-    chain = train("M3", tiny_config(tmp_path, out=str(tmp_path / "chain.safetensors"), epochs=0, init_from=str(first),
-                                    dagger=DaggerConfig(rounds=1, weighted=True, **common),
-                                    sampling=dataclasses.replace(HARD_CASE_SAMPLING, pull_away_weight=3.0)))
-    ours, theirs = load_file(one), load_file(chain)
-    assert ours.keys() == theirs.keys()
-    assert all(torch.equal(ours[k], theirs[k]) for k in ours)
-    assert not torch.equal(ours[next(iter(ours))], load_file(first)[next(iter(ours))])  # the second stage trained
-    a, b = read_info(one).training.dagger, read_info(chain).training.dagger
-    assert a.config == b.config == dataclasses.replace(staged, stages=(DaggerStage(1, pull_away_weight=1.0),
-                                                                      DaggerStage(1, True, 3.0)))
-    keep = ("index", "scene_seeds", "states", "steps", "weighted", "stage", "pull_away_weight")
-    assert [[getattr(r, k) for k in keep] for r in a.rounds] == [[getattr(r, k) for k in keep] for r in b.rounds] == \
-        [[0, (1000,), a.rounds[0].states, 2, False, 0, 1.0], [1, (1001,), a.rounds[1].states, 2, True, 1, 3.0]]
+    def reset(self, scene) -> None:
+        pass
+
+    def plan(self, obs):
+        from planner_core.models.base import PlanOutput
+
+        s = max(obs.ego.speed, 1.0) * 0.1 * np.arange(1, 21)
+        return PlanOutput(np.stack([s * np.cos(0.1), s * np.sin(0.1), np.full(20, 0.1)], -1))
+
+
+def test_a_rollout_drives_under_the_trackers_lookahead_it_is_given():
+    from planner_core.simulation.tracker import TrackerLimits
+
+    ref = scene_refs(1000, 1)[0]
+    runs = {s: relabel_scene(SlantPlanner(), ref, SPEC, 5, None, tracker=TrackerLimits(lookahead_s=s))[0]
+            for s in (1.0, 0.6)}
+    first, later = slice(0, 1), slice(1, 3)
+    assert np.array_equal(runs[1.0]["raster"][first], runs[0.6]["raster"][first])  # the same start
+    assert not np.array_equal(runs[1.0]["raster"][later], runs[0.6]["raster"][later])

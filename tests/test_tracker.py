@@ -39,6 +39,24 @@ def test_pursuit_on_a_circle_steers_its_curvature_and_keeps_the_speed():
     assert nxt.yaw == pytest.approx(0.05, abs=1e-4)
 
 
+def _line_plan(angle: float, speed: float) -> PlanOutput:
+    """20 poses on the straight line from the ego at `angle` to its heading, at constant speed."""
+    s = speed * DT * np.arange(1, 21)
+    return PlanOutput(np.stack([s * math.cos(angle), s * math.sin(angle), np.full(20, angle)], -1))
+
+
+@pytest.mark.parametrize("speed, aim_m", [(10.0, 6.0), (20.0, 12.0), (2.0, 3.0)])
+def test_pursuit_aims_0_6_s_of_the_speed_along_the_plan_and_3_m_at_least(speed, aim_m):
+    # a plan that leaves at 0.1 rad: the aim point aim_m along it is (aim cos a, aim sin a), and the
+    # arc through it has curvature 2 y / d^2 = 2 sin(a) / aim (10 m ahead, the first lookahead of
+    # 1 s, steered 0.6 times as hard at 10 m/s: a perturbed start turned back too late)
+    angle = 0.1
+    nxt = track(_ego(speed), _line_plan(angle, speed), DT, TrackerLimits(), curvature_now=0.0)
+    ds = 0.5 * (speed + nxt.speed) * DT
+    assert nxt.yaw / ds == pytest.approx(2.0 * math.sin(angle) / aim_m, rel=1e-6)
+    assert TrackerLimits().lookahead_s == 0.6 and TrackerLimits().min_lookahead_m == 3.0
+
+
 @pytest.mark.parametrize("speed", [0.2, 0.5, 1.0])
 def test_a_creeping_plan_shorter_than_the_lookahead_is_steered_at_its_own_curvature(speed):
     # at 0.5 m/s the plan is 1 m long and the lookahead 3 m: the path goes on along the plan's

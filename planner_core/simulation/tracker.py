@@ -4,8 +4,13 @@ A plan is 20 poses over 2 s; a real vehicle does not jump onto the first of them
 turns the plan into one step of a kinematic bicycle, as a car's own controller would:
 
 - steering by pure pursuit: the arc through the plan's point `lookahead_s` of the ego's current
-  speed ahead (at least `min_lookahead_m`) along the plan's path. A slow plan is shorter than
-  that: beyond its end the path goes on along the plan's own terminal curvature. Going on
+  speed ahead (at least `min_lookahead_m`) along the plan's path. The first lookahead, 1 s,
+  turned an ego started off its lane back too late: at 10 m/s it aimed 10 m along a plan that
+  turned 0.37 rad within its first second and steered 0.06 /m, so the ego drifted 0.8 m further
+  out before it turned back (lanechange-9000 from its perturbed start); 0.6 s passed 9 more of
+  335 fresh scenes with M3 and 3 more with M2d (README, "Why M2d failed", cause 10). A slow plan
+  is shorter than the lookahead: beyond its end the path goes on along the plan's own terminal
+  curvature. Going on
   straight, as a first version did, steered a 1 m plan on a 10 m circle at 55% of its curvature
   (36% at 0.6 m), so a car creeping through a turn drifted to its outside;
 - speed from the plan's timing: the constant acceleration that puts the ego where the plan is
@@ -40,13 +45,14 @@ class TrackerConfigError(ValueError):
 @dataclass(frozen=True)
 class TrackerLimits:
     """lookahead_s: pure pursuit aims this many seconds of the current speed ahead along the plan
-    (min_lookahead_m at least, so that a slow ego still steers smoothly); speed_horizon_s: the
+    (min_lookahead_m at least, so that a slow ego still steers smoothly; 0.6 s, shortened from
+    1 s, see the module's docstring); speed_horizon_s: the
     plan's time whose position sets the acceleration. The limits are a comfortable passenger
     car's: 2 m/s2 forward, 6 m/s2 braking (a firm stop; the kinematic limit is 8), jerk 10 m/s3
     (braking builds up to 6 m/s2 within 0.6 s), curvature 0.3 /m (a 3.3 m radius) changing by at
     most 1.5 /m a second."""
 
-    lookahead_s: float = 1.0
+    lookahead_s: float = 0.6
     min_lookahead_m: float = 3.0
     speed_horizon_s: float = 1.0
     max_accel_mps2: float = 2.0

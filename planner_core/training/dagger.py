@@ -6,7 +6,8 @@ fine-tuning is planner_core.training.train's.
 Imitation learning only ever shows the model the expert's own states; in closed loop the model
 drifts into states it never saw, and nothing taught it the way back. A round here:
 
-1. rolls the current network out in closed loop (the shared tracker, the logged agents) on
+1. rolls the current network out in closed loop (the shared tracker, its pure-pursuit lookahead
+   `rollout_lookahead_s`, and the logged agents) on
    `scenes_per_round` training scenes, a share of them from a perturbed start
    (planner_core.simulation.perturb, the out-of-distribution starts' generator, seeded apart
    from the evaluation's);
@@ -40,7 +41,12 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
+from planner_core.simulation.tracker import TrackerLimits
 from planner_core.world.json_values import JSON_ABSENT
+
+# The lookahead the shared tracker had until it was shortened to 0.6 s (README, "Why M2d failed",
+# cause 10): the shipped M3's rollouts drove under it, and a sidecar without the field means it.
+FIRST_LOOKAHEAD_S = 1.0
 
 
 class DaggerError(ValueError):
@@ -81,7 +87,9 @@ class DaggerConfig:
     fine-tuning batch drawn from the relabelled states; weighted: draw those by the run's
     sampling weights (a sidecar without the field drew them uniformly); stages: the rounds in
     stages of their own draws (DaggerStage), their rounds adding up to `rounds`, `weighted` then
-    False; () is one stage of all the rounds drawn by `weighted`."""
+    False; () is one stage of all the rounds drawn by `weighted`; rollout_lookahead_s: the
+    tracker's pure-pursuit lookahead (s of the current speed) in the rollouts, by default the
+    shared tracker's own."""
 
     rounds: int = 0
     scenes_per_round: int = 60
@@ -91,6 +99,7 @@ class DaggerConfig:
     batch_share: float = 0.5
     weighted: bool = field(default=False, metadata={JSON_ABSENT: False})
     stages: tuple[DaggerStage, ...] = field(default=(), metadata={JSON_ABSENT: ()})
+    rollout_lookahead_s: float = field(default=TrackerLimits().lookahead_s, metadata={JSON_ABSENT: FIRST_LOOKAHEAD_S})
 
     def __post_init__(self) -> None:
         for name, low in (("rounds", 0), ("scenes_per_round", 1), ("step_stride", 1), ("steps_per_round", 1)):
@@ -101,6 +110,10 @@ class DaggerConfig:
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise DaggerError(f"dagger {name} must lie in [0, 1], got {value!r}")
+        lookahead = self.rollout_lookahead_s
+        if isinstance(lookahead, bool) or not isinstance(lookahead, (int, float)) or not math.isfinite(lookahead) \
+                or lookahead <= 0:
+            raise DaggerError(f"dagger rollout_lookahead_s must be a number of seconds > 0, got {lookahead!r}")
         if self.stages:
             if not all(isinstance(s, DaggerStage) for s in self.stages):
                 raise DaggerError(f"dagger stages must be DaggerStages, got {self.stages!r}")

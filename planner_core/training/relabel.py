@@ -18,6 +18,7 @@ from planner_core.simulation.config import SimConfig
 from planner_core.simulation.expert import ExpertError
 from planner_core.simulation.loop import run as run_closed_loop
 from planner_core.simulation.perturb import PerturbConfig, perturb
+from planner_core.simulation.tracker import TrackerLimits
 from planner_core.training.dagger import DaggerConfig, DaggerRound
 from planner_core.training.hard_cases import is_interaction, is_overtake, is_red_light
 from planner_core.training.samples import FIELDS, TURN_THRESHOLD_RAD, SampleSpec, SceneRef, TurnClass
@@ -81,16 +82,17 @@ def _turn_of(plan: PlanOutput) -> int:
 
 
 def relabel_scene(model: Planner, ref: SceneRef, spec: SampleSpec, stride: int, perturb_seed: int | None,
-                  scene: Scene | None = None) -> tuple[dict[str, np.ndarray], int, list[float], bool]:
+                  scene: Scene | None = None, tracker: TrackerLimits = TrackerLimits()
+                  ) -> tuple[dict[str, np.ndarray], int, list[float], bool]:
     """One closed-loop run of `model` on training scene `ref` (from a perturbed start drawn with
     `perturb_seed`, or the logged one for None or a start the generator rejects as unrealistic),
-    relabelled by the expert. Returns the samples (SampleSet fields, samples along axis 0), the
+    driven by the shared tracker with `tracker`'s limits, relabelled by the expert. Returns the samples (SampleSet fields, samples along axis 0), the
     expert's refusals, the goal disagreements (m) and whether the start was perturbed."""
     from planner_core.sources import load_scene
 
     scene = load_scene(ref.id) if scene is None else scene
     history = spec.raster.history_steps
-    config = SimConfig(history_steps=history, with_metrics=False)
+    config = SimConfig(history_steps=history, with_metrics=False, tracker=tracker)
     start = None
     if perturb_seed is not None:
         case = perturb(scene, config.start_step, history, PerturbConfig(), perturb_seed)
@@ -134,13 +136,14 @@ def relabelled_samples(model: Planner, refs: tuple[SceneRef, ...], spec: SampleS
     from planner_core.runtime.progress import progress_bar
 
     rng = np.random.default_rng([PERTURB_SEED_BASE, round_index])
+    tracker = TrackerLimits(lookahead_s=config.rollout_lookahead_s)
     perturbed = rng.random(len(refs)) < config.perturbed_share
     parts, refusals, disagreements, starts = [], 0, [], 0
     bar = progress_bar(total=len(refs), desc=f"DAgger round {round_index + 1}: rollouts", unit="scene",
                        disable=not progress)
     for ref, shifted in zip(refs, perturbed):
         seed = PERTURB_SEED_BASE + round_index if shifted else None
-        arrays, refused, gaps, was_perturbed = relabel_scene(model, ref, spec, config.step_stride, seed)
+        arrays, refused, gaps, was_perturbed = relabel_scene(model, ref, spec, config.step_stride, seed, tracker=tracker)
         if arrays:
             parts.append(arrays)
         refusals += refused

@@ -50,6 +50,7 @@ from planner_core.runtime.interrupts import (
     stop_signals_ignored,
 )
 from planner_core.simulation.perturb import HistoryRule
+from planner_core.simulation.tracker import TrackerLimits
 from planner_core.sources.synthetic.suites import TRAIN_SEEDS
 from planner_core.training.batches import Batch, make_batch, with_jittered_goals
 from planner_core.training.checkpoint import (
@@ -63,6 +64,7 @@ from planner_core.training.checkpoint import (
     sha256_of,
 )
 from planner_core.training.dagger import (
+    FIRST_LOOKAHEAD_S,
     NO_DAGGER,
     DaggerConfig,
     DaggerRecord,
@@ -102,8 +104,11 @@ DEFAULT_AUGMENTATION: dict[str, AugmentConfig] = {
 # M3's six rounds in three stages: two with uniform draws, then four with the relabelled states drawn by the
 # sampling weights and pull-away samples up-weighted 3x, which took the red-light runs of two rounds away
 # without leaving the ego standing after the green (README, "M3").
+# Its rollouts drive under the tracker's first lookahead (1 s), as the shipped M3's did, so that the one command
+# still makes the shipped weights; --dagger-lookahead-s 0.6 rolls out under the shared tracker of today.
 DEFAULT_DAGGER: dict[str, DaggerConfig] = {"M3": DaggerConfig(rounds=6, stages=(
-    DaggerStage(2), DaggerStage(2, weighted=True, pull_away_weight=3.0), DaggerStage(2, weighted=True, pull_away_weight=3.0)))}
+    DaggerStage(2), DaggerStage(2, weighted=True, pull_away_weight=3.0), DaggerStage(2, weighted=True, pull_away_weight=3.0)),
+    rollout_lookahead_s=FIRST_LOOKAHEAD_S)}
 # The goal rule each checkpoint names for itself (CheckpointInfo.goal_selection): the paper's argmax for
 # M2a-M2d; ours, M3, blurs its heatmap by 1 px first, so that the flat top of a goal kernel cut off at the
 # road's edge does not put the goal on the edge's last pixel (README, "Why M2d failed": cause 9), and
@@ -726,6 +731,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="training scenes rolled out per round")
     p.add_argument("--dagger-steps", type=int, default=NO_DAGGER.steps_per_round, metavar="N",
                    help="fine-tuning steps per round")
+    p.add_argument("--dagger-lookahead-s", type=float, default=None, metavar="S",
+                   help="the tracker's pure-pursuit lookahead in the rollouts, seconds of the current speed (default: "
+                        f"M3 {FIRST_LOOKAHEAD_S:g}, the lookahead its shipped weights were made under; the shared "
+                        f"tracker's is {TrackerLimits().lookahead_s:g})")
     p.add_argument("--dagger-weighted", action="store_true",
                    help="one stage of rounds whose relabelled states are drawn by the run's sampling weights (hard "
                         "cases, turn cap) as the logged samples are (default: uniformly)")
@@ -796,6 +805,7 @@ def dagger_from_args(args: argparse.Namespace) -> DaggerConfig | None:
         given["steps_per_round"] = args.dagger_steps
     if args.dagger_weighted:
         given["weighted"] = True
+    given["rollout_lookahead_s"] = args.dagger_lookahead_s
     given = {k: v for k, v in given.items() if v is not None}
     if "rounds" in given or "weighted" in given:
         given["stages"] = ()
