@@ -8,7 +8,10 @@ as the tracker measures it (the path's arc length) and along the plan's own head
 
 The tracker sets its acceleration from that progress, so a plan whose poses stand still but drift
 sideways with centimetres of jitter reads as a creep: printed per band of logged speed, the median
-excess of each measure over the log's own progress (m in 1 s, i.e. m/s), and the states counted.
+excess of each measure over the log's own progress (m in 1 s, i.e. m/s), and the states counted;
+and, to tell the two stages apart, the plan's progress along its headings when its second stage
+is given the log's own position 2 s ahead as the goal (the debugger's what-if probe), and how far
+the chosen goal lies short of or beyond that position.
 """
 
 from __future__ import annotations
@@ -22,11 +25,14 @@ from benchmarks.fresh_seeds import add_seeds_argument, fresh_seeds
 FAMILIES = ("follow", "lanechange", "intersection", "nudge", "slowlead")
 STEP_EVERY = 5
 ONE_SECOND_STEPS = 10
+GOAL_STEPS = 20  # the goal is the position 2 s ahead
 SPEED_BANDS_MPS = ((0.0, 0.5), (0.5, 2.0), (2.0, 5.0), (5.0, 10.0), (10.0, 40.0))
 
 
 def probe(model_id: str, families: list[str], seeds: range) -> np.ndarray:
-    """Rows (logged speed, log's progress, plan's arc, plan's progress along heading), each in 1 s."""
+    """Rows (logged speed, log's progress, plan's arc, plan's progress along heading, each in 1 s;
+    the progress along heading of the plan to the log's goal; the chosen goal's distance from the
+    ego less the log's goal's, m)."""
     from planner_core.models.base import Observation
     from planner_core.models.learned import Rasterizers
     from planner_core.models.registry import build_planner
@@ -45,13 +51,21 @@ def probe(model_id: str, families: list[str], seeds: range) -> np.ndarray:
             for t in range(history, scene.num_steps - 20, STEP_EVERY):
                 ego = EgoState.from_log(log, t, history, scene.dt)
                 planner.reset(scene)
-                plan = planner.plan(Observation(scene, t, ego, rasterizer.rasterize(t, ego)))
+                raster = rasterizer.rasterize(t, ego)
+                plan = planner.plan(Observation(scene, t, ego, raster))
                 span = slice(t, t + ONE_SECOND_STEPS + 1)
                 logged = float(np.hypot(np.diff(log.x[span]), np.diff(log.y[span])).sum())
                 horizon = ONE_SECOND_STEPS * scene.dt
+                goal_world = np.array([log.x[t + GOAL_STEPS], log.y[t + GOAL_STEPS]])
+                if getattr(planner, "has_heatmap", False):
+                    to_log_goal = planner.plan_for_goal(raster, raster.frame.world_to_pixel(goal_world), float(ego.speed))
+                    staged = (plan_progress_along_heading(to_log_goal, scene.dt, horizon),
+                              float(np.hypot(*plan.goal_m) - np.hypot(*(goal_world - [log.x[t], log.y[t]]))))
+                else:
+                    staged = (np.nan, np.nan)  # one stage: no goal to give it
                 rows.append((float(log.speed[t]), logged, plan_progress(plan, scene.dt, horizon),
-                             plan_progress_along_heading(plan, scene.dt, horizon)))
-    return np.array(rows).reshape(-1, 4)
+                             plan_progress_along_heading(plan, scene.dt, horizon), *staged))
+    return np.array(rows).reshape(-1, 6)
 
 
 def band_lines(model_id: str, rows: np.ndarray) -> list[str]:
@@ -60,8 +74,12 @@ def band_lines(model_id: str, rows: np.ndarray) -> list[str]:
         band = rows[(rows[:, 0] >= lo) & (rows[:, 0] < hi)]
         if len(band):
             arc, heading = np.median(band[:, 2] - band[:, 1]), np.median(band[:, 3] - band[:, 1])
-            out.append(f"{model_id} logged {lo:g}-{hi:g} m/s: {len(band)} states, log covers "
-                       f"{np.median(band[:, 1]):.2f} m; plan's arc {arc:+.3f} m over it, along heading {heading:+.3f} m")
+            line = (f"{model_id} logged {lo:g}-{hi:g} m/s: {len(band)} states, log covers "
+                    f"{np.median(band[:, 1]):.2f} m; plan's arc {arc:+.3f} m over it, along heading {heading:+.3f} m")
+            if band.shape[1] > 4 and np.isfinite(band[:, 4]).all():
+                line += (f"; to the log's goal {np.median(band[:, 4] - band[:, 1]):+.3f} m; "
+                         f"its goal {np.median(band[:, 5]):+.2f} m beyond the log's")
+            out.append(line)
     return out
 
 

@@ -232,6 +232,12 @@ def test_plan_speed_bands_report_each_measures_median_excess_over_the_log():
                         "along heading -0.110 m")
     assert lines[1].startswith("M3 logged 5-10 m/s: 1 states") and lines[1].endswith("arc -0.100 m over it, along heading -0.150 m")
     assert len(lines) == 2  # empty bands are left out
+    # with the two stages told apart: the plan to the log's own goal, and the chosen goal's shortfall
+    staged = np.array([[1.0, 1.10, 1.00, 0.95, 1.12, -0.50], [1.5, 1.20, 1.10, 1.05, 1.20, -0.30]])
+    (line,) = band_lines("M3", staged)
+    assert line.endswith("along heading -0.150 m; to the log's goal +0.010 m; its goal -0.40 m beyond the log's")
+    one_stage = np.column_stack([staged[:, :4], np.full((2, 2), np.nan)])  # M0, M1: no goal to give
+    assert band_lines("M0", one_stage)[0].endswith("along heading -0.150 m")
 
 
 def test_plan_speed_probe_refuses_seeds_outside_the_fresh_range(capsys):
