@@ -715,3 +715,19 @@ def test_explore_runs_one_planner_under_two_ego_models():
                             sim.SimConfig(num_steps=60), ego_models={"heading": sim.EgoModel.TRACKER_HEADING})
     end = {run.name: run.records[-1].ego.speed for run in recording.runs}
     assert end["heading"] == 0.0 and end["arc"] > 0.5
+
+
+def test_explore_from_a_perturbed_start_drives_from_that_start(monkeypatch):
+    # `explore --perturbed` hands the evaluation's perturbed scene and start to the replay: the
+    # first recorded step is the shifted ego, not the log's
+    from planner_core.simulation.perturb import PerturbConfig, perturb
+    from planner_core.sources import load_scene
+
+    handed = {}
+    monkeypatch.setattr(heatviz.cli, "_serve_viser", lambda recording, planners, serve: handed.setdefault("r", recording) and 0)
+    assert main(["explore", "lanechange-9000", "--models", "log", "--steps", "4", "--perturbed", "--no-progress"]) == 0
+    first = handed["r"].runs[0].records[0].ego
+    case = perturb(load_scene("lanechange-9000"), 10, 10, PerturbConfig(), 0)
+    assert (first.x, first.y, first.yaw) == pytest.approx((case.start.x, case.start.y, case.start.yaw))
+    logged = load_scene("lanechange-9000").ego
+    assert math.hypot(first.x - logged.x[10], first.y - logged.y[10]) > 1.0
