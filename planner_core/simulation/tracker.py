@@ -10,9 +10,8 @@ turns the plan into one step of a kinematic bicycle, as a car's own controller w
   out before it turned back (lanechange-9000 from its perturbed start); 0.6 s passed 9 more of
   335 fresh scenes with M3 and 3 more with M2d (README, "Why M2d failed", cause 10). A slow plan
   is shorter than the lookahead: beyond its end the path goes on along the plan's own terminal
-  curvature. Going on
-  straight, as a first version did, steered a 1 m plan on a 10 m circle at 55% of its curvature
-  (36% at 0.6 m), so a car creeping through a turn drifted to its outside;
+  curvature. Going on straight, as a first version did, steered a 1 m plan on a 10 m circle at
+  55% of its curvature (36% at 0.6 m), so a car creeping through a turn drifted to its outside;
 - speed from the plan's timing: the constant acceleration that puts the ego where the plan is
   at `speed_horizon_s`, i.e. a = 2 (s_plan(T) - v T) / T^2, s_plan the plan's arc length (or,
   as an option, its progress along its own headings: `plan_progress_along_heading`);
@@ -46,8 +45,8 @@ class TrackerConfigError(ValueError):
 class TrackerLimits:
     """lookahead_s: pure pursuit aims this many seconds of the current speed ahead along the plan
     (min_lookahead_m at least, so that a slow ego still steers smoothly; 0.6 s, shortened from
-    1 s, see the module's docstring); speed_horizon_s: the
-    plan's time whose position sets the acceleration. The limits are a comfortable passenger
+    1 s, see the module's docstring); speed_horizon_s: the plan's time whose position sets the
+    acceleration. The limits are a comfortable passenger
     car's: 2 m/s2 forward, 6 m/s2 braking (a firm stop; the kinematic limit is 8), jerk 10 m/s3
     (braking builds up to 6 m/s2 within 0.6 s), curvature 0.3 /m (a 3.3 m radius) changing by at
     most 1.5 /m a second."""
