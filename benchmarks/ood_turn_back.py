@@ -57,11 +57,11 @@ def distance_from_path(path_xy: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return np.abs(project_to_polyline(xy, path_xy)[1])
 
 
-def turn_back(scene_id: str, model_id: str, lookahead_s: float) -> TurnBack | None:
-    """The start's drive under `lookahead_s`, or None where the realism filter rejects the start."""
+def turn_back(scene_id: str, planner, lookahead_s: float) -> TurnBack | None:
+    """`planner`'s drive from the start under `lookahead_s`, or None where the realism filter
+    rejects the start."""
     from planner_core import simulation as sim
     from planner_core.models.learned import Rasterizers
-    from planner_core.models.registry import build_planner
     from planner_core.simulation.perturb import PerturbConfig, perturb
     from planner_core.simulation.tracker import TrackerLimits
     from planner_core.sources import load_scene
@@ -72,7 +72,6 @@ def turn_back(scene_id: str, model_id: str, lookahead_s: float) -> TurnBack | No
     case = perturb(scene, config.start_step, config.history_steps, PerturbConfig(), 0)
     if case.rejected is not None:
         return None
-    planner = build_planner(model_id)
     run = sim.run_scene(case.scene, planner, config, Rasterizers(case.scene).for_planner(planner), case.start)
     xy = np.stack([run.rollout.x, run.rollout.y], -1)
     path = np.stack([scene.ego.x, scene.ego.y], -1)
@@ -120,13 +119,17 @@ def main(argv: list[str] | None = None) -> int:
     seeds = fresh_seeds(p, args.seeds)
     if any(not np.isfinite(s) or s <= 0 for s in args.lookahead_s):
         p.error(f"--lookahead-s must be seconds > 0, got {' '.join(f'{s:g}' for s in args.lookahead_s)}")
+    from planner_core.models.registry import build_planner
+
+    planners = {model_id: build_planner(model_id) for model_id in args.models}  # loaded once, reset per drive
     scene_ids = [f"{family}-{seed:04d}" for family in args.families for seed in seeds]
-    for model_id in args.models:
+    for model_id, planner in planners.items():
         for lookahead in args.lookahead_s:
-            runs = [r for r in (turn_back(s, model_id, lookahead) for s in scene_ids) if r is not None]
+            runs = [r for r in (turn_back(s, planner, lookahead) for s in scene_ids) if r is not None]
             print(summary_line(model_id, lookahead, runs))
     if args.plot:
-        curves = {f"{m}, {s:g} s": turn_back(args.plot, m, s) for m in args.models for s in args.lookahead_s}
+        curves = {f"{m}, {s:g} s": turn_back(args.plot, planner, s) for m, planner in planners.items()
+                  for s in args.lookahead_s}
         if any(c is None for c in curves.values()):
             p.error(f"the perturbed start of {args.plot} is filtered out as unrealistic; --plot another scene")
         plot(args.plot, curves, args.out)
