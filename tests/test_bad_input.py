@@ -97,6 +97,9 @@ USAGE_ROWS = {
                                     "epochs 0 trains nothing from scratch: give init_from (--init-from WEIGHTS)"),
     "train from missing weights": (["train", "M3", "--init-from", "missing.safetensors", "--epochs", "0"],
                                    "missing.safetensors"),
+    "train weights path without .safetensors": (["train", "M3", "--out", "{tmp}/M3"],
+                                                "--out {tmp}/M3: the weights file must end in .safetensors (its "
+                                                "sidecar .json is written beside it), e.g. M3.safetensors"),
     "train batch size 0": (["train", "M2d", "--batch-size", "0"], "batch_size must be an integer >= 1, got 0"),
     "train learning rate negative": (["train", "M2d", "--lr=-1e-4"], "lr must be a positive number, got -0.0001"),
     "train learning rate nan": (["train", "M2d", "--lr", "nan"], "lr must be a positive number, got nan"),

@@ -55,6 +55,7 @@ from planner_core.sources.synthetic.suites import TRAIN_SEEDS
 from planner_core.training.batches import Batch, make_batch, with_jittered_goals
 from planner_core.training.checkpoint import (
     FORMAT,
+    WEIGHTS_SUFFIX,
     CheckpointInfo,
     OpenLoopFigures,
     TrainingRecord,
@@ -214,6 +215,10 @@ class TrainConfig:
             raise TrainConfigError(f"goal_jitter must be a GoalJitter or None, got {self.goal_jitter!r}")
         if self.dagger is not None and not isinstance(self.dagger, DaggerConfig):
             raise TrainConfigError(f"dagger must be a DaggerConfig or None, got {self.dagger!r}")
+        if self.out is not None and Path(self.out).suffix != WEIGHTS_SUFFIX:
+            # checked here, not only when the weights are written after the whole run
+            raise TrainConfigError(f"--out {self.out}: the weights file must end in {WEIGHTS_SUFFIX} "
+                                   f"(its sidecar .json is written beside it), e.g. {Path(self.out).stem}{WEIGHTS_SUFFIX}")
         if self.epochs == 0 and self.init_from is None:
             raise TrainConfigError("epochs 0 trains nothing from scratch: give init_from (--init-from WEIGHTS) "
                                    "to run only the DAgger rounds on a trained model, or epochs >= 1")
