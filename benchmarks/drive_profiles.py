@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.figure_path import checked_figure_path
+
 GOAL_JUMP_M = 4.0
 
 
@@ -135,6 +137,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--plot", default=None, help="scene id to draw (it need not be in --scenes)")
     p.add_argument("--out", type=Path, default=Path("drive.png"), help="the picture's path")
     args = p.parse_args(argv)
+    if args.plot:
+        args.out = checked_figure_path(p, "--out", args.out)
     from planner_core.world.scene import Category
 
     ids = args.scenes

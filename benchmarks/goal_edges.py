@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from benchmarks.figure_path import checked_figure_path
 from benchmarks.fresh_seeds import add_seeds_argument, fresh_seeds
 
 FAMILIES = ("follow", "intersection", "nudge", "slowlead", "lanechange")
@@ -171,6 +172,7 @@ def main(argv: list[str] | None = None) -> int:
         scene_id, step = args.profile
         if not step.isdigit():
             p.error(f"--profile STEP must be a log step (an integer), got {step!r}")
+        args.out = checked_figure_path(p, "--out", args.out)
         for model_id in args.models:
             print(draw_profile(model_id, scene_id, int(step), args.out))
         return 0

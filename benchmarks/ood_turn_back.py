@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.figure_path import checked_figure_path
 from benchmarks.fresh_seeds import add_seeds_argument, fresh_seeds
 
 FAMILIES = ("follow", "lanechange", "intersection", "nudge", "slowlead")
@@ -117,6 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("ood-turn-back.png"))
     args = p.parse_args(argv)
     seeds = fresh_seeds(p, args.seeds)
+    if args.plot:
+        args.out = checked_figure_path(p, "--out", args.out)
     if any(not np.isfinite(s) or s <= 0 for s in args.lookahead_s):
         p.error(f"--lookahead-s must be seconds > 0, got {' '.join(f'{s:g}' for s in args.lookahead_s)}")
     from planner_core.models.registry import build_planner

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.figure_path import checked_figure_path
 from benchmarks.fresh_seeds import add_seeds_argument, fresh_seeds
 
 APPROACH_M = 30.0  # a stop line this far ahead, or less, is being approached
@@ -337,6 +338,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="red-light-approach.png", help="where --plot writes its PNG")
     args = p.parse_args(argv)
     seeds = fresh_seeds(p, args.seeds)
+    if args.plot:
+        args.out = checked_figure_path(p, "--out", args.out)
     for path in args.weights:
         if not path.is_file():
             p.error(f"--weights {path}: no such file")

@@ -402,3 +402,25 @@ def test_ood_turn_back_refuses_a_lookahead_not_above_zero(capsys):
     with pytest.raises(SystemExit):
         turn_main(["--lookahead-s", "0.6", "0"])
     assert "--lookahead-s must be seconds > 0, got 0.6 0" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("module, draw", [("ood_turn_back", ["--plot", "lanechange-9000"]),
+                                          ("drive_profiles", ["--scenes", "nudge-9000", "--plot", "nudge-9000"]),
+                                          ("red_lights", ["--plot", "intersection-9000"]),
+                                          ("goal_edges", ["--profile", "intersection-9028", "30"])])
+def test_a_probes_picture_path_is_checked_before_it_drives(module, draw, tmp_path, capsys, monkeypatch):
+    import importlib
+
+    main = importlib.import_module(f"benchmarks.{module}").main
+    monkeypatch.setattr("planner_core.models.registry.build_planner",
+                        lambda *a, **k: pytest.fail("the probe loaded a planner before checking its picture path"))
+    monkeypatch.setattr("planner_core.sources.load_scene",
+                        lambda *a, **k: pytest.fail("the probe loaded a scene before checking its picture path"))
+    for out, excerpt in ((tmp_path / "p.jpg", "the picture is a PNG, give a path ending in .png"),
+                         (tmp_path / "missing" / "p.png", f"folder {str(tmp_path / 'missing')!r} does not exist")):
+        with pytest.raises(SystemExit) as stop:
+            main([*draw, "--out", str(out)])
+        assert stop.value.code == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err[0].startswith("usage:") and f"error: --out {out}: {excerpt}" in err[-1]
+    assert list(tmp_path.iterdir()) == []
