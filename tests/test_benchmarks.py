@@ -424,3 +424,44 @@ def test_a_probes_picture_path_is_checked_before_it_drives(module, draw, tmp_pat
         err = capsys.readouterr().err.strip().splitlines()
         assert err[0].startswith("usage:") and f"error: --out {out}: {excerpt}" in err[-1]
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_lookahead_switched_to_the_one_it_had_drives_as_the_run_throughout():
+    from benchmarks.lookahead_switch import switched_drive
+    from planner_core import simulation as sim
+    from planner_core.models.learned import Rasterizers
+    from planner_core.models.registry import build_planner
+    from planner_core.sources import load_scene
+    from planner_core.world.geometry import project_to_polyline
+
+    scene, planner = load_scene("intersection-9036"), build_planner("M2d")
+    whole = sim.run_scene(scene, planner, sim.SimConfig(), Rasterizers(scene).for_planner(planner))
+    kept = switched_drive(scene, planner, 0.6, 0.6, 60)
+    lateral = project_to_polyline(np.stack([whole.rollout.x, whole.rollout.y], -1),
+                                  np.stack([scene.ego.x, scene.ego.y], -1))[1]
+    np.testing.assert_allclose(kept.lateral_m, lateral[whole.rollout.t >= 60], atol=1e-9)
+    switched = switched_drive(scene, planner, 0.6, 1.0, 60)
+    assert switched.lateral_m[0] == kept.lateral_m[0] and not np.allclose(switched.lateral_m, kept.lateral_m)
+    assert switched.worst_m == switched.lateral_m[np.argmax(np.abs(switched.lateral_m))]
+
+
+def test_the_lookahead_switch_refuses_a_case_without_a_step_or_outside_the_loop(capsys):
+    from benchmarks.lookahead_switch import main as switch_main
+
+    with pytest.raises(SystemExit):
+        switch_main(["--scenes", "intersection-9036"])
+    assert "expected SCENE:STEP with STEP a log step, e.g. intersection-0003:70, got 'intersection-9036'" in \
+        capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        switch_main(["--scenes", "intersection-9036:5"])
+    assert "switch step 5 is outside the closed loop of intersection-9036 (steps 11..160)" in capsys.readouterr().err
+
+
+def test_the_turn_probe_reads_the_logs_own_plan_as_the_log_and_only_turning_states():
+    from benchmarks.lookahead_switch import turn_curvatures
+    from planner_core.models.registry import build_planner
+
+    k = turn_curvatures(build_planner("log"), range(9036, 9038))
+    assert k.shape == (22, 4)
+    np.testing.assert_array_equal(k[:, :2], k[:, 2:])  # the log's plan is the log: the pursuit reads the same
+    assert (np.median(k, axis=0) > 0.01).all()  # signed towards the turn: the kept states turn
