@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -106,7 +107,7 @@ def probe(model_id: str, blurs: list[float], seeds: range) -> dict[float, list[G
     return out
 
 
-def draw_profile(model_id: str, scene_id: str, step: int, out_path: str) -> str:
+def draw_profile(model_id: str, scene_id: str, step: int, out_path: str | Path) -> str:
     """The heatmap and the M2d target along the raster's row axis (across the road) through the
     logged goal's column; returns what was drawn, in words."""
     import matplotlib

@@ -272,7 +272,7 @@ def _approach_window(gaps: np.ndarray) -> np.ndarray:
     return window
 
 
-def draw_approach(named: list[tuple[str, object]], scene_id: str, out_path: str) -> str:
+def draw_approach(named: list[tuple[str, object]], scene_id: str, out_path: str | Path) -> str:
     """Speed against the distance to the red line of `scene_id`, for the log and each model's
     own drive, the green marked on each; returns what was drawn, in words."""
     import matplotlib
