@@ -1,6 +1,7 @@
 """The benchmark harness runs (quick mode) and reports well-formed figures; no timing asserted."""
 
 import json
+import re
 import os
 import sys
 from pathlib import Path
@@ -465,3 +466,70 @@ def test_the_turn_probe_reads_the_logs_own_plan_as_the_log_and_only_turning_stat
     assert k.shape == (22, 4)
     np.testing.assert_array_equal(k[:, :2], k[:, 2:])  # the log's plan is the log: the pursuit reads the same
     assert (np.median(k, axis=0) > 0.01).all()  # signed towards the turn: the kept states turn
+
+
+def test_tracker_variants_parse_fields_over_the_shared_tracker_and_refuse_bad_ones():
+    import argparse
+
+    from benchmarks.tracker_variants import parse_tracker, tracker_label
+    from planner_core.simulation.tracker import TrackerLimits
+
+    assert parse_tracker("") == TrackerLimits() and tracker_label(parse_tracker("")) == "shared tracker"
+    limits = parse_tracker("lookahead_s=1.0, min_lookahead_m=5")
+    assert (limits.lookahead_s, limits.min_lookahead_m, limits.max_accel_mps2) == (1.0, 5.0, TrackerLimits().max_accel_mps2)
+    assert tracker_label(limits) == "lookahead_s=1,min_lookahead_m=5"
+    assert parse_tracker("anticipation_s=1.0").anticipation_s == 1.0
+    for text, message in [("lookahead=1", "expected NAME=VALUE with NAME one of lookahead_s, "),
+                          ("lookahead_s=fast", "lookahead_s must be a number (or none), got 'fast'"),
+                          ("anticipation_s=0.5", "anticipation_s must be longer than lookahead_s (0.6 s) or None, got 0.5"),
+                          ("max_accel_mps2=0", "tracker limit max_accel_mps2 must be positive and finite, got 0.0")]:
+        with pytest.raises(argparse.ArgumentTypeError, match=re.escape(message)):
+            parse_tracker(text)
+
+
+def test_tracker_variants_count_passes_per_family_and_variant():
+    from benchmarks.tracker_variants import tally, tally_line
+    from planner_core.evaluation.jobs import Row
+
+    def row(scene_id, variant, passed, at_fault=0, evaluated=True, model="M3"):
+        return Row(scene_id=scene_id, suites="", category="", model=model, variant=variant, unavailable="",
+                   evaluated=evaluated, filtered_reason="", passed=passed, fail_reasons="", first_fail_step=-1,
+                   collisions=at_fault, at_fault_collisions=at_fault, rear_collisions=0, red_lights=0,
+                   planner_faults=0, progress_ratio=1.0, min_ttc_s=0.0, comfortable=True, score=1.0, steps=1,
+                   wall_s=0.0)
+
+    rows = [row("follow-9400", "nominal", True), row("intersection-9400", "nominal", False, at_fault=1),
+            row("intersection-9401", "nominal", True), row("follow-9400", "ood", True),
+            row("nudge-9400", "ood", False, evaluated=False), row("follow-9401", "nominal", True, model="M2d")]
+    t = tally(rows, "M3")
+    assert (t.nominal, t.nominal_runs, t.perturbed, t.perturbed_runs) == ((1, 0, 1, 0, 0), 3, (1, 0, 0, 0, 0), 1)
+    assert (t.passes, t.at_fault_runs) == (3, 1)
+    assert tally_line("M3", "shared tracker", t) == (
+        "M3 [shared tracker]: logged start 2/3 (LF 1, LC 0, INT 1, NUDGE 0, SL 0); perturbed 1/1 "
+        "(LF 1, LC 0, INT 0, NUDGE 0, SL 0); 3 passes; at-fault collision runs 1")
+
+
+def test_tracker_variants_drive_the_evaluations_runs_under_each_tracker(capsys):
+    import dataclasses
+
+    from benchmarks.tracker_variants import main as variants_main, run_variant
+    from planner_core import simulation as sim
+    from planner_core.evaluation.jobs import Job, evaluate_job
+    from planner_core.simulation.tracker import TrackerLimits
+
+    rows = run_variant(("M3",), ["lanechange-9400"], TrackerLimits(), 1, 4, False)
+    shared = [r for r, _ in evaluate_job(Job("lanechange-9400", (), ("M3",), True, 0, sim.AgentsMode.LOG, 4))]
+    untimed = lambda rs: [dataclasses.replace(r, wall_s=0.0) for r in rs]  # noqa: E731
+    assert untimed(rows) == untimed(shared) and len(rows) == 2  # the logged and the perturbed start
+    assert variants_main(["--models", "M3", "--seeds", "9400", "9401", "--steps", "3", "--workers", "1",
+                          "--no-progress", "--trackers", "", "lookahead_s=1.0"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split(":")[0] for line in lines] == ["M3 [shared tracker]", "M3 [lookahead_s=1]"]
+    assert all(re.search(r": logged start [0-5]/5 \(LF [01], LC [01], INT [01], NUDGE [01], SL [01]\); perturbed [0-5]/[0-5] ",
+                         line) for line in lines)
+    for argv, message in [(["--seeds", "100", "200"], "--seeds must be fresh seeds within 9000-9999"),
+                          (["--models", "M9"], "unknown model 'M9'"),
+                          (["--trackers", "speed=1"], "expected NAME=VALUE")]:
+        with pytest.raises(SystemExit):
+            variants_main(argv + ["--no-progress"])
+        assert message in capsys.readouterr().err

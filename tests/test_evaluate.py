@@ -302,3 +302,16 @@ def test_the_failure_table_lists_each_failure_once_with_its_first_reason(tmp_pat
     assert lines[1] == E.FAILED_SCENES_HEADING
     assert lines[-1] == "| nudge-0002 | M0 | nominal | off_road | 33 | 0.46 | `heatviz replay nudge-0002 --models M0` |"
     assert E.failure_section(config, rows[:1]) == []  # nothing failed: no table
+
+
+def test_a_jobs_resume_settings_hold_its_tracker_limits_so_other_limits_are_not_reused(tmp_path):
+    from planner_core.simulation.tracker import TrackerLimits
+
+    config = E.EvalConfig(models=("log",), out_dir=tmp_path, scene_ids=("follow-0001",), ood=False, progress=False)
+    (job,) = E.jobs_of(config)
+    assert job.tracker == TrackerLimits()  # `heatviz eval` drives the shared tracker
+    settings = E.job_settings(job, "log", {})
+    assert settings["tracker"] == dataclasses.asdict(TrackerLimits()) and settings["tracker"]["lookahead_s"] == 0.6
+    other = E.job_settings(dataclasses.replace(job, tracker=TrackerLimits(lookahead_s=1.0)), "log", {})
+    assert other != settings and other["tracker"]["lookahead_s"] == 1.0
+    json.dumps(settings)  # the job file is JSON

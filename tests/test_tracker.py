@@ -167,8 +167,47 @@ def test_random_plans_never_break_the_limits():
         ego = nxt
 
 
+def _polyline_plan(segments: list[tuple[float, float]]) -> PlanOutput:
+    """20 poses 1 m apart (10 m/s) along straight segments of (length m, heading rad) from the ego."""
+    points, heading = [np.zeros(2)], []
+    for length, angle in segments:
+        for _ in range(int(length)):
+            points.append(points[-1] + np.array([math.cos(angle), math.sin(angle)]))
+            heading.append(angle)
+    xy = np.array(points[1:21])
+    return PlanOutput(np.concatenate([xy, np.array(heading[:20])[:, None]], -1))
+
+
+def _steered(plan: PlanOutput, limits: TrackerLimits) -> float:
+    nxt = track(_ego(10.0), plan, DT, limits, curvature_now=0.0)
+    return nxt.yaw / (0.5 * (10.0 + nxt.speed) * DT)
+
+
+def test_anticipation_steers_the_farther_arc_where_it_turns_the_same_way_harder():
+    # straight for 4 m, then 0.3 rad to the left: at 10 m/s the arcs aim 6 m and 10 m along, at
+    # (4 + 2 cos a, 2 sin a) and (4 + 6 cos a, 6 sin a); the farther one turns harder
+    a = 0.3
+    plan = _polyline_plan([(4, 0.0), (16, a)])
+    near, far = (pursuit_curvature(np.array([4 + d * math.cos(a), d * math.sin(a)])) for d in (2.0, 6.0))
+    assert 0 < near < far
+    assert _steered(plan, TrackerLimits()) == pytest.approx(near, rel=1e-6)
+    assert _steered(plan, TrackerLimits(anticipation_s=1.0)) == pytest.approx(far, rel=1e-6)
+
+
+@pytest.mark.parametrize("segments", [
+    [(3, -0.3), (17, 0.0)],  # turning back early, then straight: the nearer arc is the harder one
+    [(6, 0.1), (14, -0.4)],  # left, then right: the two arcs turn opposite ways
+])
+def test_anticipation_keeps_the_nearer_arc_where_it_is_harder_or_the_other_turns_away(segments):
+    plan = _polyline_plan(segments)
+    plain = _steered(plan, TrackerLimits())
+    assert plain != 0.0
+    assert _steered(plan, TrackerLimits(anticipation_s=1.0)) == pytest.approx(plain, rel=1e-12)
+
+
 @pytest.mark.parametrize("field, value", [("max_accel_mps2", 0.0), ("lookahead_s", float("nan")),
-                                          ("max_jerk_mps3", -1.0), ("speed_horizon_s", 3.0)])
+                                          ("max_jerk_mps3", -1.0), ("speed_horizon_s", 3.0),
+                                          ("anticipation_s", 0.5)])
 def test_bad_limits_are_refused_with_their_name(field, value):
     with pytest.raises(TrackerConfigError, match=field):
         TrackerLimits(**{field: value})

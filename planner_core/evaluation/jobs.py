@@ -19,6 +19,7 @@ from planner_core.runtime.command_line import (
 )
 from planner_core.simulation.expert import ExpertError
 from planner_core.simulation.perturb import PerturbConfig, perturb
+from planner_core.simulation.tracker import TrackerLimits
 from planner_core.sources import LYFT_AGENT_THRESHOLD, check_agent_threshold
 from planner_core.world.scene import Category, LightState, Scene
 
@@ -120,6 +121,7 @@ class Job:
     agent_threshold: float = LYFT_AGENT_THRESHOLD
     ego_model: sim.EgoModel = sim.EgoModel.TRACKER
     goal_selection: GoalSelection | None = None
+    tracker: TrackerLimits = TrackerLimits()  # the shared tracker; other limits only in benchmarks.tracker_variants
 
 
 @dataclass(frozen=True)
@@ -203,7 +205,7 @@ def evaluate_job(job: Job) -> list[tuple[Row, dict | None]]:
     from planner_core.sources import load_scene
 
     scene = load_scene(job.scene_id, job.agent_threshold)
-    config = sim.SimConfig(num_steps=job.num_steps, agents=job.agents, ego_model=job.ego_model)
+    config = sim.SimConfig(num_steps=job.num_steps, agents=job.agents, ego_model=job.ego_model, tracker=job.tracker)
     from planner_core.models.learned import Rasterizers
 
     needs_raster = any(m not in REFERENCE_PLANNERS for m in job.models)

@@ -127,6 +127,7 @@ def job_settings(job: Job, model: str, checkpoints: dict[str, str],
     settings = {f.name: getattr(job, f.name) for f in dataclasses.fields(Job) if f.name not in ("models", "suites")}
     settings["agents"] = job.agents.value
     settings["ego_model"] = job.ego_model.value  # always: results from before the tracker are not reused
+    settings["tracker"] = dataclasses.asdict(job.tracker)  # nor results under other tracker limits
     if model in HEATMAP_IDS:
         selection = job.goal_selection or (own_selections or {}).get(model, ARGMAX)
         settings["goal_selection"] = dataclasses.asdict(selection)

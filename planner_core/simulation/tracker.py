@@ -11,7 +11,11 @@ turns the plan into one step of a kinematic bicycle, as a car's own controller w
   335 fresh scenes with M3 and 3 more with M2d (README, "Why M2d failed", cause 10). A slow plan
   is shorter than the lookahead: beyond its end the path goes on along the plan's own terminal
   curvature. Going on straight, as a first version did, steered a 1 m plan on a 10 m circle at
-  55% of its curvature (36% at 0.6 m), so a car creeping through a turn drifted to its outside;
+  55% of its curvature (36% at 0.6 m), so a car creeping through a turn drifted to its outside.
+  As an option (`anticipation_s`, off in the shared tracker) it also takes the arc through the
+  point that many seconds of the speed ahead and steers the harder of the two where they turn the
+  same way: a test of whether the longer lookahead wins junction turns by turning in earlier
+  (it did not: README, cause 10);
 - speed from the plan's timing: the constant acceleration that puts the ego where the plan is
   at `speed_horizon_s`, i.e. a = 2 (s_plan(T) - v T) / T^2, s_plan the plan's arc length (or,
   as an option, its progress along its own headings: `plan_progress_along_heading`);
@@ -49,10 +53,12 @@ class TrackerLimits:
     acceleration. The limits are a comfortable passenger
     car's: 2 m/s2 forward, 6 m/s2 braking (a firm stop; the kinematic limit is 8), jerk 10 m/s3
     (braking builds up to 6 m/s2 within 0.6 s), curvature 0.3 /m (a 3.3 m radius) changing by at
-    most 1.5 /m a second."""
+    most 1.5 /m a second. anticipation_s: None, or a second lookahead (more than lookahead_s)
+    whose arc is steered where it turns the same way as the first and harder."""
 
     lookahead_s: float = 0.6
     min_lookahead_m: float = 3.0
+    anticipation_s: float | None = None
     speed_horizon_s: float = 1.0
     max_accel_mps2: float = 2.0
     max_brake_mps2: float = 6.0
@@ -62,10 +68,15 @@ class TrackerLimits:
 
     def __post_init__(self) -> None:
         for name, value in vars(self).items():
+            if name == "anticipation_s" and value is None:
+                continue
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise TrackerConfigError(f"tracker limit {name} must be positive and finite, got {value!r}")
         if self.speed_horizon_s > 2.0:
             raise TrackerConfigError(f"speed_horizon_s must be within the plan's 2 s, got {self.speed_horizon_s}")
+        if self.anticipation_s is not None and self.anticipation_s <= self.lookahead_s:
+            raise TrackerConfigError(f"anticipation_s must be longer than lookahead_s ({self.lookahead_s:g} s) "
+                                     f"or None, got {self.anticipation_s:g}")
 
 
 def plan_path(plan: PlanOutput) -> tuple[np.ndarray, np.ndarray]:
@@ -168,6 +179,11 @@ def track(state: EgoState, plan: PlanOutput, dt: float, limits: TrackerLimits, c
     lookahead = max(limits.min_lookahead_m, v * limits.lookahead_s)
     end_curvature = terminal_curvature(plan, arc, limits.max_curvature_per_m)
     kappa = pursuit_curvature(point_at_arc(points, arc, lookahead, end_yaw, end_curvature))
+    if limits.anticipation_s is not None:
+        far = max(limits.min_lookahead_m, v * limits.anticipation_s)
+        kappa_far = pursuit_curvature(point_at_arc(points, arc, far, end_yaw, end_curvature))
+        if kappa_far * kappa > 0.0 and abs(kappa_far) > abs(kappa):
+            kappa = kappa_far
     rate = limits.max_curvature_rate_per_m_s * dt
     kappa = min(max(kappa, curvature_now - rate, -limits.max_curvature_per_m),
                 curvature_now + rate, limits.max_curvature_per_m)

@@ -1,0 +1,148 @@
+"""Which tracker passes more? Shipped models over fresh procedural scenes, from the logged start
+and from the evaluation's perturbed start, under variants of the shared tracker's limits:
+
+    python -m benchmarks.tracker_variants --models M2d M3 --seeds 9400 9436 \\
+        --trackers "" lookahead_s=1.0 anticipation_s=1.0
+
+Each --trackers entry lists TrackerLimits fields (comma-separated NAME=VALUE) that replace the
+shared tracker's; the empty entry "" is the shared tracker itself. For each model and variant it
+prints the passes from the logged start and from the perturbed starts the realism filter keeps, per
+family, and the runs with an at-fault collision. The runs are the evaluation's own
+(`planner_core.evaluation.jobs.evaluate_job`), so the shared tracker's line gives `heatviz eval`'s
+verdicts for those scenes. About 6 minutes a model and variant over 180 scenes with 2 workers on
+the 2-core machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from collections import Counter
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from benchmarks.fresh_seeds import add_seeds_argument, fresh_seeds
+
+FAMILIES = ("follow", "lanechange", "intersection", "nudge", "slowlead")
+FAMILY_LABELS = ("LF", "LC", "INT", "NUDGE", "SL")
+
+
+def parse_tracker(text: str):
+    """`NAME=VALUE,...` as TrackerLimits with those fields replaced ('' is the shared tracker);
+    argparse's one-line error for an unknown field, a value that is not a number, or limits the
+    tracker refuses."""
+    from planner_core.simulation.tracker import TrackerConfigError, TrackerLimits
+
+    names = [f.name for f in dataclasses.fields(TrackerLimits)]
+    changes: dict[str, float | None] = {}
+    for item in filter(None, (part.strip() for part in text.split(","))):
+        name, sep, value = item.partition("=")
+        if not sep or name not in names:
+            raise argparse.ArgumentTypeError(f"expected NAME=VALUE with NAME one of {', '.join(names)}, got {item!r}")
+        try:
+            changes[name] = None if value.lower() == "none" else float(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number (or none), got {value!r}") from None
+    try:
+        return dataclasses.replace(TrackerLimits(), **changes)
+    except TrackerConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def tracker_label(limits) -> str:
+    """The fields where `limits` differs from the shared tracker, or 'shared tracker'."""
+    from planner_core.simulation.tracker import TrackerLimits
+
+    shared = TrackerLimits()
+    changed = [f"{f.name}={getattr(limits, f.name):g}" if getattr(limits, f.name) is not None else f"{f.name}=none"
+               for f in dataclasses.fields(limits) if getattr(limits, f.name) != getattr(shared, f.name)]
+    return ",".join(changed) or "shared tracker"
+
+
+@dataclass(frozen=True)
+class Tally:
+    """One model under one tracker: passes per family from the logged start and from the kept
+    perturbed starts, how many of each were run, and the runs with an at-fault collision."""
+
+    nominal: tuple[int, ...]
+    nominal_runs: int
+    perturbed: tuple[int, ...]
+    perturbed_runs: int
+    at_fault_runs: int
+
+    @property
+    def passes(self) -> int:
+        return sum(self.nominal) + sum(self.perturbed)
+
+
+def tally(rows: Iterable, model: str) -> Tally:
+    """`model`'s evaluated rows (planner_core.evaluation.jobs.Row) counted as a Tally."""
+    passed: Counter[tuple[str, str]] = Counter()
+    runs: Counter[str] = Counter()
+    at_fault = 0
+    for row in rows:
+        if row.model != model or not row.evaluated:
+            continue
+        family = row.scene_id.split("-")[0]
+        runs[row.variant] += 1
+        passed[(row.variant, family)] += bool(row.passed)
+        at_fault += row.at_fault_collisions > 0
+    return Tally(tuple(passed[("nominal", f)] for f in FAMILIES), runs["nominal"],
+                 tuple(passed[("ood", f)] for f in FAMILIES), runs["ood"], at_fault)
+
+
+def tally_line(model: str, label: str, t: Tally) -> str:
+    def families(counts: Sequence[int]) -> str:
+        return ", ".join(f"{name} {n}" for name, n in zip(FAMILY_LABELS, counts))
+
+    return (f"{model} [{label}]: logged start {sum(t.nominal)}/{t.nominal_runs} ({families(t.nominal)}); "
+            f"perturbed {sum(t.perturbed)}/{t.perturbed_runs} ({families(t.perturbed)}); "
+            f"{t.passes} passes; at-fault collision runs {t.at_fault_runs}")
+
+
+def run_variant(models: tuple[str, ...], scene_ids: Sequence[str], limits, workers: int, steps: int | None,
+                progress: bool) -> list:
+    """Every scene for every model under `limits`, from the logged and the perturbed start: the rows."""
+    from planner_core import simulation as sim
+    from planner_core.evaluation.backends import run_jobs
+    from planner_core.evaluation.jobs import EvalConfig, Job
+
+    jobs = [Job(s, (), models, True, 0, sim.AgentsMode.LOG, steps, tracker=limits) for s in scene_ids]
+    rows: list = []
+    config = EvalConfig(models=models, out_dir=Path("."), workers=workers, progress=progress)
+    run_jobs(jobs, config, lambda job, items: rows.extend(row for row, _ in items))
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.tracker_variants", description=__doc__.split("\n\n")[0])
+    p.add_argument("--models", nargs="+", default=["M2d", "M3"])
+    add_seeds_argument(p, (9400, 9436), "scenes of every family")
+    p.add_argument("--trackers", nargs="+", type=parse_tracker, default=[parse_tracker("")], metavar="NAME=VALUE,...",
+                   help='TrackerLimits fields that replace the shared tracker\'s; "" is the shared tracker')
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--steps", type=int, default=None, help="steps per run (default: the whole scene)")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    seeds = fresh_seeds(p, args.seeds)
+    if args.workers < 1 or (args.steps is not None and args.steps < 1):
+        p.error(f"--workers and --steps must be positive, got {args.workers} and {args.steps}")
+    from planner_core.evaluation.jobs import EvalConfig, EvalError, check_checkpoints
+
+    models = tuple(args.models)
+    try:
+        EvalConfig(models=models, out_dir=Path("."))  # unknown or repeated models
+        check_checkpoints(models)
+    except EvalError as exc:
+        p.error(str(exc))
+    scene_ids = [f"{family}-{seed:04d}" for family in FAMILIES for seed in seeds]
+    for limits in args.trackers:
+        rows = run_variant(models, scene_ids, limits, args.workers, args.steps, not args.no_progress)
+        for model in models:
+            print(tally_line(model, tracker_label(limits), tally(rows, model)), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
