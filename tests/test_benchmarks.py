@@ -408,7 +408,8 @@ def test_ood_turn_back_refuses_a_lookahead_not_above_zero(capsys):
 @pytest.mark.parametrize("module, draw", [("ood_turn_back", ["--plot", "lanechange-9000"]),
                                           ("drive_profiles", ["--scenes", "nudge-9000", "--plot", "nudge-9000"]),
                                           ("red_lights", ["--plot", "intersection-9000"]),
-                                          ("goal_edges", ["--profile", "intersection-9028", "30"])])
+                                          ("goal_edges", ["--profile", "intersection-9028", "30"]),
+                                          ("tracker_variants", ["--plot", "intersection-9310"])])
 def test_a_probes_picture_path_is_checked_before_it_drives(module, draw, tmp_path, capsys, monkeypatch):
     import importlib
 
@@ -533,3 +534,24 @@ def test_tracker_variants_drive_the_evaluations_runs_under_each_tracker(capsys):
         with pytest.raises(SystemExit):
             variants_main(argv + ["--no-progress"])
         assert message in capsys.readouterr().err
+
+
+def test_a_tracker_variants_trace_is_the_evaluations_drive_and_the_plot_draws_each(tmp_path):
+    from benchmarks.tracker_variants import drive_trace, main as variants_main
+    from planner_core import simulation as sim
+    from planner_core.evaluation.jobs import Job, evaluate_job
+    from planner_core.models.registry import build_planner
+    from planner_core.simulation.tracker import TrackerLimits
+    from planner_core.sources import load_scene
+
+    scene = load_scene("nudge-9400")
+    trace = drive_trace(scene, build_planner("M2d"), TrackerLimits())
+    assert trace.t[0] == sim.SimConfig().start_step and len(trace.t) == len(trace.lateral_m) == len(trace.speed_over_log_mps)
+    assert abs(trace.lateral_m[0]) < 1e-9 and abs(trace.speed_over_log_mps[0]) < 1e-9  # it starts on its log
+    (nominal,) = [r for r, _ in evaluate_job(Job("nudge-9400", (), ("M2d",), False, 0, sim.AgentsMode.LOG, None))]
+    assert (trace.first_fail_step is None) == nominal.passed
+    assert trace.first_fail_step == (None if nominal.passed else nominal.first_fail_step)
+    out = tmp_path / "p.png"
+    assert variants_main(["--models", "M2d", "--trackers", "", "lookahead_s=1.0", "--plot", "nudge-9400",
+                          "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
