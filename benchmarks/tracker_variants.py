@@ -23,7 +23,6 @@ the log's at the same step, a cross where the run first fails:
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -39,35 +38,14 @@ FAMILY_LABELS = ("LF", "LC", "INT", "NUDGE", "SL")
 
 
 def parse_tracker(text: str):
-    """`NAME=VALUE,...` as TrackerLimits with those fields replaced ('' is the shared tracker);
-    argparse's one-line error for an unknown field, a value that is not a number, or limits the
-    tracker refuses."""
-    from planner_core.simulation.tracker import TrackerConfigError, TrackerLimits
+    """`NAME=VALUE,...` as TrackerLimits (planner_core.simulation.tracker.tracker_from_fields), its
+    refusal as argparse's one-line error."""
+    from planner_core.simulation.tracker import TrackerConfigError, tracker_from_fields
 
-    names = [f.name for f in dataclasses.fields(TrackerLimits)]
-    changes: dict[str, float | None] = {}
-    for item in filter(None, (part.strip() for part in text.split(","))):
-        name, sep, value = item.partition("=")
-        if not sep or name not in names:
-            raise argparse.ArgumentTypeError(f"expected NAME=VALUE with NAME one of {', '.join(names)}, got {item!r}")
-        try:
-            changes[name] = None if value.lower() == "none" else float(value)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number (or none), got {value!r}") from None
     try:
-        return dataclasses.replace(TrackerLimits(), **changes)
+        return tracker_from_fields(text)
     except TrackerConfigError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def tracker_label(limits) -> str:
-    """The fields where `limits` differs from the shared tracker, or 'shared tracker'."""
-    from planner_core.simulation.tracker import TrackerLimits
-
-    shared = TrackerLimits()
-    changed = [f"{f.name}={getattr(limits, f.name):g}" if getattr(limits, f.name) is not None else f"{f.name}=none"
-               for f in dataclasses.fields(limits) if getattr(limits, f.name) != getattr(shared, f.name)]
-    return ",".join(changed) or "shared tracker"
 
 
 @dataclass(frozen=True)
@@ -192,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.workers < 1 or (args.steps is not None and args.steps < 1):
         p.error(f"--workers and --steps must be positive, got {args.workers} and {args.steps}")
     from planner_core.evaluation.jobs import EvalConfig, EvalError, check_checkpoints
+
+    from planner_core.simulation.tracker import tracker_label
 
     models = tuple(args.models)
     try:

@@ -111,7 +111,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "or checkpoint files (.safetensors, named by their stem); several side by side in one "
                           "recording, e.g. --models M0 M2d, or --models M3 new/M3-new.safetensors to compare a "
                           "candidate with the shipped M3; PLANNER:EGO_MODEL drives that planner under its own ego "
-                          "model, e.g. --models M3 M3:tracker-heading (aliases: --planner ID, --compare ID ...)")
+                          "model, e.g. --models M3 M3:tracker-heading, and PLANNER:NAME=VALUE,... under its own "
+                          "tracker limits, e.g. --models M2d M2d:lookahead_s=1.0 (aliases: --planner ID, --compare ID ...)")
     who.add_argument("--planner", nargs=1, dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     who.add_argument("--compare", nargs="+", dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     _add_closed_loop_flags(p_replay, targets_help="ground-truth configuration logged under <planner>/gt each step")
@@ -187,7 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
     who = p_explore.add_mutually_exclusive_group()
     who.add_argument("--models", nargs="+", default=["M2d"], metavar="PLANNER",
                      help="planners to run, switchable in the GUI (default: M2d); e.g. --models M2d M0; ids or "
-                          "checkpoint files or PLANNER:EGO_MODEL pairs, as in replay (aliases, as in replay: "
+                          "checkpoint files, PLANNER:EGO_MODEL or PLANNER:NAME=VALUE,... pairs, as in replay (aliases, as in replay: "
                           "--planner ID, --compare ID ...)")
     who.add_argument("--planner", nargs=1, dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     who.add_argument("--compare", nargs="+", dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
@@ -603,8 +604,8 @@ def _build_planners(planner_ids: list[str], args: argparse.Namespace):
         raise CliError(f"--models names a planner twice: {' '.join(planner_ids)}")
     paired = next((i for i in planner_ids if ":" in i and not i.endswith(CHECKPOINT_SUFFIX)), None)
     if paired is not None:
-        raise CliError(f"--models {paired}: a PLANNER:EGO_MODEL pair is for replay and explore; "
-                       f"here give the planner and --ego-model")
+        raise CliError(f"--models {paired}: a PLANNER:EGO_MODEL or PLANNER:NAME=VALUE pair is for replay and "
+                       f"explore; here give the planner and --ego-model")
     try:
         selection = goal_selection_of(args)
     except GoalSelectionError as exc:
@@ -621,23 +622,22 @@ def _build_planners(planner_ids: list[str], args: argparse.Namespace):
 
 def _driven_planners(specs: list[str], args: argparse.Namespace):
     """replay and explore: the planners of --models, each entry a planner (as `_build_planners`
-    takes it) or PLANNER:EGO_MODEL, that planner under its own ego model (named PLANNER-EGO_MODEL
-    in the recording), e.g. `--models M3 M3:tracker-heading` puts one network under two
-    controllers side by side. Returns the planners and the ego model of each pair's name."""
-    from planner_core.simulation.config import EgoModel
-
+    takes it), PLANNER:EGO_MODEL (that planner under its own ego model, named PLANNER-EGO_MODEL in
+    the recording), or PLANNER:NAME=VALUE,... (under its own tracker limits, named by them, e.g.
+    M2d-lookahead_s-1): `--models M3 M3:tracker-heading M3:lookahead_s=1.0` puts one network under
+    three controllers side by side. Returns the planners and the PlannerDrive of each such name."""
     if len(set(specs)) != len(specs):
         raise CliError(f"--models names a planner twice: {' '.join(specs)}")
-    planners, ego_models = [], {}
+    planners, drives = [], {}
     for spec in specs:
-        planner_id, ego_model = _split_ego_model(spec)
+        planner_id, drive, suffix = _split_drive(spec)
         (planner,) = _build_planners([planner_id], args)
-        if ego_model is not None:
-            planner.name = f"{planner.name}-{ego_model}"
-            ego_models[planner.name] = EgoModel(ego_model)
+        if drive is not None:
+            planner.name = f"{planner.name}-{suffix}"
+            drives[planner.name] = drive
         planners.append(planner)
     _check_unique_names(planners)
-    return planners, ego_models
+    return planners, drives
 
 
 def _check_unique_names(planners) -> None:
@@ -648,17 +648,27 @@ def _check_unique_names(planners) -> None:
                        f"rename it (e.g. {twice[0]}-new.safetensors)")
 
 
-def _split_ego_model(spec: str) -> tuple[str, str | None]:
-    """'M3:tracker-heading' -> ('M3', 'tracker-heading'); 'M3' -> ('M3', None)."""
-    from planner_core.simulation.config import EgoModel
+def _split_drive(spec: str):
+    """'M3:tracker-heading' -> ('M3', PlannerDrive(ego_model=TRACKER_HEADING), 'tracker-heading');
+    'M3:lookahead_s=1.0' -> ('M3', PlannerDrive(tracker=...), 'lookahead_s-1'); 'M3' -> ('M3', None, '')."""
+    from planner_core.simulation.config import EgoModel, PlannerDrive
+    from planner_core.simulation.tracker import TrackerConfigError, tracker_from_fields, tracker_label
 
-    planner_id, sep, ego_model = spec.rpartition(":")
+    planner_id, sep, how = spec.rpartition(":")
     if not sep or spec.endswith(CHECKPOINT_SUFFIX):  # a checkpoint path may hold a colon
-        return spec, None
+        return spec, None, ""
     valid = [m.value for m in EgoModel]
-    if ego_model not in valid or not planner_id:
-        raise CliError(f"--models {spec}: give PLANNER:EGO_MODEL with an ego model of {', '.join(valid)}")
-    return planner_id, ego_model
+    if planner_id and "=" in how:
+        try:
+            limits = tracker_from_fields(how)
+        except TrackerConfigError as exc:
+            raise CliError(f"--models {spec}: {exc}") from None
+        # named without '=', which Rerun escapes in entity paths: M2d:lookahead_s=1.0 -> M2d-lookahead_s-1
+        return planner_id, PlannerDrive(tracker=limits), tracker_label(limits).replace("=", "-").replace(",", "-")
+    if how not in valid or not planner_id:
+        raise CliError(f"--models {spec}: give PLANNER:EGO_MODEL with an ego model of {', '.join(valid)}, "
+                       f"or PLANNER:NAME=VALUE,... with tracker limits, e.g. M2d:lookahead_s=1.0")
+    return planner_id, PlannerDrive(ego_model=EgoModel(how)), how
 
 
 CHECKPOINT_SUFFIX = ".safetensors"
@@ -734,7 +744,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from heatviz.rerun_sink import ChannelMode, SinkConfig, open_at_commands, verdict_line
     from planner_core.bev.targets import target_config
 
-    planners, ego_models = _driven_planners(args.models, args)
+    planners, drives = _driven_planners(args.models, args)
     names = [p.name for p in planners]
     scene = _load_scene(args.scene_id, args.agent_threshold, args.command)
     _check_planners_accept(scene, planners)
@@ -750,14 +760,16 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if path is None and args.viewer not in ("native", "web"):
         started = time.perf_counter()
         replayed = run_replay(scene, planners, None, sim_config, progress=progress,
-                              target_config=targets, keep_records=serve is not None, ego_models=ego_models,
+                              target_config=targets, keep_records=serve is not None, drives=drives,
                               start=start)
         print(f"replayed {scene.id} with {', '.join(names)}: {replayed.steps} steps in "
               f"{time.perf_counter() - started:.1f} s (nothing saved)")
         for name in names:
             print(f"{name}: {verdict_line(replayed.verdicts[name])}")
         return _serve_viser(replayed.recording, planners, serve) if serve else 0
-    flags = {"models": " ".join(names), "steps": str(args.steps or "all"),
+    typed = [spec if name in drives else name  # a pair as given (M2d:lookahead_s=1.0): the flags replay it
+             for spec, name in zip(args.models, names)]
+    flags = {"models": " ".join(typed), "steps": str(args.steps or "all"),
              "agents": args.agents, "targets": args.targets, "channels": args.channels,
              "agent-threshold": f"{args.agent_threshold:g}", "ego-model": args.ego_model}
     if args.perturbed is not None:
@@ -767,7 +779,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         try:
             stats = record_to_file(scene, planners, target, sim_config, sink_config, progress=progress,
                                    target_config=targets, flags=flags, keep_records=serve is not None,
-                                   ego_models=ego_models, start=start)
+                                   drives=drives, start=start)
         except ReplayInterrupted as exc:
             kept = f"kept the recording of those steps in {path}" if path else "nothing saved (--no-save)"
             print(f"heatviz replay: interrupted after {exc.steps} steps; {kept}", file=sys.stderr)
@@ -876,7 +888,7 @@ def cmd_explore(args: argparse.Namespace) -> int:
     from planner_core.bev.targets import target_config
 
     serve = _viser_serve_config(args.host, args.port, args.command)  # before the replay, not after it
-    planners, ego_models = _driven_planners(args.models, args)
+    planners, drives = _driven_planners(args.models, args)
     scene = _load_scene(args.scene_id, args.agent_threshold, args.command)
     _check_planners_accept(scene, planners)
     sim_config = _closed_loop_config(scene, args.steps, args.agents, args.ego_model)
@@ -886,7 +898,7 @@ def cmd_explore(args: argparse.Namespace) -> int:
 
     try:
         recording = record_runs(scene, planners, sim_config, targets, progress=not args.no_progress,
-                                ego_models=ego_models, start=start)
+                                drives=drives, start=start)
     except ExploreError as exc:
         raise CliError(str(exc)) from None
     return _serve_viser(recording, planners, serve)

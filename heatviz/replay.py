@@ -158,15 +158,15 @@ def run_replay(
     progress: bool = True,
     target_config: TargetConfig | None = None,
     keep_records: bool = False,
-    ego_models: Mapping[str, sim.EgoModel] | None = None,
+    drives: Mapping[str, sim.PlannerDrive] | None = None,
     start: EgoState | None = None,
 ) -> Replayed:
     """Roll every planner out on `scene`, feeding each step and, at the end, each planner's
     verdict and the layout to `sink` (None: record nothing; the caller closes it); with
     `keep_records`, keep every step's record and its diagnostics as well (the `Recording` the
-    viser scene serves). `ego_models` drives the planners it names (by name) under their own ego
-    model instead of `sim_config`'s: one planner under two controllers, side by side. `start`
-    replaces the ego's logged start state (an out-of-distribution start, planner_core.simulation.perturb,
+    viser scene serves). `drives` drives the planners it names (by name) under their own ego
+    model or tracker limits instead of `sim_config`'s: one planner under two controllers, side by
+    side. `start` replaces the ego's logged start state (an out-of-distribution start, planner_core.simulation.perturb,
     with `scene` its perturbed scene)."""
     num_steps = sim.resolve_num_steps(scene, sim_config)
     rasterizers = Rasterizers(scene, raster_config)  # each checkpoint sees the raster it was trained on
@@ -178,8 +178,8 @@ def run_replay(
             if sink is not None:
                 sink.log_text(planner.name, sim_config.start_step,
                               f"replay of {scene.id} with planner {planner.name}: {num_steps} steps")
-            own = (ego_models or {}).get(planner.name)
-            config = sim_config if own is None else dataclasses.replace(sim_config, ego_model=own)
+            own = (drives or {}).get(planner.name)
+            config = sim_config if own is None else own.applied_to(sim_config)
             judged = sim.JudgedRun(scene, planner, rasterizers.for_planner(planner), config, target_config, start)
             bar = progress_bar(judged, total=num_steps, desc=f"{scene.id} · {planner.name}", unit="step",
                                disable=not progress, leave=False)
@@ -245,7 +245,7 @@ def record_to_file(
     target_config: TargetConfig | None = None,
     flags: Mapping[str, str] | None = None,
     keep_records: bool = False,
-    ego_models: Mapping[str, sim.EgoModel] | None = None,
+    drives: Mapping[str, sim.PlannerDrive] | None = None,
     start: EgoState | None = None,
 ) -> ReplayStats:
     """Replay into an .rrd at `path`, written to a temporary file beside it and moved into place
@@ -264,7 +264,7 @@ def record_to_file(
     finished: Replayed | None = None
     try:
         finished = run_replay(scene, planners, sink, sim_config, raster_config, progress, target_config, keep_records,
-                              ego_models, start)
+                              drives, start)
         _write_file(sink.close(), partial, path)
         os.replace(partial, path)
     except KeyboardInterrupt as exc:

@@ -108,7 +108,7 @@ def adjacent_event(marks: Sequence[EventMark], t: int, forward: bool) -> int | N
 
 def record_runs(scene: Scene, planners: Sequence[Planner], sim_config: sim.SimConfig | None = None,
                 target_config: TargetConfig | None = None, raster_config: RasterConfig | None = None,
-                progress: bool = False, ego_models: Mapping[str, sim.EgoModel] | None = None,
+                progress: bool = False, drives: Mapping[str, sim.PlannerDrive] | None = None,
                 start: EgoState | None = None) -> Recording:
     """Roll every planner out on `scene` and keep what each step recorded (default settings:
     those of `heatviz replay`, without ground truth unless `target_config`): heatviz.replay's
@@ -117,7 +117,7 @@ def record_runs(scene: Scene, planners: Sequence[Planner], sim_config: sim.SimCo
         raise ExploreError("explore needs at least one planner")
     return run_replay(scene, planners, None, sim_config or sim.SimConfig(),
                       raster_config=raster_config or RasterConfig(), progress=progress, target_config=target_config,
-                      keep_records=True, ego_models=ego_models, start=start).recording
+                      keep_records=True, drives=drives, start=start).recording
 
 
 def scaled_series(values: np.ndarray) -> tuple[np.ndarray, float, float]:

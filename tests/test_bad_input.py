@@ -127,8 +127,16 @@ USAGE_ROWS = {
                                            "tracker-heading, waypoint, ideal"),
     "planner:ego model pair outside replay and explore": (["inspect", "follow-0001", "--models", "M3:tracker-heading",
                                                            "--frame", "20", "--out", "{tmp}/f.png"],
-                                                          "--models M3:tracker-heading: a PLANNER:EGO_MODEL pair is "
-                                                          "for replay and explore; here give the planner and --ego-model"),
+                                                          "--models M3:tracker-heading: a PLANNER:EGO_MODEL or "
+                                                          "PLANNER:NAME=VALUE pair is for replay and explore; here give "
+                                                          "the planner and --ego-model"),
+    "planner under tracker limits the tracker refuses": (["replay", "follow-0001", "--models", "M3:lookahead_s=0",
+                                                          *NO_OUTPUT],
+                                                         "--models M3:lookahead_s=0: tracker limit lookahead_s must be "
+                                                         "positive and finite, got 0.0"),
+    "planner under an unknown tracker limit": (["replay", "follow-0001", "--models", "M3:lookahead=1", *NO_OUTPUT],
+                                               "--models M3:lookahead=1: expected NAME=VALUE with NAME one of "
+                                               "lookahead_s, min_lookahead_m, anticipation_s,"),
     "agent threshold below -1 (eval)": (["eval", "--models", "log", "--agent-threshold=-2", "--out", "{tmp}/ev"],
                                         "argument --agent-threshold: expected a label probability threshold in "
                                         "[-1, 1] (-1 keeps every agent), got '-2'"),

@@ -472,8 +472,8 @@ def test_the_turn_probe_reads_the_logs_own_plan_as_the_log_and_only_turning_stat
 def test_tracker_variants_parse_fields_over_the_shared_tracker_and_refuse_bad_ones():
     import argparse
 
-    from benchmarks.tracker_variants import parse_tracker, tracker_label
-    from planner_core.simulation.tracker import TrackerLimits
+    from benchmarks.tracker_variants import parse_tracker
+    from planner_core.simulation.tracker import TrackerLimits, tracker_label
 
     assert parse_tracker("") == TrackerLimits() and tracker_label(parse_tracker("")) == "shared tracker"
     limits = parse_tracker("lookahead_s=1.0, min_lookahead_m=5")

@@ -605,3 +605,29 @@ def test_a_perturbed_replay_names_its_seed_in_the_recording_and_refuses_a_filter
     assert code == 1 and not filtered.exists()
     assert lines[-1] == ("heatviz replay: error: the perturbed start of follow-9007 with seed 0 is one the evaluation "
                          "filters out (agents_overlap); try another seed, e.g. --perturbed 1")
+
+
+def test_one_network_under_two_tracker_lookaheads_side_by_side(tmp_path, capsys):
+    from tests.rrd_query import read_contents, rows_of
+
+    out_path = tmp_path / "lookahead.rrd"
+    code, out, err = run_main(capsys, "replay", "intersection-9310", "--models", "M2d", "M2d:lookahead_s=1.0",
+                              "--steps", "30", "--save", str(out_path), "--viewer", "none", "--no-progress")
+    assert code == 0, err
+    assert "M2d: PASS intersection-9310" in out and "M2d-lookahead_s-1: PASS intersection-9310" in out
+    contents = read_contents(out_path)
+    assert {e.split("/")[1] for e in contents.entities} >= {"M2d", "M2d-lookahead_s-1"}
+    ((_, (flags,)),) = rows_of(out_path, "/__properties/heatviz", "flags")
+    assert " --models M2d M2d:lookahead_s=1.0 " in f" {flags} "  # as typed, so that it replays
+
+
+def test_a_planner_drive_replaces_only_what_it_names():
+    from planner_core import simulation as sim
+    from planner_core.simulation.tracker import TrackerLimits
+
+    base = sim.SimConfig(num_steps=7, ego_model=sim.EgoModel.TRACKER)
+    far = sim.PlannerDrive(tracker=TrackerLimits(lookahead_s=1.0)).applied_to(base)
+    assert (far.tracker.lookahead_s, far.ego_model, far.num_steps) == (1.0, sim.EgoModel.TRACKER, 7)
+    heading = sim.PlannerDrive(ego_model=sim.EgoModel.TRACKER_HEADING).applied_to(base)
+    assert heading.tracker == base.tracker and heading.ego_model is sim.EgoModel.TRACKER_HEADING
+    assert sim.PlannerDrive().applied_to(base) == base

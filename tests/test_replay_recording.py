@@ -573,11 +573,11 @@ def test_view_rejects_a_truncated_recording(compare_recording, tmp_path):
 
 def test_each_planner_drives_under_its_own_ego_model_where_one_is_given():
     from heatviz.replay import run_replay
-    from planner_core.simulation.config import EgoModel
+    from planner_core.simulation.config import EgoModel, PlannerDrive
 
     planners = [DriftingStop("arc"), DriftingStop("heading")]
     replayed = run_replay(straight_scene(), planners, None, SimConfig(num_steps=60), progress=False,
-                          keep_records=True, ego_models={"heading": EgoModel.TRACKER_HEADING})
+                          keep_records=True, drives={"heading": PlannerDrive(ego_model=EgoModel.TRACKER_HEADING)})
     end = {run.name: run.records[-1].ego.speed for run in replayed.recording.runs}
     assert end["heading"] == 0.0  # the plan's forward progress is nil: it stops
     assert end["arc"] > 0.5  # the arc counts the drift and the jitter: it creeps on

@@ -3,6 +3,7 @@ the steps a scene allows."""
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from dataclasses import dataclass, field
@@ -83,6 +84,20 @@ class SimConfig:
             raise SimConfigError(f"limits must be KinematicLimits, got {type(self.limits).__name__}")
         if not isinstance(self.tracker, TrackerLimits):
             raise SimConfigError(f"tracker must be TrackerLimits, got {type(self.tracker).__name__}")
+
+
+@dataclass(frozen=True)
+class PlannerDrive:
+    """How one planner of a side-by-side run drives where it differs from the run's SimConfig: its
+    own ego model and its own tracker limits (None: the run's). `heatviz replay --models M3
+    M3:tracker-heading M3:lookahead_s=1.0` puts one network under three controllers."""
+
+    ego_model: EgoModel | None = None
+    tracker: TrackerLimits | None = None
+
+    def applied_to(self, config: SimConfig) -> SimConfig:
+        changes = {"ego_model": self.ego_model, "tracker": self.tracker}
+        return dataclasses.replace(config, **{k: v for k, v in changes.items() if v is not None})
 
 
 def max_closed_loop_steps(scene: Scene, start_step: int) -> int:

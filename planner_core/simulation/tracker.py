@@ -29,6 +29,7 @@ the ego does is what the model planned, executed as a car can. `track` is pure.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -77,6 +78,31 @@ class TrackerLimits:
         if self.anticipation_s is not None and self.anticipation_s <= self.lookahead_s:
             raise TrackerConfigError(f"anticipation_s must be longer than lookahead_s ({self.lookahead_s:g} s) "
                                      f"or None, got {self.anticipation_s:g}")
+
+
+def tracker_from_fields(text: str) -> TrackerLimits:
+    """`NAME=VALUE,...` (e.g. 'lookahead_s=1.0,min_lookahead_m=5') as the shared TrackerLimits with
+    those fields replaced; '' is the shared tracker. TrackerConfigError, one line, for an unknown
+    field, a value that is not a number ('none' for anticipation_s), or limits the tracker refuses."""
+    names = [f.name for f in dataclasses.fields(TrackerLimits)]
+    changes: dict[str, float | None] = {}
+    for item in filter(None, (part.strip() for part in text.split(","))):
+        name, sep, value = item.partition("=")
+        if not sep or name not in names:
+            raise TrackerConfigError(f"expected NAME=VALUE with NAME one of {', '.join(names)}, got {item!r}")
+        try:
+            changes[name] = None if value.lower() == "none" else float(value)
+        except ValueError:
+            raise TrackerConfigError(f"{name} must be a number (or none), got {value!r}") from None
+    return dataclasses.replace(TrackerLimits(), **changes)
+
+
+def tracker_label(limits: TrackerLimits) -> str:
+    """The fields where `limits` differs from the shared tracker ('lookahead_s=1'), or 'shared tracker'."""
+    shared = TrackerLimits()
+    changed = [f"{f.name}={'none' if getattr(limits, f.name) is None else format(getattr(limits, f.name), 'g')}"
+               for f in dataclasses.fields(limits) if getattr(limits, f.name) != getattr(shared, f.name)]
+    return ",".join(changed) or "shared tracker"
 
 
 def plan_path(plan: PlanOutput) -> tuple[np.ndarray, np.ndarray]:
