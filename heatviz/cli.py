@@ -112,7 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "recording, e.g. --models M0 M2d, or --models M3 new/M3-new.safetensors to compare a "
                           "candidate with the shipped M3; PLANNER:EGO_MODEL drives that planner under its own ego "
                           "model, e.g. --models M3 M3:tracker-heading, and PLANNER:NAME=VALUE,... under its own "
-                          "tracker limits, e.g. --models M2d M2d:lookahead_s=1.0 (aliases: --planner ID, --compare ID ...)")
+                          "tracker limits, e.g. --models M2d M2d:lookahead_s=1.0 "
+                          "(aliases: --planner ID, --compare ID ...)")
     who.add_argument("--planner", nargs=1, dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     who.add_argument("--compare", nargs="+", dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     _add_closed_loop_flags(p_replay, targets_help="ground-truth configuration logged under <planner>/gt each step")
@@ -188,7 +189,8 @@ def build_parser() -> argparse.ArgumentParser:
     who = p_explore.add_mutually_exclusive_group()
     who.add_argument("--models", nargs="+", default=["M2d"], metavar="PLANNER",
                      help="planners to run, switchable in the GUI (default: M2d); e.g. --models M2d M0; ids or "
-                          "checkpoint files, PLANNER:EGO_MODEL or PLANNER:NAME=VALUE,... pairs, as in replay (aliases, as in replay: "
+                          "checkpoint files, PLANNER:EGO_MODEL or PLANNER:NAME=VALUE,... pairs, as in replay "
+                          "(aliases, as in replay: "
                           "--planner ID, --compare ID ...)")
     who.add_argument("--planner", nargs=1, dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     who.add_argument("--compare", nargs="+", dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)

@@ -477,12 +477,14 @@ def test_tracker_variants_parse_fields_over_the_shared_tracker_and_refuse_bad_on
 
     assert parse_tracker("") == TrackerLimits() and tracker_label(parse_tracker("")) == "shared tracker"
     limits = parse_tracker("lookahead_s=1.0, min_lookahead_m=5")
-    assert (limits.lookahead_s, limits.min_lookahead_m, limits.max_accel_mps2) == (1.0, 5.0, TrackerLimits().max_accel_mps2)
+    shared = TrackerLimits()
+    assert (limits.lookahead_s, limits.min_lookahead_m, limits.max_accel_mps2) == (1.0, 5.0, shared.max_accel_mps2)
     assert tracker_label(limits) == "lookahead_s=1,min_lookahead_m=5"
     assert parse_tracker("anticipation_s=1.0").anticipation_s == 1.0
     for text, message in [("lookahead=1", "expected NAME=VALUE with NAME one of lookahead_s, "),
                           ("lookahead_s=fast", "lookahead_s must be a number (or none), got 'fast'"),
-                          ("anticipation_s=0.5", "anticipation_s must be longer than lookahead_s (0.6 s) or None, got 0.5"),
+                          ("anticipation_s=0.5",
+                           "anticipation_s must be longer than lookahead_s (0.6 s) or None, got 0.5"),
                           ("max_accel_mps2=0", "tracker limit max_accel_mps2 must be positive and finite, got 0.0")]:
         with pytest.raises(argparse.ArgumentTypeError, match=re.escape(message)):
             parse_tracker(text)
@@ -526,8 +528,8 @@ def test_tracker_variants_drive_the_evaluations_runs_under_each_tracker(capsys):
                           "--no-progress", "--trackers", "", "lookahead_s=1.0"]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert [line.split(":")[0] for line in lines] == ["M3 [shared tracker]", "M3 [lookahead_s=1]"]
-    assert all(re.search(r": logged start [0-5]/5 \(LF [01], LC [01], INT [01], NUDGE [01], SL [01]\); perturbed [0-5]/[0-5] ",
-                         line) for line in lines)
+    counts = r": logged start [0-5]/5 \(LF [01], LC [01], INT [01], NUDGE [01], SL [01]\); perturbed [0-5]/[0-5] "
+    assert all(re.search(counts, line) for line in lines)
     for argv, message in [(["--seeds", "100", "200"], "--seeds must be fresh seeds within 9000-9999"),
                           (["--models", "M9"], "unknown model 'M9'"),
                           (["--trackers", "speed=1"], "expected NAME=VALUE")]:
@@ -546,7 +548,8 @@ def test_a_tracker_variants_trace_is_the_evaluations_drive_and_the_plot_draws_ea
 
     scene = load_scene("nudge-9400")
     trace = drive_trace(scene, build_planner("M2d"), TrackerLimits())
-    assert trace.t[0] == sim.SimConfig().start_step and len(trace.t) == len(trace.lateral_m) == len(trace.speed_over_log_mps)
+    assert trace.t[0] == sim.SimConfig().start_step
+    assert len(trace.t) == len(trace.lateral_m) == len(trace.speed_over_log_mps)
     assert abs(trace.lateral_m[0]) < 1e-9 and abs(trace.speed_over_log_mps[0]) < 1e-9  # it starts on its log
     (nominal,) = [r for r, _ in evaluate_job(Job("nudge-9400", (), ("M2d",), False, 0, sim.AgentsMode.LOG, None))]
     assert (trace.first_fail_step is None) == nominal.passed

@@ -712,7 +712,8 @@ def test_explore_runs_one_planner_under_two_ego_models():
     from handmade import DriftingStop, straight_scene
 
     recording = record_runs(straight_scene(), [DriftingStop("arc"), DriftingStop("heading")],
-                            sim.SimConfig(num_steps=60), drives={"heading": sim.PlannerDrive(ego_model=sim.EgoModel.TRACKER_HEADING)})
+                            sim.SimConfig(num_steps=60),
+                            drives={"heading": sim.PlannerDrive(ego_model=sim.EgoModel.TRACKER_HEADING)})
     end = {run.name: run.records[-1].ego.speed for run in recording.runs}
     assert end["heading"] == 0.0 and end["arc"] > 0.5
 
