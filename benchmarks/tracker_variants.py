@@ -16,7 +16,7 @@ the 2-core machine.
 each tracker: its signed distance from the logged path (left of it positive) and its speed less
 the log's at the same step, a cross where the run first fails:
 
-    python -m benchmarks.tracker_variants --models M2d --trackers "" lookahead_s=1.0 \
+    python -m benchmarks.tracker_variants --models M2d --trackers "" lookahead_s=1.0 \\
         --plot intersection-9310 --out docs/images/tracker-variants-intersection-9310.png
 """
 
