@@ -190,8 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
     who.add_argument("--models", nargs="+", default=["M2d"], metavar="PLANNER",
                      help="planners to run, switchable in the GUI (default: M2d); e.g. --models M2d M0; ids or "
                           "checkpoint files, PLANNER:EGO_MODEL or PLANNER:NAME=VALUE,... pairs, as in replay "
-                          "(aliases, as in replay: "
-                          "--planner ID, --compare ID ...)")
+                          "(aliases, as in replay: --planner ID, --compare ID ...)")
     who.add_argument("--planner", nargs=1, dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     who.add_argument("--compare", nargs="+", dest="models", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     _add_closed_loop_flags(p_explore, targets_help="ground-truth heatmap shown as the second surface")

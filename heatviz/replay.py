@@ -166,8 +166,8 @@ def run_replay(
     `keep_records`, keep every step's record and its diagnostics as well (the `Recording` the
     viser scene serves). `drives` drives the planners it names (by name) under their own ego
     model or tracker limits instead of `sim_config`'s: one planner under two controllers, side by
-    side. `start` replaces the ego's logged start state (an out-of-distribution start, planner_core.simulation.perturb,
-    with `scene` its perturbed scene)."""
+    side. `start` replaces the ego's logged start state (an out-of-distribution start,
+    planner_core.simulation.perturb, with `scene` its perturbed scene)."""
     num_steps = sim.resolve_num_steps(scene, sim_config)
     rasterizers = Rasterizers(scene, raster_config)  # each checkpoint sees the raster it was trained on
     verdicts: dict[str, SceneResult] = {}
