@@ -21,6 +21,7 @@ import argparse
 import numpy as np
 
 from benchmarks.fresh_seeds import add_seeds_argument, fresh_seeds
+from benchmarks.logged_states import plans_on_the_log
 
 FAMILIES = ("follow", "lanechange", "intersection", "nudge", "slowlead")
 STEP_EVERY = 5
@@ -33,38 +34,25 @@ def probe(model_id: str, families: list[str], seeds: range) -> np.ndarray:
     """Rows (logged speed, log's progress, plan's arc, plan's progress along heading, each in 1 s;
     the progress along heading of the plan to the log's goal; the chosen goal's distance from the
     ego less the log's goal's, m)."""
-    from planner_core.models.base import Observation
-    from planner_core.models.learned import Rasterizers
     from planner_core.models.registry import build_planner
     from planner_core.simulation.tracker import plan_progress, plan_progress_along_heading
-    from planner_core.sources import load_scene
-    from planner_core.world.scene import EgoState
 
     planner = build_planner(model_id)
     rows = []
-    for family in families:
-        for seed in seeds:
-            scene = load_scene(f"{family}-{seed:04d}")
-            rasterizer = Rasterizers(scene).for_planner(planner)
-            history = rasterizer.config.history_steps
-            log = scene.ego
-            for t in range(history, scene.num_steps - 20, STEP_EVERY):
-                ego = EgoState.from_log(log, t, history, scene.dt)
-                planner.reset(scene)
-                raster = rasterizer.rasterize(t, ego)
-                plan = planner.plan(Observation(scene, t, ego, raster))
-                span = slice(t, t + ONE_SECOND_STEPS + 1)
-                logged = float(np.hypot(np.diff(log.x[span]), np.diff(log.y[span])).sum())
-                horizon = ONE_SECOND_STEPS * scene.dt
-                goal_world = np.array([log.x[t + GOAL_STEPS], log.y[t + GOAL_STEPS]])
-                if getattr(planner, "has_heatmap", False):
-                    to_log_goal = planner.plan_for_goal(raster, raster.frame.world_to_pixel(goal_world), float(ego.speed))
-                    staged = (plan_progress_along_heading(to_log_goal, scene.dt, horizon),
-                              float(np.hypot(*plan.goal_m) - np.hypot(*(goal_world - [log.x[t], log.y[t]]))))
-                else:
-                    staged = (np.nan, np.nan)  # one stage: no goal to give it
-                rows.append((float(log.speed[t]), logged, plan_progress(plan, scene.dt, horizon),
-                             plan_progress_along_heading(plan, scene.dt, horizon), *staged))
+    for scene, t, raster, plan in plans_on_the_log(planner, families, seeds, STEP_EVERY, GOAL_STEPS):
+        log = scene.ego
+        span = slice(t, t + ONE_SECOND_STEPS + 1)
+        logged = float(np.hypot(np.diff(log.x[span]), np.diff(log.y[span])).sum())
+        horizon = ONE_SECOND_STEPS * scene.dt
+        goal_world = np.array([log.x[t + GOAL_STEPS], log.y[t + GOAL_STEPS]])
+        if getattr(planner, "has_heatmap", False):
+            to_log_goal = planner.plan_for_goal(raster, raster.frame.world_to_pixel(goal_world), float(log.speed[t]))
+            staged = (plan_progress_along_heading(to_log_goal, scene.dt, horizon),
+                      float(np.hypot(*plan.goal_m) - np.hypot(*(goal_world - [log.x[t], log.y[t]]))))
+        else:
+            staged = (np.nan, np.nan)  # one stage: no goal to give it
+        rows.append((float(log.speed[t]), logged, plan_progress(plan, scene.dt, horizon),
+                     plan_progress_along_heading(plan, scene.dt, horizon), *staged))
     return np.array(rows).reshape(-1, 6)
 
 

@@ -249,6 +249,33 @@ def test_plan_speed_probe_refuses_seeds_outside_the_fresh_range(capsys):
     assert "--seeds must be fresh seeds within 9000-9999" in capsys.readouterr().err
 
 
+def test_goal_reach_bands_split_by_the_logs_speed_change_and_speed():
+    from benchmarks.goal_reach import MIN_STATES, band_lines
+
+    # (logged speed, its change over 2 s, goal less the log's distance, the log's distance, desired speed)
+    speeding_up = np.array([[6.0, 2.0, -1.0 - 0.1 * k, 17.0, 10.0 + k] for k in range(MIN_STATES)])
+    steady = np.array([[12.0, 0.0, 0.2, 24.0, 12.0]] * MIN_STATES)
+    too_few = np.array([[1.0, -3.0, 0.5, 1.0, 9.0]] * (MIN_STATES - 1))  # braking below 2 m/s: left out
+    lines = band_lines("M3", np.concatenate([speeding_up, steady, too_few]))
+    assert lines[0] == "M3 steady at 9-40 m/s: 5 states, log goes 24.0 m; goal +0.20 m beyond it (+0.8%)"
+    assert lines[1] == "M3 speeds up at 5-9 m/s: 5 states, log goes 17.0 m; goal -1.20 m beyond it (-7.1%)"
+    # the faster the scene's desired speed, the shorter the goal here: a correlation of -1
+    assert lines[2] == "M3 speeding up: shortfall against the scene's desired speed, correlation -1.00 over 5 states"
+    assert len(lines) == 3
+    assert band_lines("M3", steady) == [lines[0]]  # no state speeds up: no correlation line
+
+
+def test_goal_reach_refuses_seeds_outside_the_fresh_range_and_models_without_a_goal(capsys):
+    from benchmarks.goal_reach import main as reach_main
+
+    with pytest.raises(SystemExit):
+        reach_main(["--seeds", "8990", "9001"])
+    assert "--seeds must be fresh seeds within 9000-9999" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        reach_main(["--models", "M3", "M1", "--seeds", "9500", "9501"])
+    assert "--models: M1 picks no goal; give heatmap models (M2a, M2b, M2c, M2d, M3" in capsys.readouterr().err
+
+
 def test_the_grid_probe_finds_a_2x2_pattern_and_none_on_a_smooth_heatmap():
     from benchmarks.heatmap_grid import phase_means
 
