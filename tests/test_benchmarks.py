@@ -249,6 +249,23 @@ def test_plan_speed_probe_refuses_seeds_outside_the_fresh_range(capsys):
     assert "--seeds must be fresh seeds within 9000-9999" in capsys.readouterr().err
 
 
+def test_open_loop_probes_plan_with_the_ego_on_its_log_at_every_nth_step():
+    from benchmarks.logged_states import plans_on_the_log
+    from planner_core.bev.raster import RasterConfig
+    from planner_core.models.registry import build_planner
+
+    states = list(plans_on_the_log(build_planner("log"), ["follow"], range(9500, 9501), 50, 20))
+    scene = states[0][0]
+    history = RasterConfig().history_steps  # the first step with a full past
+    assert [t for _, t, _, _ in states] == list(range(history, scene.num_steps - 20, 50))
+    for _, t, raster, plan in states:
+        log = scene.ego
+        np.testing.assert_allclose(raster.frame.ego_pose[:2], [log.x[t], log.y[t]])  # the ego sits on its log
+        # the log planner's plan is the log itself: its 2 s pose as far away as the log's
+        assert np.hypot(*plan.waypoints[19, :2]) == pytest.approx(np.hypot(log.x[t + 20] - log.x[t],
+                                                                           log.y[t + 20] - log.y[t]))
+
+
 def test_goal_reach_bands_split_by_the_logs_speed_change_and_speed():
     from benchmarks.goal_reach import MIN_STATES, band_lines
 
