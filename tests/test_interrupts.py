@@ -24,7 +24,10 @@ from planner_core.evaluation import backends
 from planner_core.training.checkpoint import load_checkpoint, read_info
 
 HEATVIZ = Path(sys.executable).parent / "heatviz"
-SCENES = ("follow-0001", "nudge-0002", "lanechange-0003", "intersection-0004", "slowlead-0005")
+# Enough scenes that the run is still going after the second has finished: the interrupt test
+# signals then, and under a loaded CI machine five scenes (about 1 s of work left) could finish first.
+SCENES = ("follow-0001", "nudge-0002", "lanechange-0003", "intersection-0004", "slowlead-0005",
+          "follow-0006", "nudge-0007", "lanechange-0008", "intersection-0009", "slowlead-0010")
 STEPS = "30"
 
 
