@@ -105,9 +105,9 @@ DEFAULT_AUGMENTATION: dict[str, AugmentConfig] = {
 # M3's six rounds in three stages: two with uniform draws, then four with the relabelled states drawn by the
 # sampling weights and pull-away samples up-weighted 3x, which took the red-light runs of two rounds away
 # without leaving the ego standing after the green (README, "M3").
-# Its rollouts drive under the tracker's first lookahead (1 s), as the shipped M3's did, so that the one command
-# still makes the shipped weights; --dagger-lookahead-s 0.6 rolls out under the shared tracker of today, which
-# passed fewer fresh scenes (README, "M3": the retraining under the shorter lookahead).
+# Its rollouts drive under the tracker's first lookahead (1 s), as the shipped M3's did (its weights come from a
+# chain of four runs under that lookahead, README "M3"); --dagger-lookahead-s 0.6 rolls out under the shared
+# tracker of today, which passed fewer fresh scenes (README, "M3": the retraining under the shorter lookahead).
 DEFAULT_DAGGER: dict[str, DaggerConfig] = {"M3": DaggerConfig(rounds=6, stages=(
     DaggerStage(2), DaggerStage(2, weighted=True, pull_away_weight=3.0), DaggerStage(2, weighted=True, pull_away_weight=3.0)),
     rollout_lookahead_s=FIRST_LOOKAHEAD_S)}
