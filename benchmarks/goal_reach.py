@@ -6,9 +6,9 @@ over those 2 s and of its speed.
 
     python -m benchmarks.goal_reach --models M3 M2d --families intersection slowlead follow --seeds 9500 9518
 
-A goal that falls short only while the log accelerates is a plan that accelerates less than the
-log, and in closed loop the gap grows: the next raster's past shows the slower drive, and the
-goal is read off it again (README, "M3": what is left). The last line per model correlates the
+A goal that falls short while the log accelerates is a plan that accelerates less than the log,
+and in closed loop the gap grows: the next raster's past shows the slower drive, and the goal is
+read off it again (README, "M3": what holds M3 back now). The last line per model correlates the
 shortfall with the scene's desired speed (the expert's, the fastest the log drives), which no
 input shows the network.
 """
@@ -58,7 +58,8 @@ def band_lines(model_id: str, rows: np.ndarray) -> list[str]:
             if len(band) < MIN_STATES:
                 continue
             share = np.median(band[:, 2] / np.maximum(band[:, 3], 1.0))
-            out.append(f"{model_id} {name} at {lo:g}-{hi:g} m/s: {len(band)} states, log goes {np.median(band[:, 3]):.1f} m; "
+            out.append(f"{model_id} {name} at {lo:g}-{hi:g} m/s: {len(band)} states, "
+                       f"log goes {np.median(band[:, 3]):.1f} m; "
                        f"goal {np.median(band[:, 2]):+.2f} m beyond it ({share:+.1%})")
     up = rows[rows[:, 1] >= 1.0]
     if len(up) >= MIN_STATES and np.ptp(up[:, 4]) > 0 and np.ptp(up[:, 2]) > 0:
@@ -78,7 +79,8 @@ def main(argv: list[str] | None = None) -> int:
 
     goalless = [m for m in args.models if m not in HEATMAP_IDS]
     if goalless:
-        p.error(f"--models: {', '.join(goalless)} {'picks' if len(goalless) == 1 else 'pick'} no goal; give heatmap models ({', '.join(HEATMAP_IDS)})")
+        verb = "picks" if len(goalless) == 1 else "pick"
+        p.error(f"--models: {', '.join(goalless)} {verb} no goal; give heatmap models ({', '.join(HEATMAP_IDS)})")
     for model_id in args.models:
         for line in band_lines(model_id, probe(model_id, args.families, seeds)):
             print(line, flush=True)
