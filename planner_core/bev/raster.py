@@ -46,6 +46,8 @@ MAP_CHANNELS = (
     "route",
 )
 LIGHT_CHANNELS = {LightState.RED: "light_red", LightState.YELLOW: "light_yellow", LightState.GREEN: "light_green"}
+SPEED_LIMIT_CHANNEL = "speed_limit"
+SPEED_LIMIT_FULL_SCALE_MPS = 20.0  # the speed limit channel's 255; the procedural limits are 8-15 m/s
 
 _SHIFT = 8  # fractional bits of the fixed-point coordinates given to OpenCV's drawing functions
 _ONE = float(1 << _SHIFT)
@@ -84,6 +86,10 @@ class RasterConfig:
         status). False (the default, every shipped checkpoint's): also the approach lane before
         the stop line, some 75 m of it on the procedural roads. An M2d trained with it still ran
         red lights, three on paper-50 (README, "What else was measured").
+    speed_limit: one more channel after MAP_CHANNELS, the drivable area at the scene's speed
+        limit (255 = SPEED_LIMIT_FULL_SCALE_MPS), as nuPlan's map gives its lanes a limit; empty
+        where the scene has none (the real logs' maps). False (the default, and every checkpoint
+        from before it): no such channel.
     """
 
     bev: BevConfig = field(default_factory=BevConfig)
@@ -92,6 +98,7 @@ class RasterConfig:
     map_tile_px: int = 256
     route_neighbours: bool = True
     junction_lights: bool = False
+    speed_limit: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.bev, BevConfig):
@@ -111,6 +118,8 @@ class RasterConfig:
             raise RasterError(f"route_neighbours must be true or false, got {self.route_neighbours!r}")
         if not isinstance(self.junction_lights, (bool, np.bool_)):
             raise RasterError(f"junction_lights must be true or false, got {self.junction_lights!r}")
+        if not isinstance(self.speed_limit, (bool, np.bool_)):
+            raise RasterError(f"speed_limit must be true or false, got {self.speed_limit!r}")
 
     @property
     def view_reach_m(self) -> float:
@@ -122,13 +131,22 @@ class RasterConfig:
 
 
 def channel_names(config: RasterConfig) -> tuple[str, ...]:
-    """The raster's channels in order: agents_t0, agents_t-1, ..., ego_t0, ..., then MAP_CHANNELS."""
+    """The raster's channels in order: agents_t0, agents_t-1, ..., ego_t0, ..., then MAP_CHANNELS
+    (and SPEED_LIMIT_CHANNEL where the config draws it)."""
     steps = range(config.history_steps + 1)
     return (
         tuple("agents_t0" if k == 0 else f"agents_t-{k}" for k in steps)
         + tuple("ego_t0" if k == 0 else f"ego_t-{k}" for k in steps)
         + MAP_CHANNELS
+        + ((SPEED_LIMIT_CHANNEL,) if config.speed_limit else ())
     )
+
+
+def speed_limit_code(speed_limit_mps: float | None) -> int:
+    """The speed limit channel's value for a limit (0 for none), clipped to 255."""
+    if speed_limit_mps is None:
+        return 0
+    return int(np.clip(round(255.0 * speed_limit_mps / SPEED_LIMIT_FULL_SCALE_MPS), 1, 255))
 
 
 @dataclass(frozen=True)
@@ -746,4 +764,7 @@ class Rasterizer:
             m = 2 * k
             data[m:m + 4] = static.transpose(2, 0, 1)
             data[m + 4:m + 8] = dynamic.transpose(2, 0, 1)
+            if cfg.speed_limit:  # the drivable area (channel m) scaled to the limit's code
+                code = speed_limit_code(self.scene.speed_limit_mps)
+                data[m + 8] = (data[m].astype(np.uint16) * code // 255).astype(np.uint8)
         return Raster(data, self.channel_names, frame)

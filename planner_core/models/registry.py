@@ -40,11 +40,26 @@ def shipped_weights(model_id: str) -> Path:
     return WEIGHTS_DIR / f"{model_id}.safetensors"
 
 
+def check_displayable(info, path: Path) -> None:
+    """A CheckpointError unless `info` (a CheckpointInfo) was trained on the grid and the channels
+    that replays display and compare side by side (a speed limit channel after them is drawn for
+    the model alone): each checkpoint is shown the raster it was trained on (learned.raster_config_for)."""
+    from planner_core.bev.raster import SPEED_LIMIT_CHANNEL, RasterConfig, channel_names
+    from planner_core.training.checkpoint import CheckpointError
+
+    rendered = channel_names(RasterConfig())
+    if info.raster_channels not in (rendered, rendered + (SPEED_LIMIT_CHANNEL,)) \
+            or info.raster_config.bev != RasterConfig().bev:
+        raise CheckpointError(
+            f"checkpoint {path}: trained on {len(info.raster_channels)} raster channels "
+            f"[{', '.join(info.raster_channels)}] on another grid or with other channels than the "
+            f"{len(rendered)} channels heatviz renders; retrain it with `heatviz train {info.model_id}`")
+
+
 def _learned(model_id: str, goal_selection=None) -> Planner:
     """The shipped checkpoint of `model_id`; a missing one is a CheckpointError naming the file
     and the command that trains it. `goal_selection` (goal_selection.GoalSelection) replaces the
     checkpoint's own rule (its sidecar's, the argmax unless it names another) for the heatmap models."""
-    from planner_core.bev.raster import RasterConfig, channel_names
     from planner_core.models.learned import LearnedPlanner
     from planner_core.training.checkpoint import CheckpointError
 
@@ -55,14 +70,7 @@ def _learned(model_id: str, goal_selection=None) -> Planner:
         raise CheckpointError(f"checkpoint {path}: not found; {how}")
     planner = LearnedPlanner.from_checkpoint(path, ARCHIVED_IDS.get(model_id, model_id), goal_selection)
     planner.name = model_id
-    # each checkpoint is shown the raster it was trained on (learned.raster_config_for), but on
-    # the grid and with the channels that replays display and compare side by side
-    rendered = channel_names(RasterConfig())
-    if planner.info.raster_channels != rendered or planner.info.raster_config.bev != RasterConfig().bev:
-        raise CheckpointError(
-            f"checkpoint {path}: trained on {len(planner.info.raster_channels)} raster channels "
-            f"[{', '.join(planner.info.raster_channels)}] on another grid or with other channels than the "
-            f"{len(rendered)} channels heatviz renders; retrain it with `heatviz train {model_id}`")
+    check_displayable(planner.info, path)
     return planner
 
 

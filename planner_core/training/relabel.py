@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner_core.bev.raster import Rasterizer
+from planner_core.bev.raster import SPEED_LIMIT_CHANNEL, Rasterizer
 from planner_core.bev.targets import TargetBuilder, road_mask_of
 from planner_core.models.base import NUM_WAYPOINTS, Observation, Planner, PlanOutput
 from planner_core.models.expert import ExpertPlanner
@@ -19,6 +19,7 @@ from planner_core.simulation.expert import ExpertError
 from planner_core.simulation.loop import run as run_closed_loop
 from planner_core.simulation.perturb import PerturbConfig, perturb
 from planner_core.simulation.tracker import TrackerLimits
+from planner_core.sources.synthetic.families import Family
 from planner_core.training.dagger import DaggerConfig, DaggerRound
 from planner_core.training.hard_cases import is_interaction, is_overtake, is_red_light
 from planner_core.training.samples import FIELDS, TURN_THRESHOLD_RAD, SampleSpec, SceneRef, TurnClass
@@ -104,11 +105,19 @@ def relabel_scene(model: Planner, ref: SceneRef, spec: SampleSpec, stride: int, 
     builder = TargetBuilder(scene) if spec.target is not None else None
     out: dict[str, list] = {k: [] for k in FIELDS}
     disagreements = []
+    # the logged samples' speed limit dropout, drawn here per state (planner_core.training.samples)
+    dropout = spec.augment.speed_limit_dropout_prob if spec.raster.speed_limit else 0.0
+    rng = np.random.default_rng([spec.seed, list(Family).index(ref.family), ref.seed,
+                                 0 if perturb_seed is None else 1 + perturb_seed])
     for visit in labeller.visits:
         obs, label = visit.observation, visit.expert
         frame = obs.raster.frame
         drive = drive_of(obs, label)
-        out["raster"].append(obs.raster.data)
+        raster = obs.raster.data
+        if dropout and rng.random() < dropout:
+            raster = raster.copy()
+            raster[obs.raster.channel_names.index(SPEED_LIMIT_CHANNEL)] = 0
+        out["raster"].append(raster)
         out["waypoints"].append(label.waypoints.astype(np.float32))  # the raster is not turned: raster metres
         out["goal_px"].append(frame.world_to_pixel(drive[-1, :2]).astype(np.float32))
         out["speed"].append(np.float32(obs.ego.speed))

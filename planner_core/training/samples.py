@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from planner_core.bev.raster import RasterConfig, Rasterizer, channel_names
+from planner_core.bev.raster import SPEED_LIMIT_CHANNEL, RasterConfig, Rasterizer, channel_names
 from planner_core.bev.targets import TargetBuilder, TargetConfig, road_mask_of
 from planner_core.models.base import NUM_WAYPOINTS
 from planner_core.models.log import log_future_world, world_poses_to_ego
@@ -76,7 +76,9 @@ class AugmentConfig:
     chance that a standing ego is drawn rolling in at a low speed and braking onto its logged
     pose (speedup.roll_in); history_dropout_prob: chance that the raster shows none of the ego's
     past (the past-motion dropout of ChauffeurNet: the goal must then be read off the scene;
-    the speed input and the label stay)."""
+    the speed input and the label stay); speed_limit_dropout_prob: chance that a raster with a
+    speed limit channel shows it empty, as a map without limits does (the real logs'), so that a
+    model trained with the channel still drives there."""
 
     turn_balance: bool = False
     rotation_max_rad: float = 0.0
@@ -90,6 +92,7 @@ class AugmentConfig:
     slowdown_min: float = 0.6
     roll_in_prob: float = 0.0
     history_dropout_prob: float = 0.0
+    speed_limit_dropout_prob: float = 0.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.turn_balance, bool):
@@ -115,6 +118,8 @@ class AugmentConfig:
             raise SampleError(f"roll_in_prob must lie in [0, 1], got {self.roll_in_prob!r}")
         if not 0.0 <= self.history_dropout_prob <= 1.0:
             raise SampleError(f"history_dropout_prob must lie in [0, 1], got {self.history_dropout_prob!r}")
+        if not 0.0 <= self.speed_limit_dropout_prob <= 1.0:
+            raise SampleError(f"speed_limit_dropout_prob must lie in [0, 1], got {self.speed_limit_dropout_prob!r}")
 
 
 NO_AUGMENTATION = AugmentConfig()
@@ -285,6 +290,8 @@ def render_scene(ref: SceneRef, spec: SampleSpec, scene: Scene | None = None) ->
         if aug.history_dropout_prob and rng.random() < aug.history_dropout_prob:
             ego = dataclasses.replace(ego, history_valid=np.zeros_like(ego.history_valid))
         raster = rasterizer.rasterize(t, ego, rotation)
+        if aug.speed_limit_dropout_prob and rng.random() < aug.speed_limit_dropout_prob and spec.raster.speed_limit:
+            raster.data[raster.channel_names.index(SPEED_LIMIT_CHANNEL)] = 0
         frame = raster.frame
         out["raster"].append(raster.data)
         out["waypoints"].append(world_poses_to_ego((ego.x, ego.y, frame.frame_yaw), future).astype(np.float32))
@@ -319,11 +326,14 @@ _LATER_AUGMENTATIONS = {
     "slowdown_prob": ("slowdown_prob", "slowdown_min"),
     "roll_in_prob": ("roll_in_prob",),
     "history_dropout_prob": ("history_dropout_prob",),
+    "speed_limit_dropout_prob": ("speed_limit_dropout_prob",),
 }
 
 
 def _spec_json(spec: SampleSpec, refs: tuple[SceneRef, ...]) -> str:
     spec_value = to_json_value(spec)
+    if not spec.raster.speed_limit:  # a raster option added after caches existed, as above
+        del spec_value["raster"]["speed_limit"]
     for switch, names in _LATER_AUGMENTATIONS.items():
         if not getattr(spec.augment, switch):
             for name in names:

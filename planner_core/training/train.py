@@ -728,6 +728,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--junction-lights", action=argparse.BooleanOptionalAction, default=None,
                    help="raster: a light colours only its junction lanes, so the colour begins at the stop line "
                         "(RasterConfig.junction_lights; default off)")
+    p.add_argument("--speed-limit", action=argparse.BooleanOptionalAction, default=None,
+                   help="raster: one more channel, the drivable area at the scene's speed limit (empty where the "
+                        "map has none, as the real logs'; RasterConfig.speed_limit; default off)")
+    p.add_argument("--speed-limit-dropout", type=float, default=None, metavar="SHARE",
+                   help="with --speed-limit: share of samples (logged and relabelled) whose speed limit channel is "
+                        "empty, as on a map without limits (default 0)")
     p.add_argument("--dagger-rounds", type=int, default=None, metavar="N",
                    help="expert relabelling rounds after the epochs: roll the model out on training scenes, label "
                         "the states it visits with the expert's plan, fine-tune; N gives one stage of N rounds "
@@ -795,7 +801,7 @@ def augmentation_from_args(args: argparse.Namespace) -> AugmentConfig | None:
              "perturb_history": None if args.perturb_history is None else HistoryRule(args.perturb_history),
              "speedup_prob": args.speedup, "speedup_max": args.speedup_max,
              "slowdown_prob": args.slowdown, "slowdown_min": args.slowdown_min, "roll_in_prob": args.roll_in,
-             "history_dropout_prob": args.history_dropout}
+             "history_dropout_prob": args.history_dropout, "speed_limit_dropout_prob": args.speed_limit_dropout}
     given = {k: v for k, v in given.items() if v is not None}
     return dataclasses.replace(DEFAULT_AUGMENTATION[args.model_id], **given) if given else None
 
@@ -837,7 +843,11 @@ def target_from_args(args: argparse.Namespace) -> TargetConfig | None:
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """The shipped recipe (TrainConfig's defaults) with the flags given."""
-    raster = RasterConfig() if args.junction_lights is None else RasterConfig(junction_lights=args.junction_lights)
+    if args.speed_limit_dropout is not None and not args.speed_limit:
+        raise TrainConfigError("--speed-limit-dropout blanks the speed limit channel: give --speed-limit too")
+    raster_flags = {k: v for k, v in (("junction_lights", args.junction_lights), ("speed_limit", args.speed_limit))
+                    if v is not None}
+    raster = RasterConfig(**raster_flags)
     return TrainConfig(augment=augmentation_from_args(args), raster=raster, train_scenes=args.train_scenes, lr=args.lr,
         lr_schedule=args.lr_schedule, width=args.width, val_scenes=args.val_scenes, first_seed=args.first_seed,
         step_stride=args.step_stride, epochs=args.epochs, batch_size=args.batch_size,

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -304,7 +305,9 @@ class AgentFilter:
 @dataclass(frozen=True)
 class Scene:
     """One driving scene. `light_states` is (T, n_lights) int8 of LightState. `agent_filter`
-    says how a real log's agents were filtered (None: every agent of the source is a track)."""
+    says how a real log's agents were filtered (None: every agent of the source is a track).
+    `speed_limit_mps`: the speed limit of the scene's roads, where the source has one (the
+    procedural world draws one per scene; the AV2 and Lyft maps carry none: None)."""
 
     id: str
     source: str
@@ -317,9 +320,12 @@ class Scene:
     light_states: np.ndarray
     notes: tuple[str, ...] = field(default=())  # facts a user should know, e.g. "no semantic map"
     agent_filter: AgentFilter | None = None
+    speed_limit_mps: float | None = None
 
     def __post_init__(self) -> None:
         t = self.ego.x.shape[0]
+        _check(self.speed_limit_mps is None or (math.isfinite(self.speed_limit_mps) and self.speed_limit_mps > 0),
+               f"speed_limit_mps must be positive and finite or None, got {self.speed_limit_mps!r}")
         _check(self.dt > 0, f"dt must be positive, got {self.dt}")
         _check(self.agents.num_steps == t, f"agent tracks have {self.agents.num_steps} steps, ego has {t}")
         _check(self.light_states.ndim == 2 and self.light_states.shape[0] == t,

@@ -128,7 +128,8 @@ def simulate_layout(layout: Layout, scene_id: str, expert_config: ExpertConfig =
     tracks = Tracks(**rows, valid=valid, kind=kind, track_ids=track_ids)
     ego_track = EgoTrack(ego_log[:, 0].copy(), ego_log[:, 1].copy(), np.ascontiguousarray(ego_log[:, 2]),
                          ego_log[:, 3].copy(), float(layout.ego.length_m), float(layout.ego.width_m))
-    return Scene(scene_id, SOURCE, layout.category, dt, layout.map, tracks, ego_track, route, lights)
+    return Scene(scene_id, SOURCE, layout.category, dt, layout.map, tracks, ego_track, route, lights,
+                 speed_limit_mps=float(layout.speed_limit_mps))
 
 
 def _record(t: int, time_s: float, vehicles, vehicle_poses: np.ndarray, parked, pedestrians, rows, valid) -> None:
