@@ -16,6 +16,7 @@ input shows the network.
 from __future__ import annotations
 
 import argparse
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -46,21 +47,27 @@ def probe(model_id: str, families: list[str], seeds: range) -> np.ndarray:
     return np.array(rows).reshape(-1, 5)
 
 
+def bands(rows: np.ndarray) -> Iterator[tuple[str, float, float, np.ndarray]]:
+    """(change band name, low speed, high speed, its rows) for each band of the log's speed change
+    (column 1) and speed (column 0) that holds at least MIN_STATES rows."""
+    for name, lo_change, hi_change in CHANGE_BANDS_MPS:
+        changing = (rows[:, 1] >= lo_change) & (rows[:, 1] < hi_change)
+        for lo, hi in SPEED_BANDS_MPS:
+            band = rows[changing & (rows[:, 0] >= lo) & (rows[:, 0] < hi)]
+            if len(band) >= MIN_STATES:
+                yield name, lo, hi, band
+
+
 def band_lines(model_id: str, rows: np.ndarray) -> list[str]:
     """One line per band of speed change and speed with at least MIN_STATES states: the median
     shortfall in metres and as a share of the log's distance; then the correlation of the
     shortfall with the desired speed over the states that speed up."""
     out = []
-    for name, lo_change, hi_change in CHANGE_BANDS_MPS:
-        changing = (rows[:, 1] >= lo_change) & (rows[:, 1] < hi_change)
-        for lo, hi in SPEED_BANDS_MPS:
-            band = rows[changing & (rows[:, 0] >= lo) & (rows[:, 0] < hi)]
-            if len(band) < MIN_STATES:
-                continue
-            share = np.median(band[:, 2] / np.maximum(band[:, 3], 1.0))
-            out.append(f"{model_id} {name} at {lo:g}-{hi:g} m/s: {len(band)} states, "
-                       f"log goes {np.median(band[:, 3]):.1f} m; "
-                       f"goal {np.median(band[:, 2]):+.2f} m beyond it ({share:+.1%})")
+    for name, lo, hi, band in bands(rows):
+        share = np.median(band[:, 2] / np.maximum(band[:, 3], 1.0))
+        out.append(f"{model_id} {name} at {lo:g}-{hi:g} m/s: {len(band)} states, "
+                   f"log goes {np.median(band[:, 3]):.1f} m; "
+                   f"goal {np.median(band[:, 2]):+.2f} m beyond it ({share:+.1%})")
     up = rows[rows[:, 1] >= 1.0]
     if len(up) >= MIN_STATES and np.ptp(up[:, 4]) > 0 and np.ptp(up[:, 2]) > 0:
         out.append(f"{model_id} speeding up: shortfall against the scene's desired speed, correlation "

@@ -293,6 +293,29 @@ def test_goal_reach_refuses_seeds_outside_the_fresh_range_and_models_without_a_g
     assert "--models: M1 picks no goal; give heatmap models (M2a, M2b, M2c, M2d, M3" in capsys.readouterr().err
 
 
+def test_the_target_centre_is_zero_on_a_round_kernel_and_behind_the_goal_on_a_cut_one():
+    from benchmarks.target_centre import kernel_centre
+
+    rows, cols = np.mgrid[0:128, 0:128]
+    kernel = np.exp(-((rows - 64) ** 2 + (cols - 80) ** 2) / (2 * 5.0**2))
+    assert kernel_centre(kernel, np.array([64.2, 79.8]), 0.5) == pytest.approx((1.0, 0.0), abs=1e-9)
+    cut = np.where(cols > 82, 0.0, kernel)  # the far side of the kernel darkened, 1 m beyond the goal on
+    value, ahead = kernel_centre(cut, np.array([64.0, 80.0]), 0.5)
+    assert value == 1.0 and -1.0 < ahead < -0.3
+    assert np.isnan(kernel_centre(kernel, np.array([64.0, 130.0]), 0.5)[0])  # a goal off the raster
+
+
+def test_the_target_centre_probe_runs_on_training_seeds_only(capsys):
+    from benchmarks.target_centre import main as centre_main
+
+    with pytest.raises(SystemExit):
+        centre_main(["--seeds", "8999", "9001"])
+    assert "--seeds must be training seeds within 1000-8999 with FIRST < STOP, got 8999 9001" in capsys.readouterr().err
+    assert centre_main(["--families", "follow", "--seeds", "1000", "1001"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines and all(line.startswith("M3 ") and "target at the goal 1.00" in line for line in lines)
+
+
 def test_the_grid_probe_finds_a_2x2_pattern_and_none_on_a_smooth_heatmap():
     from benchmarks.heatmap_grid import phase_means
 

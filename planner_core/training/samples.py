@@ -290,7 +290,7 @@ def render_scene(ref: SceneRef, spec: SampleSpec, scene: Scene | None = None) ->
         if aug.history_dropout_prob and rng.random() < aug.history_dropout_prob:
             ego = dataclasses.replace(ego, history_valid=np.zeros_like(ego.history_valid))
         raster = rasterizer.rasterize(t, ego, rotation)
-        if aug.speed_limit_dropout_prob and rng.random() < aug.speed_limit_dropout_prob and spec.raster.speed_limit:
+        if spec.raster.speed_limit and aug.speed_limit_dropout_prob and rng.random() < aug.speed_limit_dropout_prob:
             raster.data[raster.channel_names.index(SPEED_LIMIT_CHANNEL)] = 0
         frame = raster.frame
         out["raster"].append(raster.data)
