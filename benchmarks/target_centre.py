@@ -19,11 +19,8 @@ import dataclasses
 import numpy as np
 
 from benchmarks.fresh_seeds import FIRST_FRESH
-from benchmarks.goal_reach import bands
+from benchmarks.goal_reach import FAMILIES, GOAL_STEPS, STEP_EVERY, bands
 
-FAMILIES = ("follow", "lanechange", "intersection", "nudge", "slowlead")
-STEP_STRIDE = 3
-GOAL_STEPS = 20
 HALF_WINDOW_PX = 12
 KERNEL_FLOOR = 0.5
 FIRST_TRAIN = 1000  # training scenes are 1000-8999; the fresh ones from FIRST_FRESH on are for checks
@@ -32,7 +29,8 @@ FIRST_TRAIN = 1000  # training scenes are 1000-8999; the fresh ones from FIRST_F
 def kernel_centre(heatmap: np.ndarray, goal_px: np.ndarray, pixel_size_m: float) -> tuple[float, float]:
     """The target's value at the goal pixel (row, col) and the centroid of (target - KERNEL_FLOOR)
     above 0 in the (2 HALF_WINDOW_PX + 1)-px square around it, metres ahead of the goal along +col
-    (the ego's heading in an unturned raster). (nan, nan) for a goal outside the raster."""
+    (the ego's heading in an unturned raster). nan for a goal outside the raster, and for a
+    centroid where no target in the square lies above the floor."""
     h, w = heatmap.shape
     r, c = np.round(goal_px).astype(int)
     if not (0 <= r < h and 0 <= c < w):
@@ -41,7 +39,7 @@ def kernel_centre(heatmap: np.ndarray, goal_px: np.ndarray, pixel_size_m: float)
     cols = np.arange(max(c - HALF_WINDOW_PX, 0), min(c + HALF_WINDOW_PX + 1, w))
     weight = np.clip(heatmap[rows, cols[0]:cols[-1] + 1] - KERNEL_FLOOR, 0.0, None)
     total = float(weight.sum())
-    ahead = float(((cols - c)[None, :] * weight).sum() / total) * pixel_size_m if total > 0 else 0.0
+    ahead = float(((cols - c)[None, :] * weight).sum() / total) * pixel_size_m if total > 0 else float("nan")
     return float(heatmap[r, c]), ahead
 
 
@@ -55,7 +53,7 @@ def probe(target_name: str, swept: bool, families: list[str], seeds: range) -> n
     config = TARGET_CONFIGS[target_name]
     if not swept:
         config = dataclasses.replace(config, swept_negatives=False)
-    spec = SampleSpec(target=config, step_stride=STEP_STRIDE, seed=0)
+    spec = SampleSpec(target=config, step_stride=STEP_EVERY, seed=0)
     rows = []
     for family in families:
         for seed in seeds:
@@ -67,7 +65,7 @@ def probe(target_name: str, swept: bool, families: list[str], seeds: range) -> n
                 if t + GOAL_STEPS >= len(speed):
                     continue
                 value, ahead = kernel_centre(heatmap, goal_px, spec.raster.bev.pixel_size_m)
-                if np.isfinite(value):
+                if np.isfinite(ahead):
                     rows.append((float(speed[t]), float(speed[t + GOAL_STEPS] - speed[t]), value, ahead))
     return np.array(rows).reshape(-1, 4)
 
