@@ -8,14 +8,16 @@ import dataclasses
 import numpy as np
 import pytest
 
+from planner_core.bev.raster import EGO_PAST_PREFIX, Rasterizer, channel_names
 from planner_core.bev.targets import TARGET_CONFIGS
 from planner_core.models.expert import ExpertPlanner
 from planner_core.sources import load_scene
 from planner_core.training.checkpoint import load_checkpoint, read_info, sha256_of
 from planner_core.training.dagger import DaggerConfig, DaggerError, DaggerStage, stages_of
 from planner_core.training.relabel import RelabellingPlanner, drive_of, relabel_scene, round_scenes
-from planner_core.training.samples import SampleSpec, scene_refs
+from planner_core.training.samples import AugmentConfig, SampleSpec, scene_refs
 from planner_core.training.train import TrainConfigError, train
+from planner_core.world.scene import EgoState
 from tests.handmade import StopPlanner
 from tests.test_train import tiny_config
 
@@ -225,3 +227,24 @@ def test_a_rollout_drives_under_the_trackers_lookahead_it_is_given():
     first, later = slice(0, 1), slice(1, 3)
     assert np.array_equal(runs[1.0]["raster"][first], runs[0.6]["raster"][first])  # the same start
     assert not np.array_equal(runs[1.0]["raster"][later], runs[0.6]["raster"][later])
+
+
+def test_relabelled_states_drop_the_egos_past_as_the_logged_samples_do(stopped_run):
+    ref, scene, (kept, _, _, _) = stopped_run
+    dropped = relabel_scene(StopPlanner(), ref, dataclasses.replace(
+        SPEC, augment=AugmentConfig(history_dropout_prob=1.0)), 10, None)[0]
+    names = channel_names(SPEC.raster)
+    past = [i for i, name in enumerate(names) if name.startswith(EGO_PAST_PREFIX)]
+    others = [i for i in range(len(names)) if i not in past]
+    assert len(past) == SPEC.raster.history_steps and (kept["raster"][:, past] > 0).any()
+    assert not dropped["raster"][:, past].any()
+    np.testing.assert_array_equal(dropped["raster"][:, others], kept["raster"][:, others])
+    for name in ("waypoints", "goal_px", "speed", "heatmap"):
+        np.testing.assert_array_equal(dropped[name], kept[name])
+    # blanking those channels is what drawing the ego with no valid past gives
+    ego = EgoState.from_log(scene.ego, 30, SPEC.raster.history_steps)
+    rasterizer = Rasterizer(scene, SPEC.raster)
+    blanked = rasterizer.rasterize(30, ego).data.copy()
+    blanked[past] = 0
+    no_past = dataclasses.replace(ego, history_valid=np.zeros_like(ego.history_valid))
+    np.testing.assert_array_equal(rasterizer.rasterize(30, no_past).data, blanked)

@@ -130,13 +130,16 @@ class RasterConfig:
         return b.pixel_size_m * max(float(np.hypot(c, r)) for c in cols for r in rows)
 
 
+EGO_PAST_PREFIX = "ego_t-"  # the ego's past channels: ego_t-1 (0.1 s ago) ... ego_t-<history_steps>
+
+
 def channel_names(config: RasterConfig) -> tuple[str, ...]:
     """The raster's channels in order: agents_t0, agents_t-1, ..., ego_t0, ..., then MAP_CHANNELS
     (and SPEED_LIMIT_CHANNEL where the config draws it)."""
     steps = range(config.history_steps + 1)
     return (
         tuple("agents_t0" if k == 0 else f"agents_t-{k}" for k in steps)
-        + tuple("ego_t0" if k == 0 else f"ego_t-{k}" for k in steps)
+        + tuple("ego_t0" if k == 0 else f"{EGO_PAST_PREFIX}{k}" for k in steps)
         + MAP_CHANNELS
         + ((SPEED_LIMIT_CHANNEL,) if config.speed_limit else ())
     )

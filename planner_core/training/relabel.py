@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner_core.bev.raster import SPEED_LIMIT_CHANNEL, Rasterizer
+from planner_core.bev.raster import EGO_PAST_PREFIX, SPEED_LIMIT_CHANNEL, Rasterizer
 from planner_core.bev.targets import TargetBuilder, road_mask_of
 from planner_core.models.base import NUM_WAYPOINTS, Observation, Planner, PlanOutput
 from planner_core.models.expert import ExpertPlanner
@@ -105,8 +105,9 @@ def relabel_scene(model: Planner, ref: SceneRef, spec: SampleSpec, stride: int, 
     builder = TargetBuilder(scene) if spec.target is not None else None
     out: dict[str, list] = {k: [] for k in FIELDS}
     disagreements = []
-    # the logged samples' speed limit dropout, drawn here per state (planner_core.training.samples)
+    # the logged samples' dropouts, drawn here per state (planner_core.training.samples)
     dropout = spec.augment.speed_limit_dropout_prob if spec.raster.speed_limit else 0.0
+    history_dropout = spec.augment.history_dropout_prob
     rng = np.random.default_rng([spec.seed, list(Family).index(ref.family), ref.seed,
                                  0 if perturb_seed is None else 1 + perturb_seed])
     for visit in labeller.visits:
@@ -114,6 +115,9 @@ def relabel_scene(model: Planner, ref: SceneRef, spec: SampleSpec, stride: int, 
         frame = obs.raster.frame
         drive = drive_of(obs, label)
         raster = obs.raster.data
+        if history_dropout and rng.random() < history_dropout:
+            raster = raster.copy()  # what rasterizing the ego with no valid past draws
+            raster[[i for i, name in enumerate(obs.raster.channel_names) if name.startswith(EGO_PAST_PREFIX)]] = 0
         if dropout and rng.random() < dropout:
             raster = raster.copy()
             raster[obs.raster.channel_names.index(SPEED_LIMIT_CHANNEL)] = 0
