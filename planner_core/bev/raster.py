@@ -48,6 +48,7 @@ MAP_CHANNELS = (
 LIGHT_CHANNELS = {LightState.RED: "light_red", LightState.YELLOW: "light_yellow", LightState.GREEN: "light_green"}
 SPEED_LIMIT_CHANNEL = "speed_limit"
 SPEED_LIMIT_FULL_SCALE_MPS = 20.0  # the speed limit channel's 255; the procedural limits are 8-15 m/s
+EGO_SPEED_CHANNEL = "ego_speed"  # the ego's current speed on every pixel, on the speed limit's scale
 
 _SHIFT = 8  # fractional bits of the fixed-point coordinates given to OpenCV's drawing functions
 _ONE = float(1 << _SHIFT)
@@ -90,6 +91,10 @@ class RasterConfig:
         limit (255 = SPEED_LIMIT_FULL_SCALE_MPS), as nuPlan's map gives its lanes a limit; empty
         where the scene has none (the real logs' maps). False (the default, and every checkpoint
         from before it): no such channel.
+    ego_speed: one more channel after those, the ego's current speed on every pixel (255 =
+        SPEED_LIMIT_FULL_SCALE_MPS), so that the heatmap knows how fast the ego goes without its
+        past channels (which --history-dropout blanks). False (the default, and every checkpoint
+        from before it): no such channel.
     """
 
     bev: BevConfig = field(default_factory=BevConfig)
@@ -99,6 +104,7 @@ class RasterConfig:
     route_neighbours: bool = True
     junction_lights: bool = False
     speed_limit: bool = False
+    ego_speed: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.bev, BevConfig):
@@ -120,6 +126,8 @@ class RasterConfig:
             raise RasterError(f"junction_lights must be true or false, got {self.junction_lights!r}")
         if not isinstance(self.speed_limit, (bool, np.bool_)):
             raise RasterError(f"speed_limit must be true or false, got {self.speed_limit!r}")
+        if not isinstance(self.ego_speed, (bool, np.bool_)):
+            raise RasterError(f"ego_speed must be true or false, got {self.ego_speed!r}")
 
     @property
     def view_reach_m(self) -> float:
@@ -135,14 +143,21 @@ EGO_PAST_PREFIX = "ego_t-"  # the ego's past channels: ego_t-1 (0.1 s ago) ... e
 
 def channel_names(config: RasterConfig) -> tuple[str, ...]:
     """The raster's channels in order: agents_t0, agents_t-1, ..., ego_t0, ..., then MAP_CHANNELS
-    (and SPEED_LIMIT_CHANNEL where the config draws it)."""
+    (and SPEED_LIMIT_CHANNEL, EGO_SPEED_CHANNEL where the config draws them)."""
     steps = range(config.history_steps + 1)
     return (
         tuple("agents_t0" if k == 0 else f"agents_t-{k}" for k in steps)
         + tuple("ego_t0" if k == 0 else f"{EGO_PAST_PREFIX}{k}" for k in steps)
         + MAP_CHANNELS
         + ((SPEED_LIMIT_CHANNEL,) if config.speed_limit else ())
+        + ((EGO_SPEED_CHANNEL,) if config.ego_speed else ())
     )
+
+
+def ego_speed_code(speed_mps: float) -> int:
+    """The ego speed channel's value for `speed_mps`: 255 at SPEED_LIMIT_FULL_SCALE_MPS and above,
+    0 standing."""
+    return int(np.clip(round(255.0 * speed_mps / SPEED_LIMIT_FULL_SCALE_MPS), 0, 255))
 
 
 def speed_limit_code(speed_limit_mps: float | None) -> int:
@@ -770,4 +785,6 @@ class Rasterizer:
             if cfg.speed_limit:  # the drivable area (channel m) scaled to the limit's code
                 code = speed_limit_code(self.scene.speed_limit_mps)
                 data[m + 8] = (data[m].astype(np.uint16) * code // 255).astype(np.uint8)
+        if cfg.ego_speed:
+            data[-1] = ego_speed_code(ego.speed)
         return Raster(data, self.channel_names, frame)

@@ -42,13 +42,15 @@ def shipped_weights(model_id: str) -> Path:
 
 def check_displayable(info, path: Path) -> None:
     """A CheckpointError unless `info` (a CheckpointInfo) was trained on the grid and the channels
-    that replays display and compare side by side (a speed limit channel after them is drawn for
-    the model alone): each checkpoint is shown the raster it was trained on (learned.raster_config_for)."""
-    from planner_core.bev.raster import SPEED_LIMIT_CHANNEL, RasterConfig, channel_names
+    that replays display and compare side by side (the speed limit and ego speed channels after
+    them are drawn for the model alone): each checkpoint is shown the raster it was trained on
+    (learned.raster_config_for)."""
+    from planner_core.bev.raster import RasterConfig, channel_names
     from planner_core.training.checkpoint import CheckpointError
 
     rendered = channel_names(RasterConfig())
-    if info.raster_channels not in (rendered, rendered + (SPEED_LIMIT_CHANNEL,)) \
+    extras = {channel_names(RasterConfig(speed_limit=a, ego_speed=b)) for a in (False, True) for b in (False, True)}
+    if info.raster_channels not in extras \
             or info.raster_config.bev != RasterConfig().bev:
         raise CheckpointError(
             f"checkpoint {path}: trained on {len(info.raster_channels)} raster channels "

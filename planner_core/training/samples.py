@@ -332,8 +332,9 @@ _LATER_AUGMENTATIONS = {
 
 def _spec_json(spec: SampleSpec, refs: tuple[SceneRef, ...]) -> str:
     spec_value = to_json_value(spec)
-    if not spec.raster.speed_limit:  # a raster option added after caches existed, as above
-        del spec_value["raster"]["speed_limit"]
+    for option in ("speed_limit", "ego_speed"):  # raster options added after caches existed, as above
+        if not getattr(spec.raster, option):
+            del spec_value["raster"][option]
     for switch, names in _LATER_AUGMENTATIONS.items():
         if not getattr(spec.augment, switch):
             for name in names:

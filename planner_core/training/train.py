@@ -731,6 +731,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed-limit", action=argparse.BooleanOptionalAction, default=None,
                    help="raster: one more channel, the drivable area at the scene's speed limit (empty where the "
                         "map has none, as the real logs'; RasterConfig.speed_limit; default off)")
+    p.add_argument("--ego-speed", action=argparse.BooleanOptionalAction, default=None,
+                   help="raster: one more channel, the ego's current speed on every pixel, so that the heatmap "
+                        "knows it without the past channels (RasterConfig.ego_speed; default off)")
     p.add_argument("--speed-limit-dropout", type=float, default=None, metavar="SHARE",
                    help="with --speed-limit: share of samples (logged and relabelled) whose speed limit channel is "
                         "empty, as on a map without limits (default 0)")
@@ -845,8 +848,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """The shipped recipe (TrainConfig's defaults) with the flags given."""
     if args.speed_limit_dropout is not None and not args.speed_limit:
         raise TrainConfigError("--speed-limit-dropout blanks the speed limit channel: give --speed-limit too")
-    raster_flags = {k: v for k, v in (("junction_lights", args.junction_lights), ("speed_limit", args.speed_limit))
-                    if v is not None}
+    raster_flags = {k: v for k, v in (("junction_lights", args.junction_lights), ("speed_limit", args.speed_limit),
+                                      ("ego_speed", args.ego_speed)) if v is not None}
     raster = RasterConfig(**raster_flags)
     return TrainConfig(augment=augmentation_from_args(args), raster=raster, train_scenes=args.train_scenes, lr=args.lr,
         lr_schedule=args.lr_schedule, width=args.width, val_scenes=args.val_scenes, first_seed=args.first_seed,
