@@ -49,8 +49,8 @@ def check_displayable(info, path: Path) -> None:
     from planner_core.training.checkpoint import CheckpointError
 
     rendered = channel_names(RasterConfig())
-    extras = {channel_names(RasterConfig(speed_limit=a, ego_speed=b)) for a in (False, True) for b in (False, True)}
-    if info.raster_channels not in extras \
+    accepted = {channel_names(RasterConfig(speed_limit=a, ego_speed=b)) for a in (False, True) for b in (False, True)}
+    if info.raster_channels not in accepted \
             or info.raster_config.bev != RasterConfig().bev:
         raise CheckpointError(
             f"checkpoint {path}: trained on {len(info.raster_channels)} raster channels "
